@@ -106,7 +106,10 @@ mod tests {
     fn inverse_recovers_moment() {
         let cases = [
             (Vector3::new(2.1, -0.4, 0.3), Vector3::new(99.6, 9.1, -4.7)),
-            (Vector3::new(-0.3, 0.2, -3.0), Vector3::new(-1.0, 50.0, 20.0)),
+            (
+                Vector3::new(-0.3, 0.2, -3.0),
+                Vector3::new(-1.0, 50.0, 20.0),
+            ),
             (Vector3::new(0.01, 0.0, 0.0), Vector3::new(0.0, 0.0, 1e-3)),
         ];
         for (r, m) in cases {

@@ -24,8 +24,8 @@
 
 pub mod coil;
 pub mod dipole;
+pub mod pose;
 pub mod rotation;
 pub mod sensor_model;
-pub mod pose;
 
 pub use nalgebra::{Matrix3, Point3, Rotation3, Vector3};

@@ -1,0 +1,477 @@
+//! The calibration file (`calibration.toml`, versioned): everything the three
+//! calibration stages of method.md produce, each parameter with its standard
+//! deviation and estimability, and provenance. The twin writes its ground
+//! truth in the same format (`kind = "truth"`), so an estimate compares with
+//! truth name by name.
+//!
+//! Parameter groups and their names (radians, metres, nT; dimensionless where
+//! no unit is named):
+//!
+//! * `sensor.precal` — method.md eq. (5), `X1..X9`: [`PRECAL_PARAMS`].
+//!   Corrected field `C = (I − U) Z − X_o`.
+//! * `sensor.pose` — method.md eq. (15), relative to the base sensor, in
+//!   the platform frame (= the base sensor's calibrated axes):
+//!   [`POSE_PARAMS`]. `position_m` is the calibrated position, platform
+//!   frame, origin where the instrument file puts it (the base sensor sits at
+//!   its nominal position by definition).
+//! * `bench.joint` — the whole-turn fit of method.md §5 (Project):
+//!   [`BENCH_PARAMS`]; `bench.azimuth` — the per-azimuth filter results
+//!   (method.md Table 3).
+
+use std::collections::BTreeMap;
+use std::path::Path;
+
+use serde::{Deserialize, Serialize};
+
+use crate::error::SchemaError;
+
+pub const FORMAT: &str = "magpipe-calibration";
+pub const VERSION: u32 = 1;
+
+/// Method.md eq. (5) `X1..X9`, in order.
+pub const PRECAL_PARAMS: [&str; 9] = [
+    "offset_x_nt",
+    "offset_y_nt",
+    "offset_z_nt",
+    "scale_x",
+    "scale_y",
+    "scale_z",
+    "nonorth_xy",
+    "nonorth_xz",
+    "nonorth_yz",
+];
+
+/// Method.md eq. (15), in order.
+pub const POSE_PARAMS: [&str; 12] = [
+    "rotation_x_rad",
+    "rotation_y_rad",
+    "rotation_z_rad",
+    "displacement_x_m",
+    "displacement_y_m",
+    "displacement_z_m",
+    "beta12_rad",
+    "beta13_rad",
+    "beta21_rad",
+    "beta23_rad",
+    "beta31_rad",
+    "beta32_rad",
+];
+
+/// Whole-turn bench fit. Dipole position: lab frame (NED) from the rotation
+/// centre. Lever arm: base sensor from the rotation axis point, turntable
+/// frame (platform at azimuth 0). Azimuth zero: heading of the base sensor's
+/// calibrated axes at encoder 0. Base tilt: small rotations about the
+/// turntable x and y axes of those axes. Axis tilt: of the rotation axis
+/// from the lab vertical, about north and east.
+pub const BENCH_PARAMS: [&str; 14] = [
+    "dipole_n_m",
+    "dipole_e_m",
+    "dipole_d_m",
+    "lever_x_m",
+    "lever_y_m",
+    "lever_z_m",
+    "dipole_declination_rad",
+    "dipole_inclination_rad",
+    "moment_am2",
+    "azimuth_zero_rad",
+    "base_tilt_x_rad",
+    "base_tilt_y_rad",
+    "axis_tilt_n_rad",
+    "axis_tilt_e_rad",
+];
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "lowercase")]
+pub enum CalibrationKind {
+    /// Ground truth of a simulation.
+    Truth,
+    /// Produced by the calibration stages.
+    #[default]
+    Estimate,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "lowercase")]
+pub enum ParamStatus {
+    #[default]
+    Estimated,
+    /// Held at its a-priori value (not in the state vector).
+    Fixed,
+    /// Removed by the estimability analysis (method.md eq. 16).
+    Dropped,
+    /// A simulator's true value.
+    Truth,
+}
+
+/// One parameter: value, 1σ, estimability `η = 1 − σ⁺/σ⁻` (method.md §6).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Param {
+    pub value: f64,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub sigma: Option<f64>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub estimability: Option<f64>,
+    #[serde(default)]
+    pub status: ParamStatus,
+}
+
+impl Param {
+    pub fn truth(value: f64) -> Self {
+        Self {
+            value,
+            sigma: None,
+            estimability: None,
+            status: ParamStatus::Truth,
+        }
+    }
+
+    pub fn estimate(value: f64, sigma: f64, estimability: Option<f64>) -> Self {
+        Self {
+            value,
+            sigma: Some(sigma),
+            estimability,
+            status: ParamStatus::Estimated,
+        }
+    }
+}
+
+pub type ParamGroup = BTreeMap<String, Param>;
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Calibration {
+    pub format: String,
+    pub version: u32,
+    /// `cal-` and the first 12 hex digits of the content hash.
+    pub id: String,
+    pub kind: CalibrationKind,
+    pub instrument_id: String,
+    pub base_sensor: String,
+    pub provenance: Provenance,
+    #[serde(rename = "sensor")]
+    pub sensors: Vec<SensorCalibration>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub bench: Option<BenchCalibration>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub closing_check: Option<ClosingCheck>,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, Default)]
+#[serde(deny_unknown_fields)]
+pub struct Provenance {
+    pub software_version: String,
+    pub created_utc: String,
+    /// What produced it, in words (`magpipe simulate paper-bench.toml seed 1`).
+    pub source: String,
+    /// Input files by name → SHA-256.
+    #[serde(default)]
+    pub inputs_sha256: BTreeMap<String, String>,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct SensorCalibration {
+    pub id: String,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub precal: Option<PrecalResult>,
+    /// Absent for the base sensor, which defines the platform frame.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub pose: Option<PoseResult>,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct PrecalResult {
+    /// RMS of `|C| − T` over the frames used, nT (0 for truth).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub residual_rms_nt: Option<f64>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub frames_used: Option<u64>,
+    pub params: ParamGroup,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct PoseResult {
+    /// Which variant of method.md §6 (`3`, `6`, `9`, `12`, `truth`, …).
+    pub variant: String,
+    /// Calibrated position, platform frame, m.
+    pub position_m: [f64; 3],
+    pub params: ParamGroup,
+    /// Parameters removed by the estimability analysis (eq. 16).
+    #[serde(default)]
+    pub dropped: Vec<String>,
+    /// What the dropped parameters restrict, in words; empty when none.
+    #[serde(default)]
+    pub restriction: String,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, Default)]
+#[serde(deny_unknown_fields)]
+pub struct BenchCalibration {
+    pub joint: ParamGroup,
+    #[serde(default, rename = "azimuth")]
+    pub azimuths: Vec<AzimuthResult>,
+}
+
+/// One stop of the turn (method.md Table 3).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct AzimuthResult {
+    pub azimuth_deg: f64,
+    /// Base sensor from the dipole, lab frame (NED), m.
+    pub position_m: [f64; 3],
+    /// Correction to the a-priori position, m (zero in truth).
+    pub correction_m: [f64; 3],
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub residual_nt: Option<f64>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub sigma_m: Option<[f64; 3]>,
+}
+
+/// End of method.md §6: the calibrated system locates the dipole.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ClosingCheck {
+    pub passed: bool,
+    pub position_error_m: f64,
+    pub position_tolerance_m: f64,
+    pub moment_error_am2: f64,
+    pub moment_tolerance_am2: f64,
+}
+
+impl Calibration {
+    pub fn new(
+        kind: CalibrationKind,
+        instrument_id: &str,
+        base_sensor: &str,
+        provenance: Provenance,
+    ) -> Self {
+        Self {
+            format: FORMAT.into(),
+            version: VERSION,
+            id: String::new(),
+            kind,
+            instrument_id: instrument_id.into(),
+            base_sensor: base_sensor.into(),
+            provenance,
+            sensors: Vec::new(),
+            bench: None,
+            closing_check: None,
+        }
+    }
+
+    pub fn sensor(&self, id: &str) -> Option<&SensorCalibration> {
+        self.sensors.iter().find(|s| s.id == id)
+    }
+
+    /// Serialises with a fresh id derived from the content.
+    pub fn to_toml(&mut self) -> String {
+        self.id.clear();
+        let body = toml::to_string_pretty(self).unwrap_or_default();
+        self.id = format!(
+            "cal-{}",
+            &crate::provenance::sha256_hex(body.as_bytes())[..12]
+        );
+        toml::to_string_pretty(self).unwrap_or_default()
+    }
+
+    pub fn save(&mut self, path: &Path) -> Result<(), SchemaError> {
+        let text = self.to_toml();
+        std::fs::write(path, text).map_err(|source| SchemaError::Io {
+            path: path.to_path_buf(),
+            source,
+        })
+    }
+
+    pub fn load(path: &Path) -> Result<Self, SchemaError> {
+        let text = std::fs::read_to_string(path).map_err(|source| SchemaError::Io {
+            path: path.to_path_buf(),
+            source,
+        })?;
+        Self::parse(path, &text)
+    }
+
+    pub fn parse(path: &Path, text: &str) -> Result<Self, SchemaError> {
+        let cal: Self = toml::from_str(text).map_err(|source| SchemaError::Toml {
+            path: path.to_path_buf(),
+            source,
+        })?;
+        cal.validate(path)?;
+        Ok(cal)
+    }
+
+    /// Checks format, version, parameter names and finiteness.
+    pub fn validate(&self, path: &Path) -> Result<(), SchemaError> {
+        let bad = |field: String, message: String| {
+            Err(SchemaError::Invalid {
+                path: path.to_path_buf(),
+                field,
+                message,
+            })
+        };
+        if self.format != FORMAT {
+            return bad(
+                "format".into(),
+                format!("is `{}`, expected `{FORMAT}`", self.format),
+            );
+        }
+        if self.version != VERSION {
+            return bad(
+                "version".into(),
+                format!(
+                    "{} is not supported; this magpipe reads version {VERSION}",
+                    self.version
+                ),
+            );
+        }
+        if !self.sensors.iter().any(|s| s.id == self.base_sensor) {
+            return bad(
+                "base_sensor".into(),
+                format!("`{}` has no [[sensor]] entry", self.base_sensor),
+            );
+        }
+        for s in &self.sensors {
+            if let Some(p) = &s.precal {
+                check_group(
+                    path,
+                    &format!("sensor `{}`.precal", s.id),
+                    &p.params,
+                    &PRECAL_PARAMS,
+                )?;
+            }
+            if let Some(p) = &s.pose {
+                check_group(
+                    path,
+                    &format!("sensor `{}`.pose", s.id),
+                    &p.params,
+                    &POSE_PARAMS,
+                )?;
+                if let Some(d) = p
+                    .dropped
+                    .iter()
+                    .find(|d| !POSE_PARAMS.contains(&d.as_str()))
+                {
+                    return bad(
+                        format!("sensor `{}`.pose.dropped", s.id),
+                        format!("`{d}` is not a pose parameter"),
+                    );
+                }
+            }
+        }
+        if let Some(b) = &self.bench {
+            check_group(path, "bench.joint", &b.joint, &BENCH_PARAMS)?;
+        }
+        Ok(())
+    }
+}
+
+fn check_group(
+    path: &Path,
+    group: &str,
+    params: &ParamGroup,
+    known: &[&str],
+) -> Result<(), SchemaError> {
+    for (name, p) in params {
+        let bad = |message: String| {
+            Err(SchemaError::Invalid {
+                path: path.to_path_buf(),
+                field: format!("{group}.{name}"),
+                message,
+            })
+        };
+        if !known.contains(&name.as_str()) {
+            return bad(format!("unknown parameter; known: {}", known.join(", ")));
+        }
+        if !p.value.is_finite() {
+            return bad("value must be finite".into());
+        }
+        if p.sigma.is_some_and(|s| !(s >= 0.0 && s.is_finite())) {
+            return bad("sigma must be finite and non-negative".into());
+        }
+        if p.estimability.is_some_and(|e| !(e.is_finite() && e <= 1.0)) {
+            return bad("estimability must be finite and at most 1".into());
+        }
+    }
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn sample() -> Calibration {
+        let mut c = Calibration::new(
+            CalibrationKind::Estimate,
+            "tmg",
+            "s2",
+            Provenance {
+                source: "test".into(),
+                ..Default::default()
+            },
+        );
+        for id in ["s1", "s2"] {
+            let params = PRECAL_PARAMS
+                .iter()
+                .enumerate()
+                .map(|(i, n)| (n.to_string(), Param::estimate(i as f64 * 0.5, 0.1, None)))
+                .collect();
+            let pose = (id != "s2").then(|| PoseResult {
+                variant: "9".into(),
+                position_m: [0.25, 0.0, 0.0],
+                params: [(
+                    "beta12_rad".to_string(),
+                    Param::estimate(1e-3, 1e-5, Some(0.99)),
+                )]
+                .into_iter()
+                .collect(),
+                dropped: vec!["beta13_rad".into()],
+                restriction: "no vertical field".into(),
+            });
+            c.sensors.push(SensorCalibration {
+                id: id.into(),
+                precal: Some(PrecalResult {
+                    residual_rms_nt: Some(1.0),
+                    frames_used: Some(10),
+                    params,
+                }),
+                pose,
+            });
+        }
+        c
+    }
+
+    #[test]
+    fn round_trips_and_gets_a_content_id() {
+        let mut c = sample();
+        let text = c.to_toml();
+        assert!(c.id.starts_with("cal-") && c.id.len() == 16);
+        let back = Calibration::parse(Path::new("c.toml"), &text).expect("valid");
+        assert_eq!(back, c);
+        let mut changed = sample();
+        changed.sensors[0]
+            .precal
+            .as_mut()
+            .map(|p| p.params.get_mut("scale_x").map(|x| x.value = 9.0));
+        changed.to_toml();
+        assert_ne!(changed.id, c.id);
+    }
+
+    #[test]
+    fn unknown_or_non_finite_parameters_are_refused() {
+        let mut c = sample();
+        let text = c.to_toml().replace(
+            "[sensor.precal.params.scale_x]",
+            "[sensor.precal.params.scale_q]",
+        );
+        let e = Calibration::parse(Path::new("c.toml"), &text).unwrap_err();
+        assert!(e.to_string().contains("scale_q"), "{e}");
+        let mut c = sample();
+        c.sensors[0]
+            .precal
+            .as_mut()
+            .map(|p| p.params.get_mut("scale_x").map(|x| x.value = f64::NAN));
+        assert!(c.validate(Path::new("c.toml")).is_err());
+    }
+}

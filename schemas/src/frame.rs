@@ -1,0 +1,199 @@
+//! Sample frames: the fixed-size records that flow between stages.
+//!
+//! A frame is `#[repr(C)]`, has no padding and no pointers, so it can be
+//! written straight into iceoryx2 shared memory ([`ZeroCopySend`]). The
+//! batch form is a slice `[RawFrame]` (an iceoryx2 slice service, or a `Vec`
+//! over crossbeam).
+
+use iceoryx2::prelude::ZeroCopySend;
+
+/// Number of vector sensors in a tensor magnetogradiometer frame.
+pub const N_SENSORS: usize = 4;
+
+/// What the instrument was doing when a frame was taken.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Default)]
+#[repr(u8)]
+pub enum Phase {
+    /// Pre-calibration sweep in a uniform field (method.md §4).
+    Precal = 0,
+    /// Rotating-bench experiment with the dipole source (§5–§6).
+    Bench = 1,
+    /// Survey: the calibrated instrument in use.
+    Survey = 2,
+    /// Anything else (warm-up, transport).
+    #[default]
+    Idle = 3,
+}
+
+impl Phase {
+    pub const ALL: [Phase; 4] = [Phase::Precal, Phase::Bench, Phase::Survey, Phase::Idle];
+
+    /// The name used in files (`precal`, `bench`, `survey`, `idle`).
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Phase::Precal => "precal",
+            Phase::Bench => "bench",
+            Phase::Survey => "survey",
+            Phase::Idle => "idle",
+        }
+    }
+
+    pub fn from_name(s: &str) -> Option<Self> {
+        Self::ALL.into_iter().find(|p| p.as_str() == s.trim())
+    }
+
+    pub fn from_code(code: u8) -> Option<Self> {
+        Self::ALL.into_iter().find(|p| *p as u8 == code)
+    }
+}
+
+/// Bit flags of a frame (`RawFrame::flags`).
+pub mod flags {
+    /// Sensor `k` (0-based) saturated on at least one axis: bit `k`.
+    pub const fn saturated(sensor: usize) -> u32 {
+        1 << sensor
+    }
+    /// Sensor `k` (0-based) dropped out (its values are NaN): bit `4 + k`.
+    pub const fn dropout(sensor: usize) -> u32 {
+        1 << (4 + sensor)
+    }
+    /// The scalar magnetometer lost lock (its value is NaN): bit 8.
+    pub const SCALAR_DROPOUT: u32 = 1 << 8;
+    /// All bits defined by this schema version.
+    pub const KNOWN: u32 = 0x1ff;
+    /// Text for the schema metadata.
+    pub const DESCRIPTION: &str = "bit k (0-3): sensor k+1 saturated; bit 4+k: sensor k+1 dropout (values NaN); bit 8: scalar dropout (NaN)";
+}
+
+/// One sample of the instrument, as delivered (method.md §1).
+///
+/// The vector readings are in nT in each sensor's own axes after the
+/// nominal (passport) conversion; nothing of the calibration is applied.
+#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
+#[repr(C)]
+pub struct RawFrame {
+    /// Sequence number, increasing by one per frame from the source.
+    pub seq: u64,
+    /// Time of the sample, seconds since the start of the session.
+    pub t_s: f64,
+    /// `b_nt[k][axis]`: sensor `k+1`, axis x/y/z, nT, sensor `k+1` axes.
+    pub b_nt: [[f64; 3]; N_SENSORS],
+    /// Scalar (quantum) magnetometer, nT; NaN when absent.
+    pub scalar_nt: f64,
+    /// Bench encoder azimuth, degrees; NaN off the bench.
+    pub azimuth_deg: f64,
+    /// Signed instantaneous dipole moment from the measured coil current,
+    /// A·m²; 0 when the source is off.
+    pub moment_am2: f64,
+    /// See [`flags`].
+    pub flags: u32,
+    /// A [`Phase`] code; read it with [`RawFrame::phase`].
+    pub phase: u8,
+    pub _reserved: [u8; 3],
+}
+
+impl Default for RawFrame {
+    fn default() -> Self {
+        Self {
+            seq: 0,
+            t_s: 0.0,
+            b_nt: [[0.0; 3]; N_SENSORS],
+            scalar_nt: f64::NAN,
+            azimuth_deg: f64::NAN,
+            moment_am2: 0.0,
+            flags: 0,
+            phase: Phase::Idle as u8,
+            _reserved: [0; 3],
+        }
+    }
+}
+
+impl RawFrame {
+    /// The phase, or `None` for a code this schema version does not define.
+    pub fn phase(&self) -> Option<Phase> {
+        Phase::from_code(self.phase)
+    }
+
+    pub fn set_phase(&mut self, phase: Phase) {
+        self.phase = phase as u8;
+    }
+
+    /// Whether sensor `k` (0-based) is usable: not saturated, not dropped
+    /// out, all three axes finite.
+    pub fn sensor_ok(&self, k: usize) -> bool {
+        self.flags & (flags::saturated(k) | flags::dropout(k)) == 0
+            && self.b_nt[k].iter().all(|v| v.is_finite())
+    }
+}
+
+/// Ground truth of the digital twin for one frame (same `seq`).
+#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
+#[repr(C)]
+pub struct TruthFrame {
+    pub seq: u64,
+    pub t_s: f64,
+    /// True total field at sensor `k+1`, nT, in that sensor's calibrated
+    /// axes (the frame its true pre-calibration maps to), before noise.
+    pub b_true_nt: [[f64; 3]; N_SENSORS],
+    /// The part of `b_true_nt` due to the source (bench dipole or survey
+    /// targets), same axes.
+    pub b_source_nt: [[f64; 3]; N_SENSORS],
+    /// Earth field at the platform origin, lab frame (north, east, down), nT.
+    pub earth_ned_nt: [f64; 3],
+    /// True field magnitude at the scalar sensor, nT, before noise.
+    pub scalar_true_nt: f64,
+    /// Attitude of the platform (mechanical) frame in the lab: heading,
+    /// pitch, roll, degrees (see `magpipe_physics::rotation`).
+    pub attitude_deg: [f64; 3],
+    /// Platform origin in the lab frame (north, east, down), m.
+    pub position_ned_m: [f64; 3],
+    /// True turntable angle, degrees (NaN off the bench).
+    pub azimuth_true_deg: f64,
+    /// True dipole moment magnitude (signed), A·m².
+    pub moment_true_am2: f64,
+    pub phase: u8,
+    pub _reserved: [u8; 7],
+}
+
+impl Default for TruthFrame {
+    fn default() -> Self {
+        Self {
+            seq: 0,
+            t_s: 0.0,
+            b_true_nt: [[0.0; 3]; N_SENSORS],
+            b_source_nt: [[0.0; 3]; N_SENSORS],
+            earth_ned_nt: [0.0; 3],
+            scalar_true_nt: 0.0,
+            attitude_deg: [0.0; 3],
+            position_ned_m: [0.0; 3],
+            azimuth_true_deg: f64::NAN,
+            moment_true_am2: 0.0,
+            phase: Phase::Idle as u8,
+            _reserved: [0; 7],
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn frames_have_no_implicit_padding() {
+        // 8 + 8 + 96 + 3·8 + 4 + 1 + 3 bytes.
+        assert_eq!(std::mem::size_of::<RawFrame>(), 144);
+        assert_eq!(std::mem::align_of::<RawFrame>(), 8);
+        // 8 + 8 + 96 + 96 + 24 + 8 + 24 + 24 + 8 + 8 + 8 bytes.
+        assert_eq!(std::mem::size_of::<TruthFrame>(), 312);
+    }
+
+    #[test]
+    fn phase_names_and_codes_round_trip() {
+        for p in Phase::ALL {
+            assert_eq!(Phase::from_name(p.as_str()), Some(p));
+            assert_eq!(Phase::from_code(p as u8), Some(p));
+        }
+        assert_eq!(Phase::from_code(9), None);
+        assert_eq!(Phase::from_name("calibration"), None);
+    }
+}

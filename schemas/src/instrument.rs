@@ -1,0 +1,337 @@
+//! The instrument description (`instrument.toml`): the nominal geometry and
+//! passport values of a tensor magnetogradiometer and its bench.
+//!
+//! ```toml
+//! format = "magpipe-instrument"
+//! version = 1
+//! id = "tmg-paper"
+//! base_sensor = "s2"
+//!
+//! [[sensor]]                       # exactly four, in frame order s1..s4
+//! id = "s1"
+//! position_m = [0.25, 0.0, 0.0]    # nominal, platform frame
+//! range_nt = 100000.0              # saturation limit per axis
+//! [sensor.passport]                # B = K (u − Δ), method.md §7
+//! offset_nt = [1200.0, 2100.0, 2200.0]
+//! k = [[0.987, -0.0435, -0.0178], [0.0, 0.988, -0.0093], [0.0214, 0.0, 0.906]]
+//!
+//! [scalar]
+//! position_m = [0.0, 0.0, -0.3]
+//!
+//! [noise]
+//! fluxgate_nt = 1.0                # 1σ per axis
+//! scalar_nt = 0.1
+//!
+//! [bench]
+//! rotation_centre_m = [0.0, 0.0, 0.0]   # point of the rotation axis, platform frame
+//! dipole_position_m = [2.5, 0.0, 0.0]   # lab frame (NED), from the rotation centre
+//! dipole_declination_deg = 5.2          # moment direction, from north towards east
+//! dipole_inclination_deg = 0.0          # positive down
+//! moment_am2 = 100.0
+//! ```
+
+use std::path::Path;
+
+use serde::{Deserialize, Serialize};
+
+use crate::error::SchemaError;
+use crate::frame::N_SENSORS;
+
+pub const FORMAT: &str = "magpipe-instrument";
+pub const VERSION: u32 = 1;
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Instrument {
+    pub format: String,
+    pub version: u32,
+    pub id: String,
+    #[serde(default)]
+    pub description: String,
+    /// Id of the base sensor (method.md §5; sensor 2 in the paper).
+    pub base_sensor: String,
+    #[serde(rename = "sensor")]
+    pub sensors: Vec<SensorSpec>,
+    pub scalar: ScalarSpec,
+    pub noise: NoiseSpec,
+    pub bench: BenchSpec,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct SensorSpec {
+    pub id: String,
+    /// Nominal position in the platform frame, m.
+    pub position_m: [f64; 3],
+    /// Saturation limit of each axis, nT.
+    pub range_nt: f64,
+    pub passport: Passport,
+}
+
+/// Factory conversion `B = K (u − Δ)`: `k[row][column]`, offset in nT.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Passport {
+    pub offset_nt: [f64; 3],
+    pub k: [[f64; 3]; 3],
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ScalarSpec {
+    /// Position in the platform frame, m.
+    pub position_m: [f64; 3],
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct NoiseSpec {
+    /// White noise of each fluxgate axis, 1σ, nT.
+    pub fluxgate_nt: f64,
+    /// White noise of the scalar magnetometer, 1σ, nT.
+    pub scalar_nt: f64,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct BenchSpec {
+    /// The point of the rotation axis, platform frame, m.
+    pub rotation_centre_m: [f64; 3],
+    /// Nominal dipole position, lab frame (NED) from the rotation centre, m.
+    pub dipole_position_m: [f64; 3],
+    /// Nominal moment direction: declination from north towards east, deg.
+    pub dipole_declination_deg: f64,
+    /// Nominal moment direction: inclination, positive down, deg.
+    pub dipole_inclination_deg: f64,
+    /// Nominal moment magnitude when on, A·m².
+    pub moment_am2: f64,
+}
+
+impl BenchSpec {
+    /// Unit moment direction in the lab frame (north, east, down).
+    pub fn dipole_direction(&self) -> [f64; 3] {
+        direction_ned(self.dipole_declination_deg, self.dipole_inclination_deg)
+    }
+}
+
+/// Unit vector (north, east, down) of a declination and inclination in degrees.
+pub fn direction_ned(declination_deg: f64, inclination_deg: f64) -> [f64; 3] {
+    let (d, i) = (declination_deg.to_radians(), inclination_deg.to_radians());
+    [i.cos() * d.cos(), i.cos() * d.sin(), i.sin()]
+}
+
+impl Instrument {
+    pub fn load(path: &Path) -> Result<Self, SchemaError> {
+        let text = std::fs::read_to_string(path).map_err(|source| SchemaError::Io {
+            path: path.to_path_buf(),
+            source,
+        })?;
+        Self::parse(path, &text)
+    }
+
+    /// Parses and validates; `path` names the source in errors.
+    pub fn parse(path: &Path, text: &str) -> Result<Self, SchemaError> {
+        let inst: Self = toml::from_str(text).map_err(|source| SchemaError::Toml {
+            path: path.to_path_buf(),
+            source,
+        })?;
+        inst.validate(path)?;
+        Ok(inst)
+    }
+
+    pub fn to_toml(&self) -> String {
+        toml::to_string_pretty(self).unwrap_or_default()
+    }
+
+    /// Index (0-based, frame order) of the base sensor.
+    pub fn base_index(&self) -> usize {
+        self.sensors
+            .iter()
+            .position(|s| s.id == self.base_sensor)
+            .unwrap_or(0)
+    }
+
+    pub fn validate(&self, path: &Path) -> Result<(), SchemaError> {
+        let bad = |field: &str, message: String| {
+            Err(SchemaError::Invalid {
+                path: path.to_path_buf(),
+                field: field.into(),
+                message,
+            })
+        };
+        if self.format != FORMAT {
+            return bad(
+                "format",
+                format!("is `{}`, expected `{FORMAT}`", self.format),
+            );
+        }
+        if self.version != VERSION {
+            return bad(
+                "version",
+                format!(
+                    "{} is not supported; this magpipe reads version {VERSION}",
+                    self.version
+                ),
+            );
+        }
+        if self.sensors.len() != N_SENSORS {
+            return bad(
+                "sensor",
+                format!(
+                    "{} sensors listed; a frame carries exactly {N_SENSORS}",
+                    self.sensors.len()
+                ),
+            );
+        }
+        for (i, s) in self.sensors.iter().enumerate() {
+            if self.sensors[..i].iter().any(|o| o.id == s.id) {
+                return bad("sensor.id", format!("`{}` appears twice", s.id));
+            }
+            let finite = s
+                .position_m
+                .iter()
+                .chain(&s.passport.offset_nt)
+                .chain(s.passport.k.iter().flatten())
+                .all(|v| v.is_finite());
+            if !finite {
+                return bad(
+                    &format!("sensor `{}`", s.id),
+                    "every number must be finite".into(),
+                );
+            }
+            if det3(&s.passport.k).abs() < 1e-6 {
+                return bad(
+                    &format!("sensor `{}`.passport.k", s.id),
+                    "is singular: a conversion matrix must be invertible".into(),
+                );
+            }
+            if s.range_nt.is_nan() || s.range_nt <= 0.0 {
+                return bad(
+                    &format!("sensor `{}`.range_nt", s.id),
+                    "must be positive".into(),
+                );
+            }
+        }
+        if !self.sensors.iter().any(|s| s.id == self.base_sensor) {
+            let ids: Vec<_> = self.sensors.iter().map(|s| s.id.as_str()).collect();
+            return bad(
+                "base_sensor",
+                format!("`{}` is not one of the sensors {ids:?}", self.base_sensor),
+            );
+        }
+        if !(self.noise.fluxgate_nt > 0.0 && self.noise.scalar_nt > 0.0) {
+            return bad(
+                "noise",
+                "noise levels must be positive (they weight the estimators)".into(),
+            );
+        }
+        let b = &self.bench;
+        let bench_numbers = b
+            .rotation_centre_m
+            .iter()
+            .chain(&b.dipole_position_m)
+            .chain([
+                &b.dipole_declination_deg,
+                &b.dipole_inclination_deg,
+                &b.moment_am2,
+            ]);
+        if !bench_numbers.into_iter().all(|v| v.is_finite()) || b.moment_am2 <= 0.0 {
+            return bad(
+                "bench",
+                "every number must be finite and moment_am2 positive".into(),
+            );
+        }
+        Ok(())
+    }
+}
+
+pub(crate) fn det3(k: &[[f64; 3]; 3]) -> f64 {
+    k[0][0] * (k[1][1] * k[2][2] - k[1][2] * k[2][1])
+        - k[0][1] * (k[1][0] * k[2][2] - k[1][2] * k[2][0])
+        + k[0][2] * (k[1][0] * k[2][1] - k[1][1] * k[2][0])
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    pub(crate) const EXAMPLE: &str = r#"
+format = "magpipe-instrument"
+version = 1
+id = "test"
+base_sensor = "s2"
+[[sensor]]
+id = "s1"
+position_m = [0.25, 0.0, 0.0]
+range_nt = 100000.0
+passport = { offset_nt = [0.0, 0.0, 0.0], k = [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]] }
+[[sensor]]
+id = "s2"
+position_m = [0.0, 0.25, 0.0]
+range_nt = 100000.0
+passport = { offset_nt = [0.0, 0.0, 0.0], k = [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]] }
+[[sensor]]
+id = "s3"
+position_m = [-0.25, 0.0, 0.0]
+range_nt = 100000.0
+passport = { offset_nt = [0.0, 0.0, 0.0], k = [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]] }
+[[sensor]]
+id = "s4"
+position_m = [0.0, -0.25, 0.0]
+range_nt = 100000.0
+passport = { offset_nt = [0.0, 0.0, 0.0], k = [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]] }
+[scalar]
+position_m = [0.0, 0.0, -0.3]
+[noise]
+fluxgate_nt = 1.0
+scalar_nt = 0.1
+[bench]
+rotation_centre_m = [0.0, 0.0, 0.0]
+dipole_position_m = [2.5, 0.0, 0.0]
+dipole_declination_deg = 5.2
+dipole_inclination_deg = 0.0
+moment_am2 = 100.0
+"#;
+
+    #[test]
+    fn example_parses_and_round_trips() {
+        let p = Path::new("example.toml");
+        let inst = Instrument::parse(p, EXAMPLE).expect("valid");
+        assert_eq!(inst.base_index(), 1);
+        let back = Instrument::parse(p, &inst.to_toml()).expect("round trip");
+        assert_eq!(back, inst);
+    }
+
+    #[test]
+    fn errors_name_the_field() {
+        let p = Path::new("bad.toml");
+        let e = Instrument::parse(
+            p,
+            &EXAMPLE.replace("base_sensor = \"s2\"", "base_sensor = \"s9\""),
+        )
+        .unwrap_err();
+        assert!(
+            e.to_string().contains("base_sensor") && e.to_string().contains("s9"),
+            "{e}"
+        );
+        let e = Instrument::parse(p, &EXAMPLE.replace("scalar_nt = 0.1", "scalar_nt = -1.0"))
+            .unwrap_err();
+        assert!(e.to_string().contains("noise"), "{e}");
+        let e = Instrument::parse(p, &EXAMPLE.replace("id = \"s4\"", "id = \"s1\"")).unwrap_err();
+        assert!(e.to_string().contains("twice"), "{e}");
+        let e = Instrument::parse(p, &EXAMPLE.replace("fluxgate_nt", "fluxgate_ut")).unwrap_err();
+        assert!(
+            e.to_string().contains("bad.toml") && e.to_string().contains("fluxgate_ut"),
+            "{e}"
+        );
+    }
+
+    #[test]
+    fn direction_is_unit_and_follows_ned() {
+        let d = direction_ned(90.0, 0.0);
+        assert!((d[1] - 1.0).abs() < 1e-12);
+        let d = direction_ned(5.2, -2.7);
+        assert!(((d[0] * d[0] + d[1] * d[1] + d[2] * d[2]).sqrt() - 1.0).abs() < 1e-12);
+        assert!(d[2] < 0.0, "negative inclination points up");
+    }
+}

@@ -1,0 +1,133 @@
+//! CSV frames: a header line with the column names, one frame per line.
+//! Numbers are written in Rust's shortest round-trip form, so a CSV file is
+//! as lossless as Parquet; an empty cell or `NaN` reads as NaN.
+
+use std::path::Path;
+
+use crate::columns::{ColumnKind, Record, Value, phase_name};
+use crate::error::SchemaError;
+use crate::frame::Phase;
+
+/// Reads every frame of a CSV file.
+pub fn read_csv<R: Record>(path: &Path) -> Result<Vec<R>, SchemaError> {
+    let file = std::fs::File::open(path).map_err(|source| SchemaError::Io {
+        path: path.to_path_buf(),
+        source,
+    })?;
+    read_csv_from(path, std::io::BufReader::new(file))
+}
+
+/// Reads CSV frames from any reader; `path` names the source in errors.
+pub fn read_csv_from<R: Record, T: std::io::Read>(
+    path: &Path,
+    input: T,
+) -> Result<Vec<R>, SchemaError> {
+    let mut rdr = ::csv::ReaderBuilder::new()
+        .flexible(true)
+        .trim(::csv::Trim::All)
+        .from_reader(input);
+    let broken = |row: u64, line: u64, message: String| SchemaError::BrokenRow {
+        path: path.to_path_buf(),
+        row,
+        line,
+        message,
+    };
+    let header = rdr
+        .headers()
+        .map_err(|e| broken(0, 1, format!("unreadable header: {e}")))?
+        .clone();
+    let names: Vec<&str> = header.iter().collect();
+    let index = super::locate_columns::<R>(path, &names)?;
+    let cols = R::columns();
+    let mut out = Vec::new();
+    let mut rec = ::csv::StringRecord::new();
+    let mut row = 0u64;
+    loop {
+        let line = rdr.position().line() + 1;
+        match rdr.read_record(&mut rec) {
+            Ok(false) => break,
+            Ok(true) => {}
+            Err(e) => return Err(broken(row + 1, line, format!("unreadable: {e}"))),
+        }
+        row += 1;
+        let line = rec.position().map(|p| p.line()).unwrap_or(line);
+        if rec.len() != header.len() {
+            return Err(broken(
+                row,
+                line,
+                format!(
+                    "{} fields, the header has {}; the line is `{}`",
+                    rec.len(),
+                    header.len(),
+                    rec.iter().collect::<Vec<_>>().join(",")
+                ),
+            ));
+        }
+        let mut frame = R::default();
+        for (c, &i) in index.iter().enumerate() {
+            let cell = &rec[i];
+            let value = parse_cell(cols[c].kind, cell).ok_or_else(|| SchemaError::BadValue {
+                path: path.to_path_buf(),
+                row,
+                column: cols[c].name.clone(),
+                value: cell.to_string(),
+                expected: cols[c].kind.expected(),
+            })?;
+            frame.set(c, value);
+        }
+        out.push(frame);
+    }
+    Ok(out)
+}
+
+fn parse_cell(kind: ColumnKind, cell: &str) -> Option<Value> {
+    match kind {
+        ColumnKind::F64 if cell.is_empty() => Some(Value::F64(f64::NAN)),
+        ColumnKind::F64 => cell.parse().ok().map(Value::F64),
+        ColumnKind::U64 => cell.parse().ok().map(Value::U64),
+        ColumnKind::U32 => cell.parse().ok().map(Value::U32),
+        ColumnKind::Phase => Phase::from_name(cell).map(|p| Value::Phase(p as u8)),
+    }
+}
+
+/// Formats one cell as the writer does.
+pub fn format_cell(v: Value) -> String {
+    match v {
+        Value::F64(x) => format!("{x}"),
+        Value::U64(x) => x.to_string(),
+        Value::U32(x) => x.to_string(),
+        Value::Phase(p) => phase_name(p).to_string(),
+    }
+}
+
+/// The header line (no newline).
+pub fn header_line<R: Record>() -> String {
+    R::columns()
+        .iter()
+        .map(|c| c.name.as_str())
+        .collect::<Vec<_>>()
+        .join(",")
+}
+
+/// One frame as a CSV line (no newline).
+pub fn frame_line<R: Record>(frame: &R) -> String {
+    (0..R::columns().len())
+        .map(|c| format_cell(frame.get(c)))
+        .collect::<Vec<_>>()
+        .join(",")
+}
+
+/// Writes frames to a CSV file with a header.
+pub fn write_csv<R: Record>(path: &Path, frames: &[R]) -> Result<(), SchemaError> {
+    use std::io::Write;
+    let io = |source| SchemaError::Io {
+        path: path.to_path_buf(),
+        source,
+    };
+    let mut w = std::io::BufWriter::new(std::fs::File::create(path).map_err(io)?);
+    writeln!(w, "{}", header_line::<R>()).map_err(io)?;
+    for f in frames {
+        writeln!(w, "{}", frame_line(f)).map_err(io)?;
+    }
+    w.flush().map_err(io)
+}
