@@ -1,1 +1,178 @@
-fn main() {}
+//! `magpipe`: calibrate a tensor magnetogradiometer on a rotating bench and
+//! correct its data live. Run `magpipe --help`.
+
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use anyhow::{Result, bail};
+use clap::{Parser, Subcommand};
+use magpipe_pipeline::SeqTracker;
+use magpipe_schemas::frame::Phase;
+use magpipe_schemas::io::{csv, parquet, read_frames};
+use magpipe_schemas::{FileMeta, RawFrame};
+use magpipe_twin::session::{WriteOptions, write_session};
+use magpipe_twin::{Scenario, Twin};
+
+/// Streaming calibration and live correction for tensor magnetogradiometers.
+///
+/// Four 3-axis fluxgates on one rigid platform, plus a scalar magnetometer,
+/// are calibrated on a rotating bench with a dipole source (scalar
+/// pre-calibration, base-sensor position, relative pose) and then corrected
+/// during surveys. Fields are in nT, lengths in m, angles in degrees only in
+/// `_deg` columns and on the command line.
+#[derive(Parser)]
+#[command(name = "magpipe", version, about, long_about)]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Simulate a session on the digital twin: raw frames and their truth.
+    ///
+    /// Writes DIR/raw.parquet (the instrument's stream), DIR/truth_frames.parquet
+    /// (per-frame truth, same seq), DIR/truth.toml (the true calibration, in the
+    /// calibration-file format), and copies of the instrument and scenario files.
+    ///
+    /// Example: magpipe simulate examples/scenarios/paper-bench.toml --out out/bench
+    Simulate {
+        /// The scenario file (see examples/scenarios/).
+        scenario: PathBuf,
+        /// Output directory (created if needed).
+        #[arg(long)]
+        out: PathBuf,
+        /// Override the scenario's seed.
+        #[arg(long)]
+        seed: Option<u64>,
+        /// Also write the raw frames as DIR/raw.csv.
+        #[arg(long)]
+        csv: bool,
+    },
+    /// Describe a frame file: schema metadata, row counts per phase, seq continuity.
+    ///
+    /// Example: magpipe inspect out/bench/raw.parquet
+    Inspect {
+        /// A raw-frame file (.parquet or .csv).
+        file: PathBuf,
+    },
+    /// Convert raw frames between CSV and Parquet (by extension), checking the column contract.
+    ///
+    /// Example: magpipe convert recording.csv recording.parquet
+    Convert {
+        input: PathBuf,
+        output: PathBuf,
+        /// Instrument id to record in a Parquet output's metadata.
+        #[arg(long, default_value = "unknown")]
+        instrument_id: String,
+    },
+}
+
+fn main() -> Result<()> {
+    tracing_subscriber::fmt()
+        .with_env_filter(
+            tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()),
+        )
+        .with_writer(std::io::stderr)
+        .init();
+    match Cli::parse().command {
+        Command::Simulate {
+            scenario,
+            out,
+            seed,
+            csv,
+        } => simulate(&scenario, &out, seed, csv),
+        Command::Inspect { file } => inspect(&file),
+        Command::Convert {
+            input,
+            output,
+            instrument_id,
+        } => convert(&input, &output, &instrument_id),
+    }
+}
+
+fn simulate(scenario: &Path, out: &Path, seed: Option<u64>, csv: bool) -> Result<()> {
+    let mut loaded = Scenario::load(scenario)?;
+    if let Some(seed) = seed {
+        loaded.scenario.seed = seed;
+    }
+    let twin = Twin::new(loaded)?;
+    let started = Instant::now();
+    let _span = tracing::info_span!("simulate", scenario = %scenario.display()).entered();
+    tracing::info!(frames = twin.frame_count(), "simulating");
+    let s = write_session(&twin, out, WriteOptions { csv })?;
+    let secs = started.elapsed().as_secs_f64();
+    println!(
+        "wrote {} frames to {} in {secs:.2} s ({:.0} frames/s)",
+        s.frames,
+        s.dir.display(),
+        s.frames as f64 / secs
+    );
+    for p in Phase::ALL {
+        let n = s.frames_per_phase[p as usize];
+        if n > 0 {
+            println!("  {:<7} {n} frames", p.as_str());
+        }
+    }
+    if s.saturated_frames > 0 {
+        println!("  {} frames with a saturated sensor", s.saturated_frames);
+    }
+    println!("truth: {}", out.join("truth.toml").display());
+    Ok(())
+}
+
+fn inspect(file: &Path) -> Result<()> {
+    let (frames, meta) = match file.extension().and_then(|e| e.to_str()) {
+        Some("parquet") => parquet::read_parquet::<RawFrame>(file)?,
+        _ => (read_frames::<RawFrame>(file)?, FileMeta::default()),
+    };
+    println!("{}: {} raw frames", file.display(), frames.len());
+    if !meta.instrument_id.is_empty() {
+        println!(
+            "  instrument {}  calibration {}",
+            meta.instrument_id, meta.calibration_id
+        );
+        for (k, v) in &meta.extra {
+            println!("  {k} = {v}");
+        }
+    }
+    let mut per_phase = [0u64; 4];
+    let mut seq = SeqTracker::new();
+    let mut flagged = 0u64;
+    for f in &frames {
+        per_phase[f.phase().unwrap_or(Phase::Idle) as usize] += 1;
+        seq.observe(f.seq);
+        flagged += u64::from(f.flags != 0);
+    }
+    for p in Phase::ALL {
+        if per_phase[p as usize] > 0 {
+            println!("  {:<7} {}", p.as_str(), per_phase[p as usize]);
+        }
+    }
+    println!("  flagged frames: {flagged}");
+    println!("  seq: {}", seq.report());
+    if let (Some(a), Some(b)) = (frames.first(), frames.last()) {
+        println!("  t_s {} .. {}", a.t_s, b.t_s);
+    }
+    Ok(())
+}
+
+fn convert(input: &Path, output: &Path, instrument_id: &str) -> Result<()> {
+    let frames: Vec<RawFrame> = read_frames(input)?;
+    match output.extension().and_then(|e| e.to_str()) {
+        Some("parquet") => {
+            let meta =
+                FileMeta::new(instrument_id).with("converted_from", input.display().to_string());
+            parquet::write_parquet(output, &frames, &meta)?;
+        }
+        Some("csv") => csv::write_csv(output, &frames)?,
+        _ => bail!("{}: name the output *.parquet or *.csv", output.display()),
+    }
+    println!(
+        "{} frames: {} -> {}",
+        frames.len(),
+        input.display(),
+        output.display()
+    );
+    Ok(())
+}

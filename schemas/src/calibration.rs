@@ -269,12 +269,12 @@ impl Calibration {
     /// Serialises with a fresh id derived from the content.
     pub fn to_toml(&mut self) -> String {
         self.id.clear();
-        let body = toml::to_string_pretty(self).unwrap_or_default();
+        let body = render(self);
         self.id = format!(
             "cal-{}",
             &crate::provenance::sha256_hex(body.as_bytes())[..12]
         );
-        toml::to_string_pretty(self).unwrap_or_default()
+        render(self)
     }
 
     pub fn save(&mut self, path: &Path) -> Result<(), SchemaError> {
@@ -364,6 +364,37 @@ impl Calibration {
             check_group(path, "bench.joint", &b.joint, &BENCH_PARAMS)?;
         }
         Ok(())
+    }
+}
+
+/// TOML with one line per parameter (`name = { value = …, sigma = … }`).
+fn render(cal: &Calibration) -> String {
+    let plain = toml::to_string(cal).unwrap_or_default();
+    let Ok(mut doc) = plain.parse::<toml_edit::DocumentMut>() else {
+        return plain;
+    };
+    inline_parameters(doc.as_table_mut());
+    doc.to_string()
+}
+
+fn inline_parameters(table: &mut toml_edit::Table) {
+    for (key, item) in table.iter_mut() {
+        let is_group = key.get() == "params" || key.get() == "joint";
+        match item {
+            toml_edit::Item::Table(t) if is_group => {
+                for (mut name, p) in t.iter_mut() {
+                    name.leaf_decor_mut().set_suffix(" ");
+                    if let toml_edit::Item::Table(pt) = p {
+                        *p = toml_edit::Item::Value(toml_edit::Value::InlineTable(
+                            std::mem::take(pt).into_inline_table(),
+                        ));
+                    }
+                }
+            }
+            toml_edit::Item::Table(t) => inline_parameters(t),
+            toml_edit::Item::ArrayOfTables(a) => a.iter_mut().for_each(inline_parameters),
+            _ => {}
+        }
     }
 }
 
@@ -461,10 +492,7 @@ mod tests {
     #[test]
     fn unknown_or_non_finite_parameters_are_refused() {
         let mut c = sample();
-        let text = c.to_toml().replace(
-            "[sensor.precal.params.scale_x]",
-            "[sensor.precal.params.scale_q]",
-        );
+        let text = c.to_toml().replace("scale_x = {", "scale_q = {");
         let e = Calibration::parse(Path::new("c.toml"), &text).unwrap_err();
         assert!(e.to_string().contains("scale_q"), "{e}");
         let mut c = sample();

@@ -1,0 +1,128 @@
+//! Sequence-number continuity of a frame stream.
+
+/// What one frame's `seq` says about the stream.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum SeqEvent {
+    /// The next expected number (or the first frame).
+    InOrder,
+    /// Frames `expected..seq` are missing.
+    Gap { expected: u64, seq: u64 },
+    /// `seq` was already seen as the latest frame.
+    Duplicate { seq: u64 },
+    /// `seq` is older than the latest frame `latest`.
+    OutOfOrder { seq: u64, latest: u64 },
+}
+
+/// Counts over a whole stream.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub struct SeqReport {
+    pub frames: u64,
+    pub gaps: u64,
+    /// Frames missing in all gaps together.
+    pub missing: u64,
+    pub duplicates: u64,
+    pub out_of_order: u64,
+    pub first: Option<u64>,
+    pub last: Option<u64>,
+}
+
+impl SeqReport {
+    pub fn is_clean(&self) -> bool {
+        self.gaps == 0 && self.duplicates == 0 && self.out_of_order == 0
+    }
+}
+
+impl std::fmt::Display for SeqReport {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match (self.first, self.last) {
+            (Some(a), Some(b)) => write!(f, "{} frames, seq {a}..={b}", self.frames)?,
+            _ => write!(f, "no frames")?,
+        }
+        write!(
+            f,
+            "; {} gaps ({} frames missing), {} duplicates, {} out of order",
+            self.gaps, self.missing, self.duplicates, self.out_of_order
+        )
+    }
+}
+
+/// Tracks one stream. The latest `seq` is the reference: a number below it
+/// is out of order (or a duplicate when equal), never a negative gap.
+#[derive(Debug, Clone, Default)]
+pub struct SeqTracker {
+    report: SeqReport,
+}
+
+impl SeqTracker {
+    pub fn new() -> Self {
+        Self::default()
+    }
+
+    pub fn observe(&mut self, seq: u64) -> SeqEvent {
+        let r = &mut self.report;
+        r.frames += 1;
+        let event = match r.last {
+            None => {
+                r.first = Some(seq);
+                SeqEvent::InOrder
+            }
+            Some(latest) if seq == latest => SeqEvent::Duplicate { seq },
+            Some(latest) if seq < latest => SeqEvent::OutOfOrder { seq, latest },
+            Some(latest) if seq == latest + 1 => SeqEvent::InOrder,
+            Some(latest) => SeqEvent::Gap {
+                expected: latest + 1,
+                seq,
+            },
+        };
+        match event {
+            SeqEvent::InOrder => r.last = Some(seq),
+            SeqEvent::Gap { expected, seq } => {
+                r.gaps += 1;
+                r.missing += seq - expected;
+                r.last = Some(seq);
+            }
+            SeqEvent::Duplicate { .. } => r.duplicates += 1,
+            SeqEvent::OutOfOrder { .. } => r.out_of_order += 1,
+        }
+        event
+    }
+
+    pub fn report(&self) -> SeqReport {
+        self.report
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn classifies_gaps_duplicates_and_reordering() {
+        let mut t = SeqTracker::new();
+        let events: Vec<_> = [5, 6, 6, 9, 7, 10]
+            .into_iter()
+            .map(|s| t.observe(s))
+            .collect();
+        assert_eq!(
+            events,
+            vec![
+                SeqEvent::InOrder,
+                SeqEvent::InOrder,
+                SeqEvent::Duplicate { seq: 6 },
+                SeqEvent::Gap {
+                    expected: 7,
+                    seq: 9
+                },
+                SeqEvent::OutOfOrder { seq: 7, latest: 9 },
+                SeqEvent::InOrder,
+            ]
+        );
+        let r = t.report();
+        assert_eq!(
+            (r.frames, r.gaps, r.missing, r.duplicates, r.out_of_order),
+            (6, 1, 2, 1, 1)
+        );
+        assert_eq!((r.first, r.last), (Some(5), Some(10)));
+        assert!(!r.is_clean());
+    }
+}
