@@ -70,24 +70,13 @@ enum Command {
 
 fn main() -> Result<()> {
     tracing_subscriber::fmt()
-        .with_env_filter(
-            tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()),
-        )
+        .with_env_filter(tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()))
         .with_writer(std::io::stderr)
         .init();
     match Cli::parse().command {
-        Command::Simulate {
-            scenario,
-            out,
-            seed,
-            csv,
-        } => simulate(&scenario, &out, seed, csv),
+        Command::Simulate { scenario, out, seed, csv } => simulate(&scenario, &out, seed, csv),
         Command::Inspect { file } => inspect(&file),
-        Command::Convert {
-            input,
-            output,
-            instrument_id,
-        } => convert(&input, &output, &instrument_id),
+        Command::Convert { input, output, instrument_id } => convert(&input, &output, &instrument_id),
     }
 }
 
@@ -128,10 +117,7 @@ fn inspect(file: &Path) -> Result<()> {
     };
     println!("{}: {} raw frames", file.display(), frames.len());
     if !meta.instrument_id.is_empty() {
-        println!(
-            "  instrument {}  calibration {}",
-            meta.instrument_id, meta.calibration_id
-        );
+        println!("  instrument {}  calibration {}", meta.instrument_id, meta.calibration_id);
         for (k, v) in &meta.extra {
             println!("  {k} = {v}");
         }
@@ -161,18 +147,12 @@ fn convert(input: &Path, output: &Path, instrument_id: &str) -> Result<()> {
     let frames: Vec<RawFrame> = read_frames(input)?;
     match output.extension().and_then(|e| e.to_str()) {
         Some("parquet") => {
-            let meta =
-                FileMeta::new(instrument_id).with("converted_from", input.display().to_string());
+            let meta = FileMeta::new(instrument_id).with("converted_from", input.display().to_string());
             parquet::write_parquet(output, &frames, &meta)?;
         }
         Some("csv") => csv::write_csv(output, &frames)?,
         _ => bail!("{}: name the output *.parquet or *.csv", output.display()),
     }
-    println!(
-        "{} frames: {} -> {}",
-        frames.len(),
-        input.display(),
-        output.display()
-    );
+    println!("{} frames: {} -> {}", frames.len(), input.display(), output.display());
     Ok(())
 }

@@ -69,10 +69,7 @@ impl SeqTracker {
             Some(latest) if seq == latest => SeqEvent::Duplicate { seq },
             Some(latest) if seq < latest => SeqEvent::OutOfOrder { seq, latest },
             Some(latest) if seq == latest + 1 => SeqEvent::InOrder,
-            Some(latest) => SeqEvent::Gap {
-                expected: latest + 1,
-                seq,
-            },
+            Some(latest) => SeqEvent::Gap { expected: latest + 1, seq },
         };
         match event {
             SeqEvent::InOrder => r.last = Some(seq),
@@ -99,29 +96,20 @@ mod tests {
     #[test]
     fn classifies_gaps_duplicates_and_reordering() {
         let mut t = SeqTracker::new();
-        let events: Vec<_> = [5, 6, 6, 9, 7, 10]
-            .into_iter()
-            .map(|s| t.observe(s))
-            .collect();
+        let events: Vec<_> = [5, 6, 6, 9, 7, 10].into_iter().map(|s| t.observe(s)).collect();
         assert_eq!(
             events,
             vec![
                 SeqEvent::InOrder,
                 SeqEvent::InOrder,
                 SeqEvent::Duplicate { seq: 6 },
-                SeqEvent::Gap {
-                    expected: 7,
-                    seq: 9
-                },
+                SeqEvent::Gap { expected: 7, seq: 9 },
                 SeqEvent::OutOfOrder { seq: 7, latest: 9 },
                 SeqEvent::InOrder,
             ]
         );
         let r = t.report();
-        assert_eq!(
-            (r.frames, r.gaps, r.missing, r.duplicates, r.out_of_order),
-            (6, 1, 2, 1, 1)
-        );
+        assert_eq!((r.frames, r.gaps, r.missing, r.duplicates, r.out_of_order), (6, 1, 2, 1, 1));
         assert_eq!((r.first, r.last), (Some(5), Some(10)));
         assert!(!r.is_clean());
     }

@@ -118,21 +118,11 @@ pub struct Param {
 
 impl Param {
     pub fn truth(value: f64) -> Self {
-        Self {
-            value,
-            sigma: None,
-            estimability: None,
-            status: ParamStatus::Truth,
-        }
+        Self { value, sigma: None, estimability: None, status: ParamStatus::Truth }
     }
 
     pub fn estimate(value: f64, sigma: f64, estimability: Option<f64>) -> Self {
-        Self {
-            value,
-            sigma: Some(sigma),
-            estimability,
-            status: ParamStatus::Estimated,
-        }
+        Self { value, sigma: Some(sigma), estimability, status: ParamStatus::Estimated }
     }
 }
 
@@ -242,12 +232,7 @@ pub struct ClosingCheck {
 }
 
 impl Calibration {
-    pub fn new(
-        kind: CalibrationKind,
-        instrument_id: &str,
-        base_sensor: &str,
-        provenance: Provenance,
-    ) -> Self {
+    pub fn new(kind: CalibrationKind, instrument_id: &str, base_sensor: &str, provenance: Provenance) -> Self {
         Self {
             format: FORMAT.into(),
             version: VERSION,
@@ -270,93 +255,52 @@ impl Calibration {
     pub fn to_toml(&mut self) -> String {
         self.id.clear();
         let body = render(self);
-        self.id = format!(
-            "cal-{}",
-            &crate::provenance::sha256_hex(body.as_bytes())[..12]
-        );
+        self.id = format!("cal-{}", &crate::provenance::sha256_hex(body.as_bytes())[..12]);
         render(self)
     }
 
     pub fn save(&mut self, path: &Path) -> Result<(), SchemaError> {
         let text = self.to_toml();
-        std::fs::write(path, text).map_err(|source| SchemaError::Io {
-            path: path.to_path_buf(),
-            source,
-        })
+        std::fs::write(path, text).map_err(|source| SchemaError::Io { path: path.to_path_buf(), source })
     }
 
     pub fn load(path: &Path) -> Result<Self, SchemaError> {
-        let text = std::fs::read_to_string(path).map_err(|source| SchemaError::Io {
-            path: path.to_path_buf(),
-            source,
-        })?;
+        let text =
+            std::fs::read_to_string(path).map_err(|source| SchemaError::Io { path: path.to_path_buf(), source })?;
         Self::parse(path, &text)
     }
 
     pub fn parse(path: &Path, text: &str) -> Result<Self, SchemaError> {
-        let cal: Self = toml::from_str(text).map_err(|source| SchemaError::Toml {
-            path: path.to_path_buf(),
-            source,
-        })?;
+        let cal: Self =
+            toml::from_str(text).map_err(|source| SchemaError::Toml { path: path.to_path_buf(), source })?;
         cal.validate(path)?;
         Ok(cal)
     }
 
     /// Checks format, version, parameter names and finiteness.
     pub fn validate(&self, path: &Path) -> Result<(), SchemaError> {
-        let bad = |field: String, message: String| {
-            Err(SchemaError::Invalid {
-                path: path.to_path_buf(),
-                field,
-                message,
-            })
-        };
+        let bad =
+            |field: String, message: String| Err(SchemaError::Invalid { path: path.to_path_buf(), field, message });
         if self.format != FORMAT {
-            return bad(
-                "format".into(),
-                format!("is `{}`, expected `{FORMAT}`", self.format),
-            );
+            return bad("format".into(), format!("is `{}`, expected `{FORMAT}`", self.format));
         }
         if self.version != VERSION {
             return bad(
                 "version".into(),
-                format!(
-                    "{} is not supported; this magpipe reads version {VERSION}",
-                    self.version
-                ),
+                format!("{} is not supported; this magpipe reads version {VERSION}", self.version),
             );
         }
         if !self.sensors.iter().any(|s| s.id == self.base_sensor) {
-            return bad(
-                "base_sensor".into(),
-                format!("`{}` has no [[sensor]] entry", self.base_sensor),
-            );
+            return bad("base_sensor".into(), format!("`{}` has no [[sensor]] entry", self.base_sensor));
         }
         for s in &self.sensors {
             if let Some(p) = &s.precal {
-                check_group(
-                    path,
-                    &format!("sensor `{}`.precal", s.id),
-                    &p.params,
-                    &PRECAL_PARAMS,
-                )?;
+                check_group(path, &format!("sensor `{}`.precal", s.id), &p.params, &PRECAL_PARAMS)?;
             }
             if let Some(p) = &s.pose {
-                check_group(
-                    path,
-                    &format!("sensor `{}`.pose", s.id),
-                    &p.params,
-                    &POSE_PARAMS,
-                )?;
-                if let Some(d) = p
-                    .dropped
-                    .iter()
-                    .find(|d| !POSE_PARAMS.contains(&d.as_str()))
-                {
-                    return bad(
-                        format!("sensor `{}`.pose.dropped", s.id),
-                        format!("`{d}` is not a pose parameter"),
-                    );
+                check_group(path, &format!("sensor `{}`.pose", s.id), &p.params, &POSE_PARAMS)?;
+                if let Some(d) = p.dropped.iter().find(|d| !POSE_PARAMS.contains(&d.as_str())) {
+                    return bad(format!("sensor `{}`.pose.dropped", s.id), format!("`{d}` is not a pose parameter"));
                 }
             }
         }
@@ -398,19 +342,10 @@ fn inline_parameters(table: &mut toml_edit::Table) {
     }
 }
 
-fn check_group(
-    path: &Path,
-    group: &str,
-    params: &ParamGroup,
-    known: &[&str],
-) -> Result<(), SchemaError> {
+fn check_group(path: &Path, group: &str, params: &ParamGroup, known: &[&str]) -> Result<(), SchemaError> {
     for (name, p) in params {
         let bad = |message: String| {
-            Err(SchemaError::Invalid {
-                path: path.to_path_buf(),
-                field: format!("{group}.{name}"),
-                message,
-            })
+            Err(SchemaError::Invalid { path: path.to_path_buf(), field: format!("{group}.{name}"), message })
         };
         if !known.contains(&name.as_str()) {
             return bad(format!("unknown parameter; known: {}", known.join(", ")));
@@ -437,10 +372,7 @@ mod tests {
             CalibrationKind::Estimate,
             "tmg",
             "s2",
-            Provenance {
-                source: "test".into(),
-                ..Default::default()
-            },
+            Provenance { source: "test".into(), ..Default::default() },
         );
         for id in ["s1", "s2"] {
             let params = PRECAL_PARAMS
@@ -451,22 +383,13 @@ mod tests {
             let pose = (id != "s2").then(|| PoseResult {
                 variant: "9".into(),
                 position_m: [0.25, 0.0, 0.0],
-                params: [(
-                    "beta12_rad".to_string(),
-                    Param::estimate(1e-3, 1e-5, Some(0.99)),
-                )]
-                .into_iter()
-                .collect(),
+                params: [("beta12_rad".to_string(), Param::estimate(1e-3, 1e-5, Some(0.99)))].into_iter().collect(),
                 dropped: vec!["beta13_rad".into()],
                 restriction: "no vertical field".into(),
             });
             c.sensors.push(SensorCalibration {
                 id: id.into(),
-                precal: Some(PrecalResult {
-                    residual_rms_nt: Some(1.0),
-                    frames_used: Some(10),
-                    params,
-                }),
+                precal: Some(PrecalResult { residual_rms_nt: Some(1.0), frames_used: Some(10), params }),
                 pose,
             });
         }
@@ -481,10 +404,7 @@ mod tests {
         let back = Calibration::parse(Path::new("c.toml"), &text).expect("valid");
         assert_eq!(back, c);
         let mut changed = sample();
-        changed.sensors[0]
-            .precal
-            .as_mut()
-            .map(|p| p.params.get_mut("scale_x").map(|x| x.value = 9.0));
+        changed.sensors[0].precal.as_mut().map(|p| p.params.get_mut("scale_x").map(|x| x.value = 9.0));
         changed.to_toml();
         assert_ne!(changed.id, c.id);
     }
@@ -496,10 +416,7 @@ mod tests {
         let e = Calibration::parse(Path::new("c.toml"), &text).unwrap_err();
         assert!(e.to_string().contains("scale_q"), "{e}");
         let mut c = sample();
-        c.sensors[0]
-            .precal
-            .as_mut()
-            .map(|p| p.params.get_mut("scale_x").map(|x| x.value = f64::NAN));
+        c.sensors[0].precal.as_mut().map(|p| p.params.get_mut("scale_x").map(|x| x.value = f64::NAN));
         assert!(c.validate(Path::new("c.toml")).is_err());
     }
 }

@@ -68,13 +68,7 @@ impl Column {
         frame: impl Into<String>,
         description: impl Into<String>,
     ) -> Self {
-        Self {
-            name: name.into(),
-            kind,
-            unit,
-            frame: frame.into(),
-            description: description.into(),
-        }
+        Self { name: name.into(), kind, unit, frame: frame.into(), description: description.into() }
     }
 
     /// The name without its unit suffix (`s1_x_nt` → `s1_x`), to recognise
@@ -85,16 +79,12 @@ impl Column {
 }
 
 /// Unit suffixes that column names may carry.
-const UNIT_SUFFIXES: [&str; 12] = [
-    "_nt", "_ut", "_t", "_g", "_gauss", "_mg", "_deg", "_rad", "_am2", "_m", "_s", "_ms",
-];
+const UNIT_SUFFIXES: [&str; 12] =
+    ["_nt", "_ut", "_t", "_g", "_gauss", "_mg", "_deg", "_rad", "_am2", "_m", "_s", "_ms"];
 
 /// `s1_x_nt` → `s1_x`; a name without a known unit suffix is its own stem.
 pub fn column_stem(name: &str) -> &str {
-    UNIT_SUFFIXES
-        .iter()
-        .find_map(|s| name.strip_suffix(s))
-        .unwrap_or(name)
+    UNIT_SUFFIXES.iter().find_map(|s| name.strip_suffix(s)).unwrap_or(name)
 }
 
 /// A value of one cell.
@@ -134,33 +124,15 @@ const AXES: [&str; 3] = ["x", "y", "z"];
 const NED: [&str; 3] = ["n", "e", "d"];
 
 fn phase_column() -> Column {
-    Column::new(
-        "phase",
-        ColumnKind::Phase,
-        "1",
-        "none",
-        "instrument phase: precal | bench | survey | idle",
-    )
+    Column::new("phase", ColumnKind::Phase, "1", "none", "instrument phase: precal | bench | survey | idle")
 }
 
 fn raw_columns() -> &'static [Column] {
     static COLS: OnceLock<Vec<Column>> = OnceLock::new();
     COLS.get_or_init(|| {
         let mut c = vec![
-            Column::new(
-                "seq",
-                ColumnKind::U64,
-                "1",
-                "none",
-                "sequence number, +1 per frame from the source",
-            ),
-            Column::new(
-                "t_s",
-                ColumnKind::F64,
-                "s",
-                "none",
-                "time since the start of the session",
-            ),
+            Column::new("seq", ColumnKind::U64, "1", "none", "sequence number, +1 per frame from the source"),
+            Column::new("t_s", ColumnKind::F64, "s", "none", "time since the start of the session"),
         ];
         for k in 0..N_SENSORS {
             for a in AXES {
@@ -169,10 +141,7 @@ fn raw_columns() -> &'static [Column] {
                     ColumnKind::F64,
                     "nT",
                     format!("sensor{}", k + 1),
-                    format!(
-                        "fluxgate {} axis {a}, own axes, after the nominal (passport) conversion",
-                        k + 1
-                    ),
+                    format!("fluxgate {} axis {a}, own axes, after the nominal (passport) conversion", k + 1),
                 ));
             }
         }
@@ -183,13 +152,7 @@ fn raw_columns() -> &'static [Column] {
             "none",
             "scalar (quantum) magnetometer; NaN when absent",
         ));
-        c.push(Column::new(
-            "azimuth_deg",
-            ColumnKind::F64,
-            "deg",
-            "bench",
-            "bench encoder azimuth; NaN off the bench",
-        ));
+        c.push(Column::new("azimuth_deg", ColumnKind::F64, "deg", "bench", "bench encoder azimuth; NaN off the bench"));
         c.push(Column::new(
             "moment_am2",
             ColumnKind::F64,
@@ -198,13 +161,7 @@ fn raw_columns() -> &'static [Column] {
             "signed instantaneous dipole moment from the measured coil current; 0 when off",
         ));
         c.push(phase_column());
-        c.push(Column::new(
-            "flags",
-            ColumnKind::U32,
-            "1",
-            "none",
-            flags::DESCRIPTION,
-        ));
+        c.push(Column::new("flags", ColumnKind::U32, "1", "none", flags::DESCRIPTION));
         c
     })
 }
@@ -253,28 +210,12 @@ fn truth_columns() -> &'static [Column] {
     static COLS: OnceLock<Vec<Column>> = OnceLock::new();
     COLS.get_or_init(|| {
         let mut c = vec![
-            Column::new(
-                "seq",
-                ColumnKind::U64,
-                "1",
-                "none",
-                "sequence number of the raw frame this truth belongs to",
-            ),
-            Column::new(
-                "t_s",
-                ColumnKind::F64,
-                "s",
-                "none",
-                "time since the start of the session",
-            ),
+            Column::new("seq", ColumnKind::U64, "1", "none", "sequence number of the raw frame this truth belongs to"),
+            Column::new("t_s", ColumnKind::F64, "s", "none", "time since the start of the session"),
         ];
-        for (part, what) in [
-            ("true", "true total field"),
-            (
-                "source",
-                "field of the source (bench dipole or survey targets)",
-            ),
-        ] {
+        for (part, what) in
+            [("true", "true total field"), ("source", "field of the source (bench dipole or survey targets)")]
+        {
             for k in 0..N_SENSORS {
                 for a in AXES {
                     c.push(Column::new(
@@ -282,10 +223,7 @@ fn truth_columns() -> &'static [Column] {
                         ColumnKind::F64,
                         "nT",
                         format!("sensor{}-calibrated", k + 1),
-                        format!(
-                            "{what} at sensor {}, axis {a} of its calibrated axes, before noise",
-                            k + 1
-                        ),
+                        format!("{what} at sensor {}, axis {a} of its calibrated axes, before noise", k + 1),
                     ));
                 }
             }
@@ -316,13 +254,7 @@ fn truth_columns() -> &'static [Column] {
             ));
         }
         for a in NED {
-            c.push(Column::new(
-                format!("pos_{a}_m"),
-                ColumnKind::F64,
-                "m",
-                "lab-NED",
-                "platform origin position",
-            ));
+            c.push(Column::new(format!("pos_{a}_m"), ColumnKind::F64, "m", "lab-NED", "platform origin position"));
         }
         c.push(Column::new(
             "azimuth_true_deg",
@@ -331,13 +263,7 @@ fn truth_columns() -> &'static [Column] {
             "bench",
             "true turntable angle; NaN off the bench",
         ));
-        c.push(Column::new(
-            "moment_true_am2",
-            ColumnKind::F64,
-            "A·m²",
-            "source",
-            "true signed dipole moment",
-        ));
+        c.push(Column::new("moment_true_am2", ColumnKind::F64, "A·m²", "source", "true signed dipole moment"));
         c.push(phase_column());
         c
     })
@@ -402,11 +328,7 @@ pub struct FileMeta {
 
 impl FileMeta {
     pub fn new(instrument_id: impl Into<String>) -> Self {
-        Self {
-            instrument_id: instrument_id.into(),
-            calibration_id: "none".into(),
-            extra: BTreeMap::new(),
-        }
+        Self { instrument_id: instrument_id.into(), calibration_id: "none".into(), extra: BTreeMap::new() }
     }
 
     pub fn with(mut self, key: impl Into<String>, value: impl Into<String>) -> Self {
@@ -415,24 +337,15 @@ impl FileMeta {
     }
 
     /// The key-value pairs stored in a file of schema `schema_name`.
-    pub fn to_schema_metadata(
-        &self,
-        schema_name: &str,
-    ) -> std::collections::HashMap<String, String> {
+    pub fn to_schema_metadata(&self, schema_name: &str) -> std::collections::HashMap<String, String> {
         let mut m = std::collections::HashMap::new();
         m.insert("magpipe.schema".into(), schema_name.into());
         m.insert("magpipe.schema_version".into(), SCHEMA_VERSION.into());
         m.insert("magpipe.software_version".into(), SOFTWARE_VERSION.into());
         m.insert("magpipe.instrument_id".into(), self.instrument_id.clone());
         m.insert("magpipe.calibration_id".into(), self.calibration_id.clone());
-        m.insert(
-            "magpipe.units".into(),
-            "field nT; length m; time s; angle deg in *_deg columns; moment A·m²".into(),
-        );
-        m.insert(
-            "magpipe.created_utc".into(),
-            crate::provenance::utc_now_rfc3339(),
-        );
+        m.insert("magpipe.units".into(), "field nT; length m; time s; angle deg in *_deg columns; moment A·m²".into());
+        m.insert("magpipe.created_utc".into(), crate::provenance::utc_now_rfc3339());
         for (k, v) in &self.extra {
             m.insert(format!("magpipe.{k}"), v.clone());
         }
@@ -440,15 +353,8 @@ impl FileMeta {
     }
 
     pub fn from_schema_metadata(m: &arrow_schema::Metadata) -> Self {
-        let reserved = [
-            "schema",
-            "schema_version",
-            "software_version",
-            "instrument_id",
-            "calibration_id",
-            "units",
-            "created_utc",
-        ];
+        let reserved =
+            ["schema", "schema_version", "software_version", "instrument_id", "calibration_id", "units", "created_utc"];
         let get = |k: &str| m.get(&format!("magpipe.{k}")).cloned().unwrap_or_default();
         let extra = m
             .iter()
@@ -456,11 +362,7 @@ impl FileMeta {
             .filter(|(k, _)| !reserved.contains(k))
             .map(|(k, v)| (k.to_string(), v.clone()))
             .collect();
-        Self {
-            instrument_id: get("instrument_id"),
-            calibration_id: get("calibration_id"),
-            extra,
-        }
+        Self { instrument_id: get("instrument_id"), calibration_id: get("calibration_id"), extra }
     }
 }
 
@@ -477,18 +379,13 @@ pub fn arrow_schema<R: Record>(meta: &FileMeta) -> SchemaRef {
             Field::new(&c.name, c.kind.arrow_type(), c.kind == ColumnKind::F64).with_metadata(md)
         })
         .collect();
-    Arc::new(Schema::new_with_metadata(
-        fields,
-        meta.to_schema_metadata(R::SCHEMA_NAME),
-    ))
+    Arc::new(Schema::new_with_metadata(fields, meta.to_schema_metadata(R::SCHEMA_NAME)))
 }
 
 /// The name of a phase code as written to files (`unknown` never occurs for
 /// frames built through [`Phase`]).
 pub(crate) fn phase_name(code: u8) -> &'static str {
-    Phase::from_code(code)
-        .map(Phase::as_str)
-        .unwrap_or("unknown")
+    Phase::from_code(code).map(Phase::as_str).unwrap_or("unknown")
 }
 
 #[cfg(test)]

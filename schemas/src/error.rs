@@ -6,83 +6,38 @@ use std::path::PathBuf;
 #[derive(Debug, thiserror::Error)]
 pub enum SchemaError {
     #[error("{path}: {source}")]
-    Io {
-        path: PathBuf,
-        source: std::io::Error,
-    },
+    Io { path: PathBuf, source: std::io::Error },
 
     #[error(
         "{path}: not a readable Parquet file ({source}); a file whose writer was killed has no footer: recover it from its part files"
     )]
-    Parquet {
-        path: PathBuf,
-        source: parquet::errors::ParquetError,
-    },
+    Parquet { path: PathBuf, source: parquet::errors::ParquetError },
 
     #[error("{path}: {source}")]
-    Arrow {
-        path: PathBuf,
-        source: arrow_schema::ArrowError,
-    },
+    Arrow { path: PathBuf, source: arrow_schema::ArrowError },
 
-    #[error(
-        "{path}: missing column `{column}` ({expected}); a {schema} file needs the columns {all}"
-    )]
-    MissingColumn {
-        path: PathBuf,
-        column: String,
-        expected: String,
-        schema: &'static str,
-        all: String,
-    },
+    #[error("{path}: missing column `{column}` ({expected}); a {schema} file needs the columns {all}")]
+    MissingColumn { path: PathBuf, column: String, expected: String, schema: &'static str, all: String },
 
     #[error(
         "{path}: column `{found}` is in the wrong unit: expected `{column}` in {expected_unit}; convert it (1 µT = 1000 nT, 1 G = 100000 nT) and rename the column"
     )]
-    WrongUnit {
-        path: PathBuf,
-        column: String,
-        found: String,
-        expected_unit: &'static str,
-    },
+    WrongUnit { path: PathBuf, column: String, found: String, expected_unit: &'static str },
 
     #[error("{path}: column `{column}` has type {found}, expected {expected}")]
-    WrongType {
-        path: PathBuf,
-        column: String,
-        found: String,
-        expected: String,
-    },
+    WrongType { path: PathBuf, column: String, found: String, expected: String },
 
     #[error("{path}: row {row}, column `{column}`: `{value}` is not {expected}")]
-    BadValue {
-        path: PathBuf,
-        row: u64,
-        column: String,
-        value: String,
-        expected: &'static str,
-    },
+    BadValue { path: PathBuf, row: u64, column: String, value: String, expected: &'static str },
 
     #[error("{path}: row {row} (line {line}): {message}")]
-    BrokenRow {
-        path: PathBuf,
-        row: u64,
-        line: u64,
-        message: String,
-    },
+    BrokenRow { path: PathBuf, row: u64, line: u64, message: String },
 
     #[error("{path}: {source}")]
-    Toml {
-        path: PathBuf,
-        source: toml::de::Error,
-    },
+    Toml { path: PathBuf, source: toml::de::Error },
 
     #[error("{path}: {field}: {message}")]
-    Invalid {
-        path: PathBuf,
-        field: String,
-        message: String,
-    },
+    Invalid { path: PathBuf, field: String, message: String },
 }
 
 pub type Result<T, E = SchemaError> = std::result::Result<T, E>;

@@ -62,7 +62,8 @@ pub mod flags {
     /// All bits defined by this schema version.
     pub const KNOWN: u32 = 0x1ff;
     /// Text for the schema metadata.
-    pub const DESCRIPTION: &str = "bit k (0-3): sensor k+1 saturated; bit 4+k: sensor k+1 dropout (values NaN); bit 8: scalar dropout (NaN)";
+    pub const DESCRIPTION: &str =
+        "bit k (0-3): sensor k+1 saturated; bit 4+k: sensor k+1 dropout (values NaN); bit 8: scalar dropout (NaN)";
 }
 
 /// One sample of the instrument, as delivered (method.md §1).
@@ -121,8 +122,7 @@ impl RawFrame {
     /// Whether sensor `k` (0-based) is usable: not saturated, not dropped
     /// out, all three axes finite.
     pub fn sensor_ok(&self, k: usize) -> bool {
-        self.flags & (flags::saturated(k) | flags::dropout(k)) == 0
-            && self.b_nt[k].iter().all(|v| v.is_finite())
+        self.flags & (flags::saturated(k) | flags::dropout(k)) == 0 && self.b_nt[k].iter().all(|v| v.is_finite())
     }
 }
 

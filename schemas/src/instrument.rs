@@ -122,19 +122,15 @@ pub fn direction_ned(declination_deg: f64, inclination_deg: f64) -> [f64; 3] {
 
 impl Instrument {
     pub fn load(path: &Path) -> Result<Self, SchemaError> {
-        let text = std::fs::read_to_string(path).map_err(|source| SchemaError::Io {
-            path: path.to_path_buf(),
-            source,
-        })?;
+        let text =
+            std::fs::read_to_string(path).map_err(|source| SchemaError::Io { path: path.to_path_buf(), source })?;
         Self::parse(path, &text)
     }
 
     /// Parses and validates; `path` names the source in errors.
     pub fn parse(path: &Path, text: &str) -> Result<Self, SchemaError> {
-        let inst: Self = toml::from_str(text).map_err(|source| SchemaError::Toml {
-            path: path.to_path_buf(),
-            source,
-        })?;
+        let inst: Self =
+            toml::from_str(text).map_err(|source| SchemaError::Toml { path: path.to_path_buf(), source })?;
         inst.validate(path)?;
         Ok(inst)
     }
@@ -145,42 +141,23 @@ impl Instrument {
 
     /// Index (0-based, frame order) of the base sensor.
     pub fn base_index(&self) -> usize {
-        self.sensors
-            .iter()
-            .position(|s| s.id == self.base_sensor)
-            .unwrap_or(0)
+        self.sensors.iter().position(|s| s.id == self.base_sensor).unwrap_or(0)
     }
 
     pub fn validate(&self, path: &Path) -> Result<(), SchemaError> {
         let bad = |field: &str, message: String| {
-            Err(SchemaError::Invalid {
-                path: path.to_path_buf(),
-                field: field.into(),
-                message,
-            })
+            Err(SchemaError::Invalid { path: path.to_path_buf(), field: field.into(), message })
         };
         if self.format != FORMAT {
-            return bad(
-                "format",
-                format!("is `{}`, expected `{FORMAT}`", self.format),
-            );
+            return bad("format", format!("is `{}`, expected `{FORMAT}`", self.format));
         }
         if self.version != VERSION {
-            return bad(
-                "version",
-                format!(
-                    "{} is not supported; this magpipe reads version {VERSION}",
-                    self.version
-                ),
-            );
+            return bad("version", format!("{} is not supported; this magpipe reads version {VERSION}", self.version));
         }
         if self.sensors.len() != N_SENSORS {
             return bad(
                 "sensor",
-                format!(
-                    "{} sensors listed; a frame carries exactly {N_SENSORS}",
-                    self.sensors.len()
-                ),
+                format!("{} sensors listed; a frame carries exactly {N_SENSORS}", self.sensors.len()),
             );
         }
         for (i, s) in self.sensors.iter().enumerate() {
@@ -194,10 +171,7 @@ impl Instrument {
                 .chain(s.passport.k.iter().flatten())
                 .all(|v| v.is_finite());
             if !finite {
-                return bad(
-                    &format!("sensor `{}`", s.id),
-                    "every number must be finite".into(),
-                );
+                return bad(&format!("sensor `{}`", s.id), "every number must be finite".into());
             }
             if det3(&s.passport.k).abs() < 1e-6 {
                 return bad(
@@ -206,48 +180,31 @@ impl Instrument {
                 );
             }
             if s.range_nt.is_nan() || s.range_nt <= 0.0 {
-                return bad(
-                    &format!("sensor `{}`.range_nt", s.id),
-                    "must be positive".into(),
-                );
+                return bad(&format!("sensor `{}`.range_nt", s.id), "must be positive".into());
             }
         }
         if !self.sensors.iter().any(|s| s.id == self.base_sensor) {
             let ids: Vec<_> = self.sensors.iter().map(|s| s.id.as_str()).collect();
-            return bad(
-                "base_sensor",
-                format!("`{}` is not one of the sensors {ids:?}", self.base_sensor),
-            );
+            return bad("base_sensor", format!("`{}` is not one of the sensors {ids:?}", self.base_sensor));
         }
         if !(self.noise.fluxgate_nt > 0.0 && self.noise.scalar_nt > 0.0) {
-            return bad(
-                "noise",
-                "noise levels must be positive (they weight the estimators)".into(),
-            );
+            return bad("noise", "noise levels must be positive (they weight the estimators)".into());
         }
         let b = &self.bench;
-        let bench_numbers = b
-            .rotation_centre_m
-            .iter()
-            .chain(&b.dipole_position_m)
-            .chain([
-                &b.dipole_declination_deg,
-                &b.dipole_inclination_deg,
-                &b.moment_am2,
-            ]);
+        let bench_numbers = b.rotation_centre_m.iter().chain(&b.dipole_position_m).chain([
+            &b.dipole_declination_deg,
+            &b.dipole_inclination_deg,
+            &b.moment_am2,
+        ]);
         if !bench_numbers.into_iter().all(|v| v.is_finite()) || b.moment_am2 <= 0.0 {
-            return bad(
-                "bench",
-                "every number must be finite and moment_am2 positive".into(),
-            );
+            return bad("bench", "every number must be finite and moment_am2 positive".into());
         }
         Ok(())
     }
 }
 
 pub(crate) fn det3(k: &[[f64; 3]; 3]) -> f64 {
-    k[0][0] * (k[1][1] * k[2][2] - k[1][2] * k[2][1])
-        - k[0][1] * (k[1][0] * k[2][2] - k[1][2] * k[2][0])
+    k[0][0] * (k[1][1] * k[2][2] - k[1][2] * k[2][1]) - k[0][1] * (k[1][0] * k[2][2] - k[1][2] * k[2][0])
         + k[0][2] * (k[1][0] * k[2][1] - k[1][1] * k[2][0])
 }
 
@@ -305,25 +262,14 @@ moment_am2 = 100.0
     #[test]
     fn errors_name_the_field() {
         let p = Path::new("bad.toml");
-        let e = Instrument::parse(
-            p,
-            &EXAMPLE.replace("base_sensor = \"s2\"", "base_sensor = \"s9\""),
-        )
-        .unwrap_err();
-        assert!(
-            e.to_string().contains("base_sensor") && e.to_string().contains("s9"),
-            "{e}"
-        );
-        let e = Instrument::parse(p, &EXAMPLE.replace("scalar_nt = 0.1", "scalar_nt = -1.0"))
-            .unwrap_err();
+        let e = Instrument::parse(p, &EXAMPLE.replace("base_sensor = \"s2\"", "base_sensor = \"s9\"")).unwrap_err();
+        assert!(e.to_string().contains("base_sensor") && e.to_string().contains("s9"), "{e}");
+        let e = Instrument::parse(p, &EXAMPLE.replace("scalar_nt = 0.1", "scalar_nt = -1.0")).unwrap_err();
         assert!(e.to_string().contains("noise"), "{e}");
         let e = Instrument::parse(p, &EXAMPLE.replace("id = \"s4\"", "id = \"s1\"")).unwrap_err();
         assert!(e.to_string().contains("twice"), "{e}");
         let e = Instrument::parse(p, &EXAMPLE.replace("fluxgate_nt", "fluxgate_ut")).unwrap_err();
-        assert!(
-            e.to_string().contains("bad.toml") && e.to_string().contains("fluxgate_ut"),
-            "{e}"
-        );
+        assert!(e.to_string().contains("bad.toml") && e.to_string().contains("fluxgate_ut"), "{e}");
     }
 
     #[test]

@@ -116,13 +116,7 @@ fn write(dir: &Path, name: &str, text: &str) -> std::path::PathBuf {
 }
 
 fn good_csv() -> String {
-    let frames: Vec<RawFrame> = (0..3)
-        .map(|i| RawFrame {
-            seq: i,
-            t_s: i as f64,
-            ..Default::default()
-        })
-        .collect();
+    let frames: Vec<RawFrame> = (0..3).map(|i| RawFrame { seq: i, t_s: i as f64, ..Default::default() }).collect();
     let mut s = csv::header_line::<RawFrame>() + "\n";
     for f in &frames {
         s += &(csv::frame_line(f) + "\n");
@@ -135,11 +129,7 @@ fn csv_errors_name_file_row_and_column() {
     let dir = tempfile::tempdir().unwrap();
     let text = good_csv();
 
-    let p = write(
-        dir.path(),
-        "missing.csv",
-        &text.replacen("scalar_nt,", "", 1),
-    );
+    let p = write(dir.path(), "missing.csv", &text.replacen("scalar_nt,", "", 1));
     match read_frames::<RawFrame>(&p) {
         Err(SchemaError::MissingColumn { column, path, .. }) => {
             assert_eq!(column, "scalar_nt");
@@ -148,11 +138,7 @@ fn csv_errors_name_file_row_and_column() {
         other => panic!("expected MissingColumn, got {other:?}"),
     }
 
-    let p = write(
-        dir.path(),
-        "unit.csv",
-        &text.replacen("s2_y_nt", "s2_y_ut", 1),
-    );
+    let p = write(dir.path(), "unit.csv", &text.replacen("s2_y_nt", "s2_y_ut", 1));
     let e = read_frames::<RawFrame>(&p).unwrap_err();
     assert!(
         matches!(&e, SchemaError::WrongUnit { column, found, .. } if column == "s2_y_nt" && found == "s2_y_ut"),
@@ -164,17 +150,7 @@ fn csv_errors_name_file_row_and_column() {
     lines[2] = lines[2].replacen(",", ",,", 1);
     let p = write(dir.path(), "broken.csv", &(lines.join("\n") + "\n"));
     let e = read_frames::<RawFrame>(&p).unwrap_err();
-    assert!(
-        matches!(
-            &e,
-            SchemaError::BrokenRow {
-                row: 2,
-                line: 3,
-                ..
-            }
-        ),
-        "{e}"
-    );
+    assert!(matches!(&e, SchemaError::BrokenRow { row: 2, line: 3, .. }), "{e}");
     assert!(e.to_string().contains("broken.csv"), "{e}");
 
     let mut lines: Vec<String> = text.lines().map(String::from).collect();
@@ -190,10 +166,7 @@ fn csv_errors_name_file_row_and_column() {
     lines[1] = lines[1].replacen("0,", "x1,", 1);
     let p = write(dir.path(), "seq.csv", &(lines.join("\n") + "\n"));
     let e = read_frames::<RawFrame>(&p).unwrap_err();
-    assert!(
-        matches!(&e, SchemaError::BadValue { row: 1, column, .. } if column == "seq"),
-        "{e}"
-    );
+    assert!(matches!(&e, SchemaError::BadValue { row: 1, column, .. } if column == "seq"), "{e}");
 }
 
 #[test]
@@ -203,10 +176,7 @@ fn parquet_errors_name_the_problem() {
     let p = dir.path().join("truth.parquet");
     parquet::write_parquet(&p, &[TruthFrame::default()], &FileMeta::new("x")).unwrap();
     let e = read_frames::<RawFrame>(&p).unwrap_err();
-    assert!(
-        matches!(&e, SchemaError::MissingColumn { column, .. } if column == "s1_x_nt"),
-        "{e}"
-    );
+    assert!(matches!(&e, SchemaError::MissingColumn { column, .. } if column == "s1_x_nt"), "{e}");
 
     // A file cut short (a writer killed before its footer).
     let good = dir.path().join("good.parquet");
@@ -224,19 +194,8 @@ fn schema_carries_units_and_provenance() {
     let schema = magpipe_schemas::columns::arrow_schema::<RawFrame>(&FileMeta::new("tmg-1"));
     let f = schema.field_with_name("s3_z_nt").unwrap();
     assert_eq!(f.metadata().get("unit").map(String::as_str), Some("nT"));
-    assert_eq!(
-        f.metadata().get("frame").map(String::as_str),
-        Some("sensor3")
-    );
-    assert_eq!(
-        schema
-            .field_with_name("moment_am2")
-            .unwrap()
-            .metadata()
-            .get("unit")
-            .map(String::as_str),
-        Some("A·m²")
-    );
+    assert_eq!(f.metadata().get("frame").map(String::as_str), Some("sensor3"));
+    assert_eq!(schema.field_with_name("moment_am2").unwrap().metadata().get("unit").map(String::as_str), Some("A·m²"));
     let md = &schema.metadata;
     for key in [
         "magpipe.schema_version",
@@ -247,4 +206,32 @@ fn schema_carries_units_and_provenance() {
     ] {
         assert!(md.contains_key(key), "{key}");
     }
+}
+
+#[test]
+fn parquet_field_in_another_unit_is_refused() {
+    use std::sync::Arc;
+    let dir = tempfile::tempdir().unwrap();
+    let p = dir.path().join("ut.parquet");
+    let good = magpipe_schemas::columns::arrow_schema::<RawFrame>(&FileMeta::new("x"));
+    // Another tool wrote s1_y_nt with µT values and said so in the field metadata.
+    let fields: Vec<arrow_schema::Field> = good
+        .fields()
+        .iter()
+        .map(|f| {
+            let mut f = f.as_ref().clone();
+            if f.name() == "s1_y_nt" {
+                f = f.with_metadata([("unit", "µT")]);
+            }
+            f
+        })
+        .collect();
+    let schema = Arc::new(arrow_schema::Schema::new(fields));
+    let batch = parquet::to_record_batch(&[RawFrame::default(); 3], &schema).unwrap();
+    let mut w = ::parquet::arrow::ArrowWriter::try_new(std::fs::File::create(&p).unwrap(), schema, None).unwrap();
+    w.write(&batch).unwrap();
+    w.close().unwrap();
+    let e = read_frames::<RawFrame>(&p).unwrap_err();
+    assert!(matches!(&e, SchemaError::WrongUnit { column, .. } if column == "s1_y_nt"), "{e}");
+    assert!(e.to_string().contains("µT") && e.to_string().contains("ut.parquet"), "{e}");
 }

@@ -10,32 +10,16 @@ use crate::frame::Phase;
 
 /// Reads every frame of a CSV file.
 pub fn read_csv<R: Record>(path: &Path) -> Result<Vec<R>, SchemaError> {
-    let file = std::fs::File::open(path).map_err(|source| SchemaError::Io {
-        path: path.to_path_buf(),
-        source,
-    })?;
+    let file = std::fs::File::open(path).map_err(|source| SchemaError::Io { path: path.to_path_buf(), source })?;
     read_csv_from(path, std::io::BufReader::new(file))
 }
 
 /// Reads CSV frames from any reader; `path` names the source in errors.
-pub fn read_csv_from<R: Record, T: std::io::Read>(
-    path: &Path,
-    input: T,
-) -> Result<Vec<R>, SchemaError> {
-    let mut rdr = ::csv::ReaderBuilder::new()
-        .flexible(true)
-        .trim(::csv::Trim::All)
-        .from_reader(input);
-    let broken = |row: u64, line: u64, message: String| SchemaError::BrokenRow {
-        path: path.to_path_buf(),
-        row,
-        line,
-        message,
-    };
-    let header = rdr
-        .headers()
-        .map_err(|e| broken(0, 1, format!("unreadable header: {e}")))?
-        .clone();
+pub fn read_csv_from<R: Record, T: std::io::Read>(path: &Path, input: T) -> Result<Vec<R>, SchemaError> {
+    let mut rdr = ::csv::ReaderBuilder::new().flexible(true).trim(::csv::Trim::All).from_reader(input);
+    let broken =
+        |row: u64, line: u64, message: String| SchemaError::BrokenRow { path: path.to_path_buf(), row, line, message };
+    let header = rdr.headers().map_err(|e| broken(0, 1, format!("unreadable header: {e}")))?.clone();
     let names: Vec<&str> = header.iter().collect();
     let index = super::locate_columns::<R>(path, &names)?;
     let cols = R::columns();
@@ -102,28 +86,18 @@ pub fn format_cell(v: Value) -> String {
 
 /// The header line (no newline).
 pub fn header_line<R: Record>() -> String {
-    R::columns()
-        .iter()
-        .map(|c| c.name.as_str())
-        .collect::<Vec<_>>()
-        .join(",")
+    R::columns().iter().map(|c| c.name.as_str()).collect::<Vec<_>>().join(",")
 }
 
 /// One frame as a CSV line (no newline).
 pub fn frame_line<R: Record>(frame: &R) -> String {
-    (0..R::columns().len())
-        .map(|c| format_cell(frame.get(c)))
-        .collect::<Vec<_>>()
-        .join(",")
+    (0..R::columns().len()).map(|c| format_cell(frame.get(c))).collect::<Vec<_>>().join(",")
 }
 
 /// Writes frames to a CSV file with a header.
 pub fn write_csv<R: Record>(path: &Path, frames: &[R]) -> Result<(), SchemaError> {
     use std::io::Write;
-    let io = |source| SchemaError::Io {
-        path: path.to_path_buf(),
-        source,
-    };
+    let io = |source| SchemaError::Io { path: path.to_path_buf(), source };
     let mut w = std::io::BufWriter::new(std::fs::File::create(path).map_err(io)?);
     writeln!(w, "{}", header_line::<R>()).map_err(io)?;
     for f in frames {

@@ -28,10 +28,7 @@ pub fn read_frames<R: Record>(path: &Path) -> Result<Vec<R>, SchemaError> {
 
 /// Finds each expected column among `names`; the error names the first one
 /// missing, and says so when it is there in another unit.
-pub(crate) fn locate_columns<R: Record>(
-    path: &Path,
-    names: &[&str],
-) -> Result<Vec<usize>, SchemaError> {
+pub(crate) fn locate_columns<R: Record>(path: &Path, names: &[&str]) -> Result<Vec<usize>, SchemaError> {
     R::columns()
         .iter()
         .map(|col| {
@@ -44,9 +41,8 @@ pub(crate) fn locate_columns<R: Record>(
 }
 
 fn missing<R: Record>(path: &Path, col: &Column, names: &[&str]) -> SchemaError {
-    if let Some(found) = names
-        .iter()
-        .find(|n| **n != col.name && column_stem(n) == col.stem() && col.stem() != col.name)
+    if let Some(found) =
+        names.iter().find(|n| **n != col.name && column_stem(n) == col.stem() && col.stem() != col.name)
     {
         return SchemaError::WrongUnit {
             path: path.to_path_buf(),
@@ -60,10 +56,6 @@ fn missing<R: Record>(path: &Path, col: &Column, names: &[&str]) -> SchemaError 
         column: col.name.clone(),
         expected: format!("{} in {}", col.kind.expected(), col.unit),
         schema: R::SCHEMA_NAME,
-        all: R::columns()
-            .iter()
-            .map(|c| c.name.as_str())
-            .collect::<Vec<_>>()
-            .join(","),
+        all: R::columns().iter().map(|c| c.name.as_str()).collect::<Vec<_>>().join(","),
     }
 }

@@ -11,8 +11,8 @@ use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
 use arrow_array::{
-    Array, ArrayRef, Float32Array, Float64Array, Int32Array, Int64Array, RecordBatch, StringArray,
-    UInt32Array, UInt64Array,
+    Array, ArrayRef, Float32Array, Float64Array, Int32Array, Int64Array, RecordBatch, StringArray, UInt32Array,
+    UInt64Array,
 };
 use arrow_schema::{DataType, SchemaRef};
 use parquet::arrow::ArrowWriter;
@@ -29,62 +29,43 @@ use crate::frame::Phase;
 pub const DEFAULT_ROW_GROUP_ROWS: usize = 65_536;
 
 fn pq_err(path: &Path) -> impl Fn(parquet::errors::ParquetError) -> SchemaError + '_ {
-    move |source| SchemaError::Parquet {
-        path: path.to_path_buf(),
-        source,
-    }
+    move |source| SchemaError::Parquet { path: path.to_path_buf(), source }
 }
 
 fn writer_properties<R: Record>(row_group_rows: usize) -> Result<WriterProperties, SchemaError> {
-    let level = ZstdLevel::try_new(1).map_err(|source| SchemaError::Parquet {
-        path: PathBuf::new(),
-        source,
-    })?;
+    let level = ZstdLevel::try_new(1).map_err(|source| SchemaError::Parquet { path: PathBuf::new(), source })?;
     let mut b = WriterProperties::builder()
         .set_compression(Compression::ZSTD(level))
         .set_max_row_group_row_count(Some(row_group_rows.max(1)));
     for c in R::columns() {
         if c.kind == ColumnKind::F64 {
             let p = ColumnPath::from(c.name.as_str());
-            b = b
-                .set_column_dictionary_enabled(p.clone(), false)
-                .set_column_encoding(p, Encoding::BYTE_STREAM_SPLIT);
+            b = b.set_column_dictionary_enabled(p.clone(), false).set_column_encoding(p, Encoding::BYTE_STREAM_SPLIT);
         }
     }
     Ok(b.build())
 }
 
 /// Frames → an Arrow record batch of `schema` (from [`arrow_schema`]).
-pub fn to_record_batch<R: Record>(
-    frames: &[R],
-    schema: &SchemaRef,
-) -> Result<RecordBatch, arrow_schema::ArrowError> {
+pub fn to_record_batch<R: Record>(frames: &[R], schema: &SchemaRef) -> Result<RecordBatch, arrow_schema::ArrowError> {
     let arrays: Vec<ArrayRef> = R::columns()
         .iter()
         .enumerate()
         .map(|(c, col)| -> ArrayRef {
             match col.kind {
-                ColumnKind::F64 => Arc::new(Float64Array::from_iter_values(
-                    frames.iter().map(|f| f.get(c).f64()),
-                )),
-                ColumnKind::U64 => Arc::new(UInt64Array::from_iter_values(frames.iter().map(
-                    |f| match f.get(c) {
-                        Value::U64(v) => v,
-                        other => other.f64() as u64,
-                    },
-                ))),
-                ColumnKind::U32 => Arc::new(UInt32Array::from_iter_values(frames.iter().map(
-                    |f| match f.get(c) {
-                        Value::U32(v) => v,
-                        other => other.f64() as u32,
-                    },
-                ))),
-                ColumnKind::Phase => Arc::new(StringArray::from_iter_values(frames.iter().map(
-                    |f| match f.get(c) {
-                        Value::Phase(p) => phase_name(p),
-                        _ => "unknown",
-                    },
-                ))),
+                ColumnKind::F64 => Arc::new(Float64Array::from_iter_values(frames.iter().map(|f| f.get(c).f64()))),
+                ColumnKind::U64 => Arc::new(UInt64Array::from_iter_values(frames.iter().map(|f| match f.get(c) {
+                    Value::U64(v) => v,
+                    other => other.f64() as u64,
+                }))),
+                ColumnKind::U32 => Arc::new(UInt32Array::from_iter_values(frames.iter().map(|f| match f.get(c) {
+                    Value::U32(v) => v,
+                    other => other.f64() as u32,
+                }))),
+                ColumnKind::Phase => Arc::new(StringArray::from_iter_values(frames.iter().map(|f| match f.get(c) {
+                    Value::Phase(p) => phase_name(p),
+                    _ => "unknown",
+                }))),
             }
         })
         .collect();
@@ -106,39 +87,20 @@ impl<R: Record> ParquetWriter<R> {
         Self::with_row_group_rows(path, meta, DEFAULT_ROW_GROUP_ROWS)
     }
 
-    pub fn with_row_group_rows(
-        path: &Path,
-        meta: &FileMeta,
-        row_group_rows: usize,
-    ) -> Result<Self, SchemaError> {
-        let file = File::create(path).map_err(|source| SchemaError::Io {
-            path: path.to_path_buf(),
-            source,
-        })?;
+    pub fn with_row_group_rows(path: &Path, meta: &FileMeta, row_group_rows: usize) -> Result<Self, SchemaError> {
+        let file = File::create(path).map_err(|source| SchemaError::Io { path: path.to_path_buf(), source })?;
         let schema = arrow_schema::<R>(meta);
-        let writer = ArrowWriter::try_new(
-            file,
-            schema.clone(),
-            Some(writer_properties::<R>(row_group_rows)?),
-        )
-        .map_err(pq_err(path))?;
-        Ok(Self {
-            writer,
-            schema,
-            path: path.to_path_buf(),
-            rows: 0,
-            _record: PhantomData,
-        })
+        let writer = ArrowWriter::try_new(file, schema.clone(), Some(writer_properties::<R>(row_group_rows)?))
+            .map_err(pq_err(path))?;
+        Ok(Self { writer, schema, path: path.to_path_buf(), rows: 0, _record: PhantomData })
     }
 
     pub fn write(&mut self, frames: &[R]) -> Result<(), SchemaError> {
         if frames.is_empty() {
             return Ok(());
         }
-        let batch = to_record_batch(frames, &self.schema).map_err(|source| SchemaError::Arrow {
-            path: self.path.clone(),
-            source,
-        })?;
+        let batch = to_record_batch(frames, &self.schema)
+            .map_err(|source| SchemaError::Arrow { path: self.path.clone(), source })?;
         self.writer.write(&batch).map_err(pq_err(&self.path))?;
         self.rows += frames.len() as u64;
         Ok(())
@@ -163,11 +125,7 @@ impl<R: Record> ParquetWriter<R> {
 }
 
 /// Writes all `frames` to `path`.
-pub fn write_parquet<R: Record>(
-    path: &Path,
-    frames: &[R],
-    meta: &FileMeta,
-) -> Result<u64, SchemaError> {
+pub fn write_parquet<R: Record>(path: &Path, frames: &[R], meta: &FileMeta) -> Result<u64, SchemaError> {
     let mut w = ParquetWriter::<R>::create(path, meta)?;
     for chunk in frames.chunks(DEFAULT_ROW_GROUP_ROWS) {
         w.write(chunk)?;
@@ -181,10 +139,7 @@ pub fn write_parquet<R: Record>(
 /// integer columns of any signed or unsigned width, `float` or `double`
 /// fields; a field whose `unit` metadata differs from the contract is an error.
 pub fn read_parquet<R: Record>(path: &Path) -> Result<(Vec<R>, FileMeta), SchemaError> {
-    let file = File::open(path).map_err(|source| SchemaError::Io {
-        path: path.to_path_buf(),
-        source,
-    })?;
+    let file = File::open(path).map_err(|source| SchemaError::Io { path: path.to_path_buf(), source })?;
     let builder = ParquetRecordBatchReaderBuilder::try_new(file).map_err(pq_err(path))?;
     let schema = builder.schema().clone();
     let meta = FileMeta::from_schema_metadata(schema.metadata());
@@ -192,34 +147,25 @@ pub fn read_parquet<R: Record>(path: &Path) -> Result<(Vec<R>, FileMeta), Schema
     let index = super::locate_columns::<R>(path, &names)?;
     for (col, &i) in R::columns().iter().zip(&index) {
         let field = schema.field(i);
-        if let Some(unit) = field.metadata().get("unit") {
-            if unit != col.unit {
-                return Err(SchemaError::WrongUnit {
-                    path: path.to_path_buf(),
-                    column: col.name.clone(),
-                    found: format!("{} [{unit}]", field.name()),
-                    expected_unit: col.unit,
-                });
-            }
+        if let Some(unit) = field.metadata().get("unit")
+            && unit != col.unit
+        {
+            return Err(SchemaError::WrongUnit {
+                path: path.to_path_buf(),
+                column: col.name.clone(),
+                found: format!("{} [{unit}]", field.name()),
+                expected_unit: col.unit,
+            });
         }
     }
     let reader = builder.build().map_err(pq_err(path))?;
     let mut out: Vec<R> = Vec::new();
     for batch in reader {
-        let batch = batch.map_err(|source| SchemaError::Arrow {
-            path: path.to_path_buf(),
-            source,
-        })?;
+        let batch = batch.map_err(|source| SchemaError::Arrow { path: path.to_path_buf(), source })?;
         let start = out.len();
         out.resize(start + batch.num_rows(), R::default());
         for (c, &i) in index.iter().enumerate() {
-            fill_column(
-                path,
-                c,
-                batch.column(i).as_ref(),
-                start as u64,
-                &mut out[start..],
-            )?;
+            fill_column(path, c, batch.column(i).as_ref(), start as u64, &mut out[start..])?;
         }
     }
     Ok((out, meta))
@@ -250,17 +196,11 @@ fn fill_column<R: Record>(
         ColumnKind::F64 => {
             let get: Box<dyn Fn(usize) -> f64> = match array.data_type() {
                 DataType::Float64 => {
-                    let a = array
-                        .as_any()
-                        .downcast_ref::<Float64Array>()
-                        .ok_or_else(wrong_type)?;
+                    let a = array.as_any().downcast_ref::<Float64Array>().ok_or_else(wrong_type)?;
                     Box::new(move |k| a.value(k))
                 }
                 DataType::Float32 => {
-                    let a = array
-                        .as_any()
-                        .downcast_ref::<Float32Array>()
-                        .ok_or_else(wrong_type)?;
+                    let a = array.as_any().downcast_ref::<Float32Array>().ok_or_else(wrong_type)?;
                     Box::new(move |k| f64::from(a.value(k)))
                 }
                 _ => return Err(wrong_type()),
@@ -273,31 +213,19 @@ fn fill_column<R: Record>(
         ColumnKind::U64 | ColumnKind::U32 => {
             let get: Box<dyn Fn(usize) -> i128> = match array.data_type() {
                 DataType::UInt64 => {
-                    let a = array
-                        .as_any()
-                        .downcast_ref::<UInt64Array>()
-                        .ok_or_else(wrong_type)?;
+                    let a = array.as_any().downcast_ref::<UInt64Array>().ok_or_else(wrong_type)?;
                     Box::new(move |k| i128::from(a.value(k)))
                 }
                 DataType::UInt32 => {
-                    let a = array
-                        .as_any()
-                        .downcast_ref::<UInt32Array>()
-                        .ok_or_else(wrong_type)?;
+                    let a = array.as_any().downcast_ref::<UInt32Array>().ok_or_else(wrong_type)?;
                     Box::new(move |k| i128::from(a.value(k)))
                 }
                 DataType::Int64 => {
-                    let a = array
-                        .as_any()
-                        .downcast_ref::<Int64Array>()
-                        .ok_or_else(wrong_type)?;
+                    let a = array.as_any().downcast_ref::<Int64Array>().ok_or_else(wrong_type)?;
                     Box::new(move |k| i128::from(a.value(k)))
                 }
                 DataType::Int32 => {
-                    let a = array
-                        .as_any()
-                        .downcast_ref::<Int32Array>()
-                        .ok_or_else(wrong_type)?;
+                    let a = array.as_any().downcast_ref::<Int32Array>().ok_or_else(wrong_type)?;
                     Box::new(move |k| i128::from(a.value(k)))
                 }
                 _ => return Err(wrong_type()),
@@ -315,10 +243,7 @@ fn fill_column<R: Record>(
             }
         }
         ColumnKind::Phase => {
-            let a = array
-                .as_any()
-                .downcast_ref::<StringArray>()
-                .ok_or_else(wrong_type)?;
+            let a = array.as_any().downcast_ref::<StringArray>().ok_or_else(wrong_type)?;
             for (k, r) in rows.iter_mut().enumerate() {
                 let name = if a.is_null(k) { "" } else { a.value(k) };
                 let p = Phase::from_name(name).ok_or_else(|| bad(k, name.to_string()))?;

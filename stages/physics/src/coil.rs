@@ -23,11 +23,7 @@ impl CurrentLoop {
         let segments = segments.max(3);
         let n = axis.normalize();
         // Any unit vector not parallel to n seeds the in-plane basis.
-        let seed = if n.x.abs() < 0.9 {
-            Vector3::x()
-        } else {
-            Vector3::y()
-        };
+        let seed = if n.x.abs() < 0.9 { Vector3::x() } else { Vector3::y() };
         let u = n.cross(&seed).normalize();
         let v = n.cross(&u);
         let vertices = (0..segments)
@@ -36,15 +32,8 @@ impl CurrentLoop {
                 centre + (u * th.cos() + v * th.sin()) * radius_m
             })
             .collect();
-        let area = 0.5
-            * segments as f64
-            * radius_m
-            * radius_m
-            * (2.0 * std::f64::consts::PI / segments as f64).sin();
-        Self {
-            vertices,
-            amps_per_am2: 1.0 / area,
-        }
+        let area = 0.5 * segments as f64 * radius_m * radius_m * (2.0 * std::f64::consts::PI / segments as f64).sin();
+        Self { vertices, amps_per_am2: 1.0 / area }
     }
 
     /// Field in nT at `x` for a moment magnitude `moment_am2` (signed: a
@@ -78,8 +67,7 @@ mod tests {
         let coil = CurrentLoop::new(Point3::origin(), Vector3::z(), a, 2000);
         let b = coil.field_nt(&Point3::new(0.0, 0.0, z), m);
         let current = m / (std::f64::consts::PI * a * a);
-        let want =
-            4e-7 * std::f64::consts::PI * current * a * a / (2.0 * (a * a + z * z).powf(1.5)) * 1e9;
+        let want = 4e-7 * std::f64::consts::PI * current * a * a / (2.0 * (a * a + z * z).powf(1.5)) * 1e9;
         assert!((b.z - want).abs() < 1e-5 * want, "{} vs {want}", b.z);
         assert!(b.x.abs() < 1e-9 * want && b.y.abs() < 1e-9 * want);
     }
@@ -96,10 +84,7 @@ mod tests {
             let point = dipole::field_nt(&x.coords, &m);
             let rel = (exact - point).norm() / point.norm();
             // The first correction is of order (a/r)².
-            assert!(
-                rel < 2.0 * (0.1 / x.coords.norm()).powi(2),
-                "rel {rel} at {dist}"
-            );
+            assert!(rel < 2.0 * (0.1 / x.coords.norm()).powi(2), "rel {rel} at {dist}");
             assert!(rel < last);
             last = rel;
         }

@@ -61,11 +61,7 @@ pub fn jacobian_position(r_m: &Vector3<f64>, m_am2: &Vector3<f64>) -> Matrix3<f6
 /// Numerical Jacobian by central differences, method.md eq. (8):
 /// `∂B/∂r_j ≈ (B(r + δ e_j) − B(r − δ e_j)) / (2δ)`. The paper's filter uses
 /// this form; [`jacobian_position`] is the exact one.
-pub fn jacobian_position_numeric(
-    r_m: &Vector3<f64>,
-    m_am2: &Vector3<f64>,
-    step_m: f64,
-) -> Matrix3<f64> {
+pub fn jacobian_position_numeric(r_m: &Vector3<f64>, m_am2: &Vector3<f64>, step_m: f64) -> Matrix3<f64> {
     let mut j = Matrix3::zeros();
     for axis in 0..3 {
         let mut d = Vector3::zeros();
@@ -106,10 +102,7 @@ mod tests {
     fn inverse_recovers_moment() {
         let cases = [
             (Vector3::new(2.1, -0.4, 0.3), Vector3::new(99.6, 9.1, -4.7)),
-            (
-                Vector3::new(-0.3, 0.2, -3.0),
-                Vector3::new(-1.0, 50.0, 20.0),
-            ),
+            (Vector3::new(-0.3, 0.2, -3.0), Vector3::new(-1.0, 50.0, 20.0)),
             (Vector3::new(0.01, 0.0, 0.0), Vector3::new(0.0, 0.0, 1e-3)),
         ];
         for (r, m) in cases {

@@ -31,8 +31,7 @@ use crate::rotation;
 /// `(row, column)` of each cross-angle in `E`, in eq. (15) order.
 pub const CROSS_ANGLE_INDEX: [(usize, usize); 6] = [(0, 1), (0, 2), (1, 0), (1, 2), (2, 0), (2, 1)];
 /// Names of the cross-angles, in eq. (15) order.
-pub const CROSS_ANGLE_NAMES: [&str; 6] =
-    ["beta12", "beta13", "beta21", "beta23", "beta31", "beta32"];
+pub const CROSS_ANGLE_NAMES: [&str; 6] = ["beta12", "beta13", "beta21", "beta23", "beta31", "beta32"];
 
 /// The state of eq. (15).
 #[derive(Debug, Clone, Copy, PartialEq, Default)]
@@ -83,24 +82,13 @@ mod tests {
     #[test]
     fn small_rotation_equals_its_antisymmetric_cross_angles() {
         let a = Vector3::new(2e-3, -1e-3, 3e-3);
-        let rot = RelativePose {
-            rotation_rad: a,
-            ..Default::default()
-        };
+        let rot = RelativePose { rotation_rad: a, ..Default::default() };
         let beta = cross_angles_of_rotation(&rotation::exact(&a));
         let want = [a.z, -a.y, -a.z, a.x, a.y, -a.x];
         for k in 0..6 {
-            assert!(
-                (beta[k] - want[k]).abs() < 1e-5,
-                "{k}: {} vs {}",
-                beta[k],
-                want[k]
-            );
+            assert!((beta[k] - want[k]).abs() < 1e-5, "{k}: {} vs {}", beta[k], want[k]);
         }
-        let crossed = RelativePose {
-            cross_angles_rad: want,
-            ..Default::default()
-        };
+        let crossed = RelativePose { cross_angles_rad: want, ..Default::default() };
         let b = Vector3::new(20e3, -3e3, 45e3);
         // First-order agreement: the difference is O(|α|² |B|).
         let diff = (rot.reading(&b, true) - crossed.reading(&b, false)).norm();

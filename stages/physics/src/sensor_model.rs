@@ -30,10 +30,7 @@ pub struct Conversion {
 
 impl Conversion {
     pub fn identity() -> Self {
-        Self {
-            k: Matrix3::identity(),
-            offset_nt: Vector3::zeros(),
-        }
+        Self { k: Matrix3::identity(), offset_nt: Vector3::zeros() }
     }
 
     /// Field from raw output.
@@ -49,10 +46,7 @@ impl Conversion {
     /// For data delivered through `passport`, the triangular correction that
     /// a scalar calibration can recover and the rotation `Q` it leaves:
     /// `self.to_field(u) = Q · correction.apply(passport.to_field(u))`.
-    pub fn triangular_part(
-        &self,
-        passport: &Conversion,
-    ) -> Option<(TriangularCorrection, Matrix3<f64>)> {
+    pub fn triangular_part(&self, passport: &Conversion) -> Option<(TriangularCorrection, Matrix3<f64>)> {
         let a = self.k * passport.k.try_inverse()?;
         let b = self.k * (passport.offset_nt - self.offset_nt);
         let (q, t) = qr_positive(&a);
@@ -135,9 +129,7 @@ impl TriangularCorrection {
 
     /// The raw reading that corrects to `c_nt`: `Z = T⁻¹ (C + X_o)`.
     pub fn invert(&self, c_nt: &Vector3<f64>) -> Option<Vector3<f64>> {
-        self.matrix()
-            .try_inverse()
-            .map(|ti| ti * (c_nt + self.offset_nt()))
+        self.matrix().try_inverse().map(|ti| ti * (c_nt + self.offset_nt()))
     }
 }
 
@@ -149,15 +141,11 @@ mod tests {
     fn paper_s1() -> (Conversion, Conversion) {
         let g = 1e5;
         let passport = Conversion {
-            k: Matrix3::new(
-                0.987, -0.0435, -0.0178, 0.0, 0.988, -0.0093, 0.0214, 0.0, 0.906,
-            ),
+            k: Matrix3::new(0.987, -0.0435, -0.0178, 0.0, 0.988, -0.0093, 0.0214, 0.0, 0.906),
             offset_nt: Vector3::new(0.012, 0.021, 0.022) * g,
         };
         let truth = Conversion {
-            k: Matrix3::new(
-                0.9857, -0.0446, 0.0036, 0.0, 0.986, -0.0022, 0.0, 0.0, 0.9042,
-            ),
+            k: Matrix3::new(0.9857, -0.0446, 0.0036, 0.0, 0.986, -0.0022, 0.0, 0.0, 0.9042),
             offset_nt: Vector3::new(0.0117, 0.0216, 0.0191) * g,
         };
         (passport, truth)
@@ -169,10 +157,7 @@ mod tests {
         let (corr, q) = truth.triangular_part(&passport).expect("invertible");
         assert!((q.transpose() * q - Matrix3::identity()).norm() < 1e-12);
         assert!((q.determinant() - 1.0).abs() < 1e-12);
-        for u in [
-            Vector3::new(20e3, -5e3, 44e3),
-            Vector3::new(-30e3, 31e3, 2e3),
-        ] {
+        for u in [Vector3::new(20e3, -5e3, 44e3), Vector3::new(-30e3, 31e3, 2e3)] {
             let b = truth.to_field(&u);
             let z = passport.to_field(&u);
             let c = corr.apply(&z);

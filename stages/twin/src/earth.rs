@@ -29,10 +29,7 @@ impl EarthField {
             EarthModel::Constant => Vector3::from(spec.field_ned_nt.unwrap_or_default()),
             EarthModel::Wmm => wmm_ned_nt(spec, scenario)?,
         };
-        let g = spec
-            .gradient_nt_per_m
-            .map(|g| Matrix3::from_row_slice(&g.concat()))
-            .unwrap_or_else(Matrix3::zeros);
+        let g = spec.gradient_nt_per_m.map(|g| Matrix3::from_row_slice(&g.concat())).unwrap_or_else(Matrix3::zeros);
         Ok(Self {
             b0_ned_nt: b0,
             gradient_nt_per_m: g,
@@ -44,8 +41,7 @@ impl EarthField {
     /// The field at time `t_s` and lab position `x_ned_m`.
     pub fn field_nt(&self, t_s: f64, x_ned_m: &Vector3<f64>) -> Vector3<f64> {
         let scale = if self.diurnal_amplitude_nt != 0.0 {
-            1.0 + self.diurnal_amplitude_nt
-                * (2.0 * std::f64::consts::PI * t_s / self.diurnal_period_s).sin()
+            1.0 + self.diurnal_amplitude_nt * (2.0 * std::f64::consts::PI * t_s / self.diurnal_period_s).sin()
                 / self.b0_ned_nt.norm()
         } else {
             1.0
@@ -55,25 +51,17 @@ impl EarthField {
 }
 
 fn wmm_ned_nt(spec: &EarthSpec, scenario: &Path) -> Result<Vector3<f64>, TwinError> {
-    let bad = |message: String| TwinError::Invalid {
-        path: scenario.to_path_buf(),
-        field: "earth".into(),
-        message,
-    };
+    let bad = |message: String| TwinError::Invalid { path: scenario.to_path_buf(), field: "earth".into(), message };
     let date_text = spec.date.clone().unwrap_or_default();
-    let date = parse_date(&date_text)
-        .ok_or_else(|| bad(format!("date `{date_text}` is not a valid YYYY-MM-DD date")))?;
+    let date =
+        parse_date(&date_text).ok_or_else(|| bad(format!("date `{date_text}` is not a valid YYYY-MM-DD date")))?;
     let field = GeomagneticField::new(
         Length::new::<meter>(spec.altitude_m.unwrap_or(0.0) as f32),
         Angle::new::<degree>(spec.latitude_deg.unwrap_or(0.0) as f32),
         Angle::new::<degree>(spec.longitude_deg.unwrap_or(0.0) as f32),
         date,
     )
-    .map_err(|e| {
-        bad(format!(
-            "World Magnetic Model: {e:?} (the bundled models cover 2020–2030)"
-        ))
-    })?;
+    .map_err(|e| bad(format!("World Magnetic Model: {e:?} (the bundled models cover 2020–2030)")))?;
     Ok(Vector3::new(
         f64::from(field.x().get::<nanotesla>()),
         f64::from(field.y().get::<nanotesla>()),
@@ -117,16 +105,8 @@ mod tests {
         assert!((65.0..78.0).contains(&incl), "{incl}");
         let decl = b.y.atan2(b.x).to_degrees();
         assert!((9.0..15.0).contains(&decl), "{decl}");
-        let bad = EarthSpec {
-            date: Some("2026-13-01".into()),
-            ..spec
-        };
-        assert!(
-            EarthField::from_spec(&bad, Path::new("s.toml"))
-                .unwrap_err()
-                .to_string()
-                .contains("2026-13-01")
-        );
+        let bad = EarthSpec { date: Some("2026-13-01".into()), ..spec };
+        assert!(EarthField::from_spec(&bad, Path::new("s.toml")).unwrap_err().to_string().contains("2026-13-01"));
     }
 
     #[test]

@@ -35,26 +35,19 @@ pub use sim::Twin;
 #[derive(Debug, thiserror::Error)]
 pub enum TwinError {
     #[error("{path}: {source}")]
-    Io {
-        path: PathBuf,
-        source: std::io::Error,
-    },
+    Io { path: PathBuf, source: std::io::Error },
     #[error("{path}: {source}")]
-    Toml {
-        path: PathBuf,
-        source: toml::de::Error,
-    },
+    Toml { path: PathBuf, source: Box<toml::de::Error> },
     #[error("{path}: {field}: {message}")]
-    Invalid {
-        path: PathBuf,
-        field: String,
-        message: String,
-    },
+    Invalid { path: PathBuf, field: String, message: String },
     #[error("{scenario}: its instrument file: {source}")]
-    Instrument {
-        scenario: PathBuf,
-        source: magpipe_schemas::SchemaError,
-    },
+    Instrument { scenario: PathBuf, source: Box<magpipe_schemas::SchemaError> },
     #[error(transparent)]
-    Schema(#[from] magpipe_schemas::SchemaError),
+    Schema(Box<magpipe_schemas::SchemaError>),
+}
+
+impl From<magpipe_schemas::SchemaError> for TwinError {
+    fn from(e: magpipe_schemas::SchemaError) -> Self {
+        TwinError::Schema(Box::new(e))
+    }
 }

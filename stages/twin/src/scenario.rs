@@ -260,23 +260,13 @@ pub struct LoadedScenario {
 
 impl Scenario {
     pub fn load(path: &Path) -> Result<LoadedScenario, TwinError> {
-        let text = std::fs::read_to_string(path).map_err(|source| TwinError::Io {
-            path: path.to_path_buf(),
-            source,
-        })?;
-        let scenario: Scenario = toml::from_str(&text).map_err(|source| TwinError::Toml {
-            path: path.to_path_buf(),
-            source,
-        })?;
-        let instrument_path = path
-            .parent()
-            .unwrap_or(Path::new("."))
-            .join(&scenario.instrument);
-        let instrument =
-            Instrument::load(&instrument_path).map_err(|source| TwinError::Instrument {
-                scenario: path.to_path_buf(),
-                source,
-            })?;
+        let text =
+            std::fs::read_to_string(path).map_err(|source| TwinError::Io { path: path.to_path_buf(), source })?;
+        let scenario: Scenario = toml::from_str(&text)
+            .map_err(|source| TwinError::Toml { path: path.to_path_buf(), source: Box::new(source) })?;
+        let instrument_path = path.parent().unwrap_or(Path::new(".")).join(&scenario.instrument);
+        let instrument = Instrument::load(&instrument_path)
+            .map_err(|source| TwinError::Instrument { scenario: path.to_path_buf(), source: Box::new(source) })?;
         scenario.validate(path, &instrument)?;
         Ok(LoadedScenario {
             scenario_sha256: magpipe_schemas::provenance::sha256_hex(text.as_bytes()),
@@ -290,56 +280,32 @@ impl Scenario {
 
     pub fn validate(&self, path: &Path, inst: &Instrument) -> Result<(), TwinError> {
         let bad = |field: &str, message: String| {
-            Err(TwinError::Invalid {
-                path: path.to_path_buf(),
-                field: field.into(),
-                message,
-            })
+            Err(TwinError::Invalid { path: path.to_path_buf(), field: field.into(), message })
         };
         if self.format != FORMAT || self.version != VERSION {
-            return bad(
-                "format",
-                format!("expected format = \"{FORMAT}\", version = {VERSION}"),
-            );
+            return bad("format", format!("expected format = \"{FORMAT}\", version = {VERSION}"));
         }
         if !(self.rate_hz > 0.0 && self.rate_hz.is_finite()) {
             return bad("rate_hz", "must be positive".into());
         }
         for s in &inst.sensors {
             if !self.truth.sensors.iter().any(|t| t.id == s.id) {
-                return bad(
-                    "truth.sensor",
-                    format!("no true errors for sensor `{}` of the instrument", s.id),
-                );
+                return bad("truth.sensor", format!("no true errors for sensor `{}` of the instrument", s.id));
             }
         }
-        if let Some(t) = self
-            .truth
-            .sensors
-            .iter()
-            .find(|t| !inst.sensors.iter().any(|s| s.id == t.id))
-        {
-            return bad(
-                "truth.sensor",
-                format!("`{}` is not a sensor of instrument `{}`", t.id, inst.id),
-            );
+        if let Some(t) = self.truth.sensors.iter().find(|t| !inst.sensors.iter().any(|s| s.id == t.id)) {
+            return bad("truth.sensor", format!("`{}` is not a sensor of instrument `{}`", t.id, inst.id));
         }
         match self.earth.model {
             EarthModel::Constant if self.earth.field_ned_nt.is_none() => {
-                return bad(
-                    "earth.field_ned_nt",
-                    "needed for model = \"constant\"".into(),
-                );
+                return bad("earth.field_ned_nt", "needed for model = \"constant\"".into());
             }
             EarthModel::Wmm
                 if self.earth.latitude_deg.is_none()
                     || self.earth.longitude_deg.is_none()
                     || self.earth.date.is_none() =>
             {
-                return bad(
-                    "earth",
-                    "model = \"wmm\" needs latitude_deg, longitude_deg and date".into(),
-                );
+                return bad("earth", "model = \"wmm\" needs latitude_deg, longitude_deg and date".into());
             }
             _ => {}
         }
@@ -349,10 +315,7 @@ impl Scenario {
             }
             match p.coverage {
                 Coverage::Sphere if p.attitudes.unwrap_or(0) < 1 => {
-                    return bad(
-                        "precal.attitudes",
-                        "coverage = \"sphere\" needs attitudes ≥ 1".into(),
-                    );
+                    return bad("precal.attitudes", "coverage = \"sphere\" needs attitudes ≥ 1".into());
                 }
                 Coverage::TwoAxis
                     if p.heading_step_deg.is_none_or(|s| s <= 0.0)
@@ -360,8 +323,7 @@ impl Scenario {
                 {
                     return bad(
                         "precal",
-                        "coverage = \"two_axis\" needs heading_step_deg > 0 and a list pitch_deg"
-                            .into(),
+                        "coverage = \"two_axis\" needs heading_step_deg > 0 and a list pitch_deg".into(),
                     );
                 }
                 _ => {}
@@ -375,42 +337,25 @@ impl Scenario {
                 return bad("bench.dwell_s", "shorter than one sample".into());
             }
             match b.source {
-                SourceMode::Dc
-                    if b.dc_on_s.is_none_or(|v| v <= 0.0) || b.dc_off_s.is_none_or(|v| v < 0.0) =>
-                {
-                    return bad(
-                        "bench",
-                        "source = \"dc\" needs dc_on_s > 0 and dc_off_s ≥ 0".into(),
-                    );
+                SourceMode::Dc if b.dc_on_s.is_none_or(|v| v <= 0.0) || b.dc_off_s.is_none_or(|v| v < 0.0) => {
+                    return bad("bench", "source = \"dc\" needs dc_on_s > 0 and dc_off_s ≥ 0".into());
                 }
-                SourceMode::Ac
-                    if b.ac_frequency_hz
-                        .is_none_or(|f| f <= 0.0 || f >= self.rate_hz / 2.0) =>
-                {
+                SourceMode::Ac if b.ac_frequency_hz.is_none_or(|f| f <= 0.0 || f >= self.rate_hz / 2.0) => {
                     return bad(
                         "bench.ac_frequency_hz",
-                        format!(
-                            "must be positive and below the Nyquist rate {} Hz",
-                            self.rate_hz / 2.0
-                        ),
+                        format!("must be positive and below the Nyquist rate {} Hz", self.rate_hz / 2.0),
                     );
                 }
                 _ => {}
             }
         }
-        if let Some(s) = &self.survey {
-            if s.lines == 0 || s.speed_m_s <= 0.0 || s.line_length_m <= 0.0 {
-                return bad(
-                    "survey",
-                    "needs lines ≥ 1, speed_m_s > 0 and line_length_m > 0".into(),
-                );
-            }
+        if let Some(s) = &self.survey
+            && (s.lines == 0 || s.speed_m_s <= 0.0 || s.line_length_m <= 0.0)
+        {
+            return bad("survey", "needs lines ≥ 1, speed_m_s > 0 and line_length_m > 0".into());
         }
         if self.precal.is_none() && self.bench.is_none() && self.survey.is_none() {
-            return bad(
-                "scenario",
-                "has no [precal], [bench] or [survey]: nothing to simulate".into(),
-            );
+            return bad("scenario", "has no [precal], [bench] or [survey]: nothing to simulate".into());
         }
         Ok(())
     }

@@ -34,11 +34,7 @@ pub struct WriteOptions {
 }
 
 /// Simulates `twin` into `dir` (created if needed).
-pub fn write_session(
-    twin: &Twin,
-    dir: &Path,
-    opts: WriteOptions,
-) -> Result<SessionSummary, TwinError> {
+pub fn write_session(twin: &Twin, dir: &Path, opts: WriteOptions) -> Result<SessionSummary, TwinError> {
     let io = |path: &Path| {
         let path = path.to_path_buf();
         move |source| TwinError::Io { path, source }
@@ -53,42 +49,34 @@ pub fn write_session(
         .with("rate_hz", loaded.scenario.rate_hz.to_string())
         .with("source", "magpipe simulate");
     let mut raw_w = ParquetWriter::<RawFrame>::create(&dir.join("raw.parquet"), &meta)?;
-    let mut truth_w =
-        ParquetWriter::<TruthFrame>::create(&dir.join("truth_frames.parquet"), &meta)?;
+    let mut truth_w = ParquetWriter::<TruthFrame>::create(&dir.join("truth_frames.parquet"), &meta)?;
     let csv_path = dir.join("raw.csv");
     let mut csv = if opts.csv {
         use std::io::Write;
-        let mut w =
-            std::io::BufWriter::new(std::fs::File::create(&csv_path).map_err(io(&csv_path))?);
+        let mut w = std::io::BufWriter::new(std::fs::File::create(&csv_path).map_err(io(&csv_path))?);
         writeln!(w, "{}", header_line::<RawFrame>()).map_err(io(&csv_path))?;
         Some(w)
     } else {
         None
     };
-    let mut summary = SessionSummary {
-        dir: dir.to_path_buf(),
-        ..Default::default()
-    };
-    twin.generate(
-        8192,
-        |raw: &[RawFrame], truth: &[TruthFrame]| -> Result<(), TwinError> {
-            raw_w.write(raw)?;
-            truth_w.write(truth)?;
-            if let Some(w) = csv.as_mut() {
-                use std::io::Write;
-                for f in raw {
-                    writeln!(w, "{}", frame_line(f)).map_err(io(&csv_path))?;
-                }
-            }
+    let mut summary = SessionSummary { dir: dir.to_path_buf(), ..Default::default() };
+    twin.generate(8192, |raw: &[RawFrame], truth: &[TruthFrame]| -> Result<(), TwinError> {
+        raw_w.write(raw)?;
+        truth_w.write(truth)?;
+        if let Some(w) = csv.as_mut() {
+            use std::io::Write;
             for f in raw {
-                let p = f.phase().unwrap_or(Phase::Idle);
-                summary.frames_per_phase[p as usize] += 1;
-                summary.saturated_frames += u64::from(f.flags & 0xf != 0);
+                writeln!(w, "{}", frame_line(f)).map_err(io(&csv_path))?;
             }
-            summary.frames += raw.len() as u64;
-            Ok(())
-        },
-    )?;
+        }
+        for f in raw {
+            let p = f.phase().unwrap_or(Phase::Idle);
+            summary.frames_per_phase[p as usize] += 1;
+            summary.saturated_frames += u64::from(f.flags & 0xf != 0);
+        }
+        summary.frames += raw.len() as u64;
+        Ok(())
+    })?;
     raw_w.finish()?;
     truth_w.finish()?;
     if let Some(mut w) = csv {

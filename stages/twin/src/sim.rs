@@ -122,20 +122,12 @@ impl Twin {
                 .iter()
                 .find(|t| t.id == spec.id)
                 .ok_or_else(|| bad("truth.sensor", format!("no entry for `{}`", spec.id)))?;
-            let passport = Conversion {
-                k: matrix(&spec.passport.k),
-                offset_nt: Vector3::from(spec.passport.offset_nt),
-            };
-            let truth = Conversion {
-                k: matrix(&t.k),
-                offset_nt: Vector3::from(t.offset_nt),
-            };
-            let (precal, q) = truth.triangular_part(&passport).ok_or_else(|| {
-                bad(
-                    "truth.sensor.k",
-                    format!("sensor `{}`: singular conversion", spec.id),
-                )
-            })?;
+            let passport =
+                Conversion { k: matrix(&spec.passport.k), offset_nt: Vector3::from(spec.passport.offset_nt) };
+            let truth = Conversion { k: matrix(&t.k), offset_nt: Vector3::from(t.offset_nt) };
+            let (precal, q) = truth
+                .triangular_part(&passport)
+                .ok_or_else(|| bad("truth.sensor.k", format!("sensor `{}`: singular conversion", spec.id)))?;
             let q = Rotation3::from_matrix_unchecked(q);
             sensors.push(TrueSensor {
                 precal,
@@ -152,9 +144,9 @@ impl Twin {
                     for _ in 0..p.attitudes.unwrap_or(0) {
                         // Uniform on SO(3): a normalised 4-D Gaussian is a uniform unit quaternion.
                         let q: [f64; 4] = std::array::from_fn(|_| setup.sample(StandardNormal));
-                        let uq = nalgebra::UnitQuaternion::from_quaternion(
-                            nalgebra::Quaternion::new(q[0], q[1], q[2], q[3]),
-                        );
+                        let uq = nalgebra::UnitQuaternion::from_quaternion(nalgebra::Quaternion::new(
+                            q[0], q[1], q[2], q[3],
+                        ));
                         precal_attitudes.push(uq.to_rotation_matrix());
                     }
                 }
@@ -196,15 +188,9 @@ impl Twin {
                 let base = Vector3::from(s.origin_ned_m) + right * (k as f64 * s.line_spacing_m);
                 // Boustrophedon: odd lines run back.
                 twin.lines.push(if k % 2 == 0 {
-                    Line {
-                        start_ned_m: base,
-                        heading_rad: h,
-                    }
+                    Line { start_ned_m: base, heading_rad: h }
                 } else {
-                    Line {
-                        start_ned_m: base + along * s.line_length_m,
-                        heading_rad: h + std::f64::consts::PI,
-                    }
+                    Line { start_ned_m: base + along * s.line_length_m, heading_rad: h + std::f64::consts::PI }
                 });
             }
             twin.targets = s
@@ -213,8 +199,7 @@ impl Twin {
                 .map(|t| {
                     (
                         Vector3::from(t.position_ned_m),
-                        Vector3::from(direction_ned(t.declination_deg, t.inclination_deg))
-                            * t.moment_am2,
+                        Vector3::from(direction_ned(t.declination_deg, t.inclination_deg)) * t.moment_am2,
                     )
                 })
                 .collect();
@@ -225,35 +210,24 @@ impl Twin {
 
     fn build_bench(&self, run: &BenchRun, rng: &mut ChaCha8Rng) -> TrueBench {
         let b = &self.loaded.instrument.bench;
-        let dipole =
-            Vector3::from(b.dipole_position_m) + Vector3::from(run.dipole_position_error_m);
+        let dipole = Vector3::from(b.dipole_position_m) + Vector3::from(run.dipole_position_error_m);
         let dir = Vector3::from(direction_ned(
             b.dipole_declination_deg + run.dipole_direction_error_deg[0],
             b.dipole_inclination_deg + run.dipole_direction_error_deg[1],
         ));
         let moment_bias_rel = run.moment_scale_error_rel * rng.sample::<f64, _>(StandardNormal);
-        let r_tilt = rotation::exact(&Vector3::new(
-            run.axis_tilt_deg[0].to_radians(),
-            run.axis_tilt_deg[1].to_radians(),
-            0.0,
-        ));
-        let coil = run
-            .coil
-            .map(|c| CurrentLoop::new(Point3::from(dipole), dir, c.radius_m, c.segments));
+        let r_tilt =
+            rotation::exact(&Vector3::new(run.axis_tilt_deg[0].to_radians(), run.axis_tilt_deg[1].to_radians(), 0.0));
+        let coil = run.coil.map(|c| CurrentLoop::new(Point3::from(dipole), dir, c.radius_m, c.segments));
         let centre = Vector3::from(b.rotation_centre_m);
         let n = (360.0 / run.azimuth_step_deg - 1e-9).ceil() as usize;
         let stops = (0..=n)
             .map(|k| {
                 let cmd = run.start_azimuth_deg + (k as f64 * run.azimuth_step_deg).min(360.0);
                 let err = run.azimuth_error_deg_rms * rng.sample::<f64, _>(StandardNormal);
-                let r = r_tilt
-                    * Rotation3::from_axis_angle(&Vector3::z_axis(), (cmd + err).to_radians());
-                let points: Vec<Vector3<f64>> = self
-                    .sensors
-                    .iter()
-                    .map(|s| s.position_m)
-                    .chain([self.scalar_position_m])
-                    .collect();
+                let r = r_tilt * Rotation3::from_axis_angle(&Vector3::z_axis(), (cmd + err).to_radians());
+                let points: Vec<Vector3<f64>> =
+                    self.sensors.iter().map(|s| s.position_m).chain([self.scalar_position_m]).collect();
                 let unit_field = std::array::from_fn(|i| {
                     let x = r * (points[i] - centre);
                     match &coil {
@@ -285,22 +259,23 @@ impl Twin {
         let frames = |s: f64| (s * sc.rate_hz).round().max(1.0) as u64;
         let mut blocks = Vec::new();
         if let Some(p) = &sc.precal {
-            blocks.extend((0..self.precal_attitudes.len()).map(|attitude| Block {
-                kind: BlockKind::Precal { attitude },
-                frames: frames(p.dwell_s),
-            }));
+            blocks.extend(
+                (0..self.precal_attitudes.len())
+                    .map(|attitude| Block { kind: BlockKind::Precal { attitude }, frames: frames(p.dwell_s) }),
+            );
         }
         if let Some(b) = &self.bench {
-            blocks.extend((0..b.stops.len()).map(|stop| Block {
-                kind: BlockKind::Bench { stop },
-                frames: frames(b.run.dwell_s),
-            }));
+            blocks.extend(
+                (0..b.stops.len()).map(|stop| Block { kind: BlockKind::Bench { stop }, frames: frames(b.run.dwell_s) }),
+            );
         }
         if let Some(s) = &sc.survey {
-            blocks.extend((0..self.lines.len()).map(|line| Block {
-                kind: BlockKind::Survey { line },
-                frames: frames(s.line_length_m / s.speed_m_s),
-            }));
+            blocks.extend(
+                (0..self.lines.len()).map(|line| Block {
+                    kind: BlockKind::Survey { line },
+                    frames: frames(s.line_length_m / s.speed_m_s),
+                }),
+            );
         }
         blocks
     }
@@ -327,26 +302,14 @@ impl Twin {
         let mut truth = Vec::with_capacity(chunk);
         let mut seq = 0u64;
         let centre = Vector3::from(inst.bench.rotation_centre_m);
-        let points: Vec<Vector3<f64>> = self
-            .sensors
-            .iter()
-            .map(|s| s.position_m)
-            .chain([self.scalar_position_m])
-            .collect();
+        let points: Vec<Vector3<f64>> =
+            self.sensors.iter().map(|s| s.position_m).chain([self.scalar_position_m]).collect();
         for block in &self.blocks {
             for j in 0..block.frames {
                 let t_s = seq as f64 / sc.rate_hz;
                 let t_block = j as f64 / sc.rate_hz;
-                let mut rf = RawFrame {
-                    seq,
-                    t_s,
-                    ..RawFrame::default()
-                };
-                let mut tf = TruthFrame {
-                    seq,
-                    t_s,
-                    ..TruthFrame::default()
-                };
+                let mut rf = RawFrame { seq, t_s, ..RawFrame::default() };
+                let mut tf = TruthFrame { seq, t_s, ..TruthFrame::default() };
                 // Platform pose and the source field at each point (lab frame).
                 let (phase, r_lab, origin, source): (
                     Phase,
@@ -355,54 +318,29 @@ impl Twin {
                     [Vector3<f64>; N_SENSORS + 1],
                 ) = match block.kind {
                     BlockKind::Precal { attitude } => {
-                        let loc = Vector3::from(
-                            sc.precal
-                                .as_ref()
-                                .map(|p| p.location_ned_m)
-                                .unwrap_or_default(),
-                        );
-                        (
-                            Phase::Precal,
-                            self.precal_attitudes[attitude],
-                            loc,
-                            [Vector3::zeros(); N_SENSORS + 1],
-                        )
+                        let loc = Vector3::from(sc.precal.as_ref().map(|p| p.location_ned_m).unwrap_or_default());
+                        (Phase::Precal, self.precal_attitudes[attitude], loc, [Vector3::zeros(); N_SENSORS + 1])
                     }
                     BlockKind::Bench { stop } => {
-                        let b = self
-                            .bench
-                            .as_ref()
-                            .expect("bench blocks exist only with a bench");
+                        let b = self.bench.as_ref().expect("bench blocks exist only with a bench");
                         let s = &b.stops[stop];
                         let pattern = moment_pattern(&b.run, t_block);
-                        let m_true = b.moment_am2
-                            * pattern
-                            * (1.0 + b.run.moment_drift_rel_per_hour * t_s / 3600.0);
+                        let m_true = b.moment_am2 * pattern * (1.0 + b.run.moment_drift_rel_per_hour * t_s / 3600.0);
                         let m_meas = b.moment_am2
                             * pattern
                             * (1.0 + b.moment_bias_rel)
-                            * (1.0
-                                + b.run.moment_noise_rel * noise.sample::<f64, _>(StandardNormal));
+                            * (1.0 + b.run.moment_noise_rel * noise.sample::<f64, _>(StandardNormal));
                         rf.azimuth_deg = s.azimuth_cmd_deg;
                         rf.moment_am2 = m_meas;
                         tf.azimuth_true_deg = s.azimuth_true_deg;
                         tf.moment_true_am2 = m_true;
-                        (
-                            Phase::Bench,
-                            s.r_lab_platform,
-                            -(s.r_lab_platform * centre),
-                            s.unit_field.map(|u| u * m_true),
-                        )
+                        (Phase::Bench, s.r_lab_platform, -(s.r_lab_platform * centre), s.unit_field.map(|u| u * m_true))
                     }
                     BlockKind::Survey { line } => {
-                        let s = sc
-                            .survey
-                            .as_ref()
-                            .expect("survey blocks exist only with a survey");
+                        let s = sc.survey.as_ref().expect("survey blocks exist only with a survey");
                         let l = &self.lines[line];
                         let pos = l.start_ned_m
-                            + Vector3::new(l.heading_rad.cos(), l.heading_rad.sin(), 0.0)
-                                * (s.speed_m_s * t_block);
+                            + Vector3::new(l.heading_rad.cos(), l.heading_rad.sin(), 0.0) * (s.speed_m_s * t_block);
                         let wob = |rng: &mut ChaCha8Rng| {
                             s.attitude_noise_deg.to_radians() * rng.sample::<f64, _>(StandardNormal)
                         };
@@ -410,10 +348,7 @@ impl Twin {
                         let r = rotation::from_heading_pitch_roll(l.heading_rad + dh, dp, dr);
                         let src = std::array::from_fn(|i| {
                             let x = pos + r * points[i];
-                            self.targets
-                                .iter()
-                                .map(|(p, m)| dipole::field_nt(&(x - p), m))
-                                .sum()
+                            self.targets.iter().map(|(p, m)| dipole::field_nt(&(x - p), m)).sum()
                         });
                         (Phase::Survey, r, pos, src)
                     }
@@ -431,10 +366,7 @@ impl Twin {
                     tf.b_true_nt[k] = c.into();
                     tf.b_source_nt[k] = (to_cal * source[k]).into();
                     let n = Vector3::from_fn(|_, _| sigma * noise.sample::<f64, _>(StandardNormal));
-                    let mut z = s
-                        .precal
-                        .invert(&(c + n))
-                        .unwrap_or_else(|| Vector3::repeat(f64::NAN));
+                    let mut z = s.precal.invert(&(c + n)).unwrap_or_else(|| Vector3::repeat(f64::NAN));
                     for a in 0..3 {
                         if z[a].abs() > s.range_nt {
                             z[a] = s.range_nt.copysign(z[a]);
@@ -492,14 +424,8 @@ fn moment_pattern(run: &BenchRun, t: f64) -> f64 {
     match run.source {
         SourceMode::Dc => {
             let (on, off) = (run.dc_on_s.unwrap_or(1.0), run.dc_off_s.unwrap_or(0.0));
-            if t.rem_euclid(on + off) < on {
-                1.0
-            } else {
-                0.0
-            }
+            if t.rem_euclid(on + off) < on { 1.0 } else { 0.0 }
         }
-        SourceMode::Ac => {
-            (2.0 * std::f64::consts::PI * run.ac_frequency_hz.unwrap_or(1.0) * t).sin()
-        }
+        SourceMode::Ac => (2.0 * std::f64::consts::PI * run.ac_frequency_hz.unwrap_or(1.0) * t).sin(),
     }
 }

@@ -1,0 +1,124 @@
+//! The `magpipe` binary end to end: help texts, simulate → files that other
+//! tools read, convert, inspect.
+
+use std::path::{Path, PathBuf};
+use std::process::Command;
+
+use magpipe_schemas::calibration::{Calibration, CalibrationKind};
+use magpipe_schemas::io::{csv, parquet};
+use magpipe_schemas::{RawFrame, TruthFrame};
+
+fn magpipe() -> Command {
+    Command::new(env!("CARGO_BIN_EXE_magpipe"))
+}
+
+fn repo(p: &str) -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join(p)
+}
+
+fn run_ok(cmd: &mut Command) -> String {
+    let out = cmd.output().expect("magpipe runs");
+    assert!(
+        out.status.success(),
+        "{:?} failed:\n{}\n{}",
+        cmd,
+        String::from_utf8_lossy(&out.stdout),
+        String::from_utf8_lossy(&out.stderr)
+    );
+    String::from_utf8_lossy(&out.stdout).into_owned()
+}
+
+#[test]
+fn every_command_has_help_with_an_example() {
+    let top = run_ok(magpipe().arg("--help"));
+    for sub in ["simulate", "inspect", "convert"] {
+        assert!(top.contains(sub), "{top}");
+        let help = run_ok(magpipe().args([sub, "--help"]));
+        assert!(help.contains("Example: magpipe"), "{sub}: {help}");
+    }
+}
+
+fn simulate(dir: &Path) -> String {
+    run_ok(
+        magpipe().arg("simulate").arg(repo("examples/scenarios/paper-bench.toml")).arg("--out").arg(dir).arg("--csv"),
+    )
+}
+
+#[test]
+fn simulate_writes_a_self_contained_session() {
+    let tmp = tempfile::tempdir().unwrap();
+    let dir = tmp.path().join("bench");
+    let stdout = simulate(&dir);
+    assert!(stdout.contains("precal") && stdout.contains("bench") && stdout.contains("survey"), "{stdout}");
+    let (raw, meta) = parquet::read_parquet::<RawFrame>(&dir.join("raw.parquet")).unwrap();
+    let (truth, _) = parquet::read_parquet::<TruthFrame>(&dir.join("truth_frames.parquet")).unwrap();
+    assert_eq!(raw.len(), truth.len());
+    assert!(raw.iter().zip(&truth).all(|(r, t)| r.seq == t.seq));
+    assert_eq!(meta.instrument_id, "tmg-paper");
+    assert!(meta.extra.contains_key("scenario_sha256"));
+    let csv_frames: Vec<RawFrame> = csv::read_csv(&dir.join("raw.csv")).unwrap();
+    assert_eq!(format!("{csv_frames:?}"), format!("{raw:?}"), "CSV and Parquet hold the same frames");
+    let cal = Calibration::load(&dir.join("truth.toml")).unwrap();
+    assert_eq!(cal.kind, CalibrationKind::Truth);
+    assert_eq!(cal.sensors.len(), 4);
+
+    // The copied scenario points at the copied instrument: the session re-simulates identically.
+    let again = tmp.path().join("again");
+    run_ok(magpipe().arg("simulate").arg(dir.join("scenario.toml")).arg("--out").arg(&again));
+    let (raw2, _) = parquet::read_parquet::<RawFrame>(&again.join("raw.parquet")).unwrap();
+    assert_eq!(format!("{raw2:?}"), format!("{raw:?}"));
+}
+
+/// pyarrow and DuckDB read the files as they are. `.ci/run` installs both;
+/// elsewhere the test says it skipped rather than pretending to pass.
+#[test]
+fn pyarrow_and_duckdb_read_the_recording() {
+    let probe = Command::new("python3").args(["-c", "import pyarrow, duckdb"]).status();
+    if !probe.is_ok_and(|s| s.success()) {
+        assert!(std::env::var_os("CI").is_none(), "CI must have pyarrow and duckdb (see .ci/run)");
+        eprintln!("SKIPPED: python3 with pyarrow and duckdb not found (pip install pyarrow duckdb)");
+        return;
+    }
+    let tmp = tempfile::tempdir().unwrap();
+    simulate(tmp.path());
+    let script = r#"
+import sys, pyarrow.parquet as pq, duckdb
+d = sys.argv[1]
+t = pq.read_table(f"{d}/raw.parquet")
+assert t.schema.field("s1_x_nt").metadata[b"unit"] == b"nT"
+assert t.schema.metadata[b"magpipe.instrument_id"] == b"tmg-paper"
+n = duckdb.sql(f"select count(*) from '{d}/raw.parquet' where phase = 'bench'").fetchall()[0][0]
+m = duckdb.sql(f"select count(*) from '{d}/truth_frames.parquet'").fetchall()[0][0]
+print(t.num_rows, n, m)
+"#;
+    let out = run_ok(Command::new("python3").args(["-c", script]).arg(tmp.path()));
+    assert_eq!(out.trim(), "66000 26000 66000", "{out}");
+}
+
+#[test]
+fn convert_round_trips_and_inspect_reports_gaps() {
+    let tmp = tempfile::tempdir().unwrap();
+    let frames: Vec<RawFrame> = [0u64, 1, 2, 5, 5, 6]
+        .iter()
+        .map(|&seq| RawFrame { seq, t_s: seq as f64 * 0.01, ..Default::default() })
+        .collect();
+    let src = tmp.path().join("in.csv");
+    csv::write_csv(&src, &frames).unwrap();
+    let pq_path = tmp.path().join("x.parquet");
+    run_ok(magpipe().arg("convert").arg(&src).arg(&pq_path));
+    let (back, _) = parquet::read_parquet::<RawFrame>(&pq_path).unwrap();
+    assert_eq!(format!("{back:?}"), format!("{frames:?}"));
+    let report = run_ok(magpipe().arg("inspect").arg(&pq_path));
+    assert!(report.contains("1 gaps (2 frames missing), 1 duplicates"), "{report}");
+}
+
+#[test]
+fn bad_input_fails_with_the_file_named() {
+    let tmp = tempfile::tempdir().unwrap();
+    let bad = tmp.path().join("bad.csv");
+    std::fs::write(&bad, "seq,t_s\n1,0.0\n").unwrap();
+    let out = magpipe().arg("inspect").arg(&bad).output().unwrap();
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("bad.csv") && err.contains("s1_x_nt"), "{err}");
+}
