@@ -1,8 +1,12 @@
 //! The magpipe streaming engine.
 //!
-//! Every frame carries `seq`; every consumer checks it with a [`SeqTracker`]
-//! so gaps, duplicates and reordering are reported, never silently absorbed.
+//! Stages exchange batches of fixed-size frames through a [`transport`]:
+//! iceoryx2 shared memory between processes, or crossbeam channels between
+//! threads. Every frame carries `seq`; every consumer checks it with a
+//! [`SeqTracker`], so gaps, duplicates and reordering are reported, never
+//! silently absorbed.
 
 pub mod seq;
+pub mod transport;
 
 pub use seq::{SeqEvent, SeqReport, SeqTracker};

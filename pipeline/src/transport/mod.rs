@@ -1,0 +1,56 @@
+//! Moving batches of frames between stages.
+//!
+//! One mechanism, two carriers: [`shm`] publishes each batch into loaned
+//! iceoryx2 shared memory between processes; [`channel`] hands batches over a
+//! bounded `crossbeam-channel` between threads. Both are lossless by default
+//! (a slow consumer makes the producer wait), end a stream with an explicit
+//! end-of-stream message, and are exercised by one conformance test suite
+//! (`tests/transport_conformance.rs`).
+
+pub mod channel;
+pub mod shm;
+
+use std::time::Duration;
+
+/// What a receive call saw.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Received {
+    /// This many frames were handed to the callback.
+    Frames(usize),
+    /// Nothing arrived within the timeout.
+    Idle,
+    /// The producer ended the stream; nothing more will come.
+    End,
+}
+
+/// The producing end of a stream.
+pub trait FrameSender<T> {
+    /// Waits until `consumers` consumers are connected (at most `timeout`).
+    /// Call before the first send: a shared-memory publisher that sends
+    /// earlier loses frames.
+    fn connect(&mut self, consumers: usize, timeout: Duration) -> Result<(), TransportError>;
+    /// Sends `frames` (in one or more batches), waiting while the consumer's
+    /// buffer is full.
+    fn send(&mut self, frames: &[T]) -> Result<(), TransportError>;
+    /// Ends the stream.
+    fn end(&mut self) -> Result<(), TransportError>;
+}
+
+/// The consuming end of a stream.
+pub trait FrameReceiver<T> {
+    /// Waits up to `timeout` for data and hands every batch that is there to
+    /// `on_batch`, in order. Uses no CPU while waiting.
+    fn receive(&mut self, timeout: Duration, on_batch: &mut dyn FnMut(&[T])) -> Result<Received, TransportError>;
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum TransportError {
+    #[error("stream `{stream}`: the consumer is gone; {frames} frames from seq {first_seq} were not delivered")]
+    ConsumerGone { stream: String, first_seq: u64, frames: usize },
+    #[error("stream `{stream}`: the producer is gone without ending the stream")]
+    ProducerGone { stream: String },
+    #[error("stream `{stream}`: no consumer connected within {waited:?}; is the next stage running?")]
+    NoConsumer { stream: String, waited: Duration },
+    #[error("stream `{stream}`: shared memory: {message}")]
+    Shm { stream: String, message: String },
+}

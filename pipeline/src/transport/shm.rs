@@ -1,0 +1,270 @@
+//! Batches through iceoryx2 shared memory, for stages run as processes.
+//!
+//! Each stream is a publish-subscribe service of `[T]` slices with a
+//! [`BatchHeader`], paired with an event service of the same name that wakes
+//! the consumer. Every endpoint builds its services through [`ShmStreams`],
+//! so creator and openers agree on the settings (the creator fixes them).
+//!
+//! Two iceoryx2 0.10 behaviours lose or stall data unless handled
+//! (`shared/notes/crates.md`):
+//!
+//! * a publisher that sends before the subscriber's side of the connection
+//!   exists drops samples: `connect` waits for the
+//!   subscriber and calls `update_connections` before the first send;
+//! * a dead subscriber stalls a `RetryUntilDelivered` publisher: the
+//!   back-pressure handler gives up on a receiver after
+//!   [`ShmOptions::consumer_timeout`] and the send fails with
+//!   [`TransportError::ConsumerGone`], naming the frames not delivered, so the
+//!   supervisor can restart and replay instead of losing them silently.
+
+use std::fmt::Debug;
+use std::time::{Duration, Instant};
+
+use iceoryx2::port::BackpressureAction;
+use iceoryx2::port::listener::Listener;
+use iceoryx2::port::notifier::Notifier;
+use iceoryx2::port::publisher::Publisher;
+use iceoryx2::port::subscriber::Subscriber;
+use iceoryx2::port::update_connections::UpdateConnections;
+use iceoryx2::prelude::*;
+
+use super::channel::HasSeq;
+use super::{FrameReceiver, FrameSender, Received, TransportError};
+
+/// Marks a batch as data or as the end of the stream.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, ZeroCopySend)]
+#[repr(C)]
+pub struct BatchHeader {
+    /// `seq` of the first frame (0 for an end marker).
+    pub first_seq: u64,
+    /// [`BatchHeader::DATA`] or [`BatchHeader::END`].
+    pub kind: u32,
+    pub _reserved: u32,
+}
+
+impl BatchHeader {
+    pub const DATA: u32 = 0;
+    pub const END: u32 = 1;
+}
+
+/// Settings shared by every endpoint of a run.
+#[derive(Debug, Clone)]
+pub struct ShmOptions {
+    /// Isolates runs: every file iceoryx2 creates starts with this prefix.
+    pub run_id: String,
+    /// Largest batch in one sample; longer sends are split.
+    pub max_batch: usize,
+    /// Batches a subscriber buffers before the publisher waits.
+    pub buffer_batches: usize,
+    /// How long a publisher retries a full, unresponsive consumer.
+    pub consumer_timeout: Duration,
+}
+
+impl ShmOptions {
+    pub fn new(run_id: &str) -> Self {
+        Self { run_id: run_id.into(), max_batch: 256, buffer_batches: 16, consumer_timeout: Duration::from_secs(2) }
+    }
+}
+
+/// A node of one run, from which stream endpoints are made.
+pub struct ShmStreams {
+    node: Node<ipc::Service>,
+    opts: ShmOptions,
+}
+
+fn shm_err(stream: &str) -> impl Fn(&dyn Debug) -> TransportError + '_ {
+    move |e| TransportError::Shm { stream: stream.into(), message: format!("{e:?}") }
+}
+
+impl ShmStreams {
+    pub fn new(opts: ShmOptions) -> Result<Self, TransportError> {
+        // iceoryx2 warns on stderr that it runs without a config file; that is intended.
+        set_log_level_from_env_or(LogLevel::Error);
+        let mut config = Config::global_config().clone();
+        let prefix = format!("mp_{}_", opts.run_id);
+        config.global.prefix = FileName::new(prefix.as_bytes()).map_err(|e| shm_err("node")(&e))?;
+        let node = NodeBuilder::new().config(&config).create::<ipc::Service>().map_err(|e| shm_err("node")(&e))?;
+        Ok(Self { node, opts })
+    }
+
+    pub fn options(&self) -> &ShmOptions {
+        &self.opts
+    }
+
+    /// Removes what crashed processes of this run left behind.
+    pub fn cleanup_dead_nodes(&self) {
+        let _ = self.node.try_cleanup_dead_nodes();
+    }
+
+    fn services<T: Debug + ZeroCopySend + Copy + 'static>(
+        &self,
+        stream: &str,
+    ) -> Result<
+        (
+            iceoryx2::service::port_factory::publish_subscribe::PortFactory<ipc::Service, [T], BatchHeader>,
+            iceoryx2::service::port_factory::event::PortFactory<ipc::Service>,
+        ),
+        TransportError,
+    > {
+        let err = shm_err(stream);
+        let name: ServiceName = format!("magpipe/{stream}").as_str().try_into().map_err(|e| err(&e))?;
+        let pubsub = self
+            .node
+            .service_builder(&name)
+            .publish_subscribe::<[T]>()
+            .user_header::<BatchHeader>()
+            .enable_safe_overflow(false)
+            .history_size(0)
+            .subscriber_max_buffer_size(self.opts.buffer_batches)
+            .subscriber_max_borrowed_samples(2)
+            .max_publishers(1)
+            .max_subscribers(2)
+            .max_nodes(4)
+            .open_or_create()
+            .map_err(|e| err(&e))?;
+        let event = self
+            .node
+            .service_builder(&name)
+            .event()
+            .max_notifiers(2)
+            .max_listeners(2)
+            .max_nodes(4)
+            .open_or_create()
+            .map_err(|e| err(&e))?;
+        Ok((pubsub, event))
+    }
+
+    pub fn sender<T: Debug + ZeroCopySend + Copy + HasSeq + 'static>(
+        &self,
+        stream: &str,
+    ) -> Result<ShmSender<T>, TransportError> {
+        let err = shm_err(stream);
+        let (pubsub, event) = self.services::<T>(stream)?;
+        let timeout = self.opts.consumer_timeout;
+        let publisher = pubsub
+            .publisher_builder()
+            .initial_max_slice_len(self.opts.max_batch)
+            .backpressure_strategy(BackpressureStrategy::RetryUntilDelivered)
+            .set_backpressure_handler(move |info: &iceoryx2::port::BackpressureInfo| {
+                if info.elapsed_time < timeout {
+                    std::thread::yield_now();
+                    BackpressureAction::Retry
+                } else {
+                    BackpressureAction::DiscardDataAndFail
+                }
+            })
+            .create()
+            .map_err(|e| err(&e))?;
+        let notifier = event.notifier_builder().create().map_err(|e| err(&e))?;
+        Ok(ShmSender { publisher, notifier, pubsub, stream: stream.into(), max_batch: self.opts.max_batch })
+    }
+
+    pub fn receiver<T: Debug + ZeroCopySend + Copy + 'static>(
+        &self,
+        stream: &str,
+    ) -> Result<ShmReceiver<T>, TransportError> {
+        let err = shm_err(stream);
+        let (pubsub, event) = self.services::<T>(stream)?;
+        let subscriber = pubsub.subscriber_builder().create().map_err(|e| err(&e))?;
+        let listener = event.listener_builder().create().map_err(|e| err(&e))?;
+        Ok(ShmReceiver { subscriber, listener, stream: stream.into(), ended: false })
+    }
+}
+
+pub struct ShmSender<T: Debug + ZeroCopySend + 'static> {
+    publisher: Publisher<ipc::Service, [T], BatchHeader>,
+    notifier: Notifier<ipc::Service>,
+    pubsub: iceoryx2::service::port_factory::publish_subscribe::PortFactory<ipc::Service, [T], BatchHeader>,
+    stream: String,
+    max_batch: usize,
+}
+
+impl<T: Debug + ZeroCopySend + Copy + HasSeq + 'static> ShmSender<T> {
+    /// Waits until `n` consumers are connected, then connects to them, so the
+    /// first batch is not lost (see the module documentation).
+    fn wait_for_consumers(&self, n: usize, timeout: Duration) -> Result<(), TransportError> {
+        let start = Instant::now();
+        while self.pubsub.dynamic_config().number_of_subscribers() < n {
+            if start.elapsed() > timeout {
+                return Err(TransportError::NoConsumer { stream: self.stream.clone(), waited: timeout });
+            }
+            std::thread::sleep(Duration::from_millis(1));
+        }
+        self.publisher.update_connections().map_err(|e| shm_err(&self.stream)(&e))
+    }
+
+    fn publish(&self, frames: &[T], kind: u32) -> Result<(), TransportError> {
+        let gone = || TransportError::ConsumerGone {
+            stream: self.stream.clone(),
+            first_seq: frames.first().map(HasSeq::seq).unwrap_or(0),
+            frames: frames.len(),
+        };
+        let mut sample = self.publisher.loan_slice_uninit(frames.len()).map_err(|e| shm_err(&self.stream)(&e))?;
+        *sample.user_header_mut() =
+            BatchHeader { first_seq: frames.first().map(HasSeq::seq).unwrap_or(0), kind, _reserved: 0 };
+        let sample = sample.write_from_slice(frames);
+        sample.send().map_err(|_| gone())?;
+        self.notifier.notify().map_err(|e| shm_err(&self.stream)(&e))?;
+        Ok(())
+    }
+}
+
+impl<T: Debug + ZeroCopySend + Copy + HasSeq + 'static> FrameSender<T> for ShmSender<T> {
+    fn connect(&mut self, consumers: usize, timeout: Duration) -> Result<(), TransportError> {
+        self.wait_for_consumers(consumers, timeout)
+    }
+
+    fn send(&mut self, frames: &[T]) -> Result<(), TransportError> {
+        for chunk in frames.chunks(self.max_batch) {
+            self.publish(chunk, BatchHeader::DATA)?;
+        }
+        Ok(())
+    }
+
+    fn end(&mut self) -> Result<(), TransportError> {
+        self.publish(&[], BatchHeader::END)
+    }
+}
+
+pub struct ShmReceiver<T: Debug + ZeroCopySend + 'static> {
+    subscriber: Subscriber<ipc::Service, [T], BatchHeader>,
+    listener: Listener<ipc::Service>,
+    stream: String,
+    ended: bool,
+}
+
+impl<T: Debug + ZeroCopySend + Copy + 'static> ShmReceiver<T> {
+    fn drain(&mut self, on_batch: &mut dyn FnMut(&[T])) -> Result<usize, TransportError> {
+        let mut n = 0;
+        while !self.ended {
+            let Some(sample) = self.subscriber.receive().map_err(|e| shm_err(&self.stream)(&e))? else {
+                break;
+            };
+            if sample.user_header().kind == BatchHeader::END {
+                self.ended = true;
+            } else {
+                n += sample.payload().len();
+                on_batch(sample.payload());
+            }
+        }
+        Ok(n)
+    }
+}
+
+impl<T: Debug + ZeroCopySend + Copy + 'static> FrameReceiver<T> for ShmReceiver<T> {
+    fn receive(&mut self, timeout: Duration, on_batch: &mut dyn FnMut(&[T])) -> Result<Received, TransportError> {
+        let mut n = self.drain(on_batch)?;
+        if n == 0 && !self.ended {
+            // Notifications that came before this call are counted, so none is missed.
+            self.listener.timed_wait(|_| {}, timeout).map_err(|e| shm_err(&self.stream)(&e))?;
+            n = self.drain(on_batch)?;
+        }
+        // Drain the notifications of what was just read: the listener is level-triggered.
+        let _ = self.listener.try_wait(|_| {});
+        Ok(match (n, self.ended) {
+            (0, true) => Received::End,
+            (0, false) => Received::Idle,
+            (n, _) => Received::Frames(n),
+        })
+    }
+}

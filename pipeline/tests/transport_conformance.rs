@@ -1,0 +1,208 @@
+//! One test suite for every transport: shared memory (iceoryx2) and channels
+//! (crossbeam). Each endpoint is built inside its own thread, as a stage
+//! process builds its own.
+
+use std::sync::Mutex;
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::time::{Duration, Instant};
+
+use magpipe_pipeline::transport::shm::{ShmOptions, ShmStreams};
+use magpipe_pipeline::transport::{FrameReceiver, FrameSender, Received, TransportError, channel};
+use magpipe_schemas::RawFrame;
+
+type Tx = Box<dyn FrameSender<RawFrame>>;
+type Rx = Box<dyn FrameReceiver<RawFrame>>;
+
+/// Makes the two ends of one stream; each is called in the thread that uses it.
+trait Carrier: Sync {
+    fn sender(&self) -> Tx;
+    fn receiver(&self) -> Rx;
+}
+
+struct Shm(ShmOptions);
+
+impl Shm {
+    fn new(consumer_timeout: Duration) -> Self {
+        static RUN: AtomicU64 = AtomicU64::new(0);
+        // A run id per test: tests run in parallel and must not share services.
+        let id = format!("t{}x{}", std::process::id(), RUN.fetch_add(1, Ordering::Relaxed));
+        Self(ShmOptions { consumer_timeout, ..ShmOptions::new(&id) })
+    }
+}
+
+/// An endpoint with the node that owns it.
+struct Owned<E> {
+    _node: ShmStreams,
+    end: E,
+}
+
+impl<E: FrameSender<RawFrame>> FrameSender<RawFrame> for Owned<E> {
+    fn connect(&mut self, n: usize, t: Duration) -> Result<(), TransportError> {
+        self.end.connect(n, t)
+    }
+    fn send(&mut self, f: &[RawFrame]) -> Result<(), TransportError> {
+        self.end.send(f)
+    }
+    fn end(&mut self) -> Result<(), TransportError> {
+        self.end.end()
+    }
+}
+
+impl<E: FrameReceiver<RawFrame>> FrameReceiver<RawFrame> for Owned<E> {
+    fn receive(&mut self, t: Duration, f: &mut dyn FnMut(&[RawFrame])) -> Result<Received, TransportError> {
+        self.end.receive(t, f)
+    }
+}
+
+impl Carrier for Shm {
+    fn sender(&self) -> Tx {
+        let node = ShmStreams::new(self.0.clone()).unwrap();
+        let end = node.sender::<RawFrame>("data").unwrap();
+        Box::new(Owned { _node: node, end })
+    }
+    fn receiver(&self) -> Rx {
+        let node = ShmStreams::new(self.0.clone()).unwrap();
+        let end = node.receiver::<RawFrame>("data").unwrap();
+        Box::new(Owned { _node: node, end })
+    }
+}
+
+struct Chan(Mutex<(Option<channel::ChannelSender<RawFrame>>, Option<channel::ChannelReceiver<RawFrame>>)>);
+
+impl Chan {
+    fn new(consumer_timeout: Duration) -> Self {
+        let (tx, rx) = channel::stream("data", 16, consumer_timeout);
+        Self(Mutex::new((Some(tx), Some(rx))))
+    }
+}
+
+impl Carrier for Chan {
+    fn sender(&self) -> Tx {
+        Box::new(self.0.lock().unwrap().0.take().unwrap())
+    }
+    fn receiver(&self) -> Rx {
+        Box::new(self.0.lock().unwrap().1.take().unwrap())
+    }
+}
+
+fn frames(range: std::ops::Range<u64>) -> Vec<RawFrame> {
+    range.map(|seq| RawFrame { seq, t_s: seq as f64, ..Default::default() }).collect()
+}
+
+/// Sends `n` frames in batches of `batch`; the consumer appears after
+/// `consumer_late` and, if `slow`, sleeps every few receives. Returns the
+/// seqs received.
+fn transfer(c: &dyn Carrier, n: u64, batch: u64, consumer_late: Duration, slow: bool) -> Vec<u64> {
+    std::thread::scope(|s| {
+        let producer = s.spawn(|| {
+            let mut tx = c.sender();
+            tx.connect(1, Duration::from_secs(10)).unwrap();
+            let mut seq = 0;
+            while seq < n {
+                let end = (seq + batch).min(n);
+                tx.send(&frames(seq..end)).unwrap();
+                seq = end;
+            }
+            tx.end().unwrap();
+        });
+        std::thread::sleep(consumer_late);
+        let mut rx = c.receiver();
+        let mut got = Vec::new();
+        let mut calls = 0u64;
+        let deadline = Instant::now() + Duration::from_secs(60);
+        loop {
+            assert!(Instant::now() < deadline, "transfer did not finish");
+            match rx.receive(Duration::from_millis(200), &mut |b| got.extend(b.iter().map(|f| f.seq))).unwrap() {
+                Received::End => break,
+                _ => {
+                    calls += 1;
+                    if slow && calls % 8 == 0 {
+                        std::thread::sleep(Duration::from_millis(2));
+                    }
+                }
+            }
+        }
+        producer.join().unwrap();
+        got
+    })
+}
+
+fn check_lossless(c: &dyn Carrier) {
+    let n = 200_000;
+    let got = transfer(c, n, 100, Duration::ZERO, true);
+    assert_eq!(got.len() as u64, n, "frames lost or duplicated");
+    assert!(got.iter().enumerate().all(|(i, &s)| s == i as u64), "frames out of order");
+}
+
+fn check_late_consumer(c: &dyn Carrier) {
+    // The consumer's side appears 100 ms after the producer is ready to send.
+    let got = transfer(c, 5_000, 7, Duration::from_millis(100), false);
+    assert_eq!(got, (0..5_000).collect::<Vec<_>>());
+}
+
+fn check_stalled_consumer(c: &dyn Carrier) {
+    std::thread::scope(|s| {
+        let (connected_tx, connected_rx) = std::sync::mpsc::channel::<()>();
+        let producer = s.spawn(move || {
+            let mut tx = c.sender();
+            tx.connect(1, Duration::from_secs(10)).unwrap();
+            connected_tx.send(()).unwrap();
+            let started = Instant::now();
+            let mut seq = 0;
+            loop {
+                match tx.send(&frames(seq..seq + 10)) {
+                    Ok(()) => seq += 10,
+                    Err(e) => return (e, seq, started.elapsed()),
+                }
+                assert!(started.elapsed() < Duration::from_secs(20), "a stalled consumer stalled the producer");
+            }
+        });
+        // The consumer reads the first batch, then hangs (a stage stuck in a loop).
+        let mut rx = c.receiver();
+        connected_rx.recv().unwrap();
+        let mut first = 0;
+        while first == 0 {
+            if let Received::Frames(n) = rx.receive(Duration::from_millis(100), &mut |_| {}).unwrap() {
+                first = n;
+            }
+        }
+        let (err, seq, took) = producer.join().unwrap();
+        match err {
+            TransportError::ConsumerGone { first_seq, frames, .. } => {
+                assert_eq!((first_seq, frames), (seq, 10), "the error names the undelivered frames");
+            }
+            other => panic!("expected ConsumerGone, got {other}"),
+        }
+        assert!(took >= Duration::from_millis(200), "gave up after {took:?}, before the timeout");
+    });
+}
+
+#[test]
+fn shm_is_lossless_under_backpressure() {
+    check_lossless(&Shm::new(Duration::from_secs(5)));
+}
+
+#[test]
+fn channel_is_lossless_under_backpressure() {
+    check_lossless(&Chan::new(Duration::from_secs(5)));
+}
+
+#[test]
+fn shm_loses_nothing_when_the_consumer_connects_late() {
+    check_late_consumer(&Shm::new(Duration::from_secs(5)));
+}
+
+#[test]
+fn channel_loses_nothing_when_the_consumer_connects_late() {
+    check_late_consumer(&Chan::new(Duration::from_secs(5)));
+}
+
+#[test]
+fn shm_producer_gives_up_on_a_stalled_consumer() {
+    check_stalled_consumer(&Shm::new(Duration::from_millis(200)));
+}
+
+#[test]
+fn channel_producer_gives_up_on_a_stalled_consumer() {
+    check_stalled_consumer(&Chan::new(Duration::from_millis(200)));
+}
