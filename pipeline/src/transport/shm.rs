@@ -66,6 +66,9 @@ impl ShmOptions {
     }
 }
 
+type PubSub<T> = iceoryx2::service::port_factory::publish_subscribe::PortFactory<ipc::Service, [T], BatchHeader>;
+type EventFactory = iceoryx2::service::port_factory::event::PortFactory<ipc::Service>;
+
 /// A node of one run, from which stream endpoints are made.
 pub struct ShmStreams {
     node: Node<ipc::Service>,
@@ -99,13 +102,7 @@ impl ShmStreams {
     fn services<T: Debug + ZeroCopySend + Copy + 'static>(
         &self,
         stream: &str,
-    ) -> Result<
-        (
-            iceoryx2::service::port_factory::publish_subscribe::PortFactory<ipc::Service, [T], BatchHeader>,
-            iceoryx2::service::port_factory::event::PortFactory<ipc::Service>,
-        ),
-        TransportError,
-    > {
+    ) -> Result<(PubSub<T>, EventFactory), TransportError> {
         let err = shm_err(stream);
         let name: ServiceName = format!("magpipe/{stream}").as_str().try_into().map_err(|e| err(&e))?;
         let pubsub = self
@@ -174,7 +171,7 @@ impl ShmStreams {
 pub struct ShmSender<T: Debug + ZeroCopySend + 'static> {
     publisher: Publisher<ipc::Service, [T], BatchHeader>,
     notifier: Notifier<ipc::Service>,
-    pubsub: iceoryx2::service::port_factory::publish_subscribe::PortFactory<ipc::Service, [T], BatchHeader>,
+    pubsub: PubSub<T>,
     stream: String,
     max_batch: usize,
 }
