@@ -67,7 +67,9 @@ impl Carrier for Shm {
     }
 }
 
-struct Chan(Mutex<(Option<channel::ChannelSender<RawFrame>>, Option<channel::ChannelReceiver<RawFrame>>)>);
+type Ends = (Option<channel::ChannelSender<RawFrame>>, Option<channel::ChannelReceiver<RawFrame>>);
+
+struct Chan(Mutex<Ends>);
 
 impl Chan {
     fn new(consumer_timeout: Duration) -> Self {
@@ -116,7 +118,7 @@ fn transfer(c: &dyn Carrier, n: u64, batch: u64, consumer_late: Duration, slow: 
                 Received::End => break,
                 _ => {
                     calls += 1;
-                    if slow && calls % 8 == 0 {
+                    if slow && calls.is_multiple_of(8) {
                         std::thread::sleep(Duration::from_millis(2));
                     }
                 }
