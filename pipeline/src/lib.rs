@@ -7,6 +7,7 @@
 //! silently absorbed.
 
 pub mod seq;
+pub mod stage;
 pub mod transport;
 
 pub use seq::{SeqEvent, SeqReport, SeqTracker};

@@ -1,0 +1,282 @@
+//! Stages, written once and run over any transport.
+//!
+//! A stage is a [`Source`] (produces frames), a [`Filter`] (frames in,
+//! frames out) or a [`Sink`] (consumes frames). The runners here move frames
+//! between the stage and its [`transport`](crate::transport) endpoints,
+//! check `seq` continuity of the input, forward end-of-stream, and contain
+//! panics: a panic is reported with the `seq` of the frame that caused it,
+//! and the frame is skipped or the stage stopped per [`PanicPolicy`].
+
+use std::panic::{AssertUnwindSafe, catch_unwind};
+use std::time::{Duration, Instant};
+
+use crate::seq::{SeqEvent, SeqReport, SeqTracker};
+use crate::transport::channel::HasSeq;
+use crate::transport::{FrameReceiver, FrameSender, Received, TransportError};
+
+/// Produces frames until it returns `false`.
+pub trait Source {
+    type Out;
+    /// Appends the next frames to `out`; `false` when there are no more.
+    fn next_batch(&mut self, out: &mut Vec<Self::Out>) -> Result<bool, StageError>;
+}
+
+/// Turns input frames into output frames.
+pub trait Filter {
+    type In;
+    type Out;
+    fn process(&mut self, input: &[Self::In], out: &mut Vec<Self::Out>) -> Result<(), StageError>;
+    /// Called once at end of stream, to flush what the filter holds.
+    fn finish(&mut self, _out: &mut Vec<Self::Out>) -> Result<(), StageError> {
+        Ok(())
+    }
+}
+
+/// Consumes frames.
+pub trait Sink {
+    type In;
+    fn write(&mut self, frames: &[Self::In]) -> Result<(), StageError>;
+    fn finish(&mut self) -> Result<(), StageError>;
+}
+
+/// What to do when a stage panics on a frame.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Deserialize, serde::Serialize)]
+#[serde(rename_all = "lowercase")]
+pub enum PanicPolicy {
+    /// Stop the stage (and so the pipeline) with an error naming the frame.
+    #[default]
+    Stop,
+    /// Drop the frame, count and log it, go on.
+    Skip,
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum StageError {
+    #[error(transparent)]
+    Transport(#[from] TransportError),
+    #[error("stage `{stage}` panicked on the frame with seq {seq}: {message}")]
+    Panicked { stage: String, seq: u64, message: String },
+    #[error("stage `{stage}`: {message}")]
+    Failed { stage: String, message: String },
+}
+
+/// Counters of one stage run.
+#[derive(Debug, Clone, Default)]
+pub struct StageStats {
+    pub frames_in: u64,
+    pub frames_out: u64,
+    pub batches_in: u64,
+    /// Receive calls that found nothing within the timeout.
+    pub idle_waits: u64,
+    /// Frames dropped because the stage panicked on them (policy `skip`).
+    pub skipped: Vec<u64>,
+    pub input_seq: SeqReport,
+    pub elapsed: Duration,
+}
+
+/// Runner settings.
+#[derive(Debug, Clone)]
+pub struct RunOptions {
+    pub name: String,
+    pub panic_policy: PanicPolicy,
+    /// How many consumers each output waits for before the first send.
+    pub consumers: Vec<usize>,
+    pub connect_timeout: Duration,
+    pub receive_timeout: Duration,
+}
+
+impl RunOptions {
+    pub fn new(name: &str) -> Self {
+        Self {
+            name: name.into(),
+            panic_policy: PanicPolicy::Stop,
+            consumers: Vec::new(),
+            connect_timeout: Duration::from_secs(30),
+            receive_timeout: Duration::from_millis(500),
+        }
+    }
+}
+
+fn connect<T>(opts: &RunOptions, outputs: &mut [&mut dyn FrameSender<T>]) -> Result<(), StageError> {
+    for (i, o) in outputs.iter_mut().enumerate() {
+        o.connect(opts.consumers.get(i).copied().unwrap_or(1), opts.connect_timeout)?;
+    }
+    Ok(())
+}
+
+fn send_all<T>(outputs: &mut [&mut dyn FrameSender<T>], frames: &[T]) -> Result<(), StageError> {
+    for o in outputs.iter_mut() {
+        o.send(frames)?;
+    }
+    Ok(())
+}
+
+fn panic_text(p: Box<dyn std::any::Any + Send>) -> String {
+    p.downcast_ref::<&str>()
+        .map(|s| s.to_string())
+        .or_else(|| p.downcast_ref::<String>().cloned())
+        .unwrap_or_else(|| "panic".into())
+}
+
+/// Runs a source into its outputs, then ends them.
+pub fn run_source<S: Source>(
+    opts: &RunOptions,
+    source: &mut S,
+    outputs: &mut [&mut dyn FrameSender<S::Out>],
+) -> Result<StageStats, StageError> {
+    let start = Instant::now();
+    connect(opts, outputs)?;
+    let mut stats = StageStats::default();
+    let mut buf = Vec::new();
+    loop {
+        buf.clear();
+        let more = source.next_batch(&mut buf)?;
+        send_all(outputs, &buf)?;
+        stats.frames_out += buf.len() as u64;
+        if !more {
+            break;
+        }
+    }
+    for o in outputs.iter_mut() {
+        o.end()?;
+    }
+    stats.elapsed = start.elapsed();
+    Ok(stats)
+}
+
+/// Receives until end of stream, handing each batch to `on_batch`.
+fn drive<T: Copy + HasSeq>(
+    opts: &RunOptions,
+    input: &mut dyn FrameReceiver<T>,
+    stats: &mut StageStats,
+    mut on_batch: impl FnMut(&[T], &mut StageStats) -> Result<(), StageError>,
+) -> Result<(), StageError> {
+    let mut seq = SeqTracker::new();
+    let mut failure = None;
+    loop {
+        let got = input.receive(opts.receive_timeout, &mut |batch| {
+            if failure.is_some() {
+                return;
+            }
+            stats.batches_in += 1;
+            stats.frames_in += batch.len() as u64;
+            for f in batch {
+                match seq.observe(f.seq()) {
+                    SeqEvent::InOrder => {}
+                    e => tracing::warn!(stage = %opts.name, event = ?e, "input seq discontinuity"),
+                }
+            }
+            if let Err(e) = on_batch(batch, stats) {
+                failure = Some(e);
+            }
+        })?;
+        if let Some(e) = failure.take() {
+            return Err(e);
+        }
+        match got {
+            Received::End => break,
+            Received::Idle => stats.idle_waits += 1,
+            Received::Frames(_) => {}
+        }
+    }
+    stats.input_seq = seq.report();
+    Ok(())
+}
+
+/// Calls `f` on a batch; if it panics, calls it frame by frame to find the
+/// frame, which is skipped or reported per policy.
+fn guarded<T: Copy + HasSeq, O>(
+    opts: &RunOptions,
+    batch: &[T],
+    out: &mut Vec<O>,
+    stats: &mut StageStats,
+    f: &mut dyn FnMut(&[T], &mut Vec<O>) -> Result<(), StageError>,
+) -> Result<(), StageError> {
+    let mark = out.len();
+    match catch_unwind(AssertUnwindSafe(|| f(batch, out))) {
+        Ok(r) => return r,
+        Err(_) => out.truncate(mark),
+    }
+    for frame in batch {
+        let one = std::slice::from_ref(frame);
+        let mark = out.len();
+        match catch_unwind(AssertUnwindSafe(|| f(one, out))) {
+            Ok(r) => r?,
+            Err(p) => {
+                out.truncate(mark);
+                let message = panic_text(p);
+                match opts.panic_policy {
+                    PanicPolicy::Stop => {
+                        return Err(StageError::Panicked { stage: opts.name.clone(), seq: frame.seq(), message });
+                    }
+                    PanicPolicy::Skip => {
+                        tracing::error!(stage = %opts.name, seq = frame.seq(), %message, "stage panicked; frame skipped");
+                        stats.skipped.push(frame.seq());
+                    }
+                }
+            }
+        }
+    }
+    Ok(())
+}
+
+/// Runs a filter from its input to its outputs until end of stream.
+pub fn run_filter<F: Filter>(
+    opts: &RunOptions,
+    filter: &mut F,
+    input: &mut dyn FrameReceiver<F::In>,
+    outputs: &mut [&mut dyn FrameSender<F::Out>],
+) -> Result<StageStats, StageError>
+where
+    F::In: Copy + HasSeq,
+{
+    let start = Instant::now();
+    connect(opts, outputs)?;
+    let mut stats = StageStats::default();
+    let mut out = Vec::new();
+    drive(opts, input, &mut stats, |batch, stats| {
+        out.clear();
+        guarded(opts, batch, &mut out, stats, &mut |b, o| filter.process(b, o))?;
+        stats.frames_out += out.len() as u64;
+        send_all(outputs, &out)
+    })?;
+    out.clear();
+    filter.finish(&mut out)?;
+    send_all(outputs, &out)?;
+    stats.frames_out += out.len() as u64;
+    for o in outputs.iter_mut() {
+        o.end()?;
+    }
+    stats.elapsed = start.elapsed();
+    Ok(stats)
+}
+
+/// Runs a sink until end of stream.
+pub fn run_sink<K: Sink>(
+    opts: &RunOptions,
+    sink: &mut K,
+    input: &mut dyn FrameReceiver<K::In>,
+) -> Result<StageStats, StageError>
+where
+    K::In: Copy + HasSeq,
+{
+    let start = Instant::now();
+    let mut stats = StageStats::default();
+    drive(opts, input, &mut stats, |batch, _| sink.write(batch))?;
+    sink.finish()?;
+    stats.elapsed = start.elapsed();
+    Ok(stats)
+}
+
+/// The built-in pass-through: every frame out as it came in.
+#[derive(Debug, Default)]
+pub struct PassThrough<T>(std::marker::PhantomData<T>);
+
+impl<T: Copy> Filter for PassThrough<T> {
+    type In = T;
+    type Out = T;
+    fn process(&mut self, input: &[T], out: &mut Vec<T>) -> Result<(), StageError> {
+        out.extend_from_slice(input);
+        Ok(())
+    }
+}
