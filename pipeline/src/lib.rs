@@ -6,6 +6,7 @@
 //! [`SeqTracker`], so gaps, duplicates and reordering are reported, never
 //! silently absorbed.
 
+pub mod config;
 pub mod seq;
 pub mod stage;
 pub mod transport;

@@ -1,0 +1,385 @@
+//! `pipeline.toml`: the stages, their parameters, the streams between them
+//! and which streams are recorded. Checked as a whole before any process
+//! starts; every error names the file and line.
+//!
+//! ```toml
+//! [pipeline]
+//! name = "passthrough"
+//! record = ["raw", "p3"]          # streams written to RUN/STREAM/part-NNNNN.parquet
+//!
+//! [[stage]]
+//! name = "source"
+//! kind = "simulate"               # a built-in kind, or "custom" with `command`
+//! outputs = ["raw"]
+//! params = { scenario = "../scenarios/paper-bench.toml" }
+//!
+//! [[stage]]
+//! name = "p1"
+//! kind = "passthrough"
+//! inputs = ["raw"]
+//! outputs = ["p1"]
+//! on_panic = "skip"               # or "stop" (default)
+//! ```
+//!
+//! Relative paths in `params` and `command` are relative to the pipeline file.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+
+use serde::Deserialize;
+use toml::Spanned;
+
+use crate::stage::PanicPolicy;
+
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct PipelineFile {
+    pub pipeline: PipelineHeader,
+    #[serde(rename = "stage", default)]
+    pub stages: Vec<StageSpec>,
+}
+
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct PipelineHeader {
+    pub name: String,
+    #[serde(default)]
+    pub record: Vec<Spanned<String>>,
+    /// Rows per Parquet part file of a recorded stream.
+    #[serde(default = "default_part_rows")]
+    pub part_rows: u64,
+}
+
+fn default_part_rows() -> u64 {
+    1 << 20
+}
+
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct StageSpec {
+    pub name: Spanned<String>,
+    pub kind: Spanned<String>,
+    /// The program of a `custom` stage.
+    #[serde(default)]
+    pub command: Option<PathBuf>,
+    /// Stream types of a `custom` stage (default `raw_frame`).
+    #[serde(default)]
+    pub input_type: Option<String>,
+    #[serde(default)]
+    pub output_type: Option<String>,
+    #[serde(default)]
+    pub inputs: Vec<Spanned<String>>,
+    #[serde(default)]
+    pub outputs: Vec<Spanned<String>>,
+    #[serde(default)]
+    pub params: toml::Table,
+    #[serde(default)]
+    pub on_panic: PanicPolicy,
+}
+
+/// What a stage kind accepts, for checking a pipeline before it runs.
+#[derive(Debug, Clone)]
+pub struct KindSpec {
+    pub name: &'static str,
+    /// Schema name of each input stream (`raw_frame`, …); `None` = any.
+    pub input_type: Option<&'static str>,
+    pub output_types: &'static [&'static str],
+    pub min_inputs: usize,
+    pub max_inputs: usize,
+    pub min_outputs: usize,
+    pub required_params: &'static [&'static str],
+    pub description: &'static str,
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum ConfigError {
+    #[error("{path}: {source}")]
+    Io { path: PathBuf, source: std::io::Error },
+    #[error("{path}:{line}: {message}")]
+    Invalid { path: PathBuf, line: usize, message: String },
+}
+
+/// A checked pipeline.
+#[derive(Debug, Clone)]
+pub struct Pipeline {
+    pub path: PathBuf,
+    pub file: PipelineFile,
+    /// Stream name → (producing stage index, schema name).
+    pub streams: BTreeMap<String, (usize, String)>,
+}
+
+impl Pipeline {
+    pub fn load(path: &Path, kinds: &[KindSpec]) -> Result<Self, ConfigError> {
+        let text =
+            std::fs::read_to_string(path).map_err(|source| ConfigError::Io { path: path.to_path_buf(), source })?;
+        Self::parse(path, &text, kinds)
+    }
+
+    pub fn parse(path: &Path, text: &str, kinds: &[KindSpec]) -> Result<Self, ConfigError> {
+        let line_of = |span: std::ops::Range<usize>| text[..span.start.min(text.len())].matches('\n').count() + 1;
+        let file: PipelineFile = toml::from_str(text).map_err(|e| ConfigError::Invalid {
+            path: path.to_path_buf(),
+            line: e.span().map(&line_of).unwrap_or(1),
+            message: e.message().to_string(),
+        })?;
+        let bad = |span: std::ops::Range<usize>, message: String| ConfigError::Invalid {
+            path: path.to_path_buf(),
+            line: line_of(span),
+            message,
+        };
+        let known = || kinds.iter().map(|k| k.name).chain(["custom"]).collect::<Vec<_>>().join(", ");
+
+        // Every stream has exactly one producer, of a known type.
+        let mut streams: BTreeMap<String, (usize, String)> = BTreeMap::new();
+        for (i, s) in file.stages.iter().enumerate() {
+            let name = s.name.get_ref();
+            if file.stages[..i].iter().any(|o| o.name.get_ref() == name) {
+                return Err(bad(s.name.span(), format!("a second stage named `{name}`")));
+            }
+            let out_types: Vec<String> = match s.kind.get_ref().as_str() {
+                "custom" => {
+                    if s.command.is_none() {
+                        return Err(bad(
+                            s.kind.span(),
+                            format!("stage `{name}`: kind \"custom\" needs `command`, the program to run"),
+                        ));
+                    }
+                    vec![s.output_type.clone().unwrap_or_else(|| "raw_frame".into()); s.outputs.len()]
+                }
+                k => {
+                    let spec = kinds.iter().find(|x| x.name == k).ok_or_else(|| {
+                        bad(s.kind.span(), format!("stage `{name}`: unknown kind `{k}`; known kinds: {}", known()))
+                    })?;
+                    if s.outputs.len() < spec.min_outputs || s.outputs.len() > spec.output_types.len() {
+                        return Err(bad(
+                            s.name.span(),
+                            format!(
+                                "stage `{name}`: kind `{k}` has {}..={} outputs, {} given",
+                                spec.min_outputs,
+                                spec.output_types.len(),
+                                s.outputs.len()
+                            ),
+                        ));
+                    }
+                    if s.inputs.len() < spec.min_inputs || s.inputs.len() > spec.max_inputs {
+                        return Err(bad(
+                            s.name.span(),
+                            format!(
+                                "stage `{name}`: kind `{k}` takes {}..={} inputs, {} given",
+                                spec.min_inputs,
+                                spec.max_inputs,
+                                s.inputs.len()
+                            ),
+                        ));
+                    }
+                    if let Some(p) = spec.required_params.iter().find(|p| !s.params.contains_key(**p)) {
+                        return Err(bad(
+                            s.name.span(),
+                            format!(
+                                "stage `{name}`: missing parameter `{p}` (params = {{ {p} = … }}); kind `{k}`: {}",
+                                spec.description
+                            ),
+                        ));
+                    }
+                    spec.output_types[..s.outputs.len()].iter().map(|t| t.to_string()).collect()
+                }
+            };
+            for (o, t) in s.outputs.iter().zip(out_types) {
+                if let Some((j, _)) = streams.get(o.get_ref()) {
+                    return Err(bad(
+                        o.span(),
+                        format!(
+                            "stream `{}` is already produced by stage `{}`",
+                            o.get_ref(),
+                            file.stages[*j].name.get_ref()
+                        ),
+                    ));
+                }
+                streams.insert(o.get_ref().clone(), (i, t));
+            }
+        }
+        // Every input exists and has the type the stage takes.
+        for s in &file.stages {
+            let want = match s.kind.get_ref().as_str() {
+                "custom" => Some(s.input_type.clone().unwrap_or_else(|| "raw_frame".into())),
+                k => kinds.iter().find(|x| x.name == k).and_then(|x| x.input_type.map(String::from)),
+            };
+            for inp in &s.inputs {
+                let (_, ty) = streams.get(inp.get_ref()).ok_or_else(|| {
+                    bad(
+                        inp.span(),
+                        format!("stage `{}`: no stage produces the input stream `{}`", s.name.get_ref(), inp.get_ref()),
+                    )
+                })?;
+                if let Some(want) = &want
+                    && want != ty
+                {
+                    return Err(bad(
+                        inp.span(),
+                        format!(
+                            "stage `{}`: input `{}` carries {ty} frames, the stage takes {want}",
+                            s.name.get_ref(),
+                            inp.get_ref()
+                        ),
+                    ));
+                }
+            }
+        }
+        for r in &file.pipeline.record {
+            if !streams.contains_key(r.get_ref()) {
+                return Err(bad(r.span(), format!("record: no stage produces the stream `{}`", r.get_ref())));
+            }
+        }
+        let p = Self { path: path.to_path_buf(), file, streams };
+        if let Some(i) = p.find_cycle() {
+            let s = &p.file.stages[i];
+            return Err(bad(
+                s.name.span(),
+                format!("stage `{}` is part of a cycle: its output feeds back into its input", s.name.get_ref()),
+            ));
+        }
+        Ok(p)
+    }
+
+    /// Index of a stage on a cycle, if any.
+    fn find_cycle(&self) -> Option<usize> {
+        // 0 = unvisited, 1 = on the current path, 2 = done.
+        fn visit(p: &Pipeline, i: usize, state: &mut [u8]) -> Option<usize> {
+            match state[i] {
+                1 => return Some(i),
+                2 => return None,
+                _ => {}
+            }
+            state[i] = 1;
+            for inp in &p.file.stages[i].inputs {
+                if let Some((j, _)) = p.streams.get(inp.get_ref())
+                    && let Some(c) = visit(p, *j, state)
+                {
+                    return Some(c);
+                }
+            }
+            state[i] = 2;
+            None
+        }
+        let mut state = vec![0u8; self.file.stages.len()];
+        (0..self.file.stages.len()).find_map(|i| visit(self, i, &mut state))
+    }
+
+    pub fn stage(&self, name: &str) -> Option<&StageSpec> {
+        self.file.stages.iter().find(|s| s.name.get_ref() == name)
+    }
+
+    /// How many consumers read `stream` (stages, plus its recorder).
+    pub fn consumers(&self, stream: &str) -> usize {
+        let stages = self.file.stages.iter().filter(|s| s.inputs.iter().any(|i| i.get_ref() == stream)).count();
+        stages + usize::from(self.is_recorded(stream))
+    }
+
+    pub fn is_recorded(&self, stream: &str) -> bool {
+        self.file.pipeline.record.iter().any(|r| r.get_ref() == stream)
+    }
+
+    /// A path parameter of a stage, resolved against the pipeline file.
+    pub fn path_param(&self, stage: &StageSpec, key: &str) -> Option<PathBuf> {
+        let v = stage.params.get(key)?.as_str()?;
+        Some(self.path.parent().unwrap_or(Path::new(".")).join(v))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    const KINDS: &[KindSpec] = &[
+        KindSpec {
+            name: "simulate",
+            input_type: None,
+            output_types: &["raw_frame", "truth_frame"],
+            min_inputs: 0,
+            max_inputs: 0,
+            min_outputs: 1,
+            required_params: &["scenario"],
+            description: "the digital twin",
+        },
+        KindSpec {
+            name: "passthrough",
+            input_type: Some("raw_frame"),
+            output_types: &["raw_frame"],
+            min_inputs: 1,
+            max_inputs: 1,
+            min_outputs: 1,
+            required_params: &[],
+            description: "copies frames",
+        },
+    ];
+
+    const GOOD: &str = r#"
+[pipeline]
+name = "t"
+record = ["raw", "b"]
+
+[[stage]]
+name = "source"
+kind = "simulate"
+outputs = ["raw", "truth"]
+params = { scenario = "s.toml" }
+
+[[stage]]
+name = "a"
+kind = "passthrough"
+inputs = ["raw"]
+outputs = ["a"]
+
+[[stage]]
+name = "b"
+kind = "passthrough"
+inputs = ["a"]
+outputs = ["b"]
+"#;
+
+    fn err(text: &str) -> (usize, String) {
+        match Pipeline::parse(Path::new("p.toml"), text, KINDS) {
+            Err(ConfigError::Invalid { line, message, .. }) => (line, message),
+            other => panic!("expected an error, got {other:?}"),
+        }
+    }
+
+    #[test]
+    fn a_good_pipeline_is_accepted() {
+        let p = Pipeline::parse(Path::new("p.toml"), GOOD, KINDS).unwrap();
+        assert_eq!(p.consumers("raw"), 2);
+        assert_eq!(p.consumers("a"), 1);
+        assert_eq!(p.consumers("truth"), 0);
+        assert_eq!(p.streams["truth"].1, "truth_frame");
+    }
+
+    #[test]
+    fn errors_name_the_line() {
+        let (line, m) =
+            err(&GOOD.replace("kind = \"passthrough\"\ninputs = [\"a\"]", "kind = \"passthru\"\ninputs = [\"a\"]"));
+        assert_eq!(line, 20, "{m}");
+        assert!(m.contains("unknown kind `passthru`") && m.contains("simulate, passthrough"), "{m}");
+
+        let (line, m) = err(&GOOD.replace("inputs = [\"raw\"]", "inputs = [\"b\"]"));
+        assert_eq!(line, 13, "{m}");
+        assert!(m.contains("cycle"), "{m}");
+
+        let (line, m) = err(&GOOD.replace("inputs = [\"a\"]", "inputs = [\"truth\"]"));
+        assert_eq!(line, 21, "{m}");
+        assert!(m.contains("truth_frame") && m.contains("raw_frame"), "{m}");
+
+        let (line, m) = err(&GOOD.replace("params = { scenario = \"s.toml\" }", ""));
+        assert_eq!(line, 7, "{m}");
+        assert!(m.contains("missing parameter `scenario`"), "{m}");
+
+        let (_, m) = err(&GOOD.replace("record = [\"raw\", \"b\"]", "record = [\"raw\", \"zz\"]"));
+        assert!(m.contains("`zz`"), "{m}");
+
+        let (line, m) = err(&GOOD.replace("outputs = [\"b\"]", "outputs = [\"a\"]"));
+        assert_eq!(line, 22, "{m}");
+        assert!(m.contains("already produced by stage `a`"), "{m}");
+
+        let (line, m) = err(&GOOD.replace("name = \"b\"", "nme = \"b\""));
+        assert!(line >= 17 && m.contains("nme"), "{line}: {m}");
+    }
+}
