@@ -13,6 +13,8 @@ use magpipe_schemas::{FileMeta, RawFrame};
 use magpipe_twin::session::{WriteOptions, write_session};
 use magpipe_twin::{Scenario, Twin};
 
+mod stages;
+
 /// Streaming calibration and live correction for tensor magnetogradiometers.
 ///
 /// Four 3-axis fluxgates on one rigid platform, plus a scalar magnetometer,
@@ -56,6 +58,34 @@ enum Command {
         /// A raw-frame file (.parquet or .csv).
         file: PathBuf,
     },
+    /// Run a pipeline: every stage as its own process over shared memory, recorded streams to Parquet.
+    ///
+    /// The pipeline file is checked before anything starts (unknown stage kind, cycle,
+    /// stream type mismatch, missing parameter: the error names the line). Recorded
+    /// streams go to OUT/STREAM/part-NNNNN.parquet, with OUT/manifest.json.
+    ///
+    /// Example: magpipe run examples/pipelines/passthrough.toml --out out/passthrough
+    Run {
+        /// The pipeline file (see examples/pipelines/).
+        pipeline: PathBuf,
+        /// Run directory for recordings and the manifest (default: out/<run id>).
+        #[arg(long)]
+        out: Option<PathBuf>,
+    },
+    /// One stage process of a run (started by `magpipe run`; not for direct use).
+    #[command(hide = true)]
+    Stage {
+        #[arg(long)]
+        pipeline: PathBuf,
+        #[arg(long)]
+        stage: Option<String>,
+        #[arg(long)]
+        record: Option<String>,
+        #[arg(long)]
+        run_id: String,
+        #[arg(long)]
+        run_dir: PathBuf,
+    },
     /// Convert raw frames between CSV and Parquet (by extension), checking the column contract.
     ///
     /// Example: magpipe convert recording.csv recording.parquet
@@ -77,6 +107,10 @@ fn main() -> Result<()> {
         Command::Simulate { scenario, out, seed, csv } => simulate(&scenario, &out, seed, csv),
         Command::Inspect { file } => inspect(&file),
         Command::Convert { input, output, instrument_id } => convert(&input, &output, &instrument_id),
+        Command::Run { pipeline, out } => run(&pipeline, out),
+        Command::Stage { pipeline, stage, record, run_id, run_dir } => {
+            stages::stage_main(&pipeline, stage.as_deref(), record.as_deref(), &run_id, &run_dir)
+        }
     }
 }
 
@@ -107,6 +141,29 @@ fn simulate(scenario: &Path, out: &Path, seed: Option<u64>, csv: bool) -> Result
         println!("  {} frames with a saturated sensor", s.saturated_frames);
     }
     println!("truth: {}", out.join("truth.toml").display());
+    Ok(())
+}
+
+fn run(pipeline: &Path, out: Option<PathBuf>) -> Result<()> {
+    use magpipe_pipeline::config::Pipeline;
+    use magpipe_pipeline::launcher::{Launch, new_run_id};
+    let p = Pipeline::load(pipeline, stages::KINDS)?;
+    let run_id = new_run_id();
+    let run_dir = out.unwrap_or_else(|| PathBuf::from("out").join(&run_id));
+    let launch = Launch { exe: std::env::current_exe()?, run_id, run_dir };
+    let _span = tracing::info_span!("run", pipeline = %p.file.pipeline.name, run_id = %launch.run_id).entered();
+    let report = magpipe_pipeline::launcher::run(&p, &launch)?;
+    let manifest = stages::write_manifest(&p, &report)?;
+    println!(
+        "run {} finished in {:.2} s; manifest {}",
+        report.run_id,
+        report.elapsed.as_secs_f64(),
+        manifest.display()
+    );
+    for r in &p.file.pipeline.record {
+        let parts = magpipe_pipeline::recorder::existing_parts(&report.run_dir.join(r.get_ref()));
+        println!("  {:<12} {} parts in {}", r.get_ref(), parts.len(), report.run_dir.join(r.get_ref()).display());
+    }
     Ok(())
 }
 

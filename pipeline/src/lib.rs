@@ -7,6 +7,8 @@
 //! silently absorbed.
 
 pub mod config;
+pub mod launcher;
+pub mod recorder;
 pub mod seq;
 pub mod stage;
 pub mod transport;

@@ -253,3 +253,10 @@ fn fill_column<R: Record>(
     }
     Ok(())
 }
+
+/// Number of rows in a complete Parquet file, from its footer.
+pub fn row_count(path: &Path) -> Result<u64, SchemaError> {
+    let file = File::open(path).map_err(|source| SchemaError::Io { path: path.to_path_buf(), source })?;
+    let builder = ParquetRecordBatchReaderBuilder::try_new(file).map_err(pq_err(path))?;
+    Ok(builder.metadata().file_metadata().num_rows().max(0) as u64)
+}

@@ -1,0 +1,146 @@
+//! Recording a stream to Parquet parts an analyst can glob:
+//! `RUN/STREAM/part-NNNNN.parquet`.
+//!
+//! A Parquet file is readable only once its footer is written, so a stream is
+//! cut into parts of at most `part_rows` rows. A part is written as
+//! `part-NNNNN.parquet.partial` and renamed when closed: every
+//! `*.parquet` file is complete, and a killed recorder loses at most the rows
+//! of its open part (left as `.partial`, removed by [`clean_partials`] on the
+//! next start).
+
+use std::marker::PhantomData;
+use std::path::{Path, PathBuf};
+
+use magpipe_schemas::io::parquet::ParquetWriter;
+use magpipe_schemas::{FileMeta, Record};
+
+use crate::stage::{Sink, StageError};
+
+pub struct PartRecorder<R: Record> {
+    stage: String,
+    dir: PathBuf,
+    meta: FileMeta,
+    part_rows: u64,
+    open: Option<(ParquetWriter<R>, PathBuf)>,
+    next_part: u32,
+    pub rows: u64,
+    pub parts: Vec<PathBuf>,
+    _r: PhantomData<R>,
+}
+
+fn failed(stage: &str, e: impl std::fmt::Display) -> StageError {
+    StageError::Failed { stage: stage.into(), message: e.to_string() }
+}
+
+impl<R: Record> PartRecorder<R> {
+    /// Records into `dir` (created), continuing the part numbering of what
+    /// is already there.
+    pub fn new(stage: &str, dir: &Path, meta: FileMeta, part_rows: u64) -> Result<Self, StageError> {
+        std::fs::create_dir_all(dir).map_err(|e| failed(stage, format!("{}: {e}", dir.display())))?;
+        clean_partials(dir).map_err(|e| failed(stage, e))?;
+        let next_part = existing_parts(dir).len() as u32;
+        Ok(Self {
+            stage: stage.into(),
+            dir: dir.into(),
+            meta,
+            part_rows: part_rows.max(1),
+            open: None,
+            next_part,
+            rows: 0,
+            parts: Vec::new(),
+            _r: PhantomData,
+        })
+    }
+
+    fn close_part(&mut self) -> Result<(), StageError> {
+        if let Some((w, partial)) = self.open.take() {
+            w.finish().map_err(|e| failed(&self.stage, e))?;
+            let done = partial.with_extension("");
+            std::fs::rename(&partial, &done).map_err(|e| failed(&self.stage, format!("{}: {e}", done.display())))?;
+            self.parts.push(done);
+        }
+        Ok(())
+    }
+}
+
+impl<R: Record> Sink for PartRecorder<R> {
+    type In = R;
+
+    fn write(&mut self, mut frames: &[R]) -> Result<(), StageError> {
+        while !frames.is_empty() {
+            if self.open.is_none() {
+                let path = self.dir.join(format!("part-{:05}.parquet.partial", self.next_part));
+                self.next_part += 1;
+                let w = ParquetWriter::<R>::create(&path, &self.meta).map_err(|e| failed(&self.stage, e))?;
+                self.open = Some((w, path));
+            }
+            let (w, _) = self.open.as_mut().expect("a part is open");
+            let room = (self.part_rows - w.rows()) as usize;
+            let (now, later) = frames.split_at(room.min(frames.len()));
+            w.write(now).map_err(|e| failed(&self.stage, e))?;
+            self.rows += now.len() as u64;
+            if w.rows() >= self.part_rows {
+                self.close_part()?;
+            }
+            frames = later;
+        }
+        Ok(())
+    }
+
+    fn finish(&mut self) -> Result<(), StageError> {
+        self.close_part()
+    }
+}
+
+/// The complete parts of a stream directory, in order.
+pub fn existing_parts(dir: &Path) -> Vec<PathBuf> {
+    let mut parts: Vec<PathBuf> = std::fs::read_dir(dir)
+        .into_iter()
+        .flatten()
+        .flatten()
+        .map(|e| e.path())
+        .filter(|p| {
+            p.extension().is_some_and(|e| e == "parquet")
+                && p.file_name().is_some_and(|n| n.to_string_lossy().starts_with("part-"))
+        })
+        .collect();
+    parts.sort();
+    parts
+}
+
+/// Removes parts a killed recorder left open (they have no footer).
+pub fn clean_partials(dir: &Path) -> std::io::Result<usize> {
+    let mut n = 0;
+    for e in std::fs::read_dir(dir)?.flatten() {
+        if e.path().extension().is_some_and(|x| x == "partial") {
+            tracing::warn!(file = %e.path().display(), "removing a part left open by a killed recorder");
+            std::fs::remove_file(e.path())?;
+            n += 1;
+        }
+    }
+    Ok(n)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use magpipe_schemas::RawFrame;
+    use magpipe_schemas::io::parquet::read_parquet;
+
+    #[test]
+    fn parts_rotate_and_hold_every_frame() {
+        let dir = tempfile::tempdir().unwrap();
+        let mut rec = PartRecorder::<RawFrame>::new("rec", dir.path(), FileMeta::new("x"), 1000).unwrap();
+        let frames: Vec<RawFrame> = (0..2500).map(|seq| RawFrame { seq, ..Default::default() }).collect();
+        for chunk in frames.chunks(333) {
+            rec.write(chunk).unwrap();
+        }
+        // A killed recorder's open part is not a *.parquet file.
+        assert_eq!(existing_parts(dir.path()).len(), 2);
+        rec.finish().unwrap();
+        let parts = existing_parts(dir.path());
+        assert_eq!(parts.len(), 3);
+        let seqs: Vec<u64> = parts.iter().flat_map(|p| read_parquet::<RawFrame>(p).unwrap().0).map(|f| f.seq).collect();
+        assert_eq!(seqs, (0..2500).collect::<Vec<_>>());
+    }
+}

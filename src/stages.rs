@@ -1,0 +1,181 @@
+//! The built-in stage kinds and the entry point of a stage process
+//! (`magpipe stage`, started by `magpipe run`).
+
+use std::path::{Path, PathBuf};
+
+use anyhow::{Context, Result, bail};
+use magpipe_pipeline::config::{KindSpec, Pipeline};
+use magpipe_pipeline::recorder::PartRecorder;
+use magpipe_pipeline::stage::{
+    PassThrough, RunOptions, Source, StageError, StageStats, run_filter, run_sink, run_source,
+};
+use magpipe_pipeline::transport::FrameSender;
+use magpipe_pipeline::transport::shm::{ShmOptions, ShmSender, ShmStreams};
+use magpipe_schemas::{FileMeta, RawFrame, TruthFrame};
+use magpipe_twin::{Scenario, Twin};
+
+/// The kinds `pipeline.toml` may name (besides `custom`).
+pub const KINDS: &[KindSpec] = &[
+    KindSpec {
+        name: "simulate",
+        input_type: None,
+        output_types: &["raw_frame"],
+        min_inputs: 0,
+        max_inputs: 0,
+        min_outputs: 1,
+        required_params: &["scenario"],
+        description: "the digital twin as a live source; params: scenario = \"FILE.toml\", optional seed",
+    },
+    KindSpec {
+        name: "passthrough",
+        input_type: Some("raw_frame"),
+        output_types: &["raw_frame"],
+        min_inputs: 1,
+        max_inputs: 1,
+        min_outputs: 1,
+        required_params: &[],
+        description: "copies every frame from its input to its output",
+    },
+];
+
+/// The twin as a pull source: it generates in a thread, a bounded channel
+/// keeps memory flat however long the session.
+struct SimSource {
+    rx: crossbeam_channel::Receiver<Vec<RawFrame>>,
+}
+
+impl SimSource {
+    fn start(twin: Twin) -> Self {
+        let (tx, rx) = crossbeam_channel::bounded(4);
+        std::thread::spawn(move || {
+            let _ = twin.generate(4096, |raw: &[RawFrame], _: &[TruthFrame]| tx.send(raw.to_vec()));
+        });
+        Self { rx }
+    }
+}
+
+impl Source for SimSource {
+    type Out = RawFrame;
+    fn next_batch(&mut self, out: &mut Vec<RawFrame>) -> Result<bool, StageError> {
+        match self.rx.recv() {
+            Ok(batch) => {
+                out.extend_from_slice(&batch);
+                Ok(true)
+            }
+            Err(_) => Ok(false),
+        }
+    }
+}
+
+fn log_stats(name: &str, s: &StageStats) {
+    tracing::info!(
+        stage = name,
+        frames_in = s.frames_in,
+        frames_out = s.frames_out,
+        batches_in = s.batches_in,
+        idle_waits = s.idle_waits,
+        skipped = s.skipped.len(),
+        seq = %s.input_seq,
+        elapsed_s = s.elapsed.as_secs_f64(),
+        "stage done"
+    );
+}
+
+/// One stage process.
+pub fn stage_main(
+    pipeline: &Path,
+    stage: Option<&str>,
+    record: Option<&str>,
+    run_id: &str,
+    run_dir: &Path,
+) -> Result<()> {
+    let p = Pipeline::load(pipeline, KINDS)?;
+    let shm = ShmStreams::new(ShmOptions::new(run_id))?;
+    let senders = |outputs: &[toml::Spanned<String>]| -> Result<Vec<ShmSender<RawFrame>>> {
+        outputs.iter().map(|o| shm.sender::<RawFrame>(o.get_ref()).map_err(Into::into)).collect()
+    };
+    if let Some(stream) = record {
+        let name = format!("record:{stream}");
+        match p.streams.get(stream).map(|(_, t)| t.as_str()) {
+            Some("raw_frame") => {}
+            Some(t) => bail!("recording {t} streams is not supported yet (stream `{stream}`)"),
+            None => bail!("no stage produces the stream `{stream}`"),
+        }
+        let meta = FileMeta::new("unknown")
+            .with("stream", stream)
+            .with("pipeline", &p.file.pipeline.name)
+            .with("run_id", run_id);
+        let mut rec = PartRecorder::<RawFrame>::new(&name, &run_dir.join(stream), meta, p.file.pipeline.part_rows)?;
+        let mut rx = shm.receiver::<RawFrame>(stream)?;
+        let stats = run_sink(&RunOptions::new(&name), &mut rec, &mut rx)?;
+        log_stats(&name, &stats);
+        return Ok(());
+    }
+    let name = stage.context("give --stage NAME or --record STREAM")?;
+    let spec = p.stage(name).with_context(|| format!("{}: no stage `{name}`", pipeline.display()))?;
+    let mut opts = RunOptions::new(name);
+    opts.panic_policy = spec.on_panic;
+    opts.consumers = spec.outputs.iter().map(|o| p.consumers(o.get_ref())).collect();
+    let mut outs = senders(&spec.outputs)?;
+    let mut out_refs: Vec<&mut dyn FrameSender<RawFrame>> =
+        outs.iter_mut().map(|o| o as &mut dyn FrameSender<RawFrame>).collect();
+    let stats = match spec.kind.get_ref().as_str() {
+        "simulate" => {
+            let scenario: PathBuf = p.path_param(spec, "scenario").context("params.scenario must be a file name")?;
+            let mut loaded = Scenario::load(&scenario)?;
+            if let Some(seed) = spec.params.get("seed").and_then(|v| v.as_integer()) {
+                loaded.scenario.seed = seed as u64;
+            }
+            let mut src = SimSource::start(Twin::new(loaded)?);
+            run_source(&opts, &mut src, &mut out_refs)?
+        }
+        "passthrough" => {
+            let mut rx = shm.receiver::<RawFrame>(spec.inputs[0].get_ref())?;
+            run_filter(&opts, &mut PassThrough::<RawFrame>::default(), &mut rx, &mut out_refs)?
+        }
+        k => bail!("stage kind `{k}` is not built into this magpipe"),
+    };
+    log_stats(name, &stats);
+    Ok(())
+}
+
+/// Writes `RUN/manifest.json`: the pipeline, versions, input hashes, row
+/// counts per recorded stream, and how each process ended.
+pub fn write_manifest(p: &Pipeline, report: &magpipe_pipeline::launcher::RunReport) -> Result<PathBuf> {
+    let mut streams = serde_json::Map::new();
+    for r in &p.file.pipeline.record {
+        let parts = magpipe_pipeline::recorder::existing_parts(&report.run_dir.join(r.get_ref()));
+        let mut rows = 0;
+        for part in &parts {
+            rows += magpipe_schemas::io::parquet::row_count(part)?;
+        }
+        streams.insert(
+            r.get_ref().clone(),
+            serde_json::json!({ "rows": rows, "parts": parts.len(), "schema": p.streams[r.get_ref()].1 }),
+        );
+    }
+    let mut inputs = serde_json::Map::new();
+    inputs.insert("pipeline".into(), magpipe_schemas::provenance::sha256_file(&p.path)?.into());
+    for s in &p.file.stages {
+        if let Some(path) = p.path_param(s, "scenario") {
+            inputs.insert(
+                format!("{}.scenario", s.name.get_ref()),
+                magpipe_schemas::provenance::sha256_file(&path)?.into(),
+            );
+        }
+    }
+    let manifest = serde_json::json!({
+        "pipeline": p.file.pipeline.name,
+        "pipeline_file": p.path.display().to_string(),
+        "software_version": magpipe_schemas::columns::SOFTWARE_VERSION,
+        "run_id": report.run_id,
+        "created_utc": magpipe_schemas::provenance::utc_now_rfc3339(),
+        "elapsed_s": report.elapsed.as_secs_f64(),
+        "inputs_sha256": inputs,
+        "streams": streams,
+        "processes": report.exits.iter().map(|(n, s)| serde_json::json!({ "name": n, "exit": s })).collect::<Vec<_>>(),
+    });
+    let path = report.run_dir.join("manifest.json");
+    std::fs::write(&path, serde_json::to_string_pretty(&manifest)?).with_context(|| path.display().to_string())?;
+    Ok(path)
+}
