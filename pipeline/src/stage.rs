@@ -183,6 +183,8 @@ fn drive<T: Copy + HasSeq>(
     Ok(())
 }
 
+type BatchFn<'a, T, O> = dyn FnMut(&[T], &mut Vec<O>) -> Result<(), StageError> + 'a;
+
 /// Calls `f` on a batch; if it panics, calls it frame by frame to find the
 /// frame, which is skipped or reported per policy.
 fn guarded<T: Copy + HasSeq, O>(
@@ -190,7 +192,7 @@ fn guarded<T: Copy + HasSeq, O>(
     batch: &[T],
     out: &mut Vec<O>,
     stats: &mut StageStats,
-    f: &mut dyn FnMut(&[T], &mut Vec<O>) -> Result<(), StageError>,
+    f: &mut BatchFn<'_, T, O>,
 ) -> Result<(), StageError> {
     let mark = out.len();
     match catch_unwind(AssertUnwindSafe(|| f(batch, out))) {
