@@ -1,0 +1,104 @@
+//! `magpipe run` end to end: stages as processes over shared memory.
+
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output};
+
+use magpipe_pipeline::recorder::existing_parts;
+use magpipe_schemas::io::parquet::read_parquet;
+use magpipe_schemas::{RawFrame, TruthFrame};
+use magpipe_twin::{Scenario, Twin};
+
+fn repo(p: &str) -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join(p)
+}
+
+fn magpipe_run(pipeline: &Path, out: &Path) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_magpipe"))
+        .arg("run")
+        .arg(pipeline)
+        .arg("--out")
+        .arg(out)
+        .output()
+        .expect("magpipe starts")
+}
+
+fn recorded(dir: &Path) -> Vec<RawFrame> {
+    existing_parts(dir).iter().flat_map(|p| read_parquet::<RawFrame>(p).expect("parts are readable").0).collect()
+}
+
+/// What the source emits, generated here in-process from the same scenario.
+fn source_frames() -> Vec<RawFrame> {
+    let twin = Twin::new(Scenario::load(&repo("examples/scenarios/paper-bench.toml")).unwrap()).unwrap();
+    let mut all = Vec::new();
+    twin.generate(10_000, |r: &[RawFrame], _: &[TruthFrame]| -> Result<(), ()> {
+        all.extend_from_slice(r);
+        Ok(())
+    })
+    .unwrap();
+    all
+}
+
+fn assert_ok(out: &Output) {
+    assert!(
+        out.status.success(),
+        "magpipe run failed:\n{}\n{}",
+        String::from_utf8_lossy(&out.stdout),
+        String::from_utf8_lossy(&out.stderr)
+    );
+}
+
+#[test]
+fn passthrough_records_exactly_what_the_source_emitted_and_runs_are_isolated() {
+    let tmp = tempfile::tempdir().unwrap();
+    let pipeline = repo("examples/pipelines/passthrough.toml");
+    // Two runs at once: their shared-memory services carry different run ids.
+    let (a, b) = (tmp.path().join("a"), tmp.path().join("b"));
+    let other = std::thread::spawn({
+        let (pipeline, b) = (pipeline.clone(), b.clone());
+        move || magpipe_run(&pipeline, &b)
+    });
+    let out = magpipe_run(&pipeline, &a);
+    assert_ok(&out);
+    assert_ok(&other.join().unwrap());
+    let want = format!("{:?}", source_frames());
+    for run in [&a, &b] {
+        for stream in ["raw", "p3"] {
+            let got = recorded(&run.join(stream));
+            assert_eq!(got.len(), 66_000, "{stream}");
+            assert!(format!("{got:?}") == want, "{}: {stream} differs from the source", run.display());
+        }
+        let manifest: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(run.join("manifest.json")).unwrap()).unwrap();
+        assert_eq!(manifest["streams"]["p3"]["rows"], 66_000);
+        assert_eq!(manifest["processes"].as_array().unwrap().len(), 6, "4 stages + 2 recorders");
+        assert!(manifest["processes"].as_array().unwrap().iter().all(|p| p["exit"] == "exit status 0"));
+    }
+}
+
+#[test]
+fn a_bad_pipeline_is_refused_before_anything_starts() {
+    let tmp = tempfile::tempdir().unwrap();
+    let text = std::fs::read_to_string(repo("examples/pipelines/passthrough.toml")).unwrap();
+    let bad = repo("examples/pipelines").join(format!(".bad-{}.toml", std::process::id()));
+    std::fs::write(&bad, text.replacen("kind = \"passthrough\"", "kind = \"passthru\"", 1)).unwrap();
+    let out_dir = tmp.path().join("never");
+    let out = magpipe_run(&bad, &out_dir);
+    std::fs::remove_file(&bad).unwrap();
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    let line = text.lines().position(|l| l == "kind = \"passthrough\"").unwrap() + 1;
+    assert!(err.contains(&format!(".toml:{line}:")) && err.contains("unknown kind `passthru`"), "{err}");
+    assert!(!out_dir.exists(), "nothing may start for a bad pipeline");
+}
+
+#[test]
+fn an_unusable_output_directory_is_refused_before_anything_starts() {
+    let tmp = tempfile::tempdir().unwrap();
+    let file = tmp.path().join("a-file");
+    std::fs::write(&file, "x").unwrap();
+    let out = magpipe_run(&repo("examples/pipelines/passthrough.toml"), &file.join("run"));
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("run directory") && err.contains("a-file") && err.contains("--out"), "{err}");
+    assert!(!err.contains("started"), "no stage may start: {err}");
+}
