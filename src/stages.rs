@@ -4,13 +4,13 @@
 use std::path::{Path, PathBuf};
 
 use anyhow::{Context, Result, bail};
-use magpipe_pipeline::config::{KindSpec, Pipeline};
+use magpipe_pipeline::config::{KindSpec, Pipeline, recorder_name};
 use magpipe_pipeline::recorder::PartRecorder;
 use magpipe_pipeline::stage::{
     PassThrough, RunOptions, Source, StageError, StageStats, run_filter, run_sink, run_source,
 };
 use magpipe_pipeline::transport::FrameSender;
-use magpipe_pipeline::transport::shm::{ShmOptions, ShmSender, ShmStreams};
+use magpipe_pipeline::transport::shm::{ShmFanOut, ShmOptions, ShmStreams, link_name};
 use magpipe_schemas::{FileMeta, RawFrame, TruthFrame};
 use magpipe_twin::{Scenario, Twin};
 
@@ -25,6 +25,16 @@ pub const KINDS: &[KindSpec] = &[
         min_outputs: 1,
         required_params: &["scenario"],
         description: "the digital twin as a live source; params: scenario = \"FILE.toml\", optional seed",
+    },
+    KindSpec {
+        name: "replay",
+        input_type: None,
+        output_types: &["raw_frame"],
+        min_inputs: 0,
+        max_inputs: 0,
+        min_outputs: 1,
+        required_params: &["file"],
+        description: "a recorded stream as a source; params: file = \"FILE.parquet|FILE.csv|STREAM-DIR\", rate = \"full\" (default) or \"recorded\"",
     },
     KindSpec {
         name: "passthrough",
@@ -67,6 +77,55 @@ impl Source for SimSource {
     }
 }
 
+/// A recorded stream replayed at full speed or at the recorded rate (`t_s`).
+struct ReplaySource {
+    frames: Vec<RawFrame>,
+    next: usize,
+    paced: Option<std::time::Instant>,
+}
+
+impl ReplaySource {
+    fn open(path: &Path, rate: &str) -> Result<Self> {
+        let frames = if path.is_dir() {
+            let parts = magpipe_pipeline::recorder::existing_parts(path);
+            if parts.is_empty() {
+                bail!("{}: no part-*.parquet files to replay", path.display());
+            }
+            let mut all = Vec::new();
+            for p in parts {
+                all.extend(magpipe_schemas::io::parquet::read_parquet::<RawFrame>(&p)?.0);
+            }
+            all
+        } else {
+            magpipe_schemas::io::read_frames::<RawFrame>(path)?
+        };
+        let paced = match rate {
+            "full" => None,
+            "recorded" => Some(std::time::Instant::now()),
+            other => bail!("params.rate = \"{other}\": use \"full\" or \"recorded\""),
+        };
+        Ok(Self { frames, next: 0, paced })
+    }
+}
+
+impl Source for ReplaySource {
+    type Out = RawFrame;
+    fn next_batch(&mut self, out: &mut Vec<RawFrame>) -> Result<bool, StageError> {
+        let end = (self.next + 256).min(self.frames.len());
+        let batch = &self.frames[self.next..end];
+        if let (Some(start), Some(first), Some(last)) = (self.paced, self.frames.first(), batch.last()) {
+            // Hold each batch until the recording's clock reaches its last frame.
+            let due = std::time::Duration::from_secs_f64((last.t_s - first.t_s).max(0.0));
+            if let Some(wait) = due.checked_sub(start.elapsed()) {
+                std::thread::sleep(wait);
+            }
+        }
+        out.extend_from_slice(batch);
+        self.next = end;
+        Ok(self.next < self.frames.len())
+    }
+}
+
 fn log_stats(name: &str, s: &StageStats) {
     tracing::info!(
         stage = name,
@@ -91,11 +150,14 @@ pub fn stage_main(
 ) -> Result<()> {
     let p = Pipeline::load(pipeline, KINDS)?;
     let shm = ShmStreams::new(ShmOptions::new(run_id))?;
-    let senders = |outputs: &[toml::Spanned<String>]| -> Result<Vec<ShmSender<RawFrame>>> {
-        outputs.iter().map(|o| shm.sender::<RawFrame>(o.get_ref()).map_err(Into::into)).collect()
+    let senders = |outputs: &[toml::Spanned<String>]| -> Result<Vec<ShmFanOut<RawFrame>>> {
+        outputs
+            .iter()
+            .map(|o| shm.fan_out::<RawFrame>(o.get_ref(), &p.file.consumer_names(o.get_ref())).map_err(Into::into))
+            .collect()
     };
     if let Some(stream) = record {
-        let name = format!("record:{stream}");
+        let name = recorder_name(stream);
         match p.streams.get(stream).map(|(_, t)| t.as_str()) {
             Some("raw_frame") => {}
             Some(t) => bail!("recording {t} streams is not supported yet (stream `{stream}`)"),
@@ -106,7 +168,7 @@ pub fn stage_main(
             .with("pipeline", &p.file.pipeline.name)
             .with("run_id", run_id);
         let mut rec = PartRecorder::<RawFrame>::new(&name, &run_dir.join(stream), meta, p.file.pipeline.part_rows)?;
-        let mut rx = shm.receiver::<RawFrame>(stream)?;
+        let mut rx = shm.receiver::<RawFrame>(&link_name(stream, &name))?;
         let stats = run_sink(&RunOptions::new(&name), &mut rec, &mut rx)?;
         log_stats(&name, &stats);
         return Ok(());
@@ -129,8 +191,14 @@ pub fn stage_main(
             let mut src = SimSource::start(Twin::new(loaded)?);
             run_source(&opts, &mut src, &mut out_refs)?
         }
+        "replay" => {
+            let file = p.path_param(spec, "file").context("params.file must be a file or directory name")?;
+            let rate = spec.params.get("rate").and_then(|v| v.as_str()).unwrap_or("full");
+            let mut src = ReplaySource::open(&file, rate)?;
+            run_source(&opts, &mut src, &mut out_refs)?
+        }
         "passthrough" => {
-            let mut rx = shm.receiver::<RawFrame>(spec.inputs[0].get_ref())?;
+            let mut rx = shm.receiver::<RawFrame>(&link_name(spec.inputs[0].get_ref(), name))?;
             run_filter(&opts, &mut PassThrough::<RawFrame>::default(), &mut rx, &mut out_refs)?
         }
         k => bail!("stage kind `{k}` is not built into this magpipe"),

@@ -102,3 +102,25 @@ fn an_unusable_output_directory_is_refused_before_anything_starts() {
     assert!(err.contains("run directory") && err.contains("a-file") && err.contains("--out"), "{err}");
     assert!(!err.contains("started"), "no stage may start: {err}");
 }
+
+#[test]
+fn a_recording_replays_into_a_new_run_with_the_same_result() {
+    let tmp = tempfile::tempdir().unwrap();
+    let first = tmp.path().join("first");
+    assert_ok(&magpipe_run(&repo("examples/pipelines/passthrough.toml"), &first));
+    let pipeline = tmp.path().join("replay.toml");
+    let text = std::fs::read_to_string(repo("examples/pipelines/passthrough.toml")).unwrap().replace(
+        "kind = \"simulate\"\noutputs = [\"raw\"]\nparams = { scenario = \"../scenarios/paper-bench.toml\" }",
+        &format!("kind = \"replay\"\noutputs = [\"raw\"]\nparams = {{ file = \"{}\" }}", first.join("raw").display()),
+    );
+    assert!(text.contains("replay"));
+    std::fs::write(&pipeline, text).unwrap();
+    let second = tmp.path().join("second");
+    assert_ok(&magpipe_run(&pipeline, &second));
+    let (a, b) = (recorded(&first.join("p3")), recorded(&second.join("p3")));
+    assert_eq!(a.len(), 66_000);
+    assert_eq!(b.len(), a.len());
+    for (x, y) in a.iter().zip(&b) {
+        assert!(format!("{x:?}") == format!("{y:?}"), "the replayed run differs:\n{x:?}\n{y:?}");
+    }
+}

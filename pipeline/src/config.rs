@@ -266,23 +266,59 @@ impl Pipeline {
     }
 
     pub fn stage(&self, name: &str) -> Option<&StageSpec> {
-        self.file.stages.iter().find(|s| s.name.get_ref() == name)
+        self.file.stage(name)
     }
 
-    /// How many consumers read `stream` (stages, plus its recorder).
     pub fn consumers(&self, stream: &str) -> usize {
-        let stages = self.file.stages.iter().filter(|s| s.inputs.iter().any(|i| i.get_ref() == stream)).count();
-        stages + usize::from(self.is_recorded(stream))
-    }
-
-    pub fn is_recorded(&self, stream: &str) -> bool {
-        self.file.pipeline.record.iter().any(|r| r.get_ref() == stream)
+        self.file.consumers(stream)
     }
 
     /// A path parameter of a stage, resolved against the pipeline file.
     pub fn path_param(&self, stage: &StageSpec, key: &str) -> Option<PathBuf> {
         let v = stage.params.get(key)?.as_str()?;
         Some(self.path.parent().unwrap_or(Path::new(".")).join(v))
+    }
+}
+
+/// The name of the process that records `stream`.
+pub fn recorder_name(stream: &str) -> String {
+    format!("record:{stream}")
+}
+
+impl PipelineFile {
+    /// Reads a pipeline file without checking stage kinds: for a stage
+    /// process, started by a launcher that has checked the whole file.
+    pub fn load_unchecked(path: &Path) -> Result<Self, ConfigError> {
+        let text =
+            std::fs::read_to_string(path).map_err(|source| ConfigError::Io { path: path.to_path_buf(), source })?;
+        toml::from_str(&text).map_err(|e| ConfigError::Invalid {
+            path: path.to_path_buf(),
+            line: 0,
+            message: e.message().to_string(),
+        })
+    }
+
+    pub fn stage(&self, name: &str) -> Option<&StageSpec> {
+        self.stages.iter().find(|s| s.name.get_ref() == name)
+    }
+
+    /// How many consumers read `stream` (stages, plus its recorder).
+    pub fn consumers(&self, stream: &str) -> usize {
+        self.consumer_names(stream).len()
+    }
+
+    /// The consumers of `stream`: stage names, and `record:STREAM` when recorded.
+    pub fn consumer_names(&self, stream: &str) -> Vec<String> {
+        let stages = self.stages.iter().filter(|s| s.inputs.iter().any(|i| i.get_ref() == stream));
+        let mut names: Vec<String> = stages.map(|s| s.name.get_ref().clone()).collect();
+        if self.is_recorded(stream) {
+            names.push(recorder_name(stream));
+        }
+        names
+    }
+
+    pub fn is_recorded(&self, stream: &str) -> bool {
+        self.pipeline.record.iter().any(|r| r.get_ref() == stream)
     }
 }
 

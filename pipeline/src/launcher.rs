@@ -75,6 +75,17 @@ fn status_text(s: ExitStatus) -> String {
     }
 }
 
+/// A custom stage's program: a path with a `/` is relative to the pipeline
+/// file; a bare name is looked for beside the `magpipe` executable (a cargo
+/// target directory), then on `PATH`.
+pub fn resolve_command(pipeline: &Path, exe: &Path, program: &Path) -> PathBuf {
+    if program.components().count() > 1 {
+        return pipeline.parent().unwrap_or(Path::new(".")).join(program);
+    }
+    let beside = exe.with_file_name(program);
+    if beside.is_file() { beside } else { program.to_path_buf() }
+}
+
 /// Runs `pipeline` to completion.
 pub fn run(pipeline: &Pipeline, launch: &Launch) -> Result<RunReport, LaunchError> {
     check_run_dir(&launch.run_dir)?;
@@ -99,11 +110,11 @@ pub fn run(pipeline: &Pipeline, launch: &Launch) -> Result<RunReport, LaunchErro
         let mut cmd = Command::new(&launch.exe);
         cmd.arg("stage").arg("--record").arg(stream);
         common(&mut cmd);
-        spawn(format!("record:{stream}"), cmd)?;
+        spawn(crate::config::recorder_name(stream), cmd)?;
     }
     for s in &pipeline.file.stages {
         let mut cmd = match &s.command {
-            Some(program) => Command::new(pipeline.path.parent().unwrap_or(Path::new(".")).join(program)),
+            Some(program) => Command::new(resolve_command(&pipeline.path, &launch.exe, program)),
             None => {
                 let mut c = Command::new(&launch.exe);
                 c.arg("stage");

@@ -7,6 +7,7 @@
 //! silently absorbed.
 
 pub mod config;
+pub mod custom;
 pub mod launcher;
 pub mod recorder;
 pub mod seq;

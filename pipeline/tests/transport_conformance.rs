@@ -144,11 +144,9 @@ fn check_late_consumer(c: &dyn Carrier) {
 
 fn check_stalled_consumer(c: &dyn Carrier) {
     std::thread::scope(|s| {
-        let (connected_tx, connected_rx) = std::sync::mpsc::channel::<()>();
         let producer = s.spawn(move || {
             let mut tx = c.sender();
             tx.connect(1, Duration::from_secs(10)).unwrap();
-            connected_tx.send(()).unwrap();
             let started = Instant::now();
             let mut seq = 0;
             loop {
@@ -161,7 +159,6 @@ fn check_stalled_consumer(c: &dyn Carrier) {
         });
         // The consumer reads the first batch, then hangs (a stage stuck in a loop).
         let mut rx = c.receiver();
-        connected_rx.recv().unwrap();
         let mut first = 0;
         while first == 0 {
             if let Received::Frames(n) = rx.receive(Duration::from_millis(100), &mut |_| {}).unwrap() {

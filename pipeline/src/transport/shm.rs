@@ -5,17 +5,27 @@
 //! the consumer. Every endpoint builds its services through [`ShmStreams`],
 //! so creator and openers agree on the settings (the creator fixes them).
 //!
+//! A stream with several consumers is one single-subscriber link per
+//! consumer ([`ShmFanOut`], [`link_name`]).
+//!
 //! Two iceoryx2 0.10 behaviours lose or stall data unless handled
-//! (`shared/notes/crates.md`):
+//! (`shared/notes/crates.md`), and we measured a third:
 //!
 //! * a publisher that sends before the subscriber's side of the connection
-//!   exists drops samples: `connect` waits for the
-//!   subscriber and calls `update_connections` before the first send;
+//!   exists loses samples: iceoryx2 silently skips a sample that finds the
+//!   queue full while the receiver is not attached
+//!   (`NoConnectedReceiverAndBufferIsFull` is ignored in 0.10). So `connect`
+//!   waits for the subscriber, calls `update_connections`, then sends empty
+//!   `HELLO` probes until the consumer acknowledges one on a reverse event
+//!   service: a consumer that has read a sample is attached. (Waiting for
+//!   `number_of_subscribers` and `update_connections` alone still lost the
+//!   first buffer-full in about one run in four with 8 runs at once.)
 //! * a dead subscriber stalls a `RetryUntilDelivered` publisher: the
 //!   back-pressure handler gives up on a receiver after
 //!   [`ShmOptions::consumer_timeout`] and the send fails with
-//!   [`TransportError::ConsumerGone`], naming the frames not delivered, so the
-//!   supervisor can restart and replay instead of losing them silently.
+//!   [`TransportError::ConsumerGone`], naming the frames not delivered.
+//! * a node's clean-up of dead nodes at creation can take a live node that is
+//!   still starting for dead: it is switched off (see [`ShmStreams::new`]).
 
 use std::fmt::Debug;
 use std::time::{Duration, Instant};
@@ -45,6 +55,8 @@ pub struct BatchHeader {
 impl BatchHeader {
     pub const DATA: u32 = 0;
     pub const END: u32 = 1;
+    /// A probe sent until every consumer has attached (see `connect`).
+    pub const HELLO: u32 = 2;
 }
 
 /// Settings shared by every endpoint of a run.
@@ -86,6 +98,13 @@ impl ShmStreams {
         let mut config = Config::global_config().clone();
         let prefix = format!("mp_{}_", opts.run_id);
         config.global.prefix = FileName::new(prefix.as_bytes()).map_err(|e| shm_err("node")(&e))?;
+        // Measured here: with 48 stage processes starting at once, a node's
+        // creation-time cleanup took a live, still-starting node for dead and
+        // removed its ports; its subscriber's queue went with them (16 batches
+        // lost, silently). The launcher cleans up dead nodes once, before any
+        // stage starts, instead.
+        config.global.node.cleanup_dead_nodes_on_creation = false;
+        config.global.node.cleanup_dead_nodes_on_destruction = false;
         let node = NodeBuilder::new().config(&config).create::<ipc::Service>().map_err(|e| shm_err("node")(&e))?;
         Ok(Self { node, opts })
     }
@@ -115,7 +134,7 @@ impl ShmStreams {
             .subscriber_max_buffer_size(self.opts.buffer_batches)
             .subscriber_max_borrowed_samples(2)
             .max_publishers(1)
-            .max_subscribers(2)
+            .max_subscribers(1)
             .max_nodes(4)
             .open_or_create()
             .map_err(|e| err(&e))?;
@@ -129,6 +148,20 @@ impl ShmStreams {
             .open_or_create()
             .map_err(|e| err(&e))?;
         Ok((pubsub, event))
+    }
+
+    /// The reverse event service on which a consumer acknowledges a `HELLO`.
+    fn ack_service(&self, stream: &str) -> Result<EventFactory, TransportError> {
+        let err = shm_err(stream);
+        let name: ServiceName = format!("magpipe/{stream}/ack").as_str().try_into().map_err(|e| err(&e))?;
+        self.node
+            .service_builder(&name)
+            .event()
+            .max_notifiers(2)
+            .max_listeners(2)
+            .max_nodes(4)
+            .open_or_create()
+            .map_err(|e| err(&e))
     }
 
     pub fn sender<T: Debug + ZeroCopySend + Copy + HasSeq + 'static>(
@@ -153,7 +186,8 @@ impl ShmStreams {
             .create()
             .map_err(|e| err(&e))?;
         let notifier = event.notifier_builder().create().map_err(|e| err(&e))?;
-        Ok(ShmSender { publisher, notifier, pubsub, stream: stream.into(), max_batch: self.opts.max_batch })
+        let acks = self.ack_service(stream)?.listener_builder().create().map_err(|e| err(&e))?;
+        Ok(ShmSender { publisher, notifier, acks, pubsub, stream: stream.into(), max_batch: self.opts.max_batch })
     }
 
     pub fn receiver<T: Debug + ZeroCopySend + Copy + 'static>(
@@ -164,13 +198,16 @@ impl ShmStreams {
         let (pubsub, event) = self.services::<T>(stream)?;
         let subscriber = pubsub.subscriber_builder().create().map_err(|e| err(&e))?;
         let listener = event.listener_builder().create().map_err(|e| err(&e))?;
-        Ok(ShmReceiver { subscriber, listener, stream: stream.into(), ended: false })
+        let ack = self.ack_service(stream)?.notifier_builder().create().map_err(|e| err(&e))?;
+        Ok(ShmReceiver { subscriber, listener, ack, stream: stream.into(), ended: false })
     }
 }
 
 pub struct ShmSender<T: Debug + ZeroCopySend + 'static> {
     publisher: Publisher<ipc::Service, [T], BatchHeader>,
     notifier: Notifier<ipc::Service>,
+    /// Wakes when the consumer acknowledges a `HELLO`.
+    acks: Listener<ipc::Service>,
     pubsub: PubSub<T>,
     stream: String,
     max_batch: usize,
@@ -187,10 +224,29 @@ impl<T: Debug + ZeroCopySend + Copy + HasSeq + 'static> ShmSender<T> {
             }
             std::thread::sleep(Duration::from_millis(1));
         }
-        self.publisher.update_connections().map_err(|e| shm_err(&self.stream)(&e))
+        self.publisher.update_connections().map_err(|e| shm_err(&self.stream)(&e))?;
+        // Only a consumer that has read a HELLO is surely attached: until then
+        // iceoryx2 drops a sample that finds the queue full, without an error.
+        loop {
+            match self.publish(&[], BatchHeader::HELLO) {
+                Ok(_) | Err(TransportError::ConsumerGone { .. }) => {}
+                Err(e) => return Err(e),
+            }
+            let mut acked = false;
+            self.acks.timed_wait(|_| acked = true, Duration::from_millis(20)).map_err(|e| shm_err(&self.stream)(&e))?;
+            if acked {
+                // Swallow the acks of earlier probes.
+                let _ = self.acks.try_wait(|_| {});
+                return Ok(());
+            }
+            if start.elapsed() > timeout {
+                return Err(TransportError::NoConsumer { stream: self.stream.clone(), waited: timeout });
+            }
+        }
     }
 
-    fn publish(&self, frames: &[T], kind: u32) -> Result<(), TransportError> {
+    /// Sends one sample; returns how many consumers it reached.
+    fn publish(&self, frames: &[T], kind: u32) -> Result<usize, TransportError> {
         let gone = || TransportError::ConsumerGone {
             stream: self.stream.clone(),
             first_seq: frames.first().map(HasSeq::seq).unwrap_or(0),
@@ -200,9 +256,9 @@ impl<T: Debug + ZeroCopySend + Copy + HasSeq + 'static> ShmSender<T> {
         *sample.user_header_mut() =
             BatchHeader { first_seq: frames.first().map(HasSeq::seq).unwrap_or(0), kind, _reserved: 0 };
         let sample = sample.write_from_slice(frames);
-        sample.send().map_err(|_| gone())?;
+        let recipients = sample.send().map_err(|_| gone())?;
         self.notifier.notify().map_err(|e| shm_err(&self.stream)(&e))?;
-        Ok(())
+        Ok(recipients)
     }
 }
 
@@ -219,13 +275,56 @@ impl<T: Debug + ZeroCopySend + Copy + HasSeq + 'static> FrameSender<T> for ShmSe
     }
 
     fn end(&mut self) -> Result<(), TransportError> {
-        self.publish(&[], BatchHeader::END)
+        self.publish(&[], BatchHeader::END).map(|_| ())
+    }
+}
+
+/// The name of the link that carries `stream` to one `consumer`.
+pub fn link_name(stream: &str, consumer: &str) -> String {
+    format!("{stream}/{consumer}")
+}
+
+/// A stream with several consumers: one single-subscriber link each.
+///
+/// Measured here: with two subscribers on one service, one in four
+/// concurrent runs lost one batch (the 16th, as the subscriber buffer
+/// filled) on one of the two subscribers, silently, under
+/// `RetryUntilDelivered`; with a link per consumer, none did.
+pub struct ShmFanOut<T: Debug + ZeroCopySend + 'static> {
+    links: Vec<ShmSender<T>>,
+}
+
+impl ShmStreams {
+    /// A sender of `stream` to each of `consumers` (stage names).
+    pub fn fan_out<T: Debug + ZeroCopySend + Copy + HasSeq + 'static>(
+        &self,
+        stream: &str,
+        consumers: &[String],
+    ) -> Result<ShmFanOut<T>, TransportError> {
+        let links = consumers.iter().map(|c| self.sender(&link_name(stream, c))).collect::<Result<_, _>>()?;
+        Ok(ShmFanOut { links })
+    }
+}
+
+impl<T: Debug + ZeroCopySend + Copy + HasSeq + 'static> FrameSender<T> for ShmFanOut<T> {
+    /// Each link has exactly one consumer; `_consumers` is implied by the links.
+    fn connect(&mut self, _consumers: usize, timeout: Duration) -> Result<(), TransportError> {
+        self.links.iter_mut().try_for_each(|l| l.connect(1, timeout))
+    }
+
+    fn send(&mut self, frames: &[T]) -> Result<(), TransportError> {
+        self.links.iter_mut().try_for_each(|l| l.send(frames))
+    }
+
+    fn end(&mut self) -> Result<(), TransportError> {
+        self.links.iter_mut().try_for_each(|l| l.end())
     }
 }
 
 pub struct ShmReceiver<T: Debug + ZeroCopySend + 'static> {
     subscriber: Subscriber<ipc::Service, [T], BatchHeader>,
     listener: Listener<ipc::Service>,
+    ack: Notifier<ipc::Service>,
     stream: String,
     ended: bool,
 }
@@ -237,11 +336,15 @@ impl<T: Debug + ZeroCopySend + Copy + 'static> ShmReceiver<T> {
             let Some(sample) = self.subscriber.receive().map_err(|e| shm_err(&self.stream)(&e))? else {
                 break;
             };
-            if sample.user_header().kind == BatchHeader::END {
-                self.ended = true;
-            } else {
-                n += sample.payload().len();
-                on_batch(sample.payload());
+            match sample.user_header().kind {
+                BatchHeader::END => self.ended = true,
+                BatchHeader::HELLO => {
+                    self.ack.notify().map_err(|e| shm_err(&self.stream)(&e))?;
+                }
+                _ => {
+                    n += sample.payload().len();
+                    on_batch(sample.payload());
+                }
             }
         }
         Ok(n)
