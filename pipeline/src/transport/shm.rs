@@ -70,11 +70,20 @@ pub struct ShmOptions {
     pub buffer_batches: usize,
     /// How long a publisher retries a full, unresponsive consumer.
     pub consumer_timeout: Duration,
+    /// How long a receiver polls before it sleeps on the event (0: sleep at
+    /// once, no CPU while idle; a few tens of µs buy low latency at high rates).
+    pub spin: Duration,
 }
 
 impl ShmOptions {
     pub fn new(run_id: &str) -> Self {
-        Self { run_id: run_id.into(), max_batch: 256, buffer_batches: 16, consumer_timeout: Duration::from_secs(2) }
+        Self {
+            run_id: run_id.into(),
+            max_batch: 256,
+            buffer_batches: 16,
+            consumer_timeout: Duration::from_secs(2),
+            spin: Duration::ZERO,
+        }
     }
 }
 
@@ -199,7 +208,7 @@ impl ShmStreams {
         let subscriber = pubsub.subscriber_builder().create().map_err(|e| err(&e))?;
         let listener = event.listener_builder().create().map_err(|e| err(&e))?;
         let ack = self.ack_service(stream)?.notifier_builder().create().map_err(|e| err(&e))?;
-        Ok(ShmReceiver { subscriber, listener, ack, stream: stream.into(), ended: false })
+        Ok(ShmReceiver { subscriber, listener, ack, stream: stream.into(), ended: false, spin: self.opts.spin })
     }
 }
 
@@ -327,6 +336,7 @@ pub struct ShmReceiver<T: Debug + ZeroCopySend + 'static> {
     ack: Notifier<ipc::Service>,
     stream: String,
     ended: bool,
+    spin: Duration,
 }
 
 impl<T: Debug + ZeroCopySend + Copy + 'static> ShmReceiver<T> {
@@ -354,6 +364,13 @@ impl<T: Debug + ZeroCopySend + Copy + 'static> ShmReceiver<T> {
 impl<T: Debug + ZeroCopySend + Copy + 'static> FrameReceiver<T> for ShmReceiver<T> {
     fn receive(&mut self, timeout: Duration, on_batch: &mut dyn FnMut(&[T])) -> Result<Received, TransportError> {
         let mut n = self.drain(on_batch)?;
+        if n == 0 && !self.ended && !self.spin.is_zero() {
+            let until = Instant::now() + self.spin;
+            while n == 0 && !self.ended && Instant::now() < until {
+                std::hint::spin_loop();
+                n = self.drain(on_batch)?;
+            }
+        }
         if n == 0 && !self.ended {
             // Notifications that came before this call are counted, so none is missed.
             self.listener.timed_wait(|_| {}, timeout).map_err(|e| shm_err(&self.stream)(&e))?;
