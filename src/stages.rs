@@ -148,6 +148,7 @@ pub fn stage_main(
     run_id: &str,
     run_dir: &Path,
 ) -> Result<()> {
+    magpipe_pipeline::shutdown::install();
     let p = Pipeline::load(pipeline, KINDS)?;
     let shm = ShmStreams::new(ShmOptions::new(run_id))?;
     let senders = |outputs: &[toml::Spanned<String>]| -> Result<Vec<ShmFanOut<RawFrame>>> {

@@ -124,3 +124,35 @@ fn a_recording_replays_into_a_new_run_with_the_same_result() {
         assert!(format!("{x:?}") == format!("{y:?}"), "the replayed run differs:\n{x:?}\n{y:?}");
     }
 }
+
+#[test]
+fn sigint_stops_the_run_cleanly_with_every_recording_readable() {
+    let tmp = tempfile::tempdir().unwrap();
+    let first = tmp.path().join("first");
+    assert_ok(&magpipe_run(&repo("examples/pipelines/passthrough.toml"), &first));
+    // Replay at the recorded rate: 66 000 frames at 100 Hz would take 11 minutes.
+    let pipeline = tmp.path().join("paced.toml");
+    let text = std::fs::read_to_string(repo("examples/pipelines/passthrough.toml")).unwrap().replace(
+        "kind = \"simulate\"\noutputs = [\"raw\"]\nparams = { scenario = \"../scenarios/paper-bench.toml\" }",
+        &format!(
+            "kind = \"replay\"\noutputs = [\"raw\"]\nparams = {{ file = \"{}\", rate = \"recorded\" }}",
+            first.join("raw").display()
+        ),
+    );
+    std::fs::write(&pipeline, text).unwrap();
+    let out = tmp.path().join("paced");
+    let mut child =
+        Command::new(env!("CARGO_BIN_EXE_magpipe")).arg("run").arg(&pipeline).arg("--out").arg(&out).spawn().unwrap();
+    std::thread::sleep(std::time::Duration::from_millis(2500));
+    // SAFETY: kill(2) on our own child.
+    unsafe { libc::kill(child.id() as libc::pid_t, libc::SIGINT) };
+    let started = std::time::Instant::now();
+    let status = child.wait().unwrap();
+    assert!(status.success(), "{status:?}");
+    assert!(started.elapsed() < std::time::Duration::from_secs(10), "shutdown took {:?}", started.elapsed());
+    let (raw, p3) = (recorded(&out.join("raw")), recorded(&out.join("p3")));
+    assert!(!raw.is_empty() && raw.len() < 66_000, "{} frames", raw.len());
+    assert_eq!(raw.len(), p3.len(), "what the source sent, every stage delivered");
+    assert!(p3.iter().enumerate().all(|(i, f)| f.seq == i as u64));
+    assert!(out.join("manifest.json").is_file());
+}

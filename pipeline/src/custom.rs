@@ -57,6 +57,7 @@ where
     F: Filter<In = RawFrame, Out = RawFrame>,
     M: FnOnce(&StageSpec) -> Result<F, Box<dyn std::error::Error>>,
 {
+    crate::shutdown::install();
     let args = StageArgs::from_env()?;
     let file = PipelineFile::load_unchecked(&args.pipeline)?;
     let spec =

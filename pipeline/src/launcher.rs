@@ -98,8 +98,12 @@ pub fn run(pipeline: &Pipeline, launch: &Launch) -> Result<RunReport, LaunchErro
             .arg("--run-dir")
             .arg(&launch.run_dir);
     };
+    crate::shutdown::install();
     let mut children: Vec<(String, Child)> = Vec::new();
     let mut spawn = |name: String, mut cmd: Command| -> Result<(), LaunchError> {
+        // Own process group: a terminal's Ctrl-C reaches the launcher only (see `shutdown`).
+        #[cfg(unix)]
+        std::os::unix::process::CommandExt::process_group(&mut cmd, 0);
         let program = format!("{:?}", cmd.get_program());
         let child = cmd.spawn().map_err(|source| LaunchError::Spawn { stage: name.clone(), program, source })?;
         tracing::info!(stage = %name, pid = child.id(), "started");
@@ -125,7 +129,9 @@ pub fn run(pipeline: &Pipeline, launch: &Launch) -> Result<RunReport, LaunchErro
         common(&mut cmd);
         spawn(s.name.get_ref().clone(), cmd)?;
     }
-    let result = wait_all(&mut children, &launch.run_dir);
+    let sources: Vec<String> =
+        pipeline.file.stages.iter().filter(|s| s.inputs.is_empty()).map(|s| s.name.get_ref().clone()).collect();
+    let result = wait_all(&mut children, &sources, &launch.run_dir);
     let exits = children
         .iter_mut()
         .map(|(n, c)| (n.clone(), c.try_wait().ok().flatten().map(status_text).unwrap_or_else(|| "stopped".into())))
@@ -138,9 +144,38 @@ pub fn run(pipeline: &Pipeline, launch: &Launch) -> Result<RunReport, LaunchErro
     })
 }
 
-fn wait_all(children: &mut [(String, Child)], run_dir: &Path) -> Result<(), LaunchError> {
+/// Time the stages get to drain after a shutdown request before they are killed.
+const SHUTDOWN_GRACE: Duration = Duration::from_secs(10);
+
+fn wait_all(children: &mut [(String, Child)], sources: &[String], run_dir: &Path) -> Result<(), LaunchError> {
     let mut done = vec![false; children.len()];
+    let mut stopping: Option<Instant> = None;
     while done.iter().any(|d| !d) {
+        if stopping.is_none() && crate::shutdown::requested() {
+            tracing::info!("shutdown requested: stopping the sources, the rest drains");
+            for (name, child) in children.iter().filter(|(n, _)| sources.contains(n)) {
+                tracing::info!(stage = %name, "stopping");
+                crate::shutdown::terminate(child.id());
+            }
+            stopping = Some(Instant::now());
+        }
+        if stopping.is_some_and(|t| t.elapsed() > SHUTDOWN_GRACE) {
+            let stuck: Vec<String> =
+                children.iter().zip(&done).filter(|(_, d)| !**d).map(|((n, _), _)| n.clone()).collect();
+            tracing::error!(
+                ?stuck,
+                "stages did not finish within {SHUTDOWN_GRACE:?} of the shutdown request; killing them"
+            );
+            for (_, c) in children.iter_mut() {
+                let _ = c.kill();
+                let _ = c.wait();
+            }
+            return Err(LaunchError::StageFailed {
+                stage: stuck.join(", "),
+                status: "killed after the shutdown grace period".into(),
+                run_dir: run_dir.to_path_buf(),
+            });
+        }
         for (i, (name, child)) in children.iter_mut().enumerate() {
             if done[i] {
                 continue;

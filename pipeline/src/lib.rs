@@ -11,6 +11,7 @@ pub mod custom;
 pub mod launcher;
 pub mod recorder;
 pub mod seq;
+pub mod shutdown;
 pub mod stage;
 pub mod transport;
 

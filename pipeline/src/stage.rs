@@ -129,6 +129,10 @@ pub fn run_source<S: Source>(
     let mut stats = StageStats::default();
     let mut buf = Vec::new();
     loop {
+        if crate::shutdown::requested() {
+            tracing::info!(stage = %opts.name, frames = stats.frames_out, "shutdown requested: ending the stream");
+            break;
+        }
         buf.clear();
         let more = source.next_batch(&mut buf)?;
         send_all(outputs, &buf)?;
