@@ -37,6 +37,16 @@ pub const KINDS: &[KindSpec] = &[
         description: "a recorded stream as a source; params: file = \"FILE.parquet|FILE.csv|STREAM-DIR\", rate = \"full\" (default) or \"recorded\"",
     },
     KindSpec {
+        name: "acquire",
+        input_type: None,
+        output_types: &["raw_frame"],
+        min_inputs: 0,
+        max_inputs: 0,
+        min_outputs: 1,
+        required_params: &[],
+        description: "a live instrument sending CSV lines in the raw-frame column order; params: one of listen = \"HOST:PORT\" (TCP server, one connection), connect = \"HOST:PORT\" (TCP client), device = \"/dev/ttyUSB0\" (a serial device or any file, configured beforehand with stty)",
+    },
+    KindSpec {
         name: "passthrough",
         input_type: Some("raw_frame"),
         output_types: &["raw_frame"],
@@ -126,6 +136,81 @@ impl Source for ReplaySource {
     }
 }
 
+/// A live instrument: CSV lines in the raw-frame column order over TCP or a
+/// serial device. A header line is accepted; a malformed line is counted and
+/// logged with its number and content, never dropped in silence.
+struct AcquireSource {
+    input: std::io::BufReader<Box<dyn std::io::Read + Send>>,
+    what: String,
+    line_no: u64,
+    malformed: u64,
+    line: String,
+}
+
+impl AcquireSource {
+    fn open(spec: &magpipe_pipeline::config::StageSpec) -> Result<Self> {
+        let param = |k: &str| spec.params.get(k).and_then(|v| v.as_str()).map(String::from);
+        let (input, what): (Box<dyn std::io::Read + Send>, String) = if let Some(addr) = param("listen") {
+            let listener = std::net::TcpListener::bind(&addr).with_context(|| format!("listen on {addr}"))?;
+            tracing::info!(%addr, "waiting for the instrument to connect");
+            let (sock, peer) = listener.accept().with_context(|| format!("accept on {addr}"))?;
+            (Box::new(sock), format!("tcp {peer}"))
+        } else if let Some(addr) = param("connect") {
+            let sock = std::net::TcpStream::connect(&addr).with_context(|| format!("connect to {addr}"))?;
+            (Box::new(sock), format!("tcp {addr}"))
+        } else if let Some(dev) = param("device") {
+            let f = std::fs::File::open(&dev).with_context(|| format!("open {dev}"))?;
+            (Box::new(f), dev)
+        } else {
+            bail!("stage `{}`: give params.listen, params.connect or params.device", spec.name.get_ref());
+        };
+        Ok(Self {
+            input: std::io::BufReader::with_capacity(1 << 16, input),
+            what,
+            line_no: 0,
+            malformed: 0,
+            line: String::new(),
+        })
+    }
+}
+
+impl Source for AcquireSource {
+    type Out = RawFrame;
+    fn next_batch(&mut self, out: &mut Vec<RawFrame>) -> Result<bool, StageError> {
+        use std::io::BufRead;
+        let header = magpipe_schemas::io::csv::header_line::<RawFrame>();
+        loop {
+            self.line.clear();
+            let n = self
+                .input
+                .read_line(&mut self.line)
+                .map_err(|e| StageError::Failed { stage: "acquire".into(), message: format!("{}: {e}", self.what) })?;
+            if n == 0 {
+                if self.malformed > 0 {
+                    tracing::warn!(source = %self.what, malformed = self.malformed, lines = self.line_no, "input ended; malformed lines were skipped");
+                }
+                return Ok(false);
+            }
+            self.line_no += 1;
+            let text = self.line.trim();
+            if text.is_empty() || text == header {
+                continue;
+            }
+            match magpipe_schemas::io::csv::parse_line::<RawFrame>(text) {
+                Ok(f) => out.push(f),
+                Err(why) => {
+                    self.malformed += 1;
+                    tracing::warn!(source = %self.what, line = self.line_no, content = %text, %why, "malformed line skipped");
+                }
+            }
+            // Hand over what has arrived rather than wait for a full batch.
+            if out.len() >= 256 || self.input.buffer().is_empty() {
+                return Ok(true);
+            }
+        }
+    }
+}
+
 fn log_stats(name: &str, s: &StageStats) {
     tracing::info!(
         stage = name,
@@ -196,6 +281,10 @@ pub fn stage_main(
             let file = p.path_param(spec, "file").context("params.file must be a file or directory name")?;
             let rate = spec.params.get("rate").and_then(|v| v.as_str()).unwrap_or("full");
             let mut src = ReplaySource::open(&file, rate)?;
+            run_source(&opts, &mut src, &mut out_refs)?
+        }
+        "acquire" => {
+            let mut src = AcquireSource::open(spec)?;
             run_source(&opts, &mut src, &mut out_refs)?
         }
         "passthrough" => {

@@ -105,3 +105,20 @@ pub fn write_csv<R: Record>(path: &Path, frames: &[R]) -> Result<(), SchemaError
     }
     w.flush().map_err(io)
 }
+
+/// Parses one line of values in the column order of `R` (no header), as a
+/// live instrument sends them. The error says which column and why.
+pub fn parse_line<R: Record>(line: &str) -> Result<R, String> {
+    let cols = R::columns();
+    let cells: Vec<&str> = line.trim_end_matches(['\r', '\n']).split(',').map(str::trim).collect();
+    if cells.len() != cols.len() {
+        return Err(format!("{} fields, expected {} ({})", cells.len(), cols.len(), header_line::<R>()));
+    }
+    let mut frame = R::default();
+    for (c, (col, cell)) in cols.iter().zip(&cells).enumerate() {
+        let v = parse_cell(col.kind, cell)
+            .ok_or_else(|| format!("column `{}`: `{cell}` is not {}", col.name, col.kind.expected()))?;
+        frame.set(c, v);
+    }
+    Ok(frame)
+}

@@ -1,0 +1,76 @@
+//! A live instrument over TCP: streaming a session through a local socket
+//! gives the same recording as the file, and a malformed line is reported
+//! with its content.
+
+use std::io::Write;
+use std::path::{Path, PathBuf};
+use std::process::{Command, Stdio};
+use std::time::{Duration, Instant};
+
+use magpipe_pipeline::recorder::existing_parts;
+use magpipe_schemas::RawFrame;
+use magpipe_schemas::io::{csv, parquet};
+
+fn repo(p: &str) -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join(p)
+}
+
+#[test]
+fn tcp_stream_records_the_same_frames_as_the_file() {
+    let tmp = tempfile::tempdir().unwrap();
+    let session = tmp.path().join("session");
+    let sim = Command::new(env!("CARGO_BIN_EXE_magpipe"))
+        .arg("simulate")
+        .arg(repo("examples/scenarios/paper-bench.toml"))
+        .arg("--out")
+        .arg(&session)
+        .arg("--csv")
+        .output()
+        .unwrap();
+    assert!(sim.status.success());
+    let port = std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port();
+    let pipeline = tmp.path().join("live.toml");
+    std::fs::write(
+        &pipeline,
+        format!(
+            "[pipeline]\nname = \"live\"\nrecord = [\"raw\"]\n\n[[stage]]\nname = \"instrument\"\nkind = \"acquire\"\noutputs = [\"raw\"]\nparams = {{ listen = \"127.0.0.1:{port}\" }}\n"
+        ),
+    )
+    .unwrap();
+    let out = tmp.path().join("run");
+    let run = Command::new(env!("CARGO_BIN_EXE_magpipe"))
+        .arg("run")
+        .arg(&pipeline)
+        .arg("--out")
+        .arg(&out)
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+
+    let deadline = Instant::now() + Duration::from_secs(20);
+    let mut sock = loop {
+        match std::net::TcpStream::connect(("127.0.0.1", port)) {
+            Ok(s) => break s,
+            Err(_) if Instant::now() < deadline => std::thread::sleep(Duration::from_millis(20)),
+            Err(e) => panic!("the acquire stage never listened: {e}"),
+        }
+    };
+    let text = std::fs::read_to_string(session.join("raw.csv")).unwrap();
+    for (i, line) in text.lines().enumerate() {
+        if i == 1000 {
+            writeln!(sock, "12,not-a-number,broken").unwrap();
+        }
+        writeln!(sock, "{line}").unwrap();
+    }
+    drop(sock);
+    let done = run.wait_with_output().unwrap();
+    let log = String::from_utf8_lossy(&done.stderr);
+    assert!(done.status.success(), "{log}");
+    assert!(log.contains("malformed line skipped") && log.contains("12,not-a-number,broken"), "{log}");
+
+    let from_file: Vec<RawFrame> = csv::read_csv(&session.join("raw.csv")).unwrap();
+    let recorded: Vec<RawFrame> =
+        existing_parts(&out.join("raw")).iter().flat_map(|p| parquet::read_parquet::<RawFrame>(p).unwrap().0).collect();
+    assert_eq!(recorded.len(), from_file.len());
+    assert!(format!("{recorded:?}") == format!("{from_file:?}"), "the live recording differs from the file");
+}
