@@ -34,7 +34,7 @@ pub const KINDS: &[KindSpec] = &[
         max_inputs: 0,
         min_outputs: 1,
         required_params: &["file"],
-        description: "a recorded stream as a source; params: file = \"FILE.parquet|FILE.csv|STREAM-DIR\", rate = \"full\" (default) or \"recorded\"",
+        description: "a recorded stream as a source; params: file = \"FILE.parquet|FILE.csv|STREAM-DIR\", rate = \"full\" (default) or \"recorded\", speed = factor on the recorded rate (default 1)",
     },
     KindSpec {
         name: "acquire",
@@ -91,11 +91,12 @@ impl Source for SimSource {
 struct ReplaySource {
     frames: Vec<RawFrame>,
     next: usize,
-    paced: Option<std::time::Instant>,
+    /// Start of a paced replay, and its speed relative to the recording.
+    paced: Option<(std::time::Instant, f64)>,
 }
 
 impl ReplaySource {
-    fn open(path: &Path, rate: &str) -> Result<Self> {
+    fn open(path: &Path, rate: &str, speed: f64) -> Result<Self> {
         let frames = if path.is_dir() {
             let parts = magpipe_pipeline::recorder::existing_parts(path);
             if parts.is_empty() {
@@ -111,7 +112,8 @@ impl ReplaySource {
         };
         let paced = match rate {
             "full" => None,
-            "recorded" => Some(std::time::Instant::now()),
+            "recorded" if speed > 0.0 && speed.is_finite() => Some((std::time::Instant::now(), speed)),
+            "recorded" => bail!("params.speed = {speed}: must be a positive factor"),
             other => bail!("params.rate = \"{other}\": use \"full\" or \"recorded\""),
         };
         Ok(Self { frames, next: 0, paced })
@@ -123,9 +125,9 @@ impl Source for ReplaySource {
     fn next_batch(&mut self, out: &mut Vec<RawFrame>) -> Result<bool, StageError> {
         let end = (self.next + 256).min(self.frames.len());
         let batch = &self.frames[self.next..end];
-        if let (Some(start), Some(first), Some(last)) = (self.paced, self.frames.first(), batch.last()) {
+        if let (Some((start, speed)), Some(first), Some(last)) = (self.paced, self.frames.first(), batch.last()) {
             // Hold each batch until the recording's clock reaches its last frame.
-            let due = std::time::Duration::from_secs_f64((last.t_s - first.t_s).max(0.0));
+            let due = std::time::Duration::from_secs_f64(((last.t_s - first.t_s) / speed).max(0.0));
             if let Some(wait) = due.checked_sub(start.elapsed()) {
                 std::thread::sleep(wait);
             }
@@ -235,7 +237,7 @@ pub fn stage_main(
 ) -> Result<()> {
     magpipe_pipeline::shutdown::install();
     let p = Pipeline::load(pipeline, KINDS)?;
-    let shm = ShmStreams::new(ShmOptions::new(run_id))?;
+    let shm = ShmStreams::for_stage(ShmOptions::new(run_id))?;
     let senders = |outputs: &[toml::Spanned<String>]| -> Result<Vec<ShmFanOut<RawFrame>>> {
         outputs
             .iter()
@@ -255,7 +257,8 @@ pub fn stage_main(
             .with("run_id", run_id);
         let mut rec = PartRecorder::<RawFrame>::new(&name, &run_dir.join(stream), meta, p.file.pipeline.part_rows)?;
         let mut rx = shm.receiver::<RawFrame>(&link_name(stream, &name))?;
-        let stats = run_sink(&RunOptions::new(&name), &mut rec, &mut rx)?;
+        let opts = RunOptions { resume_after: rec.last_seq, ..RunOptions::new(&name) };
+        let stats = run_sink(&opts, &mut rec, &mut rx)?;
         log_stats(&name, &stats);
         return Ok(());
     }
@@ -280,7 +283,9 @@ pub fn stage_main(
         "replay" => {
             let file = p.path_param(spec, "file").context("params.file must be a file or directory name")?;
             let rate = spec.params.get("rate").and_then(|v| v.as_str()).unwrap_or("full");
-            let mut src = ReplaySource::open(&file, rate)?;
+            let speed =
+                spec.params.get("speed").and_then(|v| v.as_float().or(v.as_integer().map(|i| i as f64))).unwrap_or(1.0);
+            let mut src = ReplaySource::open(&file, rate, speed)?;
             run_source(&opts, &mut src, &mut out_refs)?
         }
         "acquire" => {

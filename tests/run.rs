@@ -156,3 +156,61 @@ fn sigint_stops_the_run_cleanly_with_every_recording_readable() {
     assert!(p3.iter().enumerate().all(|(i, f)| f.seq == i as u64));
     assert!(out.join("manifest.json").is_file());
 }
+
+/// The pid of the stage process `stage` of the run of `pipeline`.
+fn stage_pid(pipeline: &Path, stage: &str) -> Option<i32> {
+    let want = ["--stage", stage, "--pipeline", &pipeline.display().to_string()].join("\0");
+    std::fs::read_dir("/proc").ok()?.flatten().find_map(|e| {
+        let pid: i32 = e.file_name().to_str()?.parse().ok()?;
+        let cmd = std::fs::read(e.path().join("cmdline")).ok()?;
+        String::from_utf8_lossy(&cmd).contains(&want).then_some(pid)
+    })
+}
+
+#[test]
+fn a_killed_middle_stage_is_restarted_and_nothing_is_lost_or_duplicated() {
+    let tmp = tempfile::tempdir().unwrap();
+    let first = tmp.path().join("first");
+    assert_ok(&magpipe_run(&repo("examples/pipelines/passthrough.toml"), &first));
+    let pipeline = tmp.path().join("paced.toml");
+    let text = std::fs::read_to_string(repo("examples/pipelines/passthrough.toml")).unwrap().replace(
+        "kind = \"simulate\"\noutputs = [\"raw\"]\nparams = { scenario = \"../scenarios/paper-bench.toml\" }",
+        &format!(
+            "kind = \"replay\"\noutputs = [\"raw\"]\nparams = {{ file = \"{}\", rate = \"recorded\", speed = 100.0 }}",
+            first.join("raw").display()
+        ),
+    );
+    std::fs::write(&pipeline, text).unwrap();
+    let out = tmp.path().join("paced");
+    let mut run = Command::new(env!("CARGO_BIN_EXE_magpipe"))
+        .arg("run")
+        .arg(&pipeline)
+        .arg("--out")
+        .arg(&out)
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    std::thread::sleep(std::time::Duration::from_millis(2000));
+    let pid = stage_pid(&pipeline, "p2").expect("p2 is running");
+    // SAFETY: kill(2) on a process of this test's run.
+    unsafe { libc::kill(pid, libc::SIGKILL) };
+    std::thread::sleep(std::time::Duration::from_millis(4000));
+    let again = stage_pid(&pipeline, "p2").expect("p2 was restarted");
+    assert_ne!(again, pid);
+    unsafe { libc::kill(run.id() as libc::pid_t, libc::SIGINT) };
+    let stderr = {
+        use std::io::Read;
+        let mut s = String::new();
+        run.stderr.take().unwrap().read_to_string(&mut s).unwrap();
+        s
+    };
+    let status = run.wait().unwrap();
+    assert!(status.success(), "{stderr}");
+    assert!(stderr.contains("killed by signal 9") || stderr.contains("signal 9"), "the crash is reported: {stderr}");
+    let (raw, p3) = (recorded(&out.join("raw")), recorded(&out.join("p3")));
+    // At 100× the recorded 100 Hz, frames were in flight when p2 died.
+    assert!(raw.len() > 20_000, "{}", raw.len());
+    assert!(stderr.contains("replayed"), "the upstream stage replayed to the restarted p2: {stderr}");
+    assert_eq!(p3.len(), raw.len(), "downstream of the killed stage: lost or duplicated frames\n{stderr}");
+    assert!(p3.iter().enumerate().all(|(i, f)| f.seq == i as u64), "p3 is not 0..n in order");
+}

@@ -19,6 +19,7 @@
 //! inputs = ["raw"]
 //! outputs = ["p1"]
 //! on_panic = "skip"               # or "stop" (default)
+//! restart = "never"               # default { on_failure = { max_restarts = 3 } }
 //! ```
 //!
 //! Relative paths in `params` and `command` are relative to the pipeline file.
@@ -75,6 +76,24 @@ pub struct StageSpec {
     pub params: toml::Table,
     #[serde(default)]
     pub on_panic: PanicPolicy,
+    /// What the launcher does when the stage's process fails.
+    #[serde(default)]
+    pub restart: RestartPolicy,
+}
+
+/// `restart = "never"`, or `restart = { on_failure = N }` (at most N
+/// restarts); the default is 3 restarts.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum RestartPolicy {
+    Never,
+    OnFailure { max_restarts: u32 },
+}
+
+impl Default for RestartPolicy {
+    fn default() -> Self {
+        RestartPolicy::OnFailure { max_restarts: 3 }
+    }
 }
 
 /// What a stage kind accepts, for checking a pipeline before it runs.

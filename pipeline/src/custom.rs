@@ -64,7 +64,7 @@ where
         file.stage(&args.stage).ok_or_else(|| format!("{}: no stage `{}`", args.pipeline.display(), args.stage))?;
     let input = spec.inputs.first().ok_or_else(|| format!("stage `{}` needs one input", args.stage))?;
     let mut filter = make(spec)?;
-    let shm = ShmStreams::new(ShmOptions::new(&args.run_id))?;
+    let shm = ShmStreams::for_stage(ShmOptions::new(&args.run_id))?;
     let mut rx = shm.receiver::<RawFrame>(&link_name(input.get_ref(), &args.stage))?;
     let mut outs = spec
         .outputs

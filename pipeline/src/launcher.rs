@@ -10,9 +10,10 @@
 
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, ExitStatus};
+
 use std::time::{Duration, Instant};
 
-use crate::config::Pipeline;
+use crate::config::{Pipeline, RestartPolicy};
 
 #[derive(Debug, thiserror::Error)]
 pub enum LaunchError {
@@ -86,60 +87,83 @@ pub fn resolve_command(pipeline: &Path, exe: &Path, program: &Path) -> PathBuf {
     if beside.is_file() { beside } else { program.to_path_buf() }
 }
 
+/// One supervised process: how to start it, and how often it was restarted.
+struct Proc {
+    name: String,
+    program: PathBuf,
+    args: Vec<std::ffi::OsString>,
+    restart: RestartPolicy,
+    restarts: u32,
+    child: Child,
+    /// Final exit status, once it will not be restarted.
+    exit: Option<String>,
+}
+
+/// Set for a restarted stage process: it cleans up after its dead predecessor.
+pub const RESTART_ENV: &str = "MAGPIPE_RESTARTED";
+
+fn start(name: &str, program: &Path, args: &[std::ffi::OsString], restart: u32) -> Result<Child, LaunchError> {
+    let mut cmd = Command::new(program);
+    cmd.args(args);
+    if restart > 0 {
+        cmd.env(RESTART_ENV, restart.to_string());
+    }
+    // Own process group: a terminal's Ctrl-C reaches the launcher only (see `shutdown`).
+    #[cfg(unix)]
+    std::os::unix::process::CommandExt::process_group(&mut cmd, 0);
+    let child = cmd.spawn().map_err(|source| LaunchError::Spawn {
+        stage: name.into(),
+        program: program.display().to_string(),
+        source,
+    })?;
+    tracing::info!(stage = %name, pid = child.id(), "started");
+    Ok(child)
+}
+
 /// Runs `pipeline` to completion.
 pub fn run(pipeline: &Pipeline, launch: &Launch) -> Result<RunReport, LaunchError> {
     check_run_dir(&launch.run_dir)?;
-    let start = Instant::now();
-    let common = |cmd: &mut Command| {
-        cmd.arg("--pipeline")
-            .arg(&pipeline.path)
-            .arg("--run-id")
-            .arg(&launch.run_id)
-            .arg("--run-dir")
-            .arg(&launch.run_dir);
-    };
+    let began = Instant::now();
     crate::shutdown::install();
-    let mut children: Vec<(String, Child)> = Vec::new();
-    let mut spawn = |name: String, mut cmd: Command| -> Result<(), LaunchError> {
-        // Own process group: a terminal's Ctrl-C reaches the launcher only (see `shutdown`).
-        #[cfg(unix)]
-        std::os::unix::process::CommandExt::process_group(&mut cmd, 0);
-        let program = format!("{:?}", cmd.get_program());
-        let child = cmd.spawn().map_err(|source| LaunchError::Spawn { stage: name.clone(), program, source })?;
-        tracing::info!(stage = %name, pid = child.id(), "started");
-        children.push((name, child));
+    let common: Vec<std::ffi::OsString> = vec![
+        "--pipeline".into(),
+        pipeline.path.clone().into(),
+        "--run-id".into(),
+        launch.run_id.clone().into(),
+        "--run-dir".into(),
+        launch.run_dir.clone().into(),
+    ];
+    let mut procs: Vec<Proc> = Vec::new();
+    let mut add = |name: String,
+                   program: PathBuf,
+                   mut args: Vec<std::ffi::OsString>,
+                   restart: RestartPolicy|
+     -> Result<(), LaunchError> {
+        args.extend(common.iter().cloned());
+        let child = start(&name, &program, &args, 0)?;
+        procs.push(Proc { name, program, args, restart, restarts: 0, child, exit: None });
         Ok(())
     };
     for stream in pipeline.file.pipeline.record.iter().map(|r| r.get_ref()) {
-        let mut cmd = Command::new(&launch.exe);
-        cmd.arg("stage").arg("--record").arg(stream);
-        common(&mut cmd);
-        spawn(crate::config::recorder_name(stream), cmd)?;
+        let args = vec!["stage".into(), "--record".into(), stream.into()];
+        add(crate::config::recorder_name(stream), launch.exe.clone(), args, RestartPolicy::default())?;
     }
     for s in &pipeline.file.stages {
-        let mut cmd = match &s.command {
-            Some(program) => Command::new(resolve_command(&pipeline.path, &launch.exe, program)),
-            None => {
-                let mut c = Command::new(&launch.exe);
-                c.arg("stage");
-                c
-            }
+        let (program, mut args): (PathBuf, Vec<std::ffi::OsString>) = match &s.command {
+            Some(program) => (resolve_command(&pipeline.path, &launch.exe, program), Vec::new()),
+            None => (launch.exe.clone(), vec!["stage".into()]),
         };
-        cmd.arg("--stage").arg(s.name.get_ref());
-        common(&mut cmd);
-        spawn(s.name.get_ref().clone(), cmd)?;
+        args.extend(["--stage".into(), s.name.get_ref().into()]);
+        add(s.name.get_ref().clone(), program, args, s.restart)?;
     }
     let sources: Vec<String> =
         pipeline.file.stages.iter().filter(|s| s.inputs.is_empty()).map(|s| s.name.get_ref().clone()).collect();
-    let result = wait_all(&mut children, &sources, &launch.run_dir);
-    let exits = children
-        .iter_mut()
-        .map(|(n, c)| (n.clone(), c.try_wait().ok().flatten().map(status_text).unwrap_or_else(|| "stopped".into())))
-        .collect();
+    let result = supervise(&mut procs, &sources, &launch.run_dir);
+    let exits = procs.iter().map(|p| (p.name.clone(), p.exit.clone().unwrap_or_else(|| "stopped".into()))).collect();
     result.map(|()| RunReport {
         run_id: launch.run_id.clone(),
         run_dir: launch.run_dir.clone(),
-        elapsed: start.elapsed(),
+        elapsed: began.elapsed(),
         exits,
     })
 }
@@ -147,55 +171,65 @@ pub fn run(pipeline: &Pipeline, launch: &Launch) -> Result<RunReport, LaunchErro
 /// Time the stages get to drain after a shutdown request before they are killed.
 const SHUTDOWN_GRACE: Duration = Duration::from_secs(10);
 
-fn wait_all(children: &mut [(String, Child)], sources: &[String], run_dir: &Path) -> Result<(), LaunchError> {
-    let mut done = vec![false; children.len()];
+fn kill_all(procs: &mut [Proc]) {
+    for p in procs.iter_mut().filter(|p| p.exit.is_none()) {
+        let _ = p.child.kill();
+        let _ = p.child.wait();
+        p.exit = Some("killed by the launcher".into());
+    }
+}
+
+/// Waits for every process; restarts a failed one per its policy (its peers
+/// replay what it had not passed on, see `transport::shm`), stops the run
+/// when one fails for good, and drains it on SIGINT/SIGTERM.
+fn supervise(procs: &mut [Proc], sources: &[String], run_dir: &Path) -> Result<(), LaunchError> {
     let mut stopping: Option<Instant> = None;
-    while done.iter().any(|d| !d) {
+    while procs.iter().any(|p| p.exit.is_none()) {
         if stopping.is_none() && crate::shutdown::requested() {
             tracing::info!("shutdown requested: stopping the sources, the rest drains");
-            for (name, child) in children.iter().filter(|(n, _)| sources.contains(n)) {
-                tracing::info!(stage = %name, "stopping");
-                crate::shutdown::terminate(child.id());
+            for p in procs.iter().filter(|p| sources.contains(&p.name) && p.exit.is_none()) {
+                crate::shutdown::terminate(p.child.id());
             }
             stopping = Some(Instant::now());
         }
         if stopping.is_some_and(|t| t.elapsed() > SHUTDOWN_GRACE) {
-            let stuck: Vec<String> =
-                children.iter().zip(&done).filter(|(_, d)| !**d).map(|((n, _), _)| n.clone()).collect();
+            let stuck: Vec<String> = procs.iter().filter(|p| p.exit.is_none()).map(|p| p.name.clone()).collect();
             tracing::error!(
                 ?stuck,
                 "stages did not finish within {SHUTDOWN_GRACE:?} of the shutdown request; killing them"
             );
-            for (_, c) in children.iter_mut() {
-                let _ = c.kill();
-                let _ = c.wait();
-            }
+            kill_all(procs);
             return Err(LaunchError::StageFailed {
                 stage: stuck.join(", "),
                 status: "killed after the shutdown grace period".into(),
                 run_dir: run_dir.to_path_buf(),
             });
         }
-        for (i, (name, child)) in children.iter_mut().enumerate() {
-            if done[i] {
+        for i in 0..procs.len() {
+            let p = &mut procs[i];
+            if p.exit.is_some() {
                 continue;
             }
-            if let Ok(Some(status)) = child.try_wait() {
-                done[i] = true;
-                if !status.success() {
-                    let failed = LaunchError::StageFailed {
-                        stage: name.clone(),
-                        status: status_text(status),
-                        run_dir: run_dir.to_path_buf(),
-                    };
-                    for (_, other) in children.iter_mut() {
-                        let _ = other.kill();
-                        let _ = other.wait();
-                    }
-                    return Err(failed);
-                }
-                tracing::info!(stage = %name, "finished");
+            let Ok(Some(status)) = p.child.try_wait() else { continue };
+            let text = status_text(status);
+            if status.success() {
+                tracing::info!(stage = %p.name, "finished");
+                p.exit = Some(text);
+                continue;
             }
+            let may_restart =
+                matches!(p.restart, RestartPolicy::OnFailure { max_restarts } if p.restarts < max_restarts);
+            if may_restart && stopping.is_none() {
+                p.restarts += 1;
+                tracing::warn!(stage = %p.name, status = %text, restart = p.restarts, "stage failed; restarting it");
+                p.child = start(&p.name, &p.program, &p.args, p.restarts)?;
+                continue;
+            }
+            tracing::error!(stage = %p.name, status = %text, restarts = p.restarts, "stage failed");
+            p.exit = Some(text.clone());
+            let stage = p.name.clone();
+            kill_all(procs);
+            return Err(LaunchError::StageFailed { stage, status: text, run_dir: run_dir.to_path_buf() });
         }
         std::thread::sleep(Duration::from_millis(20));
     }

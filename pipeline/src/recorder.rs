@@ -25,6 +25,8 @@ pub struct PartRecorder<R: Record> {
     next_part: u32,
     pub rows: u64,
     pub parts: Vec<PathBuf>,
+    /// `seq` of the last frame in the parts already there (a restart).
+    pub last_seq: Option<u64>,
     _r: PhantomData<R>,
 }
 
@@ -38,16 +40,28 @@ impl<R: Record> PartRecorder<R> {
     pub fn new(stage: &str, dir: &Path, meta: FileMeta, part_rows: u64) -> Result<Self, StageError> {
         std::fs::create_dir_all(dir).map_err(|e| failed(stage, format!("{}: {e}", dir.display())))?;
         clean_partials(dir).map_err(|e| failed(stage, e))?;
-        let next_part = existing_parts(dir).len() as u32;
+        let existing = existing_parts(dir);
+        let last_seq = match existing.last() {
+            Some(p) => magpipe_schemas::io::parquet::read_parquet::<R>(p)
+                .map_err(|e| failed(stage, e))?
+                .0
+                .last()
+                .map(|f| f.seq()),
+            None => None,
+        };
+        if let Some(seq) = last_seq {
+            tracing::info!(stage, parts = existing.len(), last_seq = seq, "continuing a recording after a restart");
+        }
         Ok(Self {
             stage: stage.into(),
             dir: dir.into(),
             meta,
             part_rows: part_rows.max(1),
             open: None,
-            next_part,
+            next_part: existing.len() as u32,
             rows: 0,
             parts: Vec::new(),
+            last_seq,
             _r: PhantomData,
         })
     }

@@ -70,6 +70,9 @@ pub struct StageStats {
     pub idle_waits: u64,
     /// Frames dropped because the stage panicked on them (policy `skip`).
     pub skipped: Vec<u64>,
+    /// Frames dropped because their `seq` was not newer than the last one
+    /// delivered: a replay after a restart, or a duplicate from the source.
+    pub replayed: u64,
     pub input_seq: SeqReport,
     pub elapsed: Duration,
 }
@@ -83,6 +86,9 @@ pub struct RunOptions {
     pub consumers: Vec<usize>,
     pub connect_timeout: Duration,
     pub receive_timeout: Duration,
+    /// Deliver only frames with `seq` above this (a restarted recorder
+    /// continues after what its parts already hold).
+    pub resume_after: Option<u64>,
 }
 
 impl RunOptions {
@@ -93,6 +99,7 @@ impl RunOptions {
             consumers: Vec::new(),
             connect_timeout: Duration::from_secs(30),
             receive_timeout: Duration::from_millis(500),
+            resume_after: None,
         }
     }
 }
@@ -156,10 +163,21 @@ fn drive<T: Copy + HasSeq>(
     mut on_batch: impl FnMut(&[T], &mut StageStats) -> Result<(), StageError>,
 ) -> Result<(), StageError> {
     let mut seq = SeqTracker::new();
+    let mut last = opts.resume_after;
     let mut failure = None;
     loop {
         let got = input.receive(opts.receive_timeout, &mut |batch| {
             if failure.is_some() {
+                return;
+            }
+            // Frames within a batch increase, so what was already delivered is a prefix.
+            let fresh = batch.iter().position(|f| last.is_none_or(|l| f.seq() > l)).unwrap_or(batch.len());
+            if fresh > 0 {
+                stats.replayed += fresh as u64;
+                tracing::warn!(stage = %opts.name, frames = fresh, "dropped frames whose seq was already delivered (a replay after a restart, or duplicates)");
+            }
+            let batch = &batch[fresh..];
+            if batch.is_empty() {
                 return;
             }
             stats.batches_in += 1;
@@ -170,6 +188,7 @@ fn drive<T: Copy + HasSeq>(
                     e => tracing::warn!(stage = %opts.name, event = ?e, "input seq discontinuity"),
                 }
             }
+            last = batch.last().map(|f| f.seq());
             if let Err(e) = on_batch(batch, stats) {
                 failure = Some(e);
             }

@@ -26,7 +26,8 @@ impl Shm {
         static RUN: AtomicU64 = AtomicU64::new(0);
         // A run id per test: tests run in parallel and must not share services.
         let id = format!("t{}x{}", std::process::id(), RUN.fetch_add(1, Ordering::Relaxed));
-        Self(ShmOptions { consumer_timeout, ..ShmOptions::new(&id) })
+        // No replay: a consumer that stops reading is an error these tests can see.
+        Self(ShmOptions { consumer_timeout, replay_batches: 0, ..ShmOptions::new(&id) })
     }
 }
 

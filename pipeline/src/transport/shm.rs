@@ -52,6 +52,11 @@ pub struct BatchHeader {
     pub _reserved: u32,
 }
 
+/// Events a consumer sends back to its producer on the link's `ack` service.
+const ACK: EventId = EventId::new(1);
+/// "I am new (a restart): send me what you still hold."
+const REPLAY: EventId = EventId::new(2);
+
 impl BatchHeader {
     pub const DATA: u32 = 0;
     pub const END: u32 = 1;
@@ -73,6 +78,12 @@ pub struct ShmOptions {
     /// How long a receiver polls before it sleeps on the event (0: sleep at
     /// once, no CPU while idle; a few tens of µs buy low latency at high rates).
     pub spin: Duration,
+    /// Batches a sender keeps to replay to a restarted consumer (0: a
+    /// consumer that stops reading is an error). More than the consumer's
+    /// buffer plus what it holds, so nothing it had not passed on is lost.
+    pub replay_batches: usize,
+    /// How long a sender waits for a dead consumer to come back.
+    pub restart_wait: Duration,
 }
 
 impl ShmOptions {
@@ -83,6 +94,8 @@ impl ShmOptions {
             buffer_batches: 16,
             consumer_timeout: Duration::from_secs(2),
             spin: Duration::ZERO,
+            replay_batches: 32,
+            restart_wait: Duration::from_secs(60),
         }
     }
 }
@@ -93,6 +106,7 @@ type EventFactory = iceoryx2::service::port_factory::event::PortFactory<ipc::Ser
 /// A node of one run, from which stream endpoints are made.
 pub struct ShmStreams {
     node: Node<ipc::Service>,
+    config: Config,
     opts: ShmOptions,
 }
 
@@ -115,16 +129,34 @@ impl ShmStreams {
         config.global.node.cleanup_dead_nodes_on_creation = false;
         config.global.node.cleanup_dead_nodes_on_destruction = false;
         let node = NodeBuilder::new().config(&config).create::<ipc::Service>().map_err(|e| shm_err("node")(&e))?;
-        Ok(Self { node, opts })
+        Ok(Self { node, config, opts })
     }
 
     pub fn options(&self) -> &ShmOptions {
         &self.opts
     }
 
-    /// Removes what crashed processes of this run left behind.
+    /// Removes what crashed processes of this run left behind (the ports of
+    /// a killed stage, so its restart can take its place).
     pub fn cleanup_dead_nodes(&self) {
-        let _ = self.node.try_cleanup_dead_nodes();
+        let state = self.node.try_cleanup_dead_nodes();
+        if state.cleanups > 0 || state.failed_cleanups > 0 {
+            tracing::info!(
+                cleaned = state.cleanups,
+                failed = state.failed_cleanups,
+                "removed the resources of dead stage processes"
+            );
+        }
+    }
+
+    /// A node for a stage process; a restarted one first cleans up after
+    /// its dead predecessor.
+    pub fn for_stage(opts: ShmOptions) -> Result<Self, TransportError> {
+        let s = Self::new(opts)?;
+        if std::env::var_os(crate::launcher::RESTART_ENV).is_some() {
+            s.cleanup_dead_nodes();
+        }
+        Ok(s)
     }
 
     fn services<T: Debug + ZeroCopySend + Copy + 'static>(
@@ -196,7 +228,19 @@ impl ShmStreams {
             .map_err(|e| err(&e))?;
         let notifier = event.notifier_builder().create().map_err(|e| err(&e))?;
         let acks = self.ack_service(stream)?.listener_builder().create().map_err(|e| err(&e))?;
-        Ok(ShmSender { publisher, notifier, acks, pubsub, stream: stream.into(), max_batch: self.opts.max_batch })
+        Ok(ShmSender {
+            publisher,
+            notifier,
+            acks,
+            pubsub,
+            stream: stream.into(),
+            max_batch: self.opts.max_batch,
+            config: self.config.clone(),
+            retained: std::collections::VecDeque::new(),
+            retain: self.opts.replay_batches,
+            restart_wait: self.opts.restart_wait,
+            replay_requested: false,
+        })
     }
 
     pub fn receiver<T: Debug + ZeroCopySend + Copy + 'static>(
@@ -208,6 +252,10 @@ impl ShmStreams {
         let subscriber = pubsub.subscriber_builder().create().map_err(|e| err(&e))?;
         let listener = event.listener_builder().create().map_err(|e| err(&e))?;
         let ack = self.ack_service(stream)?.notifier_builder().create().map_err(|e| err(&e))?;
+        if std::env::var_os(crate::launcher::RESTART_ENV).is_some() {
+            // A restarted consumer: what its predecessor held in its queue is gone.
+            ack.notify_with_custom_event_id(REPLAY).map_err(|e| err(&e))?;
+        }
         Ok(ShmReceiver { subscriber, listener, ack, stream: stream.into(), ended: false, spin: self.opts.spin })
     }
 }
@@ -220,12 +268,19 @@ pub struct ShmSender<T: Debug + ZeroCopySend + 'static> {
     pubsub: PubSub<T>,
     stream: String,
     max_batch: usize,
+    config: Config,
+    /// The last batches sent, for a restarted consumer.
+    retained: std::collections::VecDeque<Vec<T>>,
+    retain: usize,
+    restart_wait: Duration,
+    /// A restarted consumer asked for a replay (seen while connecting).
+    replay_requested: bool,
 }
 
 impl<T: Debug + ZeroCopySend + Copy + HasSeq + 'static> ShmSender<T> {
     /// Waits until `n` consumers are connected, then connects to them, so the
     /// first batch is not lost (see the module documentation).
-    fn wait_for_consumers(&self, n: usize, timeout: Duration) -> Result<(), TransportError> {
+    fn wait_for_consumers(&mut self, n: usize, timeout: Duration) -> Result<(), TransportError> {
         let start = Instant::now();
         while self.pubsub.dynamic_config().number_of_subscribers() < n {
             if start.elapsed() > timeout {
@@ -241,13 +296,23 @@ impl<T: Debug + ZeroCopySend + Copy + HasSeq + 'static> ShmSender<T> {
                 Ok(_) | Err(TransportError::ConsumerGone { .. }) => {}
                 Err(e) => return Err(e),
             }
-            let mut acked = false;
-            self.acks.timed_wait(|_| acked = true, Duration::from_millis(20)).map_err(|e| shm_err(&self.stream)(&e))?;
+            let (mut acked, mut replay) = (false, false);
+            self.acks
+                .timed_wait(
+                    |e| {
+                        acked |= e.id == ACK;
+                        replay |= e.id == REPLAY;
+                    },
+                    Duration::from_millis(20),
+                )
+                .map_err(|e| shm_err(&self.stream)(&e))?;
             if acked {
                 // Swallow the acks of earlier probes.
-                let _ = self.acks.try_wait(|_| {});
+                let _ = self.acks.try_wait(|e| replay |= e.id == REPLAY);
+                self.replay_requested |= replay;
                 return Ok(());
             }
+            self.replay_requested |= replay;
             if start.elapsed() > timeout {
                 return Err(TransportError::NoConsumer { stream: self.stream.clone(), waited: timeout });
             }
@@ -277,14 +342,81 @@ impl<T: Debug + ZeroCopySend + Copy + HasSeq + 'static> FrameSender<T> for ShmSe
     }
 
     fn send(&mut self, frames: &[T]) -> Result<(), TransportError> {
+        self.serve_replay_request()?;
         for chunk in frames.chunks(self.max_batch) {
-            self.publish(chunk, BatchHeader::DATA)?;
+            self.publish_or_recover(chunk, BatchHeader::DATA)?;
+            if self.retain > 0 {
+                if self.retained.len() == self.retain {
+                    self.retained.pop_front();
+                }
+                self.retained.push_back(chunk.to_vec());
+            }
         }
         Ok(())
     }
 
     fn end(&mut self) -> Result<(), TransportError> {
-        self.publish(&[], BatchHeader::END).map(|_| ())
+        self.serve_replay_request()?;
+        self.publish_or_recover(&[], BatchHeader::END)
+    }
+}
+
+impl<T: Debug + ZeroCopySend + Copy + HasSeq + 'static> ShmSender<T> {
+    /// A restarted consumer asked for what this sender still holds: make
+    /// sure it is attached, then replay.
+    fn serve_replay_request(&mut self) -> Result<(), TransportError> {
+        if self.retain == 0 {
+            return Ok(());
+        }
+        let mut replay = self.replay_requested;
+        self.acks.try_wait(|e| replay |= e.id == REPLAY).map_err(|e| shm_err(&self.stream)(&e))?;
+        self.replay_requested = false;
+        if replay {
+            tracing::warn!(stream = %self.stream, "a restarted consumer connected; replaying {} batches", self.retained.len());
+            self.wait_for_consumers(1, self.restart_wait)?;
+            self.replay()?;
+        }
+        Ok(())
+    }
+
+    fn replay(&mut self) -> Result<(), TransportError> {
+        for i in 0..self.retained.len() {
+            let batch = std::mem::take(&mut self.retained[i]);
+            let sent = self.publish(&batch, BatchHeader::DATA);
+            self.retained[i] = batch;
+            sent?;
+        }
+        tracing::info!(stream = %self.stream, "replayed {} batches", self.retained.len());
+        Ok(())
+    }
+
+    fn publish_or_recover(&mut self, frames: &[T], kind: u32) -> Result<(), TransportError> {
+        loop {
+            match self.publish(frames, kind) {
+                Ok(_) => return Ok(()),
+                Err(TransportError::ConsumerGone { .. }) if self.retain > 0 => self.recover(frames)?,
+                Err(e) => return Err(e),
+            }
+        }
+    }
+
+    /// The consumer stopped reading: clean up after it if it died, wait for
+    /// it (or its restart) to connect, then replay the retained batches; the
+    /// consumer drops what it already had by `seq`.
+    fn recover(&mut self, pending: &[T]) -> Result<(), TransportError> {
+        tracing::warn!(stream = %self.stream, "consumer not reading; waiting for it or its restart, then replaying {} batches", self.retained.len());
+        let _ = Node::<ipc::Service>::list(&self.config, |state| {
+            if let NodeState::Dead(dead) = state {
+                let _ = dead.try_remove_stale_resources();
+            }
+            CallbackProgression::Continue
+        });
+        self.wait_for_consumers(1, self.restart_wait).map_err(|_| TransportError::ConsumerGone {
+            stream: self.stream.clone(),
+            first_seq: pending.first().map(HasSeq::seq).unwrap_or(0),
+            frames: pending.len(),
+        })?;
+        self.replay()
     }
 }
 
@@ -349,7 +481,7 @@ impl<T: Debug + ZeroCopySend + Copy + 'static> ShmReceiver<T> {
             match sample.user_header().kind {
                 BatchHeader::END => self.ended = true,
                 BatchHeader::HELLO => {
-                    self.ack.notify().map_err(|e| shm_err(&self.stream)(&e))?;
+                    self.ack.notify_with_custom_event_id(ACK).map_err(|e| shm_err(&self.stream)(&e))?;
                 }
                 _ => {
                     n += sample.payload().len();
