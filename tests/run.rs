@@ -214,3 +214,30 @@ fn a_killed_middle_stage_is_restarted_and_nothing_is_lost_or_duplicated() {
     assert_eq!(p3.len(), raw.len(), "downstream of the killed stage: lost or duplicated frames\n{stderr}");
     assert!(p3.iter().enumerate().all(|(i, f)| f.seq == i as u64), "p3 is not 0..n in order");
 }
+
+#[test]
+fn shared_memory_left_by_a_killed_run_is_removed_by_the_next() {
+    // A pid that is surely gone: a child that has exited.
+    let mut gone = Command::new("true").spawn().unwrap();
+    let dead = gone.id();
+    gone.wait().unwrap();
+    let stale_shm = PathBuf::from(format!("/dev/shm/mp_{dead:x}pdead_test.segment"));
+    let stale_dir = PathBuf::from(format!("/tmp/iceoryx2/nodes/{dead}"));
+    std::fs::create_dir_all(&stale_dir).unwrap();
+    let stale_node = stale_dir.join(format!("mp_{dead:x}pdead_node.details"));
+    std::fs::write(&stale_shm, b"x").unwrap();
+    std::fs::write(&stale_node, b"x").unwrap();
+    let tmp = tempfile::tempdir().unwrap();
+    assert_ok(&magpipe_run(&repo("examples/pipelines/passthrough.toml"), &tmp.path().join("r")));
+    assert!(!stale_shm.exists() && !stale_node.exists(), "stale files survived");
+    // And a finished run leaves none of its own.
+    let manifest: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(tmp.path().join("r/manifest.json")).unwrap()).unwrap();
+    let run = manifest["run_id"].as_str().unwrap().to_string();
+    let leftovers: Vec<_> = std::fs::read_dir("/dev/shm")
+        .unwrap()
+        .flatten()
+        .filter(|e| e.file_name().to_string_lossy().starts_with(&format!("mp_{run}_")))
+        .collect();
+    assert!(leftovers.is_empty(), "{leftovers:?}");
+}

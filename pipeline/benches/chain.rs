@@ -189,7 +189,7 @@ type RawPort = iceoryx2::service::port_factory::publish_subscribe::PortFactory<i
 
 fn raw_service(run: &str) -> (Node<ipc::Service>, RawPort) {
     let mut config = Config::global_config().clone();
-    config.global.prefix = FileName::new(format!("mpraw_{run}_").as_bytes()).unwrap();
+    config.global.prefix = FileName::new(format!("mp_{run}raw_").as_bytes()).unwrap();
     let node = NodeBuilder::new().config(&config).create::<ipc::Service>().unwrap();
     let svc = node
         .service_builder(&"raw".try_into().unwrap())
@@ -291,16 +291,17 @@ fn main() {
         return;
     }
     set_log_level(LogLevel::Error);
-    let id = std::process::id();
+    // Run ids `<pid hex>p…`: `magpipe run` sweeps what a killed bench leaves.
+    let id = format!("{:x}p", std::process::id());
     let n = 2_000_000;
     println!(
         "RawFrame = {} bytes, batches of {BATCH}, {n} frames per throughput case",
         std::mem::size_of::<RawFrame>()
     );
-    let (chain5, _) = process_chain(&format!("b{id}a"), 5, n, BATCH, 0);
+    let (chain5, _) = process_chain(&format!("{id}a"), 5, n, BATCH, 0);
     let threads5 = thread_chain(5, n);
-    let (hop1, _) = process_chain(&format!("b{id}b"), 0, n, BATCH, 0);
-    let (raw1, _) = raw_iceoryx2(&format!("b{id}c"), n, BATCH, 0);
+    let (hop1, _) = process_chain(&format!("{id}b"), 0, n, BATCH, 0);
+    let (raw1, _) = raw_iceoryx2(&format!("{id}c"), n, BATCH, 0);
     let pipe1 = pipe(n);
     println!("{:<44} {:>14}", "case", "frames/s");
     println!("{:<44} {:>14.0}", "5 pass-through processes over iceoryx2", chain5);
@@ -317,10 +318,10 @@ fn main() {
 
     // Latency at a low rate: one frame per batch, a batch every 100 µs.
     let pct = |v: &mut Vec<f64>| (percentile(v, 0.5) / 1e3, percentile(v, 0.99) / 1e3);
-    let (_, mut raw) = raw_iceoryx2(&format!("b{id}r"), 20_000, 1, 100);
-    let (_, mut sleep1) = process_chain(&format!("b{id}d"), 0, 20_000, 1, 100);
-    let (_, mut spin1) = process_chain(&format!("b{id}fs"), 0, 20_000, 1, 100);
-    let (_, mut spin5) = process_chain(&format!("b{id}gs"), 5, 20_000, 1, 100);
+    let (_, mut raw) = raw_iceoryx2(&format!("{id}r"), 20_000, 1, 100);
+    let (_, mut sleep1) = process_chain(&format!("{id}d"), 0, 20_000, 1, 100);
+    let (_, mut spin1) = process_chain(&format!("{id}fs"), 0, 20_000, 1, 100);
+    let (_, mut spin5) = process_chain(&format!("{id}gs"), 5, 20_000, 1, 100);
     println!("latency of one hop, 1 frame every 100 µs:          p50 µs    p99 µs");
     for (name, v) in [
         ("raw iceoryx2, busy-poll", &mut raw),

@@ -46,10 +46,60 @@ pub struct RunReport {
     pub exits: Vec<(String, String)>,
 }
 
-/// A fresh run id: process id and clock, short enough for shared-memory names.
+/// A fresh run id, `<launcher pid, hex>p<clock, hex>`: short enough for
+/// shared-memory names, and it says whose files they are (see [`sweep_stale_shm`]).
 pub fn new_run_id() -> String {
     let nanos = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map(|d| d.as_nanos()).unwrap_or(0);
-    format!("{:x}{:x}", std::process::id(), nanos % (1 << 40))
+    format!("{:x}p{:x}", std::process::id(), nanos % (1 << 40))
+}
+
+/// Where iceoryx2 keeps its files (its defaults on Linux).
+const SHM_DIRS: [&str; 2] = ["/dev/shm", "/tmp/iceoryx2"];
+
+/// The run id in an iceoryx2 file name of ours (`mp_<run id>_…`).
+fn run_of(file_name: &str) -> Option<&str> {
+    file_name.strip_prefix("mp_")?.split('_').next()
+}
+
+fn launcher_alive(run_id: &str) -> bool {
+    let Some((pid, _)) = run_id.split_once('p') else { return true };
+    match u32::from_str_radix(pid, 16) {
+        Ok(pid) => Path::new(&format!("/proc/{pid}")).exists(),
+        Err(_) => true,
+    }
+}
+
+fn remove_matching(dir: &Path, pred: &dyn Fn(&str) -> bool) -> usize {
+    let mut n = 0;
+    for e in std::fs::read_dir(dir).into_iter().flatten().flatten() {
+        let path = e.path();
+        if path.is_dir() {
+            n += remove_matching(&path, pred);
+            let _ = std::fs::remove_dir(&path); // only succeeds once empty
+        } else if e.file_name().to_str().is_some_and(pred) && std::fs::remove_file(&path).is_ok() {
+            n += 1;
+        }
+    }
+    n
+}
+
+/// Removes the shared-memory files of runs whose launcher is gone (a run
+/// killed with kill -9 leaves them behind). Called before every run.
+pub fn sweep_stale_shm() -> usize {
+    let stale = |name: &str| run_of(name).is_some_and(|run| !launcher_alive(run));
+    let n: usize = SHM_DIRS.iter().map(|d| remove_matching(Path::new(d), &stale)).sum();
+    if n > 0 {
+        tracing::info!(files = n, "removed shared-memory files left by dead runs");
+    }
+    n
+}
+
+/// Removes the shared-memory files of one finished run.
+pub fn remove_run_shm(run_id: &str) {
+    let mine = |name: &str| run_of(name) == Some(run_id);
+    for d in SHM_DIRS {
+        remove_matching(Path::new(d), &mine);
+    }
 }
 
 /// Fails early, before any process starts, if `dir` cannot hold recordings.
@@ -123,6 +173,7 @@ fn start(name: &str, program: &Path, args: &[std::ffi::OsString], restart: u32) 
 /// Runs `pipeline` to completion.
 pub fn run(pipeline: &Pipeline, launch: &Launch) -> Result<RunReport, LaunchError> {
     check_run_dir(&launch.run_dir)?;
+    sweep_stale_shm();
     let began = Instant::now();
     crate::shutdown::install();
     let common: Vec<std::ffi::OsString> = vec![
@@ -159,6 +210,7 @@ pub fn run(pipeline: &Pipeline, launch: &Launch) -> Result<RunReport, LaunchErro
     let sources: Vec<String> =
         pipeline.file.stages.iter().filter(|s| s.inputs.is_empty()).map(|s| s.name.get_ref().clone()).collect();
     let result = supervise(&mut procs, &sources, &launch.run_dir);
+    remove_run_shm(&launch.run_id);
     let exits = procs.iter().map(|p| (p.name.clone(), p.exit.clone().unwrap_or_else(|| "stopped".into()))).collect();
     result.map(|()| RunReport {
         run_id: launch.run_id.clone(),

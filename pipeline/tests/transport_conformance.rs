@@ -25,7 +25,8 @@ impl Shm {
     fn new(consumer_timeout: Duration) -> Self {
         static RUN: AtomicU64 = AtomicU64::new(0);
         // A run id per test: tests run in parallel and must not share services.
-        let id = format!("t{}x{}", std::process::id(), RUN.fetch_add(1, Ordering::Relaxed));
+        // `<pid hex>p…`, so a later run's sweep removes what a killed test left.
+        let id = format!("{:x}pt{}", std::process::id(), RUN.fetch_add(1, Ordering::Relaxed));
         // No replay: a consumer that stops reading is an error these tests can see.
         Self(ShmOptions { consumer_timeout, replay_batches: 0, ..ShmOptions::new(&id) })
     }
