@@ -109,7 +109,14 @@ fn main() -> Result<()> {
         Command::Convert { input, output, instrument_id } => convert(&input, &output, &instrument_id),
         Command::Run { pipeline, out } => run(&pipeline, out),
         Command::Stage { pipeline, stage, record, run_id, run_dir } => {
-            stages::stage_main(&pipeline, stage.as_deref(), record.as_deref(), &run_id, &run_dir)
+            let r = stages::stage_main(&pipeline, stage.as_deref(), record.as_deref(), &run_id, &run_dir);
+            if let Err(e) = &r
+                && let Some(magpipe_pipeline::stage::StageError::Panicked { .. }) = e.downcast_ref()
+            {
+                eprintln!("Error: {e}");
+                std::process::exit(magpipe_pipeline::launcher::EXIT_PANICKED);
+            }
+            r
         }
     }
 }

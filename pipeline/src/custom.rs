@@ -76,7 +76,14 @@ where
     let mut opts = RunOptions::new(&args.stage);
     opts.panic_policy = spec.on_panic;
     opts.consumers = spec.outputs.iter().map(|o| file.consumers(o.get_ref())).collect();
-    let stats: StageStats = run_filter(&opts, &mut filter, &mut rx, &mut refs)?;
+    let stats: StageStats = match run_filter(&opts, &mut filter, &mut rx, &mut refs) {
+        Ok(s) => s,
+        Err(e @ crate::stage::StageError::Panicked { .. }) => {
+            eprintln!("Error: {e}");
+            std::process::exit(crate::launcher::EXIT_PANICKED);
+        }
+        Err(e) => return Err(e.into()),
+    };
     tracing::info!(stage = %args.stage, frames_in = stats.frames_in, frames_out = stats.frames_out, seq = %stats.input_seq, "stage done");
     Ok(())
 }

@@ -149,6 +149,10 @@ struct Proc {
     exit: Option<String>,
 }
 
+/// Exit status of a stage that panicked on a frame (policy `stop`): it is
+/// not restarted, since it would panic on the same frame again.
+pub const EXIT_PANICKED: i32 = 70;
+
 /// Set for a restarted stage process: it cleans up after its dead predecessor.
 pub const RESTART_ENV: &str = "MAGPIPE_RESTARTED";
 

@@ -155,6 +155,9 @@ pub fn run_source<S: Source>(
     Ok(stats)
 }
 
+/// How often a running stage logs its counters.
+const REPORT_EVERY: Duration = Duration::from_secs(10);
+
 /// Receives until end of stream, handing each batch to `on_batch`.
 fn drive<T: Copy + HasSeq>(
     opts: &RunOptions,
@@ -163,6 +166,7 @@ fn drive<T: Copy + HasSeq>(
     mut on_batch: impl FnMut(&[T], &mut StageStats) -> Result<(), StageError>,
 ) -> Result<(), StageError> {
     let mut seq = SeqTracker::new();
+    let mut last_report = Instant::now();
     let mut last = opts.resume_after;
     let mut failure = None;
     loop {
@@ -200,6 +204,10 @@ fn drive<T: Copy + HasSeq>(
             Received::End => break,
             Received::Idle => stats.idle_waits += 1,
             Received::Frames(_) => {}
+        }
+        if last_report.elapsed() >= REPORT_EVERY {
+            last_report = Instant::now();
+            tracing::info!(stage = %opts.name, frames_in = stats.frames_in, batches_in = stats.batches_in, idle_waits = stats.idle_waits, replayed = stats.replayed, seq = %seq.report(), "progress");
         }
     }
     stats.input_seq = seq.report();
