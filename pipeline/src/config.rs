@@ -409,6 +409,15 @@ outputs = ["b"]
     }
 
     #[test]
+    fn restart_policies_parse() {
+        let text = GOOD.replace("name = \"a\"\n", "name = \"a\"\nrestart = \"never\"\n").replace("name = \"b\"\n", "name = \"b\"\nrestart = { on_failure = { max_restarts = 7 } }\n");
+        let p = Pipeline::parse(Path::new("p.toml"), &text, KINDS).unwrap();
+        assert_eq!(p.stage("a").unwrap().restart, RestartPolicy::Never);
+        assert_eq!(p.stage("b").unwrap().restart, RestartPolicy::OnFailure { max_restarts: 7 });
+        assert_eq!(p.stage("source").unwrap().restart, RestartPolicy::OnFailure { max_restarts: 3 });
+    }
+
+    #[test]
     fn errors_name_the_line() {
         let (line, m) =
             err(&GOOD.replace("kind = \"passthrough\"\ninputs = [\"a\"]", "kind = \"passthru\"\ninputs = [\"a\"]"));
