@@ -255,7 +255,14 @@ pub fn stage_main(
             .with("stream", stream)
             .with("pipeline", &p.file.pipeline.name)
             .with("run_id", run_id);
-        let mut rec = PartRecorder::<RawFrame>::new(&name, &run_dir.join(stream), meta, p.file.pipeline.part_rows)?;
+        let part_time = std::time::Duration::from_secs_f64(p.file.pipeline.part_seconds);
+        let mut rec = PartRecorder::<RawFrame>::new(
+            &name,
+            &run_dir.join(stream),
+            meta,
+            *p.file.pipeline.part_rows.get_ref(),
+            part_time,
+        )?;
         let mut rx = shm.receiver::<RawFrame>(&link_name(stream, &name))?;
         let opts = RunOptions { resume_after: rec.last_seq, ..RunOptions::new(&name) };
         let stats = run_sink(&opts, &mut rec, &mut rx)?;

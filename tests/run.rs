@@ -157,9 +157,10 @@ fn sigint_stops_the_run_cleanly_with_every_recording_readable() {
     assert!(out.join("manifest.json").is_file());
 }
 
-/// The pid of the stage process `stage` of the run of `pipeline`.
-fn stage_pid(pipeline: &Path, stage: &str) -> Option<i32> {
-    let want = ["--stage", stage, "--pipeline", &pipeline.display().to_string()].join("\0");
+/// The pid of the process started with `flag NAME` (`--stage p2`,
+/// `--record p3`) in the run of `pipeline`.
+fn process_pid(pipeline: &Path, flag: &str, name: &str) -> Option<i32> {
+    let want = [flag, name, "--pipeline", &pipeline.display().to_string()].join("\0");
     std::fs::read_dir("/proc").ok()?.flatten().find_map(|e| {
         let pid: i32 = e.file_name().to_str()?.parse().ok()?;
         let cmd = std::fs::read(e.path().join("cmdline")).ok()?;
@@ -169,6 +170,18 @@ fn stage_pid(pipeline: &Path, stage: &str) -> Option<i32> {
 
 #[test]
 fn a_killed_middle_stage_is_restarted_and_nothing_is_lost_or_duplicated() {
+    kill_and_check("--stage", "p2");
+}
+
+#[test]
+fn a_killed_recorder_is_restarted_and_its_recording_is_complete() {
+    kill_and_check("--record", "p3");
+}
+
+/// Runs the passthrough chain paced at 100× the recorded rate, with parts of
+/// 5000 rows, kills one process with SIGKILL mid-run, stops the run with
+/// SIGINT, and checks that p3's recording holds exactly the frames raw's does.
+fn kill_and_check(flag: &str, victim: &str) {
     let tmp = tempfile::tempdir().unwrap();
     let first = tmp.path().join("first");
     assert_ok(&magpipe_run(&repo("examples/pipelines/passthrough.toml"), &first));
@@ -180,6 +193,7 @@ fn a_killed_middle_stage_is_restarted_and_nothing_is_lost_or_duplicated() {
             first.join("raw").display()
         ),
     );
+    let text = text.replace("record = [\"raw\", \"p3\"]", "record = [\"raw\", \"p3\"]\npart_rows = 5000");
     std::fs::write(&pipeline, text).unwrap();
     let out = tmp.path().join("paced");
     let mut run = Command::new(env!("CARGO_BIN_EXE_magpipe"))
@@ -191,11 +205,11 @@ fn a_killed_middle_stage_is_restarted_and_nothing_is_lost_or_duplicated() {
         .spawn()
         .unwrap();
     std::thread::sleep(std::time::Duration::from_millis(2000));
-    let pid = stage_pid(&pipeline, "p2").expect("p2 is running");
+    let pid = process_pid(&pipeline, flag, victim).expect("the victim is running");
     // SAFETY: kill(2) on a process of this test's run.
     unsafe { libc::kill(pid, libc::SIGKILL) };
     std::thread::sleep(std::time::Duration::from_millis(4000));
-    let again = stage_pid(&pipeline, "p2").expect("p2 was restarted");
+    let again = process_pid(&pipeline, flag, victim).expect("the victim was restarted");
     assert_ne!(again, pid);
     unsafe { libc::kill(run.id() as libc::pid_t, libc::SIGINT) };
     let stderr = {
@@ -210,7 +224,8 @@ fn a_killed_middle_stage_is_restarted_and_nothing_is_lost_or_duplicated() {
     let (raw, p3) = (recorded(&out.join("raw")), recorded(&out.join("p3")));
     // At 100× the recorded 100 Hz, frames were in flight when p2 died.
     assert!(raw.len() > 20_000, "{}", raw.len());
-    assert!(stderr.contains("replayed"), "the upstream stage replayed to the restarted p2: {stderr}");
+    assert!(stderr.contains("replayed"), "the upstream stage replayed to the restarted {victim}: {stderr}");
+    assert!(existing_parts(&out.join("p3")).len() > 3, "several parts");
     assert_eq!(p3.len(), raw.len(), "downstream of the killed stage: lost or duplicated frames\n{stderr}");
     assert!(p3.iter().enumerate().all(|(i, f)| f.seq == i as u64), "p3 is not 0..n in order");
 }

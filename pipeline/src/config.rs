@@ -46,13 +46,23 @@ pub struct PipelineHeader {
     pub name: String,
     #[serde(default)]
     pub record: Vec<Spanned<String>>,
-    /// Rows per Parquet part file of a recorded stream.
+    /// Rows per Parquet part file of a recorded stream, at most
+    /// [`REPLAY_FRAMES`](crate::transport::shm::REPLAY_FRAMES): a killed
+    /// recorder loses its open part, which its producer then replays.
     #[serde(default = "default_part_rows")]
-    pub part_rows: u64,
+    pub part_rows: Spanned<u64>,
+    /// A part is also closed after this many seconds, so a slow stream
+    /// becomes readable too.
+    #[serde(default = "default_part_seconds")]
+    pub part_seconds: f64,
 }
 
-fn default_part_rows() -> u64 {
-    1 << 20
+fn default_part_rows() -> Spanned<u64> {
+    Spanned::new(0..0, crate::transport::shm::REPLAY_FRAMES)
+}
+
+fn default_part_seconds() -> f64 {
+    60.0
 }
 
 #[derive(Debug, Clone, Deserialize)]
@@ -244,6 +254,20 @@ impl Pipeline {
                 }
             }
         }
+        let part_rows = &file.pipeline.part_rows;
+        if *part_rows.get_ref() == 0 || *part_rows.get_ref() > crate::transport::shm::REPLAY_FRAMES {
+            return Err(bad(
+                part_rows.span(),
+                format!(
+                    "part_rows = {} must be 1..={}: a killed recorder loses its open part, and its producer can replay only that many frames",
+                    part_rows.get_ref(),
+                    crate::transport::shm::REPLAY_FRAMES
+                ),
+            ));
+        }
+        if !(file.pipeline.part_seconds > 0.0) {
+            return Err(bad(0..0, "part_seconds must be positive".into()));
+        }
         for r in &file.pipeline.record {
             if !streams.contains_key(r.get_ref()) {
                 return Err(bad(r.span(), format!("record: no stage produces the stream `{}`", r.get_ref())));
@@ -410,7 +434,9 @@ outputs = ["b"]
 
     #[test]
     fn restart_policies_parse() {
-        let text = GOOD.replace("name = \"a\"\n", "name = \"a\"\nrestart = \"never\"\n").replace("name = \"b\"\n", "name = \"b\"\nrestart = { on_failure = { max_restarts = 7 } }\n");
+        let text = GOOD
+            .replace("name = \"a\"\n", "name = \"a\"\nrestart = \"never\"\n")
+            .replace("name = \"b\"\n", "name = \"b\"\nrestart = { on_failure = { max_restarts = 7 } }\n");
         let p = Pipeline::parse(Path::new("p.toml"), &text, KINDS).unwrap();
         assert_eq!(p.stage("a").unwrap().restart, RestartPolicy::Never);
         assert_eq!(p.stage("b").unwrap().restart, RestartPolicy::OnFailure { max_restarts: 7 });

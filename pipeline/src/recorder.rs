@@ -21,7 +21,8 @@ pub struct PartRecorder<R: Record> {
     dir: PathBuf,
     meta: FileMeta,
     part_rows: u64,
-    open: Option<(ParquetWriter<R>, PathBuf)>,
+    part_time: std::time::Duration,
+    open: Option<(ParquetWriter<R>, PathBuf, std::time::Instant)>,
     next_part: u32,
     pub rows: u64,
     pub parts: Vec<PathBuf>,
@@ -37,7 +38,13 @@ fn failed(stage: &str, e: impl std::fmt::Display) -> StageError {
 impl<R: Record> PartRecorder<R> {
     /// Records into `dir` (created), continuing the part numbering of what
     /// is already there.
-    pub fn new(stage: &str, dir: &Path, meta: FileMeta, part_rows: u64) -> Result<Self, StageError> {
+    pub fn new(
+        stage: &str,
+        dir: &Path,
+        meta: FileMeta,
+        part_rows: u64,
+        part_time: std::time::Duration,
+    ) -> Result<Self, StageError> {
         std::fs::create_dir_all(dir).map_err(|e| failed(stage, format!("{}: {e}", dir.display())))?;
         clean_partials(dir).map_err(|e| failed(stage, e))?;
         let existing = existing_parts(dir);
@@ -57,6 +64,7 @@ impl<R: Record> PartRecorder<R> {
             dir: dir.into(),
             meta,
             part_rows: part_rows.max(1),
+            part_time,
             open: None,
             next_part: existing.len() as u32,
             rows: 0,
@@ -67,7 +75,7 @@ impl<R: Record> PartRecorder<R> {
     }
 
     fn close_part(&mut self) -> Result<(), StageError> {
-        if let Some((w, partial)) = self.open.take() {
+        if let Some((w, partial, _)) = self.open.take() {
             w.finish().map_err(|e| failed(&self.stage, e))?;
             let done = partial.with_extension("");
             std::fs::rename(&partial, &done).map_err(|e| failed(&self.stage, format!("{}: {e}", done.display())))?;
@@ -86,14 +94,14 @@ impl<R: Record> Sink for PartRecorder<R> {
                 let path = self.dir.join(format!("part-{:05}.parquet.partial", self.next_part));
                 self.next_part += 1;
                 let w = ParquetWriter::<R>::create(&path, &self.meta).map_err(|e| failed(&self.stage, e))?;
-                self.open = Some((w, path));
+                self.open = Some((w, path, std::time::Instant::now()));
             }
-            let (w, _) = self.open.as_mut().expect("a part is open");
+            let (w, _, opened) = self.open.as_mut().expect("a part is open");
             let room = (self.part_rows - w.rows()) as usize;
             let (now, later) = frames.split_at(room.min(frames.len()));
             w.write(now).map_err(|e| failed(&self.stage, e))?;
             self.rows += now.len() as u64;
-            if w.rows() >= self.part_rows {
+            if w.rows() >= self.part_rows || opened.elapsed() >= self.part_time {
                 self.close_part()?;
             }
             frames = later;
@@ -144,7 +152,14 @@ mod tests {
     #[test]
     fn parts_rotate_and_hold_every_frame() {
         let dir = tempfile::tempdir().unwrap();
-        let mut rec = PartRecorder::<RawFrame>::new("rec", dir.path(), FileMeta::new("x"), 1000).unwrap();
+        let mut rec = PartRecorder::<RawFrame>::new(
+            "rec",
+            dir.path(),
+            FileMeta::new("x"),
+            1000,
+            std::time::Duration::from_secs(60),
+        )
+        .unwrap();
         let frames: Vec<RawFrame> = (0..2500).map(|seq| RawFrame { seq, ..Default::default() }).collect();
         for chunk in frames.chunks(333) {
             rec.write(chunk).unwrap();

@@ -94,11 +94,17 @@ impl ShmOptions {
             buffer_batches: 16,
             consumer_timeout: Duration::from_secs(2),
             spin: Duration::ZERO,
-            replay_batches: 32,
+            replay_batches: REPLAY_BATCHES,
             restart_wait: Duration::from_secs(60),
         }
     }
 }
+
+/// Batches a sender keeps for a restarted consumer by default.
+pub const REPLAY_BATCHES: usize = 256;
+/// Frames a sender keeps by default: a recorder's open part must fit in it,
+/// so a killed recorder gets back everything it had not closed.
+pub const REPLAY_FRAMES: u64 = (REPLAY_BATCHES * 256) as u64;
 
 type PubSub<T> = iceoryx2::service::port_factory::publish_subscribe::PortFactory<ipc::Service, [T], BatchHeader>;
 type EventFactory = iceoryx2::service::port_factory::event::PortFactory<ipc::Service>;
