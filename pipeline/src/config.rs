@@ -265,7 +265,7 @@ impl Pipeline {
                 ),
             ));
         }
-        if !(file.pipeline.part_seconds > 0.0) {
+        if file.pipeline.part_seconds.is_nan() || file.pipeline.part_seconds <= 0.0 {
             return Err(bad(0..0, "part_seconds must be positive".into()));
         }
         for r in &file.pipeline.record {
