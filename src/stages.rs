@@ -241,7 +241,10 @@ pub fn stage_main(
     let senders = |outputs: &[toml::Spanned<String>]| -> Result<Vec<ShmFanOut<RawFrame>>> {
         outputs
             .iter()
-            .map(|o| shm.fan_out::<RawFrame>(o.get_ref(), &p.file.consumer_names(o.get_ref())).map_err(Into::into))
+            .map(|o| {
+                shm.fan_out::<RawFrame>(o.get_ref(), &p.file.consumer_names(o.get_ref()), p.file.is_lossy(o.get_ref()))
+                    .map_err(Into::into)
+            })
             .collect()
     };
     if let Some(stream) = record {
@@ -274,6 +277,7 @@ pub fn stage_main(
     let mut opts = RunOptions::new(name);
     opts.panic_policy = spec.on_panic;
     opts.consumers = spec.outputs.iter().map(|o| p.consumers(o.get_ref())).collect();
+    opts.input_lossy = spec.inputs.iter().any(|i| p.file.is_lossy(i.get_ref()));
     let mut outs = senders(&spec.outputs)?;
     let mut out_refs: Vec<&mut dyn FrameSender<RawFrame>> =
         outs.iter_mut().map(|o| o as &mut dyn FrameSender<RawFrame>).collect();

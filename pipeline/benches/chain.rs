@@ -93,7 +93,7 @@ fn child(role: &str) {
             let (n, batch, pause_us): (u64, usize, u64) =
                 (parts[2].parse().unwrap(), parts[3].parse().unwrap(), parts[4].parse().unwrap());
             let streams = shm(run);
-            let mut tx = streams.fan_out::<RawFrame>("s0", &["c1".into()]).unwrap();
+            let mut tx = streams.fan_out::<RawFrame>("s0", &["c1".into()], false).unwrap();
             let mut src = Stamped { next: 0, n, batch, pause: Duration::from_micros(pause_us) };
             run_source(&RunOptions::new("source"), &mut src, &mut [&mut tx]).unwrap();
         }
@@ -101,7 +101,7 @@ fn child(role: &str) {
             let k: usize = parts[2].parse().unwrap();
             let streams = shm(run);
             let mut rx = streams.receiver::<RawFrame>(&link_name(&format!("s{k}"), &format!("c{}", k + 1))).unwrap();
-            let mut tx = streams.fan_out::<RawFrame>(&format!("s{}", k + 1), &[format!("c{}", k + 2)]).unwrap();
+            let mut tx = streams.fan_out::<RawFrame>(&format!("s{}", k + 1), &[format!("c{}", k + 2)], false).unwrap();
             run_filter(&RunOptions::new("stage"), &mut PassThrough::<RawFrame>::default(), &mut rx, &mut [&mut tx])
                 .unwrap();
         }

@@ -6,6 +6,7 @@
 //! [pipeline]
 //! name = "passthrough"
 //! record = ["raw", "p3"]          # streams written to RUN/STREAM/part-NNNNN.parquet
+//! lossy = []                      # streams whose consumers may miss frames (a live display)
 //!
 //! [[stage]]
 //! name = "source"
@@ -46,6 +47,11 @@ pub struct PipelineHeader {
     pub name: String,
     #[serde(default)]
     pub record: Vec<Spanned<String>>,
+    /// Streams whose consumers may miss frames: a producer drops a batch for
+    /// a consumer that falls behind instead of waiting (for a live display).
+    /// Every other stream is lossless.
+    #[serde(default)]
+    pub lossy: Vec<Spanned<String>>,
     /// Rows per Parquet part file of a recorded stream, at most
     /// [`REPLAY_FRAMES`](crate::transport::shm::REPLAY_FRAMES): a killed
     /// recorder loses its open part, which its producer then replays.
@@ -268,9 +274,9 @@ impl Pipeline {
         if file.pipeline.part_seconds.is_nan() || file.pipeline.part_seconds <= 0.0 {
             return Err(bad(0..0, "part_seconds must be positive".into()));
         }
-        for r in &file.pipeline.record {
-            if !streams.contains_key(r.get_ref()) {
-                return Err(bad(r.span(), format!("record: no stage produces the stream `{}`", r.get_ref())));
+        for (what, list) in [("record", &file.pipeline.record), ("lossy", &file.pipeline.lossy)] {
+            if let Some(r) = list.iter().find(|r| !streams.contains_key(r.get_ref())) {
+                return Err(bad(r.span(), format!("{what}: no stage produces the stream `{}`", r.get_ref())));
             }
         }
         let p = Self { path: path.to_path_buf(), file, streams };
@@ -362,6 +368,10 @@ impl PipelineFile {
 
     pub fn is_recorded(&self, stream: &str) -> bool {
         self.pipeline.record.iter().any(|r| r.get_ref() == stream)
+    }
+
+    pub fn is_lossy(&self, stream: &str) -> bool {
+        self.pipeline.lossy.iter().any(|r| r.get_ref() == stream)
     }
 }
 

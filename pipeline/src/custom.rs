@@ -69,13 +69,14 @@ where
     let mut outs = spec
         .outputs
         .iter()
-        .map(|o| shm.fan_out::<RawFrame>(o.get_ref(), &file.consumer_names(o.get_ref())))
+        .map(|o| shm.fan_out::<RawFrame>(o.get_ref(), &file.consumer_names(o.get_ref()), file.is_lossy(o.get_ref())))
         .collect::<Result<Vec<_>, _>>()?;
     let mut refs: Vec<&mut dyn FrameSender<RawFrame>> =
         outs.iter_mut().map(|o| o as &mut dyn FrameSender<RawFrame>).collect();
     let mut opts = RunOptions::new(&args.stage);
     opts.panic_policy = spec.on_panic;
     opts.consumers = spec.outputs.iter().map(|o| file.consumers(o.get_ref())).collect();
+    opts.input_lossy = file.is_lossy(input.get_ref());
     let stats: StageStats = match run_filter(&opts, &mut filter, &mut rx, &mut refs) {
         Ok(s) => s,
         Err(e @ crate::stage::StageError::Panicked { .. }) => {

@@ -89,6 +89,8 @@ pub struct RunOptions {
     /// Deliver only frames with `seq` above this (a restarted recorder
     /// continues after what its parts already hold).
     pub resume_after: Option<u64>,
+    /// The input is a lossy stream: gaps are expected, counted, not warned of.
+    pub input_lossy: bool,
 }
 
 impl RunOptions {
@@ -100,6 +102,7 @@ impl RunOptions {
             connect_timeout: Duration::from_secs(30),
             receive_timeout: Duration::from_millis(500),
             resume_after: None,
+            input_lossy: false,
         }
     }
 }
@@ -189,6 +192,7 @@ fn drive<T: Copy + HasSeq>(
             for f in batch {
                 match seq.observe(f.seq()) {
                     SeqEvent::InOrder => {}
+                    e if opts.input_lossy => tracing::debug!(stage = %opts.name, event = ?e, "lossy input"),
                     e => tracing::warn!(stage = %opts.name, event = ?e, "input seq discontinuity"),
                 }
             }

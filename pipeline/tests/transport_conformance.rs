@@ -207,3 +207,33 @@ fn shm_producer_gives_up_on_a_stalled_consumer() {
 fn channel_producer_gives_up_on_a_stalled_consumer() {
     check_stalled_consumer(&Chan::new(Duration::from_millis(200)));
 }
+
+#[test]
+fn shm_lossy_link_never_makes_the_producer_wait() {
+    let opts = Shm::new(Duration::from_secs(30)).0;
+    std::thread::scope(|s| {
+        let producer = s.spawn(|| {
+            let node = ShmStreams::new(opts.clone()).unwrap();
+            let mut tx = node.lossy_sender::<RawFrame>("display").unwrap();
+            tx.connect(1, Duration::from_secs(10)).unwrap();
+            let started = Instant::now();
+            for b in 0..2_000u64 {
+                tx.send(&frames(b * 10..b * 10 + 10)).unwrap();
+            }
+            tx.end().unwrap();
+            started.elapsed()
+        });
+        let node = ShmStreams::new(opts.clone()).unwrap();
+        let mut rx = node.receiver::<RawFrame>("display").unwrap();
+        // Attach (answering the HELLO), then fall behind: read nothing for a while.
+        while rx.receive(Duration::from_millis(50), &mut |_| {}).unwrap() == Received::Idle {}
+        let took = producer.join().unwrap();
+        assert!(took < Duration::from_secs(5), "a lossy link made the producer wait {took:?}");
+        let mut got = 0;
+        let deadline = Instant::now() + Duration::from_secs(20);
+        while rx.receive(Duration::from_millis(100), &mut |b| got += b.len()).unwrap() != Received::End {
+            assert!(Instant::now() < deadline, "the end of a lossy stream must still arrive");
+        }
+        assert!(got < 20_000, "the consumer fell behind, so some frames were dropped: got {got}");
+    });
+}

@@ -215,23 +215,43 @@ impl ShmStreams {
         &self,
         stream: &str,
     ) -> Result<ShmSender<T>, TransportError> {
+        self.link_sender(stream, false)
+    }
+
+    /// A sender that drops a batch for a consumer whose buffer is full
+    /// instead of waiting (an explicit per-stream choice, for a live display).
+    pub fn lossy_sender<T: Debug + ZeroCopySend + Copy + HasSeq + 'static>(
+        &self,
+        stream: &str,
+    ) -> Result<ShmSender<T>, TransportError> {
+        self.link_sender(stream, true)
+    }
+
+    fn link_sender<T: Debug + ZeroCopySend + Copy + HasSeq + 'static>(
+        &self,
+        stream: &str,
+        lossy: bool,
+    ) -> Result<ShmSender<T>, TransportError> {
         let err = shm_err(stream);
         let (pubsub, event) = self.services::<T>(stream)?;
         let timeout = self.opts.consumer_timeout;
-        let publisher = pubsub
-            .publisher_builder()
-            .initial_max_slice_len(self.opts.max_batch)
-            .backpressure_strategy(BackpressureStrategy::RetryUntilDelivered)
-            .set_backpressure_handler(move |info: &iceoryx2::port::BackpressureInfo| {
-                if info.elapsed_time < timeout {
-                    std::thread::yield_now();
-                    BackpressureAction::Retry
-                } else {
-                    BackpressureAction::DiscardDataAndFail
-                }
-            })
-            .create()
-            .map_err(|e| err(&e))?;
+        let builder = pubsub.publisher_builder().initial_max_slice_len(self.opts.max_batch);
+        let publisher = if lossy {
+            builder.backpressure_strategy(BackpressureStrategy::DiscardData).create()
+        } else {
+            builder
+                .backpressure_strategy(BackpressureStrategy::RetryUntilDelivered)
+                .set_backpressure_handler(move |info: &iceoryx2::port::BackpressureInfo| {
+                    if info.elapsed_time < timeout {
+                        std::thread::yield_now();
+                        BackpressureAction::Retry
+                    } else {
+                        BackpressureAction::DiscardDataAndFail
+                    }
+                })
+                .create()
+        }
+        .map_err(|e| err(&e))?;
         let notifier = event.notifier_builder().create().map_err(|e| err(&e))?;
         let acks = self.ack_service(stream)?.listener_builder().create().map_err(|e| err(&e))?;
         Ok(ShmSender {
@@ -243,7 +263,8 @@ impl ShmStreams {
             max_batch: self.opts.max_batch,
             config: self.config.clone(),
             retained: std::collections::VecDeque::new(),
-            retain: self.opts.replay_batches,
+            retain: if lossy { 0 } else { self.opts.replay_batches },
+            lossy,
             restart_wait: self.opts.restart_wait,
             replay_requested: false,
         })
@@ -281,6 +302,8 @@ pub struct ShmSender<T: Debug + ZeroCopySend + 'static> {
     restart_wait: Duration,
     /// A restarted consumer asked for a replay (seen while connecting).
     replay_requested: bool,
+    /// Batches for a full consumer are dropped, not waited for.
+    lossy: bool,
 }
 
 impl<T: Debug + ZeroCopySend + Copy + HasSeq + 'static> ShmSender<T> {
@@ -363,6 +386,17 @@ impl<T: Debug + ZeroCopySend + Copy + HasSeq + 'static> FrameSender<T> for ShmSe
 
     fn end(&mut self) -> Result<(), TransportError> {
         self.serve_replay_request()?;
+        if self.lossy {
+            // Data may be dropped on a lossy link, the end of the stream may not.
+            let start = Instant::now();
+            while self.publish(&[], BatchHeader::END)? == 0 {
+                if start.elapsed() > self.restart_wait {
+                    return Err(TransportError::ConsumerGone { stream: self.stream.clone(), first_seq: 0, frames: 0 });
+                }
+                std::thread::sleep(Duration::from_millis(5));
+            }
+            return Ok(());
+        }
         self.publish_or_recover(&[], BatchHeader::END)
     }
 }
@@ -442,13 +476,16 @@ pub struct ShmFanOut<T: Debug + ZeroCopySend + 'static> {
 }
 
 impl ShmStreams {
-    /// A sender of `stream` to each of `consumers` (stage names).
+    /// A sender of `stream` to each of `consumers` (stage names); `lossy`
+    /// drops batches for a consumer that falls behind instead of waiting.
     pub fn fan_out<T: Debug + ZeroCopySend + Copy + HasSeq + 'static>(
         &self,
         stream: &str,
         consumers: &[String],
+        lossy: bool,
     ) -> Result<ShmFanOut<T>, TransportError> {
-        let links = consumers.iter().map(|c| self.sender(&link_name(stream, c))).collect::<Result<_, _>>()?;
+        let links =
+            consumers.iter().map(|c| self.link_sender(&link_name(stream, c), lossy)).collect::<Result<_, _>>()?;
         Ok(ShmFanOut { links })
     }
 }
