@@ -44,7 +44,7 @@ pub const KINDS: &[KindSpec] = &[
         max_inputs: 0,
         min_outputs: 1,
         required_params: &[],
-        description: "a live instrument sending CSV lines in the raw-frame column order; params: one of listen = \"HOST:PORT\" (TCP server, one connection), connect = \"HOST:PORT\" (TCP client), device = \"/dev/ttyUSB0\" (a serial device or any file, configured beforehand with stty)",
+        description: "a live instrument sending CSV lines in the raw-frame column order; params: one of listen = \"HOST:PORT\" (TCP server, one connection), connect = \"HOST:PORT\" (TCP client), udp = \"HOST:PORT\" (datagrams of whole lines; a datagram END ends the stream), device = \"/dev/ttyUSB0\" (a serial device or any file, configured beforehand with stty)",
     },
     KindSpec {
         name: "passthrough",
@@ -152,19 +152,26 @@ struct AcquireSource {
 impl AcquireSource {
     fn open(spec: &magpipe_pipeline::config::StageSpec) -> Result<Self> {
         let param = |k: &str| spec.params.get(k).and_then(|v| v.as_str()).map(String::from);
+        let poll = Some(std::time::Duration::from_millis(200));
         let (input, what): (Box<dyn std::io::Read + Send>, String) = if let Some(addr) = param("listen") {
             let listener = std::net::TcpListener::bind(&addr).with_context(|| format!("listen on {addr}"))?;
             tracing::info!(%addr, "waiting for the instrument to connect");
             let (sock, peer) = listener.accept().with_context(|| format!("accept on {addr}"))?;
+            sock.set_read_timeout(poll)?;
             (Box::new(sock), format!("tcp {peer}"))
         } else if let Some(addr) = param("connect") {
             let sock = std::net::TcpStream::connect(&addr).with_context(|| format!("connect to {addr}"))?;
+            sock.set_read_timeout(poll)?;
             (Box::new(sock), format!("tcp {addr}"))
+        } else if let Some(addr) = param("udp") {
+            let socket = std::net::UdpSocket::bind(&addr).with_context(|| format!("bind udp {addr}"))?;
+            socket.set_read_timeout(poll)?;
+            (Box::new(UdpLines { socket, buf: Vec::new(), pos: 0, ended: false }), format!("udp {addr}"))
         } else if let Some(dev) = param("device") {
             let f = std::fs::File::open(&dev).with_context(|| format!("open {dev}"))?;
             (Box::new(f), dev)
         } else {
-            bail!("stage `{}`: give params.listen, params.connect or params.device", spec.name.get_ref());
+            bail!("stage `{}`: give params.listen, params.connect, params.udp or params.device", spec.name.get_ref());
         };
         Ok(Self {
             input: std::io::BufReader::with_capacity(1 << 16, input),
@@ -182,23 +189,29 @@ impl Source for AcquireSource {
         use std::io::BufRead;
         let header = magpipe_schemas::io::csv::header_line::<RawFrame>();
         loop {
-            self.line.clear();
-            let n = self
-                .input
-                .read_line(&mut self.line)
-                .map_err(|e| StageError::Failed { stage: "acquire".into(), message: format!("{}: {e}", self.what) })?;
-            if n == 0 {
+            let n = match self.input.read_line(&mut self.line) {
+                Ok(n) => n,
+                // A read timeout lets the stage see a shutdown request; a partial line stays in `line`.
+                Err(e) if matches!(e.kind(), std::io::ErrorKind::WouldBlock | std::io::ErrorKind::TimedOut) => {
+                    return Ok(true);
+                }
+                Err(e) => {
+                    return Err(StageError::Failed { stage: "acquire".into(), message: format!("{}: {e}", self.what) });
+                }
+            };
+            if n == 0 && self.line.is_empty() {
                 if self.malformed > 0 {
                     tracing::warn!(source = %self.what, malformed = self.malformed, lines = self.line_no, "input ended; malformed lines were skipped");
                 }
                 return Ok(false);
             }
             self.line_no += 1;
-            let text = self.line.trim();
+            let text = self.line.trim().to_string();
+            self.line.clear();
             if text.is_empty() || text == header {
                 continue;
             }
-            match magpipe_schemas::io::csv::parse_line::<RawFrame>(text) {
+            match magpipe_schemas::io::csv::parse_line::<RawFrame>(&text) {
                 Ok(f) => out.push(f),
                 Err(why) => {
                     self.malformed += 1;
@@ -213,6 +226,41 @@ impl Source for AcquireSource {
     }
 }
 
+/// UDP datagrams as a byte stream of lines; a datagram `END` ends it.
+struct UdpLines {
+    socket: std::net::UdpSocket,
+    buf: Vec<u8>,
+    pos: usize,
+    ended: bool,
+}
+
+impl std::io::Read for UdpLines {
+    fn read(&mut self, out: &mut [u8]) -> std::io::Result<usize> {
+        if self.pos == self.buf.len() {
+            if self.ended {
+                return Ok(0);
+            }
+            self.buf.resize(65_536, 0);
+            let n = self.socket.recv(&mut self.buf)?;
+            self.buf.truncate(n);
+            self.pos = 0;
+            if self.buf.trim_ascii() == b"END" {
+                self.ended = true;
+                self.buf.clear();
+                return Ok(0);
+            }
+            // A datagram holds whole lines.
+            if self.buf.last() != Some(&b'\n') {
+                self.buf.push(b'\n');
+            }
+        }
+        let n = out.len().min(self.buf.len() - self.pos);
+        out[..n].copy_from_slice(&self.buf[self.pos..self.pos + n]);
+        self.pos += n;
+        Ok(n)
+    }
+}
+
 fn log_stats(name: &str, s: &StageStats) {
     tracing::info!(
         stage = name,
@@ -222,6 +270,8 @@ fn log_stats(name: &str, s: &StageStats) {
         idle_waits = s.idle_waits,
         skipped = s.skipped.len(),
         seq = %s.input_seq,
+        latency_p50_us = s.latency_us.map(|l| l.0),
+        latency_p99_us = s.latency_us.map(|l| l.1),
         elapsed_s = s.elapsed.as_secs_f64(),
         "stage done"
     );

@@ -74,3 +74,66 @@ fn tcp_stream_records_the_same_frames_as_the_file() {
     assert_eq!(recorded.len(), from_file.len());
     assert!(format!("{recorded:?}") == format!("{from_file:?}"), "the live recording differs from the file");
 }
+
+#[test]
+fn udp_datagrams_record_the_same_frames_as_the_file() {
+    let tmp = tempfile::tempdir().unwrap();
+    let session = tmp.path().join("session");
+    let sim = Command::new(env!("CARGO_BIN_EXE_magpipe"))
+        .arg("simulate")
+        .arg(repo("examples/scenarios/paper-bench.toml"))
+        .arg("--out")
+        .arg(&session)
+        .arg("--csv")
+        .output()
+        .unwrap();
+    assert!(sim.status.success());
+    let port = std::net::UdpSocket::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port();
+    let pipeline = tmp.path().join("udp.toml");
+    std::fs::write(
+        &pipeline,
+        format!("[pipeline]\nname = \"udp\"\nrecord = [\"raw\"]\n\n[[stage]]\nname = \"instrument\"\nkind = \"acquire\"\noutputs = [\"raw\"]\nparams = {{ udp = \"127.0.0.1:{port}\" }}\n"),
+    )
+    .unwrap();
+    let out = tmp.path().join("run");
+    let run = Command::new(env!("CARGO_BIN_EXE_magpipe"))
+        .arg("run")
+        .arg(&pipeline)
+        .arg("--out")
+        .arg(&out)
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+
+    let sock = std::net::UdpSocket::bind("127.0.0.1:0").unwrap();
+    sock.connect(("127.0.0.1", port)).unwrap();
+    sock.set_read_timeout(Some(Duration::from_millis(50))).unwrap();
+    // An empty datagram is an empty line (skipped); until the stage has bound
+    // the port, the kernel answers it with "connection refused".
+    let deadline = Instant::now() + Duration::from_secs(20);
+    loop {
+        let _ = sock.send(b"");
+        let mut b = [0u8; 1];
+        match sock.recv(&mut b) {
+            Err(e) if e.kind() == std::io::ErrorKind::ConnectionRefused => {
+                assert!(Instant::now() < deadline, "the acquire stage never bound its port");
+                std::thread::sleep(Duration::from_millis(20));
+            }
+            _ => break,
+        }
+    }
+    let text = std::fs::read_to_string(session.join("raw.csv")).unwrap();
+    let lines: Vec<&str> = text.lines().take(5001).collect();
+    for chunk in lines.chunks(20) {
+        sock.send((chunk.join("\n") + "\n").as_bytes()).unwrap();
+        std::thread::sleep(Duration::from_millis(1));
+    }
+    sock.send(b"END").unwrap();
+    let done = run.wait_with_output().unwrap();
+    assert!(done.status.success(), "{}", String::from_utf8_lossy(&done.stderr));
+    let from_file: Vec<RawFrame> = csv::read_csv(&session.join("raw.csv")).unwrap().into_iter().take(5000).collect();
+    let recorded: Vec<RawFrame> =
+        existing_parts(&out.join("raw")).iter().flat_map(|p| parquet::read_parquet::<RawFrame>(p).unwrap().0).collect();
+    assert_eq!(recorded.len(), from_file.len());
+    assert!(format!("{recorded:?}") == format!("{from_file:?}"), "the UDP recording differs from the file");
+}

@@ -75,6 +75,47 @@ pub struct StageStats {
     pub replayed: u64,
     pub input_seq: SeqReport,
     pub elapsed: Duration,
+    /// Hop latency of the input batches over the whole run, µs (p50, p99),
+    /// to the upper edge of a 10-per-decade bucket.
+    pub latency_us: Option<(f64, f64)>,
+}
+
+/// Latencies in logarithmic buckets (10 per decade, 0.1 µs to 100 s):
+/// constant memory however long the run, percentiles to within 12 %.
+#[derive(Debug, Clone)]
+struct LatencyHistogram {
+    counts: [u64; 90],
+    total: u64,
+}
+
+impl LatencyHistogram {
+    fn new() -> Self {
+        Self { counts: [0; 90], total: 0 }
+    }
+
+    fn add(&mut self, us: f64) {
+        let b = ((us.max(0.1).log10() + 1.0) * 10.0).floor().clamp(0.0, 89.0) as usize;
+        self.counts[b] += 1;
+        self.total += 1;
+    }
+
+    /// Upper edge of the bucket holding quantile `p`, µs.
+    fn quantile(&self, p: f64) -> Option<f64> {
+        if self.total == 0 {
+            return None;
+        }
+        let want = (p * self.total as f64).ceil().max(1.0) as u64;
+        let mut seen = 0;
+        let b = self.counts.iter().position(|&c| {
+            seen += c;
+            seen >= want
+        })?;
+        Some(10f64.powf((b as f64 + 1.0) / 10.0 - 1.0))
+    }
+
+    fn p50_p99(&self) -> Option<(f64, f64)> {
+        Some((self.quantile(0.5)?, self.quantile(0.99)?))
+    }
 }
 
 /// Runner settings.
@@ -169,6 +210,7 @@ fn drive<T: Copy + HasSeq>(
     mut on_batch: impl FnMut(&[T], &mut StageStats) -> Result<(), StageError>,
 ) -> Result<(), StageError> {
     let mut seq = SeqTracker::new();
+    let mut latency = LatencyHistogram::new();
     let mut last_report = Instant::now();
     let mut last = opts.resume_after;
     let mut failure = None;
@@ -211,10 +253,22 @@ fn drive<T: Copy + HasSeq>(
         }
         if last_report.elapsed() >= REPORT_EVERY {
             last_report = Instant::now();
-            tracing::info!(stage = %opts.name, frames_in = stats.frames_in, batches_in = stats.batches_in, idle_waits = stats.idle_waits, replayed = stats.replayed, seq = %seq.report(), "progress");
+            let mut recent = Vec::new();
+            input.take_latencies_us(&mut recent);
+            let mut window = LatencyHistogram::new();
+            for &us in &recent {
+                window.add(us);
+                latency.add(us);
+            }
+            let (p50, p99) = window.p50_p99().unwrap_or((f64::NAN, f64::NAN));
+            tracing::info!(stage = %opts.name, frames_in = stats.frames_in, batches_in = stats.batches_in, idle_waits = stats.idle_waits, replayed = stats.replayed, latency_p50_us = p50, latency_p99_us = p99, seq = %seq.report(), "progress");
         }
     }
     stats.input_seq = seq.report();
+    let mut rest = Vec::new();
+    input.take_latencies_us(&mut rest);
+    rest.iter().for_each(|&us| latency.add(us));
+    stats.latency_us = latency.p50_p99();
     Ok(())
 }
 
@@ -303,6 +357,23 @@ where
     sink.finish()?;
     stats.elapsed = start.elapsed();
     Ok(stats)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::LatencyHistogram;
+
+    #[test]
+    fn histogram_quantiles_are_within_a_bucket() {
+        let mut h = LatencyHistogram::new();
+        for i in 1..=1000 {
+            h.add(i as f64); // 1..1000 µs, uniform
+        }
+        let (p50, p99) = h.p50_p99().unwrap();
+        assert!((500.0..=500.0 * 1.26).contains(&p50), "{p50}");
+        assert!((990.0..=990.0 * 1.26).contains(&p99), "{p99}");
+        assert!(LatencyHistogram::new().p50_p99().is_none());
+    }
 }
 
 /// The built-in pass-through: every frame out as it came in.

@@ -41,6 +41,9 @@ pub trait FrameReceiver<T> {
     /// Waits up to `timeout` for data and hands every batch that is there to
     /// `on_batch`, in order. Uses no CPU while waiting.
     fn receive(&mut self, timeout: Duration, on_batch: &mut dyn FnMut(&[T])) -> Result<Received, TransportError>;
+    /// Moves the send-to-delivery times (µs, one per batch) measured since
+    /// the last call into `out`; a transport that does not measure adds none.
+    fn take_latencies_us(&mut self, _out: &mut Vec<f64>) {}
 }
 
 #[derive(Debug, thiserror::Error)]

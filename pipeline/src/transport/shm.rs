@@ -50,6 +50,12 @@ pub struct BatchHeader {
     /// [`BatchHeader::DATA`] or [`BatchHeader::END`].
     pub kind: u32,
     pub _reserved: u32,
+    /// Wall-clock send time, ns since the Unix epoch (for hop latency).
+    pub sent_ns: u64,
+}
+
+fn wall_ns() -> u64 {
+    std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map(|d| d.as_nanos() as u64).unwrap_or(0)
 }
 
 /// Events a consumer sends back to its producer on the link's `ack` service.
@@ -283,7 +289,15 @@ impl ShmStreams {
             // A restarted consumer: what its predecessor held in its queue is gone.
             ack.notify_with_custom_event_id(REPLAY).map_err(|e| err(&e))?;
         }
-        Ok(ShmReceiver { subscriber, listener, ack, stream: stream.into(), ended: false, spin: self.opts.spin })
+        Ok(ShmReceiver {
+            subscriber,
+            listener,
+            ack,
+            stream: stream.into(),
+            ended: false,
+            spin: self.opts.spin,
+            latencies_us: Vec::new(),
+        })
     }
 }
 
@@ -356,8 +370,12 @@ impl<T: Debug + ZeroCopySend + Copy + HasSeq + 'static> ShmSender<T> {
             frames: frames.len(),
         };
         let mut sample = self.publisher.loan_slice_uninit(frames.len()).map_err(|e| shm_err(&self.stream)(&e))?;
-        *sample.user_header_mut() =
-            BatchHeader { first_seq: frames.first().map(HasSeq::seq).unwrap_or(0), kind, _reserved: 0 };
+        *sample.user_header_mut() = BatchHeader {
+            first_seq: frames.first().map(HasSeq::seq).unwrap_or(0),
+            kind,
+            _reserved: 0,
+            sent_ns: wall_ns(),
+        };
         let sample = sample.write_from_slice(frames);
         let recipients = sample.send().map_err(|_| gone())?;
         self.notifier.notify().map_err(|e| shm_err(&self.stream)(&e))?;
@@ -512,7 +530,12 @@ pub struct ShmReceiver<T: Debug + ZeroCopySend + 'static> {
     stream: String,
     ended: bool,
     spin: Duration,
+    /// Send-to-delivery time of batches since the last `take_latencies_us`.
+    latencies_us: Vec<f64>,
 }
+
+/// Latency samples kept between two reports (one per batch).
+const MAX_LATENCY_SAMPLES: usize = 1 << 16;
 
 impl<T: Debug + ZeroCopySend + Copy + 'static> ShmReceiver<T> {
     fn drain(&mut self, on_batch: &mut dyn FnMut(&[T])) -> Result<usize, TransportError> {
@@ -528,7 +551,11 @@ impl<T: Debug + ZeroCopySend + Copy + 'static> ShmReceiver<T> {
                 }
                 _ => {
                     n += sample.payload().len();
+                    let sent = sample.user_header().sent_ns;
                     on_batch(sample.payload());
+                    if self.latencies_us.len() < MAX_LATENCY_SAMPLES {
+                        self.latencies_us.push(wall_ns().saturating_sub(sent) as f64 / 1e3);
+                    }
                 }
             }
         }
@@ -537,6 +564,10 @@ impl<T: Debug + ZeroCopySend + Copy + 'static> ShmReceiver<T> {
 }
 
 impl<T: Debug + ZeroCopySend + Copy + 'static> FrameReceiver<T> for ShmReceiver<T> {
+    fn take_latencies_us(&mut self, out: &mut Vec<f64>) {
+        out.append(&mut self.latencies_us);
+    }
+
     fn receive(&mut self, timeout: Duration, on_batch: &mut dyn FnMut(&[T])) -> Result<Received, TransportError> {
         let mut n = self.drain(on_batch)?;
         if n == 0 && !self.ended && !self.spin.is_zero() {
