@@ -93,6 +93,8 @@ struct ReplaySource {
     next: usize,
     /// Start of a paced replay, and its speed relative to the recording.
     paced: Option<(std::time::Instant, f64)>,
+    /// Last progress line, when stdout is a terminal.
+    progress: Option<std::time::Instant>,
 }
 
 impl ReplaySource {
@@ -116,7 +118,9 @@ impl ReplaySource {
             "recorded" => bail!("params.speed = {speed}: must be a positive factor"),
             other => bail!("params.rate = \"{other}\": use \"full\" or \"recorded\""),
         };
-        Ok(Self { frames, next: 0, paced })
+        use std::io::IsTerminal;
+        let progress = std::io::stdout().is_terminal().then(std::time::Instant::now);
+        Ok(Self { frames, next: 0, paced, progress })
     }
 }
 
@@ -134,6 +138,19 @@ impl Source for ReplaySource {
         }
         out.extend_from_slice(batch);
         self.next = end;
+        if let Some(last) = self.progress.as_mut()
+            && (last.elapsed() > std::time::Duration::from_millis(250) || self.next == self.frames.len())
+        {
+            *last = std::time::Instant::now();
+            let pct = 100.0 * self.next as f64 / self.frames.len().max(1) as f64;
+            let bar = "#".repeat((pct / 5.0) as usize);
+            print!("\rreplay [{bar:<20}] {}/{} frames ({pct:.0} %)", self.next, self.frames.len());
+            if self.next == self.frames.len() {
+                println!();
+            }
+            use std::io::Write;
+            let _ = std::io::stdout().flush();
+        }
         Ok(self.next < self.frames.len())
     }
 }
