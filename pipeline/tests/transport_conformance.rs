@@ -220,20 +220,23 @@ fn shm_lossy_link_never_makes_the_producer_wait() {
             for b in 0..2_000u64 {
                 tx.send(&frames(b * 10..b * 10 + 10)).unwrap();
             }
+            let took = started.elapsed();
+            // The end of the stream waits for room: it must not be dropped.
             tx.end().unwrap();
-            started.elapsed()
+            took
         });
         let node = ShmStreams::new(opts.clone()).unwrap();
         let mut rx = node.receiver::<RawFrame>("display").unwrap();
         // Attach (answering the HELLO), then fall behind: read nothing for a while.
         while rx.receive(Duration::from_millis(50), &mut |_| {}).unwrap() == Received::Idle {}
-        let took = producer.join().unwrap();
-        assert!(took < Duration::from_secs(5), "a lossy link made the producer wait {took:?}");
+        std::thread::sleep(Duration::from_millis(500));
         let mut got = 0;
         let deadline = Instant::now() + Duration::from_secs(20);
         while rx.receive(Duration::from_millis(100), &mut |b| got += b.len()).unwrap() != Received::End {
             assert!(Instant::now() < deadline, "the end of a lossy stream must still arrive");
         }
+        let took = producer.join().unwrap();
+        assert!(took < Duration::from_millis(450), "a lossy link made the producer wait {took:?}");
         assert!(got < 20_000, "the consumer fell behind, so some frames were dropped: got {got}");
     });
 }

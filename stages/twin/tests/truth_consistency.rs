@@ -70,6 +70,11 @@ fn true_calibration_leaves_the_configured_noise() {
     }
     assert!(vs_truth.len() >= 100_000, "{} samples", vs_truth.len());
     let ratio = rms(&vs_truth) / sigma;
+    eprintln!(
+        "precal: {} magnitude residuals, RMS/noise = {ratio:.4}; passport RMS {:.0} nT",
+        vs_truth.len(),
+        rms(&passport)
+    );
     assert!((0.95..=1.05).contains(&ratio), "magnitude residual / noise = {ratio}");
     // Against the scalar sensor the scalar's own noise adds in quadrature.
     let ratio_s = rms(&vs_scalar) / (sigma * sigma + sigma_s * sigma_s).sqrt();
@@ -134,6 +139,7 @@ fn bench_data_minus_the_true_source_field_leave_only_noise() {
     flush(&mut stop_res, &mut residual);
     assert_eq!(stop + 1, bench.azimuths.len(), "a full turn and back: 13 stops");
     let ratio = rms(&residual) / sigma;
+    eprintln!("bench: {} residual components, RMS/noise = {ratio:.4}", residual.len());
     assert!((0.95..=1.05).contains(&ratio), "bench residual / noise = {ratio} over {} samples", residual.len());
 }
 
