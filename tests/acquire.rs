@@ -1,10 +1,10 @@
-//! A live instrument over TCP: streaming a session through a local socket
-//! gives the same recording as the file, and a malformed line is reported
-//! with its content.
+//! A live instrument over TCP and UDP: streaming a session through a local
+//! socket gives the same recording as the file, and a malformed line is
+//! reported with its content.
 
 use std::io::Write;
 use std::path::{Path, PathBuf};
-use std::process::{Command, Stdio};
+use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 
 use magpipe_pipeline::recorder::existing_parts;
@@ -15,10 +15,9 @@ fn repo(p: &str) -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join(p)
 }
 
-#[test]
-fn tcp_stream_records_the_same_frames_as_the_file() {
-    let tmp = tempfile::tempdir().unwrap();
-    let session = tmp.path().join("session");
+/// Simulates the default session into `tmp/session`, with a CSV copy.
+fn simulated_session(tmp: &Path) -> PathBuf {
+    let session = tmp.join("session");
     let sim = Command::new(env!("CARGO_BIN_EXE_magpipe"))
         .arg("simulate")
         .arg(repo("examples/scenarios/paper-bench.toml"))
@@ -27,26 +26,50 @@ fn tcp_stream_records_the_same_frames_as_the_file() {
         .arg("--csv")
         .output()
         .unwrap();
-    assert!(sim.status.success());
-    let port = std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port();
-    let pipeline = tmp.path().join("live.toml");
-    std::fs::write(
-        &pipeline,
-        format!(
-            "[pipeline]\nname = \"live\"\nrecord = [\"raw\"]\n\n[[stage]]\nname = \"instrument\"\nkind = \"acquire\"\noutputs = [\"raw\"]\nparams = {{ listen = \"127.0.0.1:{port}\" }}\n"
-        ),
-    )
-    .unwrap();
-    let out = tmp.path().join("run");
-    let run = Command::new(env!("CARGO_BIN_EXE_magpipe"))
+    assert!(sim.status.success(), "{}", String::from_utf8_lossy(&sim.stderr));
+    session
+}
+
+/// Starts `magpipe run` on a one-stage pipeline (`acquire` with `params`,
+/// its stream recorded to `tmp/run/raw`).
+fn start_live_run(tmp: &Path, params: &str) -> Child {
+    let pipeline = tmp.join("live.toml");
+    let text = format!(
+        "[pipeline]\nname = \"live\"\nrecord = [\"raw\"]\n\n[[stage]]\nname = \"instrument\"\nkind = \"acquire\"\noutputs = [\"raw\"]\nparams = {{ {params} }}\n"
+    );
+    std::fs::write(&pipeline, text).unwrap();
+    Command::new(env!("CARGO_BIN_EXE_magpipe"))
         .arg("run")
         .arg(&pipeline)
         .arg("--out")
-        .arg(&out)
+        .arg(tmp.join("run"))
         .stderr(Stdio::piped())
         .spawn()
-        .unwrap();
+        .unwrap()
+}
 
+/// Waits for the run; returns its log and the recorded frames.
+fn finish(run: Child, tmp: &Path) -> (String, Vec<RawFrame>) {
+    let done = run.wait_with_output().unwrap();
+    let log = String::from_utf8_lossy(&done.stderr).into_owned();
+    assert!(done.status.success(), "{log}");
+    let frames = existing_parts(&tmp.join("run/raw"))
+        .iter()
+        .flat_map(|p| parquet::read_parquet::<RawFrame>(p).unwrap().0)
+        .collect();
+    (log, frames)
+}
+
+fn same(a: &[RawFrame], b: &[RawFrame]) -> bool {
+    a.len() == b.len() && format!("{a:?}") == format!("{b:?}")
+}
+
+#[test]
+fn tcp_stream_records_the_same_frames_as_the_file() {
+    let tmp = tempfile::tempdir().unwrap();
+    let session = simulated_session(tmp.path());
+    let port = std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port();
+    let run = start_live_run(tmp.path(), &format!("listen = \"127.0.0.1:{port}\""));
     let deadline = Instant::now() + Duration::from_secs(20);
     let mut sock = loop {
         match std::net::TcpStream::connect(("127.0.0.1", port)) {
@@ -63,48 +86,18 @@ fn tcp_stream_records_the_same_frames_as_the_file() {
         writeln!(sock, "{line}").unwrap();
     }
     drop(sock);
-    let done = run.wait_with_output().unwrap();
-    let log = String::from_utf8_lossy(&done.stderr);
-    assert!(done.status.success(), "{log}");
+    let (log, recorded) = finish(run, tmp.path());
     assert!(log.contains("malformed line skipped") && log.contains("12,not-a-number,broken"), "{log}");
-
     let from_file: Vec<RawFrame> = csv::read_csv(&session.join("raw.csv")).unwrap();
-    let recorded: Vec<RawFrame> =
-        existing_parts(&out.join("raw")).iter().flat_map(|p| parquet::read_parquet::<RawFrame>(p).unwrap().0).collect();
-    assert_eq!(recorded.len(), from_file.len());
-    assert!(format!("{recorded:?}") == format!("{from_file:?}"), "the live recording differs from the file");
+    assert!(same(&recorded, &from_file), "the live recording differs from the file");
 }
 
 #[test]
 fn udp_datagrams_record_the_same_frames_as_the_file() {
     let tmp = tempfile::tempdir().unwrap();
-    let session = tmp.path().join("session");
-    let sim = Command::new(env!("CARGO_BIN_EXE_magpipe"))
-        .arg("simulate")
-        .arg(repo("examples/scenarios/paper-bench.toml"))
-        .arg("--out")
-        .arg(&session)
-        .arg("--csv")
-        .output()
-        .unwrap();
-    assert!(sim.status.success());
+    let session = simulated_session(tmp.path());
     let port = std::net::UdpSocket::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port();
-    let pipeline = tmp.path().join("udp.toml");
-    std::fs::write(
-        &pipeline,
-        format!("[pipeline]\nname = \"udp\"\nrecord = [\"raw\"]\n\n[[stage]]\nname = \"instrument\"\nkind = \"acquire\"\noutputs = [\"raw\"]\nparams = {{ udp = \"127.0.0.1:{port}\" }}\n"),
-    )
-    .unwrap();
-    let out = tmp.path().join("run");
-    let run = Command::new(env!("CARGO_BIN_EXE_magpipe"))
-        .arg("run")
-        .arg(&pipeline)
-        .arg("--out")
-        .arg(&out)
-        .stderr(Stdio::piped())
-        .spawn()
-        .unwrap();
-
+    let run = start_live_run(tmp.path(), &format!("udp = \"127.0.0.1:{port}\""));
     let sock = std::net::UdpSocket::bind("127.0.0.1:0").unwrap();
     sock.connect(("127.0.0.1", port)).unwrap();
     sock.set_read_timeout(Some(Duration::from_millis(50))).unwrap();
@@ -123,17 +116,14 @@ fn udp_datagrams_record_the_same_frames_as_the_file() {
         }
     }
     let text = std::fs::read_to_string(session.join("raw.csv")).unwrap();
+    // Header and 5000 frames, 20 lines a datagram, paced so loopback drops none.
     let lines: Vec<&str> = text.lines().take(5001).collect();
     for chunk in lines.chunks(20) {
         sock.send((chunk.join("\n") + "\n").as_bytes()).unwrap();
         std::thread::sleep(Duration::from_millis(1));
     }
     sock.send(b"END").unwrap();
-    let done = run.wait_with_output().unwrap();
-    assert!(done.status.success(), "{}", String::from_utf8_lossy(&done.stderr));
+    let (_, recorded) = finish(run, tmp.path());
     let from_file: Vec<RawFrame> = csv::read_csv(&session.join("raw.csv")).unwrap().into_iter().take(5000).collect();
-    let recorded: Vec<RawFrame> =
-        existing_parts(&out.join("raw")).iter().flat_map(|p| parquet::read_parquet::<RawFrame>(p).unwrap().0).collect();
-    assert_eq!(recorded.len(), from_file.len());
-    assert!(format!("{recorded:?}") == format!("{from_file:?}"), "the UDP recording differs from the file");
+    assert!(same(&recorded, &from_file), "the UDP recording differs from the file");
 }

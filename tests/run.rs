@@ -103,18 +103,31 @@ fn an_unusable_output_directory_is_refused_before_anything_starts() {
     assert!(!err.contains("started"), "no stage may start: {err}");
 }
 
+/// Runs the passthrough example once, then writes into `tmp` a copy whose
+/// source replays that recording with `params` (e.g. `file = …, rate = …`,
+/// `{file}` standing for the recorded stream) and `extra` header lines.
+/// Returns the new pipeline file and the first run's directory.
+fn replaying_pipeline(tmp: &Path, params: &str, extra: &str) -> (PathBuf, PathBuf) {
+    let first = tmp.join("first");
+    assert_ok(&magpipe_run(&repo("examples/pipelines/passthrough.toml"), &first));
+    let params = params.replace("{file}", &first.join("raw").display().to_string());
+    let text = std::fs::read_to_string(repo("examples/pipelines/passthrough.toml"))
+        .unwrap()
+        .replace(
+            "kind = \"simulate\"\noutputs = [\"raw\"]\nparams = { scenario = \"../scenarios/paper-bench.toml\" }",
+            &format!("kind = \"replay\"\noutputs = [\"raw\"]\nparams = {{ {params} }}"),
+        )
+        .replace("record = [\"raw\", \"p3\"]", &format!("record = [\"raw\", \"p3\"]\n{extra}"));
+    assert!(text.contains("kind = \"replay\""), "the example's source stanza changed");
+    let pipeline = tmp.join("replay.toml");
+    std::fs::write(&pipeline, text).unwrap();
+    (pipeline, first)
+}
+
 #[test]
 fn a_recording_replays_into_a_new_run_with_the_same_result() {
     let tmp = tempfile::tempdir().unwrap();
-    let first = tmp.path().join("first");
-    assert_ok(&magpipe_run(&repo("examples/pipelines/passthrough.toml"), &first));
-    let pipeline = tmp.path().join("replay.toml");
-    let text = std::fs::read_to_string(repo("examples/pipelines/passthrough.toml")).unwrap().replace(
-        "kind = \"simulate\"\noutputs = [\"raw\"]\nparams = { scenario = \"../scenarios/paper-bench.toml\" }",
-        &format!("kind = \"replay\"\noutputs = [\"raw\"]\nparams = {{ file = \"{}\" }}", first.join("raw").display()),
-    );
-    assert!(text.contains("replay"));
-    std::fs::write(&pipeline, text).unwrap();
+    let (pipeline, first) = replaying_pipeline(tmp.path(), "file = \"{file}\"", "");
     let second = tmp.path().join("second");
     assert_ok(&magpipe_run(&pipeline, &second));
     let (a, b) = (recorded(&first.join("p3")), recorded(&second.join("p3")));
@@ -128,18 +141,8 @@ fn a_recording_replays_into_a_new_run_with_the_same_result() {
 #[test]
 fn sigint_stops_the_run_cleanly_with_every_recording_readable() {
     let tmp = tempfile::tempdir().unwrap();
-    let first = tmp.path().join("first");
-    assert_ok(&magpipe_run(&repo("examples/pipelines/passthrough.toml"), &first));
     // Replay at the recorded rate: 66 000 frames at 100 Hz would take 11 minutes.
-    let pipeline = tmp.path().join("paced.toml");
-    let text = std::fs::read_to_string(repo("examples/pipelines/passthrough.toml")).unwrap().replace(
-        "kind = \"simulate\"\noutputs = [\"raw\"]\nparams = { scenario = \"../scenarios/paper-bench.toml\" }",
-        &format!(
-            "kind = \"replay\"\noutputs = [\"raw\"]\nparams = {{ file = \"{}\", rate = \"recorded\" }}",
-            first.join("raw").display()
-        ),
-    );
-    std::fs::write(&pipeline, text).unwrap();
+    let (pipeline, _) = replaying_pipeline(tmp.path(), "file = \"{file}\", rate = \"recorded\"", "");
     let out = tmp.path().join("paced");
     let mut child =
         Command::new(env!("CARGO_BIN_EXE_magpipe")).arg("run").arg(&pipeline).arg("--out").arg(&out).spawn().unwrap();
@@ -183,18 +186,8 @@ fn a_killed_recorder_is_restarted_and_its_recording_is_complete() {
 /// SIGINT, and checks that p3's recording holds exactly the frames raw's does.
 fn kill_and_check(flag: &str, victim: &str) {
     let tmp = tempfile::tempdir().unwrap();
-    let first = tmp.path().join("first");
-    assert_ok(&magpipe_run(&repo("examples/pipelines/passthrough.toml"), &first));
-    let pipeline = tmp.path().join("paced.toml");
-    let text = std::fs::read_to_string(repo("examples/pipelines/passthrough.toml")).unwrap().replace(
-        "kind = \"simulate\"\noutputs = [\"raw\"]\nparams = { scenario = \"../scenarios/paper-bench.toml\" }",
-        &format!(
-            "kind = \"replay\"\noutputs = [\"raw\"]\nparams = {{ file = \"{}\", rate = \"recorded\", speed = 100.0 }}",
-            first.join("raw").display()
-        ),
-    );
-    let text = text.replace("record = [\"raw\", \"p3\"]", "record = [\"raw\", \"p3\"]\npart_rows = 5000");
-    std::fs::write(&pipeline, text).unwrap();
+    let (pipeline, _) =
+        replaying_pipeline(tmp.path(), "file = \"{file}\", rate = \"recorded\", speed = 100.0", "part_rows = 5000");
     let out = tmp.path().join("paced");
     let mut run = Command::new(env!("CARGO_BIN_EXE_magpipe"))
         .arg("run")
