@@ -249,3 +249,58 @@ fn shared_memory_left_by_a_killed_run_is_removed_by_the_next() {
         .collect();
     assert!(leftovers.is_empty(), "{leftovers:?}");
 }
+
+/// The `panic-on-seq` example stage. A full `cargo test` builds it beside
+/// the test binaries; a filtered run (`--test run`) builds it here.
+fn panic_stage() -> PathBuf {
+    static BUILT: std::sync::OnceLock<PathBuf> = std::sync::OnceLock::new();
+    BUILT
+        .get_or_init(|| {
+            let exe = std::env::current_exe().unwrap();
+            let path = exe.parent().and_then(Path::parent).unwrap().join("examples/panic-on-seq");
+            if !path.is_file() {
+                let cargo = std::env::var("CARGO").unwrap_or_else(|_| "cargo".into());
+                let ok = Command::new(cargo)
+                    .args(["build", "--example", "panic-on-seq"])
+                    .current_dir(repo("."))
+                    .status()
+                    .unwrap();
+                assert!(ok.success(), "cannot build the panic-on-seq example");
+            }
+            assert!(path.is_file(), "{} not built", path.display());
+            path
+        })
+        .clone()
+}
+
+fn panicking_pipeline(tmp: &Path, policy: &str) -> PathBuf {
+    let text = format!(
+        "[pipeline]\nname = \"panic\"\nrecord = [\"out\"]\n\n[[stage]]\nname = \"source\"\nkind = \"simulate\"\noutputs = [\"raw\"]\nparams = {{ scenario = \"{}\" }}\n\n[[stage]]\nname = \"fragile\"\nkind = \"custom\"\ncommand = \"{}\"\ninputs = [\"raw\"]\noutputs = [\"out\"]\non_panic = \"{policy}\"\nparams = {{ panic_on = 1234 }}\n",
+        repo("examples/scenarios/paper-bench.toml").display(),
+        panic_stage().display()
+    );
+    let path = tmp.join(format!("panic-{policy}.toml"));
+    std::fs::write(&path, text).unwrap();
+    path
+}
+
+#[test]
+fn a_stage_that_panics_on_a_frame_stops_the_run_naming_the_seq() {
+    let tmp = tempfile::tempdir().unwrap();
+    let out = magpipe_run(&panicking_pipeline(tmp.path(), "stop"), &tmp.path().join("r"));
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("panicked on the frame with seq 1234"), "{err}");
+    assert!(err.contains("stage `fragile` failed (exit status 70)"), "{err}");
+    assert!(!err.contains("restarting"), "a deterministic panic must not be restarted: {err}");
+}
+
+#[test]
+fn a_stage_that_panics_on_a_frame_skips_exactly_that_frame_under_skip() {
+    let tmp = tempfile::tempdir().unwrap();
+    let run = tmp.path().join("r");
+    let out = magpipe_run(&panicking_pipeline(tmp.path(), "skip"), &run);
+    assert_ok(&out);
+    let seqs: Vec<u64> = recorded(&run.join("out")).iter().map(|f| f.seq).collect();
+    assert_eq!(seqs, (0..66_000).filter(|&s| s != 1234).collect::<Vec<_>>());
+}

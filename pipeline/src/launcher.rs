@@ -273,8 +273,9 @@ fn supervise(procs: &mut [Proc], sources: &[String], run_dir: &Path) -> Result<(
                 p.exit = Some(text);
                 continue;
             }
-            let may_restart =
-                matches!(p.restart, RestartPolicy::OnFailure { max_restarts } if p.restarts < max_restarts);
+            // A stage that panicked on a frame would panic on it again.
+            let may_restart = matches!(p.restart, RestartPolicy::OnFailure { max_restarts } if p.restarts < max_restarts)
+                && status.code() != Some(EXIT_PANICKED);
             if may_restart && stopping.is_none() {
                 p.restarts += 1;
                 tracing::warn!(stage = %p.name, status = %text, restart = p.restarts, "stage failed; restarting it");

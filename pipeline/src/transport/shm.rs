@@ -62,6 +62,8 @@ fn wall_ns() -> u64 {
 const ACK: EventId = EventId::new(1);
 /// "I am new (a restart): send me what you still hold."
 const REPLAY: EventId = EventId::new(2);
+/// "I have read the end of the stream."
+const END_ACK: EventId = EventId::new(3);
 
 impl BatchHeader {
     pub const DATA: u32 = 0;
@@ -415,7 +417,34 @@ impl<T: Debug + ZeroCopySend + Copy + HasSeq + 'static> FrameSender<T> for ShmSe
             }
             return Ok(());
         }
-        self.publish_or_recover(&[], BatchHeader::END)
+        self.publish_or_recover(&[], BatchHeader::END)?;
+        // Stay until the consumer has read the end: if it dies first, its
+        // restart asks for a replay, and only a live producer can answer.
+        let start = Instant::now();
+        loop {
+            let (mut acked, mut replay) = (false, false);
+            self.acks
+                .timed_wait(
+                    |e| {
+                        acked |= e.id == END_ACK;
+                        replay |= e.id == REPLAY;
+                    },
+                    Duration::from_millis(100),
+                )
+                .map_err(|e| shm_err(&self.stream)(&e))?;
+            if acked && !replay {
+                return Ok(());
+            }
+            if replay {
+                tracing::warn!(stream = %self.stream, "a restarted consumer connected after the end; replaying {} batches and the end", self.retained.len());
+                self.wait_for_consumers(1, self.restart_wait)?;
+                self.replay()?;
+                self.publish_or_recover(&[], BatchHeader::END)?;
+            }
+            if start.elapsed() > self.restart_wait {
+                return Err(TransportError::ConsumerGone { stream: self.stream.clone(), first_seq: 0, frames: 0 });
+            }
+        }
     }
 }
 
@@ -545,7 +574,10 @@ impl<T: Debug + ZeroCopySend + Copy + 'static> ShmReceiver<T> {
                 break;
             };
             match sample.user_header().kind {
-                BatchHeader::END => self.ended = true,
+                BatchHeader::END => {
+                    self.ended = true;
+                    self.ack.notify_with_custom_event_id(END_ACK).map_err(|e| shm_err(&self.stream)(&e))?;
+                }
                 BatchHeader::HELLO => {
                     self.ack.notify_with_custom_event_id(ACK).map_err(|e| shm_err(&self.stream)(&e))?;
                 }
