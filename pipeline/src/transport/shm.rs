@@ -341,23 +341,14 @@ impl<T: Debug + ZeroCopySend + Copy + HasSeq + 'static> ShmSender<T> {
                 Ok(_) | Err(TransportError::ConsumerGone { .. }) => {}
                 Err(e) => return Err(e),
             }
-            let (mut acked, mut replay) = (false, false);
-            self.acks
-                .timed_wait(
-                    |e| {
-                        acked |= e.id == ACK;
-                        replay |= e.id == REPLAY;
-                    },
-                    Duration::from_millis(20),
-                )
-                .map_err(|e| shm_err(&self.stream)(&e))?;
-            if acked {
+            let mut r = self.replies(Some(Duration::from_millis(20)))?;
+            if r.ack {
                 // Swallow the acks of earlier probes.
-                let _ = self.acks.try_wait(|e| replay |= e.id == REPLAY);
-                self.replay_requested |= replay;
+                r.replay |= self.replies(None)?.replay;
+                self.replay_requested |= r.replay;
                 return Ok(());
             }
-            self.replay_requested |= replay;
+            self.replay_requested |= r.replay;
             if start.elapsed() > timeout {
                 return Err(TransportError::NoConsumer { stream: self.stream.clone(), waited: timeout });
             }
@@ -422,20 +413,11 @@ impl<T: Debug + ZeroCopySend + Copy + HasSeq + 'static> FrameSender<T> for ShmSe
         // restart asks for a replay, and only a live producer can answer.
         let start = Instant::now();
         loop {
-            let (mut acked, mut replay) = (false, false);
-            self.acks
-                .timed_wait(
-                    |e| {
-                        acked |= e.id == END_ACK;
-                        replay |= e.id == REPLAY;
-                    },
-                    Duration::from_millis(100),
-                )
-                .map_err(|e| shm_err(&self.stream)(&e))?;
-            if acked && !replay {
+            let r = self.replies(Some(Duration::from_millis(100)))?;
+            if r.end_ack && !r.replay {
                 return Ok(());
             }
-            if replay {
+            if r.replay {
                 tracing::warn!(stream = %self.stream, "a restarted consumer connected after the end; replaying {} batches and the end", self.retained.len());
                 self.wait_for_consumers(1, self.restart_wait)?;
                 self.replay()?;
@@ -448,15 +430,41 @@ impl<T: Debug + ZeroCopySend + Copy + HasSeq + 'static> FrameSender<T> for ShmSe
     }
 }
 
+/// What a consumer said back on the link's `ack` service.
+#[derive(Debug, Default)]
+struct Replies {
+    ack: bool,
+    replay: bool,
+    end_ack: bool,
+}
+
+impl Replies {
+    fn note(&mut self, id: EventId) {
+        self.ack |= id == ACK;
+        self.replay |= id == REPLAY;
+        self.end_ack |= id == END_ACK;
+    }
+}
+
 impl<T: Debug + ZeroCopySend + Copy + HasSeq + 'static> ShmSender<T> {
+    /// The consumer's replies: waiting up to `wait`, or only what is there.
+    fn replies(&self, wait: Option<Duration>) -> Result<Replies, TransportError> {
+        let mut r = Replies::default();
+        let result = match wait {
+            Some(t) => self.acks.timed_wait(|e| r.note(e.id), t),
+            None => self.acks.try_wait(|e| r.note(e.id)),
+        };
+        result.map_err(|e| shm_err(&self.stream)(&e))?;
+        Ok(r)
+    }
+
     /// A restarted consumer asked for what this sender still holds: make
     /// sure it is attached, then replay.
     fn serve_replay_request(&mut self) -> Result<(), TransportError> {
         if self.retain == 0 {
             return Ok(());
         }
-        let mut replay = self.replay_requested;
-        self.acks.try_wait(|e| replay |= e.id == REPLAY).map_err(|e| shm_err(&self.stream)(&e))?;
+        let replay = self.replay_requested || self.replies(None)?.replay;
         self.replay_requested = false;
         if replay {
             tracing::warn!(stream = %self.stream, "a restarted consumer connected; replaying {} batches", self.retained.len());
