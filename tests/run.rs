@@ -304,3 +304,27 @@ fn a_stage_that_panics_on_a_frame_skips_exactly_that_frame_under_skip() {
     let seqs: Vec<u64> = recorded(&run.join("out")).iter().map(|f| f.seq).collect();
     assert_eq!(seqs, (0..66_000).filter(|&s| s != 1234).collect::<Vec<_>>());
 }
+
+#[test]
+fn when_the_launcher_is_killed_its_stages_drain_and_the_recordings_are_complete() {
+    let tmp = tempfile::tempdir().unwrap();
+    let (pipeline, _) = replaying_pipeline(tmp.path(), "file = \"{file}\", rate = \"recorded\", speed = 100.0", "");
+    let out = tmp.path().join("orphaned");
+    let mut run =
+        Command::new(env!("CARGO_BIN_EXE_magpipe")).arg("run").arg(&pipeline).arg("--out").arg(&out).spawn().unwrap();
+    std::thread::sleep(std::time::Duration::from_millis(1500));
+    run.kill().unwrap(); // SIGKILL: no chance to stop anything itself
+    run.wait().unwrap();
+    let deadline = std::time::Instant::now() + std::time::Duration::from_secs(20);
+    while ["--stage", "--record"]
+        .iter()
+        .any(|f| ["source", "p1", "p2", "p3", "raw"].iter().any(|n| process_pid(&pipeline, f, n).is_some()))
+    {
+        assert!(std::time::Instant::now() < deadline, "stages of a dead launcher are still running");
+        std::thread::sleep(std::time::Duration::from_millis(50));
+    }
+    let (raw, p3) = (recorded(&out.join("raw")), recorded(&out.join("p3")));
+    assert!(!raw.is_empty() && raw.len() < 66_000, "{}", raw.len());
+    assert_eq!(p3.len(), raw.len());
+    assert!(p3.iter().enumerate().all(|(i, f)| f.seq == i as u64));
+}

@@ -165,6 +165,16 @@ fn start(name: &str, program: &Path, args: &[std::ffi::OsString], restart: u32) 
     // Own process group: a terminal's Ctrl-C reaches the launcher only (see `shutdown`).
     #[cfg(unix)]
     std::os::unix::process::CommandExt::process_group(&mut cmd, 0);
+    // If the launcher itself dies (kill -9), its stages get SIGTERM and drain
+    // rather than run on as orphans.
+    #[cfg(target_os = "linux")]
+    // SAFETY: prctl(PR_SET_PDEATHSIG) is async-signal-safe and touches no memory of ours.
+    unsafe {
+        std::os::unix::process::CommandExt::pre_exec(&mut cmd, || {
+            libc::prctl(libc::PR_SET_PDEATHSIG, libc::SIGTERM);
+            Ok(())
+        });
+    }
     let child = cmd.spawn().map_err(|source| LaunchError::Spawn {
         stage: name.into(),
         program: program.display().to_string(),

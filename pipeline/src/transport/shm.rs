@@ -31,7 +31,7 @@ use std::fmt::Debug;
 use std::time::{Duration, Instant};
 
 use iceoryx2::port::BackpressureAction;
-use iceoryx2::port::listener::Listener;
+use iceoryx2::port::listener::{Listener, ListenerWaitError};
 use iceoryx2::port::notifier::Notifier;
 use iceoryx2::port::publisher::Publisher;
 use iceoryx2::port::subscriber::Subscriber;
@@ -454,8 +454,11 @@ impl<T: Debug + ZeroCopySend + Copy + HasSeq + 'static> ShmSender<T> {
             Some(t) => self.acks.timed_wait(|e| r.note(e.id), t),
             None => self.acks.try_wait(|e| r.note(e.id)),
         };
-        result.map_err(|e| shm_err(&self.stream)(&e))?;
-        Ok(r)
+        match result {
+            // A signal (a shutdown request) woke the wait: nothing was said.
+            Ok(_) | Err(ListenerWaitError::InterruptSignal) => Ok(r),
+            Err(e) => Err(shm_err(&self.stream)(&e)),
+        }
     }
 
     /// A restarted consumer asked for what this sender still holds: make
@@ -619,7 +622,11 @@ impl<T: Debug + ZeroCopySend + Copy + 'static> FrameReceiver<T> for ShmReceiver<
         }
         if n == 0 && !self.ended {
             // Notifications that came before this call are counted, so none is missed.
-            self.listener.timed_wait(|_| {}, timeout).map_err(|e| shm_err(&self.stream)(&e))?;
+            match self.listener.timed_wait(|_| {}, timeout) {
+                // A signal (a shutdown request) woke the wait: the stage decides what it means.
+                Ok(_) | Err(ListenerWaitError::InterruptSignal) => {}
+                Err(e) => return Err(shm_err(&self.stream)(&e)),
+            }
             n = self.drain(on_batch)?;
         }
         // Drain the notifications of what was just read: the listener is level-triggered.
