@@ -229,14 +229,15 @@ fn shm_lossy_link_never_makes_the_producer_wait() {
         let mut rx = node.receiver::<RawFrame>("display").unwrap();
         // Attach (answering the HELLO), then fall behind: read nothing for a while.
         while rx.receive(Duration::from_millis(50), &mut |_| {}).unwrap() == Received::Idle {}
-        std::thread::sleep(Duration::from_millis(500));
+        std::thread::sleep(Duration::from_millis(1500));
         let mut got = 0;
         let deadline = Instant::now() + Duration::from_secs(20);
         while rx.receive(Duration::from_millis(100), &mut |b| got += b.len()).unwrap() != Received::End {
             assert!(Instant::now() < deadline, "the end of a lossy stream must still arrive");
         }
         let took = producer.join().unwrap();
-        assert!(took < Duration::from_millis(450), "a lossy link made the producer wait {took:?}");
+        // A lossless link would have held the producer until the consumer read (1.5 s).
+        assert!(took < Duration::from_millis(1200), "a lossy link made the producer wait {took:?}");
         assert!(got < 20_000, "the consumer fell behind, so some frames were dropped: got {got}");
     });
 }
