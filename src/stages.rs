@@ -285,6 +285,7 @@ fn log_stats(name: &str, s: &StageStats) {
         frames_out = s.frames_out,
         batches_in = s.batches_in,
         idle_waits = s.idle_waits,
+        backpressure_waits = s.backpressure_waits,
         skipped = s.skipped.len(),
         seq = %s.input_seq,
         latency_p50_us = s.latency_us.map(|l| l.0),

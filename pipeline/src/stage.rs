@@ -68,6 +68,8 @@ pub struct StageStats {
     pub batches_in: u64,
     /// Receive calls that found nothing within the timeout.
     pub idle_waits: u64,
+    /// Sends that waited for a full consumer (back-pressure), all outputs.
+    pub backpressure_waits: u64,
     /// Frames dropped because the stage panicked on them (policy `skip`).
     pub skipped: Vec<u64>,
     /// Frames dropped because their `seq` was not newer than the last one
@@ -195,6 +197,7 @@ pub fn run_source<S: Source>(
     for o in outputs.iter_mut() {
         o.end()?;
     }
+    stats.backpressure_waits = outputs.iter().map(|o| o.backpressure_waits()).sum();
     stats.elapsed = start.elapsed();
     Ok(stats)
 }
@@ -338,6 +341,7 @@ where
     for o in outputs.iter_mut() {
         o.end()?;
     }
+    stats.backpressure_waits = outputs.iter().map(|o| o.backpressure_waits()).sum();
     stats.elapsed = start.elapsed();
     Ok(stats)
 }

@@ -48,6 +48,9 @@ impl<E: FrameSender<RawFrame>> FrameSender<RawFrame> for Owned<E> {
     fn end(&mut self) -> Result<(), TransportError> {
         self.end.end()
     }
+    fn backpressure_waits(&self) -> u64 {
+        self.end.backpressure_waits()
+    }
 }
 
 impl<E: FrameReceiver<RawFrame>> FrameReceiver<RawFrame> for Owned<E> {
@@ -96,7 +99,7 @@ fn frames(range: std::ops::Range<u64>) -> Vec<RawFrame> {
 /// Sends `n` frames in batches of `batch`; the consumer appears after
 /// `consumer_late` and, if `slow`, sleeps every few receives. Returns the
 /// seqs received.
-fn transfer(c: &dyn Carrier, n: u64, batch: u64, consumer_late: Duration, slow: bool) -> Vec<u64> {
+fn transfer(c: &dyn Carrier, n: u64, batch: u64, consumer_late: Duration, slow: bool) -> (Vec<u64>, u64) {
     std::thread::scope(|s| {
         let producer = s.spawn(|| {
             let mut tx = c.sender();
@@ -108,6 +111,7 @@ fn transfer(c: &dyn Carrier, n: u64, batch: u64, consumer_late: Duration, slow: 
                 seq = end;
             }
             tx.end().unwrap();
+            tx.backpressure_waits()
         });
         std::thread::sleep(consumer_late);
         let mut rx = c.receiver();
@@ -126,21 +130,22 @@ fn transfer(c: &dyn Carrier, n: u64, batch: u64, consumer_late: Duration, slow: 
                 }
             }
         }
-        producer.join().unwrap();
-        got
+        let waits = producer.join().unwrap();
+        (got, waits)
     })
 }
 
 fn check_lossless(c: &dyn Carrier) {
     let n = 200_000;
-    let got = transfer(c, n, 100, Duration::ZERO, true);
+    let (got, waits) = transfer(c, n, 100, Duration::ZERO, true);
     assert_eq!(got.len() as u64, n, "frames lost or duplicated");
+    assert!(waits > 0, "the slow consumer held the producer back, and that was counted");
     assert!(got.iter().enumerate().all(|(i, &s)| s == i as u64), "frames out of order");
 }
 
 fn check_late_consumer(c: &dyn Carrier) {
     // The consumer's side appears 100 ms after the producer is ready to send.
-    let got = transfer(c, 5_000, 7, Duration::from_millis(100), false);
+    let (got, _) = transfer(c, 5_000, 7, Duration::from_millis(100), false);
     assert_eq!(got, (0..5_000).collect::<Vec<_>>());
 }
 

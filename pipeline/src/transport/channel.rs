@@ -15,6 +15,7 @@ pub struct ChannelSender<T> {
     tx: Sender<Message<T>>,
     stream: String,
     consumer_timeout: Duration,
+    waits: u64,
 }
 
 pub struct ChannelReceiver<T> {
@@ -32,12 +33,16 @@ pub fn stream<T: Copy + Send>(
 ) -> (ChannelSender<T>, ChannelReceiver<T>) {
     let (tx, rx) = bounded(capacity.max(1));
     (
-        ChannelSender { tx, stream: name.into(), consumer_timeout },
+        ChannelSender { tx, stream: name.into(), consumer_timeout, waits: 0 },
         ChannelReceiver { rx, stream: name.into(), ended: false },
     )
 }
 
 impl<T: Copy + Send + HasSeq> FrameSender<T> for ChannelSender<T> {
+    fn backpressure_waits(&self) -> u64 {
+        self.waits
+    }
+
     /// A channel's consumer end exists from the start.
     fn connect(&mut self, _consumers: usize, _timeout: Duration) -> Result<(), TransportError> {
         Ok(())
@@ -47,6 +52,7 @@ impl<T: Copy + Send + HasSeq> FrameSender<T> for ChannelSender<T> {
         if frames.is_empty() {
             return Ok(());
         }
+        self.waits += u64::from(self.tx.is_full());
         self.tx.send_timeout(Message::Batch(frames.to_vec()), self.consumer_timeout).map_err(|_| {
             TransportError::ConsumerGone {
                 stream: self.stream.clone(),

@@ -34,6 +34,10 @@ pub trait FrameSender<T> {
     fn send(&mut self, frames: &[T]) -> Result<(), TransportError>;
     /// Ends the stream.
     fn end(&mut self) -> Result<(), TransportError>;
+    /// How many sends so far found the consumer's buffer full and waited.
+    fn backpressure_waits(&self) -> u64 {
+        0
+    }
 }
 
 /// The consuming end of a stream.

@@ -243,6 +243,8 @@ impl ShmStreams {
         let err = shm_err(stream);
         let (pubsub, event) = self.services::<T>(stream)?;
         let timeout = self.opts.consumer_timeout;
+        let waits = std::sync::Arc::new(std::sync::atomic::AtomicU64::new(0));
+        let counter = waits.clone();
         let builder = pubsub.publisher_builder().initial_max_slice_len(self.opts.max_batch);
         let publisher = if lossy {
             builder.backpressure_strategy(BackpressureStrategy::DiscardData).create()
@@ -250,6 +252,9 @@ impl ShmStreams {
             builder
                 .backpressure_strategy(BackpressureStrategy::RetryUntilDelivered)
                 .set_backpressure_handler(move |info: &iceoryx2::port::BackpressureInfo| {
+                    if info.retries == 0 {
+                        counter.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+                    }
                     if info.elapsed_time < timeout {
                         std::thread::yield_now();
                         BackpressureAction::Retry
@@ -273,6 +278,7 @@ impl ShmStreams {
             retained: std::collections::VecDeque::new(),
             retain: if lossy { 0 } else { self.opts.replay_batches },
             lossy,
+            waits,
             restart_wait: self.opts.restart_wait,
             replay_requested: false,
         })
@@ -320,6 +326,8 @@ pub struct ShmSender<T: Debug + ZeroCopySend + 'static> {
     replay_requested: bool,
     /// Batches for a full consumer are dropped, not waited for.
     lossy: bool,
+    /// Sends that found the consumer's buffer full (counted by the handler).
+    waits: std::sync::Arc<std::sync::atomic::AtomicU64>,
 }
 
 impl<T: Debug + ZeroCopySend + Copy + HasSeq + 'static> ShmSender<T> {
@@ -377,6 +385,10 @@ impl<T: Debug + ZeroCopySend + Copy + HasSeq + 'static> ShmSender<T> {
 }
 
 impl<T: Debug + ZeroCopySend + Copy + HasSeq + 'static> FrameSender<T> for ShmSender<T> {
+    fn backpressure_waits(&self) -> u64 {
+        self.waits.load(std::sync::atomic::Ordering::Relaxed)
+    }
+
     fn connect(&mut self, consumers: usize, timeout: Duration) -> Result<(), TransportError> {
         self.wait_for_consumers(consumers, timeout)
     }
@@ -560,6 +572,10 @@ impl<T: Debug + ZeroCopySend + Copy + HasSeq + 'static> FrameSender<T> for ShmFa
 
     fn end(&mut self) -> Result<(), TransportError> {
         self.links.iter_mut().try_for_each(|l| l.end())
+    }
+
+    fn backpressure_waits(&self) -> u64 {
+        self.links.iter().map(|l| l.backpressure_waits()).sum()
     }
 }
 
