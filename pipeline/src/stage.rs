@@ -11,8 +11,7 @@ use std::panic::{AssertUnwindSafe, catch_unwind};
 use std::time::{Duration, Instant};
 
 use crate::seq::{SeqEvent, SeqReport, SeqTracker};
-use crate::transport::channel::HasSeq;
-use crate::transport::{FrameReceiver, FrameSender, Received, TransportError};
+use crate::transport::{FrameReceiver, FrameSender, HasSeq, Received, TransportError};
 
 /// Produces frames until it returns `false`.
 pub trait Source {
@@ -363,6 +362,19 @@ where
     Ok(stats)
 }
 
+/// The built-in pass-through: every frame out as it came in.
+#[derive(Debug, Default)]
+pub struct PassThrough<T>(std::marker::PhantomData<T>);
+
+impl<T: Copy> Filter for PassThrough<T> {
+    type In = T;
+    type Out = T;
+    fn process(&mut self, input: &[T], out: &mut Vec<T>) -> Result<(), StageError> {
+        out.extend_from_slice(input);
+        Ok(())
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::LatencyHistogram;
@@ -377,18 +389,5 @@ mod tests {
         assert!((500.0..=500.0 * 1.26).contains(&p50), "{p50}");
         assert!((990.0..=990.0 * 1.26).contains(&p99), "{p99}");
         assert!(LatencyHistogram::new().p50_p99().is_none());
-    }
-}
-
-/// The built-in pass-through: every frame out as it came in.
-#[derive(Debug, Default)]
-pub struct PassThrough<T>(std::marker::PhantomData<T>);
-
-impl<T: Copy> Filter for PassThrough<T> {
-    type In = T;
-    type Out = T;
-    fn process(&mut self, input: &[T], out: &mut Vec<T>) -> Result<(), StageError> {
-        out.extend_from_slice(input);
-        Ok(())
     }
 }

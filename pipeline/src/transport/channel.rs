@@ -4,7 +4,7 @@ use std::time::Duration;
 
 use crossbeam_channel::{Receiver, RecvTimeoutError, Sender, bounded};
 
-use super::{FrameReceiver, FrameSender, Received, TransportError};
+use super::{FrameReceiver, FrameSender, HasSeq, Received, TransportError};
 
 enum Message<T> {
     Batch(Vec<T>),
@@ -97,16 +97,5 @@ impl<T: Copy + Send> FrameReceiver<T> for ChannelReceiver<T> {
             }
         }
         Ok(if n == 0 && self.ended { Received::End } else { Received::Frames(n) })
-    }
-}
-
-/// Frames that carry a sequence number (for error reports).
-pub trait HasSeq {
-    fn seq(&self) -> u64;
-}
-
-impl<R: magpipe_schemas::Record> HasSeq for R {
-    fn seq(&self) -> u64 {
-        magpipe_schemas::Record::seq(self)
     }
 }

@@ -61,3 +61,15 @@ pub enum TransportError {
     #[error("stream `{stream}`: shared memory: {message}")]
     Shm { stream: String, message: String },
 }
+
+/// Frames that carry a sequence number: every frame type of the schemas
+/// (error reports name the first undelivered `seq`).
+pub trait HasSeq {
+    fn seq(&self) -> u64;
+}
+
+impl<R: magpipe_schemas::Record> HasSeq for R {
+    fn seq(&self) -> u64 {
+        magpipe_schemas::Record::seq(self)
+    }
+}

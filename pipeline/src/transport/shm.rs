@@ -38,8 +38,7 @@ use iceoryx2::port::subscriber::Subscriber;
 use iceoryx2::port::update_connections::UpdateConnections;
 use iceoryx2::prelude::*;
 
-use super::channel::HasSeq;
-use super::{FrameReceiver, FrameSender, Received, TransportError};
+use super::{FrameReceiver, FrameSender, HasSeq, Received, TransportError};
 
 /// Marks a batch as data or as the end of the stream.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, ZeroCopySend)]
