@@ -1,5 +1,7 @@
-//! Physics shared by every magpipe stage: the dipole source (method.md §2),
-//! the sensor error models (eq. 5 and eq. 15) and rotations.
+//! Physics and estimators shared by every magpipe stage: the dipole source
+//! (method.md §2), the sensor error models (eq. 5 and eq. 15), rotations, the
+//! World Magnetic Model, Potter's square-root filter (eq. 10–11) and dense
+//! least squares with priors.
 //!
 //! # Conventions (used by the whole project)
 //!
@@ -24,7 +26,10 @@
 
 pub mod coil;
 pub mod dipole;
+pub mod geomagnetic;
+pub mod least_squares;
 pub mod pose;
+pub mod potter;
 pub mod rotation;
 pub mod sensor_model;
 

@@ -3,13 +3,8 @@
 
 use std::path::Path;
 
+use magpipe_physics::geomagnetic::{self as wmm, Site};
 use nalgebra::{Matrix3, Vector3};
-use world_magnetic_model::GeomagneticField;
-use world_magnetic_model::time::{Date, Month};
-use world_magnetic_model::uom::si::angle::degree;
-use world_magnetic_model::uom::si::f32::{Angle, Length};
-use world_magnetic_model::uom::si::length::meter;
-use world_magnetic_model::uom::si::magnetic_flux_density::nanotesla;
 
 use crate::TwinError;
 use crate::scenario::{EarthModel, EarthSpec};
@@ -51,33 +46,17 @@ impl EarthField {
 }
 
 fn wmm_ned_nt(spec: &EarthSpec, scenario: &Path) -> Result<Vector3<f64>, TwinError> {
-    let bad = |message: String| TwinError::Invalid { path: scenario.to_path_buf(), field: "earth".into(), message };
-    let date_text = spec.date.clone().unwrap_or_default();
-    let date =
-        parse_date(&date_text).ok_or_else(|| bad(format!("date `{date_text}` is not a valid YYYY-MM-DD date")))?;
-    let field = GeomagneticField::new(
-        Length::new::<meter>(spec.altitude_m.unwrap_or(0.0) as f32),
-        Angle::new::<degree>(spec.latitude_deg.unwrap_or(0.0) as f32),
-        Angle::new::<degree>(spec.longitude_deg.unwrap_or(0.0) as f32),
-        date,
-    )
-    .map_err(|e| bad(format!("World Magnetic Model: {e:?} (the bundled models cover 2020–2030)")))?;
-    Ok(Vector3::new(
-        f64::from(field.x().get::<nanotesla>()),
-        f64::from(field.y().get::<nanotesla>()),
-        f64::from(field.z().get::<nanotesla>()),
-    ))
-}
-
-fn parse_date(s: &str) -> Option<Date> {
-    let mut it = s.trim().split('-');
-    let y: i32 = it.next()?.parse().ok()?;
-    let m: u8 = it.next()?.parse().ok()?;
-    let d: u8 = it.next()?.parse().ok()?;
-    if it.next().is_some() {
-        return None;
-    }
-    Date::from_calendar_date(y, Month::try_from(m).ok()?, d).ok()
+    let site = Site {
+        latitude_deg: spec.latitude_deg.unwrap_or(0.0),
+        longitude_deg: spec.longitude_deg.unwrap_or(0.0),
+        altitude_m: spec.altitude_m.unwrap_or(0.0),
+        date: spec.date.clone().unwrap_or_default(),
+    };
+    wmm::wmm_ned_nt(&site).map_err(|message| TwinError::Invalid {
+        path: scenario.to_path_buf(),
+        field: "earth".into(),
+        message,
+    })
 }
 
 #[cfg(test)]

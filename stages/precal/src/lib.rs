@@ -1,0 +1,278 @@
+//! Stage 1 of the calibration, method.md §4: the nine-parameter scalar
+//! pre-calibration of each vector sensor (eq. 5), from frames of the
+//! pre-calibration sweep.
+//!
+//! Frames stream in; each sensor keeps constant-size sums ([`moments`]) from
+//! which the paper's linearised normal equations (6)–(7) *and* the exact
+//! non-linear problem `Σ (|C|² − T²)² → min` are solved at any time: the
+//! paper's solution starts Gauss–Newton, which runs to convergence, so the
+//! result does not keep the ~20 nT linearisation error. Spikes are removed by
+//! a Hampel gate ([`gate`]) and counted; flagged and non-finite samples are
+//! skipped and counted. Standard errors come from the final normal matrix
+//! scaled by the residual variance. A coverage check refuses a sweep whose
+//! orientations do not determine all nine parameters.
+//!
+//! The reference magnitude `T` is the scalar magnetometer, or a fixed value
+//! (from the configuration, or from the World Magnetic Model at the site and
+//! date: [`Reference::from_site`]).
+
+pub mod gate;
+pub mod moments;
+
+use magpipe_physics::geomagnetic::{Site, wmm_ned_nt};
+use magpipe_physics::sensor_model::TriangularCorrection;
+use magpipe_schemas::calibration::{PRECAL_PARAMS, Param, PrecalResult};
+use magpipe_schemas::frame::{N_SENSORS, Phase, RawFrame, flags};
+use nalgebra::Vector3;
+
+use gate::{CHANNELS, GateConfig, HampelGate};
+use moments::{Matrix9, Moments, Vector9};
+
+/// Where the reference magnitude `T` of eq. (4) comes from.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Reference {
+    /// The scalar (quantum) magnetometer of each frame.
+    Scalar,
+    /// A constant magnitude, nT (no scalar sensor).
+    Fixed { magnitude_nt: f64 },
+}
+
+impl Reference {
+    /// The WMM magnitude at a site and date.
+    pub fn from_site(site: &Site) -> Result<Self, PrecalError> {
+        let b = wmm_ned_nt(site).map_err(PrecalError::Reference)?;
+        Ok(Reference::Fixed { magnitude_nt: b.norm() })
+    }
+}
+
+#[derive(Debug, Clone, PartialEq)]
+pub struct PrecalConfig {
+    pub reference: Reference,
+    /// Expected white noise of `|C| − T` (fluxgate and reference together),
+    /// nT: the gate floor and the coverage check's prediction use it.
+    pub noise_nt: f64,
+    /// Spike gate; `None` turns it off.
+    pub gate: Option<GateConfig>,
+    /// The coverage check refuses a sweep that would leave any parameter's
+    /// standard error, expressed as its effect on a field of the reference
+    /// magnitude, above this, nT.
+    pub coverage_max_sigma_nt: f64,
+    /// Gauss–Newton stops when no parameter moves by more than this
+    /// fraction of its standard error.
+    pub tolerance: f64,
+    pub max_iterations: usize,
+}
+
+impl PrecalConfig {
+    pub fn new(reference: Reference, noise_nt: f64) -> Self {
+        let floor = 8.0 * noise_nt.max(1e-3);
+        Self {
+            reference,
+            noise_nt,
+            gate: Some(GateConfig { half_window: 5, k: 6.0, floor_nt: [floor; CHANNELS] }),
+            coverage_max_sigma_nt: 5.0,
+            tolerance: 1e-4,
+            max_iterations: 50,
+        }
+    }
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum PrecalError {
+    #[error(
+        "sensor `{sensor}`: {used} usable pre-calibration frames ({flagged} flagged or non-finite, {no_reference} without a reference magnitude, {gated} spikes); at least {needed} are needed — does the session have a `precal` phase?"
+    )]
+    TooFewFrames { sensor: String, used: u64, flagged: u64, no_reference: u64, gated: u64, needed: u64 },
+    #[error(
+        "sensor `{sensor}`: the pre-calibration sweep does not determine {detail}. Turn the sensor through more orientations (every axis pointing both along and against the field)"
+    )]
+    Coverage { sensor: String, detail: String },
+    #[error("reference magnitude: {0}")]
+    Reference(String),
+}
+
+/// Counts of one sensor's frames.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub struct Counts {
+    pub used: u64,
+    /// Saturated, dropped out or non-finite.
+    pub flagged: u64,
+    /// No usable reference magnitude (scalar dropout).
+    pub no_reference: u64,
+    /// Rejected by the spike gate.
+    pub gated: u64,
+}
+
+/// The pre-calibration of one sensor, nT units.
+#[derive(Debug, Clone, PartialEq)]
+pub struct SensorPrecal {
+    pub id: String,
+    /// Exact least-squares solution.
+    pub correction: TriangularCorrection,
+    /// Covariance of `X1..X9` (offsets in nT).
+    pub covariance: Matrix9,
+    pub sigma: [f64; 9],
+    /// RMS of `|C| − T` at the solution, nT.
+    pub residual_rms_nt: f64,
+    /// The paper's linearised solution (eqs. 6–7) and its residual.
+    pub linearised: TriangularCorrection,
+    pub linearised_residual_rms_nt: f64,
+    pub iterations: usize,
+    pub counts: Counts,
+}
+
+impl SensorPrecal {
+    /// The calibration-file form.
+    pub fn to_result(&self) -> PrecalResult {
+        let params = PRECAL_PARAMS
+            .iter()
+            .enumerate()
+            .map(|(j, n)| (n.to_string(), Param::estimate(self.correction.x[j], self.sigma[j], None)))
+            .collect();
+        PrecalResult { residual_rms_nt: Some(self.residual_rms_nt), frames_used: Some(self.counts.used), params }
+    }
+}
+
+struct SensorState {
+    id: String,
+    gate: Option<HampelGate>,
+    moments: Option<Moments>,
+    counts: Counts,
+}
+
+/// Streaming pre-calibration of every sensor of a frame.
+pub struct Precalibrator {
+    cfg: PrecalConfig,
+    sensors: Vec<SensorState>,
+}
+
+/// Fewest frames accepted for nine parameters.
+const MIN_FRAMES: u64 = 30;
+
+impl Precalibrator {
+    pub fn new(cfg: PrecalConfig, sensor_ids: &[String]) -> Self {
+        let sensors = sensor_ids
+            .iter()
+            .take(N_SENSORS)
+            .map(|id| SensorState {
+                id: id.clone(),
+                gate: cfg.gate.map(HampelGate::new),
+                moments: None,
+                counts: Counts::default(),
+            })
+            .collect();
+        Self { cfg, sensors }
+    }
+
+    /// Takes a frame; frames of other phases than `precal` are ignored.
+    pub fn push(&mut self, f: &RawFrame) {
+        if f.phase() != Some(Phase::Precal) {
+            return;
+        }
+        let t = match self.cfg.reference {
+            Reference::Scalar if f.flags & flags::SCALAR_DROPOUT == 0 && f.scalar_nt.is_finite() => Some(f.scalar_nt),
+            Reference::Scalar => None,
+            Reference::Fixed { magnitude_nt } => Some(magnitude_nt),
+        };
+        for (k, s) in self.sensors.iter_mut().enumerate() {
+            if !f.sensor_ok(k) {
+                s.counts.flagged += 1;
+                continue;
+            }
+            let Some(t) = t else {
+                s.counts.no_reference += 1;
+                continue;
+            };
+            let z = f.b_nt[k];
+            let sample = [z[0], z[1], z[2], t];
+            match s.gate.as_mut() {
+                Some(g) => {
+                    if let Some(decided) = g.push(sample) {
+                        accept(s, decided);
+                    }
+                }
+                None => accept(s, (sample, true)),
+            }
+        }
+    }
+
+    /// Solves every sensor on the frames so far (the gate's last few
+    /// samples are still waiting). For a live view while the sweep runs.
+    pub fn snapshot(&self) -> Vec<Result<SensorPrecal, PrecalError>> {
+        self.sensors.iter().map(|s| solve(&self.cfg, s)).collect()
+    }
+
+    /// Flushes the gates and solves every sensor.
+    pub fn finish(mut self) -> Result<Vec<SensorPrecal>, PrecalError> {
+        for s in &mut self.sensors {
+            if let Some(mut g) = s.gate.take() {
+                for d in g.flush() {
+                    accept(s, d);
+                }
+            }
+        }
+        self.sensors.iter().map(|s| solve(&self.cfg, s)).collect()
+    }
+}
+
+fn accept(s: &mut SensorState, (sample, ok): ([f64; CHANNELS], bool)) {
+    if !ok {
+        s.counts.gated += 1;
+        return;
+    }
+    let m = s.moments.get_or_insert_with(|| Moments::new(sample[3].abs().max(1.0)));
+    m.push(&Vector3::new(sample[0], sample[1], sample[2]), sample[3]);
+    s.counts.used += 1;
+}
+
+fn solve(cfg: &PrecalConfig, s: &SensorState) -> Result<SensorPrecal, PrecalError> {
+    let too_few = || PrecalError::TooFewFrames {
+        sensor: s.id.clone(),
+        used: s.counts.used,
+        flagged: s.counts.flagged,
+        no_reference: s.counts.no_reference,
+        gated: s.counts.gated,
+        needed: MIN_FRAMES,
+    };
+    let m = s.moments.as_ref().filter(|m| m.frames >= MIN_FRAMES).ok_or_else(too_few)?;
+    let s0 = m.scale_nt;
+    let t_rms = m.t_rms();
+    // Coverage: predicted standard errors for the configured noise, from
+    // the paper's normal matrix (the information of the problem at X = 0).
+    let coverage = |detail: String| PrecalError::Coverage { sensor: s.id.clone(), detail };
+    let (x_lin, normal_lin) =
+        m.linearised().ok_or_else(|| coverage("any parameter (singular normal equations)".into()))?;
+    let var_nominal = (2.0 * t_rms * cfg.noise_nt.max(1e-6) / s0).powi(2);
+    let effect_nt = |j: usize, var: f64| if j < 3 { var.sqrt() * s0 } else { var.sqrt() * t_rms * s0 };
+    let Some(inv_lin) = normal_lin.try_inverse() else {
+        return Err(coverage("any parameter (singular normal equations)".into()));
+    };
+    let poor: Vec<String> = (0..9)
+        .filter_map(|j| {
+            let e = effect_nt(j, var_nominal * inv_lin[(j, j)]);
+            (!(e <= cfg.coverage_max_sigma_nt)).then(|| format!("{} (σ ≈ {e:.3e} nT)", PRECAL_PARAMS[j]))
+        })
+        .collect();
+    if !poor.is_empty() {
+        return Err(coverage(poor.join(", ")));
+    }
+    let sol = m.solve(&x_lin, cfg.tolerance, cfg.max_iterations).ok_or_else(|| coverage("the solution".into()))?;
+    let n = m.frames as f64;
+    let var = sol.cost / (n - 9.0).max(1.0);
+    let cov_scaled = sol.normal.try_inverse().ok_or_else(|| coverage("the solution".into()))? * var;
+    let unit = Vector9::from_fn(|j, _| if j < 3 { s0 } else { 1.0 });
+    let covariance = Matrix9::from_fn(|i, j| cov_scaled[(i, j)] * unit[i] * unit[j]);
+    let to_nt = |x: &Vector9| TriangularCorrection { x: std::array::from_fn(|j| x[j] * unit[j]) };
+    let geo_rms = |cost: f64| (cost / n).sqrt() / (2.0 * t_rms) * s0;
+    Ok(SensorPrecal {
+        id: s.id.clone(),
+        correction: to_nt(&sol.x),
+        sigma: std::array::from_fn(|j| covariance[(j, j)].max(0.0).sqrt()),
+        covariance,
+        residual_rms_nt: geo_rms(sol.cost),
+        linearised: to_nt(&x_lin),
+        linearised_residual_rms_nt: geo_rms(m.cost(&x_lin)),
+        iterations: sol.iterations,
+        counts: s.counts,
+    })
+}

@@ -1,0 +1,250 @@
+//! Sufficient statistics of the scalar calibration and the exact solution
+//! from them.
+//!
+//! For one sensor, `|C|² = |T Z − X_o|²` is a quadratic form in the raw
+//! reading `Z`: `f(Z) = Zᵀ M Z + bᵀ Z + c` with `M = TᵀT`, `b = −2 TᵀX_o`,
+//! `c = |X_o|²`, i.e. `f = φ(X)ᵀ m(Z)` for the ten monomials
+//! `m = (Z1², Z2², Z3², 2Z1Z2, 2Z1Z3, 2Z2Z3, Z1, Z2, Z3, 1)`. So the exact
+//! squared-magnitude misfit of *any* parameter vector `X` follows from three
+//! sums that grow frame by frame in constant memory:
+//!
+//! ```text
+//! Σ_k (f(Z_k) − T_k²)² = φᵀ S φ − 2 φᵀ s + Σ T⁴,   S = Σ m mᵀ,   s = Σ m T²
+//! ```
+//!
+//! The paper's linearised normal equations (6)–(7) are a linear map of the
+//! same sums, and so is the Gauss–Newton normal matrix of the exact
+//! non-linear problem, `Dᵀ S D` with `D = ∂φ/∂X`. Everything is computed in
+//! units of a reference magnitude `s0` so the sums stay near 1.
+
+use nalgebra::{Matrix3, SMatrix, SVector, Vector3};
+
+pub type Vector9 = SVector<f64, 9>;
+pub type Matrix9 = SMatrix<f64, 9, 9>;
+type Vector10 = SVector<f64, 10>;
+type Matrix10 = SMatrix<f64, 10, 10>;
+
+/// The running sums of one sensor.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Moments {
+    /// Unit of `Z` and `T` inside the sums, nT.
+    pub scale_nt: f64,
+    pub frames: u64,
+    s: Matrix10,
+    s_t2: Vector10,
+    t4: f64,
+}
+
+fn monomials(z: &Vector3<f64>) -> Vector10 {
+    Vector10::from([
+        z.x * z.x,
+        z.y * z.y,
+        z.z * z.z,
+        2.0 * z.x * z.y,
+        2.0 * z.x * z.z,
+        2.0 * z.y * z.z,
+        z.x,
+        z.y,
+        z.z,
+        1.0,
+    ])
+}
+
+/// `T = I − U` and `X_o` of method.md eq. (5) from `X` (scaled units).
+fn split(x: &Vector9) -> (Matrix3<f64>, Vector3<f64>) {
+    let t = Matrix3::new(1.0 - x[3], -x[6], -x[7], 0.0, 1.0 - x[4], -x[8], 0.0, 0.0, 1.0 - x[5]);
+    (t, Vector3::new(x[0], x[1], x[2]))
+}
+
+fn pack(m: &Matrix3<f64>, b: &Vector3<f64>, c: f64) -> Vector10 {
+    Vector10::from([m[(0, 0)], m[(1, 1)], m[(2, 2)], m[(0, 1)], m[(0, 2)], m[(1, 2)], b.x, b.y, b.z, c])
+}
+
+/// `φ(X)`: the coefficients of `|C|²` in the monomials.
+fn phi(x: &Vector9) -> Vector10 {
+    let (t, xo) = split(x);
+    pack(&(t.transpose() * t), &(-2.0 * t.transpose() * xo), xo.norm_squared())
+}
+
+/// `D = ∂φ/∂X`, analytic (10 × 9).
+fn phi_jacobian(x: &Vector9) -> SMatrix<f64, 10, 9> {
+    let (t, xo) = split(x);
+    let mut d = SMatrix::<f64, 10, 9>::zeros();
+    for j in 0..9 {
+        let mut dt = Matrix3::zeros();
+        let mut dxo = Vector3::zeros();
+        match j {
+            0..=2 => dxo[j] = 1.0,
+            3..=5 => dt[(j - 3, j - 3)] = -1.0,
+            6 => dt[(0, 1)] = -1.0,
+            7 => dt[(0, 2)] = -1.0,
+            _ => dt[(1, 2)] = -1.0,
+        }
+        let dm = dt.transpose() * t + t.transpose() * dt;
+        let db = -2.0 * (dt.transpose() * xo + t.transpose() * dxo);
+        let dc = 2.0 * xo.dot(&dxo);
+        d.set_column(j, &pack(&dm, &db, dc));
+    }
+    d
+}
+
+/// Rows of `H` (eq. 7) as a map of the monomials: `H = 2 L m`.
+fn paper_map() -> SMatrix<f64, 9, 10> {
+    let mut l = SMatrix::<f64, 9, 10>::zeros();
+    // H/2 = (Z1, Z2, Z3, Z1², Z2², Z3², Z1Z2, Z1Z3, Z2Z3).
+    for (row, col, w) in [(0, 6, 1.0), (1, 7, 1.0), (2, 8, 1.0), (3, 0, 1.0), (4, 1, 1.0), (5, 2, 1.0)] {
+        l[(row, col)] = w;
+    }
+    for (row, col) in [(6, 3), (7, 4), (8, 5)] {
+        l[(row, col)] = 0.5;
+    }
+    l
+}
+
+/// The solution of one solve, scaled units.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Solution {
+    pub x: Vector9,
+    /// Gauss–Newton normal matrix `Dᵀ S D` at `x`.
+    pub normal: Matrix9,
+    /// `Σ (|C|² − T²)²` at `x`.
+    pub cost: f64,
+    pub iterations: usize,
+}
+
+impl Moments {
+    pub fn new(scale_nt: f64) -> Self {
+        Self { scale_nt, frames: 0, s: Matrix10::zeros(), s_t2: Vector10::zeros(), t4: 0.0 }
+    }
+
+    /// Adds one raw reading `z_nt` with reference magnitude `t_nt`.
+    pub fn push(&mut self, z_nt: &Vector3<f64>, t_nt: f64) {
+        let m = monomials(&(z_nt / self.scale_nt));
+        let t2 = (t_nt / self.scale_nt).powi(2);
+        // Only the upper triangle; mirrored when read.
+        for i in 0..10 {
+            for j in i..10 {
+                self.s[(i, j)] += m[i] * m[j];
+            }
+        }
+        self.s_t2 += m * t2;
+        self.t4 += t2 * t2;
+        self.frames += 1;
+    }
+
+    pub fn merge(&mut self, other: &Moments) {
+        debug_assert_eq!(self.scale_nt, other.scale_nt);
+        self.s += other.s;
+        self.s_t2 += other.s_t2;
+        self.t4 += other.t4;
+        self.frames += other.frames;
+    }
+
+    fn s_full(&self) -> Matrix10 {
+        let mut s = self.s;
+        for i in 0..10 {
+            for j in 0..i {
+                s[(i, j)] = s[(j, i)];
+            }
+        }
+        s
+    }
+
+    /// RMS of the reference magnitude, scaled units.
+    pub fn t_rms(&self) -> f64 {
+        (self.s_t2[9] / self.frames.max(1) as f64).sqrt()
+    }
+
+    /// `Σ (|C(X)|² − T²)²`, exact, scaled units.
+    pub fn cost(&self, x: &Vector9) -> f64 {
+        let p = phi(x);
+        let s = self.s_full();
+        (p.dot(&(s * p)) - 2.0 * p.dot(&self.s_t2) + self.t4).max(0.0)
+    }
+
+    /// Method.md eqs. (6)–(7): the paper's linearised normal equations,
+    /// solved by Cholesky. `None` when they are singular.
+    pub fn linearised(&self) -> Option<(Vector9, Matrix9)> {
+        let s = self.s_full();
+        let l = paper_map();
+        let normal = l * s * l.transpose() * 4.0;
+        let sum_sq = Vector10::from([1.0, 1.0, 1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0]);
+        let rhs = l * (s * sum_sq - self.s_t2) * 2.0;
+        let x = normal.cholesky()?.solve(&rhs);
+        Some((x, normal))
+    }
+
+    /// The exact non-linear least squares `Σ (|C(X)|² − T²)² → min` by
+    /// Gauss–Newton from `start`, until no parameter moves by more than
+    /// `tolerance` of its own standard error.
+    pub fn solve(&self, start: &Vector9, tolerance: f64, max_iterations: usize) -> Option<Solution> {
+        let s = self.s_full();
+        let mut x = *start;
+        let mut cost = self.cost(&x);
+        let dof = (self.frames as f64 - 9.0).max(1.0);
+        for it in 1..=max_iterations {
+            let d = phi_jacobian(&x);
+            let normal = d.transpose() * s * d;
+            let grad = d.transpose() * (s * phi(&x) - self.s_t2);
+            let chol = normal.cholesky()?;
+            let step = chol.solve(&(-grad));
+            // Step halving guards the first iterations far from the minimum.
+            let mut alpha = 1.0;
+            let mut accepted = false;
+            while alpha > 1e-6 {
+                let trial = x + step * alpha;
+                let c = self.cost(&trial);
+                if c <= cost {
+                    x = trial;
+                    cost = c;
+                    accepted = true;
+                    break;
+                }
+                alpha *= 0.5;
+            }
+            let var = cost / dof;
+            let inv = chol.inverse();
+            let small = (0..9).all(|j| (step[j] * alpha).abs() <= tolerance * (var * inv[(j, j)]).sqrt());
+            if !accepted || small {
+                let d = phi_jacobian(&x);
+                return Some(Solution { x, normal: d.transpose() * s * d, cost, iterations: it });
+            }
+        }
+        let d = phi_jacobian(&x);
+        Some(Solution { x, normal: d.transpose() * s * d, cost, iterations: max_iterations })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn cost_from_the_sums_equals_the_direct_sum() {
+        let x = Vector9::from([0.01, -0.02, 0.015, 0.02, -0.01, 0.03, 0.005, -0.004, 0.002]);
+        let mut m = Moments::new(50_000.0);
+        let mut direct = 0.0;
+        let (t, xo) = split(&x);
+        for k in 0..200 {
+            let a = k as f64 * 0.37;
+            let z = Vector3::new(a.cos() * 40e3, a.sin() * 30e3, (a * 0.3).cos() * 20e3 + 1000.0);
+            let t_nt = 51_000.0 + (k as f64).sin() * 30.0;
+            m.push(&z, t_nt);
+            let c = t * (z / 50_000.0) - xo;
+            direct += (c.norm_squared() - (t_nt / 50_000.0).powi(2)).powi(2);
+        }
+        assert!((m.cost(&x) - direct).abs() < 1e-9 * direct.max(1e-12), "{} vs {direct}", m.cost(&x));
+    }
+
+    #[test]
+    fn phi_jacobian_matches_central_differences() {
+        let x = Vector9::from([0.01, -0.02, 0.015, 0.02, -0.01, 0.03, 0.005, -0.004, 0.002]);
+        let d = phi_jacobian(&x);
+        for j in 0..9 {
+            let mut e = Vector9::zeros();
+            e[j] = 1e-6;
+            let num = (phi(&(x + e)) - phi(&(x - e))) / 2e-6;
+            assert!((num - d.column(j)).norm() < 1e-8, "column {j}");
+        }
+    }
+}
