@@ -57,13 +57,19 @@ pub const POSE_PARAMS: [&str; 12] = [
     "beta32_rad",
 ];
 
-/// Whole-turn bench fit. Dipole position: lab frame (NED) from the rotation
-/// centre. Lever arm: base sensor from the rotation axis point, turntable
-/// frame (platform at azimuth 0). Azimuth zero: heading of the base sensor's
-/// calibrated axes at encoder 0. Base tilt: small rotations about the
-/// turntable x and y axes of those axes. Axis tilt: of the rotation axis
-/// from the lab vertical, about north and east.
-pub const BENCH_PARAMS: [&str; 14] = [
+/// Whole-turn bench fit, in the *bench frame*: z down along the rotation
+/// axis, x the turntable's x axis at encoder 0, origin on the axis level with
+/// the base sensor's nominal height. Dipole position: from that origin.
+/// Lever arm: base sensor from the rotation axis, turntable frame (platform
+/// at azimuth 0). Dipole direction: declination from north towards
+/// east, inclination positive down. Moment: the true magnitude when the
+/// current reads the instrument file's nominal moment. Azimuth zero, base
+/// tilt: heading, roll (`x`) and pitch (`y`) of the base sensor's calibrated
+/// axes in the turntable frame. Axis tilt: of the rotation axis from the lab
+/// vertical, about north and east (magnetic data cannot see gravity: an
+/// estimate holds it at 0). Earth: the field at the bench, bench frame, with
+/// a linear drift over the turn from the first stop's mean time.
+pub const BENCH_PARAMS: [&str; 20] = [
     "dipole_n_m",
     "dipole_e_m",
     "dipole_d_m",
@@ -78,6 +84,12 @@ pub const BENCH_PARAMS: [&str; 14] = [
     "base_tilt_y_rad",
     "axis_tilt_n_rad",
     "axis_tilt_e_rad",
+    "earth_n_nt",
+    "earth_e_nt",
+    "earth_d_nt",
+    "earth_drift_n_nt_per_s",
+    "earth_drift_e_nt_per_s",
+    "earth_drift_d_nt_per_s",
 ];
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
@@ -168,6 +180,10 @@ pub struct SensorCalibration {
     /// Absent for the base sensor, which defines the platform frame.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub pose: Option<PoseResult>,
+    /// The other variants that were fitted (method.md §6), for comparison;
+    /// `pose` is the one applied.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub pose_variants: Vec<PoseResult>,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -184,7 +200,9 @@ pub struct PrecalResult {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct PoseResult {
-    /// Which variant of method.md §6 (`3`, `6`, `9`, `12`, `truth`, …).
+    /// Which variant of method.md §6 (`3`, `6`, `9`, `12`), `sweep` (vector
+    /// matching in the pre-calibration sweep), `6+sweep` (both combined) or
+    /// `truth`.
     pub variant: String,
     /// Calibrated position, platform frame, m.
     pub position_m: [f64; 3],
@@ -195,6 +213,9 @@ pub struct PoseResult {
     /// What the dropped parameters restrict, in words; empty when none.
     #[serde(default)]
     pub restriction: String,
+    /// `χ²` per measurement of the fit (about 1 when model and noise agree).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub chi2_per_measurement: Option<f64>,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize, Default)]
@@ -203,6 +224,10 @@ pub struct BenchCalibration {
     pub joint: ParamGroup,
     #[serde(default, rename = "azimuth")]
     pub azimuths: Vec<AzimuthResult>,
+    /// Dipole declination and inclination of the paper's per-azimuth method
+    /// (`|M|` fixed, end of method.md §5), deg.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub per_azimuth_direction_deg: Option<[f64; 2]>,
 }
 
 /// One stop of the turn (method.md Table 3).
@@ -218,6 +243,13 @@ pub struct AzimuthResult {
     pub residual_nt: Option<f64>,
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub sigma_m: Option<[f64; 3]>,
+    /// Setting error of this stop, true minus encoder, deg (whole-turn fit).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub azimuth_error_deg: Option<f64>,
+    /// The filter stopped because the residual grew (method.md eq. 13); the
+    /// position is the last good estimate.
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub diverged: bool,
 }
 
 /// End of method.md §6: the calibrated system locates the dipole.
@@ -225,6 +257,8 @@ pub struct AzimuthResult {
 #[serde(deny_unknown_fields)]
 pub struct ClosingCheck {
     pub passed: bool,
+    /// Stops used.
+    pub stops: u32,
     pub position_error_m: f64,
     pub position_tolerance_m: f64,
     pub moment_error_am2: f64,
@@ -386,11 +420,13 @@ mod tests {
                 params: [("beta12_rad".to_string(), Param::estimate(1e-3, 1e-5, Some(0.99)))].into_iter().collect(),
                 dropped: vec!["beta13_rad".into()],
                 restriction: "no vertical field".into(),
+                chi2_per_measurement: Some(1.02),
             });
             c.sensors.push(SensorCalibration {
                 id: id.into(),
                 precal: Some(PrecalResult { residual_rms_nt: Some(1.0), frames_used: Some(10), params }),
                 pose,
+                pose_variants: Vec::new(),
             });
         }
         c

@@ -28,6 +28,10 @@
 //! dipole_declination_deg = 5.2          # moment direction, from north towards east
 //! dipole_inclination_deg = 0.0          # positive down
 //! moment_am2 = 100.0
+//! moment_sigma_rel = 2e-4              # coil-current accuracy (default 1e-3)
+//! azimuth_sigma_deg = 0.01             # setting accuracy per stop (default 0.05)
+//! dipole_position_sigma_m = 0.05       # accuracy of dipole_position_m (default)
+//! field_model_sigma_nt = 0.5           # Earth field non-uniformity over a turn (default)
 //! ```
 
 use std::path::Path;
@@ -105,6 +109,34 @@ pub struct BenchSpec {
     pub dipole_inclination_deg: f64,
     /// Nominal moment magnitude when on, A·m².
     pub moment_am2: f64,
+    /// Accuracy of the moment from the measured coil current, relative, 1σ.
+    #[serde(default = "default_moment_sigma_rel")]
+    pub moment_sigma_rel: f64,
+    /// Setting accuracy of each bench stop, deg, 1σ.
+    #[serde(default = "default_azimuth_sigma_deg")]
+    pub azimuth_sigma_deg: f64,
+    /// Accuracy of the nominal dipole position, m, 1σ per axis.
+    #[serde(default = "default_dipole_position_sigma_m")]
+    pub dipole_position_sigma_m: f64,
+    /// How far the Earth field at the bench departs from a uniform field with
+    /// a linear drift over one turn (site gradient across the base sensor's
+    /// circle, irregular variation), nT, 1σ per component.
+    #[serde(default = "default_field_model_sigma_nt")]
+    pub field_model_sigma_nt: f64,
+}
+
+fn default_field_model_sigma_nt() -> f64 {
+    0.5
+}
+
+fn default_moment_sigma_rel() -> f64 {
+    1e-3
+}
+fn default_azimuth_sigma_deg() -> f64 {
+    0.05
+}
+fn default_dipole_position_sigma_m() -> f64 {
+    0.05
 }
 
 impl BenchSpec {
@@ -198,6 +230,16 @@ impl Instrument {
         ]);
         if !bench_numbers.into_iter().all(|v| v.is_finite()) || b.moment_am2 <= 0.0 {
             return bad("bench", "every number must be finite and moment_am2 positive".into());
+        }
+        if ![b.moment_sigma_rel, b.azimuth_sigma_deg, b.dipole_position_sigma_m, b.field_model_sigma_nt]
+            .iter()
+            .all(|v| *v > 0.0 && v.is_finite())
+        {
+            return bad(
+                "bench",
+                "moment_sigma_rel, azimuth_sigma_deg, dipole_position_sigma_m and field_model_sigma_nt must be positive"
+                    .into(),
+            );
         }
         Ok(())
     }

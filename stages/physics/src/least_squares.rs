@@ -128,12 +128,11 @@ pub fn fit(
     let mut lambda = 1e-6;
     let mut converged = false;
     let mut iterations = 0;
-    let mut normal = DMatrix::zeros(free.len(), free.len());
     for it in 0..options.max_iterations {
         iterations = it + 1;
         let j_full = numeric_jacobian(residuals, &x, &steps, r.len());
         let j = j_full.select_columns(&free);
-        normal = j.tr_mul(&j);
+        let mut normal = j.tr_mul(&j);
         let mut grad = j.tr_mul(&r);
         for (a, &i) in free.iter().enumerate() {
             let s = params[i].prior_sigma;
@@ -186,7 +185,7 @@ pub fn fit(
     }
     // Covariance at the solution.
     let j = numeric_jacobian(residuals, &x, &steps, r.len()).select_columns(&free);
-    normal = j.tr_mul(&j);
+    let mut normal = j.tr_mul(&j);
     for (a, &i) in free.iter().enumerate() {
         let s = params[i].prior_sigma;
         if s.is_finite() {

@@ -1,7 +1,7 @@
 //! Physics and estimators shared by every magpipe stage: the dipole source
 //! (method.md §2), the sensor error models (eq. 5 and eq. 15), rotations, the
-//! World Magnetic Model, Potter's square-root filter (eq. 10–11) and dense
-//! least squares with priors.
+//! World Magnetic Model, Potter's square-root filter (eq. 10–11), dense
+//! least squares with priors and a spike gate.
 //!
 //! # Conventions (used by the whole project)
 //!
@@ -32,5 +32,6 @@ pub mod pose;
 pub mod potter;
 pub mod rotation;
 pub mod sensor_model;
+pub mod spike_gate;
 
 pub use nalgebra::{Matrix3, Point3, Rotation3, Vector3};

@@ -7,7 +7,7 @@
 //! non-linear problem `Σ (|C|² − T²)² → min` are solved at any time: the
 //! paper's solution starts Gauss–Newton, which runs to convergence, so the
 //! result does not keep the ~20 nT linearisation error. Spikes are removed by
-//! a Hampel gate ([`gate`]) and counted; flagged and non-finite samples are
+//! a spike gate (`magpipe_physics::spike_gate`) and counted; flagged and non-finite samples are
 //! skipped and counted. Standard errors come from the final normal matrix
 //! scaled by the residual variance. A coverage check refuses a sweep whose
 //! orientations do not determine all nine parameters.
@@ -16,7 +16,6 @@
 //! (from the configuration, or from the World Magnetic Model at the site and
 //! date: [`Reference::from_site`]).
 
-pub mod gate;
 pub mod moments;
 
 use magpipe_physics::geomagnetic::{Site, wmm_ned_nt};
@@ -25,7 +24,7 @@ use magpipe_schemas::calibration::{PRECAL_PARAMS, Param, PrecalResult};
 use magpipe_schemas::frame::{N_SENSORS, Phase, RawFrame, flags};
 use nalgebra::Vector3;
 
-use gate::{CHANNELS, GateConfig, HampelGate};
+use magpipe_physics::spike_gate::{CHANNELS, GateConfig, HampelGate};
 use moments::{Matrix9, Moments, Vector9};
 
 /// Where the reference magnitude `T` of eq. (4) comes from.
@@ -69,7 +68,7 @@ impl PrecalConfig {
         Self {
             reference,
             noise_nt,
-            gate: Some(GateConfig { half_window: 5, k: 6.0, floor_nt: [floor; CHANNELS] }),
+            gate: Some(GateConfig { half_window: 5, k: 6.0, floor: [floor; CHANNELS] }),
             coverage_max_sigma_nt: 5.0,
             tolerance: 1e-4,
             max_iterations: 50,

@@ -1,7 +1,6 @@
 //! The ground truth of a session in the calibration-file format
 //! (`truth.toml`), so an estimate compares with truth name by name.
 
-use magpipe_physics::pose::cross_angles_of_rotation;
 use magpipe_physics::rotation;
 use magpipe_schemas::calibration::{
     AzimuthResult, BENCH_PARAMS, BenchCalibration, Calibration, CalibrationKind, POSE_PARAMS, PRECAL_PARAMS, Param,
@@ -18,6 +17,12 @@ impl Twin {
     /// The platform frame of a calibration is the base sensor's calibrated
     /// axes; its origin is placed so that the base sensor sits at its nominal
     /// position. Sensor positions and displacements are in that frame.
+    ///
+    /// After its own scalar calibration each sensor's axes are orthonormal,
+    /// so its true pose relative to the base is a rotation and a
+    /// displacement: the cross-angles are zero (an estimate that describes
+    /// the rotation by cross-angles instead is compared through
+    /// `magpipe_physics::pose::equivalent`).
     pub fn truth_calibration(&self) -> Calibration {
         let inst = &self.loaded.instrument;
         let sc = &self.loaded.scenario;
@@ -45,53 +50,67 @@ impl Twin {
                 let alpha = rotation::rotation_vector(&r_rel);
                 let position = r_base_inv * (s.position_m - base.position_m) + base_nominal;
                 let displacement = position - Vector3::from(spec.position_m);
-                let beta = cross_angles_of_rotation(&r_rel);
-                let values = alpha.iter().chain(displacement.iter()).chain(beta.iter());
+                let values = alpha.iter().chain(displacement.iter()).chain([0.0; 6].iter());
                 PoseResult {
                     variant: "truth".into(),
                     position_m: position.into(),
                     params: POSE_PARAMS.iter().zip(values).map(|(n, v)| (n.to_string(), Param::truth(*v))).collect(),
                     dropped: Vec::new(),
-                    restriction: "cross-angles are the first-order (Rᵀ − I) form of the true rotation".into(),
+                    restriction: String::new(),
+                    chi2_per_measurement: None,
                 }
             });
-            cal.sensors.push(SensorCalibration { id: spec.id.clone(), precal, pose });
+            cal.sensors.push(SensorCalibration { id: spec.id.clone(), precal, pose, pose_variants: Vec::new() });
         }
         if let Some(bench) = &self.bench {
+            // The bench frame has z along the rotation axis: lab vectors
+            // are turned back by the axis tilt.
+            let to_bench = bench.r_tilt.inverse();
             let centre = Vector3::from(inst.bench.rotation_centre_m);
             let lever = base.position_m - centre;
-            let d = bench.moment_direction;
+            let d = to_bench * bench.moment_direction;
+            let dipole = to_bench * bench.dipole_ned_m;
+            let earth = to_bench * self.earth.b0_ned_nt;
             let (heading, pitch, roll) = rotation::heading_pitch_roll(&base.r_platform_cal);
             let tilt = rotation::rotation_vector(&bench.r_tilt);
             let values = [
-                bench.dipole_ned_m.x,
-                bench.dipole_ned_m.y,
-                bench.dipole_ned_m.z,
+                dipole.x,
+                dipole.y,
+                dipole.z,
                 lever.x,
                 lever.y,
                 lever.z,
                 d.y.atan2(d.x),
                 d.z.clamp(-1.0, 1.0).asin(),
-                bench.moment_am2,
+                // The slope of the field on the measured moment is what the
+                // data show: the true moment per nominal reading.
+                bench.moment_am2 / (1.0 + bench.moment_bias_rel),
                 heading,
                 roll,
                 pitch,
                 tilt.x,
                 tilt.y,
+                earth.x,
+                earth.y,
+                earth.z,
             ];
+            // The drift terms have no single true value (a diurnal sine),
+            // and the twin's site gradient is not a parameter of the fit.
             let joint = BENCH_PARAMS.iter().zip(values).map(|(n, v)| (n.to_string(), Param::truth(v))).collect();
             let azimuths = bench
                 .stops
                 .iter()
                 .map(|s| AzimuthResult {
                     azimuth_deg: s.azimuth_cmd_deg,
-                    position_m: (s.r_lab_platform * lever - bench.dipole_ned_m).into(),
+                    position_m: (to_bench * (s.r_lab_platform * lever) - dipole).into(),
                     correction_m: [0.0; 3],
                     residual_nt: None,
                     sigma_m: None,
+                    azimuth_error_deg: Some((s.azimuth_true_deg - s.azimuth_cmd_deg + 180.0).rem_euclid(360.0) - 180.0),
+                    diverged: false,
                 })
                 .collect();
-            cal.bench = Some(BenchCalibration { joint, azimuths });
+            cal.bench = Some(BenchCalibration { joint, azimuths, per_azimuth_direction_deg: None });
         }
         cal
     }

@@ -1,5 +1,6 @@
-//! Spike gate: a Hampel-type filter on each raw axis and on the reference
-//! magnitude, with a delay of `half_window` samples.
+//! Spike gate: a Hampel-type filter on four channels at once (three raw
+//! axes and the reference magnitude, or the source moment on the bench), with
+//! a delay of `half_window` samples.
 //!
 //! The centre sample is compared with the median of its left and of its
 //! right neighbours (±`half_window` samples), each moved along the local
@@ -13,15 +14,15 @@
 
 use std::collections::VecDeque;
 
-/// Channels gated together: three raw axes and the reference magnitude.
+/// Channels gated together.
 pub const CHANNELS: usize = 4;
 
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct GateConfig {
     pub half_window: usize,
     pub k: f64,
-    /// Per channel, nT.
-    pub floor_nt: [f64; CHANNELS],
+    /// Per channel, in the channel's unit.
+    pub floor: [f64; CHANNELS],
 }
 
 #[derive(Debug, Clone)]
@@ -82,7 +83,7 @@ impl HampelGate {
                 right.extend((self.next + 1..hi).map(|i| at(i, c)));
                 let from_left = median(&mut left) + slope * (left.len() as f64 + 1.0) / 2.0;
                 let from_right = median(&mut right) - slope * (right.len() as f64 + 1.0) / 2.0;
-                let limit = (self.cfg.k * sigma).max(self.cfg.floor_nt[c]) + slope.abs();
+                let limit = (self.cfg.k * sigma).max(self.cfg.floor[c]) + slope.abs();
                 if (centre[c] - from_left).abs() > limit && (centre[c] - from_right).abs() > limit {
                     ok = false;
                 }
@@ -108,7 +109,7 @@ mod tests {
     use super::*;
 
     fn run(samples: &[[f64; CHANNELS]]) -> Vec<bool> {
-        let mut g = HampelGate::new(GateConfig { half_window: 5, k: 5.0, floor_nt: [5.0; CHANNELS] });
+        let mut g = HampelGate::new(GateConfig { half_window: 5, k: 5.0, floor: [5.0; CHANNELS] });
         let mut out: Vec<bool> = samples.iter().filter_map(|s| g.push(*s)).map(|(_, ok)| ok).collect();
         out.extend(g.flush().into_iter().map(|(_, ok)| ok));
         out

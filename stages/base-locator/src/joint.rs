@@ -1,0 +1,262 @@
+//! The whole-turn fit (method.md §5, **Project**): one state for the whole
+//! turn — dipole position, base-sensor lever arm, dipole direction and
+//! moment, azimuth zero, the base sensor's tilt, the rotation axis' tilt,
+//! the Earth field with its drift, and each stop's setting
+//! error — fitted to the base
+//! sensor's source field (slopes) and Earth field (intercepts) at every stop,
+//! with Gaussian priors from the instrument file.
+//!
+//! **Gauge.** Three motions of the whole set-up change no reading, so the
+//! fit fixes them by definition of the bench frame:
+//!
+//! * turning platform, dipole and Earth field together about the rotation
+//!   axis: the tangential component of the base sensor's lever arm is held
+//!   at its nominal value, i.e. the platform's heading on the turntable is
+//!   *defined* by the bearing of the base sensor from the rotation axis
+//!   (with the base sensor on the axis, lever under 1 cm, the azimuth zero is
+//!   held instead);
+//! * sliding the rotation centre along the axis: the lever's vertical
+//!   component is held (the bench frame's origin is level with the base
+//!   sensor's nominal height);
+//! * tilting the axis together with dipole and Earth field: magnetic data do
+//!   not see gravity, so the axis tilt is held at zero and the bench frame's
+//!   z is the rotation axis.
+//!
+//! A common offset of all setting errors is the same motion as turning
+//! dipole and Earth field; their zero-mean prior decides it.
+
+use magpipe_physics::least_squares::{self, Fit, LsqError, Options, ParamSpec};
+use magpipe_schemas::calibration::{BENCH_PARAMS, Param, ParamGroup, ParamStatus};
+use nalgebra::{DMatrix, DVector, Matrix3, Vector3};
+
+use crate::geometry::{Geometry, LeverBasis, Nominal, index};
+use crate::reduction::CalibratedStop;
+
+/// Prior standard deviations of the whole-turn fit.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Priors {
+    pub dipole_position_m: f64,
+    pub lever_m: f64,
+    pub direction_rad: f64,
+    /// Relative, of the nominal moment (the coil current's accuracy).
+    pub moment_rel: f64,
+    /// Azimuth zero and base tilts.
+    pub orientation_rad: f64,
+    pub axis_tilt_rad: f64,
+    /// Setting error of each stop.
+    pub azimuth_setting_rad: f64,
+    /// Earth field prior mean (lab frame) and σ; `None`: the first stop's
+    /// intercept turned by the nominal azimuth, σ 10⁵ nT (free).
+    pub earth_ned_nt: Option<(Vector3<f64>, f64)>,
+}
+
+impl Priors {
+    /// The bench's stated accuracies from the instrument file, defaults for
+    /// the rest.
+    pub fn from_instrument(inst: &magpipe_schemas::instrument::Instrument) -> Self {
+        let b = &inst.bench;
+        Self {
+            dipole_position_m: b.dipole_position_sigma_m,
+            moment_rel: b.moment_sigma_rel,
+            azimuth_setting_rad: b.azimuth_sigma_deg.to_radians(),
+            ..Self::default()
+        }
+    }
+}
+
+impl Default for Priors {
+    fn default() -> Self {
+        Self {
+            dipole_position_m: 0.05,
+            lever_m: 0.01,
+            direction_rad: 2f64.to_radians(),
+            moment_rel: 1e-3,
+            orientation_rad: 5f64.to_radians(),
+            axis_tilt_rad: 1f64.to_radians(),
+            azimuth_setting_rad: 0.05f64.to_radians(),
+            earth_ned_nt: None,
+        }
+    }
+}
+
+#[derive(Debug, Clone, PartialEq)]
+pub struct JointConfig {
+    pub priors: Priors,
+    /// Added to each intercept component's variance: what the Earth model
+    /// (uniform, drifting linearly) does not describe — a site gradient
+    /// across the base sensor's circle, a non-linear drift — nT.
+    pub earth_model_sigma_nt: f64,
+}
+
+impl JointConfig {
+    pub fn from_instrument(inst: &magpipe_schemas::instrument::Instrument) -> Self {
+        Self { priors: Priors::from_instrument(inst), earth_model_sigma_nt: inst.bench.field_model_sigma_nt }
+    }
+}
+
+impl Default for JointConfig {
+    fn default() -> Self {
+        Self { priors: Priors::default(), earth_model_sigma_nt: 0.5 }
+    }
+}
+
+/// A stop as the fit sees it.
+#[derive(Debug, Clone, PartialEq)]
+pub struct StopInput {
+    pub azimuth_deg: f64,
+    /// Mean time of the stop's frames, s.
+    pub t_mean_s: f64,
+    pub base: CalibratedStop,
+}
+
+/// The whole-turn result.
+#[derive(Debug, Clone)]
+pub struct JointFit {
+    pub fit: Fit,
+    pub params: Vec<ParamSpec>,
+    pub basis: LeverBasis,
+    pub nominal: Nominal,
+    pub azimuths_deg: Vec<f64>,
+    /// Reference time of the Earth drift (the first stop's mean time), s.
+    pub t_ref_s: f64,
+}
+
+/// Whitening of a residual with covariance `cov`: `L⁻¹` of its Cholesky factor.
+fn whitener(cov: &Matrix3<f64>) -> Matrix3<f64> {
+    cov.cholesky()
+        .and_then(|c| c.l().try_inverse())
+        .unwrap_or_else(|| Matrix3::from_diagonal(&cov.diagonal().map(|v| 1.0 / v.max(1e-30).sqrt())))
+}
+
+fn specs(nominal: &Nominal, stops: &[StopInput], priors: &Priors) -> (Vec<ParamSpec>, LeverBasis) {
+    use index::*;
+    let lever = nominal.lever_m();
+    let basis = LeverBasis::new(&lever);
+    let on_axis = Vector3::new(lever.x, lever.y, 0.0).norm() < 0.01;
+    let earth = priors.earth_ned_nt.unwrap_or_else(|| {
+        let s = &stops[0];
+        let r = nalgebra::Rotation3::from_axis_angle(&Vector3::z_axis(), s.azimuth_deg.to_radians());
+        (r * s.base.intercept, 1e5)
+    });
+    let (d, sd) = (nominal.dipole_m, priors.dipole_position_m);
+    let mut p = vec![
+        ParamSpec::new(BENCH_PARAMS[0], d.x, sd, 1e-5),
+        ParamSpec::new(BENCH_PARAMS[1], d.y, sd, 1e-5),
+        ParamSpec::new(BENCH_PARAMS[2], d.z, sd, 1e-5),
+        ParamSpec::new("lever_radial_m", lever.dot(&basis.u), priors.lever_m, 1e-6),
+        ParamSpec::new("lever_tangential_m", lever.dot(&basis.v), priors.lever_m, 1e-6),
+        ParamSpec::new(BENCH_PARAMS[5], lever.z, priors.lever_m, 1e-6),
+        ParamSpec::new(BENCH_PARAMS[6], nominal.declination_rad, priors.direction_rad, 1e-7),
+        ParamSpec::new(BENCH_PARAMS[7], nominal.inclination_rad, priors.direction_rad, 1e-7),
+        ParamSpec::new(BENCH_PARAMS[8], nominal.moment_am2, priors.moment_rel * nominal.moment_am2, 1e-5),
+        ParamSpec::new(BENCH_PARAMS[9], 0.0, priors.orientation_rad, 1e-7),
+        ParamSpec::new(BENCH_PARAMS[10], 0.0, priors.orientation_rad, 1e-7),
+        ParamSpec::new(BENCH_PARAMS[11], 0.0, priors.orientation_rad, 1e-7),
+        ParamSpec::new(BENCH_PARAMS[12], 0.0, priors.axis_tilt_rad, 1e-7),
+        ParamSpec::new(BENCH_PARAMS[13], 0.0, priors.axis_tilt_rad, 1e-7),
+        ParamSpec::new(BENCH_PARAMS[14], earth.0.x, earth.1, 1e-3),
+        ParamSpec::new(BENCH_PARAMS[15], earth.0.y, earth.1, 1e-3),
+        ParamSpec::new(BENCH_PARAMS[16], earth.0.z, earth.1, 1e-3),
+    ];
+    // A drift of up to about 0.1 nT/s.
+    for name in &BENCH_PARAMS[EARTH_DRIFT..GLOBAL] {
+        p.push(ParamSpec::new(*name, 0.0, 0.1, 1e-6));
+    }
+    let hold = if on_axis { AZIMUTH_ZERO } else { LEVER_TANGENTIAL };
+    for i in [hold, LEVER_Z, AXIS_TILT_N, AXIS_TILT_E] {
+        p[i] = p[i].clone().fixed();
+    }
+    for (k, _) in stops.iter().enumerate() {
+        p.push(ParamSpec::new(format!("azimuth_error_{k}_rad"), 0.0, priors.azimuth_setting_rad, 1e-7));
+    }
+    (p, basis)
+}
+
+/// Fits the whole turn to the base sensor's stops.
+pub fn fit(nominal: &Nominal, stops: &[StopInput], cfg: &JointConfig) -> Result<JointFit, LsqError> {
+    let (params, basis) = specs(nominal, stops, &cfg.priors);
+    let em2 = cfg.earth_model_sigma_nt.powi(2);
+    let whiten: Vec<(Matrix3<f64>, Matrix3<f64>)> = stops
+        .iter()
+        .map(|s| (whitener(&s.base.slope_cov), whitener(&(s.base.intercept_cov + Matrix3::identity() * em2))))
+        .collect();
+    let base_p = nominal.base_position_m;
+    let t_ref_s = stops[0].t_mean_s;
+    let model = |x: &DVector<f64>| {
+        let g = Geometry::from_state(x, &basis, nominal);
+        let mut r = DVector::zeros(6 * stops.len());
+        for (k, s) in stops.iter().enumerate() {
+            let psi = s.azimuth_deg.to_radians() + x[index::GLOBAL + k];
+            let slope = whiten[k].0 * (g.source_field(psi, &base_p) - s.base.slope);
+            let earth = whiten[k].1 * (g.earth_field(psi, s.t_mean_s - t_ref_s) - s.base.intercept);
+            r.rows_mut(6 * k, 3).copy_from(&slope);
+            r.rows_mut(6 * k + 3, 3).copy_from(&earth);
+        }
+        r
+    };
+    let fit = least_squares::fit(&model, &params, Options::default())?;
+    Ok(JointFit {
+        fit,
+        params,
+        basis,
+        nominal: nominal.clone(),
+        azimuths_deg: stops.iter().map(|s| s.azimuth_deg).collect(),
+        t_ref_s,
+    })
+}
+
+impl JointFit {
+    pub fn geometry(&self) -> Geometry {
+        Geometry::from_state(&self.fit.x, &self.basis, &self.nominal)
+    }
+
+    /// The true turntable angle of stop `k` (encoder plus fitted setting error), rad.
+    pub fn psi_rad(&self, x: &DVector<f64>, k: usize) -> f64 {
+        self.azimuths_deg[k].to_radians() + x[index::GLOBAL + k]
+    }
+
+    /// The calibration-file form of the global parameters (lever arm back in
+    /// turntable x/y).
+    pub fn to_group(&self) -> ParamGroup {
+        let f = &self.fit;
+        let mut g = ParamGroup::new();
+        let param = |i: usize| {
+            let p = &self.params[i];
+            Param {
+                value: f.x[i],
+                sigma: Some(f.sigma[i]),
+                estimability: f.estimability[i],
+                status: if p.free { ParamStatus::Estimated } else { ParamStatus::Fixed },
+            }
+        };
+        for (i, name) in BENCH_PARAMS.iter().enumerate() {
+            if i != index::LEVER_RADIAL && i != index::LEVER_TANGENTIAL {
+                g.insert(name.to_string(), param(i));
+            }
+        }
+        // lever_xy = u·radial + v·tangential; covariance by the same map.
+        let (u, v) = (self.basis.u, self.basis.v);
+        let c = |a: usize, b: usize| f.covariance[(a, b)];
+        let (rr, rt, tt) = (c(3, 3), c(3, 4), c(4, 4));
+        for (axis, name) in [(0, BENCH_PARAMS[3]), (1, BENCH_PARAMS[4])] {
+            let value = u[axis] * f.x[3] + v[axis] * f.x[4];
+            let var = u[axis] * u[axis] * rr + 2.0 * u[axis] * v[axis] * rt + v[axis] * v[axis] * tt;
+            let along_fixed = v[axis].abs() > 0.5 && !self.params[4].free;
+            g.insert(
+                name.to_string(),
+                Param {
+                    value,
+                    sigma: Some(var.max(0.0).sqrt()),
+                    estimability: None,
+                    status: if along_fixed { ParamStatus::Fixed } else { ParamStatus::Estimated },
+                },
+            );
+        }
+        g
+    }
+
+    /// Covariance of the global parameters and setting errors (the whole state).
+    pub fn covariance(&self) -> &DMatrix<f64> {
+        &self.fit.covariance
+    }
+}

@@ -1,0 +1,142 @@
+//! Stage 2 of the calibration, method.md §5: where the base sensor is
+//! relative to the dipole at every bench position, and the dipole direction.
+//!
+//! 1. [`reduction`]: the bench frames of each stop reduced to the source
+//!    field (regression on the recorded moment) and the Earth field, with
+//!    their covariances, for every sensor.
+//! 2. [`per_azimuth`]: the paper's iterated Potter filter, one azimuth at a
+//!    time (method.md Table 3), and the direction with `|M|` fixed.
+//! 3. [`joint`]: the whole turn at once, with its covariance (**Project**).
+//!    Its [`geometry::Geometry`] is what stage 3 builds on.
+
+pub mod geometry;
+pub mod joint;
+pub mod per_azimuth;
+pub mod reduction;
+
+use magpipe_physics::least_squares::LsqError;
+use magpipe_physics::sensor_model::TriangularCorrection;
+use magpipe_schemas::calibration::{AzimuthResult, BenchCalibration};
+
+use geometry::Nominal;
+use joint::{JointConfig, JointFit, StopInput};
+use per_azimuth::{AzimuthFix, PerAzimuthConfig};
+use reduction::{CalibratedStop, StopData};
+
+/// Fewest distinct azimuths the whole-turn fit accepts.
+pub const MIN_AZIMUTHS: usize = 3;
+
+#[derive(Debug, thiserror::Error)]
+pub enum LocatorError {
+    #[error(
+        "the bench turn has {found} distinct azimuths with a usable base-sensor (`{base}`) source field; at least {MIN_AZIMUTHS} are needed (the paper turns in 30° steps through a full circle)"
+    )]
+    TooFewAzimuths { found: usize, base: String },
+    #[error("whole-turn fit: {0}")]
+    Fit(#[from] LsqError),
+}
+
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct LocatorConfig {
+    pub per_azimuth: PerAzimuthConfig,
+    pub joint: JointConfig,
+}
+
+/// The stage-2 result.
+#[derive(Debug, Clone)]
+pub struct BaseLocation {
+    pub per_azimuth: Vec<AzimuthFix>,
+    /// Dipole declination and inclination of the per-azimuth method (rad),
+    /// and its RMS residual per stop (nT).
+    pub per_azimuth_direction: ((f64, f64), f64),
+    pub joint: JointFit,
+    /// Stops used, in order (index into the reduction's stops).
+    pub stop_indices: Vec<usize>,
+}
+
+/// The base sensor's calibrated stops (those with usable data).
+pub fn base_stops(stops: &[StopData], base: usize, precal: &TriangularCorrection) -> (Vec<usize>, Vec<CalibratedStop>) {
+    stops
+        .iter()
+        .enumerate()
+        .filter_map(|(i, s)| s.sensors.get(base).and_then(|o| o.as_ref()).map(|st| (i, st.calibrated(precal))))
+        .unzip()
+}
+
+/// Runs stage 2 on reduced stops with the base sensor's pre-calibration.
+pub fn locate(
+    stops: &[StopData],
+    base: usize,
+    base_id: &str,
+    precal: &TriangularCorrection,
+    nominal: &Nominal,
+    cfg: &LocatorConfig,
+) -> Result<BaseLocation, LocatorError> {
+    let (indices, cal) = base_stops(stops, base, precal);
+    let mut distinct: Vec<i64> =
+        indices.iter().map(|&i| (stops[i].azimuth_deg.rem_euclid(360.0) * 10.0).round() as i64 % 3600).collect();
+    distinct.sort_unstable();
+    distinct.dedup();
+    if distinct.len() < MIN_AZIMUTHS {
+        return Err(LocatorError::TooFewAzimuths { found: distinct.len(), base: base_id.into() });
+    }
+    let _span = tracing::info_span!("base_locator", stops = indices.len()).entered();
+    let per_azimuth: Vec<AzimuthFix> = indices
+        .iter()
+        .zip(&cal)
+        .map(|(&i, c)| per_azimuth::locate(stops[i].azimuth_deg, c, nominal, &cfg.per_azimuth))
+        .collect();
+    for f in per_azimuth.iter().filter(|f| f.diverged) {
+        tracing::warn!(
+            azimuth_deg = f.azimuth_deg,
+            residual_nt = f.residual_nt,
+            "per-azimuth filter diverged (residual grew); kept the last good position"
+        );
+    }
+    let inputs: Vec<StopInput> = indices
+        .iter()
+        .zip(cal)
+        .map(|(&i, base)| StopInput { azimuth_deg: stops[i].azimuth_deg, t_mean_s: stops[i].t_mean_s, base })
+        .collect();
+    let joint = joint::fit(nominal, &inputs, &cfg.joint)?;
+    tracing::info!(
+        chi2_per_measurement = joint.fit.chi2_per_measurement(),
+        iterations = joint.fit.iterations,
+        "whole-turn fit"
+    );
+    let g = joint.geometry();
+    let known = |k: usize| {
+        let psi = joint.psi_rad(&joint.fit.x, k);
+        (g.r_lab_platform(psi), g.lab_position(psi, &nominal.base_position_m) - g.dipole_m)
+    };
+    let refs: Vec<&CalibratedStop> = inputs.iter().map(|s| &s.base).collect();
+    let per_azimuth_direction = per_azimuth::direction_with_fixed_moment(&refs, &known, nominal, &cfg.per_azimuth);
+    Ok(BaseLocation { per_azimuth, per_azimuth_direction, joint, stop_indices: indices })
+}
+
+impl BaseLocation {
+    /// The calibration-file form (method.md Table 3 rows, and the joint fit).
+    pub fn to_calibration(&self) -> BenchCalibration {
+        let x = &self.joint.fit.x;
+        let azimuths = self
+            .per_azimuth
+            .iter()
+            .enumerate()
+            .map(|(k, f)| AzimuthResult {
+                azimuth_deg: f.azimuth_deg,
+                position_m: f.position_m.into(),
+                correction_m: f.correction_m.into(),
+                residual_nt: Some(f.residual_nt),
+                sigma_m: Some(f.sigma_m.into()),
+                azimuth_error_deg: Some(x[geometry::index::GLOBAL + k].to_degrees()),
+                diverged: f.diverged,
+            })
+            .collect();
+        let ((dec, inc), _) = self.per_azimuth_direction;
+        BenchCalibration {
+            joint: self.joint.to_group(),
+            azimuths,
+            per_azimuth_direction_deg: Some([dec.to_degrees(), inc.to_degrees()]),
+        }
+    }
+}
