@@ -4,13 +4,18 @@
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
-use anyhow::{Result, bail};
+use anyhow::{Context, Result, bail};
 use clap::{Parser, Subcommand};
 use magpipe_pipeline::SeqTracker;
 use magpipe_schemas::frame::Phase;
 use magpipe_schemas::io::{csv, parquet, read_frames};
 use magpipe_schemas::{FileMeta, RawFrame};
 use magpipe_twin::session::{WriteOptions, write_session};
+use magpipe::calibrate::{CalibrateOptions, ReferenceChoice, calibrate_session};
+use magpipe_physics::geomagnetic::Site;
+use magpipe_relative_pose::bench_fit::Variant;
+use magpipe_schemas::calibration::{Calibration, Provenance};
+use magpipe_schemas::instrument::Instrument;
 use magpipe_twin::{Scenario, Twin};
 
 mod stages;
@@ -86,6 +91,41 @@ enum Command {
         #[arg(long)]
         run_dir: PathBuf,
     },
+    /// Calibrate a recorded session: pre-calibration, base locator, relative pose, closing check.
+    ///
+    /// Runs the three stages of method.md in order on SESSION/raw.parquet (or a raw-frame
+    /// file) and writes the calibration file: every parameter with its σ and estimability,
+    /// the per-azimuth table, every pose variant, what was dropped and what that restricts.
+    ///
+    /// Example: magpipe calibrate out/bench --instrument out/bench/instrument.toml --out calibration.toml
+    Calibrate {
+        /// A session directory (with raw.parquet) or a raw-frame file.
+        session: PathBuf,
+        /// The instrument file (default: SESSION/instrument.toml).
+        #[arg(long)]
+        instrument: Option<PathBuf>,
+        /// Where to write the calibration file.
+        #[arg(long)]
+        out: PathBuf,
+        /// Reference magnitude of the pre-calibration: `scalar` (the scalar magnetometer),
+        /// a fixed magnitude in nT, or `wmm:LAT,LON,ALT_M,YYYY-MM-DD` (World Magnetic Model).
+        #[arg(long, default_value = "scalar")]
+        reference: String,
+        /// Pose variant to apply: 3, 6, 9, 12 or 6+sweep (default: 6+sweep when the
+        /// session has a pre-calibration sweep, else 12).
+        #[arg(long)]
+        variant: Option<String>,
+        /// Parameters with estimability below this are dropped (method.md eq. 16).
+        #[arg(long, default_value_t = 0.7)]
+        estimability_threshold: f64,
+        /// Override the instrument's bench.field_model_sigma_nt (Earth-field non-uniformity, nT).
+        #[arg(long)]
+        field_model_sigma_nt: Option<f64>,
+    },
+    /// Compare a calibration with a truth file: every parameter's error in units of its σ.
+    ///
+    /// Example: magpipe compare calibration.toml out/bench/truth.toml
+    Compare { calibration: PathBuf, truth: PathBuf },
     /// Convert raw frames between CSV and Parquet (by extension), checking the column contract.
     ///
     /// Example: magpipe convert recording.csv recording.parquet
@@ -107,6 +147,24 @@ fn main() -> Result<()> {
         Command::Simulate { scenario, out, seed, csv } => simulate(&scenario, &out, seed, csv),
         Command::Inspect { file } => inspect(&file),
         Command::Convert { input, output, instrument_id } => convert(&input, &output, &instrument_id),
+        Command::Calibrate {
+            session,
+            instrument,
+            out,
+            reference,
+            variant,
+            estimability_threshold,
+            field_model_sigma_nt,
+        } => calibrate(
+            &session,
+            instrument,
+            &out,
+            &reference,
+            variant.as_deref(),
+            estimability_threshold,
+            field_model_sigma_nt,
+        ),
+        Command::Compare { calibration, truth } => compare(&calibration, &truth),
         Command::Run { pipeline, out } => run(&pipeline, out),
         Command::Stage { pipeline, stage, record, run_id, run_dir } => {
             let r = stages::stage_main(&pipeline, stage.as_deref(), record.as_deref(), &run_id, &run_dir);
@@ -218,5 +276,79 @@ fn convert(input: &Path, output: &Path, instrument_id: &str) -> Result<()> {
         _ => bail!("{}: name the output *.parquet or *.csv", output.display()),
     }
     println!("{} frames: {} -> {}", frames.len(), input.display(), output.display());
+    Ok(())
+}
+
+fn parse_reference(s: &str) -> Result<ReferenceChoice> {
+    if s == "scalar" {
+        return Ok(ReferenceChoice::Scalar);
+    }
+    if let Some(rest) = s.strip_prefix("wmm:") {
+        let parts: Vec<&str> = rest.split(',').collect();
+        let [lat, lon, alt, date] = parts.as_slice() else {
+            bail!("--reference wmm:LAT,LON,ALT_M,YYYY-MM-DD expected, got `{s}`");
+        };
+        return Ok(ReferenceChoice::Wmm(Site {
+            latitude_deg: lat.trim().parse().with_context(|| format!("latitude `{lat}`"))?,
+            longitude_deg: lon.trim().parse().with_context(|| format!("longitude `{lon}`"))?,
+            altitude_m: alt.trim().parse().with_context(|| format!("altitude `{alt}`"))?,
+            date: date.trim().to_string(),
+        }));
+    }
+    match s.parse::<f64>() {
+        Ok(v) if v > 0.0 && v.is_finite() => Ok(ReferenceChoice::Fixed(v)),
+        _ => bail!("--reference must be `scalar`, a magnitude in nT, or wmm:LAT,LON,ALT_M,YYYY-MM-DD; got `{s}`"),
+    }
+}
+
+fn calibrate(
+    session: &Path,
+    instrument: Option<PathBuf>,
+    out: &Path,
+    reference: &str,
+    variant: Option<&str>,
+    estimability_threshold: f64,
+    field_model_sigma_nt: Option<f64>,
+) -> Result<()> {
+    let instrument_path = instrument.unwrap_or_else(|| session.join("instrument.toml"));
+    let inst = Instrument::load(&instrument_path)?;
+    let pose_variant = match variant {
+        None => None,
+        Some(v) => Some(Variant::from_name(v).with_context(|| format!("--variant `{v}`: use 3, 6, 9, 12 or 6+sweep"))?),
+    };
+    let opts = CalibrateOptions {
+        reference: parse_reference(reference)?,
+        pose_variant,
+        estimability_threshold,
+        field_model_sigma_nt,
+    };
+    let raw = if session.is_dir() { session.join("raw.parquet") } else { session.to_path_buf() };
+    let provenance = Provenance {
+        software_version: magpipe_schemas::columns::SOFTWARE_VERSION.into(),
+        created_utc: magpipe_schemas::provenance::utc_now_rfc3339(),
+        source: format!("magpipe calibrate {}", session.display()),
+        inputs_sha256: [
+            ("raw".to_string(), magpipe_schemas::provenance::sha256_file(&raw)?),
+            ("instrument".to_string(), magpipe_schemas::provenance::sha256_file(&instrument_path)?),
+        ]
+        .into_iter()
+        .collect(),
+    };
+    let _span = tracing::info_span!("calibrate", session = %session.display()).entered();
+    let mut report = calibrate_session(session, inst, opts, provenance)?;
+    report.calibration.save(out)?;
+    print!("{}", magpipe::calibrate::summary(&report));
+    println!("calibration {} written to {}", report.calibration.id, out.display());
+    Ok(())
+}
+
+fn compare(calibration: &Path, truth_path: &Path) -> Result<()> {
+    let est = Calibration::load(calibration)?;
+    let truth = Calibration::load(truth_path)?;
+    let rows = magpipe::compare::compare(&est, &truth);
+    if rows.is_empty() {
+        bail!("{} and {} have no estimated parameter in common", calibration.display(), truth_path.display());
+    }
+    print!("{}", magpipe::compare::render(&rows));
     Ok(())
 }

@@ -75,6 +75,59 @@ pub fn cross_angles_of_rotation(r: &Rotation3<f64>) -> [f64; 6] {
     CROSS_ANGLE_INDEX.map(|(i, j)| e[(i, j)])
 }
 
+/// First-order effective misalignment `E' = E(β) − [α]×`, off-diagonal, in
+/// eq. (15) cross-angle order: what the data see of rotation and
+/// cross-angles together.
+fn effective(values: &[f64; 12]) -> [f64; 6] {
+    let a = Vector3::new(values[0], values[1], values[2]);
+    let s = rotation::skew(&a);
+    std::array::from_fn(|k| {
+        let (i, j) = CROSS_ANGLE_INDEX[k];
+        values[6 + k] - s[(i, j)]
+    })
+}
+
+/// The truth of a pose in the parameters an estimate kept.
+///
+/// `truth` and `estimate` are eq. (15) vectors (rotation, displacement,
+/// cross-angles); `retained[i]` says whether the estimate fitted parameter
+/// `i` (the others are held at the estimate's values). Displacements compare
+/// as they are. When the estimate kept no cross-angle, the rotation compares
+/// as it is. Otherwise the retained angles are the minimum-norm least-squares
+/// solution of `E'(retained) = E'(truth)` — the first-order motion both
+/// describe — which is also what a filter with equal priors on rotation and
+/// cross-angles converges to.
+pub fn equivalent_truth(truth: &[f64; 12], estimate: &[f64; 12], retained: &[bool; 12]) -> [f64; 12] {
+    let mut out = *truth;
+    if !retained[6..].iter().any(|&r| r) {
+        return out;
+    }
+    let angles: Vec<usize> = (0..12).filter(|&i| (i < 3 || i >= 6) && retained[i]).collect();
+    let mut base = *estimate;
+    for &i in &angles {
+        base[i] = 0.0;
+    }
+    let target = effective(truth);
+    let offset = effective(&base);
+    // E' is linear in the angles: one column per retained angle.
+    let mut a = nalgebra::DMatrix::zeros(6, angles.len());
+    for (c, &i) in angles.iter().enumerate() {
+        let mut unit = [0.0; 12];
+        unit[i] = 1.0;
+        let col = effective(&unit);
+        for r in 0..6 {
+            a[(r, c)] = col[r];
+        }
+    }
+    let b = nalgebra::DVector::from_iterator(6, (0..6).map(|r| target[r] - offset[r]));
+    if let Ok(x) = a.svd(true, true).solve(&b, 1e-12) {
+        for (c, &i) in angles.iter().enumerate() {
+            out[i] = x[c];
+        }
+    }
+    out
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -93,6 +146,30 @@ mod tests {
         // First-order agreement: the difference is O(|α|² |B|).
         let diff = (rot.reading(&b, true) - crossed.reading(&b, false)).norm();
         assert!(diff < 2.0 * a.norm_squared() * b.norm(), "{diff}");
+    }
+
+    #[test]
+    fn equivalent_truth_maps_a_rotation_onto_cross_angles() {
+        let mut truth = [0.0; 12];
+        truth[..3].copy_from_slice(&[2e-3, -1e-3, 3e-3]);
+        // Variant 9: cross-angles only; they carry the rotation.
+        let mut retained = [false; 12];
+        retained[6..].iter_mut().for_each(|r| *r = true);
+        let eq = equivalent_truth(&truth, &[0.0; 12], &retained);
+        let want = [3e-3, 1e-3, -3e-3, 2e-3, -1e-3, -2e-3];
+        for k in 0..6 {
+            assert!((eq[6 + k] - want[k]).abs() < 1e-12, "{k}");
+        }
+        // Variant 12 after the decomposition: the rotation and beta21 kept;
+        // alpha3 and beta21 together describe E'12 and E'21.
+        let mut retained = [true; 12];
+        for k in [6, 7, 9, 10, 11] {
+            retained[k] = false;
+        }
+        let eq = equivalent_truth(&truth, &[0.0; 12], &retained);
+        assert!((eq[2] - 3e-3).abs() < 1e-12 && eq[8].abs() < 1e-12, "{eq:?}");
+        // No cross-angle kept: the truth as it is.
+        assert_eq!(equivalent_truth(&truth, &[0.0; 12], &[true; 12].map(|_| false)), truth);
     }
 
     #[test]

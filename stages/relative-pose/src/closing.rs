@@ -1,0 +1,120 @@
+//! The closing check (end of method.md §6): the calibrated gradiometer
+//! locates the dipole at every bench stop, from the four sensors' source
+//! fields at their calibrated positions; the position must match the
+//! whole-turn fit's dipole position and the moment the magnitude from the
+//! coil current, within tolerances from the covariances.
+
+use magpipe_base_locator::joint::JointFit;
+use magpipe_base_locator::reduction::CalibratedStop;
+use magpipe_physics::dipole;
+use magpipe_physics::least_squares::{self, Options, ParamSpec};
+use magpipe_physics::pose::RelativePose;
+use magpipe_schemas::calibration::ClosingCheck;
+use nalgebra::{DVector, Matrix3, Vector3};
+
+/// How many standard deviations the check allows.
+pub const TOLERANCE_SIGMAS: f64 = 4.0;
+
+/// One sensor as calibrated: pose (identity for the base) and position.
+pub struct CalibratedSensor<'a> {
+    pub pose: RelativePose,
+    pub position_m: Vector3<f64>,
+    /// Its stops, by whole-turn stop index.
+    pub stops: Vec<(usize, &'a CalibratedStop)>,
+}
+
+/// The check's figures.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Closing {
+    pub check: ClosingCheck,
+    /// Located dipole position, bench frame, and its covariance.
+    pub position_m: Vector3<f64>,
+    pub position_cov: Matrix3<f64>,
+    pub moment_am2: f64,
+    pub moment_sigma_am2: f64,
+}
+
+pub fn closing_check(joint: &JointFit, sensors: &[CalibratedSensor], moment_sigma_rel: f64) -> Option<Closing> {
+    let g = joint.geometry();
+    let n_stops = joint.azimuths_deg.len();
+    let m_nom = joint.nominal.moment_am2;
+    // Weighted means over stops of the located position (bench frame) and |M|.
+    let (mut info, mut info_x) = (Matrix3::zeros(), Vector3::zeros());
+    let (mut w_m, mut w_mx) = (0.0, 0.0);
+    let mut used = 0u32;
+    for k in 0..n_stops {
+        let psi = joint.psi_rad(&joint.fit.x, k);
+        // Each sensor's field in the platform frame, nT at the nominal moment.
+        let mut obs: Vec<(Vector3<f64>, Vector3<f64>, Matrix3<f64>)> = Vec::new();
+        for s in sensors {
+            let Some((_, st)) = s.stops.iter().find(|(j, _)| *j == k) else { continue };
+            let Some(inv) = s.pose.reading_matrix(true).try_inverse() else { continue };
+            let cov = inv * st.slope_cov * inv.transpose() * (m_nom * m_nom);
+            obs.push((s.position_m, inv * st.slope * m_nom, cov));
+        }
+        if obs.len() < 3 {
+            continue;
+        }
+        let whiten: Vec<Matrix3<f64>> =
+            obs.iter().map(|(_, _, c)| c.cholesky().and_then(|c| c.l().try_inverse()).unwrap_or_default()).collect();
+        // Start: the whole-turn geometry in the platform frame.
+        let r = g.r_lab_platform(psi);
+        let base_lab = g.lab_position(psi, &g.base_position_m);
+        let q0 = r.inverse() * (g.dipole_m - base_lab) + g.base_position_m;
+        let m0 = r.inverse() * g.moment_per_reading * m_nom;
+        let model = |x: &DVector<f64>| {
+            let q = Vector3::new(x[0], x[1], x[2]);
+            let m = Vector3::new(x[3], x[4], x[5]);
+            let mut out = DVector::zeros(3 * obs.len());
+            for (i, (p, b, _)) in obs.iter().enumerate() {
+                out.rows_mut(3 * i, 3).copy_from(&(whiten[i] * (dipole::field_nt(&(p - q), &m) - b)));
+            }
+            out
+        };
+        let specs: Vec<ParamSpec> = ["q_x", "q_y", "q_z", "m_x", "m_y", "m_z"]
+            .iter()
+            .zip(q0.iter().chain(m0.iter()))
+            .enumerate()
+            .map(|(i, (n, v))| ParamSpec::new(*n, *v, f64::INFINITY, if i < 3 { 1e-6 } else { 1e-5 }))
+            .collect();
+        let Ok(fit) = least_squares::fit(&model, &specs, Options::default()) else { continue };
+        let q = Vector3::new(fit.x[0], fit.x[1], fit.x[2]);
+        let m = Vector3::new(fit.x[3], fit.x[4], fit.x[5]);
+        // Into the bench frame.
+        let pos = g.lab_position(psi, &q);
+        let cq = fit.covariance.fixed_view::<3, 3>(0, 0).into_owned();
+        let c_lab = r.matrix() * cq * r.matrix().transpose();
+        let Some(i_lab) = c_lab.try_inverse() else { continue };
+        info += i_lab;
+        info_x += i_lab * pos;
+        let e = m / m.norm();
+        let var_m = (e.transpose() * fit.covariance.fixed_view::<3, 3>(3, 3) * e)[(0, 0)];
+        w_m += 1.0 / var_m;
+        w_mx += m.norm() / var_m;
+        used += 1;
+    }
+    let position_cov = info.try_inverse()?;
+    let position_m = position_cov * info_x;
+    let moment_am2 = w_mx / w_m;
+    let moment_sigma_am2 = (1.0 / w_m).sqrt();
+    let dp = joint.fit.covariance.fixed_view::<3, 3>(0, 0).into_owned();
+    let position_error_m = (position_m - g.dipole_m).norm();
+    let position_tolerance_m = TOLERANCE_SIGMAS * (position_cov.trace() + dp.trace()).sqrt();
+    let moment_error_am2 = moment_am2 - m_nom;
+    let moment_tolerance_am2 = TOLERANCE_SIGMAS * moment_sigma_am2.hypot(moment_sigma_rel * m_nom);
+    let passed = position_error_m <= position_tolerance_m && moment_error_am2.abs() <= moment_tolerance_am2;
+    Some(Closing {
+        check: ClosingCheck {
+            passed,
+            stops: used,
+            position_error_m,
+            position_tolerance_m,
+            moment_error_am2,
+            moment_tolerance_am2,
+        },
+        position_m,
+        position_cov,
+        moment_am2,
+        moment_sigma_am2,
+    })
+}

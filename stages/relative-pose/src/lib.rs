@@ -1,0 +1,188 @@
+//! Stage 3 of the calibration, method.md §6: the pose of every other sensor
+//! relative to the base sensor, from the same bench stops as stage 2
+//! ([`bench_fit`]), from the pre-calibration sweep ([`sweep`]), and both
+//! combined; then the closing check ([`closing`]).
+//!
+//! Cross-angle convention (see `magpipe_physics::pose`): `C_i = B_i + Σ_j
+//! E_ij B_j`, `β_ij = E_ij`; a field with no vertical component cannot show
+//! `β13`, `β23` (they multiply `B_z`) — the paper's `β31, β32` in its own
+//! index order.
+
+pub mod bench_fit;
+pub mod closing;
+pub mod sweep;
+
+use magpipe_base_locator::BaseLocation;
+use magpipe_base_locator::reduction::StopData;
+use magpipe_physics::least_squares::LsqError;
+use magpipe_physics::pose::CROSS_ANGLE_INDEX;
+use magpipe_physics::sensor_model::TriangularCorrection;
+use magpipe_schemas::calibration::{POSE_PARAMS, Param, ParamStatus, PoseResult};
+use magpipe_schemas::instrument::Instrument;
+use nalgebra::Vector3;
+
+use bench_fit::{PoseConfig, PoseFit, SensorProblem, SensorStop, Variant};
+use sweep::{SweepAccumulator, SweepRotation};
+
+#[derive(Debug, thiserror::Error)]
+pub enum PoseError {
+    #[error("sensor `{sensor}`: {found} bench stops with usable data; at least 3 are needed")]
+    TooFewStops { sensor: String, found: usize },
+    #[error("sensor `{sensor}`, variant {variant}: {source}")]
+    Fit { sensor: String, variant: &'static str, source: LsqError },
+    #[error("variant `{0}` needs the pre-calibration sweep of the whole array, and the session has none")]
+    NoSweep(&'static str),
+}
+
+/// Every variant fitted for one sensor.
+#[derive(Debug, Clone)]
+pub struct SensorPoses {
+    pub id: String,
+    pub index: usize,
+    pub fits: Vec<PoseFit>,
+    pub sweep: Option<SweepRotation>,
+    /// Index into `fits` of the one applied.
+    pub selected: usize,
+}
+
+impl SensorPoses {
+    pub fn selected(&self) -> &PoseFit {
+        &self.fits[self.selected]
+    }
+}
+
+/// Fits every variant (each with the decomposition) for every non-base
+/// sensor; `selected` picks the one to apply, by default `6+sweep` when the
+/// session has a sweep of the whole array and `12` otherwise.
+pub fn estimate(
+    instrument: &Instrument,
+    stops: &[StopData],
+    loc: &BaseLocation,
+    precal: &[TriangularCorrection],
+    precal_cov: &[nalgebra::SMatrix<f64, 9, 9>],
+    sweep: Option<&SweepAccumulator>,
+    cfg: &PoseConfig,
+    selected: Option<Variant>,
+) -> Result<Vec<SensorPoses>, PoseError> {
+    let base = instrument.base_index();
+    let mut out = Vec::new();
+    for (k, spec) in instrument.sensors.iter().enumerate() {
+        if k == base {
+            continue;
+        }
+        let cal: Vec<_> = loc
+            .stop_indices
+            .iter()
+            .enumerate()
+            .filter_map(|(j, &i)| stops[i].sensors.get(k).and_then(|o| o.as_ref()).map(|s| (j, s.calibrated(&precal[k]))))
+            .collect();
+        if cal.len() < 3 {
+            return Err(PoseError::TooFewStops { sensor: spec.id.clone(), found: cal.len() });
+        }
+        let sw = sweep.and_then(|a| a.solve(k, &precal[k], &precal[base], &precal_cov[k], &precal_cov[base]));
+        let problem = SensorProblem {
+            joint: &loc.joint,
+            stops: cal.iter().map(|(j, s)| SensorStop { joint_stop: *j, stop: s }).collect(),
+            nominal_position_m: Vector3::from(spec.position_m),
+            sweep: sw.as_ref(),
+            cfg: cfg.clone(),
+        };
+        let want = selected.unwrap_or(if sw.is_some() { Variant::V6Sweep } else { Variant::V12 });
+        if want == Variant::V6Sweep && sw.is_none() {
+            return Err(PoseError::NoSweep(want.name()));
+        }
+        let mut fits = Vec::new();
+        for v in Variant::ALL {
+            if v == Variant::V6Sweep && sw.is_none() {
+                continue;
+            }
+            let _span = tracing::info_span!("relative_pose", sensor = %spec.id, variant = v.name()).entered();
+            let f = problem
+                .fit_decomposed(v)
+                .map_err(|source| PoseError::Fit { sensor: spec.id.clone(), variant: v.name(), source })?;
+            fits.push(f);
+        }
+        let selected = fits.iter().position(|f| f.variant == want).unwrap_or(0);
+        out.push(SensorPoses { id: spec.id.clone(), index: k, fits, sweep: sw, selected });
+    }
+    Ok(out)
+}
+
+/// What the dropped parameters restrict, in words.
+pub fn restriction(dropped: &[(usize, f64)]) -> String {
+    let mut parts = Vec::new();
+    let vertical: Vec<&str> =
+        dropped.iter().filter(|(i, _)| *i >= 6 && CROSS_ANGLE_INDEX[*i - 6].1 == 2).map(|(i, _)| POSE_PARAMS[*i]).collect();
+    if !vertical.is_empty() {
+        parts.push(format!(
+            "{} not estimable: the bench field at the sensor had almost no vertical component, so the leakage of B_z into the other axes is not corrected; use the gradiometer where the vertical field is small or uniform across the array, or calibrate with the dipole out of the sensor plane or with the sweep (variant 6+sweep)",
+            vertical.join(", ")
+        ));
+    }
+    let other: Vec<String> = dropped
+        .iter()
+        .filter(|(i, _)| !vertical.contains(&POSE_PARAMS[*i]))
+        .map(|(i, e)| format!("{} (η {e:.2})", POSE_PARAMS[*i]))
+        .collect();
+    if !other.is_empty() {
+        parts.push(format!(
+            "{} dropped: redundant with the rotation angles or not seen by the bench; held at their a-priori values",
+            other.join(", ")
+        ));
+    }
+    parts.join("; ")
+}
+
+/// The calibration-file form of a bench fit.
+pub fn to_pose_result(f: &PoseFit) -> PoseResult {
+    let params = POSE_PARAMS
+        .iter()
+        .enumerate()
+        .map(|(i, name)| {
+            let dropped = f.dropped.iter().find(|(j, _)| *j == i);
+            let p = if let Some((_, e)) = dropped {
+                Param { value: f.fit.x[i], sigma: None, estimability: Some(*e), status: ParamStatus::Dropped }
+            } else if f.specs[i].free {
+                let s = f.sigma(i);
+                Param::estimate(f.fit.x[i], s, Some(1.0 - s / f.specs[i].prior_sigma))
+            } else {
+                Param { value: f.fit.x[i], sigma: None, estimability: None, status: ParamStatus::Fixed }
+            };
+            (name.to_string(), p)
+        })
+        .collect();
+    PoseResult {
+        variant: f.variant.name().into(),
+        position_m: f.position_m().into(),
+        params,
+        dropped: f.dropped.iter().map(|(i, _)| POSE_PARAMS[*i].to_string()).collect(),
+        restriction: restriction(&f.dropped),
+        chi2_per_measurement: Some(f.fit.chi2_per_measurement()),
+    }
+}
+
+/// The calibration-file form of the sweep's rotation alone (the
+/// displacement is not seen by a uniform field).
+pub fn sweep_pose_result(s: &SweepRotation, nominal_position_m: [f64; 3], angle_sigma_rad: f64) -> PoseResult {
+    let params = POSE_PARAMS
+        .iter()
+        .enumerate()
+        .map(|(i, name)| {
+            let p = if i < 3 {
+                let sd = s.covariance[(i, i)].sqrt();
+                Param::estimate(s.alpha_rad[i], sd, Some(1.0 - sd / angle_sigma_rad))
+            } else {
+                Param { value: 0.0, sigma: None, estimability: None, status: ParamStatus::Fixed }
+            };
+            (name.to_string(), p)
+        })
+        .collect();
+    PoseResult {
+        variant: "sweep".into(),
+        position_m: nominal_position_m,
+        params,
+        dropped: Vec::new(),
+        restriction: "rotation only: a uniform field does not show the sensor's position".into(),
+        chi2_per_measurement: None,
+    }
+}

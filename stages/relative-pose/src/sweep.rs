@@ -1,0 +1,137 @@
+//! Rotation of each sensor relative to the base from the pre-calibration
+//! sweep (method.md §6, **Project**): when the whole array turns in a uniform
+//! field, all sensors see the same field vector at every attitude, so after
+//! each sensor's scalar calibration `C_i = R_relᵀ C_base` sample by sample.
+//! `R_rel` is the orthogonal Procrustes solution of `Σ |C_i − Q C_b|² → min`,
+//! `Q = R_relᵀ`, from sums that accumulate in constant memory (on raw
+//! readings; the affine pre-calibration is applied to the sums).
+
+use magpipe_physics::rotation;
+use magpipe_physics::sensor_model::TriangularCorrection;
+use magpipe_schemas::frame::{N_SENSORS, Phase, RawFrame};
+use nalgebra::{Matrix3, Rotation3, Vector3};
+
+#[derive(Debug, Clone, Default)]
+struct PairSums {
+    n: f64,
+    ref_i: Option<Vector3<f64>>,
+    ref_b: Option<Vector3<f64>>,
+    yi: Vector3<f64>,
+    yb: Vector3<f64>,
+    yi_yb: Matrix3<f64>,
+    yb_yb: Matrix3<f64>,
+    yi_yi: Matrix3<f64>,
+}
+
+/// Sums of every sensor paired with the base over the sweep.
+#[derive(Debug, Clone)]
+pub struct SweepAccumulator {
+    base: usize,
+    pairs: Vec<PairSums>,
+}
+
+/// The sweep's estimate for one sensor.
+#[derive(Debug, Clone, PartialEq)]
+pub struct SweepRotation {
+    /// `R_platform_sensor`.
+    pub rotation: Rotation3<f64>,
+    /// Its rotation vector, rad (the pose's `α`).
+    pub alpha_rad: Vector3<f64>,
+    pub covariance: Matrix3<f64>,
+    /// RMS of `C_i − R_relᵀ C_b` per component, nT (√2 σ for noise alone).
+    pub residual_rms_nt: f64,
+    pub samples: u64,
+}
+
+impl SweepAccumulator {
+    pub fn new(base: usize) -> Self {
+        Self { base, pairs: vec![PairSums::default(); N_SENSORS] }
+    }
+
+    /// Takes a frame; only pre-calibration frames with both sensors usable count.
+    pub fn push(&mut self, f: &RawFrame) {
+        if f.phase() != Some(Phase::Precal) || !f.sensor_ok(self.base) {
+            return;
+        }
+        let zb = Vector3::from(f.b_nt[self.base]);
+        for (k, p) in self.pairs.iter_mut().enumerate() {
+            if k == self.base || !f.sensor_ok(k) {
+                continue;
+            }
+            let zi = Vector3::from(f.b_nt[k]);
+            let yi = zi - *p.ref_i.get_or_insert(zi);
+            let yb = zb - *p.ref_b.get_or_insert(zb);
+            p.n += 1.0;
+            p.yi += yi;
+            p.yb += yb;
+            p.yi_yb += yi * yb.transpose();
+            p.yb_yb += yb * yb.transpose();
+            p.yi_yi += yi * yi.transpose();
+        }
+    }
+
+    /// Solves sensor `k` given both pre-calibrations and their covariances
+    /// (`X1..X9`, offsets in nT), whose uncertainty is carried into the
+    /// rotation's covariance; `None` without samples.
+    pub fn solve(
+        &self,
+        k: usize,
+        ci: &TriangularCorrection,
+        cb: &TriangularCorrection,
+        cov_i: &nalgebra::SMatrix<f64, 9, 9>,
+        cov_b: &nalgebra::SMatrix<f64, 9, 9>,
+    ) -> Option<SweepRotation> {
+        let mut r = self.solve_given(k, ci, cb)?;
+        // ∂α/∂X by central differences, one pre-calibration parameter at a time.
+        for (which, cov) in [(0, cov_i), (1, cov_b)] {
+            let mut jac = nalgebra::SMatrix::<f64, 3, 9>::zeros();
+            for j in 0..9 {
+                let h = if j < 3 { 1e-3 } else { 1e-8 };
+                let shifted = |sign: f64| {
+                    let (mut a, mut b) = (*ci, *cb);
+                    if which == 0 { a.x[j] += sign * h } else { b.x[j] += sign * h }
+                    self.solve_given(k, &a, &b).map(|s| s.alpha_rad)
+                };
+                let (Some(up), Some(down)) = (shifted(1.0), shifted(-1.0)) else { continue };
+                jac.set_column(j, &((up - down) / (2.0 * h)));
+            }
+            r.covariance += jac * cov * jac.transpose();
+        }
+        Some(r)
+    }
+
+    fn solve_given(&self, k: usize, ci: &TriangularCorrection, cb: &TriangularCorrection) -> Option<SweepRotation> {
+        let p = &self.pairs[k];
+        if p.n < 3.0 || k == self.base {
+            return None;
+        }
+        let (ti, tb) = (ci.matrix(), cb.matrix());
+        // C = T (ref + y) − o = T y + c.
+        let c_i = ti * p.ref_i.unwrap_or_default() - ci.offset_nt();
+        let c_b = tb * p.ref_b.unwrap_or_default() - cb.offset_nt();
+        let (si, sb) = (ti * p.yi, tb * p.yb);
+        let cross = |tx: &Matrix3<f64>, ty: &Matrix3<f64>, yxy: &Matrix3<f64>, sx: &Vector3<f64>, sy: &Vector3<f64>, cx: &Vector3<f64>, cy: &Vector3<f64>| {
+            tx * yxy * ty.transpose() + sx * cy.transpose() + cx * sy.transpose() + cx * cy.transpose() * p.n
+        };
+        let a = cross(&ti, &tb, &p.yi_yb, &si, &sb, &c_i, &c_b);
+        let bb = cross(&tb, &tb, &p.yb_yb, &sb, &sb, &c_b, &c_b);
+        let ii = cross(&ti, &ti, &p.yi_yi, &si, &si, &c_i, &c_i);
+        let svd = a.svd(true, true);
+        let (u, v_t) = (svd.u?, svd.v_t?);
+        let d = Matrix3::from_diagonal(&Vector3::new(1.0, 1.0, (u * v_t).determinant().signum()));
+        let q = u * d * v_t;
+        let rotation = Rotation3::from_matrix_unchecked(q.transpose());
+        let sse = (ii.trace() + bb.trace() - 2.0 * (q.transpose() * a).trace()).max(0.0);
+        let var = sse / (3.0 * p.n - 3.0);
+        // Perturbing R = R₀ exp([ψ]×): information Σ [c]×ᵀ[c]× / σ², c = R₀ᵀ C_b.
+        let r0 = rotation.matrix();
+        let info = r0.transpose() * (Matrix3::identity() * bb.trace() - bb) * r0 / var;
+        Some(SweepRotation {
+            alpha_rad: rotation::rotation_vector(&rotation),
+            rotation,
+            covariance: info.try_inverse()?,
+            residual_rms_nt: (sse / (3.0 * p.n)).sqrt(),
+            samples: p.n as u64,
+        })
+    }
+}
