@@ -9,16 +9,16 @@ use magpipe_base_locator::geometry::Nominal;
 use magpipe_base_locator::reduction::{BenchReducer, ReductionConfig, ReductionCounts, ReductionError};
 use magpipe_base_locator::{BaseLocation, LocatorConfig, LocatorError};
 use magpipe_physics::geomagnetic::Site;
+use magpipe_physics::pose::RelativePose;
 use magpipe_physics::spike_gate::GateConfig;
 use magpipe_precal::{PrecalConfig, PrecalError, Precalibrator, Reference, SensorPrecal};
 use magpipe_relative_pose::bench_fit::{PoseConfig, Variant};
 use magpipe_relative_pose::closing::{CalibratedSensor, Closing, closing_check};
 use magpipe_relative_pose::sweep::SweepAccumulator;
 use magpipe_relative_pose::{PoseError, SensorPoses, sweep_pose_result, to_pose_result};
+use magpipe_schemas::RawFrame;
 use magpipe_schemas::calibration::{Calibration, CalibrationKind, Provenance, SensorCalibration};
 use magpipe_schemas::instrument::Instrument;
-use magpipe_schemas::RawFrame;
-use magpipe_physics::pose::RelativePose;
 use nalgebra::Vector3;
 
 /// Where the reference magnitude of the pre-calibration comes from.
@@ -105,7 +105,11 @@ impl Calibrator {
             min_stop_frames: 20,
             min_moment_rms_am2: 1e-3 * instrument.bench.moment_am2,
             // The moment channel's floor: 1 % of the nominal moment.
-            gate: Some(GateConfig { half_window: 5, k: 6.0, floor: [floor, floor, floor, 0.01 * instrument.bench.moment_am2] }),
+            gate: Some(GateConfig {
+                half_window: 5,
+                k: 6.0,
+                floor: [floor, floor, floor, 0.01 * instrument.bench.moment_am2],
+            }),
         });
         Ok(Self {
             precal: Precalibrator::new(PrecalConfig::new(reference, precal_noise), &ids),
@@ -202,8 +206,13 @@ impl Calibrator {
             let p = poses.iter().find(|p| p.index == k);
             let (pose, pose_variants) = match p {
                 Some(p) => {
-                    let mut others: Vec<_> =
-                        p.fits.iter().enumerate().filter(|(i, _)| *i != p.selected).map(|(_, f)| to_pose_result(f)).collect();
+                    let mut others: Vec<_> = p
+                        .fits
+                        .iter()
+                        .enumerate()
+                        .filter(|(i, _)| *i != p.selected)
+                        .map(|(_, f)| to_pose_result(f))
+                        .collect();
                     if let Some(s) = &p.sweep {
                         others.push(sweep_pose_result(s, spec.position_m, pose_cfg.angle_sigma_rad));
                     }

@@ -6,16 +6,16 @@ use std::time::Instant;
 
 use anyhow::{Context, Result, bail};
 use clap::{Parser, Subcommand};
+use magpipe::calibrate::{CalibrateOptions, ReferenceChoice, calibrate_session};
+use magpipe_physics::geomagnetic::Site;
 use magpipe_pipeline::SeqTracker;
+use magpipe_relative_pose::bench_fit::Variant;
+use magpipe_schemas::calibration::{Calibration, Provenance};
 use magpipe_schemas::frame::Phase;
+use magpipe_schemas::instrument::Instrument;
 use magpipe_schemas::io::{csv, parquet, read_frames};
 use magpipe_schemas::{FileMeta, RawFrame};
 use magpipe_twin::session::{WriteOptions, write_session};
-use magpipe::calibrate::{CalibrateOptions, ReferenceChoice, calibrate_session};
-use magpipe_physics::geomagnetic::Site;
-use magpipe_relative_pose::bench_fit::Variant;
-use magpipe_schemas::calibration::{Calibration, Provenance};
-use magpipe_schemas::instrument::Instrument;
 use magpipe_twin::{Scenario, Twin};
 
 mod stages;

@@ -119,6 +119,8 @@ pub struct JointFit {
     pub azimuths_deg: Vec<f64>,
     /// Reference time of the Earth drift (the first stop's mean time), s.
     pub t_ref_s: f64,
+    stops: Vec<StopInput>,
+    cfg: JointConfig,
 }
 
 /// Whitening of a residual with covariance `cov`: `L⁻¹` of its Cholesky factor.
@@ -172,28 +174,41 @@ fn specs(nominal: &Nominal, stops: &[StopInput], priors: &Priors) -> (Vec<ParamS
     (p, basis)
 }
 
+/// Whitened residuals (slopes, then intercepts, stop by stop) of state `x`.
+fn residuals(
+    x: &DVector<f64>,
+    stops: &[StopInput],
+    whiten: &[(Matrix3<f64>, Matrix3<f64>)],
+    basis: &LeverBasis,
+    nominal: &Nominal,
+) -> DVector<f64> {
+    let g = Geometry::from_state(x, basis, nominal);
+    let base_p = nominal.base_position_m;
+    let t_ref_s = stops[0].t_mean_s;
+    let mut r = DVector::zeros(6 * stops.len());
+    for (k, s) in stops.iter().enumerate() {
+        let psi = s.azimuth_deg.to_radians() + x[index::GLOBAL + k];
+        let slope = whiten[k].0 * (g.source_field(psi, &base_p) - s.base.slope);
+        let earth = whiten[k].1 * (g.earth_field(psi, s.t_mean_s - t_ref_s) - s.base.intercept);
+        r.rows_mut(6 * k, 3).copy_from(&slope);
+        r.rows_mut(6 * k + 3, 3).copy_from(&earth);
+    }
+    r
+}
+
+fn whiteners(stops: &[StopInput], cfg: &JointConfig) -> Vec<(Matrix3<f64>, Matrix3<f64>)> {
+    let em2 = cfg.earth_model_sigma_nt.powi(2);
+    stops
+        .iter()
+        .map(|s| (whitener(&s.base.slope_cov), whitener(&(s.base.intercept_cov + Matrix3::identity() * em2))))
+        .collect()
+}
+
 /// Fits the whole turn to the base sensor's stops.
 pub fn fit(nominal: &Nominal, stops: &[StopInput], cfg: &JointConfig) -> Result<JointFit, LsqError> {
     let (params, basis) = specs(nominal, stops, &cfg.priors);
-    let em2 = cfg.earth_model_sigma_nt.powi(2);
-    let whiten: Vec<(Matrix3<f64>, Matrix3<f64>)> = stops
-        .iter()
-        .map(|s| (whitener(&s.base.slope_cov), whitener(&(s.base.intercept_cov + Matrix3::identity() * em2))))
-        .collect();
-    let base_p = nominal.base_position_m;
-    let t_ref_s = stops[0].t_mean_s;
-    let model = |x: &DVector<f64>| {
-        let g = Geometry::from_state(x, &basis, nominal);
-        let mut r = DVector::zeros(6 * stops.len());
-        for (k, s) in stops.iter().enumerate() {
-            let psi = s.azimuth_deg.to_radians() + x[index::GLOBAL + k];
-            let slope = whiten[k].0 * (g.source_field(psi, &base_p) - s.base.slope);
-            let earth = whiten[k].1 * (g.earth_field(psi, s.t_mean_s - t_ref_s) - s.base.intercept);
-            r.rows_mut(6 * k, 3).copy_from(&slope);
-            r.rows_mut(6 * k + 3, 3).copy_from(&earth);
-        }
-        r
-    };
+    let whiten = whiteners(stops, cfg);
+    let model = |x: &DVector<f64>| residuals(x, stops, &whiten, &basis, nominal);
     let fit = least_squares::fit(&model, &params, Options::default())?;
     Ok(JointFit {
         fit,
@@ -201,7 +216,9 @@ pub fn fit(nominal: &Nominal, stops: &[StopInput], cfg: &JointConfig) -> Result<
         basis,
         nominal: nominal.clone(),
         azimuths_deg: stops.iter().map(|s| s.azimuth_deg).collect(),
-        t_ref_s,
+        t_ref_s: stops[0].t_mean_s,
+        stops: stops.to_vec(),
+        cfg: cfg.clone(),
     })
 }
 
@@ -253,6 +270,54 @@ impl JointFit {
             );
         }
         g
+    }
+
+    /// The Cramér–Rao bound of the whole state at `x_true` (priors
+    /// included): `(JᵀJ + P₀⁻¹)⁻¹` with the Jacobian taken there, for the
+    /// noise the stops carry. Entries of fixed parameters are zero.
+    pub fn cramer_rao(&self, x_true: &DVector<f64>) -> Option<DMatrix<f64>> {
+        let whiten = whiteners(&self.stops, &self.cfg);
+        let model = |x: &DVector<f64>| residuals(x, &self.stops, &whiten, &self.basis, &self.nominal);
+        let steps: Vec<f64> = self.params.iter().map(|p| if p.free { p.step } else { 0.0 }).collect();
+        let j = least_squares::numeric_jacobian(&model, x_true, &steps, 6 * self.stops.len());
+        let free: Vec<usize> = (0..self.params.len()).filter(|&i| self.params[i].free).collect();
+        let j = j.select_columns(&free);
+        let mut info = j.tr_mul(&j);
+        for (a, &i) in free.iter().enumerate() {
+            let s = self.params[i].prior_sigma;
+            if s.is_finite() {
+                info[(a, a)] += 1.0 / (s * s);
+            }
+        }
+        let inv = info.try_inverse()?;
+        let mut out = DMatrix::zeros(self.params.len(), self.params.len());
+        for (a, &i) in free.iter().enumerate() {
+            for (b, &k) in free.iter().enumerate() {
+                out[(i, k)] = inv[(a, b)];
+            }
+        }
+        Some(out)
+    }
+
+    /// The state vector of a truth calibration's bench section (the lever
+    /// arm back in radial/tangential form, setting errors per stop).
+    pub fn state_of(&self, joint: &ParamGroup, azimuth_errors_rad: &[f64]) -> Option<DVector<f64>> {
+        let mut x = self.fit.x.clone();
+        for (i, name) in BENCH_PARAMS.iter().enumerate() {
+            if i == index::LEVER_RADIAL || i == index::LEVER_TANGENTIAL {
+                continue;
+            }
+            if let Some(p) = joint.get(*name) {
+                x[i] = p.value;
+            }
+        }
+        let lever = nalgebra::Vector2::new(joint.get(BENCH_PARAMS[3])?.value, joint.get(BENCH_PARAMS[4])?.value);
+        x[index::LEVER_RADIAL] = lever.x * self.basis.u.x + lever.y * self.basis.u.y;
+        x[index::LEVER_TANGENTIAL] = lever.x * self.basis.v.x + lever.y * self.basis.v.y;
+        for (k, e) in azimuth_errors_rad.iter().enumerate().take(self.stops.len()) {
+            x[index::GLOBAL + k] = *e;
+        }
+        Some(x)
     }
 
     /// Covariance of the global parameters and setting errors (the whole state).

@@ -10,7 +10,9 @@
 //! successive differences (median, and 1.4826 × MAD / √2), so a steady
 //! rotation does not widen the gate, and a step between two static attitudes
 //! passes because one side agrees. The first and last sample of a stream have
-//! no neighbours on one side and pass unchecked.
+//! no neighbours on one side and pass unchecked. A sample within half the
+//! floor of the mean of its two neighbours passes at once (the common case,
+//! and what keeps the gate cheap).
 
 use std::collections::VecDeque;
 
@@ -32,11 +34,20 @@ pub struct HampelGate {
     buf: VecDeque<[f64; CHANNELS]>,
     base: u64,
     next: u64,
+    /// Scratch space reused by every decision.
+    scratch: [Vec<f64>; 3],
 }
 
 impl HampelGate {
     pub fn new(cfg: GateConfig) -> Self {
-        Self { cfg, buf: VecDeque::with_capacity(2 * cfg.half_window + 2), base: 0, next: 0 }
+        let n = 2 * cfg.half_window + 2;
+        Self {
+            cfg,
+            buf: VecDeque::with_capacity(n),
+            base: 0,
+            next: 0,
+            scratch: [Vec::with_capacity(n), Vec::with_capacity(n), Vec::with_capacity(n)],
+        }
     }
 
     /// Adds a sample; returns the sample `half_window` back, decided.
@@ -62,30 +73,38 @@ impl HampelGate {
         let hi = (self.next + h + 1).min(end);
         let centre = self.buf[(self.next - self.base) as usize];
         let mut ok = true;
-        if hi - lo >= 3 && lo < self.next && self.next + 1 < hi {
-            let at = |i: u64, c: usize| self.buf[(i - self.base) as usize][c];
-            let mut left = Vec::with_capacity(h as usize);
-            let mut right = Vec::with_capacity(h as usize);
+        let at = |i: u64, c: usize| self.buf[(i - self.base) as usize][c];
+        // Fast path: a sample within half the floor of the mean of its two
+        // neighbours on every channel is no spike (nor is a neighbour).
+        let quiet = lo < self.next
+            && self.next + 1 < hi
+            && (0..CHANNELS).all(|c| {
+                (centre[c] - 0.5 * (at(self.next - 1, c) + at(self.next + 1, c))).abs() <= 0.5 * self.cfg.floor[c]
+            });
+        if !quiet && hi - lo >= 3 && lo < self.next && self.next + 1 < hi {
+            let [d, left, right] = &mut self.scratch;
             for c in 0..CHANNELS {
                 // Successive differences give the local slope and, robustly,
                 // the noise.
-                let mut d: Vec<f64> = (lo..hi - 1).map(|i| at(i + 1, c) - at(i, c)).collect();
-                let slope = median(&mut d);
+                d.clear();
+                d.extend((lo..hi - 1).map(|i| at(i + 1, c) - at(i, c)));
+                let slope = median(d);
                 for v in d.iter_mut() {
                     *v = (*v - slope).abs();
                 }
-                let sigma = 1.4826 * median(&mut d) / std::f64::consts::SQRT_2;
+                let sigma = 1.4826 * median(d) / std::f64::consts::SQRT_2;
                 // The centre is predicted from each side separately, so a
                 // step between attitudes leaves one side that agrees.
                 left.clear();
                 right.clear();
                 left.extend((lo..self.next).map(|i| at(i, c)));
                 right.extend((self.next + 1..hi).map(|i| at(i, c)));
-                let from_left = median(&mut left) + slope * (left.len() as f64 + 1.0) / 2.0;
-                let from_right = median(&mut right) - slope * (right.len() as f64 + 1.0) / 2.0;
+                let from_left = median(left) + slope * (left.len() as f64 + 1.0) / 2.0;
+                let from_right = median(right) - slope * (right.len() as f64 + 1.0) / 2.0;
                 let limit = (self.cfg.k * sigma).max(self.cfg.floor[c]) + slope.abs();
                 if (centre[c] - from_left).abs() > limit && (centre[c] - from_right).abs() > limit {
                     ok = false;
+                    break;
                 }
             }
         }
@@ -98,8 +117,17 @@ impl HampelGate {
     }
 }
 
+/// Median of a short slice (an insertion sort: windows hold a dozen values).
 fn median(v: &mut [f64]) -> f64 {
-    v.sort_unstable_by(f64::total_cmp);
+    for i in 1..v.len() {
+        let x = v[i];
+        let mut j = i;
+        while j > 0 && v[j - 1] > x {
+            v[j] = v[j - 1];
+            j -= 1;
+        }
+        v[j] = x;
+    }
     let n = v.len();
     if n % 2 == 1 { v[n / 2] } else { 0.5 * (v[n / 2 - 1] + v[n / 2]) }
 }

@@ -275,3 +275,20 @@ fn solve(cfg: &PrecalConfig, s: &SensorState) -> Result<SensorPrecal, PrecalErro
         counts: s.counts,
     })
 }
+
+/// The Cramér–Rao bound of `X1..X9` (offsets in nT) for a sweep: the
+/// noise-free raw readings `z_nt` with their true magnitudes `t_nt`, the
+/// true correction, and white noise `sigma_nt` on `|C| − T`.
+pub fn cramer_rao(truth: &TriangularCorrection, samples: &[(Vector3<f64>, f64)], sigma_nt: f64) -> Option<Matrix9> {
+    let s0 = samples.first()?.1.abs().max(1.0);
+    let mut m = Moments::new(s0);
+    for (z, t) in samples {
+        m.push(z, *t);
+    }
+    let unit = Vector9::from_fn(|j, _| if j < 3 { s0 } else { 1.0 });
+    let x = Vector9::from_fn(|j, _| truth.x[j] / unit[j]);
+    // |C|² − T² ≈ 2T (|C| − T): the algebraic residual's variance.
+    let var = (2.0 * m.t_rms() * sigma_nt / s0).powi(2);
+    let cov = m.normal_at(&x).try_inverse()? * var;
+    Some(Matrix9::from_fn(|i, j| cov[(i, j)] * unit[i] * unit[j]))
+}

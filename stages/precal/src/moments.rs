@@ -155,6 +155,12 @@ impl Moments {
         (self.s_t2[9] / self.frames.max(1) as f64).sqrt()
     }
 
+    /// The Gauss–Newton normal matrix `Dᵀ S D` at `x` (scaled units).
+    pub fn normal_at(&self, x: &Vector9) -> Matrix9 {
+        let d = phi_jacobian(x);
+        d.transpose() * self.s_full() * d
+    }
+
     /// `Σ (|C(X)|² − T²)²`, exact, scaled units.
     pub fn cost(&self, x: &Vector9) -> f64 {
         let p = phi(x);

@@ -254,8 +254,7 @@ impl SensorProblem<'_> {
         let free: Vec<usize> = (0..12).filter(|&i| specs[i].free).collect();
         let rows = fit.residuals.len();
         let steps: Vec<f64> = specs.iter().map(|s| if s.free { s.step } else { 0.0 }).collect();
-        let jp =
-            numeric_jacobian(&|x| self.residuals(x, bench, variant), &fit.x, &steps, rows).select_columns(&free);
+        let jp = numeric_jacobian(&|x| self.residuals(x, bench, variant), &fit.x, &steps, rows).select_columns(&free);
         let bench_steps: Vec<f64> = self.joint.params.iter().map(|p| if p.free { p.step } else { 0.0 }).collect();
         let jb = numeric_jacobian(&|b| self.residuals(&fit.x, b, variant), bench, &bench_steps, rows);
         let mut info = jp.tr_mul(&jp);

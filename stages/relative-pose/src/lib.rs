@@ -74,7 +74,9 @@ pub fn estimate(
             .stop_indices
             .iter()
             .enumerate()
-            .filter_map(|(j, &i)| stops[i].sensors.get(k).and_then(|o| o.as_ref()).map(|s| (j, s.calibrated(&precal[k]))))
+            .filter_map(|(j, &i)| {
+                stops[i].sensors.get(k).and_then(|o| o.as_ref()).map(|s| (j, s.calibrated(&precal[k])))
+            })
             .collect();
         if cal.len() < 3 {
             return Err(PoseError::TooFewStops { sensor: spec.id.clone(), found: cal.len() });
@@ -97,9 +99,11 @@ pub fn estimate(
                 continue;
             }
             let _span = tracing::info_span!("relative_pose", sensor = %spec.id, variant = v.name()).entered();
-            let f = problem
-                .fit_decomposed(v)
-                .map_err(|source| PoseError::Fit { sensor: spec.id.clone(), variant: v.name(), source })?;
+            let f = problem.fit_decomposed(v).map_err(|source| PoseError::Fit {
+                sensor: spec.id.clone(),
+                variant: v.name(),
+                source,
+            })?;
             fits.push(f);
         }
         let selected = fits.iter().position(|f| f.variant == want).unwrap_or(0);
@@ -111,8 +115,11 @@ pub fn estimate(
 /// What the dropped parameters restrict, in words.
 pub fn restriction(dropped: &[(usize, f64)]) -> String {
     let mut parts = Vec::new();
-    let vertical: Vec<&str> =
-        dropped.iter().filter(|(i, _)| *i >= 6 && CROSS_ANGLE_INDEX[*i - 6].1 == 2).map(|(i, _)| POSE_PARAMS[*i]).collect();
+    let vertical: Vec<&str> = dropped
+        .iter()
+        .filter(|(i, _)| *i >= 6 && CROSS_ANGLE_INDEX[*i - 6].1 == 2)
+        .map(|(i, _)| POSE_PARAMS[*i])
+        .collect();
     if !vertical.is_empty() {
         parts.push(format!(
             "{} not estimable: the bench field at the sensor had almost no vertical component, so the leakage of B_z into the other axes is not corrected; use the gradiometer where the vertical field is small or uniform across the array, or calibrate with the dipole out of the sensor plane or with the sweep (variant 6+sweep)",

@@ -89,7 +89,11 @@ impl SweepAccumulator {
                 let h = if j < 3 { 1e-3 } else { 1e-8 };
                 let shifted = |sign: f64| {
                     let (mut a, mut b) = (*ci, *cb);
-                    if which == 0 { a.x[j] += sign * h } else { b.x[j] += sign * h }
+                    if which == 0 {
+                        a.x[j] += sign * h
+                    } else {
+                        b.x[j] += sign * h
+                    }
                     self.solve_given(k, &a, &b).map(|s| s.alpha_rad)
                 };
                 let (Some(up), Some(down)) = (shifted(1.0), shifted(-1.0)) else { continue };
@@ -110,7 +114,13 @@ impl SweepAccumulator {
         let c_i = ti * p.ref_i.unwrap_or_default() - ci.offset_nt();
         let c_b = tb * p.ref_b.unwrap_or_default() - cb.offset_nt();
         let (si, sb) = (ti * p.yi, tb * p.yb);
-        let cross = |tx: &Matrix3<f64>, ty: &Matrix3<f64>, yxy: &Matrix3<f64>, sx: &Vector3<f64>, sy: &Vector3<f64>, cx: &Vector3<f64>, cy: &Vector3<f64>| {
+        let cross = |tx: &Matrix3<f64>,
+                     ty: &Matrix3<f64>,
+                     yxy: &Matrix3<f64>,
+                     sx: &Vector3<f64>,
+                     sy: &Vector3<f64>,
+                     cx: &Vector3<f64>,
+                     cy: &Vector3<f64>| {
             tx * yxy * ty.transpose() + sx * cy.transpose() + cx * sy.transpose() + cx * cy.transpose() * p.n
         };
         let a = cross(&ti, &tb, &p.yi_yb, &si, &sb, &c_i, &c_b);

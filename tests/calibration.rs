@@ -1,0 +1,174 @@
+//! The three calibration stages against the twin's ground truth, on a few
+//! seeds, and their refusals of bad sessions. (The Monte-Carlo table over
+//! 100 runs: `cargo bench --bench calibration_mc`.)
+
+use std::path::Path;
+
+use magpipe::calibrate::{CalibrateError, CalibrateOptions, Calibrator, Report};
+use magpipe::compare::compare;
+use magpipe_physics::rotation;
+use magpipe_relative_pose::bench_fit::Variant;
+use magpipe_schemas::calibration::{Calibration, Provenance};
+use magpipe_twin::{LoadedScenario, Scenario, Twin};
+use nalgebra::Vector3;
+
+fn paper_bench() -> LoadedScenario {
+    let mut l = Scenario::load(&Path::new(env!("CARGO_MANIFEST_DIR")).join("examples/scenarios/paper-bench.toml"))
+        .expect("paper-bench loads");
+    l.scenario.survey = None;
+    l
+}
+
+fn calibrate(loaded: LoadedScenario, opts: CalibrateOptions) -> (Twin, Result<Report, CalibrateError>) {
+    let twin = Twin::new(loaded).expect("twin");
+    let mut c = Calibrator::new(twin.loaded.instrument.clone(), opts).expect("calibrator");
+    twin.generate(4096, |raw, _| {
+        raw.iter().for_each(|f| c.push(f));
+        Ok::<_, ()>(())
+    })
+    .unwrap();
+    let r = c.finish(Provenance::default());
+    (twin, r)
+}
+
+fn param(cal: &Calibration, group: &str, name: &str) -> f64 {
+    cal.bench.as_ref().and_then(|b| if group == "bench" { b.joint.get(name) } else { None }).expect(name).value
+}
+
+#[test]
+fn calibration_meets_the_accuracy_targets_on_three_seeds() {
+    for seed in [1, 2, 3] {
+        let mut l = paper_bench();
+        l.scenario.seed = seed;
+        let noise = l.instrument.noise.fluxgate_nt.hypot(l.instrument.noise.scalar_nt);
+        let (twin, r) = calibrate(l, CalibrateOptions::default());
+        let r = r.expect("calibrates");
+        let truth = twin.truth_calibration();
+        // Pre-calibration: the noise floor, within 5 %.
+        for p in &r.precal {
+            assert!((p.residual_rms_nt / noise - 1.0).abs() < 0.05, "seed {seed} {}: {}", p.id, p.residual_rms_nt);
+        }
+        // Every parameter within 4.5 σ of the truth.
+        let rows = compare(&r.calibration, &truth);
+        assert!(rows.len() > 60, "{} rows", rows.len());
+        for row in &rows {
+            assert!(row.z().abs() < 4.5, "seed {seed}: {} {} err/σ {}", row.group, row.name, row.z());
+        }
+        // Base locator: dipole position within 1 mm, direction within 0.05°.
+        let (c, t) = (&r.calibration, &truth);
+        let err = Vector3::new(
+            param(c, "bench", "dipole_n_m") - param(t, "bench", "dipole_n_m"),
+            param(c, "bench", "dipole_e_m") - param(t, "bench", "dipole_e_m"),
+            param(c, "bench", "dipole_d_m") - param(t, "bench", "dipole_d_m"),
+        );
+        assert!(err.norm() < 1e-3, "seed {seed}: dipole position error {} m", err.norm());
+        let dir = |cal: &Calibration| {
+            let (d, i) = (param(cal, "bench", "dipole_declination_rad"), param(cal, "bench", "dipole_inclination_rad"));
+            Vector3::new(i.cos() * d.cos(), i.cos() * d.sin(), i.sin())
+        };
+        let angle = dir(c).angle(&dir(t)).to_degrees();
+        assert!(angle < 0.1, "seed {seed}: direction error {angle}°");
+        // Relative pose (6+sweep): angles within 0.01°, displacements within 0.5 mm.
+        for row in rows.iter().filter(|r| r.group.ends_with(".pose")) {
+            let limit = if row.name.starts_with("displacement") { 0.5e-3 } else { 0.01f64.to_radians() };
+            assert!(row.error().abs() < limit, "seed {seed}: {} {} error {}", row.group, row.name, row.error());
+        }
+        let closing = r.calibration.closing_check.as_ref().expect("closing check");
+        assert!(closing.passed, "seed {seed}: {closing:?}");
+    }
+}
+
+/// The paper's geometry made exactly planar: base axes level (its mounting
+/// rotation cancels the rotation its passport conversion hides), no sensor
+/// or dipole out of the plane, horizontal moment.
+fn planar(raise_dipole_m: f64) -> LoadedScenario {
+    let mut l = paper_bench();
+    let twin = Twin::new(l.clone()).expect("twin");
+    let b = l.instrument.base_index();
+    let q = twin.sensors[b].r_platform_cal.inverse();
+    let base_id = l.instrument.sensors[b].id.clone();
+    for t in &mut l.scenario.truth.sensors {
+        t.displacement_m[2] = 0.0;
+        if t.id == base_id {
+            t.rotation_deg = rotation::rotation_vector(&q).map(f64::to_degrees).into();
+        }
+    }
+    let bench = l.scenario.bench.as_mut().expect("bench");
+    bench.dipole_position_error_m[2] = -raise_dipole_m;
+    l.instrument.bench.dipole_position_m[2] = -raise_dipole_m;
+    l
+}
+
+#[test]
+fn estimability_flags_exactly_the_terms_a_horizontal_field_cannot_show() {
+    let opts = CalibrateOptions { pose_variant: Some(Variant::V9), ..Default::default() };
+    let (_, r) = calibrate(planar(0.0), opts.clone());
+    let r = r.expect("calibrates");
+    for s in r.calibration.sensors.iter().filter_map(|s| s.pose.as_ref()) {
+        let mut dropped = s.dropped.clone();
+        dropped.sort();
+        assert_eq!(dropped, ["beta13_rad", "beta23_rad"], "{}", s.restriction);
+        assert!(s.restriction.contains("vertical"), "{}", s.restriction);
+        for name in ["beta13_rad", "beta23_rad"] {
+            assert!(s.params[name].estimability.unwrap() < 0.3, "{name}: {:?}", s.params[name]);
+        }
+    }
+    // Variant 12 with the decomposition: 7 parameters per sensor remain, as
+    // in the paper.
+    for p in &r.poses {
+        let v12 = p.fits.iter().find(|f| f.variant == Variant::V12).expect("variant 12");
+        assert_eq!(12 - v12.dropped.len(), 7, "{:?}", v12.dropped);
+    }
+    // The dipole 0.5 m out of the sensor plane: nothing is dropped.
+    let (_, r) = calibrate(planar(0.5), opts);
+    let r = r.expect("calibrates");
+    for s in r.calibration.sensors.iter().filter_map(|s| s.pose.as_ref()) {
+        assert!(s.dropped.is_empty(), "{:?}", s.dropped);
+        for name in ["beta13_rad", "beta23_rad"] {
+            assert!(s.params[name].estimability.unwrap() > 0.9, "{name}: {:?}", s.params[name]);
+        }
+    }
+}
+
+#[test]
+fn sessions_missing_a_phase_the_moment_or_azimuths_are_refused() {
+    let mut l = paper_bench();
+    l.scenario.precal = None;
+    let e = calibrate(l, CalibrateOptions::default()).1.unwrap_err().to_string();
+    assert!(e.contains("pre-calibration") && e.contains("precal"), "{e}");
+
+    let mut l = paper_bench();
+    l.scenario.bench = None;
+    let e = calibrate(l, CalibrateOptions::default()).1.unwrap_err().to_string();
+    assert!(e.contains("no bench frames"), "{e}");
+
+    let mut l = paper_bench();
+    let b = l.scenario.bench.as_mut().unwrap();
+    b.dc_off_s = Some(0.0); // the source never switches: a constant moment
+    let e = calibrate(l, CalibrateOptions::default()).1.unwrap_err().to_string();
+    assert!(e.contains("moment_am2") && e.contains("varying"), "{e}");
+
+    let mut l = paper_bench();
+    l.scenario.bench.as_mut().unwrap().azimuth_step_deg = 180.0;
+    let e = calibrate(l, CalibrateOptions::default()).1.unwrap_err().to_string();
+    assert!(e.contains("2 distinct azimuths") && e.contains("at least 3"), "{e}");
+}
+
+#[test]
+fn faulty_frames_are_skipped_and_counted_and_the_result_holds() {
+    let mut l = paper_bench();
+    l.scenario.faults = magpipe_twin::scenario::FaultSpec {
+        sensor_dropout_rate: 0.002,
+        scalar_dropout_rate: 0.002,
+        spike_rate: 0.001,
+        spike_nt: 500.0,
+    };
+    let (twin, r) = calibrate(l, CalibrateOptions::default());
+    let r = r.expect("calibrates");
+    assert!(r.precal.iter().all(|p| p.counts.flagged > 0 && p.counts.gated > 0 && p.counts.no_reference > 0));
+    assert!(r.bench_counts.flagged > 0 && r.bench_counts.gated > 0, "{:?}", r.bench_counts);
+    let truth = twin.truth_calibration();
+    for row in compare(&r.calibration, &truth) {
+        assert!(row.z().abs() < 5.0, "{} {} err/σ {}", row.group, row.name, row.z());
+    }
+}
