@@ -145,7 +145,7 @@ impl Calibrator {
             );
         }
         let corrections: Vec<_> = precal.iter().map(|p| p.correction).collect();
-        let covariances: Vec<_> = precal.iter().map(|p| p.covariance).collect();
+        let with_cov: Vec<_> = precal.iter().map(|p| (p.correction, p.covariance)).collect();
         let (stops, bench_counts) = self.bench.finish()?;
         let base = inst.base_index();
         let nominal = Nominal::from_instrument(inst);
@@ -162,8 +162,7 @@ impl Calibrator {
             inst,
             &stops,
             &location,
-            &corrections,
-            &covariances,
+            &with_cov,
             sweep,
             &pose_cfg,
             self.opts.pose_variant,

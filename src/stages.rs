@@ -56,7 +56,52 @@ pub const KINDS: &[KindSpec] = &[
         required_params: &[],
         description: "copies every frame from its input to its output",
     },
+    KindSpec {
+        name: "calibrate",
+        input_type: Some("raw_frame"),
+        output_types: &[],
+        min_inputs: 1,
+        max_inputs: 1,
+        min_outputs: 0,
+        required_params: &["instrument", "out"],
+        description: "runs the three calibration stages on the stream (pre-calibration, base locator, relative pose) and writes the calibration file at its end; params: instrument = \"FILE.toml\", out = \"calibration.toml\" (in the run directory), optional reference = \"scalar\" (default) or a magnitude in nT, variant = \"6+sweep\" | \"12\" | …",
+    },
 ];
+
+/// The calibration stages as a sink: the pre-calibration and the bench
+/// reduction accumulate as frames arrive, the rest runs at the end of the
+/// stream.
+struct CalibrateSink {
+    stage: String,
+    calibrator: Option<magpipe::calibrate::Calibrator>,
+    out: PathBuf,
+    source: String,
+}
+
+impl magpipe_pipeline::stage::Sink for CalibrateSink {
+    type In = RawFrame;
+    fn write(&mut self, frames: &[RawFrame]) -> Result<(), StageError> {
+        if let Some(c) = self.calibrator.as_mut() {
+            frames.iter().for_each(|f| c.push(f));
+        }
+        Ok(())
+    }
+    fn finish(&mut self) -> Result<(), StageError> {
+        let failed = |message: String| StageError::Failed { stage: self.stage.clone(), message };
+        let Some(c) = self.calibrator.take() else { return Ok(()) };
+        let provenance = magpipe_schemas::calibration::Provenance {
+            software_version: magpipe_schemas::columns::SOFTWARE_VERSION.into(),
+            created_utc: magpipe_schemas::provenance::utc_now_rfc3339(),
+            source: self.source.clone(),
+            inputs_sha256: Default::default(),
+        };
+        let mut report = c.finish(provenance).map_err(|e| failed(e.to_string()))?;
+        report.calibration.save(&self.out).map_err(|e| failed(e.to_string()))?;
+        tracing::info!(id = %report.calibration.id, out = %self.out.display(), "calibration written");
+        eprint!("{}", magpipe::calibrate::summary(&report));
+        Ok(())
+    }
+}
 
 /// The twin as a pull source: it generates in a thread, a bounded channel
 /// keeps memory flat however long the session.
@@ -374,6 +419,35 @@ pub fn stage_main(
         "passthrough" => {
             let mut rx = shm.receiver::<RawFrame>(&link_name(spec.inputs[0].get_ref(), name))?;
             run_filter(&opts, &mut PassThrough::<RawFrame>::default(), &mut rx, &mut out_refs)?
+        }
+        "calibrate" => {
+            let instrument = p.path_param(spec, "instrument").context("params.instrument must be a file name")?;
+            // Relative to the run directory, beside the recordings.
+            let out = run_dir
+                .join(spec.params.get("out").and_then(|v| v.as_str()).context("params.out must be a file name")?);
+            let inst = magpipe_schemas::instrument::Instrument::load(&instrument)?;
+            let mut cal_opts = magpipe::calibrate::CalibrateOptions::default();
+            if let Some(v) = spec.params.get("variant").and_then(|v| v.as_str()) {
+                cal_opts.pose_variant =
+                    Some(magpipe_relative_pose::bench_fit::Variant::from_name(v).with_context(|| {
+                        format!("stage `{name}`: params.variant `{v}`: use 3, 6, 9, 12 or 6+sweep")
+                    })?);
+            }
+            if let Some(r) = spec.params.get("reference") {
+                match (r.as_str(), r.as_float().or(r.as_integer().map(|i| i as f64))) {
+                    (Some("scalar"), _) => {}
+                    (_, Some(m)) if m > 0.0 => cal_opts.reference = magpipe::calibrate::ReferenceChoice::Fixed(m),
+                    _ => bail!("stage `{name}`: params.reference must be \"scalar\" or a magnitude in nT"),
+                }
+            }
+            let mut sink = CalibrateSink {
+                stage: name.to_string(),
+                calibrator: Some(magpipe::calibrate::Calibrator::new(inst, cal_opts)?),
+                out,
+                source: format!("magpipe run {} (stage {name})", pipeline.display()),
+            };
+            let mut rx = shm.receiver::<RawFrame>(&link_name(spec.inputs[0].get_ref(), name))?;
+            run_sink(&opts, &mut sink, &mut rx)?
         }
         k => bail!("stage kind `{k}` is not built into this magpipe"),
     };

@@ -31,7 +31,7 @@ fn run_ok(cmd: &mut Command) -> String {
 #[test]
 fn every_command_has_help_with_an_example() {
     let top = run_ok(magpipe().arg("--help"));
-    for sub in ["simulate", "inspect", "convert"] {
+    for sub in ["simulate", "inspect", "convert", "calibrate", "compare", "run"] {
         assert!(top.contains(sub), "{top}");
         let help = run_ok(magpipe().args([sub, "--help"]));
         assert!(help.contains("Example: magpipe"), "{sub}: {help}");
@@ -121,4 +121,38 @@ fn bad_input_fails_with_the_file_named() {
     assert!(!out.status.success());
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(err.contains("bad.csv") && err.contains("s1_x_nt"), "{err}");
+}
+
+#[test]
+fn calibrate_then_compare_with_the_truth() {
+    let dir = tempfile::tempdir().unwrap();
+    simulate(dir.path());
+    let cal = dir.path().join("calibration.toml");
+    let out = run_ok(magpipe().arg("calibrate").arg(dir.path()).arg("--out").arg(&cal));
+    assert!(out.contains("closing check: PASSED") && out.contains("Table 3"), "{out}");
+    let c = Calibration::load(&cal).expect("a valid calibration file");
+    assert_eq!(c.kind, CalibrationKind::Estimate);
+    assert!(c.id.starts_with("cal-") && c.closing_check.as_ref().is_some_and(|k| k.passed));
+    // Every non-base sensor has the applied pose and the other variants.
+    for s in c.sensors.iter().filter(|s| s.id != c.base_sensor) {
+        assert_eq!(s.pose.as_ref().unwrap().variant, "6+sweep");
+        let variants: Vec<&str> = s.pose_variants.iter().map(|p| p.variant.as_str()).collect();
+        assert_eq!(variants, ["3", "6", "9", "12", "sweep"]);
+    }
+    let table = run_ok(magpipe().arg("compare").arg(&cal).arg(dir.path().join("truth.toml")));
+    let last = table.lines().last().unwrap();
+    let worst: f64 = last.rsplit(' ').next().unwrap().parse().unwrap();
+    assert!(last.contains("parameters: RMS err/σ") && worst < 5.0, "{table}");
+    // A bad variant name is refused before any work.
+    let bad = magpipe().arg("calibrate").arg(dir.path()).args(["--variant", "7", "--out"]).arg(&cal).output().unwrap();
+    assert!(!bad.status.success() && String::from_utf8_lossy(&bad.stderr).contains("--variant `7`"));
+}
+
+#[test]
+fn calibrate_runs_as_a_pipeline_stage() {
+    let dir = tempfile::tempdir().unwrap();
+    run_ok(magpipe().args(["run"]).arg(repo("examples/pipelines/calibrate.toml")).arg("--out").arg(dir.path()));
+    let c = Calibration::load(&dir.path().join("calibration.toml")).expect("written by the stage");
+    assert!(c.closing_check.as_ref().is_some_and(|k| k.passed));
+    assert_eq!(c.sensors.len(), 4);
 }

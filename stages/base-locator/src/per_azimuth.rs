@@ -89,7 +89,7 @@ pub fn locate(azimuth_deg: f64, stop: &CalibratedStop, nominal: &Nominal, cfg: &
         // Eq. (12).
         let r_new = r + Vector3::new(f.x[0], f.x[1], f.x[2]);
         let d_new = residual(&r_new);
-        if !(d_new <= delta) {
+        if d_new.is_nan() || d_new > delta {
             // Eq. (13): stop when the residual stops decreasing; growing
             // well above the noise is divergence.
             diverged = delta > 3.0 * noise;
@@ -152,7 +152,7 @@ pub fn direction_with_fixed_moment(
         }
         let next = (state.0 + f.x[0], state.1 + f.x[1]);
         let e = rms(next);
-        if !(e < best) {
+        if e.is_nan() || e >= best {
             break;
         }
         let gain = best - e;

@@ -252,7 +252,7 @@ fn regress(s: &Sums, cfg: &ReductionConfig) -> Option<SensorStop> {
     let n = s.n;
     let m_mean = s.m / n;
     let sxx = s.mm - s.m * m_mean;
-    if !(sxx / n >= cfg.min_moment_rms_am2.powi(2)) {
+    if sxx.is_nan() || sxx / n < cfg.min_moment_rms_am2.powi(2) {
         return None;
     }
     let z_mean = s.z / n;

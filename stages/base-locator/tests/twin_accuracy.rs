@@ -3,6 +3,7 @@
 use std::path::Path;
 
 use magpipe_base_locator::geometry::Nominal;
+use magpipe_base_locator::per_azimuth::PerAzimuthConfig;
 use magpipe_base_locator::reduction::{BenchReducer, ReductionConfig, StopData};
 use magpipe_base_locator::{BaseLocation, LocatorConfig, locate};
 use magpipe_physics::sensor_model::TriangularCorrection;
@@ -58,42 +59,58 @@ fn run_locator(r: &Run) -> BaseLocation {
 }
 
 #[test]
-fn whole_turn_fit_against_truth() {
+fn whole_turn_fit_beats_the_per_azimuth_filter_and_is_honest() {
     let r = simulate(scenario("paper-bench.toml"));
     let loc = run_locator(&r);
-    let truth = &r.truth.bench.as_ref().unwrap().joint;
+    let truth = r.truth.bench.as_ref().unwrap();
     let est = loc.joint.to_group();
-    eprintln!("chi2/n = {:.3}", loc.joint.fit.chi2_per_measurement());
+    let mut checked = 0;
     for name in BENCH_PARAMS {
-        let Some(t) = truth.get(name).map(|p| p.value) else { continue };
-        let e = &est[name];
-        eprintln!(
-            "{name:<24} truth {:>14.7} est {:>14.7} err {:>11.3e} σ {:>9.2e} err/σ {:>6.2} η {:?}",
-            t,
-            e.value,
-            e.value - t,
-            e.sigma.unwrap_or(0.0),
-            (e.value - t) / e.sigma.unwrap_or(1.0).max(1e-300),
-            e.estimability
-        );
+        let (Some(t), Some(e)) = (truth.joint.get(name), est.get(name)) else { continue };
+        let Some(sigma) = e.sigma.filter(|s| *s > 0.0) else { continue };
+        assert!(((e.value - t.value) / sigma).abs() < 4.0, "{name}: {} vs {} (σ {sigma})", e.value, t.value);
+        checked += 1;
     }
-    for f in &loc.per_azimuth {
-        eprintln!(
-            "az {:>6.1} corr {:?} residual {:.3} it {}",
-            f.azimuth_deg,
-            f.correction_m.as_slice(),
-            f.residual_nt,
-            f.iterations
-        );
+    assert!(checked >= 12, "{checked} parameters checked");
+    // Per azimuth (method.md Table 3): every error of the nominal picture
+    // (base tilt, direction, setting) lands in the position, centimetres;
+    // the whole turn models them and is sub-millimetre.
+    let mut worst_per_azimuth: f64 = 0.0;
+    for (f, t) in loc.per_azimuth.iter().zip(&truth.azimuths) {
+        assert!(!f.diverged && f.position_m.iter().all(|v| v.is_finite()));
+        worst_per_azimuth = worst_per_azimuth.max((f.position_m - nalgebra::Vector3::from(t.position_m)).norm());
     }
-    eprintln!("per-azimuth direction {:?}", loc.per_azimuth_direction);
-    let c = &loc.joint.fit.covariance;
-    for i in [1usize, 6, 9] {
-        for j in 0..c.ncols() {
-            let r = c[(i, j)] / (c[(i, i)] * c[(j, j)]).sqrt();
-            if r.abs() > 0.3 && i != j {
-                eprintln!("corr {} {} = {r:.3}", loc.joint.params[i].name, loc.joint.params[j].name);
-            }
-        }
-    }
+    let g = loc.joint.geometry();
+    let d_true = nalgebra::Vector3::new(
+        truth.joint["dipole_n_m"].value,
+        truth.joint["dipole_e_m"].value,
+        truth.joint["dipole_d_m"].value,
+    );
+    let joint_err = (g.dipole_m - d_true).norm();
+    eprintln!("per-azimuth worst position error {worst_per_azimuth:.4} m; whole-turn dipole error {joint_err:.5} m");
+    assert!(worst_per_azimuth > 0.01 && joint_err < 1e-3, "{worst_per_azimuth} {joint_err}");
+    // The direction with |M| fixed, at the whole turn's positions, agrees
+    // with the whole turn's direction.
+    let ((dec, _), residual) = loc.per_azimuth_direction;
+    assert!((dec - est["dipole_declination_rad"].value).abs() < 1e-4 && residual < 1.0, "{dec} {residual}");
+}
+
+#[test]
+fn the_per_azimuth_filter_never_returns_worse_than_its_start() {
+    // A measurement no dipole near the a-priori position can make (10⁶ nT):
+    // the iteration must stop with a finite position no worse than the
+    // a-priori one, and say so if it diverged.
+    let r = simulate(scenario("paper-bench.toml"));
+    let inst = &r.twin.loaded.instrument;
+    let nominal = Nominal::from_instrument(inst);
+    let (_, cal) = magpipe_base_locator::base_stops(&r.stops, inst.base_index(), &r.precal[inst.base_index()]);
+    let mut bad = cal[0].clone();
+    bad.slope *= 1e3;
+    let cfg = magpipe_base_locator::per_azimuth::PerAzimuthConfig::default();
+    let f = magpipe_base_locator::per_azimuth::locate(0.0, &bad, &nominal, &cfg.clone());
+    assert!(f.position_m.iter().all(|v| v.is_finite()) && f.residual_nt.is_finite());
+    let f0 =
+        magpipe_base_locator::per_azimuth::locate(0.0, &bad, &nominal, &PerAzimuthConfig { max_iterations: 0, ..cfg });
+    assert!(f.residual_nt <= f0.residual_nt, "{} > {}", f.residual_nt, f0.residual_nt);
+    assert!(f.diverged || f.residual_nt < 10.0, "{f:?}");
 }

@@ -102,7 +102,7 @@ pub fn equivalent_truth(truth: &[f64; 12], estimate: &[f64; 12], retained: &[boo
     if !retained[6..].iter().any(|&r| r) {
         return out;
     }
-    let angles: Vec<usize> = (0..12).filter(|&i| (i < 3 || i >= 6) && retained[i]).collect();
+    let angles: Vec<usize> = (0..12).filter(|&i| !(3..6).contains(&i) && retained[i]).collect();
     let mut base = *estimate;
     for &i in &angles {
         base[i] = 0.0;

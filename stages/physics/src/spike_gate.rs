@@ -83,7 +83,7 @@ impl HampelGate {
             });
         if !quiet && hi - lo >= 3 && lo < self.next && self.next + 1 < hi {
             let [d, left, right] = &mut self.scratch;
-            for c in 0..CHANNELS {
+            for (c, &centre_c) in centre.iter().enumerate() {
                 // Successive differences give the local slope and, robustly,
                 // the noise.
                 d.clear();
@@ -102,7 +102,7 @@ impl HampelGate {
                 let from_left = median(left) + slope * (left.len() as f64 + 1.0) / 2.0;
                 let from_right = median(right) - slope * (right.len() as f64 + 1.0) / 2.0;
                 let limit = (self.cfg.k * sigma).max(self.cfg.floor[c]) + slope.abs();
-                if (centre[c] - from_left).abs() > limit && (centre[c] - from_right).abs() > limit {
+                if (centre_c - from_left).abs() > limit && (centre_c - from_right).abs() > limit {
                     ok = false;
                     break;
                 }

@@ -249,7 +249,7 @@ fn solve(cfg: &PrecalConfig, s: &SensorState) -> Result<SensorPrecal, PrecalErro
     let poor: Vec<String> = (0..9)
         .filter_map(|j| {
             let e = effect_nt(j, var_nominal * inv_lin[(j, j)]);
-            (!(e <= cfg.coverage_max_sigma_nt)).then(|| format!("{} (σ ≈ {e:.3e} nT)", PRECAL_PARAMS[j]))
+            (e.is_nan() || e > cfg.coverage_max_sigma_nt).then(|| format!("{} (σ ≈ {e:.3e} nT)", PRECAL_PARAMS[j]))
         })
         .collect();
     if !poor.is_empty() {

@@ -52,14 +52,13 @@ impl SensorPoses {
 }
 
 /// Fits every variant (each with the decomposition) for every non-base
-/// sensor; `selected` picks the one to apply, by default `6+sweep` when the
+/// sensor, given each sensor's pre-calibration and its covariance; `selected` picks the one to apply, by default `6+sweep` when the
 /// session has a sweep of the whole array and `12` otherwise.
 pub fn estimate(
     instrument: &Instrument,
     stops: &[StopData],
     loc: &BaseLocation,
-    precal: &[TriangularCorrection],
-    precal_cov: &[nalgebra::SMatrix<f64, 9, 9>],
+    precal: &[(TriangularCorrection, nalgebra::SMatrix<f64, 9, 9>)],
     sweep: Option<&SweepAccumulator>,
     cfg: &PoseConfig,
     selected: Option<Variant>,
@@ -75,13 +74,13 @@ pub fn estimate(
             .iter()
             .enumerate()
             .filter_map(|(j, &i)| {
-                stops[i].sensors.get(k).and_then(|o| o.as_ref()).map(|s| (j, s.calibrated(&precal[k])))
+                stops[i].sensors.get(k).and_then(|o| o.as_ref()).map(|s| (j, s.calibrated(&precal[k].0)))
             })
             .collect();
         if cal.len() < 3 {
             return Err(PoseError::TooFewStops { sensor: spec.id.clone(), found: cal.len() });
         }
-        let sw = sweep.and_then(|a| a.solve(k, &precal[k], &precal[base], &precal_cov[k], &precal_cov[base]));
+        let sw = sweep.and_then(|a| a.solve(k, &precal[k].0, &precal[base].0, &precal[k].1, &precal[base].1));
         let problem = SensorProblem {
             joint: &loc.joint,
             stops: cal.iter().map(|(j, s)| SensorStop { joint_stop: *j, stop: s }).collect(),
