@@ -209,7 +209,7 @@ pub fn fit(nominal: &Nominal, stops: &[StopInput], cfg: &JointConfig) -> Result<
     let (params, basis) = specs(nominal, stops, &cfg.priors);
     let whiten = whiteners(stops, cfg);
     let model = |x: &DVector<f64>| residuals(x, stops, &whiten, &basis, nominal);
-    let fit = least_squares::fit(&model, &params, Options::default())?;
+    let fit = least_squares::fit(&model, &params, Options { inflate_with_misfit: true, ..Options::default() })?;
     Ok(JointFit {
         fit,
         params,

@@ -104,6 +104,12 @@ pub fn locate(
         iterations = joint.fit.iterations,
         "whole-turn fit"
     );
+    if joint.fit.misfit_scale > 3.0 {
+        tracing::warn!(
+            chi2_per_dof = joint.fit.misfit_scale,
+            "the whole-turn model leaves residuals well above the noise (finite coil? site gradient? raise bench.field_model_sigma_nt); σ scaled up"
+        );
+    }
     let g = joint.geometry();
     let known = |k: usize| {
         let psi = joint.psi_rad(&joint.fit.x, k);

@@ -40,11 +40,16 @@ pub struct Options {
     pub max_iterations: usize,
     /// Stop when no free parameter moves by more than this fraction of its σ⁺.
     pub step_tolerance: f64,
+    /// Scale the covariance by `χ²/(n − p)` when that exceeds 1 (the Birge
+    /// ratio): when the model does not describe the data to within their
+    /// noise, the reported σ grow with the misfit instead of staying at the
+    /// noise-only value.
+    pub inflate_with_misfit: bool,
 }
 
 impl Default for Options {
     fn default() -> Self {
-        Self { max_iterations: 100, step_tolerance: 1e-6 }
+        Self { max_iterations: 100, step_tolerance: 1e-6, inflate_with_misfit: false }
     }
 }
 
@@ -61,6 +66,10 @@ pub struct Fit {
     pub residuals: DVector<f64>,
     /// Sum of squared whitened measurement residuals (priors excluded).
     pub chi2: f64,
+    /// Measurements minus free parameters (at least 1).
+    pub dof: f64,
+    /// The factor the covariance was scaled by (1 unless inflated).
+    pub misfit_scale: f64,
     pub iterations: usize,
     pub converged: bool,
 }
@@ -200,17 +209,20 @@ pub fn fit(
             .unwrap_or_default();
         LsqError::Undetermined(worst)
     })?;
+    let chi2 = r.norm_squared();
+    let dof = (r.len() as f64 - free.len() as f64).max(1.0);
+    let misfit_scale = if options.inflate_with_misfit { (chi2 / dof).max(1.0) } else { 1.0 };
     let mut covariance = DMatrix::zeros(n, n);
     for (a, &i) in free.iter().enumerate() {
         for (b, &k) in free.iter().enumerate() {
-            covariance[(i, k)] = cov_free[(a, b)];
+            covariance[(i, k)] = cov_free[(a, b)] * misfit_scale;
         }
     }
     let sigma = covariance.diagonal().map(|v| v.max(0.0).sqrt());
     let estimability = (0..n)
         .map(|i| (params[i].free && params[i].prior_sigma.is_finite()).then(|| 1.0 - sigma[i] / params[i].prior_sigma))
         .collect();
-    Ok(Fit { chi2: r.norm_squared(), x, covariance, sigma, estimability, residuals: r, iterations, converged })
+    Ok(Fit { chi2, dof, misfit_scale, x, covariance, sigma, estimability, residuals: r, iterations, converged })
 }
 
 #[cfg(test)]

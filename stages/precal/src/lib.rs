@@ -236,29 +236,36 @@ fn solve(cfg: &PrecalConfig, s: &SensorState) -> Result<SensorPrecal, PrecalErro
     let m = s.moments.as_ref().filter(|m| m.frames >= MIN_FRAMES).ok_or_else(too_few)?;
     let s0 = m.scale_nt;
     let t_rms = m.t_rms();
-    // Coverage: predicted standard errors for the configured noise, from
-    // the paper's normal matrix (the information of the problem at X = 0).
     let coverage = |detail: String| PrecalError::Coverage { sensor: s.id.clone(), detail };
-    let (x_lin, normal_lin) =
-        m.linearised().ok_or_else(|| coverage("any parameter (singular normal equations)".into()))?;
+    let singular = || coverage("any parameter (singular normal equations)".into());
+    // Start from the paper's linearised solution (6)–(7) or the quadric fit,
+    // whichever fits better: the paper's is good for passport errors of
+    // ~1000 nT, the quadric for errors as large as the field.
+    let x_lin = m.linearised().map(|(x, _)| x);
+    let start = [x_lin, m.ellipsoid()]
+        .into_iter()
+        .flatten()
+        .min_by(|a, b| m.cost(a).total_cmp(&m.cost(b)))
+        .ok_or_else(singular)?;
+    let sol = m.solve(&start, cfg.tolerance, cfg.max_iterations).ok_or_else(singular)?;
+    // Coverage: the standard errors the configured noise would give at the
+    // solution, each as its effect on a field of the reference magnitude.
+    let inv = sol.normal.try_inverse().ok_or_else(singular)?;
     let var_nominal = (2.0 * t_rms * cfg.noise_nt.max(1e-6) / s0).powi(2);
     let effect_nt = |j: usize, var: f64| if j < 3 { var.sqrt() * s0 } else { var.sqrt() * t_rms * s0 };
-    let Some(inv_lin) = normal_lin.try_inverse() else {
-        return Err(coverage("any parameter (singular normal equations)".into()));
-    };
     let poor: Vec<String> = (0..9)
         .filter_map(|j| {
-            let e = effect_nt(j, var_nominal * inv_lin[(j, j)]);
+            let e = effect_nt(j, var_nominal * inv[(j, j)]);
             (e.is_nan() || e > cfg.coverage_max_sigma_nt).then(|| format!("{} (σ ≈ {e:.3e} nT)", PRECAL_PARAMS[j]))
         })
         .collect();
     if !poor.is_empty() {
         return Err(coverage(poor.join(", ")));
     }
-    let sol = m.solve(&x_lin, cfg.tolerance, cfg.max_iterations).ok_or_else(|| coverage("the solution".into()))?;
+    let x_lin = x_lin.unwrap_or(start);
     let n = m.frames as f64;
     let var = sol.cost / (n - 9.0).max(1.0);
-    let cov_scaled = sol.normal.try_inverse().ok_or_else(|| coverage("the solution".into()))? * var;
+    let cov_scaled = inv * var;
     let unit = Vector9::from_fn(|j, _| if j < 3 { s0 } else { 1.0 });
     let covariance = Matrix9::from_fn(|i, j| cov_scaled[(i, j)] * unit[i] * unit[j]);
     let to_nt = |x: &Vector9| TriangularCorrection { x: std::array::from_fn(|j| x[j] * unit[j]) };

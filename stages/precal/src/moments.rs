@@ -180,6 +180,34 @@ impl Moments {
         Some((x, normal))
     }
 
+    /// A start that does not need small errors: the quadric
+    /// `ZᵀM′Z + b′ᵀZ = 1` fitted linearly (nine coefficients; the scale is
+    /// set by the right-hand side, so a constant reference magnitude is no
+    /// degeneracy), its centre `o`, then `M = M′ T̄² / (1 + oᵀM′o)` split by
+    /// Cholesky (`M = TᵀT`). Exact for noise-free data; `None` when the
+    /// quadric is not an ellipsoid.
+    pub fn ellipsoid(&self) -> Option<Vector9> {
+        let s = self.s_full();
+        let p = s.fixed_view::<9, 9>(0, 0).into_owned().cholesky()?.solve(&s.fixed_view::<9, 1>(0, 9).into_owned());
+        let m1 = Matrix3::new(p[0], p[3], p[4], p[3], p[1], p[5], p[4], p[5], p[2]);
+        let b1 = Vector3::new(p[6], p[7], p[8]);
+        let centre = -(m1.try_inverse()? * b1) / 2.0;
+        let k = 1.0 + centre.dot(&(m1 * centre));
+        let t = (m1 * (self.t_rms().powi(2) / k)).cholesky()?.l().transpose();
+        let xo = t * centre;
+        Some(Vector9::from([
+            xo.x,
+            xo.y,
+            xo.z,
+            1.0 - t[(0, 0)],
+            1.0 - t[(1, 1)],
+            1.0 - t[(2, 2)],
+            -t[(0, 1)],
+            -t[(0, 2)],
+            -t[(1, 2)],
+        ]))
+    }
+
     /// The exact non-linear least squares `Σ (|C(X)|² − T²)² → min` by
     /// Gauss–Newton from `start`, until no parameter moves by more than
     /// `tolerance` of its own standard error.
@@ -240,6 +268,23 @@ mod tests {
             direct += (c.norm_squared() - (t_nt / 50_000.0).powi(2)).powi(2);
         }
         assert!((m.cost(&x) - direct).abs() < 1e-9 * direct.max(1e-12), "{} vs {direct}", m.cost(&x));
+    }
+
+    #[test]
+    fn ellipsoid_start_is_exact_for_noise_free_data_with_large_errors() {
+        // Offsets of the size of the field itself: far outside the paper's
+        // linearisation, exactly inside the quadric fit.
+        let x = Vector9::from([0.6, -0.4, 0.9, 0.2, -0.1, 0.3, 0.05, -0.04, 0.02]);
+        let (t, xo) = split(&x);
+        let ti = t.try_inverse().unwrap();
+        let mut m = Moments::new(1.0);
+        for k in 0..500 {
+            let (a, b) = (k as f64 * 0.61, k as f64 * 0.37);
+            let c = Vector3::new(a.cos() * b.sin(), a.sin() * b.sin(), b.cos());
+            m.push(&(ti * (c + xo)), 1.0);
+        }
+        let e = m.ellipsoid().unwrap();
+        assert!((e - x).norm() < 1e-9, "{e} vs {x}");
     }
 
     #[test]

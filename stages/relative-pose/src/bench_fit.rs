@@ -207,7 +207,7 @@ impl SensorProblem<'_> {
     fn fit_specs(&self, variant: Variant, specs: &[ParamSpec]) -> Result<Fit, LsqError> {
         let bench = &self.joint.fit.x;
         let model = |x: &DVector<f64>| self.residuals(x, bench, variant);
-        least_squares::fit(&model, specs, Options { max_iterations: 100, step_tolerance: 1e-6 })
+        least_squares::fit(&model, specs, Options { inflate_with_misfit: true, ..Options::default() })
     }
 
     /// Fits `variant` without decomposition.
@@ -244,6 +244,13 @@ impl SensorProblem<'_> {
     }
 
     fn finish(&self, variant: Variant, fit: Fit, specs: Vec<ParamSpec>, dropped: Vec<(usize, f64)>) -> PoseFit {
+        if fit.misfit_scale > 3.0 {
+            tracing::warn!(
+                variant = variant.name(),
+                chi2_per_dof = fit.misfit_scale,
+                "the pose model leaves residuals well above the noise (finite coil? site gradient?); σ scaled up"
+            );
+        }
         let covariance = self.consider(variant, &fit, &specs);
         PoseFit { variant, fit, covariance, specs, dropped, nominal_position_m: self.nominal_position_m }
     }

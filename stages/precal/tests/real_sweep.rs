@@ -1,0 +1,61 @@
+//! A real sweep: 3000 samples of a hand-rotated LSM9DS1 MEMS magnetometer
+//! (`../shared/data/real/lsm9ds1/`, gauss, no scalar sensor, 0.47 G taken as
+//! the local field by the data's author). A good nine-parameter fit brings
+//! the relative spread of the calibrated magnitude to about 2–3 %.
+
+use std::path::Path;
+
+use magpipe_precal::{PrecalConfig, Precalibrator, Reference};
+use magpipe_schemas::{Phase, RawFrame};
+use nalgebra::Vector3;
+
+const GAUSS_NT: f64 = 1e5;
+
+fn spread(v: &[f64]) -> f64 {
+    let mean = v.iter().sum::<f64>() / v.len() as f64;
+    (v.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / v.len() as f64).sqrt() / mean
+}
+
+#[test]
+fn real_mems_sweep_with_a_fixed_reference_magnitude() {
+    let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../../shared/data/real/lsm9ds1/sweep.csv");
+    let Ok(text) = std::fs::read_to_string(&path) else {
+        eprintln!("skipped: {} is not here", path.display());
+        return;
+    };
+    let samples: Vec<Vector3<f64>> = text
+        .lines()
+        .skip(1)
+        .filter_map(|l| {
+            let v: Vec<f64> = l.split(',').filter_map(|x| x.trim().parse().ok()).collect();
+            (v.len() == 3).then(|| Vector3::new(v[0], v[1], v[2]) * GAUSS_NT)
+        })
+        .collect();
+    assert_eq!(samples.len(), 3000);
+    // The MEMS noise is tens of nT: the coverage check and the spike gate
+    // are set for it.
+    let mut cfg = PrecalConfig::new(Reference::Fixed { magnitude_nt: 0.47 * GAUSS_NT }, 300.0);
+    cfg.coverage_max_sigma_nt = 500.0;
+    let mut p = Precalibrator::new(cfg, &["lsm9ds1".to_string()]);
+    for (i, z) in samples.iter().enumerate() {
+        let mut f = RawFrame { seq: i as u64, t_s: i as f64, ..Default::default() };
+        f.set_phase(Phase::Precal);
+        f.b_nt[0] = (*z).into();
+        p.push(&f);
+    }
+    let est = p.finish().expect("calibrates").remove(0);
+    let before: Vec<f64> = samples.iter().map(|z| z.norm()).collect();
+    let after: Vec<f64> = samples.iter().map(|z| est.correction.apply(z).norm()).collect();
+    let (b, a) = (spread(&before), spread(&after));
+    eprintln!(
+        "real sweep: magnitude spread {:.2} % raw, {:.2} % calibrated; residual {:.0} nT; gated {}; offsets {:?} nT",
+        100.0 * b,
+        100.0 * a,
+        est.residual_rms_nt,
+        est.counts.gated,
+        est.correction.offset_nt().as_slice()
+    );
+    assert!(b > 0.2, "the raw sweep is far off a sphere");
+    assert!(a < 0.03, "calibrated spread {a}");
+    assert!(est.counts.used > 2900);
+}
