@@ -6,17 +6,20 @@
 //! For every parameter it prints the true value (first run), the mean and
 //! RMS error over the runs, the mean reported σ, and the Cramér–Rao bound of
 //! the scenario (pre-calibration: from each run's noise-free readings; bench:
-//! the whole-turn model's information at the true state; the mean over the
-//! runs of the bound's variance). Ratios near 1 in the last two columns mean
+//! the whole-turn model's information at the true state; poses: the applied
+//! fit's information at the true pose and bench state, the bench's bound
+//! carried in; the mean over the runs of the bound's variance). Ratios near 1 in the last two columns mean
 //! efficient estimates with honest covariances.
 
 use std::collections::BTreeMap;
 use std::path::Path;
 use std::time::Instant;
 
-use magpipe::calibrate::{CalibrateOptions, Calibrator};
+use magpipe::calibrate::{CalibrateOptions, Calibrator, Report};
 use magpipe::compare::compare;
-use magpipe_schemas::calibration::{BENCH_PARAMS, PRECAL_PARAMS, Provenance};
+use magpipe_base_locator::reduction::CalibratedStop;
+use magpipe_relative_pose::bench_fit::{PoseConfig, SensorProblem, SensorStop};
+use magpipe_schemas::calibration::{BENCH_PARAMS, POSE_PARAMS, PRECAL_PARAMS, Provenance};
 use magpipe_schemas::frame::Phase;
 use magpipe_twin::{Scenario, Twin};
 use nalgebra::{DVector, Vector3};
@@ -30,6 +33,18 @@ struct Acc {
     sigma: f64,
     crb_var: f64,
     crb_n: f64,
+}
+
+/// Sensor `k`'s calibrated stops, indexed by whole-turn stop.
+fn joint_stops(report: &Report, k: usize) -> Vec<(usize, CalibratedStop)> {
+    let precal = &report.precal[k].correction;
+    report
+        .location
+        .stop_indices
+        .iter()
+        .enumerate()
+        .filter_map(|(j, &i)| report.stops[i].sensors[k].as_ref().map(|s| (j, s.calibrated(precal))))
+        .collect()
 }
 
 fn main() {
@@ -88,6 +103,27 @@ fn main() {
             }
             // lever_y = radial for the paper geometry (lever along +y).
             crb.insert("bench lever_y_m".into(), c[(3, 3)]);
+            // Poses: each applied fit's information at the true pose and
+            // bench state, with the bench state's bound carried in.
+            for p in &report.poses {
+                let k = p.index;
+                let cal: Vec<_> = joint_stops(&report, k);
+                let tp = &truth.sensor(&p.id).and_then(|s| s.pose.as_ref()).expect("pose truth").params;
+                let x_true = DVector::from_iterator(12, POSE_PARAMS.iter().map(|n| tp[*n].value));
+                let problem = SensorProblem {
+                    joint,
+                    stops: cal.iter().map(|(j, s)| SensorStop { joint_stop: *j, stop: s }).collect(),
+                    nominal_position_m: Vector3::from(inst.sensors[k].position_m),
+                    sweep: p.sweep.as_ref(),
+                    cfg: PoseConfig::default(),
+                };
+                let pc = problem.cramer_rao(p.selected(), &x_true, &x, &c);
+                for (i, n) in POSE_PARAMS.iter().enumerate() {
+                    if pc[(i, i)] > 0.0 {
+                        crb.insert(format!("{}.pose {n}", p.id), pc[(i, i)]);
+                    }
+                }
+            }
         }
         for r in compare(&report.calibration, &truth) {
             let key = format!("{} {}", r.group, r.name);

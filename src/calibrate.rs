@@ -74,6 +74,9 @@ pub struct Report {
     pub closing: Option<Closing>,
     pub bench_counts: ReductionCounts,
     pub frames: u64,
+    /// The reduced bench stops and each sensor's pre-calibration, for
+    /// further analysis (`cargo bench --bench calibration_mc` uses them).
+    pub stops: Vec<magpipe_base_locator::reduction::StopData>,
 }
 
 /// The streaming front of the three stages.
@@ -84,7 +87,12 @@ pub struct Calibrator {
     bench: BenchReducer,
     sweep: SweepAccumulator,
     frames: u64,
+    precal_frames: u64,
 }
+
+/// The running pre-calibration is solved and logged every this many sweep
+/// frames (a minute at 100 Hz), so it can be watched while the sweep runs.
+pub const LIVE_EVERY: u64 = 6000;
 
 impl Calibrator {
     pub fn new(instrument: Instrument, opts: CalibrateOptions) -> Result<Self, CalibrateError> {
@@ -118,6 +126,7 @@ impl Calibrator {
             opts,
             bench,
             frames: 0,
+            precal_frames: 0,
         })
     }
 
@@ -126,6 +135,19 @@ impl Calibrator {
         self.precal.push(f);
         self.bench.push(f);
         self.sweep.push(f);
+        if f.phase() == Some(magpipe_schemas::Phase::Precal) {
+            self.precal_frames += 1;
+            if self.precal_frames.is_multiple_of(LIVE_EVERY) {
+                for p in self.precal.snapshot().into_iter().flatten() {
+                    tracing::info!(
+                        sensor = %p.id,
+                        frames = p.counts.used,
+                        residual_rms_nt = p.residual_rms_nt,
+                        "pre-calibration so far"
+                    );
+                }
+            }
+        }
     }
 
     /// Runs stages 2 and 3 and writes nothing: the caller saves
@@ -228,7 +250,7 @@ impl Calibrator {
         }
         calibration.bench = Some(location.to_calibration());
         calibration.closing_check = closing.as_ref().map(|c| c.check.clone());
-        Ok(Report { calibration, precal, location, poses, closing, bench_counts, frames: self.frames })
+        Ok(Report { calibration, precal, location, poses, closing, bench_counts, frames: self.frames, stops })
     }
 }
 

@@ -257,27 +257,55 @@ impl SensorProblem<'_> {
 
     /// `P + G P_bench Gᵀ`.
     fn consider(&self, variant: Variant, fit: &Fit, specs: &[ParamSpec]) -> DMatrix<f64> {
-        let bench = &self.joint.fit.x;
+        let (_, extra) = self.information(variant, specs, &fit.x, &self.joint.fit.x, self.joint.covariance());
+        fit.covariance.clone() + extra
+    }
+
+    /// At pose `x` and bench state `bench`: the pose covariance from this
+    /// sensor's data and priors alone, `(JᵀJ + P₀⁻¹)⁻¹`, and the consider
+    /// term `G P_bench Gᵀ`, both over all 12 parameters.
+    fn information(
+        &self,
+        variant: Variant,
+        specs: &[ParamSpec],
+        x: &DVector<f64>,
+        bench: &DVector<f64>,
+        bench_cov: &DMatrix<f64>,
+    ) -> (DMatrix<f64>, DMatrix<f64>) {
         let free: Vec<usize> = (0..12).filter(|&i| specs[i].free).collect();
-        let rows = fit.residuals.len();
+        let rows = self.residuals(x, bench, variant).len();
         let steps: Vec<f64> = specs.iter().map(|s| if s.free { s.step } else { 0.0 }).collect();
-        let jp = numeric_jacobian(&|x| self.residuals(x, bench, variant), &fit.x, &steps, rows).select_columns(&free);
+        let jp = numeric_jacobian(&|x| self.residuals(x, bench, variant), x, &steps, rows).select_columns(&free);
         let bench_steps: Vec<f64> = self.joint.params.iter().map(|p| if p.free { p.step } else { 0.0 }).collect();
-        let jb = numeric_jacobian(&|b| self.residuals(&fit.x, b, variant), bench, &bench_steps, rows);
+        let jb = numeric_jacobian(&|b| self.residuals(x, b, variant), bench, &bench_steps, rows);
         let mut info = jp.tr_mul(&jp);
         for (a, &i) in free.iter().enumerate() {
             info[(a, a)] += 1.0 / specs[i].prior_sigma.powi(2);
         }
-        let mut cov = fit.covariance.clone();
+        let (mut own, mut extra) = (DMatrix::zeros(12, 12), DMatrix::zeros(12, 12));
         if let Some(inv) = info.try_inverse() {
-            let g = -(inv * jp.transpose() * jb);
-            let extra = &g * self.joint.covariance() * g.transpose();
+            let g = -(&inv * jp.transpose() * jb);
+            let e = &g * bench_cov * g.transpose();
             for (a, &i) in free.iter().enumerate() {
                 for (b, &k) in free.iter().enumerate() {
-                    cov[(i, k)] += extra[(a, b)];
+                    own[(i, k)] = inv[(a, b)];
+                    extra[(i, k)] = e[(a, b)];
                 }
             }
         }
-        cov
+        (own, extra)
+    }
+
+    /// The Cramér–Rao bound of `fit`'s free parameters at the true pose and
+    /// bench state, with the bench state's own bound as its uncertainty.
+    pub fn cramer_rao(
+        &self,
+        fit: &PoseFit,
+        x_true: &DVector<f64>,
+        bench_true: &DVector<f64>,
+        bench_crb: &DMatrix<f64>,
+    ) -> DMatrix<f64> {
+        let (own, extra) = self.information(fit.variant, &fit.specs, x_true, bench_true, bench_crb);
+        own + extra
     }
 }
