@@ -299,3 +299,20 @@ pub fn cramer_rao(truth: &TriangularCorrection, samples: &[(Vector3<f64>, f64)],
     let cov = m.normal_at(&x).try_inverse()? * var;
     Some(Matrix9::from_fn(|i, j| cov[(i, j)] * unit[i] * unit[j]))
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn wmm_reference_is_the_model_magnitude_and_a_bad_date_is_named() {
+        let site = Site { latitude_deg: 55.75, longitude_deg: 37.62, altitude_m: 150.0, date: "2026-06-01".into() };
+        let Reference::Fixed { magnitude_nt } = Reference::from_site(&site).expect("in the model's span") else {
+            panic!("a fixed magnitude");
+        };
+        // NOAA's published total intensity at Moscow: about 52–53 µT.
+        assert!((50_000.0..55_000.0).contains(&magnitude_nt), "{magnitude_nt}");
+        let e = Reference::from_site(&Site { date: "2026-02-30".into(), ..site }).unwrap_err().to_string();
+        assert!(e.contains("2026-02-30"), "{e}");
+    }
+}
