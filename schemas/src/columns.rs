@@ -10,7 +10,7 @@ use std::sync::{Arc, OnceLock};
 
 use arrow_schema::{DataType, Field, Schema, SchemaRef};
 
-use crate::frame::{N_SENSORS, Phase, RawFrame, TruthFrame, flags};
+use crate::frame::{CorrectedFrame, N_SENSORS, Phase, RawFrame, TruthFrame, flags};
 
 /// Version of the column contract written to every file.
 pub const SCHEMA_VERSION: &str = "1";
@@ -436,5 +436,108 @@ mod tests {
         }
         check::<RawFrame>();
         check::<TruthFrame>();
+    }
+}
+
+const GRADIENT: [&str; 5] = ["xx", "xy", "xz", "yy", "yz"];
+
+fn corrected_columns() -> &'static [Column] {
+    static COLS: OnceLock<Vec<Column>> = OnceLock::new();
+    COLS.get_or_init(|| {
+        let mut c = vec![
+            Column::new("seq", ColumnKind::U64, "1", "none", "sequence number of the raw frame"),
+            Column::new("t_s", ColumnKind::F64, "s", "none", "time since the start of the session"),
+        ];
+        for k in 0..N_SENSORS {
+            for a in AXES {
+                c.push(Column::new(
+                    format!("s{}_{a}_nt", k + 1),
+                    ColumnKind::F64,
+                    "nT",
+                    "platform",
+                    format!("calibrated field at sensor {}, platform axis {a}; NaN when unusable", k + 1),
+                ));
+            }
+        }
+        for a in AXES {
+            c.push(Column::new(
+                format!("centre_{a}_nt"),
+                ColumnKind::F64,
+                "nT",
+                "platform",
+                "field at the array centre from the linear-field fit",
+            ));
+        }
+        for g in GRADIENT {
+            c.push(Column::new(
+                format!("g_{g}_nt_per_m"),
+                ColumnKind::F64,
+                "nT/m",
+                "platform",
+                format!("gradient tensor component G_{g} = dB_{}/dx_{} (G_zz = -G_xx - G_yy)", &g[..1], &g[1..]),
+            ));
+        }
+        c.push(Column::new("tensor_norm_nt_per_m", ColumnKind::F64, "nT/m", "none", "Frobenius norm of the tensor"));
+        c.push(Column::new(
+            "nss_nt_per_m",
+            ColumnKind::F64,
+            "nT/m",
+            "none",
+            "normalised source strength sqrt(-l2^2 - l1*l3) of the tensor's eigenvalues l1 >= l2 >= l3",
+        ));
+        c.push(Column::new(
+            "fit_residual_nt",
+            ColumnKind::F64,
+            "nT",
+            "none",
+            "RMS misfit of the linear-field model over the sensors",
+        ));
+        c.push(phase_column());
+        c.push(Column::new("flags", ColumnKind::U32, "1", "none", flags::DESCRIPTION));
+        c
+    })
+}
+
+impl Record for CorrectedFrame {
+    const SCHEMA_NAME: &'static str = "corrected_frame";
+
+    fn columns() -> &'static [Column] {
+        corrected_columns()
+    }
+
+    fn get(&self, col: usize) -> Value {
+        match col {
+            0 => Value::U64(self.seq),
+            1 => Value::F64(self.t_s),
+            2..=13 => Value::F64(self.b_nt[(col - 2) / 3][(col - 2) % 3]),
+            14..=16 => Value::F64(self.centre_nt[col - 14]),
+            17..=21 => Value::F64(self.gradient_nt_per_m[col - 17]),
+            22 => Value::F64(self.tensor_norm_nt_per_m),
+            23 => Value::F64(self.nss_nt_per_m),
+            24 => Value::F64(self.fit_residual_nt),
+            25 => Value::Phase(self.phase),
+            26 => Value::U32(self.flags),
+            _ => unreachable!("CorrectedFrame has 27 columns"),
+        }
+    }
+
+    fn set(&mut self, col: usize, value: Value) {
+        match (col, value) {
+            (0, Value::U64(v)) => self.seq = v,
+            (1, Value::F64(v)) => self.t_s = v,
+            (2..=13, Value::F64(v)) => self.b_nt[(col - 2) / 3][(col - 2) % 3] = v,
+            (14..=16, Value::F64(v)) => self.centre_nt[col - 14] = v,
+            (17..=21, Value::F64(v)) => self.gradient_nt_per_m[col - 17] = v,
+            (22, Value::F64(v)) => self.tensor_norm_nt_per_m = v,
+            (23, Value::F64(v)) => self.nss_nt_per_m = v,
+            (24, Value::F64(v)) => self.fit_residual_nt = v,
+            (25, Value::Phase(v)) => self.phase = v,
+            (26, Value::U32(v)) => self.flags = v,
+            _ => unreachable!("column {col} of CorrectedFrame cannot hold {value:?}"),
+        }
+    }
+
+    fn seq(&self) -> u64 {
+        self.seq
     }
 }

@@ -59,11 +59,16 @@ pub mod flags {
     }
     /// The scalar magnetometer lost lock (its value is NaN): bit 8.
     pub const SCALAR_DROPOUT: u32 = 1 << 8;
+    /// Corrected frames: one sensor was unusable, the tensor and centre
+    /// field come from the other three (valid, less redundant): bit 9.
+    pub const TENSOR_FROM_THREE: u32 = 1 << 9;
+    /// Corrected frames: too few usable sensors, tensor and centre field are
+    /// NaN: bit 10.
+    pub const TENSOR_INVALID: u32 = 1 << 10;
     /// All bits defined by this schema version.
-    pub const KNOWN: u32 = 0x1ff;
+    pub const KNOWN: u32 = 0x7ff;
     /// Text for the schema metadata.
-    pub const DESCRIPTION: &str =
-        "bit k (0-3): sensor k+1 saturated; bit 4+k: sensor k+1 dropout (values NaN); bit 8: scalar dropout (NaN)";
+    pub const DESCRIPTION: &str = "bit k (0-3): sensor k+1 saturated; bit 4+k: sensor k+1 dropout (values NaN); bit 8: scalar dropout (NaN); bit 9: tensor from three sensors; bit 10: tensor invalid (NaN)";
 }
 
 /// One sample of the instrument, as delivered (method.md §1).
@@ -126,6 +131,60 @@ impl RawFrame {
     }
 }
 
+/// One frame after the calibration (issue: survey correction): every
+/// sensor's field in the common platform frame (the base sensor's calibrated
+/// axes), and the linear-field fit across the array — the field at the
+/// array centre and the gradient tensor — with its invariants.
+#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
+#[repr(C)]
+pub struct CorrectedFrame {
+    pub seq: u64,
+    pub t_s: f64,
+    /// Sensor `k+1`'s calibrated field, platform frame, nT (NaN when unusable).
+    pub b_nt: [[f64; 3]; N_SENSORS],
+    /// Field at the array centre, platform frame, nT.
+    pub centre_nt: [f64; 3],
+    /// Gradient tensor `G_ij = ∂B_i/∂x_j`, platform frame, nT/m, its five
+    /// independent components `xx, xy, xz, yy, yz` (`zz = −xx − yy`).
+    pub gradient_nt_per_m: [f64; 5],
+    /// Frobenius norm of `G`, nT/m.
+    pub tensor_norm_nt_per_m: f64,
+    /// Clark's normalised source strength `√(−λ₂² − λ₁λ₃)`, nT/m.
+    pub nss_nt_per_m: f64,
+    /// RMS misfit of the linear-field model over the sensors' components, nT.
+    pub fit_residual_nt: f64,
+    /// The raw frame's flags plus [`flags::TENSOR_FROM_THREE`], [`flags::TENSOR_INVALID`].
+    pub flags: u32,
+    pub phase: u8,
+    pub _reserved: [u8; 3],
+}
+
+impl Default for CorrectedFrame {
+    fn default() -> Self {
+        Self {
+            seq: 0,
+            t_s: 0.0,
+            b_nt: [[f64::NAN; 3]; N_SENSORS],
+            centre_nt: [f64::NAN; 3],
+            gradient_nt_per_m: [f64::NAN; 5],
+            tensor_norm_nt_per_m: f64::NAN,
+            nss_nt_per_m: f64::NAN,
+            fit_residual_nt: f64::NAN,
+            flags: 0,
+            phase: Phase::Idle as u8,
+            _reserved: [0; 3],
+        }
+    }
+}
+
+impl CorrectedFrame {
+    /// The full 3×3 tensor, row-major.
+    pub fn gradient_matrix(&self) -> [[f64; 3]; 3] {
+        let g = self.gradient_nt_per_m;
+        [[g[0], g[1], g[2]], [g[1], g[3], g[4]], [g[2], g[4], -g[0] - g[3]]]
+    }
+}
+
 /// Ground truth of the digital twin for one frame (same `seq`).
 #[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
 #[repr(C)]
@@ -185,6 +244,8 @@ mod tests {
         assert_eq!(std::mem::align_of::<RawFrame>(), 8);
         // 8 + 8 + 96 + 96 + 24 + 8 + 24 + 24 + 8 + 8 + 8 bytes.
         assert_eq!(std::mem::size_of::<TruthFrame>(), 312);
+        // 8 + 8 + 96 + 24 + 40 + 3·8 + 4 + 1 + 3 bytes.
+        assert_eq!(std::mem::size_of::<CorrectedFrame>(), 208);
     }
 
     #[test]

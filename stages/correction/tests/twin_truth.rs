@@ -1,0 +1,141 @@
+//! Correction against the twin's independent truth (`paper-bench` survey):
+//! with the true calibration the corrected vectors equal the true field in
+//! the platform frame to within the sensor noise, and on noise-free data the
+//! tensor equals the analytic gradient of the true targets at the array
+//! centre to within the field's curvature across the array.
+
+use std::path::Path;
+
+use magpipe_correction::{Correction, Level};
+use magpipe_physics::{dipole, rotation};
+use magpipe_schemas::frame::flags;
+use magpipe_schemas::{Phase, RawFrame, TruthFrame};
+use magpipe_twin::{LoadedScenario, Scenario, Twin};
+use nalgebra::{Matrix3, Rotation3, Vector3};
+
+fn survey(noise: bool) -> (Twin, Vec<RawFrame>, Vec<TruthFrame>) {
+    let mut l: LoadedScenario =
+        Scenario::load(&Path::new(env!("CARGO_MANIFEST_DIR")).join("../../examples/scenarios/paper-bench.toml"))
+            .expect("paper-bench loads");
+    l.scenario.precal = None;
+    l.scenario.bench = None;
+    if !noise {
+        l.instrument.noise.fluxgate_nt = 0.0;
+        l.instrument.noise.scalar_nt = 0.0;
+    }
+    let twin = Twin::new(l).expect("twin");
+    let (mut raw, mut truth) = (Vec::new(), Vec::new());
+    twin.generate(4096, |r, t| {
+        raw.extend_from_slice(r);
+        truth.extend_from_slice(t);
+        Ok::<_, ()>(())
+    })
+    .unwrap();
+    (twin, raw, truth)
+}
+
+/// `R_platform_sensor` of every sensor from the truth calibration.
+fn true_rotations(twin: &Twin) -> Vec<Rotation3<f64>> {
+    let cal = twin.truth_calibration();
+    twin.loaded
+        .instrument
+        .sensors
+        .iter()
+        .map(|s| match cal.sensor(&s.id).and_then(|c| c.pose.as_ref()) {
+            Some(p) => rotation::exact(&Vector3::new(
+                p.params["rotation_x_rad"].value,
+                p.params["rotation_y_rad"].value,
+                p.params["rotation_z_rad"].value,
+            )),
+            None => Rotation3::identity(),
+        })
+        .collect()
+}
+
+#[test]
+fn corrected_vectors_equal_the_true_field_to_within_the_noise() {
+    let (twin, raw, truth) = survey(true);
+    let c = Correction::new(&twin.truth_calibration(), &twin.loaded.instrument, Level::Full).unwrap();
+    let rot = true_rotations(&twin);
+    let (mut sum2, mut n) = (0.0, 0usize);
+    for (r, t) in raw.iter().zip(&truth) {
+        assert_eq!(r.phase(), Some(Phase::Survey));
+        let out = c.apply(r);
+        assert_eq!(out.flags & (flags::TENSOR_INVALID | flags::TENSOR_FROM_THREE), 0);
+        for k in 0..4 {
+            let want = rot[k] * Vector3::from(t.b_true_nt[k]);
+            sum2 += (Vector3::from(out.b_nt[k]) - want).norm_squared();
+            n += 3;
+        }
+    }
+    let rms = (sum2 / n as f64).sqrt();
+    let sigma = twin.loaded.instrument.noise.fluxgate_nt;
+    eprintln!("corrected − true field: RMS {rms:.4} nT per component over {n} ({sigma} nT noise)");
+    assert!((rms / sigma - 1.0).abs() < 0.05, "{rms}");
+}
+
+#[test]
+fn tensor_equals_the_analytic_gradient_of_the_targets_at_the_centre() {
+    let (twin, raw, truth) = survey(false);
+    let c = Correction::new(&twin.truth_calibration(), &twin.loaded.instrument, Level::Full).unwrap();
+    let b = twin.loaded.instrument.base_index();
+    let r_base = twin.sensors[b].r_platform_cal;
+    // The array centre in the mechanical frame (the mean of true positions).
+    let centre_mech = twin.sensors.iter().map(|s| s.position_m).sum::<Vector3<f64>>() / 4.0;
+    let field =
+        |x: &Vector3<f64>| -> Vector3<f64> { twin.targets.iter().map(|(p, m)| dipole::field_nt(&(x - p), m)).sum() };
+    let (mut worst, mut closest): (f64, f64) = (0.0, f64::INFINITY);
+    for (r, t) in raw.iter().zip(&truth) {
+        let out = c.apply(r);
+        let [h, p, rl] = t.attitude_deg.map(f64::to_radians);
+        let r_lab_mech = rotation::from_heading_pitch_roll(h, p, rl);
+        let r_lab_cal = (r_lab_mech * r_base).matrix().clone_owned();
+        let origin = Vector3::from(t.position_ned_m);
+        let x = origin + r_lab_mech * centre_mech;
+        let g_lab: Matrix3<f64> = twin.targets.iter().map(|(pos, m)| dipole::jacobian_position(&(x - pos), m)).sum();
+        let g_true = r_lab_cal.transpose() * g_lab * r_lab_cal;
+        // What a linear model cannot hold: the remainder of the true field
+        // at each sensor beyond value and gradient at the centre. A
+        // least-squares fit over sensors 0.25 m from the centre turns it
+        // into a tensor error of at most about remainder / 0.25 m.
+        let remainder = twin
+            .sensors
+            .iter()
+            .map(|s| {
+                let xs = origin + r_lab_mech * s.position_m;
+                (field(&xs) - field(&x) - g_lab * (xs - x)).norm()
+            })
+            .fold(0.0, f64::max);
+        let g = Matrix3::from_row_slice(&out.gradient_matrix().concat());
+        let err = (g - g_true).norm();
+        let bound = 2.0 * remainder / 0.25;
+        assert!(err <= bound, "seq {}: tensor error {err} nT/m, curvature bound {bound}", r.seq);
+        worst = worst.max(err / bound);
+        closest = closest.min(twin.targets.iter().map(|(p, _)| (x - p).norm()).fold(f64::INFINITY, f64::min));
+    }
+    eprintln!("{} frames, closest approach {closest:.2} m: worst tensor error / curvature bound {worst:.3}", raw.len());
+}
+
+#[test]
+fn a_missing_sensor_flags_the_tensor_and_two_invalidate_it() {
+    let (twin, mut raw, _) = survey(true);
+    let c = Correction::new(&twin.truth_calibration(), &twin.loaded.instrument, Level::Full).unwrap();
+    raw[0].b_nt[2] = [f64::NAN; 3];
+    raw[0].flags |= flags::dropout(2);
+    let one = c.apply(&raw[0]);
+    assert!(one.flags & flags::TENSOR_FROM_THREE != 0 && one.flags & flags::dropout(2) != 0);
+    assert!(one.b_nt[2].iter().all(|v| v.is_nan()) && one.gradient_nt_per_m.iter().all(|v| v.is_finite()));
+    raw[0].flags |= flags::saturated(0);
+    let two = c.apply(&raw[0]);
+    assert!(two.flags & flags::TENSOR_INVALID != 0);
+    assert!(two.gradient_nt_per_m.iter().chain(&two.centre_nt).all(|v| v.is_nan()));
+}
+
+#[test]
+fn a_calibration_for_another_instrument_is_refused() {
+    let (twin, _, _) = survey(false);
+    let mut cal = twin.truth_calibration();
+    cal.instrument_id = "other".into();
+    let e = Correction::new(&cal, &twin.loaded.instrument, Level::Full).unwrap_err().to_string();
+    assert!(e.contains("`other`") && e.contains(&twin.loaded.instrument.id), "{e}");
+}
