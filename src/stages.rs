@@ -11,7 +11,7 @@ use magpipe_pipeline::stage::{
 };
 use magpipe_pipeline::transport::FrameSender;
 use magpipe_pipeline::transport::shm::{ShmFanOut, ShmOptions, ShmStreams, link_name};
-use magpipe_schemas::{FileMeta, RawFrame, TruthFrame};
+use magpipe_schemas::{CorrectedFrame, FileMeta, RawFrame, TruthFrame};
 use magpipe_twin::{Scenario, Twin};
 
 /// The kinds `pipeline.toml` may name (besides `custom`).
@@ -24,7 +24,7 @@ pub const KINDS: &[KindSpec] = &[
         max_inputs: 0,
         min_outputs: 1,
         required_params: &["scenario"],
-        description: "the digital twin as a live source; params: scenario = \"FILE.toml\", optional seed",
+        description: "the digital twin as a live source; params: scenario = \"FILE.toml\", optional seed, optional phases = [\"precal\", \"bench\", \"survey\"] (a subset)",
     },
     KindSpec {
         name: "replay",
@@ -55,6 +55,16 @@ pub const KINDS: &[KindSpec] = &[
         min_outputs: 1,
         required_params: &[],
         description: "copies every frame from its input to its output",
+    },
+    KindSpec {
+        name: "correct",
+        input_type: Some("raw_frame"),
+        output_types: &["corrected_frame"],
+        min_inputs: 1,
+        max_inputs: 1,
+        min_outputs: 1,
+        required_params: &["instrument"],
+        description: "applies a calibration file to every raw frame: calibrated vectors in the platform frame, field at the array centre, gradient tensor and its invariants, quality flags; params: calibration = \"calibration.toml\", instrument = \"FILE.toml\", optional level = \"full\" (default) | \"precal\" | \"passport\"",
     },
     KindSpec {
         name: "calibrate",
@@ -351,39 +361,13 @@ pub fn stage_main(
     magpipe_pipeline::shutdown::install();
     let p = Pipeline::load(pipeline, KINDS)?;
     let shm = ShmStreams::for_stage(ShmOptions::new(run_id))?;
-    let senders = |outputs: &[toml::Spanned<String>]| -> Result<Vec<ShmFanOut<RawFrame>>> {
-        outputs
-            .iter()
-            .map(|o| {
-                shm.fan_out::<RawFrame>(o.get_ref(), &p.file.consumer_names(o.get_ref()), p.file.is_lossy(o.get_ref()))
-                    .map_err(Into::into)
-            })
-            .collect()
-    };
     if let Some(stream) = record {
-        let name = recorder_name(stream);
-        match p.streams.get(stream).map(|(_, t)| t.as_str()) {
-            Some("raw_frame") => {}
-            Some(t) => bail!("recording {t} streams is not supported yet (stream `{stream}`)"),
+        return match p.streams.get(stream).map(|(_, t)| t.as_str()) {
+            Some("raw_frame") => record_stream::<RawFrame>(&p, &shm, stream, run_id, run_dir),
+            Some("corrected_frame") => record_stream::<CorrectedFrame>(&p, &shm, stream, run_id, run_dir),
+            Some(t) => bail!("recording {t} streams is not supported (stream `{stream}`)"),
             None => bail!("no stage produces the stream `{stream}`"),
-        }
-        let meta = FileMeta::new("unknown")
-            .with("stream", stream)
-            .with("pipeline", &p.file.pipeline.name)
-            .with("run_id", run_id);
-        let part_time = std::time::Duration::from_secs_f64(p.file.pipeline.part_seconds);
-        let mut rec = PartRecorder::<RawFrame>::new(
-            &name,
-            &run_dir.join(stream),
-            meta,
-            *p.file.pipeline.part_rows.get_ref(),
-            part_time,
-        )?;
-        let mut rx = shm.receiver::<RawFrame>(&link_name(stream, &name))?;
-        let opts = RunOptions { resume_after: rec.last_seq, ..RunOptions::new(&name) };
-        let stats = run_sink(&opts, &mut rec, &mut rx)?;
-        log_stats(&name, &stats);
-        return Ok(());
+        };
     }
     let name = stage.context("give --stage NAME or --record STREAM")?;
     let spec = p.stage(name).with_context(|| format!("{}: no stage `{name}`", pipeline.display()))?;
@@ -391,7 +375,10 @@ pub fn stage_main(
     opts.panic_policy = spec.on_panic;
     opts.consumers = spec.outputs.iter().map(|o| p.consumers(o.get_ref())).collect();
     opts.input_lossy = spec.inputs.iter().any(|i| p.file.is_lossy(i.get_ref()));
-    let mut outs = senders(&spec.outputs)?;
+    // Output endpoints are typed by the stream: raw frames for every
+    // built-in kind but `correct`.
+    let mut outs: Vec<ShmFanOut<RawFrame>> =
+        if spec.kind.get_ref() == "correct" { Vec::new() } else { fan_outs(&p, &shm, &spec.outputs)? };
     let mut out_refs: Vec<&mut dyn FrameSender<RawFrame>> =
         outs.iter_mut().map(|o| o as &mut dyn FrameSender<RawFrame>).collect();
     let stats = match spec.kind.get_ref().as_str() {
@@ -400,6 +387,23 @@ pub fn stage_main(
             let mut loaded = Scenario::load(&scenario)?;
             if let Some(seed) = spec.params.get("seed").and_then(|v| v.as_integer()) {
                 loaded.scenario.seed = seed as u64;
+            }
+            // `phases = ["survey"]`: simulate only those parts of the session.
+            if let Some(phases) = spec.params.get("phases").and_then(|v| v.as_array()) {
+                let want: Vec<&str> = phases.iter().filter_map(|v| v.as_str()).collect();
+                if let Some(bad) = want.iter().find(|w| !["precal", "bench", "survey"].contains(w)) {
+                    bail!("stage `{name}`: params.phases: `{bad}` is not one of precal, bench, survey");
+                }
+                let sc = &mut loaded.scenario;
+                if !want.contains(&"precal") {
+                    sc.precal = None;
+                }
+                if !want.contains(&"bench") {
+                    sc.bench = None;
+                }
+                if !want.contains(&"survey") {
+                    sc.survey = None;
+                }
             }
             let mut src = SimSource::start(Twin::new(loaded)?);
             run_source(&opts, &mut src, &mut out_refs)?
@@ -449,10 +453,79 @@ pub fn stage_main(
             let mut rx = shm.receiver::<RawFrame>(&link_name(spec.inputs[0].get_ref(), name))?;
             run_sink(&opts, &mut sink, &mut rx)?
         }
+        "correct" => {
+            let instrument = p.path_param(spec, "instrument").context("params.instrument must be a file name")?;
+            let level_name = spec.params.get("level").and_then(|v| v.as_str()).unwrap_or("full");
+            let level = magpipe_correction::Level::from_name(level_name).with_context(|| {
+                format!("stage `{name}`: params.level `{level_name}`: use full, precal or passport")
+            })?;
+            let inst = magpipe_schemas::instrument::Instrument::load(&instrument)?;
+            let correction = if level == magpipe_correction::Level::Passport {
+                magpipe_correction::Correction::passport(&inst)?
+            } else {
+                let calibration = p.path_param(spec, "calibration").with_context(|| {
+                    format!("stage `{name}`: params.calibration = \"FILE.toml\" is needed for level {level_name}")
+                })?;
+                let cal = magpipe_schemas::calibration::Calibration::load(&calibration).with_context(|| {
+                    format!("stage `{name}`: run the bench pipeline first to make the calibration file")
+                })?;
+                magpipe_correction::Correction::new(&cal, &inst, level)?
+            };
+            tracing::info!(calibration = %correction.calibration_id, ?level, "correction");
+            let mut outs: Vec<ShmFanOut<CorrectedFrame>> = fan_outs(&p, &shm, &spec.outputs)?;
+            let mut refs: Vec<&mut dyn FrameSender<CorrectedFrame>> =
+                outs.iter_mut().map(|o| o as &mut dyn FrameSender<CorrectedFrame>).collect();
+            let mut rx = shm.receiver::<RawFrame>(&link_name(spec.inputs[0].get_ref(), name))?;
+            run_filter(&opts, &mut CorrectFilter(correction), &mut rx, &mut refs)?
+        }
         k => bail!("stage kind `{k}` is not built into this magpipe"),
     };
     log_stats(name, &stats);
     Ok(())
+}
+
+/// The shared-memory producers of `outputs`, one fan-out per stream.
+fn fan_outs<T>(p: &Pipeline, shm: &ShmStreams, outputs: &[toml::Spanned<String>]) -> Result<Vec<ShmFanOut<T>>>
+where
+    T: std::fmt::Debug + iceoryx2::prelude::ZeroCopySend + Copy + magpipe_pipeline::transport::HasSeq + 'static,
+{
+    outputs
+        .iter()
+        .map(|o| {
+            shm.fan_out::<T>(o.get_ref(), &p.file.consumer_names(o.get_ref()), p.file.is_lossy(o.get_ref()))
+                .map_err(Into::into)
+        })
+        .collect()
+}
+
+/// The recorder process of one stream.
+fn record_stream<R>(p: &Pipeline, shm: &ShmStreams, stream: &str, run_id: &str, run_dir: &Path) -> Result<()>
+where
+    R: magpipe_schemas::Record + std::fmt::Debug + iceoryx2::prelude::ZeroCopySend,
+{
+    let name = recorder_name(stream);
+    let meta =
+        FileMeta::new("unknown").with("stream", stream).with("pipeline", &p.file.pipeline.name).with("run_id", run_id);
+    let part_time = std::time::Duration::from_secs_f64(p.file.pipeline.part_seconds);
+    let mut rec =
+        PartRecorder::<R>::new(&name, &run_dir.join(stream), meta, *p.file.pipeline.part_rows.get_ref(), part_time)?;
+    let mut rx = shm.receiver::<R>(&link_name(stream, &name))?;
+    let opts = RunOptions { resume_after: rec.last_seq, ..RunOptions::new(&name) };
+    let stats = run_sink(&opts, &mut rec, &mut rx)?;
+    log_stats(&name, &stats);
+    Ok(())
+}
+
+/// The `correct` kind: every raw frame through the calibration.
+struct CorrectFilter(magpipe_correction::Correction);
+
+impl magpipe_pipeline::stage::Filter for CorrectFilter {
+    type In = RawFrame;
+    type Out = CorrectedFrame;
+    fn process(&mut self, input: &[RawFrame], out: &mut Vec<CorrectedFrame>) -> Result<(), StageError> {
+        out.extend(input.iter().map(|f| self.0.apply(f)));
+        Ok(())
+    }
 }
 
 /// Writes `RUN/manifest.json`: the pipeline, versions, input hashes, row

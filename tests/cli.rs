@@ -151,8 +151,35 @@ fn calibrate_then_compare_with_the_truth() {
 #[test]
 fn calibrate_runs_as_a_pipeline_stage() {
     let dir = tempfile::tempdir().unwrap();
-    run_ok(magpipe().args(["run"]).arg(repo("examples/pipelines/calibrate.toml")).arg("--out").arg(dir.path()));
+    run_ok(magpipe().args(["run"]).arg(repo("examples/pipelines/bench.toml")).arg("--out").arg(dir.path()));
     let c = Calibration::load(&dir.path().join("calibration.toml")).expect("written by the stage");
     assert!(c.closing_check.as_ref().is_some_and(|k| k.passed));
     assert_eq!(c.sensors.len(), 4);
+}
+
+#[test]
+fn survey_pipeline_corrects_with_the_bench_calibration() {
+    let dir = tempfile::tempdir().unwrap();
+    let bench = dir.path().join("bench");
+    run_ok(magpipe().args(["run"]).arg(repo("examples/pipelines/bench.toml")).arg("--out").arg(&bench));
+    // The example's pipeline with the calibration and scenario paths made absolute.
+    let text = std::fs::read_to_string(repo("examples/pipelines/survey.toml"))
+        .unwrap()
+        .replace("../../out/bench/calibration.toml", bench.join("calibration.toml").to_str().unwrap())
+        .replace("../scenarios/", repo("examples/scenarios/").to_str().unwrap());
+    let pipeline = dir.path().join("survey.toml");
+    std::fs::write(&pipeline, text).unwrap();
+    let survey = dir.path().join("survey");
+    run_ok(magpipe().arg("run").arg(&pipeline).arg("--out").arg(&survey));
+    let mut frames: Vec<magpipe_schemas::CorrectedFrame> = Vec::new();
+    for part in magpipe_pipeline::recorder::existing_parts(&survey.join("corrected")) {
+        frames.extend(parquet::read_parquet::<magpipe_schemas::CorrectedFrame>(&part).unwrap().0);
+    }
+    assert_eq!(frames.len(), 10_000);
+    assert!(
+        frames.iter().enumerate().all(|(i, f)| f.seq == i as u64 && f.gradient_nt_per_m.iter().all(|g| g.is_finite()))
+    );
+    // The survey passes a 5 A·m² target 2.5 m below: the tensor sees it.
+    let peak = frames.iter().map(|f| f.nss_nt_per_m).fold(0.0, f64::max);
+    assert!((20.0..80.0).contains(&peak), "peak NSS {peak} nT/m");
 }

@@ -78,8 +78,12 @@ fn calibrated_array_shows_no_false_gradient_in_a_uniform_field() {
         ("pre-calibration only", Correction::new(&calibration, &inst, Level::PrecalOnly).unwrap()),
         ("passport values", Correction::passport(&inst).unwrap()),
     ];
-    let figures: Vec<(&str, f64)> = rows.iter().map(|(name, c)| (*name, false_gradient(c, &sweep, per_attitude))).collect();
-    eprintln!("false gradient in a uniform field, RMS of per-attitude means ({} attitudes × {per_attitude} samples):", sweep.len() / per_attitude);
+    let figures: Vec<(&str, f64)> =
+        rows.iter().map(|(name, c)| (*name, false_gradient(c, &sweep, per_attitude))).collect();
+    eprintln!(
+        "false gradient in a uniform field, RMS of per-attitude means ({} attitudes × {per_attitude} samples):",
+        sweep.len() / per_attitude
+    );
     for (name, g) in &figures {
         eprintln!("  {name:<32} {g:>10.4} nT/m");
     }

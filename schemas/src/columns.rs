@@ -388,57 +388,6 @@ pub(crate) fn phase_name(code: u8) -> &'static str {
     Phase::from_code(code).map(Phase::as_str).unwrap_or("unknown")
 }
 
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    fn names_are_unique<R: Record>() {
-        let mut names: Vec<_> = R::columns().iter().map(|c| c.name.as_str()).collect();
-        let n = names.len();
-        names.sort_unstable();
-        names.dedup();
-        assert_eq!(names.len(), n, "{}", R::SCHEMA_NAME);
-    }
-
-    #[test]
-    fn column_names_are_unique_and_carry_their_unit() {
-        names_are_unique::<RawFrame>();
-        names_are_unique::<TruthFrame>();
-        for c in RawFrame::columns() {
-            if c.unit == "nT" {
-                assert!(c.name.ends_with("_nt"), "{}", c.name);
-            }
-        }
-        assert_eq!(RawFrame::columns()[2].name, "s1_x_nt");
-        assert_eq!(RawFrame::columns()[13].name, "s4_z_nt");
-    }
-
-    #[test]
-    fn get_and_set_agree_on_every_column() {
-        fn check<R: Record>() {
-            let mut r = R::default();
-            for (i, c) in R::columns().iter().enumerate() {
-                let v = match c.kind {
-                    ColumnKind::F64 => Value::F64(i as f64 + 0.25),
-                    ColumnKind::U64 => Value::U64(i as u64 + 7),
-                    ColumnKind::U32 => Value::U32(i as u32 + 3),
-                    ColumnKind::Phase => Value::Phase(Phase::Bench as u8),
-                };
-                r.set(i, v);
-                assert_eq!(r.get(i), v, "{}", c.name);
-            }
-            // Every column writes its own field: nothing was overwritten.
-            for (i, c) in R::columns().iter().enumerate() {
-                if c.kind == ColumnKind::F64 {
-                    assert_eq!(r.get(i), Value::F64(i as f64 + 0.25), "{}", c.name);
-                }
-            }
-        }
-        check::<RawFrame>();
-        check::<TruthFrame>();
-    }
-}
-
 const GRADIENT: [&str; 5] = ["xx", "xy", "xz", "yy", "yz"];
 
 fn corrected_columns() -> &'static [Column] {
@@ -539,5 +488,56 @@ impl Record for CorrectedFrame {
 
     fn seq(&self) -> u64 {
         self.seq
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn names_are_unique<R: Record>() {
+        let mut names: Vec<_> = R::columns().iter().map(|c| c.name.as_str()).collect();
+        let n = names.len();
+        names.sort_unstable();
+        names.dedup();
+        assert_eq!(names.len(), n, "{}", R::SCHEMA_NAME);
+    }
+
+    #[test]
+    fn column_names_are_unique_and_carry_their_unit() {
+        names_are_unique::<RawFrame>();
+        names_are_unique::<TruthFrame>();
+        for c in RawFrame::columns() {
+            if c.unit == "nT" {
+                assert!(c.name.ends_with("_nt"), "{}", c.name);
+            }
+        }
+        assert_eq!(RawFrame::columns()[2].name, "s1_x_nt");
+        assert_eq!(RawFrame::columns()[13].name, "s4_z_nt");
+    }
+
+    #[test]
+    fn get_and_set_agree_on_every_column() {
+        fn check<R: Record>() {
+            let mut r = R::default();
+            for (i, c) in R::columns().iter().enumerate() {
+                let v = match c.kind {
+                    ColumnKind::F64 => Value::F64(i as f64 + 0.25),
+                    ColumnKind::U64 => Value::U64(i as u64 + 7),
+                    ColumnKind::U32 => Value::U32(i as u32 + 3),
+                    ColumnKind::Phase => Value::Phase(Phase::Bench as u8),
+                };
+                r.set(i, v);
+                assert_eq!(r.get(i), v, "{}", c.name);
+            }
+            // Every column writes its own field: nothing was overwritten.
+            for (i, c) in R::columns().iter().enumerate() {
+                if c.kind == ColumnKind::F64 {
+                    assert_eq!(r.get(i), Value::F64(i as f64 + 0.25), "{}", c.name);
+                }
+            }
+        }
+        check::<RawFrame>();
+        check::<TruthFrame>();
     }
 }

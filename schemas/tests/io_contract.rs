@@ -4,7 +4,7 @@
 use std::path::Path;
 
 use magpipe_schemas::io::{csv, parquet, read_frames};
-use magpipe_schemas::{FileMeta, Phase, RawFrame, SchemaError, TruthFrame};
+use magpipe_schemas::{CorrectedFrame, FileMeta, Phase, RawFrame, SchemaError, TruthFrame};
 use proptest::prelude::*;
 
 fn any_f64() -> impl Strategy<Value = f64> {
@@ -234,4 +234,39 @@ fn parquet_field_in_another_unit_is_refused() {
     let e = read_frames::<RawFrame>(&p).unwrap_err();
     assert!(matches!(&e, SchemaError::WrongUnit { column, .. } if column == "s1_y_nt"), "{e}");
     assert!(e.to_string().contains("µT") && e.to_string().contains("ut.parquet"), "{e}");
+}
+
+#[test]
+fn corrected_frames_round_trip_through_parquet_bit_exact() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("corrected.parquet");
+    let frames: Vec<CorrectedFrame> = (0..500u64)
+        .map(|i| {
+            let x = i as f64;
+            let mut f = CorrectedFrame { seq: i, t_s: x * 0.01, flags: (i % 3) as u32 * 0x200, ..Default::default() };
+            f.b_nt = [[x, -x, 0.5 * x], [1.0, 2.0, 3.0], [f64::NAN; 3], [-0.0, f64::INFINITY, 1e-300]];
+            f.centre_nt = [17_000.0 + x, 2_300.0, 48_000.0];
+            f.gradient_nt_per_m = [x.sin(), x.cos(), 0.1, -0.2, 0.3];
+            f.nss_nt_per_m = x.sqrt();
+            f.phase = Phase::Survey as u8;
+            f
+        })
+        .collect();
+    parquet::write_parquet(&path, &frames, &FileMeta::new("x")).unwrap();
+    let (back, _) = parquet::read_parquet::<CorrectedFrame>(&path).unwrap();
+    assert_eq!(back.len(), frames.len());
+    let bits = |f: &CorrectedFrame| -> Vec<u64> {
+        f.b_nt
+            .iter()
+            .flatten()
+            .chain(&f.centre_nt)
+            .chain(&f.gradient_nt_per_m)
+            .chain([&f.tensor_norm_nt_per_m, &f.nss_nt_per_m, &f.fit_residual_nt])
+            .map(|v| v.to_bits())
+            .collect()
+    };
+    for (a, b) in frames.iter().zip(&back) {
+        assert_eq!((a.seq, a.flags, a.phase), (b.seq, b.flags, b.phase));
+        assert_eq!(bits(a), bits(b));
+    }
 }

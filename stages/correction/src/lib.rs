@@ -153,13 +153,25 @@ impl Correction {
 
     /// One raw frame corrected.
     pub fn apply(&self, f: &RawFrame) -> CorrectedFrame {
-        let mut out = CorrectedFrame { seq: f.seq, t_s: f.t_s, flags: f.flags, phase: f.phase, ..Default::default() };
+        let mut out = CorrectedFrame::default();
+        self.apply_into(f, &mut out);
+        out
+    }
+
+    /// One raw frame corrected into `out` (every field written).
+    pub fn apply_into(&self, f: &RawFrame, out: &mut CorrectedFrame) {
+        out.seq = f.seq;
+        out.t_s = f.t_s;
+        out.flags = f.flags;
+        out.phase = f.phase;
         let mut mask = 0usize;
         for k in 0..N_SENSORS {
-            if f.sensor_ok(k) {
-                out.b_nt[k] = (self.w[k] * Vector3::from(f.b_nt[k]) + self.offset[k]).into();
+            out.b_nt[k] = if f.sensor_ok(k) {
                 mask |= 1 << k;
-            }
+                (self.w[k] * Vector3::from(f.b_nt[k]) + self.offset[k]).into()
+            } else {
+                [f64::NAN; 3]
+            };
         }
         match self.fit.fit(&out.b_nt, mask) {
             Some(fitted) => {
@@ -173,14 +185,22 @@ impl Correction {
                     out.flags |= flags::TENSOR_FROM_THREE;
                 }
             }
-            None => out.flags |= flags::TENSOR_INVALID,
+            None => {
+                out.centre_nt = [f64::NAN; 3];
+                out.gradient_nt_per_m = [f64::NAN; 5];
+                out.tensor_norm_nt_per_m = f64::NAN;
+                out.nss_nt_per_m = f64::NAN;
+                out.fit_residual_nt = f64::NAN;
+                out.flags |= flags::TENSOR_INVALID;
+            }
         }
-        out
     }
 
-    /// Corrects a batch into `out` (cleared first).
+    /// Corrects a batch into `out` (resized to the batch).
     pub fn apply_all(&self, frames: &[RawFrame], out: &mut Vec<CorrectedFrame>) {
-        out.clear();
-        out.extend(frames.iter().map(|f| self.apply(f)));
+        out.resize(frames.len(), CorrectedFrame::default());
+        for (f, o) in frames.iter().zip(out.iter_mut()) {
+            self.apply_into(f, o);
+        }
     }
 }

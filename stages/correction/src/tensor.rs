@@ -20,8 +20,6 @@ pub fn tensor(g: &[f64; 5]) -> Matrix3<f64> {
 struct Projector {
     /// `(DᵀD)⁻¹Dᵀ`, columns for the 12 components (zero for unused sensors).
     p: SMatrix<f64, UNKNOWNS, { 3 * N_SENSORS }>,
-    /// `D` over the same columns, for the residual.
-    d: SMatrix<f64, { 3 * N_SENSORS }, UNKNOWNS>,
     used: usize,
 }
 
@@ -65,12 +63,20 @@ impl TensorFit {
             }
         }
         let u = pr.p * z;
-        let r = pr.d * u - z;
+        // The residual from the model itself: B₀ + G r_k at each sensor.
+        let b0 = Vector3::new(u[0], u[1], u[2]);
+        let g = tensor(&[u[3], u[4], u[5], u[6], u[7]]);
+        let mut r2 = 0.0;
+        for (k, (b, r)) in b_nt.iter().zip(&self.offsets_m).enumerate() {
+            if mask & (1 << k) != 0 {
+                r2 += (b0 + g * r - Vector3::from(*b)).norm_squared();
+            }
+        }
         let n = 3 * pr.used;
         Some(Fitted {
             centre_nt: Vector3::new(u[0], u[1], u[2]),
             gradient: [u[3], u[4], u[5], u[6], u[7]],
-            residual_nt: (r.norm_squared() / n as f64).sqrt(),
+            residual_nt: (r2 / n as f64).sqrt(),
             sensors_used: pr.used,
         })
     }
@@ -102,11 +108,11 @@ fn projector(offsets: &[Vector3<f64>; N_SENSORS], mask: usize) -> Option<Project
     // A rank-deficient subset (e.g. collinear sensors) does not determine G.
     let svd = normal.clone().svd(false, false);
     let (max, min) = svd.singular_values.iter().fold((0.0f64, f64::INFINITY), |(a, b), &s| (a.max(s), b.min(s)));
-    if !(min > 1e-10 * max) {
+    if min.is_nan() || min <= 1e-10 * max {
         return None;
     }
     let pinv = normal.try_inverse()? * dd.transpose();
-    Some(Projector { p: SMatrix::from_column_slice(pinv.as_slice()), d, used })
+    Some(Projector { p: SMatrix::from_column_slice(pinv.as_slice()), used })
 }
 
 /// Eigenvalues of a symmetric 3×3 matrix, descending (closed form).
@@ -126,12 +132,23 @@ pub fn eigenvalues_symmetric(m: &Matrix3<f64>) -> [f64; 3] {
     [l1, 3.0 * q - l1 - l3, l3]
 }
 
-/// Clark's normalised source strength `√(−λ₂² − λ₁λ₃)` of a traceless tensor
-/// (eigenvalues descending): for a dipole it falls off as `3K|M|/r⁴`,
-/// independent of the moment's direction.
+/// Clark's normalised source strength `√(−λ₂² − λ₁λ₃)` of a traceless
+/// symmetric tensor (eigenvalues descending): for a dipole it falls off as
+/// `3K|M|/r⁴`, independent of the moment's direction.
+///
+/// Only the middle eigenvalue is needed: with `Σλ = 0`, `λ₁λ₃ = e₂ + λ₂²`
+/// where `e₂ = −tr(G²)/2`, so `NSS² = −e₂ − 2λ₂²`, and `λ₂` is the middle
+/// root of `λ³ + e₂λ − det G = 0`: `2b cos(acos(det G / 2b³)/3 − 2π/3)`,
+/// `b = √(−e₂/3)`.
 pub fn normalised_source_strength(g: &Matrix3<f64>) -> f64 {
-    let [l1, l2, l3] = eigenvalues_symmetric(g);
-    (-l2 * l2 - l1 * l3).max(0.0).sqrt()
+    let e2 = -0.5 * (g * g).trace();
+    if e2 >= 0.0 {
+        return 0.0;
+    }
+    let b = (-e2 / 3.0).sqrt();
+    let r = (g.determinant() / (2.0 * b * b * b)).clamp(-1.0, 1.0);
+    let l2 = 2.0 * b * (r.acos() / 3.0 - 2.0 * std::f64::consts::FRAC_PI_3).cos();
+    (-e2 - 2.0 * l2 * l2).max(0.0).sqrt()
 }
 
 #[cfg(test)]
@@ -158,8 +175,8 @@ mod tests {
         for mask in [0b1111, 0b0111, 0b1011, 0b1101, 0b1110] {
             let f = fit.fit(&b, mask).expect("determined");
             assert!((f.centre_nt - b0).norm() < 1e-8, "{mask:b}");
-            for i in 0..5 {
-                assert!((f.gradient[i] - g[i]).abs() < 1e-8, "{mask:b} {i}");
+            for (got, want) in f.gradient.iter().zip(&g) {
+                assert!((got - want).abs() < 1e-8, "{mask:b}: {got} vs {want}");
             }
             assert!(f.residual_nt < 1e-8);
         }
@@ -193,6 +210,18 @@ mod tests {
         want.sort_by(|x, y| y.total_cmp(x));
         for i in 0..3 {
             assert!((ev[i] - want[i]).abs() < 1e-10, "{ev:?} vs {want:?}");
+        }
+        // The middle-root form agrees with the eigenvalues on arbitrary tensors.
+        for g in [
+            [3.0, -1.0, 2.0, 0.5, 4.0],
+            [0.0, 1.0, 0.0, 0.0, 0.0],
+            [1.0, 0.0, 0.0, 1.0, 0.0],
+            [-2.0, 0.3, -0.7, 5.0, 1.1],
+        ] {
+            let t = tensor(&g);
+            let [l1, l2, l3] = eigenvalues_symmetric(&t);
+            let want = (-l2 * l2 - l1 * l3).max(0.0).sqrt();
+            assert!((normalised_source_strength(&t) - want).abs() < 1e-9 * want.max(1.0), "{g:?}");
         }
         // Dipole: NSS = 3K|M|/r⁴ whatever the moment's direction.
         for m in [Vector3::new(0.0, 0.0, 50.0), Vector3::new(30.0, -40.0, 0.0)] {

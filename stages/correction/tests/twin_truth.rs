@@ -62,9 +62,8 @@ fn corrected_vectors_equal_the_true_field_to_within_the_noise() {
         assert_eq!(r.phase(), Some(Phase::Survey));
         let out = c.apply(r);
         assert_eq!(out.flags & (flags::TENSOR_INVALID | flags::TENSOR_FROM_THREE), 0);
-        for k in 0..4 {
-            let want = rot[k] * Vector3::from(t.b_true_nt[k]);
-            sum2 += (Vector3::from(out.b_nt[k]) - want).norm_squared();
+        for ((r_k, b_true), b_out) in rot.iter().zip(&t.b_true_nt).zip(&out.b_nt) {
+            sum2 += (Vector3::from(*b_out) - r_k * Vector3::from(*b_true)).norm_squared();
             n += 3;
         }
     }
