@@ -11,7 +11,7 @@ use magpipe_pipeline::stage::{
 };
 use magpipe_pipeline::transport::FrameSender;
 use magpipe_pipeline::transport::shm::{ShmFanOut, ShmOptions, ShmStreams, link_name};
-use magpipe_schemas::{CorrectedFrame, FileMeta, RawFrame, TruthFrame};
+use magpipe_schemas::{CorrectedFrame, FileMeta, RawFrame, TargetFrame, TruthFrame};
 use magpipe_twin::{Scenario, Twin};
 
 /// The kinds `pipeline.toml` may name (besides `custom`).
@@ -65,6 +65,16 @@ pub const KINDS: &[KindSpec] = &[
         min_outputs: 1,
         required_params: &["instrument"],
         description: "applies a calibration file to every raw frame: calibrated vectors in the platform frame, field at the array centre, gradient tensor and its invariants, quality flags; params: calibration = \"calibration.toml\", instrument = \"FILE.toml\", optional level = \"full\" (default) | \"precal\" | \"passport\"",
+    },
+    KindSpec {
+        name: "locate",
+        input_type: Some("corrected_frame"),
+        output_types: &["target_frame"],
+        min_inputs: 1,
+        max_inputs: 1,
+        min_outputs: 1,
+        required_params: &[],
+        description: "locates dipole targets as the platform passes them (Euler deconvolution of each pass, from the tensor and the centre field); params: optional threshold_nt_per_m (normalised source strength that starts a pass, default 5)",
     },
     KindSpec {
         name: "calibrate",
@@ -365,6 +375,7 @@ pub fn stage_main(
         return match p.streams.get(stream).map(|(_, t)| t.as_str()) {
             Some("raw_frame") => record_stream::<RawFrame>(&p, &shm, stream, run_id, run_dir),
             Some("corrected_frame") => record_stream::<CorrectedFrame>(&p, &shm, stream, run_id, run_dir),
+            Some("target_frame") => record_stream::<TargetFrame>(&p, &shm, stream, run_id, run_dir),
             Some(t) => bail!("recording {t} streams is not supported (stream `{stream}`)"),
             None => bail!("no stage produces the stream `{stream}`"),
         };
@@ -376,9 +387,9 @@ pub fn stage_main(
     opts.consumers = spec.outputs.iter().map(|o| p.consumers(o.get_ref())).collect();
     opts.input_lossy = spec.inputs.iter().any(|i| p.file.is_lossy(i.get_ref()));
     // Output endpoints are typed by the stream: raw frames for every
-    // built-in kind but `correct`.
-    let mut outs: Vec<ShmFanOut<RawFrame>> =
-        if spec.kind.get_ref() == "correct" { Vec::new() } else { fan_outs(&p, &shm, &spec.outputs)? };
+    // built-in kind but `correct` and `locate`.
+    let raw_out = !matches!(spec.kind.get_ref().as_str(), "correct" | "locate");
+    let mut outs: Vec<ShmFanOut<RawFrame>> = if raw_out { fan_outs(&p, &shm, &spec.outputs)? } else { Vec::new() };
     let mut out_refs: Vec<&mut dyn FrameSender<RawFrame>> =
         outs.iter_mut().map(|o| o as &mut dyn FrameSender<RawFrame>).collect();
     let stats = match spec.kind.get_ref().as_str() {
@@ -478,6 +489,20 @@ pub fn stage_main(
             let mut rx = shm.receiver::<RawFrame>(&link_name(spec.inputs[0].get_ref(), name))?;
             run_filter(&opts, &mut CorrectFilter(correction), &mut rx, &mut refs)?
         }
+        "locate" => {
+            let mut cfg = magpipe_locate::LocateConfig::default();
+            if let Some(t) = spec.params.get("threshold_nt_per_m") {
+                cfg.threshold_nt_per_m =
+                    t.as_float().or(t.as_integer().map(|i| i as f64)).filter(|v| *v > 0.0).with_context(|| {
+                        format!("stage `{name}`: params.threshold_nt_per_m must be a positive number")
+                    })?;
+            }
+            let mut outs: Vec<ShmFanOut<TargetFrame>> = fan_outs(&p, &shm, &spec.outputs)?;
+            let mut refs: Vec<&mut dyn FrameSender<TargetFrame>> =
+                outs.iter_mut().map(|o| o as &mut dyn FrameSender<TargetFrame>).collect();
+            let mut rx = shm.receiver::<CorrectedFrame>(&link_name(spec.inputs[0].get_ref(), name))?;
+            run_filter(&opts, &mut LocateFilter(magpipe_locate::Locator::new(cfg)), &mut rx, &mut refs)?
+        }
         k => bail!("stage kind `{k}` is not built into this magpipe"),
     };
     log_stats(name, &stats);
@@ -524,6 +549,24 @@ impl magpipe_pipeline::stage::Filter for CorrectFilter {
     type Out = CorrectedFrame;
     fn process(&mut self, input: &[RawFrame], out: &mut Vec<CorrectedFrame>) -> Result<(), StageError> {
         out.extend(input.iter().map(|f| self.0.apply(f)));
+        Ok(())
+    }
+}
+
+/// The `locate` kind: a target per pass, emitted when the pass ends.
+struct LocateFilter(magpipe_locate::Locator);
+
+impl magpipe_pipeline::stage::Filter for LocateFilter {
+    type In = CorrectedFrame;
+    type Out = TargetFrame;
+    fn process(&mut self, input: &[CorrectedFrame], out: &mut Vec<TargetFrame>) -> Result<(), StageError> {
+        out.extend(input.iter().filter_map(|f| self.0.push(f)));
+        Ok(())
+    }
+    fn finish(&mut self, out: &mut Vec<TargetFrame>) -> Result<(), StageError> {
+        out.extend(self.0.finish());
+        let c = self.0.counts;
+        tracing::info!(passes = c.passes, not_located = c.passes_not_located, invalid = c.invalid, "locate");
         Ok(())
     }
 }

@@ -179,7 +179,18 @@ fn survey_pipeline_corrects_with_the_bench_calibration() {
     assert!(
         frames.iter().enumerate().all(|(i, f)| f.seq == i as u64 && f.gradient_nt_per_m.iter().all(|g| g.is_finite()))
     );
-    // The survey passes a 5 A·m² target 2.5 m below: the tensor sees it.
+    // The survey passes a 5 A·m² target 2.5 m below: the tensor sees it, and
+    // the locator reports it once per line that passes within reach.
     let peak = frames.iter().map(|f| f.nss_nt_per_m).fold(0.0, f64::max);
     assert!((20.0..80.0).contains(&peak), "peak NSS {peak} nT/m");
+    let mut targets: Vec<magpipe_schemas::TargetFrame> = Vec::new();
+    for part in magpipe_pipeline::recorder::existing_parts(&survey.join("targets")) {
+        targets.extend(parquet::read_parquet::<magpipe_schemas::TargetFrame>(&part).unwrap().0);
+    }
+    assert!((3..=7).contains(&targets.len()), "{} targets", targets.len());
+    let strongest = targets.iter().max_by(|a, b| a.nss_peak_nt_per_m.total_cmp(&b.nss_peak_nt_per_m)).unwrap();
+    // 2.5 m below the array (z down), moment about 5 A·m².
+    let depth = strongest.position_m[2];
+    let m = strongest.moment_am2.iter().map(|v| v * v).sum::<f64>().sqrt();
+    assert!((2.2..2.8).contains(&depth) && (3.5..6.5).contains(&m), "{strongest:?}");
 }

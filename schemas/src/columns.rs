@@ -10,7 +10,7 @@ use std::sync::{Arc, OnceLock};
 
 use arrow_schema::{DataType, Field, Schema, SchemaRef};
 
-use crate::frame::{CorrectedFrame, N_SENSORS, Phase, RawFrame, TruthFrame, flags};
+use crate::frame::{CorrectedFrame, N_SENSORS, Phase, RawFrame, TargetFrame, TruthFrame, flags};
 
 /// Version of the column contract written to every file.
 pub const SCHEMA_VERSION: &str = "1";
@@ -483,6 +483,91 @@ impl Record for CorrectedFrame {
             (25, Value::Phase(v)) => self.phase = v,
             (26, Value::U32(v)) => self.flags = v,
             _ => unreachable!("column {col} of CorrectedFrame cannot hold {value:?}"),
+        }
+    }
+
+    fn seq(&self) -> u64 {
+        self.seq
+    }
+}
+
+fn target_columns() -> &'static [Column] {
+    static COLS: OnceLock<Vec<Column>> = OnceLock::new();
+    COLS.get_or_init(|| {
+        let mut c = vec![
+            Column::new("seq", ColumnKind::U64, "1", "none", "seq of the pass's strongest frame"),
+            Column::new("t_s", ColumnKind::F64, "s", "none", "time of that frame"),
+        ];
+        for (stem, unit, what) in [
+            ("pos", "m", "target position from the array centre (platform frame at seq)"),
+            ("pos_sigma", "m", "1-sigma of the target position"),
+            ("moment", "A·m²", "target moment"),
+            ("moment_sigma", "A·m²", "1-sigma of the target moment"),
+        ] {
+            for a in AXES {
+                let suffix = if unit == "m" { "m" } else { "am2" };
+                c.push(Column::new(
+                    format!("{stem}_{a}_{suffix}"),
+                    ColumnKind::F64,
+                    unit,
+                    "platform",
+                    format!("{what}, axis {a}"),
+                ));
+            }
+        }
+        c.push(Column::new(
+            "nss_peak_nt_per_m",
+            ColumnKind::F64,
+            "nT/m",
+            "none",
+            "peak normalised source strength of the pass",
+        ));
+        c.push(Column::new("frames", ColumnKind::U32, "1", "none", "frames in the pass"));
+        c.push(Column::new(
+            "frames_used",
+            ColumnKind::U32,
+            "1",
+            "none",
+            "frames around the peak used for the estimate",
+        ));
+        c
+    })
+}
+
+impl Record for TargetFrame {
+    const SCHEMA_NAME: &'static str = "target_frame";
+
+    fn columns() -> &'static [Column] {
+        target_columns()
+    }
+
+    fn get(&self, col: usize) -> Value {
+        match col {
+            0 => Value::U64(self.seq),
+            1 => Value::F64(self.t_s),
+            2..=4 => Value::F64(self.position_m[col - 2]),
+            5..=7 => Value::F64(self.position_sigma_m[col - 5]),
+            8..=10 => Value::F64(self.moment_am2[col - 8]),
+            11..=13 => Value::F64(self.moment_sigma_am2[col - 11]),
+            14 => Value::F64(self.nss_peak_nt_per_m),
+            15 => Value::U32(self.frames),
+            16 => Value::U32(self.frames_used),
+            _ => unreachable!("TargetFrame has 17 columns"),
+        }
+    }
+
+    fn set(&mut self, col: usize, value: Value) {
+        match (col, value) {
+            (0, Value::U64(v)) => self.seq = v,
+            (1, Value::F64(v)) => self.t_s = v,
+            (2..=4, Value::F64(v)) => self.position_m[col - 2] = v,
+            (5..=7, Value::F64(v)) => self.position_sigma_m[col - 5] = v,
+            (8..=10, Value::F64(v)) => self.moment_am2[col - 8] = v,
+            (11..=13, Value::F64(v)) => self.moment_sigma_am2[col - 11] = v,
+            (14, Value::F64(v)) => self.nss_peak_nt_per_m = v,
+            (15, Value::U32(v)) => self.frames = v,
+            (16, Value::U32(v)) => self.frames_used = v,
+            _ => unreachable!("column {col} of TargetFrame cannot hold {value:?}"),
         }
     }
 

@@ -185,6 +185,29 @@ impl CorrectedFrame {
     }
 }
 
+/// A dipole target located from the tensor and the field as the platform
+/// passes it (one per pass: a run of frames whose normalised source strength
+/// exceeds the locator's threshold), at the pass's strongest frame.
+#[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
+#[repr(C)]
+pub struct TargetFrame {
+    /// `seq` of the frame with the strongest signal.
+    pub seq: u64,
+    pub t_s: f64,
+    /// Target position from the array centre, platform frame at `seq`, m.
+    pub position_m: [f64; 3],
+    pub position_sigma_m: [f64; 3],
+    /// Moment, platform frame, A·m².
+    pub moment_am2: [f64; 3],
+    pub moment_sigma_am2: [f64; 3],
+    /// Peak normalised source strength of the pass, nT/m.
+    pub nss_peak_nt_per_m: f64,
+    /// Frames in the pass.
+    pub frames: u32,
+    /// Frames used for the estimate (around the peak).
+    pub frames_used: u32,
+}
+
 /// Ground truth of the digital twin for one frame (same `seq`).
 #[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
 #[repr(C)]
@@ -246,6 +269,8 @@ mod tests {
         assert_eq!(std::mem::size_of::<TruthFrame>(), 312);
         // 8 + 8 + 96 + 24 + 40 + 3·8 + 4 + 1 + 3 bytes.
         assert_eq!(std::mem::size_of::<CorrectedFrame>(), 208);
+        // 8 + 8 + 4·24 + 8 + 4 + 4 bytes.
+        assert_eq!(std::mem::size_of::<TargetFrame>(), 128);
     }
 
     #[test]

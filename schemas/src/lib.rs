@@ -16,4 +16,4 @@ pub mod provenance;
 
 pub use columns::{FileMeta, Record};
 pub use error::SchemaError;
-pub use frame::{CorrectedFrame, N_SENSORS, Phase, RawFrame, TruthFrame};
+pub use frame::{CorrectedFrame, N_SENSORS, Phase, RawFrame, TargetFrame, TruthFrame};

@@ -4,6 +4,7 @@
 //! fixed linear map for a given set of usable sensors, computed once per
 //! subset ([`TensorFit`]), so a frame costs one 8×12 product.
 
+pub use magpipe_physics::tensor_invariants::{eigenvalues_symmetric, normalised_source_strength};
 use magpipe_schemas::frame::N_SENSORS;
 use nalgebra::{DMatrix, Matrix3, SMatrix, Vector3};
 
@@ -115,42 +116,6 @@ fn projector(offsets: &[Vector3<f64>; N_SENSORS], mask: usize) -> Option<Project
     Some(Projector { p: SMatrix::from_column_slice(pinv.as_slice()), used })
 }
 
-/// Eigenvalues of a symmetric 3×3 matrix, descending (closed form).
-pub fn eigenvalues_symmetric(m: &Matrix3<f64>) -> [f64; 3] {
-    let p1 = m[(0, 1)].powi(2) + m[(0, 2)].powi(2) + m[(1, 2)].powi(2);
-    let q = m.trace() / 3.0;
-    let p2 = (m[(0, 0)] - q).powi(2) + (m[(1, 1)] - q).powi(2) + (m[(2, 2)] - q).powi(2) + 2.0 * p1;
-    let p = (p2 / 6.0).sqrt();
-    if p == 0.0 {
-        return [q; 3];
-    }
-    let b = (m - Matrix3::identity() * q) / p;
-    let r = (b.determinant() / 2.0).clamp(-1.0, 1.0);
-    let phi = r.acos() / 3.0;
-    let l1 = q + 2.0 * p * phi.cos();
-    let l3 = q + 2.0 * p * (phi + 2.0 * std::f64::consts::FRAC_PI_3).cos();
-    [l1, 3.0 * q - l1 - l3, l3]
-}
-
-/// Clark's normalised source strength `√(−λ₂² − λ₁λ₃)` of a traceless
-/// symmetric tensor (eigenvalues descending): for a dipole it falls off as
-/// `3K|M|/r⁴`, independent of the moment's direction.
-///
-/// Only the middle eigenvalue is needed: with `Σλ = 0`, `λ₁λ₃ = e₂ + λ₂²`
-/// where `e₂ = −tr(G²)/2`, so `NSS² = −e₂ − 2λ₂²`, and `λ₂` is the middle
-/// root of `λ³ + e₂λ − det G = 0`: `2b cos(acos(det G / 2b³)/3 − 2π/3)`,
-/// `b = √(−e₂/3)`.
-pub fn normalised_source_strength(g: &Matrix3<f64>) -> f64 {
-    let e2 = -0.5 * (g * g).trace();
-    if e2 >= 0.0 {
-        return 0.0;
-    }
-    let b = (-e2 / 3.0).sqrt();
-    let r = (g.determinant() / (2.0 * b * b * b)).clamp(-1.0, 1.0);
-    let l2 = 2.0 * b * (r.acos() / 3.0 - 2.0 * std::f64::consts::FRAC_PI_3).cos();
-    (-e2 - 2.0 * l2 * l2).max(0.0).sqrt()
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -200,35 +165,5 @@ mod tests {
         assert!(rel < 3.0 * d_over_r * d_over_r, "relative tensor error {rel}");
         let b_centre = dipole::field_nt(&(fit.centre_m - src), &m);
         assert!((f.centre_nt - b_centre).norm() < 3.0 * d_over_r * d_over_r * b_centre.norm());
-    }
-
-    #[test]
-    fn eigenvalues_and_nss_against_independent_values() {
-        let a = Matrix3::new(4.0, 1.0, -2.0, 1.0, -1.0, 0.5, -2.0, 0.5, -3.0);
-        let ev = eigenvalues_symmetric(&a);
-        let mut want: Vec<f64> = a.symmetric_eigen().eigenvalues.iter().copied().collect();
-        want.sort_by(|x, y| y.total_cmp(x));
-        for i in 0..3 {
-            assert!((ev[i] - want[i]).abs() < 1e-10, "{ev:?} vs {want:?}");
-        }
-        // The middle-root form agrees with the eigenvalues on arbitrary tensors.
-        for g in [
-            [3.0, -1.0, 2.0, 0.5, 4.0],
-            [0.0, 1.0, 0.0, 0.0, 0.0],
-            [1.0, 0.0, 0.0, 1.0, 0.0],
-            [-2.0, 0.3, -0.7, 5.0, 1.1],
-        ] {
-            let t = tensor(&g);
-            let [l1, l2, l3] = eigenvalues_symmetric(&t);
-            let want = (-l2 * l2 - l1 * l3).max(0.0).sqrt();
-            assert!((normalised_source_strength(&t) - want).abs() < 1e-9 * want.max(1.0), "{g:?}");
-        }
-        // Dipole: NSS = 3K|M|/r⁴ whatever the moment's direction.
-        for m in [Vector3::new(0.0, 0.0, 50.0), Vector3::new(30.0, -40.0, 0.0)] {
-            let r = Vector3::new(1.0, 2.0, -2.0);
-            let g = dipole::jacobian_position(&r, &m);
-            let want = 3.0 * dipole::MU0_OVER_4PI_NT_M3_PER_AM2 * m.norm() / r.norm().powi(4);
-            assert!((normalised_source_strength(&g) - want).abs() < 1e-9 * want);
-        }
     }
 }

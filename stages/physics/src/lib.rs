@@ -33,5 +33,6 @@ pub mod potter;
 pub mod rotation;
 pub mod sensor_model;
 pub mod spike_gate;
+pub mod tensor_invariants;
 
 pub use nalgebra::{Matrix3, Point3, Rotation3, Vector3};
