@@ -483,11 +483,21 @@ pub fn stage_main(
                 magpipe_correction::Correction::new(&cal, &inst, level)?
             };
             tracing::info!(calibration = %correction.calibration_id, ?level, "correction");
+            let watch = (level != magpipe_correction::Level::Passport)
+                .then(|| p.path_param(spec, "calibration"))
+                .flatten()
+                .map(|path| CalibrationWatch::new(path, inst.clone(), level));
+            let mut filter = CorrectFilter {
+                correction,
+                watch,
+                log_path: run_dir.join(format!("{name}.calibrations.json")),
+                applied: Vec::new(),
+            };
             let mut outs: Vec<ShmFanOut<CorrectedFrame>> = fan_outs(&p, &shm, &spec.outputs)?;
             let mut refs: Vec<&mut dyn FrameSender<CorrectedFrame>> =
                 outs.iter_mut().map(|o| o as &mut dyn FrameSender<CorrectedFrame>).collect();
             let mut rx = shm.receiver::<RawFrame>(&link_name(spec.inputs[0].get_ref(), name))?;
-            run_filter(&opts, &mut CorrectFilter(correction), &mut rx, &mut refs)?
+            run_filter(&opts, &mut filter, &mut rx, &mut refs)?
         }
         "locate" => {
             let mut cfg = magpipe_locate::LocateConfig::default();
@@ -541,14 +551,98 @@ where
     Ok(())
 }
 
-/// The `correct` kind: every raw frame through the calibration.
-struct CorrectFilter(magpipe_correction::Correction);
+/// The calibration file of a `correct` stage, watched for a new version.
+struct CalibrationWatch {
+    path: PathBuf,
+    instrument: magpipe_schemas::instrument::Instrument,
+    level: magpipe_correction::Level,
+    modified: Option<std::time::SystemTime>,
+    last_check: std::time::Instant,
+}
+
+impl CalibrationWatch {
+    /// How often the file's modification time is looked at.
+    const EVERY: std::time::Duration = std::time::Duration::from_millis(200);
+
+    fn new(
+        path: PathBuf,
+        instrument: magpipe_schemas::instrument::Instrument,
+        level: magpipe_correction::Level,
+    ) -> Self {
+        let modified = std::fs::metadata(&path).and_then(|m| m.modified()).ok();
+        Self { path, instrument, level, modified, last_check: std::time::Instant::now() }
+    }
+
+    /// A new correction when the file changed and the new version is valid;
+    /// an invalid one is logged and the current calibration stays.
+    fn poll(&mut self) -> Option<magpipe_correction::Correction> {
+        if self.last_check.elapsed() < Self::EVERY {
+            return None;
+        }
+        self.last_check = std::time::Instant::now();
+        let modified = std::fs::metadata(&self.path).and_then(|m| m.modified()).ok();
+        if modified == self.modified {
+            return None;
+        }
+        self.modified = modified;
+        let loaded = magpipe_schemas::calibration::Calibration::load(&self.path)
+            .map_err(anyhow::Error::from)
+            .and_then(|c| Ok(magpipe_correction::Correction::new(&c, &self.instrument, self.level)?));
+        match loaded {
+            Ok(c) => Some(c),
+            Err(e) => {
+                tracing::warn!(file = %self.path.display(), "new calibration refused, the current one stays: {e:#}");
+                None
+            }
+        }
+    }
+}
+
+/// The `correct` kind: every raw frame through the calibration; a new
+/// version of the calibration file takes effect at the next batch (a frame
+/// boundary; no frame is dropped), and `RUN/STAGE.calibrations.json` says
+/// which calibration applied from which `seq`.
+struct CorrectFilter {
+    correction: magpipe_correction::Correction,
+    watch: Option<CalibrationWatch>,
+    log_path: PathBuf,
+    /// `(first seq, calibration id)`.
+    applied: Vec<(u64, String)>,
+}
+
+impl CorrectFilter {
+    fn record(&mut self, seq: u64) -> Result<(), StageError> {
+        self.applied.push((seq, self.correction.calibration_id.clone()));
+        tracing::info!(seq, calibration = %self.correction.calibration_id, "calibration applies from this frame");
+        let json = serde_json::json!(
+            self.applied
+                .iter()
+                .map(|(s, id)| serde_json::json!({ "from_seq": s, "calibration_id": id }))
+                .collect::<Vec<_>>()
+        );
+        let tmp = self.log_path.with_extension("json.partial");
+        std::fs::write(&tmp, format!("{json:#}\n")).and_then(|_| std::fs::rename(&tmp, &self.log_path)).map_err(|e| {
+            StageError::Failed { stage: "correct".into(), message: format!("{}: {e}", self.log_path.display()) }
+        })
+    }
+}
 
 impl magpipe_pipeline::stage::Filter for CorrectFilter {
     type In = RawFrame;
     type Out = CorrectedFrame;
     fn process(&mut self, input: &[RawFrame], out: &mut Vec<CorrectedFrame>) -> Result<(), StageError> {
-        out.extend(input.iter().map(|f| self.0.apply(f)));
+        let Some(first) = input.first() else { return Ok(()) };
+        if let Some(next) = self.watch.as_mut().and_then(CalibrationWatch::poll) {
+            self.correction = next;
+            self.record(first.seq)?;
+        } else if self.applied.is_empty() {
+            self.record(first.seq)?;
+        }
+        let start = out.len();
+        out.resize(start + input.len(), CorrectedFrame::default());
+        for (f, o) in input.iter().zip(&mut out[start..]) {
+            self.correction.apply_into(f, o);
+        }
         Ok(())
     }
 }
@@ -596,7 +690,18 @@ pub fn write_manifest(p: &Pipeline, report: &magpipe_pipeline::launcher::RunRepo
             );
         }
     }
+    // Which calibration applied to which seq range, per `correct` stage.
+    let mut calibrations = serde_json::Map::new();
+    for st in p.file.stages.iter().filter(|s| s.kind.get_ref() == "correct") {
+        let log = report.run_dir.join(format!("{}.calibrations.json", st.name.get_ref()));
+        if let Ok(text) = std::fs::read_to_string(&log)
+            && let Ok(v) = serde_json::from_str::<serde_json::Value>(&text)
+        {
+            calibrations.insert(st.name.get_ref().clone(), v);
+        }
+    }
     let manifest = serde_json::json!({
+        "calibrations": calibrations,
         "pipeline": p.file.pipeline.name,
         "pipeline_file": p.path.display().to_string(),
         "software_version": magpipe_schemas::columns::SOFTWARE_VERSION,

@@ -194,3 +194,72 @@ fn survey_pipeline_corrects_with_the_bench_calibration() {
     let m = strongest.moment_am2.iter().map(|v| v * v).sum::<f64>().sqrt();
     assert!((2.2..2.8).contains(&depth) && (3.5..6.5).contains(&m), "{strongest:?}");
 }
+
+#[test]
+fn a_new_calibration_file_takes_effect_at_a_frame_boundary_with_nothing_dropped() {
+    use magpipe_correction::{Correction, Level};
+    let dir = tempfile::tempdir().unwrap();
+    let session = dir.path().join("session");
+    run_ok(magpipe().arg("simulate").arg(repo("examples/scenarios/paper-bench.toml")).arg("--out").arg(&session));
+    // Calibration A: estimated from the session; B: the session's truth.
+    let cal = dir.path().join("calibration.toml");
+    run_ok(magpipe().arg("calibrate").arg(&session).arg("--out").arg(&cal));
+    let a = Calibration::load(&cal).unwrap();
+    let b = Calibration::load(&session.join("truth.toml")).unwrap();
+    assert_ne!(a.id, b.id);
+    let pipeline = dir.path().join("reload.toml");
+    std::fs::write(
+        &pipeline,
+        format!(
+            "[pipeline]\nname = \"reload\"\nrecord = [\"corrected\"]\n\n[[stage]]\nname = \"replay\"\nkind = \"replay\"\noutputs = [\"raw\"]\nparams = {{ file = \"{}\", rate = \"recorded\", speed = 150 }}\n\n[[stage]]\nname = \"correct\"\nkind = \"correct\"\ninputs = [\"raw\"]\noutputs = [\"corrected\"]\nparams = {{ calibration = \"{}\", instrument = \"{}\" }}\n",
+            session.join("raw.parquet").display(),
+            cal.display(),
+            session.join("instrument.toml").display()
+        ),
+    )
+    .unwrap();
+    let run = dir.path().join("run");
+    let mut child = magpipe().arg("run").arg(&pipeline).arg("--out").arg(&run).spawn().unwrap();
+    // Swap the file once the stage has started correcting (its log exists).
+    let started = std::time::Instant::now();
+    while !run.join("correct.calibrations.json").exists() && started.elapsed().as_secs() < 30 {
+        std::thread::sleep(std::time::Duration::from_millis(20));
+    }
+    std::thread::sleep(std::time::Duration::from_millis(500));
+    let tmp = dir.path().join("calibration.toml.new");
+    std::fs::copy(session.join("truth.toml"), &tmp).unwrap();
+    std::fs::rename(&tmp, &cal).unwrap();
+    assert!(child.wait().unwrap().success());
+    let log: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(run.join("correct.calibrations.json")).unwrap()).unwrap();
+    let entries = log.as_array().unwrap();
+    assert_eq!(entries.len(), 2, "{log}");
+    assert_eq!(
+        (entries[0]["from_seq"].as_u64(), entries[0]["calibration_id"].as_str()),
+        (Some(0), Some(a.id.as_str()))
+    );
+    let switch = entries[1]["from_seq"].as_u64().unwrap();
+    assert_eq!(entries[1]["calibration_id"].as_str(), Some(b.id.as_str()));
+    // The manifest says the same.
+    let manifest: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(run.join("manifest.json")).unwrap()).unwrap();
+    assert_eq!(manifest["calibrations"]["correct"], log);
+    // Every frame is there once, and each was corrected with the calibration
+    // the log names for its seq.
+    let mut frames: Vec<magpipe_schemas::CorrectedFrame> = Vec::new();
+    for part in magpipe_pipeline::recorder::existing_parts(&run.join("corrected")) {
+        frames.extend(parquet::read_parquet::<magpipe_schemas::CorrectedFrame>(&part).unwrap().0);
+    }
+    let (raw, _) = parquet::read_parquet::<RawFrame>(&session.join("raw.parquet")).unwrap();
+    assert_eq!(frames.len(), raw.len());
+    assert!(switch > 0 && (switch as usize) < raw.len(), "switch at {switch}");
+    let inst = magpipe_schemas::instrument::Instrument::load(&session.join("instrument.toml")).unwrap();
+    let (ca, cb) = (Correction::new(&a, &inst, Level::Full).unwrap(), Correction::new(&b, &inst, Level::Full).unwrap());
+    for (i, f) in frames.iter().enumerate() {
+        assert_eq!(f.seq, i as u64);
+        if i as u64 + 1 == switch || i as u64 == switch {
+            let want = if (i as u64) < switch { ca.apply(&raw[i]) } else { cb.apply(&raw[i]) };
+            assert_eq!(f.b_nt, want.b_nt, "frame {i}");
+        }
+    }
+}
