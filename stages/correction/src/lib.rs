@@ -19,7 +19,8 @@ use magpipe_schemas::frame::{CorrectedFrame, N_SENSORS, RawFrame, flags};
 use magpipe_schemas::instrument::Instrument;
 use nalgebra::{Matrix3, Vector3};
 
-use tensor::{TensorFit, normalised_source_strength};
+use magpipe_physics::tensor_invariants::nss_of_components;
+use tensor::TensorFit;
 
 /// How much of the calibration to apply (for comparisons).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -175,11 +176,13 @@ impl Correction {
         }
         match self.fit.fit(&out.b_nt, mask) {
             Some(fitted) => {
-                let g = tensor::tensor(&fitted.gradient);
+                let [xx, xy, xz, yy, yz] = fitted.gradient;
+                let zz = -xx - yy;
                 out.centre_nt = fitted.centre_nt.into();
                 out.gradient_nt_per_m = fitted.gradient;
-                out.tensor_norm_nt_per_m = g.norm();
-                out.nss_nt_per_m = normalised_source_strength(&g);
+                out.tensor_norm_nt_per_m =
+                    (xx * xx + yy * yy + zz * zz + 2.0 * (xy * xy + xz * xz + yz * yz)).sqrt();
+                out.nss_nt_per_m = nss_of_components(&fitted.gradient);
                 out.fit_residual_nt = fitted.residual_nt;
                 if fitted.sensors_used < N_SENSORS {
                     out.flags |= flags::TENSOR_FROM_THREE;

@@ -26,17 +26,43 @@ pub fn eigenvalues_symmetric(m: &Matrix3<f64>) -> [f64; 3] {
 ///
 /// Only the middle eigenvalue is needed: with `Σλ = 0`, `λ₁λ₃ = e₂ + λ₂²`
 /// where `e₂ = −tr(G²)/2`, so `NSS² = −e₂ − 2λ₂²`, and `λ₂` is the middle
-/// root of `λ³ + e₂λ − det G = 0`: `2b cos(acos(det G / 2b³)/3 − 2π/3)`,
-/// `b = √(−e₂/3)`.
+/// root of `λ³ + e₂λ − det G = 0`: `2b x` with `x` the middle root of
+/// `4x³ − 3x = det G / 2b³`, `b = √(−e₂/3)`.
 pub fn normalised_source_strength(g: &Matrix3<f64>) -> f64 {
-    let e2 = -0.5 * (g * g).trace();
+    nss_of_components(&[g[(0, 0)], g[(0, 1)], g[(0, 2)], g[(1, 1)], g[(1, 2)]])
+}
+
+/// [`normalised_source_strength`] of the five independent components
+/// `xx, xy, xz, yy, yz` (`zz = −xx − yy`), without forming the matrix.
+pub fn nss_of_components(g: &[f64; 5]) -> f64 {
+    let [xx, xy, xz, yy, yz] = *g;
+    let zz = -xx - yy;
+    let e2 = -0.5 * (xx * xx + yy * yy + zz * zz) - (xy * xy + xz * xz + yz * yz);
     if e2 >= 0.0 {
         return 0.0;
     }
+    let det = xx * (yy * zz - yz * yz) - xy * (xy * zz - yz * xz) + xz * (xy * yz - yy * xz);
     let b = (-e2 / 3.0).sqrt();
-    let r = (g.determinant() / (2.0 * b * b * b)).clamp(-1.0, 1.0);
-    let l2 = 2.0 * b * (r.acos() / 3.0 - 2.0 * std::f64::consts::FRAC_PI_3).cos();
+    let r = (det / (2.0 * b * b * b)).clamp(-1.0, 1.0);
+    let l2 = 2.0 * b * middle_chebyshev_root(r);
     (-e2 - 2.0 * l2 * l2).max(0.0).sqrt()
+}
+
+/// The root of `4x³ − 3x = r` in `[−½, ½]`, i.e. `cos(acos(r)/3 − 2π/3)`.
+/// For `|r| ≤ 0.7` Halley's iteration from the series start converges to
+/// machine precision in two steps, cheaper than the trigonometric form,
+/// which is used nearer `|r| = 1` (where two roots merge).
+fn middle_chebyshev_root(r: f64) -> f64 {
+    if r.abs() > 0.7 {
+        return (r.acos() / 3.0 - 2.0 * std::f64::consts::FRAC_PI_3).cos();
+    }
+    let mut x = -r / 3.0 - 4.0 * r * r * r / 81.0;
+    for _ in 0..2 {
+        let f = 4.0 * x * x * x - 3.0 * x - r;
+        let d1 = 12.0 * x * x - 3.0;
+        x -= 2.0 * f * d1 / (2.0 * d1 * d1 - f * 24.0 * x);
+    }
+    x
 }
 
 #[cfg(test)]
@@ -47,6 +73,14 @@ mod tests {
 
     fn tensor(g: &[f64; 5]) -> Matrix3<f64> {
         Matrix3::new(g[0], g[1], g[2], g[1], g[3], g[4], g[2], g[4], -g[0] - g[3])
+    }
+
+    #[test]
+    fn the_middle_root_is_exact_across_the_range() {
+        for r in (-1000..=1000).map(|i| i as f64 / 1000.0) {
+            let want = (r.acos() / 3.0 - 2.0 * std::f64::consts::FRAC_PI_3).cos();
+            assert!((middle_chebyshev_root(r) - want).abs() < 1e-14, "{r}");
+        }
     }
 
     #[test]
