@@ -180,8 +180,7 @@ impl Correction {
                 let zz = -xx - yy;
                 out.centre_nt = fitted.centre_nt.into();
                 out.gradient_nt_per_m = fitted.gradient;
-                out.tensor_norm_nt_per_m =
-                    (xx * xx + yy * yy + zz * zz + 2.0 * (xy * xy + xz * xz + yz * yz)).sqrt();
+                out.tensor_norm_nt_per_m = (xx * xx + yy * yy + zz * zz + 2.0 * (xy * xy + xz * xz + yz * yz)).sqrt();
                 out.nss_nt_per_m = nss_of_components(&fitted.gradient);
                 out.fit_residual_nt = fitted.residual_nt;
                 if fitted.sensors_used < N_SENSORS {
