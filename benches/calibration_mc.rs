@@ -15,9 +15,8 @@ use std::collections::BTreeMap;
 use std::path::Path;
 use std::time::Instant;
 
-use magpipe::calibrate::{CalibrateOptions, Calibrator, Report};
+use magpipe::calibrate::{CalibrateOptions, Calibrator};
 use magpipe::compare::compare;
-use magpipe_base_locator::reduction::CalibratedStop;
 use magpipe_relative_pose::bench_fit::{PoseConfig, SensorProblem, SensorStop};
 use magpipe_schemas::calibration::{BENCH_PARAMS, POSE_PARAMS, PRECAL_PARAMS, Provenance};
 use magpipe_schemas::frame::Phase;
@@ -33,18 +32,6 @@ struct Acc {
     sigma: f64,
     crb_var: f64,
     crb_n: f64,
-}
-
-/// Sensor `k`'s calibrated stops, indexed by whole-turn stop.
-fn joint_stops(report: &Report, k: usize) -> Vec<(usize, CalibratedStop)> {
-    let precal = &report.precal[k].correction;
-    report
-        .location
-        .stop_indices
-        .iter()
-        .enumerate()
-        .filter_map(|(j, &i)| report.stops[i].sensors[k].as_ref().map(|s| (j, s.calibrated(precal))))
-        .collect()
 }
 
 fn main() {
@@ -107,7 +94,7 @@ fn main() {
             // bench state, with the bench state's bound carried in.
             for p in &report.poses {
                 let k = p.index;
-                let cal: Vec<_> = joint_stops(&report, k);
+                let cal = report.location.sensor_stops(&report.stops, k, &report.precal[k].correction);
                 let tp = &truth.sensor(&p.id).and_then(|s| s.pose.as_ref()).expect("pose truth").params;
                 let x_true = DVector::from_iterator(12, POSE_PARAMS.iter().map(|n| tp[*n].value));
                 let problem = SensorProblem {

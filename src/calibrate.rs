@@ -190,18 +190,8 @@ impl Calibrator {
             self.opts.pose_variant,
         )?;
         // Closing check with the poses applied.
-        let cal_stops: Vec<Vec<(usize, magpipe_base_locator::reduction::CalibratedStop)>> = (0..inst.sensors.len())
-            .map(|k| {
-                location
-                    .stop_indices
-                    .iter()
-                    .enumerate()
-                    .filter_map(|(j, &i)| {
-                        stops[i].sensors.get(k).and_then(|o| o.as_ref()).map(|s| (j, s.calibrated(&corrections[k])))
-                    })
-                    .collect()
-            })
-            .collect();
+        let cal_stops: Vec<_> =
+            (0..inst.sensors.len()).map(|k| location.sensor_stops(&stops, k, &corrections[k])).collect();
         let sensors: Vec<CalibratedSensor> = (0..inst.sensors.len())
             .map(|k| {
                 let (pose, position_m) = match poses.iter().find(|p| p.index == k) {

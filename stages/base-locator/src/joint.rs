@@ -25,7 +25,7 @@
 //! A common offset of all setting errors is the same motion as turning
 //! dipole and Earth field; their zero-mean prior decides it.
 
-use magpipe_physics::least_squares::{self, Fit, LsqError, Options, ParamSpec};
+use magpipe_physics::least_squares::{self, Fit, LsqError, Options, ParamSpec, whitener};
 use magpipe_schemas::calibration::{BENCH_PARAMS, Param, ParamGroup, ParamStatus};
 use nalgebra::{DMatrix, DVector, Matrix3, Vector3};
 
@@ -121,13 +121,6 @@ pub struct JointFit {
     pub t_ref_s: f64,
     stops: Vec<StopInput>,
     cfg: JointConfig,
-}
-
-/// Whitening of a residual with covariance `cov`: `L⁻¹` of its Cholesky factor.
-fn whitener(cov: &Matrix3<f64>) -> Matrix3<f64> {
-    cov.cholesky()
-        .and_then(|c| c.l().try_inverse())
-        .unwrap_or_else(|| Matrix3::from_diagonal(&cov.diagonal().map(|v| 1.0 / v.max(1e-30).sqrt())))
 }
 
 fn specs(nominal: &Nominal, stops: &[StopInput], priors: &Priors) -> (Vec<ParamSpec>, LeverBasis) {

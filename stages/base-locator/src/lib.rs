@@ -121,6 +121,21 @@ pub fn locate(
 }
 
 impl BaseLocation {
+    /// Sensor `k`'s calibrated stops among those the whole turn used, each
+    /// with its whole-turn stop index.
+    pub fn sensor_stops(
+        &self,
+        stops: &[StopData],
+        k: usize,
+        precal: &TriangularCorrection,
+    ) -> Vec<(usize, CalibratedStop)> {
+        self.stop_indices
+            .iter()
+            .enumerate()
+            .filter_map(|(j, &i)| stops[i].sensors.get(k).and_then(|o| o.as_ref()).map(|s| (j, s.calibrated(precal))))
+            .collect()
+    }
+
     /// The calibration-file form (method.md Table 3 rows, and the joint fit).
     pub fn to_calibration(&self) -> BenchCalibration {
         let x = &self.joint.fit.x;

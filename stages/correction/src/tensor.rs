@@ -4,7 +4,6 @@
 //! fixed linear map for a given set of usable sensors, computed once per
 //! subset ([`TensorFit`]), so a frame costs one 8×12 product.
 
-pub use magpipe_physics::tensor_invariants::{eigenvalues_symmetric, normalised_source_strength};
 use magpipe_schemas::frame::N_SENSORS;
 use nalgebra::{DMatrix, Matrix3, SMatrix, Vector3};
 

@@ -19,7 +19,7 @@
 //! the fit's residuals.
 
 use magpipe_physics::dipole;
-use magpipe_physics::tensor_invariants::normalised_source_strength;
+use magpipe_physics::tensor_invariants::nss_of_components;
 use magpipe_schemas::frame::{CorrectedFrame, TargetFrame, flags};
 use nalgebra::{DMatrix, DVector, Matrix3, Vector3};
 
@@ -129,10 +129,7 @@ impl Locator {
             }
         }
         let n = self.recent.len() as f64;
-        let mean = self.sum.map(|v| v / n);
-        let m =
-            Matrix3::new(mean[0], mean[1], mean[2], mean[1], mean[3], mean[4], mean[2], mean[4], -mean[0] - mean[3]);
-        normalised_source_strength(&m)
+        nss_of_components(&self.sum.map(|v| v / n))
     }
 
     /// Ends the stream: locates an open pass.

@@ -89,6 +89,15 @@ pub enum LsqError {
     Undetermined(String),
 }
 
+/// `L⁻¹` of the Cholesky factor of a residual's covariance: multiplied
+/// into a residual it gives unit, uncorrelated noise. A covariance that is
+/// not positive definite is whitened by its diagonal.
+pub fn whitener(cov: &nalgebra::Matrix3<f64>) -> nalgebra::Matrix3<f64> {
+    cov.cholesky()
+        .and_then(|c| c.l().try_inverse())
+        .unwrap_or_else(|| nalgebra::Matrix3::from_diagonal(&cov.diagonal().map(|v| 1.0 / v.max(1e-30).sqrt())))
+}
+
 /// Central-difference Jacobian of `f` at `x` with per-parameter `steps`
 /// (columns for every parameter with a non-zero step).
 pub fn numeric_jacobian(

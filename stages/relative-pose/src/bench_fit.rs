@@ -26,7 +26,7 @@
 use magpipe_base_locator::geometry::Geometry;
 use magpipe_base_locator::joint::JointFit;
 use magpipe_base_locator::reduction::CalibratedStop;
-use magpipe_physics::least_squares::{self, Fit, LsqError, Options, ParamSpec, numeric_jacobian};
+use magpipe_physics::least_squares::{self, Fit, LsqError, Options, ParamSpec, numeric_jacobian, whitener};
 use magpipe_physics::pose::RelativePose;
 use magpipe_schemas::calibration::POSE_PARAMS;
 use nalgebra::{DMatrix, DVector, Matrix3, Vector3};
@@ -141,12 +141,6 @@ pub struct SensorProblem<'a> {
     pub nominal_position_m: Vector3<f64>,
     pub sweep: Option<&'a SweepRotation>,
     pub cfg: PoseConfig,
-}
-
-fn whitener(cov: &Matrix3<f64>) -> Matrix3<f64> {
-    cov.cholesky()
-        .and_then(|c| c.l().try_inverse())
-        .unwrap_or_else(|| Matrix3::from_diagonal(&cov.diagonal().map(|v| 1.0 / v.max(1e-30).sqrt())))
 }
 
 impl SensorProblem<'_> {

@@ -69,14 +69,7 @@ pub fn estimate(
         if k == base {
             continue;
         }
-        let cal: Vec<_> = loc
-            .stop_indices
-            .iter()
-            .enumerate()
-            .filter_map(|(j, &i)| {
-                stops[i].sensors.get(k).and_then(|o| o.as_ref()).map(|s| (j, s.calibrated(&precal[k].0)))
-            })
-            .collect();
+        let cal = loc.sensor_stops(stops, k, &precal[k].0);
         if cal.len() < 3 {
             return Err(PoseError::TooFewStops { sensor: spec.id.clone(), found: cal.len() });
         }
