@@ -17,6 +17,7 @@
 //! non-linear problem, `Dᵀ S D` with `D = ∂φ/∂X`. Everything is computed in
 //! units of a reference magnitude `s0` so the sums stay near 1.
 
+use magpipe_physics::sensor_model::TriangularCorrection;
 use nalgebra::{Matrix3, SMatrix, SVector, Vector3};
 
 pub type Vector9 = SVector<f64, 9>;
@@ -52,8 +53,8 @@ fn monomials(z: &Vector3<f64>) -> Vector10 {
 
 /// `T = I − U` and `X_o` of method.md eq. (5) from `X` (scaled units).
 fn split(x: &Vector9) -> (Matrix3<f64>, Vector3<f64>) {
-    let t = Matrix3::new(1.0 - x[3], -x[6], -x[7], 0.0, 1.0 - x[4], -x[8], 0.0, 0.0, 1.0 - x[5]);
-    (t, Vector3::new(x[0], x[1], x[2]))
+    let c = TriangularCorrection { x: (*x).into() };
+    (c.matrix(), c.offset_nt())
 }
 
 fn pack(m: &Matrix3<f64>, b: &Vector3<f64>, c: f64) -> Vector10 {
@@ -194,18 +195,7 @@ impl Moments {
         let centre = -(m1.try_inverse()? * b1) / 2.0;
         let k = 1.0 + centre.dot(&(m1 * centre));
         let t = (m1 * (self.t_rms().powi(2) / k)).cholesky()?.l().transpose();
-        let xo = t * centre;
-        Some(Vector9::from([
-            xo.x,
-            xo.y,
-            xo.z,
-            1.0 - t[(0, 0)],
-            1.0 - t[(1, 1)],
-            1.0 - t[(2, 2)],
-            -t[(0, 1)],
-            -t[(0, 2)],
-            -t[(1, 2)],
-        ]))
+        Some(Vector9::from(TriangularCorrection::from_matrix(&t, &(t * centre)).x))
     }
 
     /// The exact non-linear least squares `Σ (|C(X)|² − T²)² → min` by
