@@ -640,9 +640,7 @@ impl magpipe_pipeline::stage::Filter for CorrectFilter {
         }
         let start = out.len();
         out.resize(start + input.len(), CorrectedFrame::default());
-        for (f, o) in input.iter().zip(&mut out[start..]) {
-            self.correction.apply_into(f, o);
-        }
+        self.correction.apply_slice(input, &mut out[start..]);
         Ok(())
     }
 }

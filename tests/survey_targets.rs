@@ -2,14 +2,14 @@
 //! moment errors against the twin's truth with the full calibration, with
 //! the pre-calibration only and with the passport values.
 //!
-//! `cargo test --release --test survey_targets -- --nocapture` prints the table.
+//! `cargo bench --bench survey_targets` prints the table over several
+//! surveys; this test asserts on one.
 
 use std::path::Path;
 
 use magpipe::calibrate::{CalibrateOptions, Calibrator};
 use magpipe_correction::{Correction, Level};
 use magpipe_locate::{LocateConfig, Locator};
-use magpipe_physics::rotation;
 use magpipe_schemas::calibration::Provenance;
 use magpipe_schemas::{RawFrame, TargetFrame, TruthFrame};
 use magpipe_twin::{LoadedScenario, Scenario, Twin};
@@ -30,24 +30,6 @@ fn frames(loaded: LoadedScenario) -> (Twin, Vec<RawFrame>, Vec<TruthFrame>) {
     })
     .unwrap();
     (twin, raw, truth)
-}
-
-/// A located pass in the lab frame: (position error m, moment error A·m²).
-fn lab_errors(twin: &Twin, c: &Correction, t: &TargetFrame, truth: &TruthFrame) -> (f64, f64) {
-    let b = twin.loaded.instrument.base_index();
-    let [h, p, r] = truth.attitude_deg.map(f64::to_radians);
-    let r_lab_mech = rotation::from_heading_pitch_roll(h, p, r);
-    let r_lab_cal = r_lab_mech * twin.sensors[b].r_platform_cal;
-    // The array centre: from the calibrated (platform) frame back to the
-    // mechanical one through the base sensor, then into the lab.
-    let base = &twin.sensors[b];
-    let base_nominal = Vector3::from(twin.loaded.instrument.sensors[b].position_m);
-    let centre_mech = base.position_m + base.r_platform_cal * (c.centre_m() - base_nominal);
-    let centre_lab = Vector3::from(truth.position_ned_m) + r_lab_mech * centre_mech;
-    let pos = centre_lab + r_lab_cal * Vector3::from(t.position_m);
-    let m = r_lab_cal * Vector3::from(t.moment_am2);
-    let (tp, tm) = twin.targets[0];
-    ((pos - tp).norm(), (m - tm).norm())
 }
 
 #[test]
@@ -85,8 +67,9 @@ fn survey_targets_are_located_and_calibration_matters() {
         let best = found.iter().max_by(|a, b| a.nss_peak_nt_per_m.total_cmp(&b.nss_peak_nt_per_m));
         let (pe, me, sigma) = match best {
             Some(t) => {
-                let (pe, me) = lab_errors(&stwin, &c, t, &struth[t.seq as usize]);
-                (pe, me, Vector3::from(t.position_sigma_m).norm())
+                let at_peak = struth.iter().find(|x| x.seq == t.seq).expect("the peak's truth frame");
+                let e = stwin.target_error(c.centre_m(), t, at_peak).expect("the twin has a target");
+                (e.position_m, e.moment_am2, Vector3::from(t.position_sigma_m).norm())
             }
             None => (f64::NAN, f64::NAN, f64::NAN),
         };

@@ -126,6 +126,7 @@ impl RawFrame {
 
     /// Whether sensor `k` (0-based) is usable: not saturated, not dropped
     /// out, all three axes finite.
+    #[inline(always)]
     pub fn sensor_ok(&self, k: usize) -> bool {
         self.flags & (flags::saturated(k) | flags::dropout(k)) == 0 && self.b_nt[k].iter().all(|v| v.is_finite())
     }

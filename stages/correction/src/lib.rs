@@ -161,6 +161,14 @@ impl Correction {
 
     /// One raw frame corrected into `out` (every field written).
     pub fn apply_into(&self, f: &RawFrame, out: &mut CorrectedFrame) {
+        let squares = self.fit_into(f, out);
+        finish(out, squares);
+    }
+
+    /// Everything of [`Self::apply_into`] but the square roots and the
+    /// normalised source strength, left to [`finish`].
+    #[inline(always)]
+    fn fit_into(&self, f: &RawFrame, out: &mut CorrectedFrame) -> Squares {
         out.seq = f.seq;
         out.t_s = f.t_s;
         out.flags = f.flags;
@@ -180,20 +188,60 @@ impl Correction {
                 let zz = -xx - yy;
                 out.centre_nt = fitted.centre_nt.into();
                 out.gradient_nt_per_m = fitted.gradient;
-                out.tensor_norm_nt_per_m = (xx * xx + yy * yy + zz * zz + 2.0 * (xy * xy + xz * xz + yz * yz)).sqrt();
-                out.nss_nt_per_m = nss_of_components(&fitted.gradient);
-                out.fit_residual_nt = fitted.residual_nt;
                 if fitted.sensors_used < N_SENSORS {
                     out.flags |= flags::TENSOR_FROM_THREE;
+                }
+                Squares {
+                    residual_nt2: fitted.residual_sq_nt2,
+                    norm_nt2_per_m2: xx * xx + yy * yy + zz * zz + 2.0 * (xy * xy + xz * xz + yz * yz),
                 }
             }
             None => {
                 out.centre_nt = [f64::NAN; 3];
                 out.gradient_nt_per_m = [f64::NAN; 5];
-                out.tensor_norm_nt_per_m = f64::NAN;
-                out.nss_nt_per_m = f64::NAN;
-                out.fit_residual_nt = f64::NAN;
                 out.flags |= flags::TENSOR_INVALID;
+                Squares { residual_nt2: f64::NAN, norm_nt2_per_m2: f64::NAN }
+            }
+        }
+    }
+
+    /// Corrects `frames` into `out`, one for one (equal lengths).
+    ///
+    /// On x86-64 processors with AVX2 the same code runs compiled for
+    /// 4-wide vectors (the 12×12 product dominates). Neither build contracts
+    /// to fused multiply-adds, so both give the same bits.
+    pub fn apply_slice(&self, frames: &[RawFrame], out: &mut [CorrectedFrame]) {
+        #[cfg(target_arch = "x86_64")]
+        if std::arch::is_x86_feature_detected!("avx2") {
+            // SAFETY: the processor has AVX2, checked just above.
+            return unsafe { self.apply_slice_avx2(frames, out) };
+        }
+        self.apply_slice_portable(frames, out);
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2")]
+    fn apply_slice_avx2(&self, frames: &[RawFrame], out: &mut [CorrectedFrame]) {
+        self.apply_slice_portable(frames, out);
+    }
+
+    /// [`Self::apply_slice`] without the AVX2 build (for comparisons).
+    #[inline(always)]
+    pub fn apply_slice_portable(&self, frames: &[RawFrame], out: &mut [CorrectedFrame]) {
+        assert_eq!(frames.len(), out.len(), "one output frame per input frame");
+        // The square roots and the normalised source strength end each frame
+        // in a chain of dependent square roots and divisions; run as a second
+        // tight loop over a chunk of frames, the processor overlaps the chains
+        // of many frames instead of waiting on each
+        // (`cargo bench -p magpipe-correction --bench correction`).
+        const CHUNK: usize = 64;
+        let mut squares = [Squares { residual_nt2: 0.0, norm_nt2_per_m2: 0.0 }; CHUNK];
+        for (fs, os) in frames.chunks(CHUNK).zip(out.chunks_mut(CHUNK)) {
+            for ((f, o), sq) in fs.iter().zip(os.iter_mut()).zip(&mut squares) {
+                *sq = self.fit_into(f, o);
+            }
+            for (o, sq) in os.iter_mut().zip(&squares) {
+                finish(o, *sq);
             }
         }
     }
@@ -201,8 +249,20 @@ impl Correction {
     /// Corrects a batch into `out` (resized to the batch).
     pub fn apply_all(&self, frames: &[RawFrame], out: &mut Vec<CorrectedFrame>) {
         out.resize(frames.len(), CorrectedFrame::default());
-        for (f, o) in frames.iter().zip(out.iter_mut()) {
-            self.apply_into(f, o);
-        }
+        self.apply_slice(frames, out);
     }
+}
+
+/// What [`Correction::fit_into`] leaves for [`finish`].
+#[derive(Debug, Clone, Copy)]
+struct Squares {
+    residual_nt2: f64,
+    norm_nt2_per_m2: f64,
+}
+
+#[inline(always)]
+fn finish(out: &mut CorrectedFrame, sq: Squares) {
+    out.fit_residual_nt = sq.residual_nt2.sqrt();
+    out.tensor_norm_nt_per_m = sq.norm_nt2_per_m2.sqrt();
+    out.nss_nt_per_m = nss_of_components(&out.gradient_nt_per_m);
 }

@@ -128,6 +128,41 @@ fn a_missing_sensor_flags_the_tensor_and_two_invalidate_it() {
     let two = c.apply(&raw[0]);
     assert!(two.flags & flags::TENSOR_INVALID != 0);
     assert!(two.gradient_nt_per_m.iter().chain(&two.centre_nt).all(|v| v.is_nan()));
+    assert!(two.nss_nt_per_m.is_nan() && two.tensor_norm_nt_per_m.is_nan() && two.fit_residual_nt.is_nan());
+}
+
+#[test]
+fn batches_give_the_same_bits_as_single_frames_on_every_build() {
+    let (twin, mut raw, _) = survey(true);
+    let c = Correction::new(&twin.truth_calibration(), &twin.loaded.instrument, Level::Full).unwrap();
+    // Some frames with one or two sensors out, not at chunk boundaries.
+    for (i, k) in [(5, 1), (70, 3), (71, 0), (200, 2)] {
+        raw[i].b_nt[k] = [f64::NAN; 3];
+        raw[i].flags |= flags::dropout(k);
+    }
+    raw[71].flags |= flags::saturated(2);
+    let raw = &raw[..1000];
+    let mut dispatched = vec![Default::default(); raw.len()];
+    let mut portable = vec![Default::default(); raw.len()];
+    c.apply_slice(raw, &mut dispatched);
+    c.apply_slice_portable(raw, &mut portable);
+    for (i, r) in raw.iter().enumerate() {
+        let one = c.apply(r);
+        assert_eq!(bits(&one), bits(&dispatched[i]), "frame {i}: batch differs from single frame");
+        assert_eq!(bits(&one), bits(&portable[i]), "frame {i}: portable build differs");
+    }
+    assert!(dispatched[71].flags & flags::TENSOR_INVALID != 0 && dispatched[70].flags & flags::TENSOR_FROM_THREE != 0);
+}
+
+/// Every field of the frame, floats as their bits (so NaN equals NaN).
+fn bits(f: &magpipe_schemas::CorrectedFrame) -> Vec<u64> {
+    let floats = f.b_nt.iter().flatten().chain(&f.centre_nt).chain(&f.gradient_nt_per_m).chain([
+        &f.t_s,
+        &f.tensor_norm_nt_per_m,
+        &f.nss_nt_per_m,
+        &f.fit_residual_nt,
+    ]);
+    [f.seq, f.flags as u64, f.phase as u64].into_iter().chain(floats.map(|v| v.to_bits())).collect()
 }
 
 #[test]

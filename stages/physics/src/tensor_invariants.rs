@@ -27,42 +27,52 @@ pub fn eigenvalues_symmetric(m: &Matrix3<f64>) -> [f64; 3] {
 /// Only the middle eigenvalue is needed: with `Σλ = 0`, `λ₁λ₃ = e₂ + λ₂²`
 /// where `e₂ = −tr(G²)/2`, so `NSS² = −e₂ − 2λ₂²`, and `λ₂` is the middle
 /// root of `λ³ + e₂λ − det G = 0`: `2b x` with `x` the middle root of
-/// `4x³ − 3x = det G / 2b³`, `b = √(−e₂/3)`.
+/// `4x³ − 3x = det G / 2b³`, `b = √(−e₂/3)`; hence `NSS² = −e₂ (1 − 8x²/3)`.
 pub fn normalised_source_strength(g: &Matrix3<f64>) -> f64 {
     nss_of_components(&[g[(0, 0)], g[(0, 1)], g[(0, 2)], g[(1, 1)], g[(1, 2)]])
 }
 
 /// [`normalised_source_strength`] of the five independent components
 /// `xx, xy, xz, yy, yz` (`zz = −xx − yy`), without forming the matrix.
+/// NaN in, NaN out.
+#[inline(always)]
 pub fn nss_of_components(g: &[f64; 5]) -> f64 {
     let [xx, xy, xz, yy, yz] = *g;
     let zz = -xx - yy;
-    let e2 = -0.5 * (xx * xx + yy * yy + zz * zz) - (xy * xy + xz * xz + yz * yz);
-    if e2 >= 0.0 {
-        return 0.0;
-    }
+    let minus_e2 = 0.5 * (xx * xx + yy * yy + zz * zz) + (xy * xy + xz * xz + yz * yz);
     let det = xx * (yy * zz - yz * yz) - xy * (xy * zz - yz * xz) + xz * (xy * yz - yy * xz);
-    let b = (-e2 / 3.0).sqrt();
-    let r = (det / (2.0 * b * b * b)).clamp(-1.0, 1.0);
-    let l2 = 2.0 * b * middle_chebyshev_root(r);
-    (-e2 - 2.0 * l2 * l2).max(0.0).sqrt()
+    let b2 = minus_e2 / 3.0;
+    let r = (det / (2.0 * b2 * b2.sqrt())).clamp(-1.0, 1.0);
+    let x = middle_chebyshev_root(r);
+    if minus_e2 > 0.0 {
+        (minus_e2 * (1.0 - 8.0 / 3.0 * x * x)).max(0.0).sqrt()
+    } else if minus_e2 == 0.0 {
+        0.0
+    } else {
+        f64::NAN
+    }
 }
 
-/// The root of `4x³ − 3x = r` in `[−½, ½]`, i.e. `cos(acos(r)/3 − 2π/3)`.
-/// For `|r| ≤ 0.7` Halley's iteration from the series start converges to
-/// machine precision in two steps, cheaper than the trigonometric form,
-/// which is used nearer `|r| = 1` (where two roots merge).
+/// The root of `4x³ − 3x = r` in `[−½, ½]`, i.e. `cos(acos(r)/3 − 2π/3)`,
+/// without trigonometry and without a branch. With `x = ∓(½ − δ)`, `δ`
+/// solves `6δ² − 4δ³ = 1 − |r|`, which stays well conditioned where two
+/// roots merge at `|r| = 1` (the cubic in `x` loses half its digits there).
+/// The series start `δ ≈ s (1 + s/3 + 5s²/18)`, `s = √((1 − |r|)/6)`, and two
+/// Halley steps reach machine precision on all of `[−1, 1]`.
+#[inline(always)]
 fn middle_chebyshev_root(r: f64) -> f64 {
-    if r.abs() > 0.7 {
-        return (r.acos() / 3.0 - 2.0 * std::f64::consts::FRAC_PI_3).cos();
-    }
-    let mut x = -r / 3.0 - 4.0 * r * r * r / 81.0;
+    let t = 1.0 - r.abs();
+    let s = (t / 6.0).sqrt();
+    let mut d = s * (1.0 + s / 3.0 + 5.0 / 18.0 * s * s);
     for _ in 0..2 {
-        let f = 4.0 * x * x * x - 3.0 * x - r;
-        let d1 = 12.0 * x * x - 3.0;
-        x -= 2.0 * f * d1 / (2.0 * d1 * d1 - f * 24.0 * x);
+        let g = d * d * (6.0 - 4.0 * d) - t;
+        let g1 = 12.0 * d * (1.0 - d);
+        let g2 = 12.0 - 24.0 * d;
+        // Positive near the root; the floor keeps `t = 0` (δ = 0) at 0/tiny.
+        let den = (2.0 * g1 * g1 - g * g2).max(f64::MIN_POSITIVE);
+        d -= 2.0 * g * g1 / den;
     }
-    x
+    (0.5 - d).copysign(-r)
 }
 
 #[cfg(test)]
@@ -77,7 +87,11 @@ mod tests {
 
     #[test]
     fn the_middle_root_is_exact_across_the_range() {
-        for r in (-1000..=1000).map(|i| i as f64 / 1000.0) {
+        let near_ends = (1..=16).flat_map(|k| {
+            let e = 10f64.powi(-k);
+            [1.0 - e, e - 1.0]
+        });
+        for r in (-1000..=1000).map(|i| i as f64 / 1000.0).chain(near_ends) {
             let want = (r.acos() / 3.0 - 2.0 * std::f64::consts::FRAC_PI_3).cos();
             assert!((middle_chebyshev_root(r) - want).abs() < 1e-14, "{r}");
         }
@@ -104,6 +118,8 @@ mod tests {
             let want = (-l2 * l2 - l1 * l3).max(0.0).sqrt();
             assert!((normalised_source_strength(&t) - want).abs() < 1e-9 * want.max(1.0), "{g:?}");
         }
+        assert_eq!(nss_of_components(&[0.0; 5]), 0.0);
+        assert!(nss_of_components(&[1.0, f64::NAN, 0.0, 2.0, 0.0]).is_nan(), "NaN must not turn into a value");
         // Dipole: NSS = 3K|M|/r⁴ whatever the moment's direction.
         for m in [Vector3::new(0.0, 0.0, 50.0), Vector3::new(30.0, -40.0, 0.0)] {
             let r = Vector3::new(1.0, 2.0, -2.0);

@@ -31,6 +31,7 @@ use std::path::PathBuf;
 
 pub use scenario::{LoadedScenario, Scenario};
 pub use sim::Twin;
+pub use truth::TargetError;
 
 #[derive(Debug, thiserror::Error)]
 pub enum TwinError {

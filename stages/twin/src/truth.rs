@@ -7,11 +7,53 @@ use magpipe_schemas::calibration::{
     PoseResult, PrecalResult, Provenance, SensorCalibration,
 };
 use magpipe_schemas::provenance::utc_now_rfc3339;
+use magpipe_schemas::{TargetFrame, TruthFrame};
 use nalgebra::Vector3;
 
 use crate::sim::Twin;
 
+/// A located target against the nearest true one, in the lab frame.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct TargetError {
+    pub position_m: f64,
+    pub moment_am2: f64,
+    /// The true moment's magnitude, A·m².
+    pub true_moment_am2: f64,
+}
+
 impl Twin {
+    /// `target` (positions from the array centre `centre_m`, platform frame
+    /// of a calibration, as the `locate` stage reports them) in the lab, at
+    /// the attitude and position of `truth` (the frame of its peak), against
+    /// the nearest of the twin's targets.
+    pub fn target_error(
+        &self,
+        centre_m: Vector3<f64>,
+        target: &TargetFrame,
+        truth: &TruthFrame,
+    ) -> Option<TargetError> {
+        let inst = &self.loaded.instrument;
+        let b = inst.base_index();
+        let [h, p, r] = truth.attitude_deg.map(f64::to_radians);
+        let r_lab_mech = rotation::from_heading_pitch_roll(h, p, r);
+        let base = &self.sensors[b];
+        let r_lab_cal = r_lab_mech * base.r_platform_cal;
+        // The platform frame's origin puts the base sensor at its nominal
+        // position (see `truth_calibration`).
+        let centre_mech =
+            base.position_m + base.r_platform_cal * (centre_m - Vector3::from(inst.sensors[b].position_m));
+        let centre_lab = Vector3::from(truth.position_ned_m) + r_lab_mech * centre_mech;
+        let position = centre_lab + r_lab_cal * Vector3::from(target.position_m);
+        let moment = r_lab_cal * Vector3::from(target.moment_am2);
+        let (tp, tm) =
+            self.targets.iter().min_by(|a, b| (a.0 - position).norm().total_cmp(&(b.0 - position).norm()))?;
+        Some(TargetError {
+            position_m: (position - tp).norm(),
+            moment_am2: (moment - tm).norm(),
+            true_moment_am2: tm.norm(),
+        })
+    }
+
     /// The truth of everything the three calibration stages estimate.
     ///
     /// The platform frame of a calibration is the base sensor's calibrated
