@@ -30,13 +30,7 @@ fn session(seed: u64, survey: bool) -> (Twin, Vec<RawFrame>, Vec<TruthFrame>) {
         l.scenario.survey = None;
     }
     let twin = Twin::new(l).expect("twin");
-    let (mut raw, mut truth) = (Vec::new(), Vec::new());
-    twin.generate(4096, |r, t| {
-        raw.extend_from_slice(r);
-        truth.extend_from_slice(t);
-        Ok::<_, ()>(())
-    })
-    .expect("generate");
+    let (raw, truth) = twin.generate_all();
     (twin, raw, truth)
 }
 

@@ -23,13 +23,8 @@ fn paper_bench() -> LoadedScenario {
 
 fn frames(loaded: LoadedScenario) -> (Twin, Vec<RawFrame>) {
     let twin = Twin::new(loaded).expect("twin");
-    let mut out = Vec::new();
-    twin.generate(4096, |r, _| {
-        out.extend_from_slice(r);
-        Ok::<_, ()>(())
-    })
-    .unwrap();
-    (twin, out)
+    let (raw, _) = twin.generate_all();
+    (twin, raw)
 }
 
 /// RMS over attitudes and the five components of the per-attitude mean tensor.

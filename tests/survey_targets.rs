@@ -22,13 +22,7 @@ fn paper_bench() -> LoadedScenario {
 
 fn frames(loaded: LoadedScenario) -> (Twin, Vec<RawFrame>, Vec<TruthFrame>) {
     let twin = Twin::new(loaded).expect("twin");
-    let (mut raw, mut truth) = (Vec::new(), Vec::new());
-    twin.generate(4096, |r, t| {
-        raw.extend_from_slice(r);
-        truth.extend_from_slice(t);
-        Ok::<_, ()>(())
-    })
-    .unwrap();
+    let (raw, truth) = twin.generate_all();
     (twin, raw, truth)
 }
 

@@ -38,12 +38,7 @@ fn main() {
     s.lines = 50;
     s.line_length_m = FRAMES as f64 / 50.0 / l.scenario.rate_hz * s.speed_m_s;
     let twin = Twin::new(l).expect("twin");
-    let mut raw: Vec<RawFrame> = Vec::with_capacity(FRAMES);
-    twin.generate(65536, |r, _| {
-        raw.extend_from_slice(r);
-        Ok::<_, ()>(())
-    })
-    .expect("generate");
+    let (raw, _) = twin.generate_all();
     let c = Correction::new(&twin.truth_calibration(), &twin.loaded.instrument, Level::Full).expect("correction");
     let n = raw.len() as f64;
     let rate = |secs: f64| n / secs / 1e6;

@@ -24,13 +24,7 @@ fn survey(noise: bool) -> (Twin, Vec<RawFrame>, Vec<TruthFrame>) {
         l.instrument.noise.scalar_nt = 0.0;
     }
     let twin = Twin::new(l).expect("twin");
-    let (mut raw, mut truth) = (Vec::new(), Vec::new());
-    twin.generate(4096, |r, t| {
-        raw.extend_from_slice(r);
-        truth.extend_from_slice(t);
-        Ok::<_, ()>(())
-    })
-    .unwrap();
+    let (raw, truth) = twin.generate_all();
     (twin, raw, truth)
 }
 

@@ -285,6 +285,19 @@ impl Twin {
         self.blocks.iter().map(|b| b.frames).sum()
     }
 
+    /// Every frame and its truth, in memory (tests, benchmarks).
+    pub fn generate_all(&self) -> (Vec<RawFrame>, Vec<TruthFrame>) {
+        let n = self.frame_count() as usize;
+        let (mut raw, mut truth) = (Vec::with_capacity(n), Vec::with_capacity(n));
+        let done: Result<(), std::convert::Infallible> = self.generate(4096, |r, t| {
+            raw.extend_from_slice(r);
+            truth.extend_from_slice(t);
+            Ok(())
+        });
+        let Ok(()) = done;
+        (raw, truth)
+    }
+
     /// Generates every frame in order, handing them to `sink` in chunks of
     /// at most `chunk` frames.
     pub fn generate<E>(
