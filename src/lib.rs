@@ -4,3 +4,4 @@
 
 pub mod calibrate;
 pub mod compare;
+pub mod test_signal;

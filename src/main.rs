@@ -70,12 +70,29 @@ enum Command {
     /// streams go to OUT/STREAM/part-NNNNN.parquet, with OUT/manifest.json.
     ///
     /// Example: magpipe run examples/pipelines/passthrough.toml --out out/passthrough
+    ///
+    /// Exit status: 0 when every frame of every stream arrived exactly once and
+    /// every stage ended by itself; 3 when frames were lost or duplicated (the
+    /// manifest's `problems` name the streams and seq ranges); 130 when the run was
+    /// interrupted; 1 when a stage failed or the run could not start.
     Run {
         /// The pipeline file (see examples/pipelines/).
         pipeline: PathBuf,
         /// Run directory for recordings and the manifest (default: out/<run id>).
+        /// One run at a time; a finished run is kept unless --replace is given.
         #[arg(long)]
         out: Option<PathBuf>,
+        /// Overwrite a finished run in the run directory.
+        #[arg(long)]
+        replace: bool,
+    },
+    /// Finalise a run directory whose launcher died: write its manifest from
+    /// what the stages left (marked interrupted) and remove unfinished parts.
+    ///
+    /// Example: magpipe recover out/bench
+    Recover {
+        /// The run directory.
+        run: PathBuf,
     },
     /// One stage process of a run (started by `magpipe run`; not for direct use).
     #[command(hide = true)]
@@ -165,7 +182,8 @@ fn main() -> Result<()> {
             field_model_sigma_nt,
         ),
         Command::Compare { calibration, truth } => compare(&calibration, &truth),
-        Command::Run { pipeline, out } => run(&pipeline, out),
+        Command::Run { pipeline, out, replace } => run(&pipeline, out, replace),
+        Command::Recover { run } => recover(&run),
         Command::Stage { pipeline, stage, record, run_id, run_dir } => {
             let r = stages::stage_main(&pipeline, stage.as_deref(), record.as_deref(), &run_id, &run_dir);
             if let Err(e) = &r
@@ -209,25 +227,69 @@ fn simulate(scenario: &Path, out: &Path, seed: Option<u64>, csv: bool) -> Result
     Ok(())
 }
 
-fn run(pipeline: &Path, out: Option<PathBuf>) -> Result<()> {
+/// Exit status of a run that finished but lost or duplicated frames.
+const EXIT_INCOMPLETE: i32 = 3;
+/// Exit status of an interrupted run (128 + SIGINT, as shells report it).
+const EXIT_INTERRUPTED: i32 = 130;
+
+fn run(pipeline: &Path, out: Option<PathBuf>, replace: bool) -> Result<()> {
     use magpipe_pipeline::config::Pipeline;
     use magpipe_pipeline::launcher::{Launch, new_run_id};
+    use magpipe_pipeline::manifest::RunEnd;
     let p = Pipeline::load(pipeline, stages::KINDS)?;
+    stages::check_params(&p)?;
     let run_id = new_run_id();
     let run_dir = out.unwrap_or_else(|| PathBuf::from("out").join(&run_id));
-    let launch = Launch { exe: std::env::current_exe()?, run_id, run_dir };
+    let launch = Launch { exe: std::env::current_exe()?, run_id, run_dir, replace };
     let _span = tracing::info_span!("run", pipeline = %p.file.pipeline.name, run_id = %launch.run_id).entered();
     let report = magpipe_pipeline::launcher::run(&p, &launch)?;
-    let manifest = stages::write_manifest(&p, &report)?;
+    let v = &report.verdict;
     println!(
-        "run {} finished in {:.2} s; manifest {}",
+        "run {} {} in {:.2} s; manifest {}",
         report.run_id,
+        v.status,
         report.elapsed.as_secs_f64(),
-        manifest.display()
+        v.path.display()
     );
     for r in &p.file.pipeline.record {
         let parts = magpipe_pipeline::recorder::existing_parts(&report.run_dir.join(r.get_ref()));
         println!("  {:<12} {} parts in {}", r.get_ref(), parts.len(), report.run_dir.join(r.get_ref()).display());
+    }
+    // A failed stage has printed its own error; the manifest lists the rest.
+    if !matches!(report.end, RunEnd::Failed { .. }) {
+        for problem in &v.problems {
+            eprintln!("problem: {problem}");
+        }
+    }
+    match &report.end {
+        RunEnd::Failed { stage, status } => {
+            bail!(
+                "stage `{stage}` failed ({status}); its error is above. Recorded parts in {} are readable",
+                report.run_dir.display()
+            )
+        }
+        RunEnd::Interrupted | RunEnd::LauncherLost => {
+            eprintln!("the run was interrupted; what it recorded is complete up to the stop");
+            std::process::exit(EXIT_INTERRUPTED)
+        }
+        RunEnd::Finished if !v.is_complete() => {
+            eprintln!("the run lost or duplicated frames (see the problems above and {})", v.path.display());
+            std::process::exit(EXIT_INCOMPLETE)
+        }
+        RunEnd::Finished => Ok(()),
+    }
+}
+
+fn recover(run_dir: &Path) -> Result<()> {
+    let _lock = magpipe_pipeline::rundir::lock(run_dir)?;
+    if run_dir.join("manifest.json").is_file() {
+        println!("{}: the run is already finalised (manifest.json)", run_dir.display());
+        return Ok(());
+    }
+    let v = magpipe_pipeline::manifest::recover(run_dir).map_err(anyhow::Error::msg)?;
+    println!("{}: manifest written ({}): {}", run_dir.display(), v.status, v.path.display());
+    for problem in &v.problems {
+        eprintln!("problem: {problem}");
     }
     Ok(())
 }

@@ -9,8 +9,9 @@ use magpipe_pipeline::recorder::PartRecorder;
 use magpipe_pipeline::stage::{
     PassThrough, RunOptions, Source, StageError, StageStats, run_filter, run_sink, run_source,
 };
+use magpipe_pipeline::status::StageStatus;
 use magpipe_pipeline::transport::FrameSender;
-use magpipe_pipeline::transport::shm::{ShmFanOut, ShmOptions, ShmStreams, link_name};
+use magpipe_pipeline::transport::shm::{Resume, ShmSender, ShmStreams, link_name};
 use magpipe_schemas::{CorrectedFrame, FileMeta, RawFrame, TargetFrame, TruthFrame};
 use magpipe_twin::{Scenario, Twin};
 
@@ -25,6 +26,16 @@ pub const KINDS: &[KindSpec] = &[
         min_outputs: 1,
         required_params: &["scenario"],
         description: "the digital twin as a live source; params: scenario = \"FILE.toml\", optional seed, optional phases = [\"precal\", \"bench\", \"survey\"] (a subset)",
+    },
+    KindSpec {
+        name: "test-signal",
+        input_type: None,
+        output_types: &["raw_frame"],
+        min_inputs: 0,
+        max_inputs: 0,
+        min_outputs: 1,
+        required_params: &["frames"],
+        description: "synthetic raw frames for load and fault tests, at full speed or paced: frame `seq` holds values that are a known function of `seq` ([`magpipe::test_signal`]); params: frames = N, optional rate_hz (default: full speed)",
     },
     KindSpec {
         name: "replay",
@@ -106,6 +117,11 @@ impl magpipe_pipeline::stage::Sink for CalibrateSink {
         }
         Ok(())
     }
+    fn interrupted(&mut self) -> Result<(), StageError> {
+        tracing::warn!(stage = %self.stage, "the stream stopped before its end: no calibration is written from part of a session");
+        self.calibrator = None;
+        Ok(())
+    }
     fn finish(&mut self) -> Result<(), StageError> {
         let failed = |message: String| StageError::Failed { stage: self.stage.clone(), message };
         let Some(c) = self.calibrator.take() else { return Ok(()) };
@@ -152,95 +168,232 @@ impl Source for SimSource {
     }
 }
 
-/// A recorded stream replayed at full speed or at the recorded rate (`t_s`).
-struct ReplaySource {
-    frames: Vec<RawFrame>,
-    next: usize,
-    /// Start of a paced replay, and its speed relative to the recording.
+/// Frames whose every value is a known function of `seq`, as fast as the
+/// consumers take them or at `rate_hz`.
+struct TestSignalSource {
+    next: u64,
+    frames: u64,
     paced: Option<(std::time::Instant, f64)>,
+}
+
+impl Source for TestSignalSource {
+    type Out = RawFrame;
+    fn next_batch(&mut self, out: &mut Vec<RawFrame>) -> Result<bool, StageError> {
+        let batch = match self.paced {
+            None => 4096,
+            Some((start, rate_hz)) => {
+                let due = (start.elapsed().as_secs_f64() * rate_hz) as u64;
+                if due <= self.next {
+                    std::thread::sleep(std::time::Duration::from_secs_f64(1.0 / rate_hz));
+                }
+                due.saturating_sub(self.next).clamp(1, 4096)
+            }
+        };
+        let end = (self.next + batch).min(self.frames);
+        out.extend((self.next..end).map(magpipe::test_signal::frame));
+        self.next = end;
+        Ok(self.next < self.frames)
+    }
+}
+
+/// A recorded stream replayed at full speed or at the recorded rate (`t_s`),
+/// read a record batch at a time: memory does not grow with the file.
+struct ReplaySource {
+    /// Files still to read (one file, or a stream directory's parts).
+    files: std::collections::VecDeque<PathBuf>,
+    reader: Option<magpipe_schemas::io::parquet::ParquetFrames<RawFrame>>,
+    /// Frames read and not yet sent.
+    buf: Vec<RawFrame>,
+    pos: usize,
+    /// Start of a paced replay, its speed relative to the recording, and
+    /// the recording's first `t_s`.
+    paced: Option<(std::time::Instant, f64)>,
+    first_t_s: Option<f64>,
+    total: u64,
+    sent: u64,
     /// Last progress line, when stdout is a terminal.
     progress: Option<std::time::Instant>,
 }
 
 impl ReplaySource {
     fn open(path: &Path, rate: &str, speed: f64) -> Result<Self> {
-        let frames = if path.is_dir() {
+        let files: std::collections::VecDeque<PathBuf> = if path.is_dir() {
             let parts = magpipe_pipeline::recorder::existing_parts(path);
             if parts.is_empty() {
                 bail!("{}: no part-*.parquet files to replay", path.display());
             }
-            let mut all = Vec::new();
-            for p in parts {
-                all.extend(magpipe_schemas::io::parquet::read_parquet::<RawFrame>(&p)?.0);
-            }
-            all
+            parts.into()
         } else {
-            magpipe_schemas::io::read_frames::<RawFrame>(path)?
+            [path.to_path_buf()].into()
         };
         let paced = match rate {
             "full" => None,
-            "recorded" if speed > 0.0 && speed.is_finite() => Some((std::time::Instant::now(), speed)),
-            "recorded" => bail!("params.speed = {speed}: must be a positive factor"),
+            "recorded" if speed > 0.0 && speed.is_finite() && speed <= 1e6 => Some((std::time::Instant::now(), speed)),
+            "recorded" => bail!("params.speed = {speed}: must be a factor in (0, 1e6]"),
             other => bail!("params.rate = \"{other}\": use \"full\" or \"recorded\""),
         };
+        let mut total = 0;
+        let mut buf = Vec::new();
+        for f in &files {
+            match f.extension().and_then(|e| e.to_str()) {
+                // CSV has no footer to count from: a CSV replay is read whole.
+                Some("csv") => {
+                    buf = magpipe_schemas::io::csv::read_csv::<RawFrame>(f)?;
+                    total += buf.len() as u64;
+                }
+                _ => total += magpipe_schemas::io::parquet::ParquetFrames::<RawFrame>::open(f)?.total_rows,
+            }
+        }
+        let files = if buf.is_empty() { files } else { Default::default() };
         use std::io::IsTerminal;
         let progress = std::io::stdout().is_terminal().then(std::time::Instant::now);
-        Ok(Self { frames, next: 0, paced, progress })
+        Ok(Self { files, reader: None, buf, pos: 0, paced, first_t_s: None, total, sent: 0, progress })
+    }
+
+    /// Refills `buf` from the files; `false` when they are exhausted.
+    fn refill(&mut self) -> Result<bool, StageError> {
+        let failed =
+            |e: magpipe_schemas::SchemaError| StageError::Failed { stage: "replay".into(), message: e.to_string() };
+        self.buf.clear();
+        self.pos = 0;
+        loop {
+            if let Some(r) = self.reader.as_mut() {
+                if r.next_chunk(&mut self.buf).map_err(failed)? {
+                    return Ok(true);
+                }
+                self.reader = None;
+            }
+            let Some(next) = self.files.pop_front() else { return Ok(false) };
+            self.reader = Some(magpipe_schemas::io::parquet::ParquetFrames::open(&next).map_err(failed)?);
+        }
+    }
+
+    fn show_progress(&mut self) {
+        let Some(last) = self.progress.as_mut() else { return };
+        let done = self.sent == self.total;
+        if last.elapsed() > std::time::Duration::from_millis(250) || done {
+            *last = std::time::Instant::now();
+            let pct = 100.0 * self.sent as f64 / self.total.max(1) as f64;
+            let bar = "#".repeat((pct / 5.0) as usize);
+            print!("\rreplay [{bar:<20}] {}/{} frames ({pct:.0} %)", self.sent, self.total);
+            if done {
+                println!();
+            }
+            use std::io::Write;
+            let _ = std::io::stdout().flush();
+        }
     }
 }
 
 impl Source for ReplaySource {
     type Out = RawFrame;
     fn next_batch(&mut self, out: &mut Vec<RawFrame>) -> Result<bool, StageError> {
-        let end = (self.next + 256).min(self.frames.len());
-        let batch = &self.frames[self.next..end];
-        if let (Some((start, speed)), Some(first), Some(last)) = (self.paced, self.frames.first(), batch.last()) {
+        if self.pos == self.buf.len() && !self.refill()? {
+            return Ok(false);
+        }
+        let end = (self.pos + 256).min(self.buf.len());
+        let batch = &self.buf[self.pos..end];
+        let first = *self.first_t_s.get_or_insert(batch[0].t_s);
+        if let (Some((start, speed)), Some(last)) = (self.paced, batch.last()) {
             // Hold each batch until the recording's clock reaches its last frame.
-            let due = std::time::Duration::from_secs_f64(((last.t_s - first.t_s) / speed).max(0.0));
+            let due = std::time::Duration::from_secs_f64(((last.t_s - first) / speed).clamp(0.0, 1e9));
             if let Some(wait) = due.checked_sub(start.elapsed()) {
                 std::thread::sleep(wait);
             }
         }
         out.extend_from_slice(batch);
-        self.next = end;
-        if let Some(last) = self.progress.as_mut()
-            && (last.elapsed() > std::time::Duration::from_millis(250) || self.next == self.frames.len())
-        {
-            *last = std::time::Instant::now();
-            let pct = 100.0 * self.next as f64 / self.frames.len().max(1) as f64;
-            let bar = "#".repeat((pct / 5.0) as usize);
-            print!("\rreplay [{bar:<20}] {}/{} frames ({pct:.0} %)", self.next, self.frames.len());
-            if self.next == self.frames.len() {
-                println!();
-            }
-            use std::io::Write;
-            let _ = std::io::stdout().flush();
-        }
-        Ok(self.next < self.frames.len())
+        self.sent += batch.len() as u64;
+        self.pos = end;
+        self.show_progress();
+        Ok(true)
     }
 }
 
-/// A live instrument: CSV lines in the raw-frame column order over TCP or a
-/// serial device. A header line is accepted; a malformed line is counted and
-/// logged with its number and content, never dropped in silence.
+/// Longest line `acquire` accepts by default; longer ones are counted and skipped.
+const MAX_LINE_BYTES: usize = 64 * 1024;
+
+/// A live instrument: CSV lines in the raw-frame column order over TCP, UDP
+/// or a serial device. A header line is accepted. A line that is not UTF-8,
+/// does not parse, or is longer than `max_line_bytes` is counted and logged,
+/// never dropped in silence; a value that is not finite becomes a flagged
+/// missing sample. The stream's `seq` counts the frames received (0, 1, …);
+/// the instrument's own counter is checked: what it skipped is counted as
+/// frames lost before magpipe, a counter that starts again is counted as a
+/// reset.
 struct AcquireSource {
     input: std::io::BufReader<Box<dyn std::io::Read + Send>>,
     what: String,
+    /// Bytes of the line being read, across read timeouts.
+    line: Vec<u8>,
+    /// The current line is over the limit: skip to its end.
+    skipping: bool,
+    max_line_bytes: usize,
     line_no: u64,
-    malformed: u64,
-    line: String,
+    next_seq: u64,
+    instrument_last: Option<u64>,
+    counts: AcquireCounts,
+    /// A UDP stream ends when nothing arrives for this long.
+    idle_timeout: Option<std::time::Duration>,
+    last_data: std::time::Instant,
+    /// Lines logged one by one before the rest are only counted.
+    logged: u64,
 }
+
+#[derive(Debug, Default, Clone, Copy)]
+struct AcquireCounts {
+    malformed: u64,
+    not_utf8: u64,
+    overlong: u64,
+    nonfinite_values: u64,
+    instrument_missing: u64,
+    instrument_resets: u64,
+}
+
+/// Problem lines logged one by one; the rest are counted in the report.
+const LINES_LOGGED: u64 = 20;
 
 impl AcquireSource {
     fn open(spec: &magpipe_pipeline::config::StageSpec) -> Result<Self> {
         let param = |k: &str| spec.params.get(k).and_then(|v| v.as_str()).map(String::from);
+        let number = |k: &str| spec.params.get(k).and_then(|v| v.as_float().or(v.as_integer().map(|i| i as f64)));
         let poll = Some(std::time::Duration::from_millis(200));
+        let max_line_bytes = match number("max_line_bytes") {
+            None => MAX_LINE_BYTES,
+            Some(n) if (64.0..=16.0 * 1024.0 * 1024.0).contains(&n) => n as usize,
+            Some(n) => {
+                bail!("stage `{}`: params.max_line_bytes = {n} must be 64..=16777216 bytes", spec.name.get_ref())
+            }
+        };
+        let mut idle_timeout = None;
         let (input, what): (Box<dyn std::io::Read + Send>, String) = if let Some(addr) = param("listen") {
             let listener = std::net::TcpListener::bind(&addr).with_context(|| format!("listen on {addr}"))?;
+            listener.set_nonblocking(true)?;
             tracing::info!(%addr, "waiting for the instrument to connect");
-            let (sock, peer) = listener.accept().with_context(|| format!("accept on {addr}"))?;
-            sock.set_read_timeout(poll)?;
-            (Box::new(sock), format!("tcp {peer}"))
+            // Polled, so that SIGTERM ends a stage still waiting for its instrument.
+            let sock = loop {
+                match listener.accept() {
+                    Ok((sock, _)) => break Some(sock),
+                    Err(e) if e.kind() == std::io::ErrorKind::WouldBlock => {
+                        if magpipe_pipeline::shutdown::requested() {
+                            break None;
+                        }
+                        std::thread::sleep(std::time::Duration::from_millis(20));
+                    }
+                    Err(e) => return Err(e).with_context(|| format!("accept on {addr}")),
+                }
+            };
+            match sock {
+                Some(sock) => {
+                    sock.set_nonblocking(false)?;
+                    sock.set_read_timeout(poll)?;
+                    let peer = sock.peer_addr().map(|a| a.to_string()).unwrap_or_default();
+                    (Box::new(sock), format!("tcp {peer}"))
+                }
+                None => {
+                    tracing::warn!(%addr, "stopped before the instrument connected");
+                    (Box::new(std::io::empty()), format!("tcp {addr}"))
+                }
+            }
         } else if let Some(addr) = param("connect") {
             let sock = std::net::TcpStream::connect(&addr).with_context(|| format!("connect to {addr}"))?;
             sock.set_read_timeout(poll)?;
@@ -248,6 +401,12 @@ impl AcquireSource {
         } else if let Some(addr) = param("udp") {
             let socket = std::net::UdpSocket::bind(&addr).with_context(|| format!("bind udp {addr}"))?;
             socket.set_read_timeout(poll)?;
+            grow_receive_buffer(&socket);
+            idle_timeout = Some(std::time::Duration::from_secs_f64(match number("idle_timeout_s") {
+                None => 10.0,
+                Some(s) if (0.1..=86_400.0).contains(&s) => s,
+                Some(s) => bail!("stage `{}`: params.idle_timeout_s = {s} must be 0.1..=86400 s", spec.name.get_ref()),
+            }));
             (Box::new(UdpLines { socket, buf: Vec::new(), pos: 0, ended: false }), format!("udp {addr}"))
         } else if let Some(dev) = param("device") {
             let f = std::fs::File::open(&dev).with_context(|| format!("open {dev}"))?;
@@ -258,53 +417,218 @@ impl AcquireSource {
         Ok(Self {
             input: std::io::BufReader::with_capacity(1 << 16, input),
             what,
+            line: Vec::new(),
+            skipping: false,
+            max_line_bytes,
             line_no: 0,
-            malformed: 0,
-            line: String::new(),
+            next_seq: 0,
+            instrument_last: None,
+            counts: AcquireCounts::default(),
+            idle_timeout,
+            last_data: std::time::Instant::now(),
+            logged: 0,
         })
+    }
+
+    /// Reads up to the end of a line into `self.line`, at most
+    /// `max_line_bytes` kept. `Ok(None)`: no complete line yet (timeout).
+    fn read_line(&mut self) -> std::io::Result<Option<LineEnd>> {
+        loop {
+            let available = match std::io::BufRead::fill_buf(&mut self.input) {
+                Ok(b) => b,
+                Err(e) if matches!(e.kind(), std::io::ErrorKind::WouldBlock | std::io::ErrorKind::TimedOut) => {
+                    return Ok(None);
+                }
+                Err(e) if e.kind() == std::io::ErrorKind::Interrupted => return Ok(None),
+                Err(e) => return Err(e),
+            };
+            if available.is_empty() {
+                return Ok(Some(LineEnd::Eof));
+            }
+            let (chunk, found) = match available.iter().position(|&b| b == b'\n') {
+                Some(i) => (&available[..i], Some(i + 1)),
+                None => (available, None),
+            };
+            if !self.skipping {
+                let room = self.max_line_bytes.saturating_sub(self.line.len());
+                if chunk.len() > room {
+                    self.skipping = true;
+                    self.line.clear();
+                } else {
+                    self.line.extend_from_slice(chunk);
+                }
+            }
+            let used = found.unwrap_or(available.len());
+            std::io::BufRead::consume(&mut self.input, used);
+            if found.is_some() {
+                return Ok(Some(if std::mem::take(&mut self.skipping) { LineEnd::TooLong } else { LineEnd::Line }));
+            }
+        }
+    }
+
+    fn log_line(&mut self, what: &str, content: &str) {
+        if self.logged < LINES_LOGGED {
+            self.logged += 1;
+            let content: String = content.chars().take(200).collect();
+            tracing::warn!(source = %self.what, line = self.line_no, %content, "{what}");
+        }
+    }
+
+    /// A parsed frame with the stream's `seq`; the instrument's counter checked.
+    fn accept(&mut self, mut f: RawFrame) -> RawFrame {
+        let counter = f.seq;
+        match self.instrument_last {
+            Some(last) if counter <= last => {
+                self.counts.instrument_resets += 1;
+                self.log_line(
+                    "the instrument's counter went back (a reset); the stream's seq goes on",
+                    &counter.to_string(),
+                );
+            }
+            Some(last) if counter > last + 1 => self.counts.instrument_missing += counter - last - 1,
+            _ => {}
+        }
+        self.instrument_last = Some(counter);
+        // A value that is not finite is a missing sample, flagged.
+        for k in 0..magpipe_schemas::frame::N_SENSORS {
+            if f.b_nt[k].iter().any(|v| v.is_infinite()) {
+                self.counts.nonfinite_values += 1;
+                f.b_nt[k] = [f64::NAN; 3];
+                f.flags |= magpipe_schemas::frame::flags::dropout(k);
+            }
+        }
+        if f.scalar_nt.is_infinite() {
+            self.counts.nonfinite_values += 1;
+            f.scalar_nt = f64::NAN;
+            f.flags |= magpipe_schemas::frame::flags::SCALAR_DROPOUT;
+        }
+        if f.azimuth_deg.is_infinite() {
+            self.counts.nonfinite_values += 1;
+            f.azimuth_deg = f64::NAN;
+        }
+        f.seq = self.next_seq;
+        self.next_seq += 1;
+        f
+    }
+}
+
+enum LineEnd {
+    Line,
+    TooLong,
+    Eof,
+}
+
+/// A larger socket buffer rides out bursts (the kernel drops what does not fit).
+fn grow_receive_buffer(socket: &std::net::UdpSocket) {
+    use std::os::fd::AsRawFd;
+    let bytes: libc::c_int = 16 << 20;
+    for opt in [libc::SO_RCVBUFFORCE, libc::SO_RCVBUF] {
+        // SAFETY: setsockopt(2) on our own socket with a pointer to a live c_int.
+        let r = unsafe {
+            libc::setsockopt(
+                socket.as_raw_fd(),
+                libc::SOL_SOCKET,
+                opt,
+                (&bytes as *const libc::c_int).cast(),
+                std::mem::size_of::<libc::c_int>() as libc::socklen_t,
+            )
+        };
+        if r == 0 {
+            return;
+        }
     }
 }
 
 impl Source for AcquireSource {
     type Out = RawFrame;
     fn next_batch(&mut self, out: &mut Vec<RawFrame>) -> Result<bool, StageError> {
-        use std::io::BufRead;
         let header = magpipe_schemas::io::csv::header_line::<RawFrame>();
         loop {
-            let n = match self.input.read_line(&mut self.line) {
-                Ok(n) => n,
-                // A read timeout lets the stage see a shutdown request; a partial line stays in `line`.
-                Err(e) if matches!(e.kind(), std::io::ErrorKind::WouldBlock | std::io::ErrorKind::TimedOut) => {
+            if magpipe_pipeline::shutdown::requested() {
+                return Ok(false);
+            }
+            let end = match self.read_line() {
+                Ok(Some(end)) => end,
+                Ok(None) => {
+                    if let Some(t) = self.idle_timeout
+                        && self.line_no > 0
+                        && self.last_data.elapsed() > t
+                    {
+                        tracing::warn!(source = %self.what, idle_s = t.as_secs_f64(), "nothing received for the idle timeout: ending the stream (was END lost?)");
+                        return Ok(false);
+                    }
                     return Ok(true);
                 }
                 Err(e) => {
                     return Err(StageError::Failed { stage: "acquire".into(), message: format!("{}: {e}", self.what) });
                 }
             };
-            if n == 0 && self.line.is_empty() {
-                if self.malformed > 0 {
-                    tracing::warn!(source = %self.what, malformed = self.malformed, lines = self.line_no, "input ended; malformed lines were skipped");
+            self.last_data = std::time::Instant::now();
+            match end {
+                LineEnd::Eof if self.line.is_empty() => return Ok(false),
+                LineEnd::Eof | LineEnd::Line => {}
+                LineEnd::TooLong => {
+                    self.line_no += 1;
+                    self.counts.overlong += 1;
+                    let limit = self.max_line_bytes;
+                    self.log_line("line longer than max_line_bytes skipped", &format!("(over {limit} bytes)"));
+                    continue;
                 }
-                return Ok(false);
             }
             self.line_no += 1;
-            let text = self.line.trim().to_string();
-            self.line.clear();
-            if text.is_empty() || text == header {
-                continue;
-            }
-            match magpipe_schemas::io::csv::parse_line::<RawFrame>(&text) {
-                Ok(f) => out.push(f),
-                Err(why) => {
-                    self.malformed += 1;
-                    tracing::warn!(source = %self.what, line = self.line_no, content = %text, %why, "malformed line skipped");
+            let bytes = std::mem::take(&mut self.line);
+            match std::str::from_utf8(&bytes) {
+                Err(_) => {
+                    self.counts.not_utf8 += 1;
+                    self.counts.malformed += 1;
+                    self.log_line("malformed line skipped (not UTF-8)", &String::from_utf8_lossy(&bytes));
+                }
+                Ok(text) => {
+                    let text = text.trim();
+                    if !text.is_empty() && text != header {
+                        match magpipe_schemas::io::csv::parse_line::<RawFrame>(text) {
+                            Ok(f) if f.t_s.is_finite() && f.moment_am2.is_finite() => {
+                                let f = self.accept(f);
+                                out.push(f);
+                            }
+                            Ok(_) => {
+                                self.counts.malformed += 1;
+                                let text = text.to_string();
+                                self.log_line("malformed line skipped (t_s or moment_am2 not finite)", &text);
+                            }
+                            Err(why) => {
+                                self.counts.malformed += 1;
+                                let text = format!("{text} ({why})");
+                                self.log_line("malformed line skipped", &text);
+                            }
+                        }
+                    }
                 }
             }
+            if matches!(end, LineEnd::Eof) {
+                return Ok(false);
+            }
             // Hand over what has arrived rather than wait for a full batch.
-            if out.len() >= 256 || self.input.buffer().is_empty() {
+            if out.len() >= 256 || (!out.is_empty() && self.input.buffer().is_empty()) {
                 return Ok(true);
             }
         }
+    }
+
+    fn counters(&self) -> Vec<(&'static str, u64)> {
+        let c = self.counts;
+        if c.malformed + c.overlong + c.nonfinite_values + c.instrument_missing + c.instrument_resets > 0 {
+            tracing::warn!(source = %self.what, lines = self.line_no, malformed = c.malformed, not_utf8 = c.not_utf8, overlong = c.overlong, nonfinite_values = c.nonfinite_values, instrument_missing = c.instrument_missing, instrument_resets = c.instrument_resets, "input ended; these were counted");
+        }
+        vec![
+            ("lines", self.line_no),
+            ("malformed_lines", c.malformed),
+            ("not_utf8_lines", c.not_utf8),
+            ("overlong_lines", c.overlong),
+            ("nonfinite_values", c.nonfinite_values),
+            (magpipe_pipeline::manifest::LOST_AT_SOURCE, c.instrument_missing),
+            ("instrument_resets", c.instrument_resets),
+        ]
     }
 }
 
@@ -323,9 +647,15 @@ impl std::io::Read for UdpLines {
                 return Ok(0);
             }
             self.buf.resize(65_536, 0);
-            let n = self.socket.recv(&mut self.buf)?;
-            self.buf.truncate(n);
             self.pos = 0;
+            match self.socket.recv(&mut self.buf) {
+                Ok(n) => self.buf.truncate(n),
+                Err(e) => {
+                    // Nothing arrived (a read timeout): no bytes are pending.
+                    self.buf.clear();
+                    return Err(e);
+                }
+            }
             if self.buf.trim_ascii() == b"END" {
                 self.ended = true;
                 self.buf.clear();
@@ -344,7 +674,7 @@ impl std::io::Read for UdpLines {
 }
 
 fn log_stats(name: &str, s: &StageStats) {
-    tracing::info!(
+    tracing::debug!(
         stage = name,
         frames_in = s.frames_in,
         frames_out = s.frames_out,
@@ -360,7 +690,8 @@ fn log_stats(name: &str, s: &StageStats) {
     );
 }
 
-/// One stage process.
+/// One stage process: runs the stage and leaves its report for the
+/// launcher ([`magpipe_pipeline::status`]), whatever the outcome.
 pub fn stage_main(
     pipeline: &Path,
     stage: Option<&str>,
@@ -369,8 +700,33 @@ pub fn stage_main(
     run_dir: &Path,
 ) -> Result<()> {
     magpipe_pipeline::shutdown::install();
+    let name = match (stage, record) {
+        (Some(s), _) => s.to_string(),
+        (None, Some(r)) => recorder_name(r),
+        (None, None) => bail!("give --stage NAME or --record STREAM"),
+    };
+    let result = run_stage(pipeline, stage, record, run_id, run_dir);
+    let status = match &result {
+        Ok(r) => StageStatus::from_stats(&name, &r.stats, r.has_input, r.input_lossy),
+        Err(e) => StageStatus::failed(&name, &format_args!("{e:#}")),
+    };
+    if let Err(e) = status.write(run_dir) {
+        tracing::error!(stage = %name, "cannot write the stage report: {e}");
+    }
+    log_stats(&name, &result?.stats);
+    Ok(())
+}
+
+/// What a stage process did.
+struct Ran {
+    stats: StageStats,
+    has_input: bool,
+    input_lossy: bool,
+}
+
+fn run_stage(pipeline: &Path, stage: Option<&str>, record: Option<&str>, run_id: &str, run_dir: &Path) -> Result<Ran> {
     let p = Pipeline::load(pipeline, KINDS)?;
-    let shm = ShmStreams::for_stage(ShmOptions::new(run_id))?;
+    let shm = ShmStreams::for_stage(p.file.shm_options(run_id))?;
     if let Some(stream) = record {
         return match p.streams.get(stream).map(|(_, t)| t.as_str()) {
             Some("raw_frame") => record_stream::<RawFrame>(&p, &shm, stream, run_id, run_dir),
@@ -389,7 +745,7 @@ pub fn stage_main(
     // Output endpoints are typed by the stream: raw frames for every
     // built-in kind but `correct` and `locate`.
     let raw_out = !matches!(spec.kind.get_ref().as_str(), "correct" | "locate");
-    let mut outs: Vec<ShmFanOut<RawFrame>> = if raw_out { fan_outs(&p, &shm, &spec.outputs)? } else { Vec::new() };
+    let mut outs: Vec<ShmSender<RawFrame>> = if raw_out { fan_outs(&p, &shm, &spec.outputs)? } else { Vec::new() };
     let mut out_refs: Vec<&mut dyn FrameSender<RawFrame>> =
         outs.iter_mut().map(|o| o as &mut dyn FrameSender<RawFrame>).collect();
     let stats = match spec.kind.get_ref().as_str() {
@@ -419,6 +775,21 @@ pub fn stage_main(
             let mut src = SimSource::start(Twin::new(loaded)?);
             run_source(&opts, &mut src, &mut out_refs)?
         }
+        "test-signal" => {
+            let frames = spec
+                .params
+                .get("frames")
+                .and_then(|v| v.as_integer())
+                .filter(|n| *n >= 0)
+                .with_context(|| format!("stage `{name}`: params.frames must be a whole number of frames"))?
+                as u64;
+            let paced = spec
+                .params
+                .get("rate_hz")
+                .and_then(|v| v.as_float().or(v.as_integer().map(|i| i as f64)))
+                .map(|r| (std::time::Instant::now(), r));
+            run_source(&opts, &mut TestSignalSource { next: 0, frames, paced }, &mut out_refs)?
+        }
         "replay" => {
             let file = p.path_param(spec, "file").context("params.file must be a file or directory name")?;
             let rate = spec.params.get("rate").and_then(|v| v.as_str()).unwrap_or("full");
@@ -428,6 +799,11 @@ pub fn stage_main(
             run_source(&opts, &mut src, &mut out_refs)?
         }
         "acquire" => {
+            if magpipe_pipeline::status::restart_number() > 0 {
+                // Its frames since the crash are gone, and a new count would
+                // reuse the numbers of frames already delivered.
+                bail!("stage `{name}`: a live source cannot continue its stream after a crash; start a new run");
+            }
             let mut src = AcquireSource::open(spec)?;
             run_source(&opts, &mut src, &mut out_refs)?
         }
@@ -461,7 +837,12 @@ pub fn stage_main(
                 out,
                 source: format!("magpipe run {} (stage {name})", pipeline.display()),
             };
-            let mut rx = shm.receiver::<RawFrame>(&link_name(spec.inputs[0].get_ref(), name))?;
+            // It accumulates over the whole stream: a restart needs all of it.
+            let mut rx = shm.receiver_resuming::<RawFrame>(
+                &link_name(spec.inputs[0].get_ref(), name),
+                Resume::FromStreamStart,
+                opts.input_lossy,
+            )?;
             run_sink(&opts, &mut sink, &mut rx)?
         }
         "correct" => {
@@ -493,7 +874,7 @@ pub fn stage_main(
                 log_path: run_dir.join(format!("{name}.calibrations.json")),
                 applied: Vec::new(),
             };
-            let mut outs: Vec<ShmFanOut<CorrectedFrame>> = fan_outs(&p, &shm, &spec.outputs)?;
+            let mut outs: Vec<ShmSender<CorrectedFrame>> = fan_outs(&p, &shm, &spec.outputs)?;
             let mut refs: Vec<&mut dyn FrameSender<CorrectedFrame>> =
                 outs.iter_mut().map(|o| o as &mut dyn FrameSender<CorrectedFrame>).collect();
             let mut rx = shm.receiver::<RawFrame>(&link_name(spec.inputs[0].get_ref(), name))?;
@@ -507,7 +888,7 @@ pub fn stage_main(
                         format!("stage `{name}`: params.threshold_nt_per_m must be a positive number")
                     })?;
             }
-            let mut outs: Vec<ShmFanOut<TargetFrame>> = fan_outs(&p, &shm, &spec.outputs)?;
+            let mut outs: Vec<ShmSender<TargetFrame>> = fan_outs(&p, &shm, &spec.outputs)?;
             let mut refs: Vec<&mut dyn FrameSender<TargetFrame>> =
                 outs.iter_mut().map(|o| o as &mut dyn FrameSender<TargetFrame>).collect();
             let mut rx = shm.receiver::<CorrectedFrame>(&link_name(spec.inputs[0].get_ref(), name))?;
@@ -515,12 +896,11 @@ pub fn stage_main(
         }
         k => bail!("stage kind `{k}` is not built into this magpipe"),
     };
-    log_stats(name, &stats);
-    Ok(())
+    Ok(Ran { stats, has_input: !spec.inputs.is_empty(), input_lossy: opts.input_lossy })
 }
 
 /// The shared-memory producers of `outputs`, one fan-out per stream.
-fn fan_outs<T>(p: &Pipeline, shm: &ShmStreams, outputs: &[toml::Spanned<String>]) -> Result<Vec<ShmFanOut<T>>>
+fn fan_outs<T>(p: &Pipeline, shm: &ShmStreams, outputs: &[toml::Spanned<String>]) -> Result<Vec<ShmSender<T>>>
 where
     T: std::fmt::Debug + iceoryx2::prelude::ZeroCopySend + Copy + magpipe_pipeline::transport::HasSeq + 'static,
 {
@@ -533,22 +913,30 @@ where
         .collect()
 }
 
-/// The recorder process of one stream.
-fn record_stream<R>(p: &Pipeline, shm: &ShmStreams, stream: &str, run_id: &str, run_dir: &Path) -> Result<()>
+/// The recorder process of one stream: a restart continues after its last
+/// complete part and needs exactly what follows.
+fn record_stream<R>(p: &Pipeline, shm: &ShmStreams, stream: &str, run_id: &str, run_dir: &Path) -> Result<Ran>
 where
     R: magpipe_schemas::Record + std::fmt::Debug + iceoryx2::prelude::ZeroCopySend,
 {
     let name = recorder_name(stream);
     let meta =
         FileMeta::new("unknown").with("stream", stream).with("pipeline", &p.file.pipeline.name).with("run_id", run_id);
-    let part_time = std::time::Duration::from_secs_f64(p.file.pipeline.part_seconds);
-    let mut rec =
-        PartRecorder::<R>::new(&name, &run_dir.join(stream), meta, *p.file.pipeline.part_rows.get_ref(), part_time)?;
-    let mut rx = shm.receiver::<R>(&link_name(stream, &name))?;
-    let opts = RunOptions { resume_after: rec.last_seq, ..RunOptions::new(&name) };
+    let part_time = std::time::Duration::from_secs_f64(*p.file.pipeline.part_seconds.get_ref());
+    let resuming = magpipe_pipeline::status::restart_number() > 0;
+    let mut rec = PartRecorder::<R>::new(
+        &name,
+        &run_dir.join(stream),
+        meta,
+        *p.file.pipeline.part_rows.get_ref(),
+        part_time,
+        resuming,
+    )?;
+    let lossy = p.file.is_lossy(stream);
+    let mut rx = shm.receiver_resuming::<R>(&link_name(stream, &name), rec.resume(), lossy)?;
+    let opts = RunOptions { input_lossy: lossy, ..RunOptions::new(&name) };
     let stats = run_sink(&opts, &mut rec, &mut rx)?;
-    log_stats(&name, &stats);
-    Ok(())
+    Ok(Ran { stats, has_input: true, input_lossy: lossy })
 }
 
 /// The calibration file of a `correct` stage, watched for a new version.
@@ -663,54 +1051,64 @@ impl magpipe_pipeline::stage::Filter for LocateFilter {
     }
 }
 
-/// Writes `RUN/manifest.json`: the pipeline, versions, input hashes, row
-/// counts per recorded stream, and how each process ended.
-pub fn write_manifest(p: &Pipeline, report: &magpipe_pipeline::launcher::RunReport) -> Result<PathBuf> {
-    let mut streams = serde_json::Map::new();
-    for r in &p.file.pipeline.record {
-        let parts = magpipe_pipeline::recorder::existing_parts(&report.run_dir.join(r.get_ref()));
-        let mut rows = 0;
-        for part in &parts {
-            rows += magpipe_schemas::io::parquet::row_count(part)?;
-        }
-        streams.insert(
-            r.get_ref().clone(),
-            serde_json::json!({ "rows": rows, "parts": parts.len(), "schema": p.streams[r.get_ref()].1 }),
-        );
-    }
-    let mut inputs = serde_json::Map::new();
-    inputs.insert("pipeline".into(), magpipe_schemas::provenance::sha256_file(&p.path)?.into());
+/// Checks the numeric and named parameters of every built-in stage before
+/// anything starts: finite, in range, in the stated unit.
+pub fn check_params(p: &Pipeline) -> Result<()> {
     for s in &p.file.stages {
-        if let Some(path) = p.path_param(s, "scenario") {
-            inputs.insert(
-                format!("{}.scenario", s.name.get_ref()),
-                magpipe_schemas::provenance::sha256_file(&path)?.into(),
-            );
+        let name = s.name.get_ref();
+        let bad = |key: &str, v: &toml::Value, want: &str| {
+            anyhow::anyhow!("{}: stage `{name}`: params.{key} = {v} {want}", p.path.display())
+        };
+        let number = |key: &str, lo: f64, hi: f64, want: &str| -> Result<()> {
+            let Some(v) = s.params.get(key) else { return Ok(()) };
+            match v.as_float().or(v.as_integer().map(|i| i as f64)) {
+                Some(x) if x.is_finite() && x >= lo && x <= hi => Ok(()),
+                _ => Err(bad(key, v, want)),
+            }
+        };
+        let one_of = |key: &str, allowed: &[&str]| -> Result<()> {
+            let Some(v) = s.params.get(key) else { return Ok(()) };
+            match v.as_str() {
+                Some(x) if allowed.contains(&x) => Ok(()),
+                _ => Err(bad(key, v, &format!("must be one of {}", allowed.join(", ")))),
+            }
+        };
+        match s.kind.get_ref().as_str() {
+            "simulate" => number("seed", 0.0, 9.0e15, "must be a whole number ≥ 0")?,
+            "test-signal" => {
+                number("frames", 0.0, 9.0e15, "must be a whole number of frames")?;
+                number("rate_hz", 1e-3, 1e7, "must be a frame rate in Hz, 1e-3..=1e7")?;
+            }
+            "replay" => {
+                one_of("rate", &["full", "recorded"])?;
+                number("speed", 1e-6, 1e6, "must be a factor on the recorded rate in [1e-6, 1e6]")?;
+            }
+            "acquire" => {
+                let given =
+                    ["listen", "connect", "udp", "device"].iter().filter(|k| s.params.contains_key(**k)).count();
+                if given != 1 {
+                    bail!(
+                        "{}: stage `{name}`: give exactly one of params.listen, connect, udp or device",
+                        p.path.display()
+                    );
+                }
+                number("max_line_bytes", 64.0, 16.0 * 1024.0 * 1024.0, "must be 64..=16777216 bytes")?;
+                number("idle_timeout_s", 0.1, 86_400.0, "must be 0.1..=86400 s")?;
+            }
+            "locate" => {
+                number("threshold_nt_per_m", 1e-6, 1e6, "must be a positive NSS threshold in nT/m, at most 1e6")?
+            }
+            "calibrate" => {
+                if let Some(v) = s.params.get("reference")
+                    && v.as_str() != Some("scalar")
+                {
+                    number("reference", 1.0, 1e7, "must be \"scalar\" or a field magnitude in nT (1..=1e7)")?;
+                }
+                one_of("variant", &["3", "6", "9", "12", "6+sweep"])?;
+            }
+            "correct" => one_of("level", &["full", "precal", "passport"])?,
+            _ => {}
         }
     }
-    // Which calibration applied to which seq range, per `correct` stage.
-    let mut calibrations = serde_json::Map::new();
-    for st in p.file.stages.iter().filter(|s| s.kind.get_ref() == "correct") {
-        let log = report.run_dir.join(format!("{}.calibrations.json", st.name.get_ref()));
-        if let Ok(text) = std::fs::read_to_string(&log)
-            && let Ok(v) = serde_json::from_str::<serde_json::Value>(&text)
-        {
-            calibrations.insert(st.name.get_ref().clone(), v);
-        }
-    }
-    let manifest = serde_json::json!({
-        "calibrations": calibrations,
-        "pipeline": p.file.pipeline.name,
-        "pipeline_file": p.path.display().to_string(),
-        "software_version": magpipe_schemas::columns::SOFTWARE_VERSION,
-        "run_id": report.run_id,
-        "created_utc": magpipe_schemas::provenance::utc_now_rfc3339(),
-        "elapsed_s": report.elapsed.as_secs_f64(),
-        "inputs_sha256": inputs,
-        "streams": streams,
-        "processes": report.exits.iter().map(|(n, s)| serde_json::json!({ "name": n, "exit": s })).collect::<Vec<_>>(),
-    });
-    let path = report.run_dir.join("manifest.json");
-    std::fs::write(&path, serde_json::to_string_pretty(&manifest)?).with_context(|| path.display().to_string())?;
-    Ok(path)
+    Ok(())
 }

@@ -151,13 +151,16 @@ fn sigint_stops_the_run_cleanly_with_every_recording_readable() {
     unsafe { libc::kill(child.id() as libc::pid_t, libc::SIGINT) };
     let started = std::time::Instant::now();
     let status = child.wait().unwrap();
-    assert!(status.success(), "{status:?}");
+    assert_eq!(status.code(), Some(130), "an interrupted run says so: {status:?}");
     assert!(started.elapsed() < std::time::Duration::from_secs(10), "shutdown took {:?}", started.elapsed());
     let (raw, p3) = (recorded(&out.join("raw")), recorded(&out.join("p3")));
     assert!(!raw.is_empty() && raw.len() < 66_000, "{} frames", raw.len());
     assert_eq!(raw.len(), p3.len(), "what the source sent, every stage delivered");
     assert!(p3.iter().enumerate().all(|(i, f)| f.seq == i as u64));
-    assert!(out.join("manifest.json").is_file());
+    let manifest: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("manifest.json")).unwrap()).unwrap();
+    assert_eq!(manifest["status"], "interrupted");
+    assert_eq!(manifest["streams"]["p3"]["rows"], p3.len());
 }
 
 /// The pid of the process started with `flag NAME` (`--stage p2`,
@@ -212,7 +215,7 @@ fn kill_and_check(flag: &str, victim: &str) {
         s
     };
     let status = run.wait().unwrap();
-    assert!(status.success(), "{stderr}");
+    assert_eq!(status.code(), Some(130), "stopped by SIGINT: {stderr}");
     assert!(stderr.contains("killed by signal 9") || stderr.contains("signal 9"), "the crash is reported: {stderr}");
     let (raw, p3) = (recorded(&out.join("raw")), recorded(&out.join("p3")));
     // At 100× the recorded 100 Hz, frames were in flight when p2 died.

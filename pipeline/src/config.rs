@@ -52,24 +52,36 @@ pub struct PipelineHeader {
     /// Every other stream is lossless.
     #[serde(default)]
     pub lossy: Vec<Spanned<String>>,
-    /// Rows per Parquet part file of a recorded stream, at most
-    /// [`REPLAY_FRAMES`](crate::transport::shm::REPLAY_FRAMES): a killed
-    /// recorder loses its open part, which its producer then replays.
+    /// Rows per Parquet part file of a recorded stream. A killed recorder
+    /// loses its open part, which its producer then replays: a part and
+    /// what is in flight must fit in `replay_frames`.
     #[serde(default = "default_part_rows")]
     pub part_rows: Spanned<u64>,
     /// A part is also closed after this many seconds, so a slow stream
-    /// becomes readable too.
+    /// becomes readable too (0.1 s to one day).
     #[serde(default = "default_part_seconds")]
-    pub part_seconds: f64,
+    pub part_seconds: Spanned<f64>,
+    /// Frames every stream keeps for a restarted consumer (memory: this
+    /// many frames per stream: 144 B each for raw frames, 208 B for
+    /// corrected frames).
+    #[serde(default = "default_replay_frames")]
+    pub replay_frames: Spanned<u64>,
 }
 
 fn default_part_rows() -> Spanned<u64> {
-    Spanned::new(0..0, crate::transport::shm::REPLAY_FRAMES)
+    Spanned::new(0..0, 65_536)
 }
 
-fn default_part_seconds() -> f64 {
-    60.0
+fn default_part_seconds() -> Spanned<f64> {
+    Spanned::new(0..0, 60.0)
 }
+
+fn default_replay_frames() -> Spanned<u64> {
+    Spanned::new(0..0, crate::transport::shm::REPLAY_FRAMES as u64)
+}
+
+/// Largest `replay_frames`: 2²⁴ corrected frames are 3.5 GB per stream.
+pub const MAX_REPLAY_FRAMES: u64 = 1 << 24;
 
 #[derive(Debug, Clone, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -260,24 +272,50 @@ impl Pipeline {
                 }
             }
         }
-        let part_rows = &file.pipeline.part_rows;
-        if *part_rows.get_ref() == 0 || *part_rows.get_ref() > crate::transport::shm::REPLAY_FRAMES {
+        let h = &file.pipeline;
+        let replay = *h.replay_frames.get_ref();
+        if !(1024..=MAX_REPLAY_FRAMES).contains(&replay) {
             return Err(bad(
-                part_rows.span(),
+                h.replay_frames.span(),
                 format!(
-                    "part_rows = {} must be 1..={}: a killed recorder loses its open part, and its producer can replay only that many frames",
-                    part_rows.get_ref(),
-                    crate::transport::shm::REPLAY_FRAMES
+                    "replay_frames = {replay} must be 1024..={MAX_REPLAY_FRAMES} frames (memory: that many frames per stream)"
                 ),
             ));
         }
-        if file.pipeline.part_seconds.is_nan() || file.pipeline.part_seconds <= 0.0 {
-            return Err(bad(0..0, "part_seconds must be positive".into()));
+        let in_flight = crate::transport::shm::ShmOptions::new("check").in_flight_frames() as u64;
+        let part_rows = *h.part_rows.get_ref();
+        if part_rows == 0 || part_rows + in_flight > replay {
+            return Err(bad(
+                h.part_rows.span(),
+                format!(
+                    "part_rows = {part_rows} must be 1..={}: a killed recorder loses its open part and what was in flight ({in_flight} frames), and its producer can replay only replay_frames = {replay}",
+                    replay.saturating_sub(in_flight)
+                ),
+            ));
         }
-        for (what, list) in [("record", &file.pipeline.record), ("lossy", &file.pipeline.lossy)] {
+        let secs = *h.part_seconds.get_ref();
+        if !(0.1..=86_400.0).contains(&secs) {
+            return Err(bad(h.part_seconds.span(), format!("part_seconds = {secs} must be 0.1..=86400 s")));
+        }
+        for (what, list) in [("record", &h.record), ("lossy", &h.lossy)] {
             if let Some(r) = list.iter().find(|r| !streams.contains_key(r.get_ref())) {
                 return Err(bad(r.span(), format!("{what}: no stage produces the stream `{}`", r.get_ref())));
             }
+            if let Some((i, r)) =
+                list.iter().enumerate().find(|(i, r)| list[..*i].iter().any(|o| o.get_ref() == r.get_ref()))
+            {
+                let _ = i;
+                return Err(bad(r.span(), format!("{what}: the stream `{}` is listed twice", r.get_ref())));
+            }
+        }
+        if let Some(r) = h.record.iter().find(|r| h.lossy.iter().any(|l| l.get_ref() == r.get_ref())) {
+            return Err(bad(
+                r.span(),
+                format!(
+                    "record: the stream `{}` is lossy; its recording would have gaps. Record the stream it is made from",
+                    r.get_ref()
+                ),
+            ));
         }
         let p = Self { path: path.to_path_buf(), file, streams };
         if let Some(i) = p.find_cycle() {
@@ -335,6 +373,14 @@ pub fn recorder_name(stream: &str) -> String {
 }
 
 impl PipelineFile {
+    /// The shared-memory settings of this pipeline's stage processes.
+    pub fn shm_options(&self, run_id: &str) -> crate::transport::shm::ShmOptions {
+        crate::transport::shm::ShmOptions {
+            replay_frames: *self.pipeline.replay_frames.get_ref() as usize,
+            ..crate::transport::shm::ShmOptions::new(run_id)
+        }
+    }
+
     /// Reads a pipeline file without checking stage kinds: for a stage
     /// process, started by a launcher that has checked the whole file.
     pub fn load_unchecked(path: &Path) -> Result<Self, ConfigError> {
@@ -481,5 +527,25 @@ outputs = ["b"]
 
         let (line, m) = err(&GOOD.replace("name = \"b\"", "nme = \"b\""));
         assert!(line >= 17 && m.contains("nme"), "{line}: {m}");
+    }
+
+    #[test]
+    fn a_part_must_fit_in_the_replay_buffer_with_what_is_in_flight() {
+        let with =
+            |extra: &str| GOOD.replace("record = [\"raw\", \"b\"]", &format!("record = [\"raw\", \"b\"]\n{extra}"));
+        // 19 batches of 256 frames can be in flight behind a recorder's open part.
+        let (line, m) = err(&with("replay_frames = 20000\npart_rows = 15137"));
+        assert_eq!(line, 5, "{m}");
+        assert!(m.contains("part_rows = 15137 must be 1..=15136"), "{m}");
+        assert!(Pipeline::parse(Path::new("p.toml"), &with("replay_frames = 20000\npart_rows = 15136"), KINDS).is_ok());
+        let (line, m) = err(&with("replay_frames = 100"));
+        assert_eq!(line, 4, "{m}");
+        assert!(m.contains("replay_frames = 100 must be 1024..="), "{m}");
+    }
+
+    #[test]
+    fn a_lossy_stream_cannot_be_recorded() {
+        let (_, m) = err(&GOOD.replace("record = [\"raw\", \"b\"]", "record = [\"raw\", \"b\"]\nlossy = [\"b\"]"));
+        assert!(m.contains("the stream `b` is lossy"), "{m}");
     }
 }

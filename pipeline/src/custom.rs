@@ -18,7 +18,7 @@ use magpipe_schemas::RawFrame;
 use crate::config::{PipelineFile, StageSpec};
 use crate::stage::{Filter, RunOptions, StageStats, run_filter};
 use crate::transport::FrameSender;
-use crate::transport::shm::{ShmOptions, ShmStreams, link_name};
+use crate::transport::shm::{Resume, ShmStreams, link_name};
 
 /// The arguments `magpipe run` gives every stage process.
 #[derive(Debug, Clone)]
@@ -64,8 +64,10 @@ where
         file.stage(&args.stage).ok_or_else(|| format!("{}: no stage `{}`", args.pipeline.display(), args.stage))?;
     let input = spec.inputs.first().ok_or_else(|| format!("stage `{}` needs one input", args.stage))?;
     let mut filter = make(spec)?;
-    let shm = ShmStreams::for_stage(ShmOptions::new(&args.run_id))?;
-    let mut rx = shm.receiver::<RawFrame>(&link_name(input.get_ref(), &args.stage))?;
+    let shm = ShmStreams::for_stage(file.shm_options(&args.run_id))?;
+    let lossy = file.is_lossy(input.get_ref());
+    let mut rx =
+        shm.receiver_resuming::<RawFrame>(&link_name(input.get_ref(), &args.stage), Resume::for_filter(), lossy)?;
     let mut outs = spec
         .outputs
         .iter()
@@ -77,7 +79,9 @@ where
     opts.panic_policy = spec.on_panic;
     opts.consumers = spec.outputs.iter().map(|o| file.consumers(o.get_ref())).collect();
     opts.input_lossy = file.is_lossy(input.get_ref());
-    let stats: StageStats = match run_filter(&opts, &mut filter, &mut rx, &mut refs) {
+    let result = run_filter(&opts, &mut filter, &mut rx, &mut refs);
+    let result = crate::status::report(&args.run_dir, &args.stage, result, true, opts.input_lossy);
+    let stats: StageStats = match result {
         Ok(s) => s,
         Err(e @ crate::stage::StageError::Panicked { .. }) => {
             eprintln!("Error: {e}");

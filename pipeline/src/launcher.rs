@@ -5,8 +5,15 @@
 //! Each process gets `--pipeline FILE --stage NAME --run-id ID --run-dir DIR`
 //! (built-in stages through `magpipe stage`, recorders with `--record STREAM`
 //! instead of `--stage`). Shared-memory names carry the run id, so two runs
-//! at once do not meet. When a process fails, the others are stopped and the
-//! failure is reported with the stage name and exit status.
+//! at once do not meet.
+//!
+//! A process killed by a signal (a crash, `kill -9`) is restarted per its
+//! policy; its peers replay what it had not made durable
+//! ([`crate::transport::shm`]). A process that exits with an error (an input
+//! error, a refused session, a panic, frames lost) would fail again: the run
+//! stops, the others drain and close their recordings, and the error is the
+//! one the stage printed. Every way out writes the manifest
+//! ([`crate::manifest`]).
 
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, ExitStatus};
@@ -14,17 +21,17 @@ use std::process::{Child, Command, ExitStatus};
 use std::time::{Duration, Instant};
 
 use crate::config::{Pipeline, RestartPolicy};
+use crate::manifest::{ProcessEnd, RunEnd, RunInfo, Verdict};
+use crate::rundir::{Contents, RunDirError};
 
 #[derive(Debug, thiserror::Error)]
 pub enum LaunchError {
-    #[error("run directory {dir}: {message}; choose another with --out")]
-    RunDir { dir: PathBuf, message: String },
+    #[error(transparent)]
+    RunDir(#[from] crate::rundir::RunDirError),
     #[error("stage `{stage}`: cannot start `{program}`: {source}")]
     Spawn { stage: String, program: String, source: std::io::Error },
-    #[error(
-        "stage `{stage}` failed ({status}); the other stages were stopped. Its log is above; recorded parts in {run_dir} are readable"
-    )]
-    StageFailed { stage: String, status: String, run_dir: PathBuf },
+    #[error("run directory {dir}: {message}")]
+    Io { dir: PathBuf, message: String },
 }
 
 /// How to start the processes of a run.
@@ -34,6 +41,8 @@ pub struct Launch {
     pub exe: PathBuf,
     pub run_id: String,
     pub run_dir: PathBuf,
+    /// Overwrite a finished run in `run_dir`.
+    pub replace: bool,
 }
 
 /// What a run did.
@@ -42,8 +51,11 @@ pub struct RunReport {
     pub run_id: String,
     pub run_dir: PathBuf,
     pub elapsed: Duration,
-    /// (process name, exit status) in start order.
-    pub exits: Vec<(String, String)>,
+    /// How each process ended, in start order.
+    pub processes: Vec<ProcessEnd>,
+    pub end: RunEnd,
+    /// The manifest's judgement.
+    pub verdict: Verdict,
 }
 
 /// A fresh run id, `<launcher pid, hex>p<clock, hex>`: short enough for
@@ -100,16 +112,6 @@ pub fn remove_run_shm(run_id: &str) {
     for d in SHM_DIRS {
         remove_matching(Path::new(d), &mine);
     }
-}
-
-/// Fails early, before any process starts, if `dir` cannot hold recordings.
-pub fn check_run_dir(dir: &Path) -> Result<(), LaunchError> {
-    let bad = |message: String| LaunchError::RunDir { dir: dir.to_path_buf(), message };
-    std::fs::create_dir_all(dir).map_err(|e| bad(format!("cannot create it: {e}")))?;
-    let probe = dir.join(".magpipe-write-probe");
-    std::fs::write(&probe, [0u8; 4096]).map_err(|e| bad(format!("not writable: {e}")))?;
-    std::fs::remove_file(&probe).map_err(|e| bad(format!("not writable: {e}")))?;
-    Ok(())
 }
 
 fn status_text(s: ExitStatus) -> String {
@@ -180,13 +182,58 @@ fn start(name: &str, program: &Path, args: &[std::ffi::OsString], restart: u32) 
         program: program.display().to_string(),
         source,
     })?;
-    tracing::info!(stage = %name, pid = child.id(), "started");
+    tracing::debug!(stage = %name, pid = child.id(), "started");
     Ok(child)
 }
 
-/// Runs `pipeline` to completion.
+/// Opens the run directory for a new run: locked, empty (a finished run is
+/// replaced only when asked; an abandoned one is finalised first).
+pub fn prepare_run_dir(dir: &Path, replace: bool) -> Result<crate::rundir::RunDirLock, LaunchError> {
+    crate::rundir::check_writable(dir)?;
+    let lock = crate::rundir::lock(dir)?;
+    let mut contents = crate::rundir::contents(dir);
+    if contents == Contents::Abandoned {
+        match crate::manifest::recover(dir) {
+            Ok(v) => {
+                tracing::warn!(dir = %dir.display(), manifest = %v.path.display(), "finalised a run whose launcher had died")
+            }
+            Err(e) => tracing::warn!(dir = %dir.display(), "cannot finalise the run left here: {e}"),
+        }
+        contents = Contents::Finished;
+    }
+    match contents {
+        Contents::Empty => {}
+        _ if replace => crate::rundir::clear(dir)
+            .map_err(|e| LaunchError::Io { dir: dir.into(), message: format!("cannot clear it: {e}") })?,
+        Contents::Finished => {
+            return Err(RunDirError::Finished { dir: dir.into(), what: "manifest.json".into() }.into());
+        }
+        Contents::Other(what) => {
+            return Err(RunDirError::Finished { dir: dir.into(), what: format!("not a magpipe run: {what}") }.into());
+        }
+        Contents::Abandoned => unreachable!("finalised above"),
+    }
+    Ok(lock)
+}
+
+/// Runs `pipeline` to its end, whatever that end is; an `Err` only when
+/// nothing could start.
 pub fn run(pipeline: &Pipeline, launch: &Launch) -> Result<RunReport, LaunchError> {
-    check_run_dir(&launch.run_dir)?;
+    let mut lock = prepare_run_dir(&launch.run_dir, launch.replace)?;
+    let io = |e: std::io::Error| LaunchError::Io { dir: launch.run_dir.clone(), message: e.to_string() };
+    let _ = lock.set_holder(&format!("run {}, pid {}", launch.run_id, std::process::id()));
+    let info = RunInfo {
+        run_id: launch.run_id.clone(),
+        pipeline_name: pipeline.file.pipeline.name.clone(),
+        pipeline_file: pipeline.path.clone(),
+        started_utc: magpipe_schemas::provenance::utc_now_rfc3339(),
+        launcher_pid: std::process::id(),
+        inputs_sha256: crate::manifest::hash_inputs(&pipeline.path, &pipeline.file).map_err(|e| LaunchError::Io {
+            dir: launch.run_dir.clone(),
+            message: format!("hashing the inputs: {e}"),
+        })?,
+    };
+    info.write(&launch.run_dir).map_err(io)?;
     sweep_stale_shm();
     let began = Instant::now();
     crate::shutdown::install();
@@ -209,9 +256,12 @@ pub fn run(pipeline: &Pipeline, launch: &Launch) -> Result<RunReport, LaunchErro
         procs.push(Proc { name, program, args, restart, restarts: 0, child, exit: None });
         Ok(())
     };
+    let mut started = Ok(());
     for stream in pipeline.file.pipeline.record.iter().map(|r| r.get_ref()) {
         let args = vec!["stage".into(), "--record".into(), stream.into()];
-        add(crate::config::recorder_name(stream), launch.exe.clone(), args, RestartPolicy::default())?;
+        // A recorder restarts as the stage that makes its stream does.
+        let policy = pipeline.streams.get(stream).map(|(i, _)| pipeline.file.stages[*i].restart).unwrap_or_default();
+        started = started.and_then(|()| add(crate::config::recorder_name(stream), launch.exe.clone(), args, policy));
     }
     for s in &pipeline.file.stages {
         let (program, mut args): (PathBuf, Vec<std::ffi::OsString>) = match &s.command {
@@ -219,23 +269,37 @@ pub fn run(pipeline: &Pipeline, launch: &Launch) -> Result<RunReport, LaunchErro
             None => (launch.exe.clone(), vec!["stage".into()]),
         };
         args.extend(["--stage".into(), s.name.get_ref().into()]);
-        add(s.name.get_ref().clone(), program, args, s.restart)?;
+        started = started.and_then(|()| add(s.name.get_ref().clone(), program, args, s.restart));
     }
     let sources: Vec<String> =
         pipeline.file.stages.iter().filter(|s| s.inputs.is_empty()).map(|s| s.name.get_ref().clone()).collect();
-    let result = supervise(&mut procs, &sources, &launch.run_dir);
+    let end = match started {
+        Ok(()) => supervise(&mut procs, &sources),
+        Err(e) => {
+            tracing::error!("{e}");
+            stop_all(&mut procs);
+            RunEnd::Failed { stage: "launcher".into(), status: e.to_string() }
+        }
+    };
     remove_run_shm(&launch.run_id);
-    let exits = procs.iter().map(|p| (p.name.clone(), p.exit.clone().unwrap_or_else(|| "stopped".into()))).collect();
-    result.map(|()| RunReport {
-        run_id: launch.run_id.clone(),
-        run_dir: launch.run_dir.clone(),
-        elapsed: began.elapsed(),
-        exits,
-    })
+    let processes: Vec<ProcessEnd> = procs
+        .iter()
+        .map(|p| ProcessEnd {
+            name: p.name.clone(),
+            restarts: p.restarts,
+            exit: p.exit.clone().unwrap_or_else(|| "stopped".into()),
+        })
+        .collect();
+    let elapsed = began.elapsed();
+    let verdict =
+        crate::manifest::write(&launch.run_dir, &pipeline.file, &info, &processes, &end, Some(elapsed.as_secs_f64()))
+            .map_err(io)?;
+    drop(lock);
+    Ok(RunReport { run_id: launch.run_id.clone(), run_dir: launch.run_dir.clone(), elapsed, processes, end, verdict })
 }
 
 /// Time the stages get to drain after a shutdown request before they are killed.
-const SHUTDOWN_GRACE: Duration = Duration::from_secs(10);
+const SHUTDOWN_GRACE: Duration = Duration::from_secs(15);
 
 fn kill_all(procs: &mut [Proc]) {
     for p in procs.iter_mut().filter(|p| p.exit.is_none()) {
@@ -245,31 +309,47 @@ fn kill_all(procs: &mut [Proc]) {
     }
 }
 
-/// Waits for every process; restarts a failed one per its policy (its peers
-/// replay what it had not passed on, see `transport::shm`), stops the run
-/// when one fails for good, and drains it on SIGINT/SIGTERM.
-fn supervise(procs: &mut [Proc], sources: &[String], run_dir: &Path) -> Result<(), LaunchError> {
+/// Asks every running process to stop and waits for it (a start that failed).
+fn stop_all(procs: &mut [Proc]) {
+    for p in procs.iter().filter(|p| p.exit.is_none()) {
+        crate::shutdown::terminate(p.child.id());
+    }
+    let deadline = Instant::now() + SHUTDOWN_GRACE;
+    while Instant::now() < deadline
+        && procs.iter_mut().any(|p| p.exit.is_none() && !matches!(p.child.try_wait(), Ok(Some(_))))
+    {
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    kill_all(procs);
+}
+
+/// Waits for every process; restarts one killed by a signal per its
+/// policy (its peers replay what it had not passed on, see
+/// `transport::shm`); when one fails for good, or on SIGINT/SIGTERM, asks
+/// the others to stop: the sources end their streams, the rest drain (a
+/// stage whose producer is gone stops when its input falls silent), and
+/// what is still running after [`SHUTDOWN_GRACE`] is killed.
+fn supervise(procs: &mut [Proc], sources: &[String]) -> RunEnd {
     let mut stopping: Option<Instant> = None;
+    let mut end = RunEnd::Finished;
     while procs.iter().any(|p| p.exit.is_none()) {
         if stopping.is_none() && crate::shutdown::requested() {
-            tracing::info!("shutdown requested: stopping the sources, the rest drains");
+            tracing::warn!("shutdown requested: the sources end their streams, the rest drains");
+            // Sources first, so their ends of stream lead the way.
             for p in procs.iter().filter(|p| sources.contains(&p.name) && p.exit.is_none()) {
                 crate::shutdown::terminate(p.child.id());
             }
+            for p in procs.iter().filter(|p| !sources.contains(&p.name) && p.exit.is_none()) {
+                crate::shutdown::terminate(p.child.id());
+            }
             stopping = Some(Instant::now());
+            end = RunEnd::Interrupted;
         }
         if stopping.is_some_and(|t| t.elapsed() > SHUTDOWN_GRACE) {
             let stuck: Vec<String> = procs.iter().filter(|p| p.exit.is_none()).map(|p| p.name.clone()).collect();
-            tracing::error!(
-                ?stuck,
-                "stages did not finish within {SHUTDOWN_GRACE:?} of the shutdown request; killing them"
-            );
+            tracing::error!(?stuck, "stages did not finish within {SHUTDOWN_GRACE:?} of the stop; killing them");
             kill_all(procs);
-            return Err(LaunchError::StageFailed {
-                stage: stuck.join(", "),
-                status: "killed after the shutdown grace period".into(),
-                run_dir: run_dir.to_path_buf(),
-            });
+            break;
         }
         for i in 0..procs.len() {
             let p = &mut procs[i];
@@ -279,26 +359,41 @@ fn supervise(procs: &mut [Proc], sources: &[String], run_dir: &Path) -> Result<(
             let Ok(Some(status)) = p.child.try_wait() else { continue };
             let text = status_text(status);
             if status.success() {
-                tracing::info!(stage = %p.name, "finished");
+                tracing::debug!(stage = %p.name, "finished");
                 p.exit = Some(text);
                 continue;
             }
-            // A stage that panicked on a frame would panic on it again.
-            let may_restart = matches!(p.restart, RestartPolicy::OnFailure { max_restarts } if p.restarts < max_restarts)
-                && status.code() != Some(EXIT_PANICKED);
+            // Only a process killed by a signal can do better the next time:
+            // an error exit (bad input, lost frames, a panic) would repeat.
+            let killed = status.code().is_none();
+            let may_restart =
+                killed && matches!(p.restart, RestartPolicy::OnFailure { max_restarts } if p.restarts < max_restarts);
             if may_restart && stopping.is_none() {
                 p.restarts += 1;
-                tracing::warn!(stage = %p.name, status = %text, restart = p.restarts, "stage failed; restarting it");
-                p.child = start(&p.name, &p.program, &p.args, p.restarts)?;
+                tracing::warn!(stage = %p.name, status = %text, restart = p.restarts, "stage died; restarting it");
+                match start(&p.name, &p.program, &p.args, p.restarts) {
+                    Ok(child) => {
+                        p.child = child;
+                        continue;
+                    }
+                    Err(e) => tracing::error!("{e}"),
+                }
+            }
+            p.exit = Some(text.clone());
+            if stopping.is_some() {
                 continue;
             }
-            tracing::error!(stage = %p.name, status = %text, restarts = p.restarts, "stage failed");
-            p.exit = Some(text.clone());
-            let stage = p.name.clone();
-            kill_all(procs);
-            return Err(LaunchError::StageFailed { stage, status: text, run_dir: run_dir.to_path_buf() });
+            tracing::error!(stage = %p.name, status = %text, restarts = p.restarts, "stage failed; stopping the run");
+            end = RunEnd::Failed { stage: p.name.clone(), status: text };
+            // Everyone drains: sources end their streams, stages whose
+            // producer is gone stop when their input falls silent.
+            for q in procs.iter().filter(|q| q.exit.is_none()) {
+                crate::shutdown::terminate(q.child.id());
+            }
+            stopping = Some(Instant::now());
+            break;
         }
         std::thread::sleep(Duration::from_millis(20));
     }
-    Ok(())
+    end
 }

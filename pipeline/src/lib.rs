@@ -9,10 +9,13 @@
 pub mod config;
 pub mod custom;
 pub mod launcher;
+pub mod manifest;
 pub mod recorder;
+pub mod rundir;
 pub mod seq;
 pub mod shutdown;
 pub mod stage;
+pub mod status;
 pub mod transport;
 
 pub use seq::{SeqEvent, SeqReport, SeqTracker};

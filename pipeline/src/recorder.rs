@@ -6,7 +6,10 @@
 //! `part-NNNNN.parquet.partial` and renamed when closed: every
 //! `*.parquet` file is complete, and a killed recorder loses at most the rows
 //! of its open part (left as `.partial`, removed by [`clean_partials`] on the
-//! next start).
+//! next start), which its producer replays: the restarted recorder asks for
+//! exactly what follows its last complete part ([`PartRecorder::resume`]).
+//! A write that fails (a full disk) removes the open part, so every file left
+//! is complete, and the error names the file.
 
 use std::marker::PhantomData;
 use std::path::{Path, PathBuf};
@@ -28,6 +31,8 @@ pub struct PartRecorder<R: Record> {
     pub parts: Vec<PathBuf>,
     /// `seq` of the last frame in the parts already there (a restart).
     pub last_seq: Option<u64>,
+    /// `seq` of the first frame this stream's recording received.
+    first_seq: Option<u64>,
     _r: PhantomData<R>,
 }
 
@@ -36,18 +41,30 @@ fn failed(stage: &str, e: impl std::fmt::Display) -> StageError {
 }
 
 impl<R: Record> PartRecorder<R> {
-    /// Records into `dir` (created), continuing the part numbering of what
-    /// is already there.
+    /// Records into `dir` (created). A restarted recorder (`resuming`)
+    /// continues the part numbering of what is already there; a new one
+    /// refuses a directory that holds parts (they belong to another run).
     pub fn new(
         stage: &str,
         dir: &Path,
         meta: FileMeta,
         part_rows: u64,
         part_time: std::time::Duration,
+        resuming: bool,
     ) -> Result<Self, StageError> {
         std::fs::create_dir_all(dir).map_err(|e| failed(stage, format!("{}: {e}", dir.display())))?;
         clean_partials(dir).map_err(|e| failed(stage, e))?;
         let existing = existing_parts(dir);
+        if !resuming && !existing.is_empty() {
+            return Err(failed(
+                stage,
+                format!(
+                    "{} already holds {} parts of another run; record into a new run directory",
+                    dir.display(),
+                    existing.len()
+                ),
+            ));
+        }
         let last_seq = match existing.last() {
             Some(p) => magpipe_schemas::io::parquet::read_parquet::<R>(p)
                 .map_err(|e| failed(stage, e))?
@@ -59,7 +76,13 @@ impl<R: Record> PartRecorder<R> {
         if let Some(seq) = last_seq {
             tracing::info!(stage, parts = existing.len(), last_seq = seq, "continuing a recording after a restart");
         }
+        let first_seq = if resuming {
+            std::fs::read_to_string(Self::first_seq_path(dir)).ok().and_then(|t| t.trim().parse().ok())
+        } else {
+            None
+        };
         Ok(Self {
+            first_seq,
             stage: stage.into(),
             dir: dir.into(),
             meta,
@@ -74,14 +97,48 @@ impl<R: Record> PartRecorder<R> {
         })
     }
 
+    /// Which frames a restarted recorder needs: those after its parts, or
+    /// from the first frame it ever received (its producer may itself be a
+    /// restart that no longer knows where the stream began).
+    pub fn resume(&self) -> crate::transport::shm::Resume {
+        match (self.last_seq, self.first_seq) {
+            (Some(seq), _) => crate::transport::shm::Resume::From(seq + 1),
+            (None, Some(first)) => crate::transport::shm::Resume::From(first),
+            (None, None) => crate::transport::shm::Resume::FromStreamStart,
+        }
+    }
+
+    /// Where the `seq` of the first frame received is kept.
+    fn first_seq_path(dir: &Path) -> PathBuf {
+        dir.join(".first_seq")
+    }
+
     fn close_part(&mut self) -> Result<(), StageError> {
         if let Some((w, partial, _)) = self.open.take() {
-            w.finish().map_err(|e| failed(&self.stage, e))?;
+            if let Err(e) = w.finish() {
+                return Err(self.abandon(&partial, e));
+            }
             let done = partial.with_extension("");
-            std::fs::rename(&partial, &done).map_err(|e| failed(&self.stage, format!("{}: {e}", done.display())))?;
+            if let Err(e) = std::fs::rename(&partial, &done) {
+                return Err(self.abandon(&partial, e));
+            }
             self.parts.push(done);
         }
         Ok(())
+    }
+
+    /// A part that cannot be completed is removed, so every file left is
+    /// readable; the error names it.
+    fn abandon(&mut self, partial: &Path, e: impl std::fmt::Display) -> StageError {
+        let removed = std::fs::remove_file(partial).is_ok();
+        failed(
+            &self.stage,
+            format!(
+                "{}: {e}; {} the parts before it are complete and readable",
+                partial.display(),
+                if removed { "the unfinished part was removed;" } else { "" }
+            ),
+        )
     }
 }
 
@@ -89,19 +146,36 @@ impl<R: Record> Sink for PartRecorder<R> {
     type In = R;
 
     fn write(&mut self, mut frames: &[R]) -> Result<(), StageError> {
+        if self.first_seq.is_none()
+            && let Some(f) = frames.first()
+        {
+            let path = Self::first_seq_path(&self.dir);
+            std::fs::write(&path, f.seq().to_string())
+                .map_err(|e| failed(&self.stage, format!("{}: {e}", path.display())))?;
+            self.first_seq = Some(f.seq());
+        }
         while !frames.is_empty() {
             if self.open.is_none() {
                 let path = self.dir.join(format!("part-{:05}.parquet.partial", self.next_part));
                 self.next_part += 1;
-                let w = ParquetWriter::<R>::create(&path, &self.meta).map_err(|e| failed(&self.stage, e))?;
+                let w = match ParquetWriter::<R>::create(&path, &self.meta) {
+                    Ok(w) => w,
+                    Err(e) => return Err(self.abandon(&path, e)),
+                };
                 self.open = Some((w, path, std::time::Instant::now()));
             }
-            let (w, _, opened) = self.open.as_mut().expect("a part is open");
+            let Some((w, partial, opened)) = self.open.as_mut() else { unreachable!("a part was just opened") };
             let room = (self.part_rows - w.rows()) as usize;
             let (now, later) = frames.split_at(room.min(frames.len()));
-            w.write(now).map_err(|e| failed(&self.stage, e))?;
+            if let Err(e) = w.write(now) {
+                let partial = partial.clone();
+                self.open = None;
+                return Err(self.abandon(&partial, e));
+            }
             self.rows += now.len() as u64;
-            if w.rows() >= self.part_rows || opened.elapsed() >= self.part_time {
+            // A sparse stream (targets) is made durable at once: its rows
+            // are few, and a restarted producer could not make them again.
+            if w.rows() >= self.part_rows || opened.elapsed() >= self.part_time || !R::CONTIGUOUS_SEQ {
                 self.close_part()?;
             }
             frames = later;
@@ -158,6 +232,7 @@ mod tests {
             FileMeta::new("x"),
             1000,
             std::time::Duration::from_secs(60),
+            false,
         )
         .unwrap();
         let frames: Vec<RawFrame> = (0..2500).map(|seq| RawFrame { seq, ..Default::default() }).collect();

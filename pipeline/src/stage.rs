@@ -18,6 +18,11 @@ pub trait Source {
     type Out;
     /// Appends the next frames to `out`; `false` when there are no more.
     fn next_batch(&mut self, out: &mut Vec<Self::Out>) -> Result<bool, StageError>;
+    /// What the source counted and did not pass on (malformed lines, …),
+    /// for the stage's report and the run manifest.
+    fn counters(&self) -> Vec<(&'static str, u64)> {
+        Vec::new()
+    }
 }
 
 /// Turns input frames into output frames.
@@ -36,6 +41,12 @@ pub trait Sink {
     type In;
     fn write(&mut self, frames: &[Self::In]) -> Result<(), StageError>;
     fn finish(&mut self) -> Result<(), StageError>;
+    /// Called instead of [`Sink::finish`] when the input stopped without
+    /// its end (the run was stopped): keep what is complete, conclude
+    /// nothing from a part of the stream. By default the same as `finish`.
+    fn interrupted(&mut self) -> Result<(), StageError> {
+        self.finish()
+    }
 }
 
 /// What to do when a stage panics on a frame.
@@ -71,9 +82,16 @@ pub struct StageStats {
     pub backpressure_waits: u64,
     /// Frames dropped because the stage panicked on them (policy `skip`).
     pub skipped: Vec<u64>,
-    /// Frames dropped because their `seq` was not newer than the last one
-    /// delivered: a replay after a restart, or a duplicate from the source.
+    /// Frames of a replay after a restart that had already been delivered
+    /// (skipped by the transport; never counted as input).
     pub replayed: u64,
+    /// The input is a sparse stream: its `seq` jumps by design.
+    pub input_sparse: bool,
+    /// The input ended without its end-of-stream: the run was stopped and
+    /// the producer had gone.
+    pub interrupted: bool,
+    /// The source's own counts ([`Source::counters`]).
+    pub counters: Vec<(&'static str, u64)>,
     pub input_seq: SeqReport,
     pub elapsed: Duration,
     /// Hop latency of the input batches over the whole run, µs (p50, p99),
@@ -128,11 +146,11 @@ pub struct RunOptions {
     pub consumers: Vec<usize>,
     pub connect_timeout: Duration,
     pub receive_timeout: Duration,
-    /// Deliver only frames with `seq` above this (a restarted recorder
-    /// continues after what its parts already hold).
-    pub resume_after: Option<u64>,
     /// The input is a lossy stream: gaps are expected, counted, not warned of.
     pub input_lossy: bool,
+    /// After a shutdown request, an input silent this long is taken as
+    /// ended (its producer is gone): the stage finishes, marked interrupted.
+    pub shutdown_idle: Duration,
 }
 
 impl RunOptions {
@@ -143,8 +161,8 @@ impl RunOptions {
             consumers: Vec::new(),
             connect_timeout: Duration::from_secs(30),
             receive_timeout: Duration::from_millis(500),
-            resume_after: None,
             input_lossy: false,
+            shutdown_idle: Duration::from_secs(2),
         }
     }
 }
@@ -196,10 +214,14 @@ pub fn run_source<S: Source>(
     for o in outputs.iter_mut() {
         o.end()?;
     }
+    stats.counters = source.counters();
     stats.backpressure_waits = outputs.iter().map(|o| o.backpressure_waits()).sum();
     stats.elapsed = start.elapsed();
     Ok(stats)
 }
+
+/// Discontinuities logged one by one before the rest are only counted.
+const SEQ_WARNINGS: u64 = 5;
 
 /// How often a running stage logs its counters.
 const REPORT_EVERY: Duration = Duration::from_secs(10);
@@ -214,21 +236,12 @@ fn drive<T: Copy + HasSeq>(
     let mut seq = SeqTracker::new();
     let mut latency = LatencyHistogram::new();
     let mut last_report = Instant::now();
-    let mut last = opts.resume_after;
+    let mut warned = 0u64;
     let mut failure = None;
+    let mut quiet_since: Option<Instant> = None;
     loop {
         let got = input.receive(opts.receive_timeout, &mut |batch| {
             if failure.is_some() {
-                return;
-            }
-            // Frames within a batch increase, so what was already delivered is a prefix.
-            let fresh = batch.iter().position(|f| last.is_none_or(|l| f.seq() > l)).unwrap_or(batch.len());
-            if fresh > 0 {
-                stats.replayed += fresh as u64;
-                tracing::warn!(stage = %opts.name, frames = fresh, "dropped frames whose seq was already delivered (a replay after a restart, or duplicates)");
-            }
-            let batch = &batch[fresh..];
-            if batch.is_empty() {
                 return;
             }
             stats.batches_in += 1;
@@ -236,11 +249,15 @@ fn drive<T: Copy + HasSeq>(
             for f in batch {
                 match seq.observe(f.seq()) {
                     SeqEvent::InOrder => {}
+                    SeqEvent::Gap { .. } if !T::CONTIGUOUS => {}
                     e if opts.input_lossy => tracing::debug!(stage = %opts.name, event = ?e, "lossy input"),
-                    e => tracing::warn!(stage = %opts.name, event = ?e, "input seq discontinuity"),
+                    e if warned < SEQ_WARNINGS => {
+                        warned += 1;
+                        tracing::warn!(stage = %opts.name, event = ?e, "input seq discontinuity (the run will end with an error)");
+                    }
+                    _ => {}
                 }
             }
-            last = batch.last().map(|f| f.seq());
             if let Err(e) = on_batch(batch, stats) {
                 failure = Some(e);
             }
@@ -250,8 +267,18 @@ fn drive<T: Copy + HasSeq>(
         }
         match got {
             Received::End => break,
-            Received::Idle => stats.idle_waits += 1,
-            Received::Frames(_) => {}
+            Received::Idle => {
+                stats.idle_waits += 1;
+                if crate::shutdown::requested() {
+                    let since = *quiet_since.get_or_insert_with(Instant::now);
+                    if since.elapsed() >= opts.shutdown_idle {
+                        tracing::warn!(stage = %opts.name, "stopping: the input is silent since the shutdown request (its producer is gone)");
+                        stats.interrupted = true;
+                        break;
+                    }
+                }
+            }
+            Received::Frames(_) => quiet_since = None,
         }
         if last_report.elapsed() >= REPORT_EVERY {
             last_report = Instant::now();
@@ -263,10 +290,12 @@ fn drive<T: Copy + HasSeq>(
                 latency.add(us);
             }
             let (p50, p99) = window.p50_p99().unwrap_or((f64::NAN, f64::NAN));
-            tracing::info!(stage = %opts.name, frames_in = stats.frames_in, batches_in = stats.batches_in, idle_waits = stats.idle_waits, replayed = stats.replayed, latency_p50_us = p50, latency_p99_us = p99, seq = %seq.report(), "progress");
+            tracing::debug!(stage = %opts.name, frames_in = stats.frames_in, batches_in = stats.batches_in, idle_waits = stats.idle_waits, replayed = input.replayed(), latency_p50_us = p50, latency_p99_us = p99, seq = %seq.report(), "progress");
         }
     }
     stats.input_seq = seq.report();
+    stats.input_sparse = !T::CONTIGUOUS;
+    stats.replayed = input.replayed();
     let mut rest = Vec::new();
     input.take_latencies_us(&mut rest);
     rest.iter().for_each(|&us| latency.add(us));
@@ -333,10 +362,12 @@ where
         stats.frames_out += out.len() as u64;
         send_all(outputs, &out)
     })?;
-    out.clear();
-    filter.finish(&mut out)?;
-    send_all(outputs, &out)?;
-    stats.frames_out += out.len() as u64;
+    if !stats.interrupted {
+        out.clear();
+        filter.finish(&mut out)?;
+        send_all(outputs, &out)?;
+        stats.frames_out += out.len() as u64;
+    }
     for o in outputs.iter_mut() {
         o.end()?;
     }
@@ -357,7 +388,11 @@ where
     let start = Instant::now();
     let mut stats = StageStats::default();
     drive(opts, input, &mut stats, |batch, _| sink.write(batch))?;
-    sink.finish()?;
+    if stats.interrupted {
+        sink.interrupted()?
+    } else {
+        sink.finish()?
+    }
     stats.elapsed = start.elapsed();
     Ok(stats)
 }

@@ -28,7 +28,7 @@ impl Shm {
         // `<pid hex>p…`, so a later run's sweep removes what a killed test left.
         let id = format!("{:x}pt{}", std::process::id(), RUN.fetch_add(1, Ordering::Relaxed));
         // No replay: a consumer that stops reading is an error these tests can see.
-        Self(ShmOptions { consumer_timeout, replay_batches: 0, ..ShmOptions::new(&id) })
+        Self(ShmOptions { consumer_timeout, replay_frames: 0, ..ShmOptions::new(&id) })
     }
 }
 

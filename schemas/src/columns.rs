@@ -112,6 +112,10 @@ impl Value {
 pub trait Record: Copy + Default + Send + Sync + 'static {
     /// Schema name written to files (`raw_frame`, `truth_frame`).
     const SCHEMA_NAME: &'static str;
+    /// Whether a stream of these frames carries every `seq` (a frame per
+    /// sample), so a jump is a loss; `false` for sparse streams (one target
+    /// per pass, `seq` of its strongest frame).
+    const CONTIGUOUS_SEQ: bool = true;
     fn columns() -> &'static [Column];
     /// The value of column `col` (an index into [`Record::columns`]).
     fn get(&self, col: usize) -> Value;
@@ -536,6 +540,7 @@ fn target_columns() -> &'static [Column] {
 
 impl Record for TargetFrame {
     const SCHEMA_NAME: &'static str = "target_frame";
+    const CONTIGUOUS_SEQ: bool = false;
 
     fn columns() -> &'static [Column] {
         target_columns()

@@ -13,6 +13,9 @@ pub enum SchemaError {
     )]
     Parquet { path: PathBuf, source: parquet::errors::ParquetError },
 
+    #[error("{path}: cannot write: {source}")]
+    Write { path: PathBuf, source: parquet::errors::ParquetError },
+
     #[error("{path}: {source}")]
     Arrow { path: PathBuf, source: arrow_schema::ArrowError },
 

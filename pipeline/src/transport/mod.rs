@@ -48,12 +48,21 @@ pub trait FrameReceiver<T> {
     /// Moves the send-to-delivery times (µs, one per batch) measured since
     /// the last call into `out`; a transport that does not measure adds none.
     fn take_latencies_us(&mut self, _out: &mut Vec<f64>) {}
+    /// Frames skipped because they had already been delivered (the overlap
+    /// of a replay after a restart).
+    fn replayed(&self) -> u64 {
+        0
+    }
 }
 
 #[derive(Debug, thiserror::Error)]
 pub enum TransportError {
     #[error("stream `{stream}`: the consumer is gone; {frames} frames from seq {first_seq} were not delivered")]
     ConsumerGone { stream: String, first_seq: u64, frames: usize },
+    #[error(
+        "stream `{stream}`: frames seq {first_seq}..={last_seq} are lost: the producer no longer holds them (it keeps the last `replay_frames` frames; raise it in [pipeline], or restart the run)"
+    )]
+    Lost { stream: String, first_seq: u64, last_seq: u64 },
     #[error("stream `{stream}`: the producer is gone without ending the stream")]
     ProducerGone { stream: String },
     #[error("stream `{stream}`: no consumer connected within {waited:?}; is the next stage running?")]
@@ -65,10 +74,13 @@ pub enum TransportError {
 /// Frames that carry a sequence number: every frame type of the schemas
 /// (error reports name the first undelivered `seq`).
 pub trait HasSeq {
+    /// Every `seq` is in the stream (see [`magpipe_schemas::Record::CONTIGUOUS_SEQ`]).
+    const CONTIGUOUS: bool = true;
     fn seq(&self) -> u64;
 }
 
 impl<R: magpipe_schemas::Record> HasSeq for R {
+    const CONTIGUOUS: bool = R::CONTIGUOUS_SEQ;
     fn seq(&self) -> u64 {
         magpipe_schemas::Record::seq(self)
     }

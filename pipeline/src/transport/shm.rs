@@ -6,23 +6,35 @@
 //! so creator and openers agree on the settings (the creator fixes them).
 //!
 //! A stream with several consumers is one single-subscriber link per
-//! consumer ([`ShmFanOut`], [`link_name`]).
+//! consumer ([`ShmStreams::fan_out`], [`link_name`]); the links share one
+//! replay buffer.
 //!
-//! Two iceoryx2 0.10 behaviours lose or stall data unless handled
-//! (`shared/notes/crates.md`), and we measured a third:
+//! # Exactly once across restarts
+//!
+//! A sender keeps the last [`ShmOptions::replay_frames`] frames it sent (a
+//! ring counted in frames, whatever the batch sizes). Every (re)connection of
+//! a link is the same handshake: `HELLO` probes until the consumer answers,
+//! then a `START` marker carrying the first `seq` the stream ever had, then
+//! the whole ring, then new batches. A consumer ignores data that reaches it
+//! before a `START` (it is in the ring), so the replay always comes before
+//! any new batch. After each `START` the consumer skips what it already has
+//! and checks that the first frame it keeps is the one it needs
+//! ([`Resume`]); if the ring no longer holds it, the receive fails with
+//! [`TransportError::Lost`] naming the stream and the missing range — never a
+//! silent skip.
+//!
+//! Three iceoryx2 0.10 behaviours lose or stall data unless handled
+//! (`docs/engine.md`):
 //!
 //! * a publisher that sends before the subscriber's side of the connection
 //!   exists loses samples: iceoryx2 silently skips a sample that finds the
 //!   queue full while the receiver is not attached
-//!   (`NoConnectedReceiverAndBufferIsFull` is ignored in 0.10). So `connect`
-//!   waits for the subscriber, calls `update_connections`, then sends empty
-//!   `HELLO` probes until the consumer acknowledges one on a reverse event
-//!   service: a consumer that has read a sample is attached. (Waiting for
-//!   `number_of_subscribers` and `update_connections` alone still lost the
-//!   first buffer-full in about one run in four with 8 runs at once.)
+//!   (`NoConnectedReceiverAndBufferIsFull` is ignored in 0.10). Only a
+//!   consumer that has answered a `HELLO` is surely attached.
 //! * a dead subscriber stalls a `RetryUntilDelivered` publisher: the
 //!   back-pressure handler gives up on a receiver after
-//!   [`ShmOptions::consumer_timeout`] and the send fails with
+//!   [`ShmOptions::consumer_timeout`]; the sender then waits for the
+//!   consumer's restart and replays, or fails with
 //!   [`TransportError::ConsumerGone`], naming the frames not delivered.
 //! * a node's clean-up of dead nodes at creation can take a live node that is
 //!   still starting for dead: it is switched off (see [`ShmStreams::new`]).
@@ -40,18 +52,23 @@ use iceoryx2::prelude::*;
 
 use super::{FrameReceiver, FrameSender, HasSeq, Received, TransportError};
 
-/// Marks a batch as data or as the end of the stream.
+/// Marks a batch as data, a connection's start, or the end of the stream.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, ZeroCopySend)]
 #[repr(C)]
 pub struct BatchHeader {
-    /// `seq` of the first frame (0 for an end marker).
+    /// `seq` of the first frame; for `START`, the first `seq` the stream
+    /// ever carried ([`NO_SEQ`] while it has carried none).
     pub first_seq: u64,
-    /// [`BatchHeader::DATA`] or [`BatchHeader::END`].
+    /// [`BatchHeader::DATA`], [`BatchHeader::END`], [`BatchHeader::HELLO`]
+    /// or [`BatchHeader::START`].
     pub kind: u32,
     pub _reserved: u32,
     /// Wall-clock send time, ns since the Unix epoch (for hop latency).
     pub sent_ns: u64,
 }
+
+/// "No frame yet" in a `START` marker.
+pub const NO_SEQ: u64 = u64::MAX;
 
 fn wall_ns() -> u64 {
     std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map(|d| d.as_nanos() as u64).unwrap_or(0)
@@ -59,7 +76,7 @@ fn wall_ns() -> u64 {
 
 /// Events a consumer sends back to its producer on the link's `ack` service.
 const ACK: EventId = EventId::new(1);
-/// "I am new (a restart): send me what you still hold."
+/// "I am new (a restart): connect me again and replay what you hold."
 const REPLAY: EventId = EventId::new(2);
 /// "I have read the end of the stream."
 const END_ACK: EventId = EventId::new(3);
@@ -67,8 +84,10 @@ const END_ACK: EventId = EventId::new(3);
 impl BatchHeader {
     pub const DATA: u32 = 0;
     pub const END: u32 = 1;
-    /// A probe sent until every consumer has attached (see `connect`).
+    /// A probe sent until the consumer has attached (see `handshake`).
     pub const HELLO: u32 = 2;
+    /// Begins a connection: the replay and new batches follow.
+    pub const START: u32 = 3;
 }
 
 /// Settings shared by every endpoint of a run.
@@ -85,10 +104,10 @@ pub struct ShmOptions {
     /// How long a receiver polls before it sleeps on the event (0: sleep at
     /// once, no CPU while idle; a few tens of µs buy low latency at high rates).
     pub spin: Duration,
-    /// Batches a sender keeps to replay to a restarted consumer (0: a
-    /// consumer that stops reading is an error). More than the consumer's
-    /// buffer plus what it holds, so nothing it had not passed on is lost.
-    pub replay_batches: usize,
+    /// Frames a sender keeps to replay to a restarted consumer (0: none; a
+    /// consumer that stops reading is an error). Memory: this many frames
+    /// per stream, shared by its consumers.
+    pub replay_frames: usize,
     /// How long a sender waits for a dead consumer to come back.
     pub restart_wait: Duration,
 }
@@ -101,17 +120,22 @@ impl ShmOptions {
             buffer_batches: 16,
             consumer_timeout: Duration::from_secs(2),
             spin: Duration::ZERO,
-            replay_batches: REPLAY_BATCHES,
+            replay_frames: REPLAY_FRAMES,
             restart_wait: Duration::from_secs(60),
         }
     }
+
+    /// Frames a consumer can hold that it has not made durable: its queue,
+    /// the batch in hand and the samples it borrows. A recorder's open part
+    /// plus this must fit in the replay buffer.
+    pub fn in_flight_frames(&self) -> usize {
+        (self.buffer_batches + 3) * self.max_batch
+    }
 }
 
-/// Batches a sender keeps for a restarted consumer by default.
-pub const REPLAY_BATCHES: usize = 256;
-/// Frames a sender keeps by default: a recorder's open part must fit in it,
-/// so a killed recorder gets back everything it had not closed.
-pub const REPLAY_FRAMES: u64 = (REPLAY_BATCHES * 256) as u64;
+/// Frames a sender keeps for a restarted consumer by default (18.9 MB of raw
+/// frames, 27.3 MB of corrected frames per stream).
+pub const REPLAY_FRAMES: usize = 1 << 17;
 
 type PubSub<T> = iceoryx2::service::port_factory::publish_subscribe::PortFactory<ipc::Service, [T], BatchHeader>;
 type EventFactory = iceoryx2::service::port_factory::event::PortFactory<ipc::Service>;
@@ -125,6 +149,17 @@ pub struct ShmStreams {
 
 fn shm_err(stream: &str) -> impl Fn(&dyn Debug) -> TransportError + '_ {
     move |e| TransportError::Shm { stream: stream.into(), message: format!("{e:?}") }
+}
+
+/// Once the run is stopping, a dead consumer is not waited for long: its
+/// restart will not come.
+fn stopping_wait(wait: Duration) -> Duration {
+    if crate::shutdown::requested() { wait.min(Duration::from_secs(3)) } else { wait }
+}
+
+/// Whether this process is a restart of a stage that died.
+fn restarted() -> bool {
+    std::env::var_os(crate::launcher::RESTART_ENV).is_some()
 }
 
 impl ShmStreams {
@@ -154,7 +189,7 @@ impl ShmStreams {
     pub fn cleanup_dead_nodes(&self) {
         let state = self.node.try_cleanup_dead_nodes();
         if state.cleanups > 0 || state.failed_cleanups > 0 {
-            tracing::info!(
+            tracing::debug!(
                 cleaned = state.cleanups,
                 failed = state.failed_cleanups,
                 "removed the resources of dead stage processes"
@@ -166,7 +201,7 @@ impl ShmStreams {
     /// its dead predecessor.
     pub fn for_stage(opts: ShmOptions) -> Result<Self, TransportError> {
         let s = Self::new(opts)?;
-        if std::env::var_os(crate::launcher::RESTART_ENV).is_some() {
+        if restarted() {
             s.cleanup_dead_nodes();
         }
         Ok(s)
@@ -204,7 +239,7 @@ impl ShmStreams {
         Ok((pubsub, event))
     }
 
-    /// The reverse event service on which a consumer acknowledges a `HELLO`.
+    /// The reverse event service on which a consumer answers its producer.
     fn ack_service(&self, stream: &str) -> Result<EventFactory, TransportError> {
         let err = shm_err(stream);
         let name: ServiceName = format!("magpipe/{stream}/ack").as_str().try_into().map_err(|e| err(&e))?;
@@ -218,11 +253,12 @@ impl ShmStreams {
             .map_err(|e| err(&e))
     }
 
+    /// A sender of the single-consumer stream `stream`.
     pub fn sender<T: Debug + ZeroCopySend + Copy + HasSeq + 'static>(
         &self,
         stream: &str,
     ) -> Result<ShmSender<T>, TransportError> {
-        self.link_sender(stream, false)
+        Ok(self.sender_of(vec![self.link(stream, false)?]))
     }
 
     /// A sender that drops a batch for a consumer whose buffer is full
@@ -231,16 +267,47 @@ impl ShmStreams {
         &self,
         stream: &str,
     ) -> Result<ShmSender<T>, TransportError> {
-        self.link_sender(stream, true)
+        Ok(self.sender_of(vec![self.link(stream, true)?]))
     }
 
-    fn link_sender<T: Debug + ZeroCopySend + Copy + HasSeq + 'static>(
+    /// A sender of `stream` to each of `consumers` (stage names), one
+    /// single-subscriber link each; `lossy` drops batches for a consumer
+    /// that falls behind instead of waiting.
+    ///
+    /// Measured here: with two subscribers on one service, one in four
+    /// concurrent runs lost one batch (the 16th, as the subscriber buffer
+    /// filled) on one of the two subscribers, silently, under
+    /// `RetryUntilDelivered`; with a link per consumer, none did.
+    pub fn fan_out<T: Debug + ZeroCopySend + Copy + HasSeq + 'static>(
         &self,
         stream: &str,
+        consumers: &[String],
         lossy: bool,
     ) -> Result<ShmSender<T>, TransportError> {
-        let err = shm_err(stream);
-        let (pubsub, event) = self.services::<T>(stream)?;
+        let links = consumers.iter().map(|c| self.link(&link_name(stream, c), lossy)).collect::<Result<_, _>>()?;
+        Ok(self.sender_of(links))
+    }
+
+    fn sender_of<T: Debug + ZeroCopySend + Copy + 'static>(&self, links: Vec<Link<T>>) -> ShmSender<T> {
+        let lossy = links.iter().all(|l| l.lossy);
+        ShmSender {
+            links,
+            max_batch: self.opts.max_batch,
+            config: self.config.clone(),
+            ring: std::collections::VecDeque::new(),
+            retain: if lossy { 0 } else { self.opts.replay_frames },
+            stream_first: None,
+            restart_wait: self.opts.restart_wait,
+        }
+    }
+
+    fn link<T: Debug + ZeroCopySend + Copy + 'static>(
+        &self,
+        name: &str,
+        lossy: bool,
+    ) -> Result<Link<T>, TransportError> {
+        let err = shm_err(name);
+        let (pubsub, event) = self.services::<T>(name)?;
         let timeout = self.opts.consumer_timeout;
         let waits = std::sync::Arc::new(std::sync::atomic::AtomicU64::new(0));
         let counter = waits.clone();
@@ -265,35 +332,33 @@ impl ShmStreams {
         }
         .map_err(|e| err(&e))?;
         let notifier = event.notifier_builder().create().map_err(|e| err(&e))?;
-        let acks = self.ack_service(stream)?.listener_builder().create().map_err(|e| err(&e))?;
-        Ok(ShmSender {
-            publisher,
-            notifier,
-            acks,
-            pubsub,
-            stream: stream.into(),
-            max_batch: self.opts.max_batch,
-            config: self.config.clone(),
-            retained: std::collections::VecDeque::new(),
-            retain: if lossy { 0 } else { self.opts.replay_batches },
-            lossy,
-            waits,
-            restart_wait: self.opts.restart_wait,
-            replay_requested: false,
-        })
+        let acks = self.ack_service(name)?.listener_builder().create().map_err(|e| err(&e))?;
+        Ok(Link { publisher, notifier, acks, pubsub, name: name.into(), lossy, waits, replay_requested: false })
     }
 
-    pub fn receiver<T: Debug + ZeroCopySend + Copy + 'static>(
+    /// A receiver that continues as [`Resume::for_filter`] says.
+    pub fn receiver<T: Debug + ZeroCopySend + Copy + HasSeq + 'static>(
         &self,
         stream: &str,
+    ) -> Result<ShmReceiver<T>, TransportError> {
+        self.receiver_resuming(stream, Resume::for_filter(), false)
+    }
+
+    /// A receiver that needs the frames `resume` names; `lossy` streams
+    /// may skip frames (no [`TransportError::Lost`]).
+    pub fn receiver_resuming<T: Debug + ZeroCopySend + Copy + HasSeq + 'static>(
+        &self,
+        stream: &str,
+        resume: Resume,
+        lossy: bool,
     ) -> Result<ShmReceiver<T>, TransportError> {
         let err = shm_err(stream);
         let (pubsub, event) = self.services::<T>(stream)?;
         let subscriber = pubsub.subscriber_builder().create().map_err(|e| err(&e))?;
         let listener = event.listener_builder().create().map_err(|e| err(&e))?;
         let ack = self.ack_service(stream)?.notifier_builder().create().map_err(|e| err(&e))?;
-        if std::env::var_os(crate::launcher::RESTART_ENV).is_some() {
-            // A restarted consumer: what its predecessor held in its queue is gone.
+        if restarted() {
+            // What the predecessor held in its queue is gone: ask for the handshake and the replay.
             ack.notify_with_custom_event_id(REPLAY).map_err(|e| err(&e))?;
         }
         Ok(ShmReceiver {
@@ -304,141 +369,50 @@ impl ShmStreams {
             ended: false,
             spin: self.opts.spin,
             latencies_us: Vec::new(),
+            resume,
+            lossy,
+            started: false,
+            need: None,
+            next: None,
+            replayed: 0,
         })
     }
 }
 
-pub struct ShmSender<T: Debug + ZeroCopySend + 'static> {
+/// Which frames a (re)started consumer needs; what comes before is skipped.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Resume {
+    /// Everything from the stream's first frame (a new consumer, or one
+    /// whose state depends on the whole stream, such as an accumulating sink).
+    FromStreamStart,
+    /// Everything from this `seq` on (a recorder whose parts hold what is before).
+    From(u64),
+    /// What the producer still holds: a restarted stage that keeps no state
+    /// across frames; its own consumers check that nothing they need is missing.
+    FromReplay,
+}
+
+impl Resume {
+    /// A filter: from the stream's start, or from the replay after a restart.
+    pub fn for_filter() -> Self {
+        if restarted() { Resume::FromReplay } else { Resume::FromStreamStart }
+    }
+}
+
+/// One link of a stream to one consumer.
+struct Link<T: Debug + ZeroCopySend + 'static> {
     publisher: Publisher<ipc::Service, [T], BatchHeader>,
     notifier: Notifier<ipc::Service>,
-    /// Wakes when the consumer acknowledges a `HELLO`.
+    /// The consumer's answers (`ACK`, `REPLAY`, `END_ACK`).
     acks: Listener<ipc::Service>,
     pubsub: PubSub<T>,
-    stream: String,
-    max_batch: usize,
-    config: Config,
-    /// The last batches sent, for a restarted consumer.
-    retained: std::collections::VecDeque<Vec<T>>,
-    retain: usize,
-    restart_wait: Duration,
-    /// A restarted consumer asked for a replay (seen while connecting).
-    replay_requested: bool,
+    name: String,
     /// Batches for a full consumer are dropped, not waited for.
     lossy: bool,
     /// Sends that found the consumer's buffer full (counted by the handler).
     waits: std::sync::Arc<std::sync::atomic::AtomicU64>,
-}
-
-impl<T: Debug + ZeroCopySend + Copy + HasSeq + 'static> ShmSender<T> {
-    /// Waits until `n` consumers are connected, then connects to them, so the
-    /// first batch is not lost (see the module documentation).
-    fn wait_for_consumers(&mut self, n: usize, timeout: Duration) -> Result<(), TransportError> {
-        let start = Instant::now();
-        while self.pubsub.dynamic_config().number_of_subscribers() < n {
-            if start.elapsed() > timeout {
-                return Err(TransportError::NoConsumer { stream: self.stream.clone(), waited: timeout });
-            }
-            std::thread::sleep(Duration::from_millis(1));
-        }
-        self.publisher.update_connections().map_err(|e| shm_err(&self.stream)(&e))?;
-        // Only a consumer that has read a HELLO is surely attached: until then
-        // iceoryx2 drops a sample that finds the queue full, without an error.
-        loop {
-            match self.publish(&[], BatchHeader::HELLO) {
-                Ok(_) | Err(TransportError::ConsumerGone { .. }) => {}
-                Err(e) => return Err(e),
-            }
-            let mut r = self.replies(Some(Duration::from_millis(20)))?;
-            if r.ack {
-                // Swallow the acks of earlier probes.
-                r.replay |= self.replies(None)?.replay;
-                self.replay_requested |= r.replay;
-                return Ok(());
-            }
-            self.replay_requested |= r.replay;
-            if start.elapsed() > timeout {
-                return Err(TransportError::NoConsumer { stream: self.stream.clone(), waited: timeout });
-            }
-        }
-    }
-
-    /// Sends one sample; returns how many consumers it reached.
-    fn publish(&self, frames: &[T], kind: u32) -> Result<usize, TransportError> {
-        let gone = || TransportError::ConsumerGone {
-            stream: self.stream.clone(),
-            first_seq: frames.first().map(HasSeq::seq).unwrap_or(0),
-            frames: frames.len(),
-        };
-        let mut sample = self.publisher.loan_slice_uninit(frames.len()).map_err(|e| shm_err(&self.stream)(&e))?;
-        *sample.user_header_mut() = BatchHeader {
-            first_seq: frames.first().map(HasSeq::seq).unwrap_or(0),
-            kind,
-            _reserved: 0,
-            sent_ns: wall_ns(),
-        };
-        let sample = sample.write_from_slice(frames);
-        let recipients = sample.send().map_err(|_| gone())?;
-        self.notifier.notify().map_err(|e| shm_err(&self.stream)(&e))?;
-        Ok(recipients)
-    }
-}
-
-impl<T: Debug + ZeroCopySend + Copy + HasSeq + 'static> FrameSender<T> for ShmSender<T> {
-    fn backpressure_waits(&self) -> u64 {
-        self.waits.load(std::sync::atomic::Ordering::Relaxed)
-    }
-
-    fn connect(&mut self, consumers: usize, timeout: Duration) -> Result<(), TransportError> {
-        self.wait_for_consumers(consumers, timeout)
-    }
-
-    fn send(&mut self, frames: &[T]) -> Result<(), TransportError> {
-        self.serve_replay_request()?;
-        for chunk in frames.chunks(self.max_batch) {
-            self.publish_or_recover(chunk, BatchHeader::DATA)?;
-            if self.retain > 0 {
-                if self.retained.len() == self.retain {
-                    self.retained.pop_front();
-                }
-                self.retained.push_back(chunk.to_vec());
-            }
-        }
-        Ok(())
-    }
-
-    fn end(&mut self) -> Result<(), TransportError> {
-        self.serve_replay_request()?;
-        if self.lossy {
-            // Data may be dropped on a lossy link, the end of the stream may not.
-            let start = Instant::now();
-            while self.publish(&[], BatchHeader::END)? == 0 {
-                if start.elapsed() > self.restart_wait {
-                    return Err(TransportError::ConsumerGone { stream: self.stream.clone(), first_seq: 0, frames: 0 });
-                }
-                std::thread::sleep(Duration::from_millis(5));
-            }
-            return Ok(());
-        }
-        self.publish_or_recover(&[], BatchHeader::END)?;
-        // Stay until the consumer has read the end: if it dies first, its
-        // restart asks for a replay, and only a live producer can answer.
-        let start = Instant::now();
-        loop {
-            let r = self.replies(Some(Duration::from_millis(100)))?;
-            if r.end_ack && !r.replay {
-                return Ok(());
-            }
-            if r.replay {
-                tracing::warn!(stream = %self.stream, "a restarted consumer connected after the end; replaying {} batches and the end", self.retained.len());
-                self.wait_for_consumers(1, self.restart_wait)?;
-                self.replay()?;
-                self.publish_or_recover(&[], BatchHeader::END)?;
-            }
-            if start.elapsed() > self.restart_wait {
-                return Err(TransportError::ConsumerGone { stream: self.stream.clone(), first_seq: 0, frames: 0 });
-            }
-        }
-    }
+    /// A restarted consumer asked for a replay (seen while connecting).
+    replay_requested: bool,
 }
 
 /// What a consumer said back on the link's `ack` service.
@@ -457,9 +431,39 @@ impl Replies {
     }
 }
 
-impl<T: Debug + ZeroCopySend + Copy + HasSeq + 'static> ShmSender<T> {
+impl<T: Debug + ZeroCopySend + Copy + HasSeq + 'static> Link<T> {
+    /// Sends one sample; returns how many consumers it reached.
+    fn publish(&self, frames: &[T], kind: u32, first_seq: u64) -> Result<usize, TransportError> {
+        let gone = || TransportError::ConsumerGone {
+            stream: self.name.clone(),
+            first_seq: frames.first().map(HasSeq::seq).unwrap_or(0),
+            frames: frames.len(),
+        };
+        let mut sample = self.publisher.loan_slice_uninit(frames.len()).map_err(|e| shm_err(&self.name)(&e))?;
+        *sample.user_header_mut() = BatchHeader { first_seq, kind, _reserved: 0, sent_ns: wall_ns() };
+        let sample = sample.write_from_slice(frames);
+        let recipients = sample.send().map_err(|_| gone())?;
+        self.notifier.notify().map_err(|e| shm_err(&self.name)(&e))?;
+        Ok(recipients)
+    }
+
+    /// Sends data (or a marker) that the consumer must get: reaching nobody
+    /// means the consumer's port is gone (it died and its restart cleaned
+    /// up), and the sender must stop until it is back, or it would run on
+    /// past what its ring can replay.
+    fn publish_data(&self, frames: &[T], kind: u32, first_seq: u64) -> Result<usize, TransportError> {
+        match self.publish(frames, kind, first_seq)? {
+            0 if !self.lossy => Err(TransportError::ConsumerGone {
+                stream: self.name.clone(),
+                first_seq: frames.first().map(HasSeq::seq).unwrap_or(0),
+                frames: frames.len(),
+            }),
+            n => Ok(n),
+        }
+    }
+
     /// The consumer's replies: waiting up to `wait`, or only what is there.
-    fn replies(&self, wait: Option<Duration>) -> Result<Replies, TransportError> {
+    fn replies(&mut self, wait: Option<Duration>) -> Result<Replies, TransportError> {
         let mut r = Replies::default();
         let result = match wait {
             Some(t) => self.acks.timed_wait(|e| r.note(e.id), t),
@@ -467,115 +471,216 @@ impl<T: Debug + ZeroCopySend + Copy + HasSeq + 'static> ShmSender<T> {
         };
         match result {
             // A signal (a shutdown request) woke the wait: nothing was said.
-            Ok(_) | Err(ListenerWaitError::InterruptSignal) => Ok(r),
-            Err(e) => Err(shm_err(&self.stream)(&e)),
+            Ok(_) | Err(ListenerWaitError::InterruptSignal) => {}
+            Err(e) => return Err(shm_err(&self.name)(&e)),
         }
+        self.replay_requested |= r.replay;
+        Ok(r)
     }
 
-    /// A restarted consumer asked for what this sender still holds: make
-    /// sure it is attached, then replay.
-    fn serve_replay_request(&mut self) -> Result<(), TransportError> {
-        if self.retain == 0 {
-            return Ok(());
+    /// Waits until the consumer is connected and has read a `HELLO`, so the
+    /// next sample is not lost (see the module documentation).
+    fn handshake(&mut self, timeout: Duration) -> Result<(), TransportError> {
+        let start = Instant::now();
+        let timeout = stopping_wait(timeout);
+        let none = |name: &str| TransportError::NoConsumer { stream: name.into(), waited: timeout };
+        while self.pubsub.dynamic_config().number_of_subscribers() < 1 {
+            if start.elapsed() > timeout {
+                return Err(none(&self.name));
+            }
+            std::thread::sleep(Duration::from_millis(1));
         }
-        let replay = self.replay_requested || self.replies(None)?.replay;
-        self.replay_requested = false;
-        if replay {
-            tracing::warn!(stream = %self.stream, "a restarted consumer connected; replaying {} batches", self.retained.len());
-            self.wait_for_consumers(1, self.restart_wait)?;
-            self.replay()?;
-        }
-        Ok(())
-    }
-
-    fn replay(&mut self) -> Result<(), TransportError> {
-        for i in 0..self.retained.len() {
-            let batch = std::mem::take(&mut self.retained[i]);
-            let sent = self.publish(&batch, BatchHeader::DATA);
-            self.retained[i] = batch;
-            sent?;
-        }
-        tracing::info!(stream = %self.stream, "replayed {} batches", self.retained.len());
-        Ok(())
-    }
-
-    fn publish_or_recover(&mut self, frames: &[T], kind: u32) -> Result<(), TransportError> {
+        self.publisher.update_connections().map_err(|e| shm_err(&self.name)(&e))?;
         loop {
-            match self.publish(frames, kind) {
+            match self.publish(&[], BatchHeader::HELLO, 0) {
+                Ok(_) | Err(TransportError::ConsumerGone { .. }) => {}
+                Err(e) => return Err(e),
+            }
+            if self.replies(Some(Duration::from_millis(20)))?.ack {
+                // Swallow the acks of earlier probes.
+                self.replies(None)?;
+                return Ok(());
+            }
+            if start.elapsed() > timeout {
+                return Err(none(&self.name));
+            }
+        }
+    }
+}
+
+/// The producing end of a stream: one link per consumer and the frames
+/// kept for a restarted consumer.
+pub struct ShmSender<T: Debug + ZeroCopySend + 'static> {
+    links: Vec<Link<T>>,
+    max_batch: usize,
+    config: Config,
+    /// The last frames sent, oldest first (at most `retain`).
+    ring: std::collections::VecDeque<T>,
+    retain: usize,
+    /// `seq` of the first frame this stream carried.
+    stream_first: Option<u64>,
+    restart_wait: Duration,
+}
+
+impl<T: Debug + ZeroCopySend + Copy + HasSeq + 'static> ShmSender<T> {
+    /// Connects link `i` (again): handshake, `START`, the whole ring. A
+    /// consumer that vanishes meanwhile is waited for, up to `restart_wait`.
+    fn start_link(&mut self, i: usize, timeout: Duration) -> Result<(), TransportError> {
+        let deadline = Instant::now() + timeout;
+        loop {
+            let left = deadline.saturating_duration_since(Instant::now());
+            self.links[i].handshake(left)?;
+            self.links[i].replay_requested = false;
+            match self.start_and_replay(i) {
+                Ok(()) => return Ok(()),
+                Err(TransportError::ConsumerGone { .. }) if Instant::now() < deadline => continue,
+                Err(e) => return Err(e),
+            }
+        }
+    }
+
+    fn start_and_replay(&self, i: usize) -> Result<(), TransportError> {
+        let link = &self.links[i];
+        link.publish_data(&[], BatchHeader::START, self.stream_first.unwrap_or(NO_SEQ))?;
+        if !self.ring.is_empty() {
+            let (a, b) = self.ring.as_slices();
+            for chunk in a.chunks(self.max_batch).chain(b.chunks(self.max_batch)) {
+                link.publish_data(chunk, BatchHeader::DATA, chunk[0].seq())?;
+            }
+            tracing::info!(stream = %link.name, frames = self.ring.len(), from_seq = self.ring[0].seq(), "replayed to a restarted consumer");
+        }
+        Ok(())
+    }
+
+    /// A restarted consumer asked to be connected again.
+    fn serve_replay_request(&mut self, i: usize) -> Result<(), TransportError> {
+        if self.links[i].replay_requested || self.links[i].replies(None)?.replay {
+            tracing::info!(stream = %self.links[i].name, "a restarted consumer connected");
+            self.start_link(i, self.restart_wait)?;
+        }
+        Ok(())
+    }
+
+    fn publish_or_recover(&mut self, i: usize, frames: &[T], kind: u32) -> Result<(), TransportError> {
+        loop {
+            let first = frames.first().map(HasSeq::seq).unwrap_or(0);
+            match self.links[i].publish_data(frames, kind, first) {
                 Ok(_) => return Ok(()),
-                Err(TransportError::ConsumerGone { .. }) if self.retain > 0 => self.recover(frames)?,
+                Err(TransportError::ConsumerGone { .. }) if !self.links[i].lossy => self.recover(i, frames)?,
                 Err(e) => return Err(e),
             }
         }
     }
 
     /// The consumer stopped reading: clean up after it if it died, wait for
-    /// it (or its restart) to connect, then replay the retained batches; the
-    /// consumer drops what it already had by `seq`.
-    fn recover(&mut self, pending: &[T]) -> Result<(), TransportError> {
-        tracing::warn!(stream = %self.stream, "consumer not reading; waiting for it or its restart, then replaying {} batches", self.retained.len());
+    /// it (or its restart) and connect it again, with the replay.
+    fn recover(&mut self, i: usize, pending: &[T]) -> Result<(), TransportError> {
+        tracing::warn!(stream = %self.links[i].name, "consumer not reading; waiting for it or its restart");
         let _ = Node::<ipc::Service>::list(&self.config, |state| {
             if let NodeState::Dead(dead) = state {
                 let _ = dead.try_remove_stale_resources();
             }
             CallbackProgression::Continue
         });
-        self.wait_for_consumers(1, self.restart_wait).map_err(|_| TransportError::ConsumerGone {
-            stream: self.stream.clone(),
+        self.start_link(i, self.restart_wait).map_err(|_| TransportError::ConsumerGone {
+            stream: self.links[i].name.clone(),
             first_seq: pending.first().map(HasSeq::seq).unwrap_or(0),
             frames: pending.len(),
-        })?;
-        self.replay()
+        })
+    }
+
+    fn retain(&mut self, chunk: &[T]) {
+        if self.retain == 0 {
+            return;
+        }
+        if chunk.len() >= self.retain {
+            self.ring.clear();
+            self.ring.extend(&chunk[chunk.len() - self.retain..]);
+            return;
+        }
+        let over = (self.ring.len() + chunk.len()).saturating_sub(self.retain);
+        self.ring.drain(..over);
+        self.ring.extend(chunk);
+    }
+}
+
+impl<T: Debug + ZeroCopySend + Copy + HasSeq + 'static> FrameSender<T> for ShmSender<T> {
+    fn backpressure_waits(&self) -> u64 {
+        self.links.iter().map(|l| l.waits.load(std::sync::atomic::Ordering::Relaxed)).sum()
+    }
+
+    /// Each link has exactly one consumer; `_consumers` is implied by the links.
+    fn connect(&mut self, _consumers: usize, timeout: Duration) -> Result<(), TransportError> {
+        (0..self.links.len()).try_for_each(|i| self.start_link(i, timeout))
+    }
+
+    fn send(&mut self, frames: &[T]) -> Result<(), TransportError> {
+        for i in 0..self.links.len() {
+            self.serve_replay_request(i)?;
+        }
+        for chunk in frames.chunks(self.max_batch) {
+            self.stream_first.get_or_insert(chunk[0].seq());
+            for i in 0..self.links.len() {
+                self.publish_or_recover(i, chunk, BatchHeader::DATA)?;
+            }
+            self.retain(chunk);
+        }
+        Ok(())
+    }
+
+    fn end(&mut self) -> Result<(), TransportError> {
+        for i in 0..self.links.len() {
+            self.serve_replay_request(i)?;
+            if self.links[i].lossy {
+                // Data may be dropped on a lossy link, the end of the stream may not.
+                let start = Instant::now();
+                while self.links[i].publish(&[], BatchHeader::END, 0)? == 0 {
+                    if start.elapsed() > self.restart_wait {
+                        return Err(TransportError::ConsumerGone {
+                            stream: self.links[i].name.clone(),
+                            first_seq: 0,
+                            frames: 0,
+                        });
+                    }
+                    std::thread::sleep(Duration::from_millis(5));
+                }
+                continue;
+            }
+            self.publish_or_recover(i, &[], BatchHeader::END)?;
+        }
+        // Stay until every consumer has read the end: if one dies first, its
+        // restart asks for a replay, and only a live producer can answer.
+        let start = Instant::now();
+        let mut pending: Vec<usize> = (0..self.links.len()).filter(|&i| !self.links[i].lossy).collect();
+        while !pending.is_empty() {
+            let mut still = Vec::new();
+            for i in pending {
+                let r = self.links[i].replies(Some(Duration::from_millis(20)))?;
+                if self.links[i].replay_requested {
+                    tracing::info!(stream = %self.links[i].name, "a restarted consumer connected after the end");
+                    self.start_link(i, self.restart_wait)?;
+                    self.publish_or_recover(i, &[], BatchHeader::END)?;
+                    still.push(i);
+                } else if !r.end_ack {
+                    still.push(i);
+                }
+            }
+            pending = still;
+            if !pending.is_empty() && start.elapsed() > stopping_wait(self.restart_wait) {
+                return Err(TransportError::ConsumerGone {
+                    stream: self.links[pending[0]].name.clone(),
+                    first_seq: 0,
+                    frames: 0,
+                });
+            }
+        }
+        Ok(())
     }
 }
 
 /// The name of the link that carries `stream` to one `consumer`.
 pub fn link_name(stream: &str, consumer: &str) -> String {
     format!("{stream}/{consumer}")
-}
-
-/// A stream with several consumers: one single-subscriber link each.
-///
-/// Measured here: with two subscribers on one service, one in four
-/// concurrent runs lost one batch (the 16th, as the subscriber buffer
-/// filled) on one of the two subscribers, silently, under
-/// `RetryUntilDelivered`; with a link per consumer, none did.
-pub struct ShmFanOut<T: Debug + ZeroCopySend + 'static> {
-    links: Vec<ShmSender<T>>,
-}
-
-impl ShmStreams {
-    /// A sender of `stream` to each of `consumers` (stage names); `lossy`
-    /// drops batches for a consumer that falls behind instead of waiting.
-    pub fn fan_out<T: Debug + ZeroCopySend + Copy + HasSeq + 'static>(
-        &self,
-        stream: &str,
-        consumers: &[String],
-        lossy: bool,
-    ) -> Result<ShmFanOut<T>, TransportError> {
-        let links =
-            consumers.iter().map(|c| self.link_sender(&link_name(stream, c), lossy)).collect::<Result<_, _>>()?;
-        Ok(ShmFanOut { links })
-    }
-}
-
-impl<T: Debug + ZeroCopySend + Copy + HasSeq + 'static> FrameSender<T> for ShmFanOut<T> {
-    /// Each link has exactly one consumer; `_consumers` is implied by the links.
-    fn connect(&mut self, _consumers: usize, timeout: Duration) -> Result<(), TransportError> {
-        self.links.iter_mut().try_for_each(|l| l.connect(1, timeout))
-    }
-
-    fn send(&mut self, frames: &[T]) -> Result<(), TransportError> {
-        self.links.iter_mut().try_for_each(|l| l.send(frames))
-    }
-
-    fn end(&mut self) -> Result<(), TransportError> {
-        self.links.iter_mut().try_for_each(|l| l.end())
-    }
-
-    fn backpressure_waits(&self) -> u64 {
-        self.links.iter().map(|l| l.backpressure_waits()).sum()
-    }
 }
 
 pub struct ShmReceiver<T: Debug + ZeroCopySend + 'static> {
@@ -587,43 +692,101 @@ pub struct ShmReceiver<T: Debug + ZeroCopySend + 'static> {
     spin: Duration,
     /// Send-to-delivery time of batches since the last `take_latencies_us`.
     latencies_us: Vec<f64>,
+    resume: Resume,
+    lossy: bool,
+    /// A `START` has been read: data is delivered from here on.
+    started: bool,
+    /// After a `START`: the `seq` the next delivered frame must have
+    /// (earlier ones are skipped; a later one means frames are lost).
+    need: Option<u64>,
+    /// `seq` after the last delivered frame.
+    next: Option<u64>,
+    /// Frames skipped because they were already delivered.
+    replayed: u64,
 }
 
 /// Latency samples kept between two reports (one per batch).
 const MAX_LATENCY_SAMPLES: usize = 1 << 16;
 
-impl<T: Debug + ZeroCopySend + Copy + 'static> ShmReceiver<T> {
+impl<T: Debug + ZeroCopySend + Copy + HasSeq + 'static> ShmReceiver<T> {
+    fn on_start(&mut self, stream_first: u64) {
+        self.need = if self.started {
+            // The producer was restarted: continue where delivery stopped.
+            self.next
+        } else {
+            match self.resume {
+                Resume::FromStreamStart => (stream_first != NO_SEQ).then_some(stream_first),
+                Resume::From(seq) => Some(seq),
+                Resume::FromReplay => None,
+            }
+        };
+        self.started = true;
+    }
+
+    /// The part of `batch` to deliver, or the frames that cannot be.
+    fn fresh<'a>(&mut self, batch: &'a [T]) -> Result<&'a [T], TransportError> {
+        let Some(need) = self.need else { return Ok(batch) };
+        // Frames of one stream increase, so what was already delivered is a prefix.
+        let skip = batch.iter().position(|f| f.seq() >= need).unwrap_or(batch.len());
+        self.replayed += skip as u64;
+        let rest = &batch[skip..];
+        if let Some(first) = rest.first() {
+            // A sparse stream (targets) skips numbers by design.
+            if first.seq() > need && !self.lossy && T::CONTIGUOUS {
+                return Err(TransportError::Lost {
+                    stream: self.stream.clone(),
+                    first_seq: need,
+                    last_seq: first.seq() - 1,
+                });
+            }
+            self.need = None;
+        }
+        Ok(rest)
+    }
+
     fn drain(&mut self, on_batch: &mut dyn FnMut(&[T])) -> Result<usize, TransportError> {
         let mut n = 0;
         while !self.ended {
             let Some(sample) = self.subscriber.receive().map_err(|e| shm_err(&self.stream)(&e))? else {
                 break;
             };
-            match sample.user_header().kind {
-                BatchHeader::END => {
+            let header = *sample.user_header();
+            match header.kind {
+                BatchHeader::END if self.started => {
                     self.ended = true;
                     self.ack.notify_with_custom_event_id(END_ACK).map_err(|e| shm_err(&self.stream)(&e))?;
                 }
                 BatchHeader::HELLO => {
                     self.ack.notify_with_custom_event_id(ACK).map_err(|e| shm_err(&self.stream)(&e))?;
                 }
-                _ => {
-                    n += sample.payload().len();
-                    let sent = sample.user_header().sent_ns;
-                    on_batch(sample.payload());
-                    if self.latencies_us.len() < MAX_LATENCY_SAMPLES {
-                        self.latencies_us.push(wall_ns().saturating_sub(sent) as f64 / 1e3);
+                BatchHeader::START => self.on_start(header.first_seq),
+                // Before a START: the replay that follows it holds these.
+                _ if !self.started => {}
+                BatchHeader::DATA => {
+                    let batch = self.fresh(sample.payload())?;
+                    if let Some(last) = batch.last() {
+                        n += batch.len();
+                        self.next = Some(last.seq() + 1);
+                        on_batch(batch);
+                        if self.latencies_us.len() < MAX_LATENCY_SAMPLES {
+                            self.latencies_us.push(wall_ns().saturating_sub(header.sent_ns) as f64 / 1e3);
+                        }
                     }
                 }
+                _ => {}
             }
         }
         Ok(n)
     }
 }
 
-impl<T: Debug + ZeroCopySend + Copy + 'static> FrameReceiver<T> for ShmReceiver<T> {
+impl<T: Debug + ZeroCopySend + Copy + HasSeq + 'static> FrameReceiver<T> for ShmReceiver<T> {
     fn take_latencies_us(&mut self, out: &mut Vec<f64>) {
         out.append(&mut self.latencies_us);
+    }
+
+    fn replayed(&self) -> u64 {
+        self.replayed
     }
 
     fn receive(&mut self, timeout: Duration, on_batch: &mut dyn FnMut(&[T])) -> Result<Received, TransportError> {

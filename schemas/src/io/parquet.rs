@@ -32,6 +32,10 @@ fn pq_err(path: &Path) -> impl Fn(parquet::errors::ParquetError) -> SchemaError 
     move |source| SchemaError::Parquet { path: path.to_path_buf(), source }
 }
 
+fn write_err(path: &Path) -> impl Fn(parquet::errors::ParquetError) -> SchemaError + '_ {
+    move |source| SchemaError::Write { path: path.to_path_buf(), source }
+}
+
 fn writer_properties<R: Record>(row_group_rows: usize) -> Result<WriterProperties, SchemaError> {
     let level = ZstdLevel::try_new(1).map_err(|source| SchemaError::Parquet { path: PathBuf::new(), source })?;
     let mut b = WriterProperties::builder()
@@ -91,7 +95,7 @@ impl<R: Record> ParquetWriter<R> {
         let file = File::create(path).map_err(|source| SchemaError::Io { path: path.to_path_buf(), source })?;
         let schema = arrow_schema::<R>(meta);
         let writer = ArrowWriter::try_new(file, schema.clone(), Some(writer_properties::<R>(row_group_rows)?))
-            .map_err(pq_err(path))?;
+            .map_err(write_err(path))?;
         Ok(Self { writer, schema, path: path.to_path_buf(), rows: 0, _record: PhantomData })
     }
 
@@ -101,7 +105,7 @@ impl<R: Record> ParquetWriter<R> {
         }
         let batch = to_record_batch(frames, &self.schema)
             .map_err(|source| SchemaError::Arrow { path: self.path.clone(), source })?;
-        self.writer.write(&batch).map_err(pq_err(&self.path))?;
+        self.writer.write(&batch).map_err(write_err(&self.path))?;
         self.rows += frames.len() as u64;
         Ok(())
     }
@@ -109,7 +113,7 @@ impl<R: Record> ParquetWriter<R> {
     /// Ends the current row group, so everything written so far is durable
     /// once the file is closed.
     pub fn flush(&mut self) -> Result<(), SchemaError> {
-        self.writer.flush().map_err(pq_err(&self.path))
+        self.writer.flush().map_err(write_err(&self.path))
     }
 
     pub fn rows(&self) -> u64 {
@@ -119,7 +123,7 @@ impl<R: Record> ParquetWriter<R> {
     /// Writes the footer; returns the number of rows.
     pub fn finish(self) -> Result<u64, SchemaError> {
         let path = self.path;
-        self.writer.close().map_err(pq_err(&path))?;
+        self.writer.close().map_err(write_err(&path))?;
         Ok(self.rows)
     }
 }
@@ -139,36 +143,97 @@ pub fn write_parquet<R: Record>(path: &Path, frames: &[R], meta: &FileMeta) -> R
 /// integer columns of any signed or unsigned width, `float` or `double`
 /// fields; a field whose `unit` metadata differs from the contract is an error.
 pub fn read_parquet<R: Record>(path: &Path) -> Result<(Vec<R>, FileMeta), SchemaError> {
-    let file = File::open(path).map_err(|source| SchemaError::Io { path: path.to_path_buf(), source })?;
-    let builder = ParquetRecordBatchReaderBuilder::try_new(file).map_err(pq_err(path))?;
-    let schema = builder.schema().clone();
-    let meta = FileMeta::from_schema_metadata(schema.metadata());
-    let names: Vec<&str> = schema.fields().iter().map(|f| f.name().as_str()).collect();
-    let index = super::locate_columns::<R>(path, &names)?;
-    for (col, &i) in R::columns().iter().zip(&index) {
-        let field = schema.field(i);
-        if let Some(unit) = field.metadata().get("unit")
-            && unit != col.unit
-        {
-            return Err(SchemaError::WrongUnit {
-                path: path.to_path_buf(),
-                column: col.name.clone(),
-                found: format!("{} [{unit}]", field.name()),
-                expected_unit: col.unit,
-            });
+    let mut reader = ParquetFrames::<R>::open(path)?;
+    let mut out = Vec::new();
+    while reader.next_chunk(&mut out)? {}
+    Ok((out, reader.meta))
+}
+
+/// Frames of a Parquet file read a record batch at a time, so memory stays
+/// bounded however long the file (what [`read_parquet`] accepts).
+pub struct ParquetFrames<R: Record> {
+    path: PathBuf,
+    reader: parquet::arrow::arrow_reader::ParquetRecordBatchReader,
+    index: Vec<usize>,
+    /// Rows read so far (for error messages).
+    rows: u64,
+    pub meta: FileMeta,
+    /// Rows in the file, from its footer.
+    pub total_rows: u64,
+    _record: PhantomData<R>,
+}
+
+/// Rows decoded at a time by [`ParquetFrames`].
+const READ_BATCH_ROWS: usize = 8192;
+
+impl<R: Record> ParquetFrames<R> {
+    pub fn open(path: &Path) -> Result<Self, SchemaError> {
+        let file = File::open(path).map_err(|source| SchemaError::Io { path: path.to_path_buf(), source })?;
+        let builder = ParquetRecordBatchReaderBuilder::try_new(file).map_err(pq_err(path))?;
+        let schema = builder.schema().clone();
+        let meta = FileMeta::from_schema_metadata(schema.metadata());
+        let total_rows = builder.metadata().file_metadata().num_rows().max(0) as u64;
+        let names: Vec<&str> = schema.fields().iter().map(|f| f.name().as_str()).collect();
+        let index = super::locate_columns::<R>(path, &names)?;
+        for (col, &i) in R::columns().iter().zip(&index) {
+            let field = schema.field(i);
+            if let Some(unit) = field.metadata().get("unit")
+                && unit != col.unit
+            {
+                return Err(SchemaError::WrongUnit {
+                    path: path.to_path_buf(),
+                    column: col.name.clone(),
+                    found: format!("{} [{unit}]", field.name()),
+                    expected_unit: col.unit,
+                });
+            }
         }
+        let reader = builder.with_batch_size(READ_BATCH_ROWS).build().map_err(pq_err(path))?;
+        Ok(Self { path: path.to_path_buf(), reader, index, rows: 0, meta, total_rows, _record: PhantomData })
     }
-    let reader = builder.build().map_err(pq_err(path))?;
-    let mut out: Vec<R> = Vec::new();
-    for batch in reader {
-        let batch = batch.map_err(|source| SchemaError::Arrow { path: path.to_path_buf(), source })?;
+
+    /// Appends the next rows to `out`; `false` once the file is exhausted.
+    pub fn next_chunk(&mut self, out: &mut Vec<R>) -> Result<bool, SchemaError> {
+        let Some(batch) = self.reader.next() else { return Ok(false) };
+        let batch = batch.map_err(|source| SchemaError::Arrow { path: self.path.clone(), source })?;
         let start = out.len();
         out.resize(start + batch.num_rows(), R::default());
-        for (c, &i) in index.iter().enumerate() {
-            fill_column(path, c, batch.column(i).as_ref(), start as u64, &mut out[start..])?;
+        for (c, &i) in self.index.iter().enumerate() {
+            fill_column(&self.path, c, batch.column(i).as_ref(), self.rows, &mut out[start..])?;
         }
+        self.rows += batch.num_rows() as u64;
+        Ok(true)
     }
-    Ok((out, meta))
+}
+
+/// The `seq` column of a frame file alone (cheap: one column is decoded).
+pub fn read_seqs(path: &Path) -> Result<Vec<u64>, SchemaError> {
+    let file = File::open(path).map_err(|source| SchemaError::Io { path: path.to_path_buf(), source })?;
+    let builder = ParquetRecordBatchReaderBuilder::try_new(file).map_err(pq_err(path))?;
+    let Some(i) = builder.schema().fields().iter().position(|f| f.name() == "seq") else {
+        return Err(SchemaError::MissingColumn {
+            path: path.to_path_buf(),
+            column: "seq".into(),
+            expected: "u64".into(),
+            schema: "frame",
+            all: "seq, …".into(),
+        });
+    };
+    let mask = parquet::arrow::ProjectionMask::roots(builder.parquet_schema(), [i]);
+    let reader = builder.with_projection(mask).build().map_err(pq_err(path))?;
+    let mut out = Vec::new();
+    for batch in reader {
+        let batch = batch.map_err(|source| SchemaError::Arrow { path: path.to_path_buf(), source })?;
+        let col = batch.column(0);
+        let a = col.as_any().downcast_ref::<UInt64Array>().ok_or_else(|| SchemaError::WrongType {
+            path: path.to_path_buf(),
+            column: "seq".into(),
+            found: col.data_type().to_string(),
+            expected: "UInt64".into(),
+        })?;
+        out.extend(a.values().iter().copied());
+    }
+    Ok(out)
 }
 
 fn fill_column<R: Record>(
@@ -259,4 +324,12 @@ pub fn row_count(path: &Path) -> Result<u64, SchemaError> {
     let file = File::open(path).map_err(|source| SchemaError::Io { path: path.to_path_buf(), source })?;
     let builder = ParquetRecordBatchReaderBuilder::try_new(file).map_err(pq_err(path))?;
     Ok(builder.metadata().file_metadata().num_rows().max(0) as u64)
+}
+
+/// The `magpipe.schema` name a file was written with (`raw_frame`, …), or
+/// `unknown` for a file from another tool.
+pub fn schema_name(path: &Path) -> Result<String, SchemaError> {
+    let file = File::open(path).map_err(|source| SchemaError::Io { path: path.to_path_buf(), source })?;
+    let builder = ParquetRecordBatchReaderBuilder::try_new(file).map_err(pq_err(path))?;
+    Ok(builder.schema().metadata().get("magpipe.schema").cloned().unwrap_or_else(|| "unknown".into()))
 }

@@ -71,9 +71,8 @@ pub struct Locator {
     cfg: LocateConfig,
     /// The pass's frames with their smoothed strength.
     pass: Vec<(CorrectedFrame, f64)>,
-    /// The last `smooth_frames` tensors and their sum.
+    /// The last `smooth_frames` tensors.
     recent: std::collections::VecDeque<[f64; 5]>,
-    sum: [f64; 5],
     /// Consecutive frames below half the threshold inside a pass.
     quiet: usize,
     pub counts: LocateCounts,
@@ -89,7 +88,6 @@ impl Locator {
             cfg,
             pass: Vec::new(),
             recent: std::collections::VecDeque::new(),
-            sum: [0.0; 5],
             quiet: 0,
             counts: LocateCounts::default(),
         }
@@ -115,21 +113,22 @@ impl Locator {
         None
     }
 
-    /// The strength of the running mean of the last `smooth_frames` tensors.
+    /// The strength of the mean of the last `smooth_frames` tensors, summed
+    /// afresh each frame: a running sum would carry rounding from the whole
+    /// history, and a locator restarted on a replay must give the same bits.
     fn smoothed(&mut self, g: &[f64; 5]) -> f64 {
         self.recent.push_back(*g);
-        for (s, v) in self.sum.iter_mut().zip(g) {
-            *s += v;
+        if self.recent.len() > self.cfg.smooth_frames.max(1) {
+            self.recent.pop_front();
         }
-        if self.recent.len() > self.cfg.smooth_frames.max(1)
-            && let Some(old) = self.recent.pop_front()
-        {
-            for (s, v) in self.sum.iter_mut().zip(&old) {
-                *s -= v;
+        let mut sum = [0.0; 5];
+        for r in &self.recent {
+            for (s, v) in sum.iter_mut().zip(r) {
+                *s += v;
             }
         }
         let n = self.recent.len() as f64;
-        nss_of_components(&self.sum.map(|v| v / n))
+        nss_of_components(&sum.map(|v| v / n))
     }
 
     /// Ends the stream: locates an open pass.

@@ -1,0 +1,358 @@
+//! `RUN/manifest.json`: what a run did, judged from what it left.
+//!
+//! Written by the launcher on every way a run ends, and by `magpipe recover`
+//! for a run whose launcher died. Every recorded stream is read back from its
+//! parts (the `seq` column) and checked for exactly one copy of every frame;
+//! every stage's own report says what its input looked like. Anything lost,
+//! duplicated or unfinished is a *problem*: the run's exit status is then
+//! non-zero and the problems are listed, each naming the stream or stage.
+
+use std::collections::{BTreeMap, BTreeSet};
+use std::path::{Path, PathBuf};
+
+use magpipe_schemas::provenance::{sha256_file, sha256_hex};
+use serde::{Deserialize, Serialize};
+
+use crate::config::PipelineFile;
+use crate::recorder::existing_parts;
+use crate::seq::{SeqEvent, SeqTracker};
+use crate::status::{StageStatus, status_dir};
+
+/// What was started, written to `RUN/.magpipe/run.json` before any stage.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct RunInfo {
+    pub run_id: String,
+    pub pipeline_name: String,
+    pub pipeline_file: PathBuf,
+    pub started_utc: String,
+    pub launcher_pid: u32,
+    /// Every input file, hashed when the run started.
+    pub inputs_sha256: BTreeMap<String, String>,
+}
+
+impl RunInfo {
+    pub fn path(run_dir: &Path) -> PathBuf {
+        status_dir(run_dir).join("run.json")
+    }
+
+    /// A copy of the pipeline file as it was run (for `magpipe recover`).
+    pub fn pipeline_copy(run_dir: &Path) -> PathBuf {
+        status_dir(run_dir).join("pipeline.toml")
+    }
+
+    pub fn write(&self, run_dir: &Path) -> std::io::Result<()> {
+        std::fs::copy(&self.pipeline_file, Self::pipeline_copy(run_dir))?;
+        std::fs::write(Self::path(run_dir), serde_json::to_vec_pretty(self).map_err(std::io::Error::other)?)
+    }
+
+    pub fn read(run_dir: &Path) -> std::io::Result<Self> {
+        serde_json::from_slice(&std::fs::read(Self::path(run_dir))?).map_err(std::io::Error::other)
+    }
+}
+
+/// Hashes of the pipeline file and of every stage parameter that names an
+/// existing file or stream directory (scenario, replayed data, calibration,
+/// instrument, …), keyed `STAGE.PARAM`.
+pub fn hash_inputs(
+    pipeline: &Path,
+    file: &PipelineFile,
+) -> Result<BTreeMap<String, String>, magpipe_schemas::SchemaError> {
+    let mut out = BTreeMap::new();
+    out.insert("pipeline".to_string(), sha256_file(pipeline)?);
+    let base = pipeline.parent().unwrap_or(Path::new("."));
+    for s in &file.stages {
+        let mut paths: Vec<(String, PathBuf)> =
+            s.params.iter().filter_map(|(k, v)| Some((k.clone(), base.join(v.as_str()?)))).collect();
+        if let Some(c) = &s.command {
+            paths.push(("command".into(), base.join(c)));
+        }
+        for (key, path) in paths {
+            let name = format!("{}.{key}", s.name.get_ref());
+            if path.is_file() {
+                out.insert(name, sha256_file(&path)?);
+            } else if path.is_dir() {
+                // A stream directory: the hash of its parts' hashes, in order.
+                let parts = existing_parts(&path);
+                if !parts.is_empty() {
+                    let hashes = parts.iter().map(|p| sha256_file(p)).collect::<Result<Vec<_>, _>>()?;
+                    out.insert(name, sha256_hex(hashes.join("\n").as_bytes()));
+                }
+            }
+        }
+    }
+    Ok(out)
+}
+
+/// The source counter of frames the instrument sent that never arrived.
+pub const LOST_AT_SOURCE: &str = "instrument_missing";
+
+/// How one supervised process ended.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct ProcessEnd {
+    pub name: String,
+    pub restarts: u32,
+    pub exit: String,
+}
+
+/// How the run as a whole ended.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum RunEnd {
+    /// Every process ended by itself.
+    Finished,
+    /// A stage failed for good; the others were stopped.
+    Failed { stage: String, status: String },
+    /// SIGINT/SIGTERM of the launcher.
+    Interrupted,
+    /// The launcher died; found by `magpipe recover` or the next run.
+    LauncherLost,
+}
+
+/// What the launcher and `magpipe recover` need to know of a manifest.
+#[derive(Debug, Clone)]
+pub struct Verdict {
+    pub path: PathBuf,
+    /// `complete`, `incomplete`, `failed` or `interrupted`.
+    pub status: &'static str,
+    pub problems: Vec<String>,
+}
+
+impl Verdict {
+    pub fn is_complete(&self) -> bool {
+        self.status == "complete"
+    }
+}
+
+/// `seq` continuity of a recorded stream, from its parts.
+#[derive(Debug, Clone, Default, Serialize)]
+pub struct StreamCheck {
+    pub rows: u64,
+    pub parts: usize,
+    pub first_seq: Option<u64>,
+    pub last_seq: Option<u64>,
+    pub gaps: u64,
+    pub missing: u64,
+    pub duplicates: u64,
+    pub out_of_order: u64,
+    /// The first few missing ranges, `[first, last]`.
+    pub missing_ranges: Vec<[u64; 2]>,
+    pub schema: String,
+}
+
+/// Missing ranges listed in a manifest per stream.
+const RANGES_LISTED: usize = 8;
+
+/// Reads a recorded stream's parts back; `excused` are frames a stage
+/// skipped by its `on_panic = "skip"` policy (not losses).
+pub fn check_stream(dir: &Path, excused: &BTreeSet<u64>) -> Result<StreamCheck, magpipe_schemas::SchemaError> {
+    let parts = existing_parts(dir);
+    let mut c = StreamCheck { parts: parts.len(), ..Default::default() };
+    let mut t = SeqTracker::new();
+    for part in &parts {
+        if c.schema.is_empty() {
+            c.schema = magpipe_schemas::io::parquet::schema_name(part)?;
+        }
+        // One target per pass: its `seq` jumps by design.
+        let sparse = c.schema == <magpipe_schemas::TargetFrame as magpipe_schemas::Record>::SCHEMA_NAME;
+        for seq in magpipe_schemas::io::parquet::read_seqs(part)? {
+            c.rows += 1;
+            match t.observe(seq) {
+                SeqEvent::Gap { .. } if sparse => {}
+                SeqEvent::Gap { expected, seq } => {
+                    let lost = (expected..seq).filter(|s| !excused.contains(s)).count() as u64;
+                    if lost > 0 {
+                        c.gaps += 1;
+                        c.missing += lost;
+                        if c.missing_ranges.len() < RANGES_LISTED {
+                            c.missing_ranges.push([expected, seq - 1]);
+                        }
+                    }
+                }
+                SeqEvent::Duplicate { .. } => c.duplicates += 1,
+                SeqEvent::OutOfOrder { .. } => c.out_of_order += 1,
+                SeqEvent::InOrder => {}
+            }
+        }
+    }
+    let r = t.report();
+    (c.first_seq, c.last_seq) = (r.first, r.last);
+    Ok(c)
+}
+
+/// Writes the manifest of the run in `run_dir` and judges it.
+pub fn write(
+    run_dir: &Path,
+    file: &PipelineFile,
+    info: &RunInfo,
+    processes: &[ProcessEnd],
+    end: &RunEnd,
+    elapsed_s: Option<f64>,
+) -> std::io::Result<Verdict> {
+    let mut problems = Vec::new();
+    let mut stages = Vec::new();
+    let mut statuses: BTreeMap<String, StageStatus> = BTreeMap::new();
+    for p in processes {
+        let status = StageStatus::read_last(run_dir, &p.name, p.restarts);
+        match &status {
+            None => problems.push(format!(
+                "`{}` left no report ({}): what it had not passed on is unaccounted for",
+                p.name, p.exit
+            )),
+            Some(s) => {
+                if let Some(e) = &s.error {
+                    problems.push(format!("`{}` failed: {e}", p.name));
+                }
+                if s.interrupted {
+                    problems.push(format!("`{}` stopped before the end of its input", p.name));
+                }
+            }
+        }
+        if p.exit != "exit status 0" && status.as_ref().is_none_or(|s| s.error.is_none()) {
+            problems.push(format!("`{}` ended with {}", p.name, p.exit));
+        }
+        stages.push(serde_json::json!({
+            "name": p.name,
+            "restarts": p.restarts,
+            "exit": p.exit,
+            "report": status,
+        }));
+        if let Some(s) = status {
+            statuses.insert(p.name.clone(), s);
+        }
+    }
+    for s in statuses.values() {
+        if let Some(&n) = s.counters.get(LOST_AT_SOURCE)
+            && n > 0
+        {
+            problems.push(format!(
+                "`{}`: the instrument's own counter skipped {n} frames: they were lost before magpipe (a UDP or serial link that dropped them)",
+                s.name
+            ));
+        }
+    }
+    let excused: BTreeSet<u64> = statuses.values().flat_map(|s| s.skipped_seqs.iter().copied()).collect();
+    for s in statuses.values() {
+        if let Some(seq) = &s.input_seq
+            && !s.input_lossy
+        {
+            let lost = if s.input_sparse { 0 } else { seq.missing.saturating_sub(excused.len() as u64) };
+            if lost > 0 || seq.duplicates > 0 || seq.out_of_order > 0 {
+                problems.push(format!(
+                    "`{}` input: {lost} frames missing, {} duplicated, {} out of order",
+                    s.name, seq.duplicates, seq.out_of_order
+                ));
+            }
+        }
+    }
+    let mut streams = serde_json::Map::new();
+    for r in &file.pipeline.record {
+        let name = r.get_ref();
+        match check_stream(&run_dir.join(name), &excused) {
+            Ok(c) => {
+                if c.gaps > 0 || c.duplicates > 0 || c.out_of_order > 0 {
+                    let ranges: Vec<String> = c.missing_ranges.iter().map(|[a, b]| format!("{a}..={b}")).collect();
+                    problems.push(format!(
+                        "stream `{name}`: {} frames missing (seq {}), {} duplicated, {} out of order",
+                        c.missing,
+                        if ranges.is_empty() { "-".into() } else { ranges.join(", ") },
+                        c.duplicates,
+                        c.out_of_order
+                    ));
+                }
+                // A producer that was never restarted says how much it sent.
+                let producer = file.stages.iter().find(|s| s.outputs.iter().any(|o| o.get_ref() == name));
+                if let Some(st) = producer.and_then(|s| statuses.get(s.name.get_ref()))
+                    && st.restart == 0
+                    && st.error.is_none()
+                    && st.frames_out != c.rows
+                    && file.stages.iter().filter(|s| s.outputs.iter().any(|o| o.get_ref() == name)).count() == 1
+                    && producer.is_some_and(|s| s.outputs.len() == 1)
+                {
+                    problems.push(format!("stream `{name}`: {} frames sent, {} recorded", st.frames_out, c.rows));
+                }
+                streams.insert(name.clone(), serde_json::to_value(&c).map_err(std::io::Error::other)?);
+            }
+            Err(e) => {
+                problems.push(format!("stream `{name}`: {e}"));
+                streams.insert(name.clone(), serde_json::json!({ "error": e.to_string() }));
+            }
+        }
+    }
+    // Parts left open by a process that was killed have no footer.
+    for r in &file.pipeline.record {
+        let _ = crate::recorder::clean_partials(&run_dir.join(r.get_ref()));
+    }
+    let status = match end {
+        RunEnd::Failed { stage, status } => {
+            problems.insert(0, format!("stage `{stage}` failed ({status}); the other stages were stopped"));
+            "failed"
+        }
+        RunEnd::Interrupted => {
+            problems.insert(0, "the run was interrupted (SIGINT/SIGTERM) before its sources ended".into());
+            "interrupted"
+        }
+        RunEnd::LauncherLost => {
+            problems.insert(0, "the launcher died before the run ended; finalised by `magpipe recover`".into());
+            "interrupted"
+        }
+        RunEnd::Finished if problems.is_empty() => "complete",
+        RunEnd::Finished => "incomplete",
+    };
+    let mut calibrations = serde_json::Map::new();
+    for st in &file.stages {
+        let log = run_dir.join(format!("{}.calibrations.json", st.name.get_ref()));
+        if let Ok(text) = std::fs::read_to_string(&log)
+            && let Ok(v) = serde_json::from_str::<serde_json::Value>(&text)
+        {
+            calibrations.insert(st.name.get_ref().clone(), v);
+        }
+    }
+    let manifest = serde_json::json!({
+        "status": status,
+        "problems": problems,
+        "pipeline": file.pipeline.name,
+        "pipeline_file": info.pipeline_file.display().to_string(),
+        "software_version": magpipe_schemas::columns::SOFTWARE_VERSION,
+        "run_id": info.run_id,
+        "started_utc": info.started_utc,
+        "created_utc": magpipe_schemas::provenance::utc_now_rfc3339(),
+        "elapsed_s": elapsed_s,
+        "inputs_sha256": info.inputs_sha256,
+        "streams": streams,
+        "stages": stages,
+        "calibrations": calibrations,
+        "processes": processes.iter().map(|p| serde_json::json!({ "name": p.name, "exit": p.exit, "restarts": p.restarts })).collect::<Vec<_>>(),
+    });
+    let path = run_dir.join("manifest.json");
+    let tmp = path.with_extension("json.partial");
+    std::fs::write(&tmp, serde_json::to_string_pretty(&manifest).map_err(std::io::Error::other)?)?;
+    std::fs::rename(&tmp, &path)?;
+    Ok(Verdict { path, status, problems })
+}
+
+/// Finalises a run directory whose launcher died: the manifest from what
+/// the stages left, marked interrupted.
+pub fn recover(run_dir: &Path) -> Result<Verdict, String> {
+    let info = RunInfo::read(run_dir).map_err(|e| format!("{}: not a magpipe run ({e})", run_dir.display()))?;
+    let pipeline = RunInfo::pipeline_copy(run_dir);
+    let file = PipelineFile::load_unchecked(&pipeline).map_err(|e| e.to_string())?;
+    let mut processes: Vec<ProcessEnd> = file
+        .pipeline
+        .record
+        .iter()
+        .map(|r| crate::config::recorder_name(r.get_ref()))
+        .chain(file.stages.iter().map(|s| s.name.get_ref().clone()))
+        .map(|name| ProcessEnd { name, restarts: 0, exit: "unknown (the launcher died)".into() })
+        .collect();
+    for p in &mut processes {
+        // The highest restart that left a report.
+        p.restarts = (0..64)
+            .rev()
+            .find(|&r| StageStatus::read_last(run_dir, &p.name, r).is_some_and(|s| s.restart == r))
+            .unwrap_or(0);
+        if let Some(s) = StageStatus::read_last(run_dir, &p.name, p.restarts) {
+            p.exit = if s.error.is_some() { "failed".into() } else { "exit status 0".into() };
+        }
+    }
+    write(run_dir, &file, &info, &processes, &RunEnd::LauncherLost, None)
+        .map_err(|e| format!("{}: {e}", run_dir.display()))
+}

@@ -1,0 +1,535 @@
+//! Faults as they happen: kills at full speed, late in long streams, two at
+//! once; run directories used twice; a full disk; a dead launcher; hostile
+//! live input. One test per case of issue 9's table; each checks every
+//! recorded frame, or that the run fails naming what was lost.
+
+mod support;
+
+use std::io::Write;
+use std::path::Path;
+use std::time::{Duration, Instant};
+
+use support::*;
+
+const LONG: Duration = Duration::from_secs(120);
+
+fn restarts(m: &serde_json::Value, name: &str) -> u64 {
+    m["processes"].as_array().unwrap().iter().find(|p| p["name"] == name).unwrap()["restarts"].as_u64().unwrap()
+}
+
+fn counter(m: &serde_json::Value, stage: &str, key: &str) -> u64 {
+    let s = m["stages"].as_array().unwrap().iter().find(|s| s["name"] == stage).unwrap();
+    s["report"]["counters"][key].as_u64().unwrap_or_else(|| panic!("no counter {key} in {s}"))
+}
+
+/// Kills the processes `victims` once `dir` holds `after_rows` rows, then
+/// checks the run ends with 0 and every listed stream is exactly 0..n.
+fn kill_at_full_speed(frames: u64, victims: &[(&str, &str)], watch: &str, after_rows: u64, check: &[&str]) {
+    let tmp = tempfile::tempdir().unwrap();
+    let record: Vec<&str> = ["raw", "p3"]
+        .into_iter()
+        .chain(check.iter().copied())
+        .collect::<std::collections::BTreeSet<_>>()
+        .into_iter()
+        .collect();
+    let p = pipeline(tmp.path(), "chain", &chain(frames, 3, &record, ""));
+    let mut run = Run::start(&p, &tmp.path().join("run"), &[]);
+    wait_for_rows(&tmp.path().join("run").join(watch), after_rows, LONG);
+    for (flag, name) in victims {
+        kill9(run.pid(flag, name).unwrap_or_else(|| panic!("{name} is not running")));
+    }
+    let rc = run.wait(LONG);
+    assert_eq!(rc, Some(0), "{}", run.log());
+    let m = run.manifest();
+    assert_eq!(m["status"], "complete", "{m}");
+    for (flag, name) in victims {
+        let proc_name = if *flag == "--record" { format!("record:{name}") } else { name.to_string() };
+        assert!(restarts(&m, &proc_name) >= 1, "{name} was restarted: {m}");
+    }
+    for s in record {
+        check_test_signal(&run.out.join(s), frames).unwrap();
+    }
+}
+
+#[test]
+fn kill9_of_a_middle_stage_at_full_speed_loses_nothing() {
+    kill_at_full_speed(3_000_000, &[("--stage", "p2")], "p3", 600_000, &[]);
+}
+
+#[test]
+fn kill9_of_a_recorder_at_full_speed_resumes_after_its_last_part() {
+    kill_at_full_speed(3_000_000, &[("--record", "p3")], "p3", 600_000, &[]);
+}
+
+#[test]
+fn kill9_of_two_stages_at_once_at_full_speed_loses_nothing() {
+    kill_at_full_speed(3_000_000, &[("--stage", "p1"), ("--stage", "p3")], "p3", 600_000, &["p1"]);
+}
+
+#[test]
+fn kill9_of_correct_late_in_a_long_survey_loses_nothing() {
+    let tmp = tempfile::tempdir().unwrap();
+    let n = 2_000_000u64;
+    let text = format!(
+        "[pipeline]\nname = \"survey\"\nrecord = [\"corrected\"]\n\n[[stage]]\nname = \"source\"\nkind = \"test-signal\"\noutputs = [\"raw\"]\nparams = {{ frames = {n} }}\n\n[[stage]]\nname = \"correct\"\nkind = \"correct\"\ninputs = [\"raw\"]\noutputs = [\"corrected\"]\nparams = {{ level = \"passport\", instrument = \"{}\" }}\n",
+        repo("examples/scenarios/paper-instrument.toml").display()
+    );
+    let p = pipeline(tmp.path(), "survey", &text);
+    let mut run = Run::start(&p, &tmp.path().join("run"), &[]);
+    wait_for_rows(&run.out.join("corrected"), 1_200_000, LONG);
+    kill9(run.pid("--stage", "correct").unwrap());
+    assert_eq!(run.wait(LONG), Some(0), "{}", run.log());
+    assert_eq!(restarts(&run.manifest(), "correct"), 1);
+    let inst =
+        magpipe_schemas::instrument::Instrument::load(&repo("examples/scenarios/paper-instrument.toml")).unwrap();
+    let correction = magpipe_correction::Correction::passport(&inst).unwrap();
+    let expect = |seq| {
+        let mut out = [magpipe_schemas::CorrectedFrame::default()];
+        correction.apply_slice(&[magpipe::test_signal::frame(seq)], &mut out);
+        out[0]
+    };
+    check_stream(&run.out.join("corrected"), n, expect).unwrap();
+}
+
+/// Serves `lines` to the first client of `port`, `per_s` lines a second.
+fn serve_lines(port: u16, lines: Vec<Vec<u8>>, per_s: f64) -> std::thread::JoinHandle<()> {
+    std::thread::spawn(move || {
+        let deadline = Instant::now() + Duration::from_secs(30);
+        let mut sock = loop {
+            match std::net::TcpStream::connect(("127.0.0.1", port)) {
+                Ok(s) => break s,
+                Err(_) if Instant::now() < deadline => std::thread::sleep(Duration::from_millis(20)),
+                Err(e) => panic!("the acquire stage never listened: {e}"),
+            }
+        };
+        let start = Instant::now();
+        for (i, line) in lines.iter().enumerate() {
+            if per_s > 0.0 {
+                let due = Duration::from_secs_f64(i as f64 / per_s);
+                if let Some(w) = due.checked_sub(start.elapsed()) {
+                    std::thread::sleep(w);
+                }
+            }
+            sock.write_all(line).unwrap();
+        }
+    })
+}
+
+fn free_port() -> u16 {
+    std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port()
+}
+
+fn signal_line(seq: u64) -> Vec<u8> {
+    let mut s = magpipe_schemas::io::csv::frame_line(&magpipe::test_signal::frame(seq));
+    s.push('\n');
+    s.into_bytes()
+}
+
+fn acquire_pipeline(dir: &Path, params: &str) -> std::path::PathBuf {
+    pipeline(
+        dir,
+        "live",
+        &format!(
+            "[pipeline]\nname = \"live\"\nrecord = [\"raw\"]\n\n[[stage]]\nname = \"instrument\"\nkind = \"acquire\"\noutputs = [\"raw\"]\nparams = {{ {params} }}\n"
+        ),
+    )
+}
+
+#[test]
+fn kill9_of_the_recorder_behind_acquire_at_1000_lines_per_s_loses_nothing() {
+    let tmp = tempfile::tempdir().unwrap();
+    let port = free_port();
+    let p = acquire_pipeline(tmp.path(), &format!("listen = \"127.0.0.1:{port}\""));
+    let mut run = Run::start(&p, &tmp.path().join("run"), &[]);
+    let n = 5000;
+    let writer = serve_lines(port, (0..n).map(signal_line).collect(), 1000.0);
+    std::thread::sleep(Duration::from_millis(2500));
+    kill9(run.pid("--record", "raw").unwrap());
+    writer.join().unwrap();
+    assert_eq!(run.wait(LONG), Some(0), "{}", run.log());
+    assert_eq!(restarts(&run.manifest(), "record:raw"), 1);
+    check_test_signal(&run.out.join("raw"), n).unwrap();
+}
+
+#[test]
+fn kill9_of_calibrate_late_stops_the_run_naming_the_lost_range() {
+    let tmp = tempfile::tempdir().unwrap();
+    let session = tmp.path().join("session");
+    let sim = std::process::Command::new(exe())
+        .args(["simulate", &repo("examples/scenarios/paper-bench.toml").display().to_string(), "--out"])
+        .arg(&session)
+        .output()
+        .unwrap();
+    assert!(sim.status.success());
+    // A replay buffer of 16 384 frames: by 30 000 frames the stream's start is gone.
+    let text = format!(
+        "[pipeline]\nname = \"bench\"\nreplay_frames = 16384\npart_rows = 10000\n\n[[stage]]\nname = \"source\"\nkind = \"replay\"\noutputs = [\"raw\"]\nparams = {{ file = \"{}\", rate = \"recorded\", speed = 100 }}\n\n[[stage]]\nname = \"calibrate\"\nkind = \"calibrate\"\ninputs = [\"raw\"]\nparams = {{ instrument = \"{}\", out = \"calibration.toml\" }}\n",
+        session.join("raw.parquet").display(),
+        repo("examples/scenarios/paper-instrument.toml").display()
+    );
+    let p = pipeline(tmp.path(), "bench", &text);
+    let mut run = Run::start(&p, &tmp.path().join("run"), &[]);
+    std::thread::sleep(Duration::from_secs(4)); // 40 000 frames at 100 × 100 Hz
+    kill9(run.pid("--stage", "calibrate").unwrap());
+    let rc = run.wait(LONG);
+    let log = run.log();
+    assert_eq!(rc, Some(1), "{log}");
+    assert!(log.contains("stream `raw/calibrate`: frames seq 0..="), "the lost range is named: {log}");
+    assert!(!run.out.join("calibration.toml").exists(), "no calibration from part of a session");
+    let m = run.manifest();
+    assert_eq!(m["status"], "failed");
+    assert!(m["problems"].to_string().contains("frames seq 0..="), "{m}");
+}
+
+#[test]
+fn a_second_run_into_a_directory_in_use_is_refused_and_the_first_is_intact() {
+    let tmp = tempfile::tempdir().unwrap();
+    let n = 60_000;
+    let text = chain(n, 1, &["raw", "p1"], "")
+        .replace(&format!("frames = {n} }}"), &format!("frames = {n}, rate_hz = 20000 }}"));
+    let p = pipeline(tmp.path(), "chain", &text);
+    let out = tmp.path().join("run");
+    let mut first = Run::start(&p, &out, &[]);
+    wait_for_rows(&out.join("raw"), 1, LONG);
+    let second = std::process::Command::new(exe()).arg("run").arg(&p).arg("--out").arg(&out).output().unwrap();
+    let err = String::from_utf8_lossy(&second.stderr);
+    assert!(!second.status.success() && err.contains("in use by another magpipe run"), "{err}");
+    assert_eq!(first.wait(LONG), Some(0), "{}", first.log());
+    check_test_signal(&out.join("p1"), n).unwrap();
+    check_test_signal(&out.join("raw"), n).unwrap();
+}
+
+#[test]
+fn a_finished_run_directory_is_refused_unless_replaced() {
+    let tmp = tempfile::tempdir().unwrap();
+    let p = pipeline(tmp.path(), "chain", &chain(50_000, 1, &["p1"], ""));
+    let out = tmp.path().join("run");
+    assert_eq!(Run::start(&p, &out, &[]).wait(LONG), Some(0));
+    let before = std::fs::read_to_string(out.join("manifest.json")).unwrap();
+    let again = std::process::Command::new(exe()).arg("run").arg(&p).arg("--out").arg(&out).output().unwrap();
+    let err = String::from_utf8_lossy(&again.stderr);
+    assert!(!again.status.success() && err.contains("holds a finished run") && err.contains("--replace"), "{err}");
+    assert_eq!(std::fs::read_to_string(out.join("manifest.json")).unwrap(), before, "the finished run is untouched");
+    let p2 = pipeline(tmp.path(), "chain2", &chain(30_000, 1, &["p1"], ""));
+    let mut replaced = Run::start(&p2, &out, &["--replace"]);
+    assert_eq!(replaced.wait(LONG), Some(0), "{}", replaced.log());
+    check_test_signal(&out.join("p1"), 30_000).unwrap();
+}
+
+/// A small filesystem of our own (tests run as root, as CI does).
+struct SmallDisk(std::path::PathBuf);
+
+impl SmallDisk {
+    fn mount(dir: &Path, size: &str) -> Self {
+        std::fs::create_dir_all(dir).unwrap();
+        let st = std::process::Command::new("mount")
+            .args(["-t", "tmpfs", "-o", &format!("size={size}"), "tmpfs"])
+            .arg(dir)
+            .status();
+        assert!(
+            st.is_ok_and(|s| s.success()),
+            "this test needs `mount -t tmpfs` (root): it checks a full disk for real"
+        );
+        Self(dir.into())
+    }
+}
+
+impl Drop for SmallDisk {
+    fn drop(&mut self) {
+        let _ = std::process::Command::new("umount").arg("-l").arg(&self.0).status();
+    }
+}
+
+#[test]
+fn a_full_disk_stops_the_run_once_naming_the_path_with_every_part_readable() {
+    let tmp = tempfile::tempdir().unwrap();
+    let disk = SmallDisk::mount(&tmp.path().join("disk"), "4m");
+    let p = pipeline(tmp.path(), "chain", &chain(3_000_000, 1, &["p1"], "part_rows = 20000"));
+    let out = disk.0.join("run");
+    let mut run = Run::start(&p, &out, &[]);
+    let rc = run.wait(LONG);
+    let log = run.log();
+    assert_eq!(rc, Some(1), "{log}");
+    assert!(log.contains("No space left on device") && log.contains("part-"), "the error names the file: {log}");
+    assert!(!log.contains("restarting"), "a full disk is not restarted: {log}");
+    assert_eq!(log.matches("No space left on device").count(), 1, "said once: {log}");
+    let m = run.manifest();
+    assert_eq!(m["status"], "failed");
+    let dir = out.join("p1");
+    assert!(std::fs::read_dir(&dir).unwrap().flatten().all(|e| !e.file_name().to_string_lossy().ends_with(".partial")));
+    let parts = magpipe_pipeline::recorder::existing_parts(&dir);
+    assert!(!parts.is_empty());
+    let mut next = 0;
+    for part in parts {
+        for f in magpipe_schemas::io::parquet::read_parquet::<magpipe_schemas::RawFrame>(&part).unwrap().0 {
+            assert_eq!(f.seq, next);
+            next += 1;
+        }
+    }
+}
+
+#[test]
+fn a_run_whose_launcher_was_killed_is_finalised_by_recover_or_the_next_run() {
+    let tmp = tempfile::tempdir().unwrap();
+    let text = chain(1_000_000, 1, &["p1"], "").replace("frames = 1000000 }", "frames = 1000000, rate_hz = 20000 }");
+    let p = pipeline(tmp.path(), "chain", &text);
+    for (i, how) in ["recover", "run"].iter().enumerate() {
+        let out = tmp.path().join(format!("run{i}"));
+        let mut run = Run::start(&p, &out, &[]);
+        wait_for_rows(&out.join("p1"), 1, LONG);
+        run.child.kill().unwrap(); // SIGKILL of the launcher
+        run.child.wait().unwrap();
+        let deadline = Instant::now() + Duration::from_secs(30);
+        while run.pid("--stage", "p1").is_some() || run.pid("--record", "p1").is_some() {
+            assert!(Instant::now() < deadline, "stages of a dead launcher are still running");
+            std::thread::sleep(Duration::from_millis(50));
+        }
+        assert!(!out.join("manifest.json").exists());
+        let cmd = match *how {
+            "recover" => std::process::Command::new(exe()).arg("recover").arg(&out).output().unwrap(),
+            _ => std::process::Command::new(exe()).arg("run").arg(&p).arg("--out").arg(&out).output().unwrap(),
+        };
+        let err = String::from_utf8_lossy(&cmd.stderr);
+        if *how == "run" {
+            assert!(!cmd.status.success() && err.contains("holds a finished run"), "{err}");
+        }
+        let m = manifest(&out);
+        assert_eq!(m["status"], "interrupted", "{m}");
+        let rows = m["streams"]["p1"]["rows"].as_u64().unwrap();
+        assert!(rows > 0 && rows < 1_000_000);
+        check_test_signal(&out.join("p1"), rows).unwrap();
+    }
+}
+
+#[test]
+fn a_line_that_is_not_utf8_is_counted_as_malformed_and_the_run_goes_on() {
+    let tmp = tempfile::tempdir().unwrap();
+    let port = free_port();
+    let p = acquire_pipeline(tmp.path(), &format!("listen = \"127.0.0.1:{port}\""));
+    let mut run = Run::start(&p, &tmp.path().join("run"), &[]);
+    let mut lines: Vec<Vec<u8>> = (0..3000).map(signal_line).collect();
+    lines.insert(1500, b"1500,\xff\xfe,garbage\n".to_vec());
+    serve_lines(port, lines, 0.0).join().unwrap();
+    assert_eq!(run.wait(LONG), Some(0), "{}", run.log());
+    check_test_signal(&run.out.join("raw"), 3000).unwrap();
+    let m = run.manifest();
+    assert_eq!(counter(&m, "instrument", "not_utf8_lines"), 1);
+    assert_eq!(counter(&m, "instrument", "malformed_lines"), 1);
+}
+
+#[test]
+fn an_endless_line_is_skipped_in_bounded_memory() {
+    let tmp = tempfile::tempdir().unwrap();
+    let port = free_port();
+    let p = acquire_pipeline(tmp.path(), &format!("listen = \"127.0.0.1:{port}\""));
+    let mut run = Run::start(&p, &tmp.path().join("run"), &[]);
+    let junk = vec![b'7'; 64 << 20];
+    let mut lines: Vec<Vec<u8>> = vec![junk, b"\n".to_vec()];
+    lines.extend((0..1000).map(signal_line));
+    let writer = serve_lines(port, lines, 0.0);
+    let mut peak = 0;
+    while !writer.is_finished() {
+        if let Some(pid) = run.pid("--stage", "instrument") {
+            peak = peak.max(peak_rss(pid).unwrap_or(0));
+        }
+        std::thread::sleep(Duration::from_millis(5));
+    }
+    writer.join().unwrap();
+    assert_eq!(run.wait(LONG), Some(0), "{}", run.log());
+    assert!(peak > 0 && peak < 100 << 20, "acquire peak RSS {} MB", peak >> 20);
+    check_test_signal(&run.out.join("raw"), 1000).unwrap();
+    assert_eq!(counter(&run.manifest(), "instrument", "overlong_lines"), 1);
+    assert!(run.log().len() < 100_000, "the log holds no copy of the line");
+}
+
+#[test]
+fn sigterm_ends_an_acquire_stage_waiting_for_its_instrument() {
+    let tmp = tempfile::tempdir().unwrap();
+    let p = acquire_pipeline(tmp.path(), &format!("listen = \"127.0.0.1:{}\"", free_port()));
+    let mut run = Run::start(&p, &tmp.path().join("run"), &[]);
+    std::thread::sleep(Duration::from_millis(1500));
+    let t = Instant::now();
+    signal(run.child.id(), libc::SIGTERM);
+    assert_eq!(run.wait(LONG), Some(130), "{}", run.log());
+    assert!(t.elapsed() < Duration::from_secs(5), "took {:?}", t.elapsed());
+    assert_eq!(run.manifest()["status"], "interrupted");
+}
+
+#[test]
+fn udp_at_full_speed_ends_and_counts_what_it_lost() {
+    let tmp = tempfile::tempdir().unwrap();
+    let port = std::net::UdpSocket::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port();
+    let p = acquire_pipeline(tmp.path(), &format!("udp = \"127.0.0.1:{port}\", idle_timeout_s = 1"));
+    let mut run = Run::start(&p, &tmp.path().join("run"), &[]);
+    let sock = std::net::UdpSocket::bind("127.0.0.1:0").unwrap();
+    sock.connect(("127.0.0.1", port)).unwrap();
+    sock.set_read_timeout(Some(Duration::from_millis(50))).unwrap();
+    // Until the stage has bound its port, the kernel refuses datagrams.
+    let deadline = Instant::now() + Duration::from_secs(20);
+    while sock.send(b"").is_err()
+        || sock.recv(&mut [0u8; 1]).is_err_and(|e| e.kind() == std::io::ErrorKind::ConnectionRefused)
+    {
+        assert!(Instant::now() < deadline, "the stage never bound its port");
+    }
+    let n = 200_000u64;
+    let lines: Vec<Vec<u8>> = (0..n).map(signal_line).collect();
+    // Unpaced; the last line alone and late, so the count can see the tail; no END.
+    for chunk in lines[..n as usize - 1].chunks(20) {
+        let _ = sock.send(&chunk.concat());
+    }
+    std::thread::sleep(Duration::from_millis(300));
+    sock.send(&lines[n as usize - 1]).unwrap();
+    let rc = run.wait(LONG);
+    let m = run.manifest();
+    let rows = m["streams"]["raw"]["rows"].as_u64().unwrap();
+    let lost = counter(&m, "instrument", "instrument_missing");
+    assert_eq!(rows + lost, n, "every frame is recorded or counted as lost: {m}");
+    assert_eq!(rc, Some(if lost > 0 { 3 } else { 0 }), "{}", run.log());
+    // The recording is contiguous whatever the network dropped.
+    assert_eq!(m["streams"]["raw"]["gaps"], 0);
+}
+
+#[test]
+fn an_instrument_counter_that_resets_keeps_the_stream_seq_monotonic() {
+    let tmp = tempfile::tempdir().unwrap();
+    let port = free_port();
+    let p = acquire_pipeline(tmp.path(), &format!("listen = \"127.0.0.1:{port}\""));
+    let mut run = Run::start(&p, &tmp.path().join("run"), &[]);
+    let lines: Vec<Vec<u8>> = (0..2000).chain(0..2000).map(signal_line).collect();
+    serve_lines(port, lines, 0.0).join().unwrap();
+    assert_eq!(run.wait(LONG), Some(0), "{}", run.log());
+    let m = run.manifest();
+    assert_eq!(counter(&m, "instrument", "instrument_resets"), 1);
+    // Stream seq 0..4000; frames 2000.. carry the restarted counter's values.
+    check_stream(&run.out.join("raw"), 4000, |seq| magpipe_schemas::RawFrame {
+        seq,
+        ..magpipe::test_signal::frame(seq % 2000)
+    })
+    .unwrap();
+    assert_eq!(run.log().matches("went back").count(), 1, "one line, not one per frame");
+}
+
+#[test]
+fn values_that_are_not_finite_become_flagged_missing_samples() {
+    let tmp = tempfile::tempdir().unwrap();
+    let port = free_port();
+    let p = acquire_pipeline(tmp.path(), &format!("listen = \"127.0.0.1:{port}\""));
+    let mut run = Run::start(&p, &tmp.path().join("run"), &[]);
+    let mut lines: Vec<Vec<u8>> = (0..100).map(signal_line).collect();
+    // Sensor 2's x axis (column 5) as `inf`, sensor 3's z (column 10) as 1e999.
+    let edit = |line: &[u8], col: usize, v: &str| {
+        let s = String::from_utf8(line.to_vec()).unwrap();
+        let mut cells: Vec<String> = s.trim_end().split(',').map(String::from).collect();
+        cells[col] = v.into();
+        (cells.join(",") + "\n").into_bytes()
+    };
+    lines[10] = edit(&lines[10], 5, "inf");
+    lines[20] = edit(&lines[20], 10, "1e999");
+    serve_lines(port, lines, 0.0).join().unwrap();
+    assert_eq!(run.wait(LONG), Some(0), "{}", run.log());
+    assert_eq!(counter(&run.manifest(), "instrument", "nonfinite_values"), 2);
+    let frames: Vec<magpipe_schemas::RawFrame> = magpipe_pipeline::recorder::existing_parts(&run.out.join("raw"))
+        .iter()
+        .flat_map(|p| magpipe_schemas::io::parquet::read_parquet(p).unwrap().0)
+        .collect();
+    assert_eq!(frames.len(), 100);
+    use magpipe_schemas::frame::flags::dropout;
+    assert!(frames[10].b_nt[1].iter().all(|v| v.is_nan()) && frames[10].flags & dropout(1) != 0);
+    assert!(frames[20].b_nt[2].iter().all(|v| v.is_nan()) && frames[20].flags & dropout(2) != 0);
+    assert!(frames.iter().all(|f| f.b_nt.iter().flatten().all(|v| !v.is_infinite())));
+    assert!(frames[11].sensor_ok(1) && frames[21].sensor_ok(2));
+}
+
+fn refused(text: &str, want: &[&str]) {
+    let tmp = tempfile::tempdir().unwrap();
+    let p = pipeline(tmp.path(), "bad", text);
+    let out = tmp.path().join("run");
+    let r = std::process::Command::new(exe()).arg("run").arg(&p).arg("--out").arg(&out).output().unwrap();
+    let err = String::from_utf8_lossy(&r.stderr);
+    assert!(!r.status.success(), "accepted: {text}");
+    for w in want {
+        assert!(err.contains(w), "`{w}` missing from: {err}");
+    }
+    assert!(!out.exists(), "nothing may start");
+}
+
+#[test]
+fn part_seconds_out_of_range_is_refused_before_anything_starts() {
+    refused(&chain(10, 1, &["p1"], "part_seconds = 1e300"), &["bad.toml:4:", "part_seconds", "0.1..=86400 s"]);
+    refused(&chain(10, 1, &["p1"], "part_seconds = nan"), &["bad.toml:4:", "part_seconds"]);
+}
+
+#[test]
+fn a_stream_recorded_twice_is_refused_before_anything_starts() {
+    refused(&chain(10, 1, &["raw", "raw"], ""), &["bad.toml:3:", "`raw` is listed twice"]);
+}
+
+#[test]
+fn numeric_stage_parameters_are_checked_before_anything_starts() {
+    refused(
+        &chain(10, 1, &["p1"], "").replace("frames = 10", "frames = 10, rate_hz = inf"),
+        &["stage `source`", "rate_hz"],
+    );
+    let replay = "[pipeline]\nname = \"r\"\n\n[[stage]]\nname = \"source\"\nkind = \"replay\"\noutputs = [\"raw\"]\nparams = { file = \"x.parquet\", rate = \"recorded\", speed = -3 }\n";
+    refused(replay, &["stage `source`", "params.speed = -3"]);
+}
+
+#[test]
+fn a_truncated_or_foreign_parquet_to_replay_fails_once_without_restarts() {
+    let tmp = tempfile::tempdir().unwrap();
+    let good = tmp.path().join("good.parquet");
+    let frames: Vec<_> = (0..5000).map(magpipe::test_signal::frame).collect();
+    magpipe_schemas::io::parquet::write_parquet(&good, &frames, &magpipe_schemas::FileMeta::new("t")).unwrap();
+    let bytes = std::fs::read(&good).unwrap();
+    let truncated = tmp.path().join("truncated.parquet");
+    std::fs::write(&truncated, &bytes[..bytes.len() / 2]).unwrap();
+    let foreign = tmp.path().join("foreign.parquet");
+    let truth: Vec<magpipe_schemas::TruthFrame> =
+        (0..10).map(|seq| magpipe_schemas::TruthFrame { seq, ..Default::default() }).collect();
+    magpipe_schemas::io::parquet::write_parquet(&foreign, &truth, &magpipe_schemas::FileMeta::new("t")).unwrap();
+    for (file, says) in [(&truncated, "not a readable Parquet file"), (&foreign, "missing column")] {
+        let text = format!(
+            "[pipeline]\nname = \"r\"\nrecord = [\"raw\"]\n\n[[stage]]\nname = \"source\"\nkind = \"replay\"\noutputs = [\"raw\"]\nparams = {{ file = \"{}\" }}\n",
+            file.display()
+        );
+        let p = pipeline(tmp.path(), "replay", &text);
+        let out = tmp.path().join(format!("run-{}", file.file_stem().unwrap().to_string_lossy()));
+        let mut run = Run::start(&p, &out, &[]);
+        assert_eq!(run.wait(LONG), Some(1));
+        let log = run.log();
+        assert_eq!(log.matches(says).count(), 1, "the error, once: {log}");
+        assert!(log.contains(&file.display().to_string()) && !log.contains("restarting"), "{log}");
+        assert_eq!(run.manifest()["status"], "failed");
+    }
+}
+
+#[test]
+fn replay_streams_a_large_file_in_bounded_memory() {
+    let tmp = tempfile::tempdir().unwrap();
+    let file = tmp.path().join("big.parquet");
+    let n = 2_000_000u64;
+    let mut w =
+        magpipe_schemas::io::parquet::ParquetWriter::create(&file, &magpipe_schemas::FileMeta::new("t")).unwrap();
+    for start in (0..n).step_by(65_536) {
+        let chunk: Vec<_> = (start..(start + 65_536).min(n)).map(magpipe::test_signal::frame).collect();
+        w.write(&chunk).unwrap();
+    }
+    w.finish().unwrap();
+    let text = format!(
+        "[pipeline]\nname = \"r\"\nrecord = [\"raw\"]\n\n[[stage]]\nname = \"source\"\nkind = \"replay\"\noutputs = [\"raw\"]\nparams = {{ file = \"{}\" }}\n",
+        file.display()
+    );
+    let p = pipeline(tmp.path(), "replay", &text);
+    let mut run = Run::start(&p, &tmp.path().join("run"), &[]);
+    let mut peak = 0;
+    while run.child.try_wait().unwrap().is_none() {
+        if let Some(pid) = run.pid("--stage", "source") {
+            peak = peak.max(peak_rss(pid).unwrap_or(0));
+        }
+        std::thread::sleep(Duration::from_millis(5));
+    }
+    assert_eq!(run.wait(LONG), Some(0), "{}", run.log());
+    // 2 M frames are 288 MB in memory; the replay holds a few record batches and its replay buffer.
+    assert!(peak > 0 && peak < 100 << 20, "replay peak RSS {} MB", peak >> 20);
+    check_test_signal(&run.out.join("raw"), n).unwrap();
+}

@@ -1,0 +1,178 @@
+//! Helpers shared by the fault and chaos tests: pipelines written on the
+//! fly, runs started in the background, processes found and killed, and
+//! recorded streams checked frame by frame against the test signal.
+#![allow(dead_code)]
+
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::time::{Duration, Instant};
+
+use magpipe_pipeline::recorder::existing_parts;
+use magpipe_schemas::io::parquet::read_parquet;
+use magpipe_schemas::{RawFrame, Record};
+
+pub fn repo(p: &str) -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join(p)
+}
+
+pub fn exe() -> &'static str {
+    env!("CARGO_BIN_EXE_magpipe")
+}
+
+/// Writes `text` as `dir/NAME.toml`.
+pub fn pipeline(dir: &Path, name: &str, text: &str) -> PathBuf {
+    let path = dir.join(format!("{name}.toml"));
+    std::fs::write(&path, text).unwrap();
+    path
+}
+
+/// `test-signal` of `frames` frames → `stages` pass-through stages (p1, p2,
+/// …), streams `raw` and each stage's output; `extra` goes into `[pipeline]`.
+pub fn chain(frames: u64, stages: usize, record: &[&str], extra: &str) -> String {
+    let record: Vec<String> = record.iter().map(|r| format!("\"{r}\"")).collect();
+    let mut t = format!(
+        "[pipeline]\nname = \"chain\"\nrecord = [{}]\n{extra}\n\n[[stage]]\nname = \"source\"\nkind = \"test-signal\"\noutputs = [\"raw\"]\nparams = {{ frames = {frames} }}\nrestart = {{ on_failure = {{ max_restarts = 1000 }} }}\n",
+        record.join(", ")
+    );
+    for k in 1..=stages {
+        let input = if k == 1 { "raw".to_string() } else { format!("p{}", k - 1) };
+        t += &format!(
+            "\n[[stage]]\nname = \"p{k}\"\nkind = \"passthrough\"\ninputs = [\"{input}\"]\noutputs = [\"p{k}\"]\nrestart = {{ on_failure = {{ max_restarts = 1000 }} }}\n"
+        );
+    }
+    t
+}
+
+/// A `magpipe run` in the background, its log in `out.log` beside `out`.
+pub struct Run {
+    pub child: Child,
+    pub out: PathBuf,
+    pub pipeline: PathBuf,
+    log: PathBuf,
+}
+
+impl Run {
+    pub fn start(pipeline: &Path, out: &Path, extra: &[&str]) -> Self {
+        let log = out.with_extension("log");
+        let child = Command::new(exe())
+            .arg("run")
+            .arg(pipeline)
+            .arg("--out")
+            .arg(out)
+            .args(extra)
+            .stdout(Stdio::null())
+            .stderr(std::fs::File::create(&log).unwrap())
+            .spawn()
+            .unwrap();
+        Self { child, out: out.into(), pipeline: pipeline.into(), log }
+    }
+
+    /// Waits at most `limit`; returns the exit code (None: killed by a signal).
+    pub fn wait(&mut self, limit: Duration) -> Option<i32> {
+        let deadline = Instant::now() + limit;
+        loop {
+            if let Some(s) = self.child.try_wait().unwrap() {
+                return s.code();
+            }
+            if Instant::now() > deadline {
+                let _ = self.child.kill();
+                panic!("the run did not end within {limit:?}:\n{}", self.log());
+            }
+            std::thread::sleep(Duration::from_millis(20));
+        }
+    }
+
+    pub fn log(&self) -> String {
+        std::fs::read_to_string(&self.log).unwrap_or_default()
+    }
+
+    pub fn manifest(&self) -> serde_json::Value {
+        manifest(&self.out)
+    }
+
+    /// The pid of the process started with `flag NAME` (`--stage p2`, `--record p3`).
+    pub fn pid(&self, flag: &str, name: &str) -> Option<i32> {
+        process_pid(&self.pipeline, flag, name)
+    }
+}
+
+pub fn manifest(run: &Path) -> serde_json::Value {
+    let text = std::fs::read_to_string(run.join("manifest.json"))
+        .unwrap_or_else(|e| panic!("{}: no manifest: {e}", run.display()));
+    serde_json::from_str(&text).unwrap()
+}
+
+pub fn process_pid(pipeline: &Path, flag: &str, name: &str) -> Option<i32> {
+    let want = [flag, name, "--pipeline", &pipeline.display().to_string()].join("\0");
+    std::fs::read_dir("/proc").ok()?.flatten().find_map(|e| {
+        let pid: i32 = e.file_name().to_str()?.parse().ok()?;
+        let cmd = std::fs::read(e.path().join("cmdline")).ok()?;
+        String::from_utf8_lossy(&cmd).contains(&want).then_some(pid)
+    })
+}
+
+pub fn kill9(pid: i32) {
+    // SAFETY: kill(2) on a process of this test's run.
+    unsafe { libc::kill(pid, libc::SIGKILL) };
+}
+
+pub fn signal(pid: u32, sig: i32) {
+    // SAFETY: kill(2) on our own child.
+    unsafe { libc::kill(pid as libc::pid_t, sig) };
+}
+
+/// Peak resident memory of a process so far, bytes (`VmHWM`).
+pub fn peak_rss(pid: i32) -> Option<u64> {
+    let s = std::fs::read_to_string(format!("/proc/{pid}/status")).ok()?;
+    let line = s.lines().find(|l| l.starts_with("VmHWM:"))?;
+    Some(line.split_whitespace().nth(1)?.parse::<u64>().ok()? * 1024)
+}
+
+/// Rows recorded in a stream directory so far (complete parts only).
+pub fn recorded_rows(dir: &Path) -> u64 {
+    existing_parts(dir).iter().filter_map(|p| magpipe_schemas::io::parquet::row_count(p).ok()).sum()
+}
+
+pub fn wait_for_rows(dir: &Path, rows: u64, limit: Duration) {
+    let deadline = Instant::now() + limit;
+    while recorded_rows(dir) < rows {
+        assert!(Instant::now() < deadline, "{}: fewer than {rows} rows after {limit:?}", dir.display());
+        std::thread::sleep(Duration::from_millis(5));
+    }
+}
+
+/// Whether two frames are the same bit for bit (NaN included).
+pub fn same_bits<R: Record>(a: &R, b: &R) -> bool {
+    (0..R::columns().len()).all(|c| match (a.get(c), b.get(c)) {
+        (magpipe_schemas::columns::Value::F64(x), magpipe_schemas::columns::Value::F64(y)) => {
+            x.to_bits() == y.to_bits()
+        }
+        (x, y) => x == y,
+    })
+}
+
+/// Checks that the recorded stream in `dir` is exactly frames `0..n` with
+/// `expect(seq)` as content; reads one part at a time. Returns `n`.
+pub fn check_stream<R: Record>(dir: &Path, n: u64, expect: impl Fn(u64) -> R) -> Result<u64, String> {
+    let mut next = 0u64;
+    for part in existing_parts(dir) {
+        let (frames, _) = read_parquet::<R>(&part).map_err(|e| e.to_string())?;
+        for f in frames {
+            if f.seq() != next {
+                return Err(format!("{}: seq {} where {next} was due", part.display(), f.seq()));
+            }
+            if !same_bits(&f, &expect(next)) {
+                return Err(format!("{}: frame {next} differs from what was sent", part.display()));
+            }
+            next += 1;
+        }
+    }
+    if next != n {
+        return Err(format!("{}: {next} frames recorded, {n} sent", dir.display()));
+    }
+    Ok(n)
+}
+
+pub fn check_test_signal(dir: &Path, n: u64) -> Result<u64, String> {
+    check_stream::<RawFrame>(dir, n, magpipe::test_signal::frame)
+}
