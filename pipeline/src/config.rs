@@ -535,11 +535,11 @@ outputs = ["b"]
             |extra: &str| GOOD.replace("record = [\"raw\", \"b\"]", &format!("record = [\"raw\", \"b\"]\n{extra}"));
         // 19 batches of 256 frames can be in flight behind a recorder's open part.
         let (line, m) = err(&with("replay_frames = 20000\npart_rows = 15137"));
-        assert_eq!(line, 5, "{m}");
+        assert_eq!(line, 6, "{m}");
         assert!(m.contains("part_rows = 15137 must be 1..=15136"), "{m}");
         assert!(Pipeline::parse(Path::new("p.toml"), &with("replay_frames = 20000\npart_rows = 15136"), KINDS).is_ok());
         let (line, m) = err(&with("replay_frames = 100"));
-        assert_eq!(line, 4, "{m}");
+        assert_eq!(line, 5, "{m}");
         assert!(m.contains("replay_frames = 100 must be 1024..="), "{m}");
     }
 

@@ -8,6 +8,7 @@
 //! (`tests/transport_conformance.rs`).
 
 pub mod channel;
+pub mod ring;
 pub mod shm;
 
 use std::time::Duration;

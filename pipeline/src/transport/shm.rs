@@ -50,6 +50,7 @@ use iceoryx2::port::subscriber::Subscriber;
 use iceoryx2::port::update_connections::UpdateConnections;
 use iceoryx2::prelude::*;
 
+use super::ring::ReplayRing;
 use super::{FrameReceiver, FrameSender, HasSeq, Received, TransportError};
 
 /// Marks a batch as data, a connection's start, or the end of the stream.
@@ -294,8 +295,8 @@ impl ShmStreams {
             links,
             max_batch: self.opts.max_batch,
             config: self.config.clone(),
-            ring: std::collections::VecDeque::new(),
-            retain: if lossy { 0 } else { self.opts.replay_frames },
+            ring: ReplayRing::new(if lossy { 0 } else { self.opts.replay_frames }),
+            ring_capacity: if lossy { 0 } else { self.opts.replay_frames },
             stream_first: None,
             restart_wait: self.opts.restart_wait,
         }
@@ -514,9 +515,9 @@ pub struct ShmSender<T: Debug + ZeroCopySend + 'static> {
     links: Vec<Link<T>>,
     max_batch: usize,
     config: Config,
-    /// The last frames sent, oldest first (at most `retain`).
-    ring: std::collections::VecDeque<T>,
-    retain: usize,
+    /// The last frames sent, for a restarted consumer.
+    ring: ReplayRing<T>,
+    ring_capacity: usize,
     /// `seq` of the first frame this stream carried.
     stream_first: Option<u64>,
     restart_wait: Duration,
@@ -547,9 +548,15 @@ impl<T: Debug + ZeroCopySend + Copy + HasSeq + 'static> ShmSender<T> {
             for chunk in a.chunks(self.max_batch).chain(b.chunks(self.max_batch)) {
                 link.publish_data(chunk, BatchHeader::DATA, chunk[0].seq())?;
             }
-            tracing::info!(stream = %link.name, frames = self.ring.len(), from_seq = self.ring[0].seq(), "replayed to a restarted consumer");
+            let from_seq = self.ring.oldest().map(HasSeq::seq);
+            tracing::info!(stream = %link.name, frames = self.ring.len(), from_seq, "replayed to a restarted consumer");
         }
         Ok(())
+    }
+
+    /// Whether a consumer that stops reading is waited for and replayed to.
+    fn replays(&self) -> bool {
+        self.ring_capacity > 0
     }
 
     /// A restarted consumer asked to be connected again.
@@ -566,7 +573,9 @@ impl<T: Debug + ZeroCopySend + Copy + HasSeq + 'static> ShmSender<T> {
             let first = frames.first().map(HasSeq::seq).unwrap_or(0);
             match self.links[i].publish_data(frames, kind, first) {
                 Ok(_) => return Ok(()),
-                Err(TransportError::ConsumerGone { .. }) if !self.links[i].lossy => self.recover(i, frames)?,
+                Err(TransportError::ConsumerGone { .. }) if !self.links[i].lossy && self.replays() => {
+                    self.recover(i, frames)?
+                }
                 Err(e) => return Err(e),
             }
         }
@@ -587,20 +596,6 @@ impl<T: Debug + ZeroCopySend + Copy + HasSeq + 'static> ShmSender<T> {
             first_seq: pending.first().map(HasSeq::seq).unwrap_or(0),
             frames: pending.len(),
         })
-    }
-
-    fn retain(&mut self, chunk: &[T]) {
-        if self.retain == 0 {
-            return;
-        }
-        if chunk.len() >= self.retain {
-            self.ring.clear();
-            self.ring.extend(&chunk[chunk.len() - self.retain..]);
-            return;
-        }
-        let over = (self.ring.len() + chunk.len()).saturating_sub(self.retain);
-        self.ring.drain(..over);
-        self.ring.extend(chunk);
     }
 }
 
@@ -623,7 +618,7 @@ impl<T: Debug + ZeroCopySend + Copy + HasSeq + 'static> FrameSender<T> for ShmSe
             for i in 0..self.links.len() {
                 self.publish_or_recover(i, chunk, BatchHeader::DATA)?;
             }
-            self.retain(chunk);
+            self.ring.push(chunk);
         }
         Ok(())
     }
