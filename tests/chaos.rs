@@ -120,13 +120,7 @@ struct World {
 impl World {
     fn new() -> Self {
         let tmp = tempfile::tempdir().unwrap();
-        let session = tmp.path().join("session");
-        let sim = std::process::Command::new(exe())
-            .args(["simulate", &repo("examples/scenarios/paper-bench.toml").display().to_string(), "--out"])
-            .arg(&session)
-            .output()
-            .unwrap();
-        assert!(sim.status.success());
+        let session = simulate_session(tmp.path());
         // The calibration of the whole session, computed without the engine.
         let reference = tmp.path().join("reference.toml");
         let cal = std::process::Command::new(exe())

@@ -154,13 +154,7 @@ fn kill9_of_the_recorder_behind_acquire_at_1000_lines_per_s_loses_nothing() {
 #[test]
 fn kill9_of_calibrate_late_stops_the_run_naming_the_lost_range() {
     let tmp = tempfile::tempdir().unwrap();
-    let session = tmp.path().join("session");
-    let sim = std::process::Command::new(exe())
-        .args(["simulate", &repo("examples/scenarios/paper-bench.toml").display().to_string(), "--out"])
-        .arg(&session)
-        .output()
-        .unwrap();
-    assert!(sim.status.success());
+    let session = simulate_session(tmp.path());
     // A replay buffer of 16 384 frames: by 30 000 frames the stream's start is gone.
     let text = format!(
         "[pipeline]\nname = \"bench\"\nreplay_frames = 16384\npart_rows = 10000\n\n[[stage]]\nname = \"source\"\nkind = \"replay\"\noutputs = [\"raw\"]\nparams = {{ file = \"{}\", rate = \"recorded\", speed = 100 }}\n\n[[stage]]\nname = \"calibrate\"\nkind = \"calibrate\"\ninputs = [\"raw\"]\nparams = {{ instrument = \"{}\", out = \"calibration.toml\" }}\n",
@@ -295,7 +289,7 @@ fn a_run_whose_launcher_was_killed_is_finalised_by_recover_or_the_next_run() {
         }
         let m = manifest(&out);
         assert_eq!(m["status"], "interrupted", "{m}");
-        let rows = m["streams"]["p1"]["rows"].as_u64().unwrap();
+        let rows = m["streams"]["p1"]["frames"].as_u64().unwrap();
         assert!(rows > 0 && rows < 1_000_000);
         check_test_signal(&out.join("p1"), rows).unwrap();
     }
@@ -336,7 +330,9 @@ fn an_endless_line_is_skipped_in_bounded_memory() {
     }
     writer.join().unwrap();
     assert_eq!(run.wait(LONG), Some(0), "{}", run.log());
-    assert!(peak > 0 && peak < 100 << 20, "acquire peak RSS {} MB", peak >> 20);
+    eprintln!("acquire peak RSS {:.1} MB", peak as f64 / 1e6);
+    // Measured 10 MB; buffering the line would take 67 MB more.
+    assert!(peak > 0 && peak < 16_000_000, "acquire peak RSS {:.1} MB", peak as f64 / 1e6);
     check_test_signal(&run.out.join("raw"), 1000).unwrap();
     assert_eq!(counter(&run.manifest(), "instrument", "overlong_lines"), 1);
     assert!(run.log().len() < 100_000, "the log holds no copy of the line");
@@ -381,7 +377,7 @@ fn udp_at_full_speed_ends_and_counts_what_it_lost() {
     sock.send(&lines[n as usize - 1]).unwrap();
     let rc = run.wait(LONG);
     let m = run.manifest();
-    let rows = m["streams"]["raw"]["rows"].as_u64().unwrap();
+    let rows = m["streams"]["raw"]["frames"].as_u64().unwrap();
     let lost = counter(&m, "instrument", "instrument_missing");
     assert_eq!(rows + lost, n, "every frame is recorded or counted as lost: {m}");
     assert_eq!(rc, Some(if lost > 0 { 3 } else { 0 }), "{}", run.log());
@@ -530,6 +526,7 @@ fn replay_streams_a_large_file_in_bounded_memory() {
     }
     assert_eq!(run.wait(LONG), Some(0), "{}", run.log());
     // 2 M frames are 288 MB in memory; the replay holds a few record batches and its replay buffer.
+    eprintln!("replay peak RSS {:.1} MB", peak as f64 / 1e6);
     assert!(peak > 0 && peak < 100 << 20, "replay peak RSS {} MB", peak >> 20);
     check_test_signal(&run.out.join("raw"), n).unwrap();
 }

@@ -69,7 +69,7 @@ fn passthrough_records_exactly_what_the_source_emitted_and_runs_are_isolated() {
         }
         let manifest: serde_json::Value =
             serde_json::from_str(&std::fs::read_to_string(run.join("manifest.json")).unwrap()).unwrap();
-        assert_eq!(manifest["streams"]["p3"]["rows"], 66_000);
+        assert_eq!(manifest["streams"]["p3"]["frames"], 66_000);
         assert_eq!(manifest["processes"].as_array().unwrap().len(), 6, "4 stages + 2 recorders");
         assert!(manifest["processes"].as_array().unwrap().iter().all(|p| p["exit"] == "exit status 0"));
     }
@@ -160,7 +160,7 @@ fn sigint_stops_the_run_cleanly_with_every_recording_readable() {
     let manifest: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(out.join("manifest.json")).unwrap()).unwrap();
     assert_eq!(manifest["status"], "interrupted");
-    assert_eq!(manifest["streams"]["p3"]["rows"], p3.len());
+    assert_eq!(manifest["streams"]["p3"]["frames"], p3.len());
 }
 
 /// The pid of the process started with `flag NAME` (`--stage p2`,

@@ -16,7 +16,7 @@ use serde::{Deserialize, Serialize};
 use crate::config::PipelineFile;
 use crate::recorder::existing_parts;
 use crate::seq::{SeqEvent, SeqTracker};
-use crate::status::{StageStatus, status_dir};
+use crate::status::{SeqCounts, StageStatus, status_dir};
 
 /// What was started, written to `RUN/.magpipe/run.json` before any stage.
 #[derive(Debug, Clone, Serialize, Deserialize)]
@@ -122,17 +122,13 @@ impl Verdict {
     }
 }
 
-/// `seq` continuity of a recorded stream, from its parts.
+/// `seq` continuity of a recorded stream, from its parts (`seq.frames` is
+/// the number of rows).
 #[derive(Debug, Clone, Default, Serialize)]
 pub struct StreamCheck {
-    pub rows: u64,
     pub parts: usize,
-    pub first_seq: Option<u64>,
-    pub last_seq: Option<u64>,
-    pub gaps: u64,
-    pub missing: u64,
-    pub duplicates: u64,
-    pub out_of_order: u64,
+    #[serde(flatten)]
+    pub seq: SeqCounts,
     /// The first few missing ranges, `[first, last]`.
     pub missing_ranges: Vec<[u64; 2]>,
     pub schema: String,
@@ -154,27 +150,26 @@ pub fn check_stream(dir: &Path, excused: &BTreeSet<u64>) -> Result<StreamCheck, 
         // One target per pass: its `seq` jumps by design.
         let sparse = c.schema == <magpipe_schemas::TargetFrame as magpipe_schemas::Record>::SCHEMA_NAME;
         for seq in magpipe_schemas::io::parquet::read_seqs(part)? {
-            c.rows += 1;
             match t.observe(seq) {
                 SeqEvent::Gap { .. } if sparse => {}
                 SeqEvent::Gap { expected, seq } => {
                     let lost = (expected..seq).filter(|s| !excused.contains(s)).count() as u64;
                     if lost > 0 {
-                        c.gaps += 1;
-                        c.missing += lost;
+                        c.seq.gaps += 1;
+                        c.seq.missing += lost;
                         if c.missing_ranges.len() < RANGES_LISTED {
                             c.missing_ranges.push([expected, seq - 1]);
                         }
                     }
                 }
-                SeqEvent::Duplicate { .. } => c.duplicates += 1,
-                SeqEvent::OutOfOrder { .. } => c.out_of_order += 1,
+                SeqEvent::Duplicate { .. } => c.seq.duplicates += 1,
+                SeqEvent::OutOfOrder { .. } => c.seq.out_of_order += 1,
                 SeqEvent::InOrder => {}
             }
         }
     }
     let r = t.report();
-    (c.first_seq, c.last_seq) = (r.first, r.last);
+    (c.seq.frames, c.seq.first_seq, c.seq.last_seq) = (r.frames, r.first, r.last);
     Ok(c)
 }
 
@@ -248,14 +243,14 @@ pub fn write(
         let name = r.get_ref();
         match check_stream(&run_dir.join(name), &excused) {
             Ok(c) => {
-                if c.gaps > 0 || c.duplicates > 0 || c.out_of_order > 0 {
+                if !c.seq.is_clean() {
                     let ranges: Vec<String> = c.missing_ranges.iter().map(|[a, b]| format!("{a}..={b}")).collect();
                     problems.push(format!(
                         "stream `{name}`: {} frames missing (seq {}), {} duplicated, {} out of order",
-                        c.missing,
+                        c.seq.missing,
                         if ranges.is_empty() { "-".into() } else { ranges.join(", ") },
-                        c.duplicates,
-                        c.out_of_order
+                        c.seq.duplicates,
+                        c.seq.out_of_order
                     ));
                 }
                 // A producer that was never restarted says how much it sent.
@@ -263,11 +258,11 @@ pub fn write(
                 if let Some(st) = producer.and_then(|s| statuses.get(s.name.get_ref()))
                     && st.restart == 0
                     && st.error.is_none()
-                    && st.frames_out != c.rows
+                    && st.frames_out != c.seq.frames
                     && file.stages.iter().filter(|s| s.outputs.iter().any(|o| o.get_ref() == name)).count() == 1
                     && producer.is_some_and(|s| s.outputs.len() == 1)
                 {
-                    problems.push(format!("stream `{name}`: {} frames sent, {} recorded", st.frames_out, c.rows));
+                    problems.push(format!("stream `{name}`: {} frames sent, {} recorded", st.frames_out, c.seq.frames));
                 }
                 streams.insert(name.clone(), serde_json::to_value(&c).map_err(std::io::Error::other)?);
             }

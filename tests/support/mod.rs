@@ -19,6 +19,18 @@ pub fn exe() -> &'static str {
     env!("CARGO_BIN_EXE_magpipe")
 }
 
+/// Simulates the default bench session into `dir/session`.
+pub fn simulate_session(dir: &Path) -> PathBuf {
+    let session = dir.join("session");
+    let sim = Command::new(exe())
+        .args(["simulate", &repo("examples/scenarios/paper-bench.toml").display().to_string(), "--out"])
+        .arg(&session)
+        .output()
+        .unwrap();
+    assert!(sim.status.success(), "{}", String::from_utf8_lossy(&sim.stderr));
+    session
+}
+
 /// Writes `text` as `dir/NAME.toml`.
 pub fn pipeline(dir: &Path, name: &str, text: &str) -> PathBuf {
     let path = dir.join(format!("{name}.toml"));
