@@ -208,6 +208,21 @@ fn a_finished_run_directory_is_refused_unless_replaced() {
     let mut replaced = Run::start(&p2, &out, &["--replace"]);
     assert_eq!(replaced.wait(LONG), Some(0), "{}", replaced.log());
     check_test_signal(&out.join("p1"), 30_000).unwrap();
+    // A directory of the user's own files is never replaced.
+    let mine = tmp.path().join("mine");
+    std::fs::create_dir_all(&mine).unwrap();
+    std::fs::write(mine.join("notes.csv"), "keep me").unwrap();
+    let r = std::process::Command::new(exe())
+        .arg("run")
+        .arg(&p2)
+        .arg("--out")
+        .arg(&mine)
+        .arg("--replace")
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&r.stderr);
+    assert!(!r.status.success() && err.contains("not a magpipe run (notes.csv)"), "{err}");
+    assert_eq!(std::fs::read_to_string(mine.join("notes.csv")).unwrap(), "keep me");
 }
 
 /// A small filesystem of our own (tests run as root, as CI does).

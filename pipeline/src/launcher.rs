@@ -203,13 +203,18 @@ pub fn prepare_run_dir(dir: &Path, replace: bool) -> Result<crate::rundir::RunDi
     }
     match contents {
         Contents::Empty => {}
-        _ if replace => crate::rundir::clear(dir)
+        // Only a magpipe run is ever replaced: never files of the user's own.
+        Contents::Other(what) => {
+            return Err(RunDirError::Foreign {
+                dir: dir.into(),
+                what: format!("files that are not a magpipe run ({what})"),
+            }
+            .into());
+        }
+        Contents::Finished if replace => crate::rundir::clear(dir)
             .map_err(|e| LaunchError::Io { dir: dir.into(), message: format!("cannot clear it: {e}") })?,
         Contents::Finished => {
             return Err(RunDirError::Finished { dir: dir.into(), what: "manifest.json".into() }.into());
-        }
-        Contents::Other(what) => {
-            return Err(RunDirError::Finished { dir: dir.into(), what: format!("not a magpipe run: {what}") }.into());
         }
         Contents::Abandoned => unreachable!("finalised above"),
     }

@@ -26,6 +26,8 @@ pub enum RunDirError {
         "run directory {dir} holds a finished run ({what}); pass --replace to overwrite it, or choose another --out"
     )]
     Finished { dir: PathBuf, what: String },
+    #[error("run directory {dir} holds {what}; choose an empty directory or a new one with --out")]
+    Foreign { dir: PathBuf, what: String },
 }
 
 /// The lock of a run directory, held until dropped.
