@@ -16,6 +16,10 @@ impl<T: Copy> ReplayRing<T> {
         Self { buf: Vec::new(), capacity, start: 0 }
     }
 
+    pub fn capacity(&self) -> usize {
+        self.capacity
+    }
+
     pub fn len(&self) -> usize {
         self.buf.len()
     }

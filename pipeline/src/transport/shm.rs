@@ -296,7 +296,6 @@ impl ShmStreams {
             max_batch: self.opts.max_batch,
             config: self.config.clone(),
             ring: ReplayRing::new(if lossy { 0 } else { self.opts.replay_frames }),
-            ring_capacity: if lossy { 0 } else { self.opts.replay_frames },
             stream_first: None,
             restart_wait: self.opts.restart_wait,
         }
@@ -517,7 +516,6 @@ pub struct ShmSender<T: Debug + ZeroCopySend + 'static> {
     config: Config,
     /// The last frames sent, for a restarted consumer.
     ring: ReplayRing<T>,
-    ring_capacity: usize,
     /// `seq` of the first frame this stream carried.
     stream_first: Option<u64>,
     restart_wait: Duration,
@@ -556,7 +554,7 @@ impl<T: Debug + ZeroCopySend + Copy + HasSeq + 'static> ShmSender<T> {
 
     /// Whether a consumer that stops reading is waited for and replayed to.
     fn replays(&self) -> bool {
-        self.ring_capacity > 0
+        self.ring.capacity() > 0
     }
 
     /// A restarted consumer asked to be connected again.
