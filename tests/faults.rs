@@ -157,13 +157,14 @@ fn kill9_of_calibrate_late_stops_the_run_naming_the_lost_range() {
     let session = simulate_session(tmp.path());
     // A replay buffer of 16 384 frames: by 30 000 frames the stream's start is gone.
     let text = format!(
-        "[pipeline]\nname = \"bench\"\nreplay_frames = 16384\npart_rows = 10000\n\n[[stage]]\nname = \"source\"\nkind = \"replay\"\noutputs = [\"raw\"]\nparams = {{ file = \"{}\", rate = \"recorded\", speed = 100 }}\n\n[[stage]]\nname = \"calibrate\"\nkind = \"calibrate\"\ninputs = [\"raw\"]\nparams = {{ instrument = \"{}\", out = \"calibration.toml\" }}\n",
+        "[pipeline]\nname = \"bench\"\nrecord = [\"raw\"]\nreplay_frames = 16384\npart_rows = 10000\n\n[[stage]]\nname = \"source\"\nkind = \"replay\"\noutputs = [\"raw\"]\nparams = {{ file = \"{}\", rate = \"recorded\", speed = 100 }}\n\n[[stage]]\nname = \"calibrate\"\nkind = \"calibrate\"\ninputs = [\"raw\"]\nparams = {{ instrument = \"{}\", out = \"calibration.toml\" }}\n",
         session.join("raw.parquet").display(),
         repo("examples/scenarios/paper-instrument.toml").display()
     );
     let p = pipeline(tmp.path(), "bench", &text);
     let mut run = Run::start(&p, &tmp.path().join("run"), &[]);
-    std::thread::sleep(Duration::from_secs(4)); // 40 000 frames at 100 × 100 Hz
+    // Well past the 16 384 frames the stream keeps, however loaded the machine.
+    wait_for_rows(&run.out.join("raw"), 30_000, LONG);
     kill9(run.pid("--stage", "calibrate").unwrap());
     let rc = run.wait(LONG);
     let log = run.log();

@@ -480,8 +480,9 @@ impl<T: Debug + ZeroCopySend + Copy + HasSeq + 'static> Link<T> {
 
     /// Waits until the consumer is connected and has read a `HELLO`, so the
     /// next sample is not lost (see the module documentation).
-    fn handshake(&mut self, timeout: Duration) -> Result<(), TransportError> {
+    fn handshake(&mut self, timeout: Duration, config: &Config) -> Result<(), TransportError> {
         let start = Instant::now();
+        let mut warned = Instant::now();
         let timeout = stopping_wait(timeout);
         let none = |name: &str| TransportError::NoConsumer { stream: name.into(), waited: timeout };
         while self.pubsub.dynamic_config().number_of_subscribers() < 1 {
@@ -502,10 +503,30 @@ impl<T: Debug + ZeroCopySend + Copy + HasSeq + 'static> Link<T> {
                 return Ok(());
             }
             if start.elapsed() > timeout {
-                return Err(none(&self.name));
+                // Still attached once dead processes are cleaned up: the
+                // consumer lives (stopped, or slow) — back-pressure, not a
+                // death: wait on, unless the run is stopping.
+                remove_dead_nodes(config);
+                if crate::shutdown::requested() || self.pubsub.dynamic_config().number_of_subscribers() < 1 {
+                    return Err(none(&self.name));
+                }
+                if warned.elapsed() > Duration::from_secs(30) {
+                    warned = Instant::now();
+                    tracing::warn!(stream = %self.name, waited_s = start.elapsed().as_secs(), "the consumer is alive but not reading (stopped?); waiting for it");
+                }
             }
         }
     }
+}
+
+/// Removes the ports of processes of this run that died.
+fn remove_dead_nodes(config: &Config) {
+    let _ = Node::<ipc::Service>::list(config, |state| {
+        if let NodeState::Dead(dead) = state {
+            let _ = dead.try_remove_stale_resources();
+        }
+        CallbackProgression::Continue
+    });
 }
 
 /// The producing end of a stream: one link per consumer and the frames
@@ -528,7 +549,7 @@ impl<T: Debug + ZeroCopySend + Copy + HasSeq + 'static> ShmSender<T> {
         let deadline = Instant::now() + timeout;
         loop {
             let left = deadline.saturating_duration_since(Instant::now());
-            self.links[i].handshake(left)?;
+            self.links[i].handshake(left, &self.config)?;
             self.links[i].replay_requested = false;
             match self.start_and_replay(i) {
                 Ok(()) => return Ok(()),
@@ -583,12 +604,7 @@ impl<T: Debug + ZeroCopySend + Copy + HasSeq + 'static> ShmSender<T> {
     /// it (or its restart) and connect it again, with the replay.
     fn recover(&mut self, i: usize, pending: &[T]) -> Result<(), TransportError> {
         tracing::warn!(stream = %self.links[i].name, "consumer not reading; waiting for it or its restart");
-        let _ = Node::<ipc::Service>::list(&self.config, |state| {
-            if let NodeState::Dead(dead) = state {
-                let _ = dead.try_remove_stale_resources();
-            }
-            CallbackProgression::Continue
-        });
+        remove_dead_nodes(&self.config);
         self.start_link(i, self.restart_wait).map_err(|_| TransportError::ConsumerGone {
             stream: self.links[i].name.clone(),
             first_seq: pending.first().map(HasSeq::seq).unwrap_or(0),
