@@ -146,6 +146,9 @@ struct Proc {
     args: Vec<std::ffi::OsString>,
     restart: RestartPolicy,
     restarts: u32,
+    /// The processes that make its inputs: once they have all ended, a
+    /// restart would wait for a replay nobody can send.
+    producers: Vec<String>,
     child: Child,
     /// Final exit status, once it will not be restarted.
     exit: Option<String>,
@@ -251,14 +254,17 @@ pub fn run(pipeline: &Pipeline, launch: &Launch) -> Result<RunReport, LaunchErro
         launch.run_dir.clone().into(),
     ];
     let mut procs: Vec<Proc> = Vec::new();
+    let producer_of =
+        |stream: &str| pipeline.streams.get(stream).map(|(i, _)| pipeline.file.stages[*i].name.get_ref().clone());
     let mut add = |name: String,
                    program: PathBuf,
                    mut args: Vec<std::ffi::OsString>,
-                   restart: RestartPolicy|
+                   restart: RestartPolicy,
+                   producers: Vec<String>|
      -> Result<(), LaunchError> {
         args.extend(common.iter().cloned());
         let child = start(&name, &program, &args, 0)?;
-        procs.push(Proc { name, program, args, restart, restarts: 0, child, exit: None });
+        procs.push(Proc { name, program, args, restart, restarts: 0, producers, child, exit: None });
         Ok(())
     };
     let mut started = Ok(());
@@ -266,7 +272,9 @@ pub fn run(pipeline: &Pipeline, launch: &Launch) -> Result<RunReport, LaunchErro
         let args = vec!["stage".into(), "--record".into(), stream.into()];
         // A recorder restarts as the stage that makes its stream does.
         let policy = pipeline.streams.get(stream).map(|(i, _)| pipeline.file.stages[*i].restart).unwrap_or_default();
-        started = started.and_then(|()| add(crate::config::recorder_name(stream), launch.exe.clone(), args, policy));
+        let producers = producer_of(stream).into_iter().collect();
+        started = started
+            .and_then(|()| add(crate::config::recorder_name(stream), launch.exe.clone(), args, policy, producers));
     }
     for s in &pipeline.file.stages {
         let (program, mut args): (PathBuf, Vec<std::ffi::OsString>) = match &s.command {
@@ -274,7 +282,8 @@ pub fn run(pipeline: &Pipeline, launch: &Launch) -> Result<RunReport, LaunchErro
             None => (launch.exe.clone(), vec!["stage".into()]),
         };
         args.extend(["--stage".into(), s.name.get_ref().into()]);
-        started = started.and_then(|()| add(s.name.get_ref().clone(), program, args, s.restart));
+        let producers = s.inputs.iter().filter_map(|i| producer_of(i.get_ref())).collect();
+        started = started.and_then(|()| add(s.name.get_ref().clone(), program, args, s.restart, producers));
     }
     let sources: Vec<String> =
         pipeline.file.stages.iter().filter(|s| s.inputs.is_empty()).map(|s| s.name.get_ref().clone()).collect();
@@ -357,6 +366,8 @@ fn supervise(procs: &mut [Proc], sources: &[String]) -> RunEnd {
             break;
         }
         for i in 0..procs.len() {
+            let finished: Vec<String> =
+                procs.iter().filter(|q| q.exit.as_deref() == Some("exit status 0")).map(|q| q.name.clone()).collect();
             let p = &mut procs[i];
             if p.exit.is_some() {
                 continue;
@@ -371,8 +382,13 @@ fn supervise(procs: &mut [Proc], sources: &[String]) -> RunEnd {
             // Only a process killed by a signal can do better the next time:
             // an error exit (bad input, lost frames, a panic) would repeat.
             let killed = status.code().is_none();
-            let may_restart =
-                killed && matches!(p.restart, RestartPolicy::OnFailure { max_restarts } if p.restarts < max_restarts);
+            let fed = p.producers.is_empty() || p.producers.iter().any(|n| !finished.contains(n));
+            if killed && !fed {
+                tracing::error!(stage = %p.name, "killed after its producers had ended: nobody can replay its input");
+            }
+            let may_restart = killed
+                && fed
+                && matches!(p.restart, RestartPolicy::OnFailure { max_restarts } if p.restarts < max_restarts);
             if may_restart && stopping.is_none() {
                 p.restarts += 1;
                 tracing::warn!(stage = %p.name, status = %text, restart = p.restarts, "stage died; restarting it");

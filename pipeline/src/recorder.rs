@@ -130,14 +130,10 @@ impl<R: Record> PartRecorder<R> {
     /// A part that cannot be completed is removed, so every file left is
     /// readable; the error names it.
     fn abandon(&mut self, partial: &Path, e: impl std::fmt::Display) -> StageError {
-        let removed = std::fs::remove_file(partial).is_ok();
+        let removed = if std::fs::remove_file(partial).is_ok() { " the unfinished part was removed;" } else { "" };
         failed(
             &self.stage,
-            format!(
-                "{}: {e}; {} the parts before it are complete and readable",
-                partial.display(),
-                if removed { "the unfinished part was removed;" } else { "" }
-            ),
+            format!("{}: {e};{removed} the parts before it are complete and readable", partial.display()),
         )
     }
 }

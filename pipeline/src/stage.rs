@@ -148,8 +148,8 @@ pub struct RunOptions {
     pub receive_timeout: Duration,
     /// The input is a lossy stream: gaps are expected, counted, not warned of.
     pub input_lossy: bool,
-    /// After a shutdown request, an input silent this long is taken as
-    /// ended (its producer is gone): the stage finishes, marked interrupted.
+    /// After a shutdown request, an input silent this long whose producer
+    /// is gone is taken as ended: the stage finishes, marked interrupted.
     pub shutdown_idle: Duration,
 }
 
@@ -271,8 +271,8 @@ fn drive<T: Copy + HasSeq>(
                 stats.idle_waits += 1;
                 if crate::shutdown::requested() {
                     let since = *quiet_since.get_or_insert_with(Instant::now);
-                    if since.elapsed() >= opts.shutdown_idle {
-                        tracing::warn!(stage = %opts.name, "stopping: the input is silent since the shutdown request (its producer is gone)");
+                    if since.elapsed() >= opts.shutdown_idle && !input.producer_alive() {
+                        tracing::warn!(stage = %opts.name, "stopping: the input's producer is gone without ending the stream");
                         stats.interrupted = true;
                         break;
                     }

@@ -57,6 +57,9 @@ impl<E: FrameReceiver<RawFrame>> FrameReceiver<RawFrame> for Owned<E> {
     fn receive(&mut self, t: Duration, f: &mut dyn FnMut(&[RawFrame])) -> Result<Received, TransportError> {
         self.end.receive(t, f)
     }
+    fn acknowledge_end(&mut self) {
+        self.end.acknowledge_end()
+    }
 }
 
 impl Carrier for Shm {
@@ -130,6 +133,7 @@ fn transfer(c: &dyn Carrier, n: u64, batch: u64, consumer_late: Duration, slow: 
                 }
             }
         }
+        rx.acknowledge_end();
         let waits = producer.join().unwrap();
         (got, waits)
     })

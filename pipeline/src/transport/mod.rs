@@ -54,6 +54,16 @@ pub trait FrameReceiver<T> {
     fn replayed(&self) -> u64 {
         0
     }
+    /// Tells the producer this consumer is done with the stream, once it
+    /// has read its end and done all it does with it (the runners call it
+    /// last; dropping the receiver does it too). The producer stays until
+    /// then, so a consumer killed before is served again when restarted.
+    fn acknowledge_end(&mut self) {}
+    /// Whether the producer still exists (a stage stopping on a silent
+    /// input asks this before it gives up on the end of the stream).
+    fn producer_alive(&self) -> bool {
+        true
+    }
 }
 
 #[derive(Debug, thiserror::Error)]

@@ -362,11 +362,14 @@ impl ShmStreams {
             ack.notify_with_custom_event_id(REPLAY).map_err(|e| err(&e))?;
         }
         Ok(ShmReceiver {
+            pubsub,
+            config: self.config.clone(),
             subscriber,
             listener,
             ack,
             stream: stream.into(),
             ended: false,
+            end_acked: false,
             spin: self.opts.spin,
             latencies_us: Vec::new(),
             resume,
@@ -693,11 +696,14 @@ pub fn link_name(stream: &str, consumer: &str) -> String {
 }
 
 pub struct ShmReceiver<T: Debug + ZeroCopySend + 'static> {
+    pubsub: PubSub<T>,
+    config: Config,
     subscriber: Subscriber<ipc::Service, [T], BatchHeader>,
     listener: Listener<ipc::Service>,
     ack: Notifier<ipc::Service>,
     stream: String,
     ended: bool,
+    end_acked: bool,
     spin: Duration,
     /// Send-to-delivery time of batches since the last `take_latencies_us`.
     latencies_us: Vec<f64>,
@@ -761,10 +767,9 @@ impl<T: Debug + ZeroCopySend + Copy + HasSeq + 'static> ShmReceiver<T> {
             };
             let header = *sample.user_header();
             match header.kind {
-                BatchHeader::END if self.started => {
-                    self.ended = true;
-                    self.ack.notify_with_custom_event_id(END_ACK).map_err(|e| shm_err(&self.stream)(&e))?;
-                }
+                // Acknowledged when this receiver is dropped, once the stage
+                // has done all it does with the stream (see `Drop`).
+                BatchHeader::END if self.started => self.ended = true,
                 BatchHeader::HELLO => {
                     self.ack.notify_with_custom_event_id(ACK).map_err(|e| shm_err(&self.stream)(&e))?;
                 }
@@ -789,6 +794,24 @@ impl<T: Debug + ZeroCopySend + Copy + HasSeq + 'static> ShmReceiver<T> {
     }
 }
 
+/// The end of the stream is acknowledged only when the consumer is done
+/// with it (its sink finished, its own outputs ended): until then its
+/// producer stays, so a consumer killed while finishing is restarted and
+/// served again; one killed after has nothing left to do.
+impl<T: Debug + ZeroCopySend + 'static> ShmReceiver<T> {
+    fn ack_end(&mut self) {
+        if self.ended && !self.end_acked {
+            self.end_acked = self.ack.notify_with_custom_event_id(END_ACK).is_ok();
+        }
+    }
+}
+
+impl<T: Debug + ZeroCopySend + 'static> Drop for ShmReceiver<T> {
+    fn drop(&mut self) {
+        self.ack_end();
+    }
+}
+
 impl<T: Debug + ZeroCopySend + Copy + HasSeq + 'static> FrameReceiver<T> for ShmReceiver<T> {
     fn take_latencies_us(&mut self, out: &mut Vec<f64>) {
         out.append(&mut self.latencies_us);
@@ -796,6 +819,15 @@ impl<T: Debug + ZeroCopySend + Copy + HasSeq + 'static> FrameReceiver<T> for Shm
 
     fn replayed(&self) -> u64 {
         self.replayed
+    }
+
+    fn acknowledge_end(&mut self) {
+        self.ack_end();
+    }
+
+    fn producer_alive(&self) -> bool {
+        remove_dead_nodes(&self.config);
+        self.pubsub.dynamic_config().number_of_publishers() > 0
     }
 
     fn receive(&mut self, timeout: Duration, on_batch: &mut dyn FnMut(&[T])) -> Result<Received, TransportError> {
