@@ -69,16 +69,14 @@ fn simulate_writes_a_self_contained_session() {
     assert_eq!(format!("{raw2:?}"), format!("{raw:?}"));
 }
 
-/// pyarrow and DuckDB read the files as they are. `.ci/run` installs both;
-/// elsewhere the test says it skipped rather than pretending to pass.
+/// pyarrow and DuckDB read the files as they are (`.ci/run` installs both).
 #[test]
 fn pyarrow_and_duckdb_read_the_recording() {
     let probe = Command::new("python3").args(["-c", "import pyarrow, duckdb"]).status();
-    if !probe.is_ok_and(|s| s.success()) {
-        assert!(std::env::var_os("CI").is_none(), "CI must have pyarrow and duckdb (see .ci/run)");
-        eprintln!("SKIPPED: python3 with pyarrow and duckdb not found (pip install pyarrow duckdb)");
-        return;
-    }
+    assert!(
+        probe.is_ok_and(|s| s.success()),
+        "this test needs python3 with pyarrow and duckdb: pip install pyarrow duckdb (as .ci/run does)"
+    );
     let tmp = tempfile::tempdir().unwrap();
     simulate(tmp.path());
     let script = r#"

@@ -186,7 +186,7 @@ pub fn write(
     let mut stages = Vec::new();
     let mut statuses: BTreeMap<String, StageStatus> = BTreeMap::new();
     for p in processes {
-        let status = StageStatus::read_last(run_dir, &p.name, p.restarts);
+        let status = StageStatus::latest(run_dir, &p.name);
         match &status {
             None => problems.push(format!(
                 "`{}` left no report ({}): what it had not passed on is unaccounted for",
@@ -253,14 +253,13 @@ pub fn write(
                         c.seq.out_of_order
                     ));
                 }
-                // A producer that was never restarted says how much it sent.
+                // A producer that was never restarted says how much it sent
+                // (each of its outputs gets every frame it sends).
                 let producer = file.stages.iter().find(|s| s.outputs.iter().any(|o| o.get_ref() == name));
                 if let Some(st) = producer.and_then(|s| statuses.get(s.name.get_ref()))
                     && st.restart == 0
                     && st.error.is_none()
                     && st.frames_out != c.seq.frames
-                    && file.stages.iter().filter(|s| s.outputs.iter().any(|o| o.get_ref() == name)).count() == 1
-                    && producer.is_some_and(|s| s.outputs.len() == 1)
                 {
                     problems.push(format!("stream `{name}`: {} frames sent, {} recorded", st.frames_out, c.seq.frames));
                 }
@@ -339,12 +338,8 @@ pub fn recover(run_dir: &Path) -> Result<Verdict, String> {
         .map(|name| ProcessEnd { name, restarts: 0, exit: "unknown (the launcher died)".into() })
         .collect();
     for p in &mut processes {
-        // The highest restart that left a report.
-        p.restarts = (0..64)
-            .rev()
-            .find(|&r| StageStatus::read_last(run_dir, &p.name, r).is_some_and(|s| s.restart == r))
-            .unwrap_or(0);
-        if let Some(s) = StageStatus::read_last(run_dir, &p.name, p.restarts) {
+        if let Some(s) = StageStatus::latest(run_dir, &p.name) {
+            p.restarts = s.restart;
             p.exit = if s.error.is_some() { "failed".into() } else { "exit status 0".into() };
         }
     }

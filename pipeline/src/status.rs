@@ -112,12 +112,15 @@ impl StageStatus {
         std::fs::rename(&tmp, &path)
     }
 
-    /// The report of the last process of stage `name`, if it wrote one.
-    pub fn read_last(run_dir: &Path, name: &str, restarts: u32) -> Option<Self> {
-        (0..=restarts).rev().find_map(|r| {
-            let text = std::fs::read(status_dir(run_dir).join(Self::file_name(name, r))).ok()?;
-            serde_json::from_slice(&text).ok()
-        })
+    /// The report of the latest process of stage `name` that wrote one.
+    pub fn latest(run_dir: &Path, name: &str) -> Option<Self> {
+        let prefix = Self::file_name(name, 0).trim_end_matches("0.json").to_string();
+        let restart = std::fs::read_dir(status_dir(run_dir))
+            .ok()?
+            .flatten()
+            .filter_map(|e| e.file_name().to_str()?.strip_prefix(&prefix)?.strip_suffix(".json")?.parse::<u32>().ok())
+            .max()?;
+        serde_json::from_slice(&std::fs::read(status_dir(run_dir).join(Self::file_name(name, restart))).ok()?).ok()
     }
 }
 

@@ -1,5 +1,5 @@
 //! A real sweep: 3000 samples of a hand-rotated LSM9DS1 MEMS magnetometer
-//! (`../shared/data/real/lsm9ds1/`, gauss, no scalar sensor, 0.47 G taken as
+//! (`tests/data/lsm9ds1/`, MIT licence, gauss, no scalar sensor, 0.47 G taken as
 //! the local field by the data's author). A good nine-parameter fit brings
 //! the relative spread of the calibrated magnitude to about 2–3 %.
 
@@ -18,11 +18,8 @@ fn spread(v: &[f64]) -> f64 {
 
 #[test]
 fn real_mems_sweep_with_a_fixed_reference_magnitude() {
-    let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../../shared/data/real/lsm9ds1/sweep.csv");
-    let Ok(text) = std::fs::read_to_string(&path) else {
-        eprintln!("skipped: {} is not here", path.display());
-        return;
-    };
+    let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/data/lsm9ds1/sweep.csv");
+    let text = std::fs::read_to_string(&path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
     let samples: Vec<Vector3<f64>> = text
         .lines()
         .skip(1)
