@@ -15,8 +15,8 @@ use std::collections::BTreeMap;
 use std::path::Path;
 use std::time::Instant;
 
-use magpipe::calibrate::{CalibrateOptions, Calibrator};
-use magpipe::compare::compare;
+use magpipe_calibrate::compare::compare;
+use magpipe_calibrate::{CalibrateOptions, Calibrator};
 use magpipe_relative_pose::bench_fit::{PoseConfig, SensorProblem, SensorStop};
 use magpipe_schemas::calibration::{BENCH_PARAMS, POSE_PARAMS, PRECAL_PARAMS, Provenance};
 use magpipe_schemas::frame::Phase;

@@ -6,7 +6,7 @@ use std::time::Instant;
 
 use anyhow::{Context, Result, bail};
 use clap::{Parser, Subcommand};
-use magpipe::calibrate::{CalibrateOptions, ReferenceChoice, calibrate_session};
+use magpipe_calibrate::{CalibrateOptions, Calibrator, ReferenceChoice};
 use magpipe_physics::geomagnetic::Site;
 use magpipe_pipeline::SeqTracker;
 use magpipe_relative_pose::bench_fit::Variant;
@@ -18,7 +18,7 @@ use magpipe_schemas::{FileMeta, RawFrame};
 use magpipe_twin::session::{WriteOptions, write_session};
 use magpipe_twin::{Scenario, Twin};
 
-mod stages;
+mod kinds;
 
 /// Streaming calibration and live correction for tensor magnetogradiometers.
 ///
@@ -110,7 +110,7 @@ enum Command {
     },
     /// Calibrate a recorded session: pre-calibration, base locator, relative pose, closing check.
     ///
-    /// Runs the three stages of method.md in order on SESSION/raw.parquet (or a raw-frame
+    /// Runs the three stages of docs/method.md in order on SESSION/raw.parquet (or a raw-frame
     /// file) and writes the calibration file: every parameter with its σ and estimability,
     /// the per-azimuth table, every pose variant, what was dropped and what that restricts.
     ///
@@ -132,7 +132,7 @@ enum Command {
         /// session has a pre-calibration sweep, else 12).
         #[arg(long)]
         variant: Option<String>,
-        /// Parameters with estimability below this are dropped (method.md eq. 16).
+        /// Parameters with estimability below this are dropped (docs/method.md eq. 16).
         #[arg(long, default_value_t = 0.7)]
         estimability_threshold: f64,
         /// Override the instrument's bench.field_model_sigma_nt (Earth-field non-uniformity, nT).
@@ -185,14 +185,19 @@ fn main() -> Result<()> {
         Command::Run { pipeline, out, replace } => run(&pipeline, out, replace),
         Command::Recover { run } => recover(&run),
         Command::Stage { pipeline, stage, record, run_id, run_dir } => {
-            let r = stages::stage_main(&pipeline, stage.as_deref(), record.as_deref(), &run_id, &run_dir);
-            if let Err(e) = &r
-                && let Some(magpipe_pipeline::stage::StageError::Panicked { .. }) = e.downcast_ref()
-            {
-                eprintln!("Error: {e}");
-                std::process::exit(magpipe_pipeline::launcher::EXIT_PANICKED);
+            use magpipe_pipeline::process::{ProcessError, Role, stage_main};
+            let role = match (&stage, &record) {
+                (Some(s), _) => Role::Stage(s),
+                (None, Some(r)) => Role::Record(r),
+                (None, None) => bail!("give --stage NAME or --record STREAM"),
+            };
+            match stage_main(&kinds::KINDS, &pipeline, role, &run_id, &run_dir) {
+                Err(e @ ProcessError::Stage(magpipe_pipeline::stage::StageError::Panicked { .. })) => {
+                    eprintln!("Error: {e}");
+                    std::process::exit(magpipe_pipeline::launcher::EXIT_PANICKED);
+                }
+                r => Ok(r?),
             }
-            r
         }
     }
 }
@@ -236,8 +241,7 @@ fn run(pipeline: &Path, out: Option<PathBuf>, replace: bool) -> Result<()> {
     use magpipe_pipeline::config::Pipeline;
     use magpipe_pipeline::launcher::{Launch, new_run_id};
     use magpipe_pipeline::manifest::RunEnd;
-    let p = Pipeline::load(pipeline, stages::KINDS)?;
-    stages::check_params(&p)?;
+    let p = Pipeline::load(pipeline, &kinds::KINDS)?;
     let run_id = new_run_id();
     let run_dir = out.unwrap_or_else(|| PathBuf::from("out").join(&run_id));
     let launch = Launch { exe: std::env::current_exe()?, run_id, run_dir, replace };
@@ -397,9 +401,12 @@ fn calibrate(
         .collect(),
     };
     let _span = tracing::info_span!("calibrate", session = %session.display()).entered();
-    let mut report = calibrate_session(session, inst, opts, provenance)?;
+    let frames: Vec<RawFrame> = read_frames(&raw)?;
+    let mut c = Calibrator::new(inst, opts)?;
+    frames.iter().for_each(|f| c.push(f));
+    let mut report = c.finish(provenance)?;
     report.calibration.save(out)?;
-    print!("{}", magpipe::calibrate::summary(&report));
+    print!("{}", magpipe_calibrate::summary(&report));
     println!("calibration {} written to {}", report.calibration.id, out.display());
     Ok(())
 }
@@ -407,10 +414,10 @@ fn calibrate(
 fn compare(calibration: &Path, truth_path: &Path) -> Result<()> {
     let est = Calibration::load(calibration)?;
     let truth = Calibration::load(truth_path)?;
-    let rows = magpipe::compare::compare(&est, &truth);
+    let rows = magpipe_calibrate::compare::compare(&est, &truth);
     if rows.is_empty() {
         bail!("{} and {} have no estimated parameter in common", calibration.display(), truth_path.display());
     }
-    print!("{}", magpipe::compare::render(&rows));
+    print!("{}", magpipe_calibrate::compare::render(&rows));
     Ok(())
 }

@@ -4,8 +4,8 @@
 
 use std::path::Path;
 
-use magpipe::calibrate::{CalibrateError, CalibrateOptions, Calibrator, Report};
-use magpipe::compare::compare;
+use magpipe_calibrate::compare::compare;
+use magpipe_calibrate::{CalibrateError, CalibrateOptions, Calibrator, Report};
 use magpipe_physics::rotation;
 use magpipe_relative_pose::bench_fit::Variant;
 use magpipe_schemas::calibration::{Calibration, Provenance};

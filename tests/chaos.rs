@@ -85,7 +85,8 @@ impl SurveyTruth {
         let mut locator = magpipe_locate::Locator::new(cfg);
         let mut targets = Vec::new();
         for start in (0..SURVEY_FRAMES).step_by(4096) {
-            let raw: Vec<_> = (start..(start + 4096).min(SURVEY_FRAMES)).map(magpipe::test_signal::frame).collect();
+            let raw: Vec<_> =
+                (start..(start + 4096).min(SURVEY_FRAMES)).map(magpipe_pipeline::kinds::test_signal::frame).collect();
             let mut out = vec![magpipe_schemas::CorrectedFrame::default(); raw.len()];
             correction.apply_slice(&raw, &mut out);
             targets.extend(out.iter().filter_map(|f| locator.push(f)));
@@ -97,7 +98,7 @@ impl SurveyTruth {
 
     fn corrected(&self, seq: u64) -> magpipe_schemas::CorrectedFrame {
         let mut out = [magpipe_schemas::CorrectedFrame::default()];
-        self.correction.apply_slice(&[magpipe::test_signal::frame(seq)], &mut out);
+        self.correction.apply_slice(&[magpipe_pipeline::kinds::test_signal::frame(seq)], &mut out);
         out[0]
     }
 }

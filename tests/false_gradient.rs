@@ -10,7 +10,7 @@
 
 use std::path::Path;
 
-use magpipe::calibrate::{CalibrateOptions, Calibrator};
+use magpipe_calibrate::{CalibrateOptions, Calibrator};
 use magpipe_correction::{Correction, Level};
 use magpipe_schemas::calibration::{Calibration, Provenance};
 use magpipe_schemas::{Phase, RawFrame};

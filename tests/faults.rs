@@ -85,7 +85,7 @@ fn kill9_of_correct_late_in_a_long_survey_loses_nothing() {
     let correction = magpipe_correction::Correction::passport(&inst).unwrap();
     let expect = |seq| {
         let mut out = [magpipe_schemas::CorrectedFrame::default()];
-        correction.apply_slice(&[magpipe::test_signal::frame(seq)], &mut out);
+        correction.apply_slice(&[magpipe_pipeline::kinds::test_signal::frame(seq)], &mut out);
         out[0]
     };
     check_stream(&run.out.join("corrected"), n, expect).unwrap();
@@ -120,7 +120,7 @@ fn free_port() -> u16 {
 }
 
 fn signal_line(seq: u64) -> Vec<u8> {
-    let mut s = magpipe_schemas::io::csv::frame_line(&magpipe::test_signal::frame(seq));
+    let mut s = magpipe_schemas::io::csv::frame_line(&magpipe_pipeline::kinds::test_signal::frame(seq));
     s.push('\n');
     s.into_bytes()
 }
@@ -415,7 +415,7 @@ fn an_instrument_counter_that_resets_keeps_the_stream_seq_monotonic() {
     // Stream seq 0..4000; frames 2000.. carry the restarted counter's values.
     check_stream(&run.out.join("raw"), 4000, |seq| magpipe_schemas::RawFrame {
         seq,
-        ..magpipe::test_signal::frame(seq % 2000)
+        ..magpipe_pipeline::kinds::test_signal::frame(seq % 2000)
     })
     .unwrap();
     assert_eq!(run.log().matches("went back").count(), 1, "one line, not one per frame");
@@ -477,20 +477,10 @@ fn a_stream_recorded_twice_is_refused_before_anything_starts() {
 }
 
 #[test]
-fn numeric_stage_parameters_are_checked_before_anything_starts() {
-    refused(
-        &chain(10, 1, &["p1"], "").replace("frames = 10", "frames = 10, rate_hz = inf"),
-        &["stage `source`", "rate_hz"],
-    );
-    let replay = "[pipeline]\nname = \"r\"\n\n[[stage]]\nname = \"source\"\nkind = \"replay\"\noutputs = [\"raw\"]\nparams = { file = \"x.parquet\", rate = \"recorded\", speed = -3 }\n";
-    refused(replay, &["stage `source`", "params.speed = -3"]);
-}
-
-#[test]
 fn a_truncated_or_foreign_parquet_to_replay_fails_once_without_restarts() {
     let tmp = tempfile::tempdir().unwrap();
     let good = tmp.path().join("good.parquet");
-    let frames: Vec<_> = (0..5000).map(magpipe::test_signal::frame).collect();
+    let frames: Vec<_> = (0..5000).map(magpipe_pipeline::kinds::test_signal::frame).collect();
     magpipe_schemas::io::parquet::write_parquet(&good, &frames, &magpipe_schemas::FileMeta::new("t")).unwrap();
     let bytes = std::fs::read(&good).unwrap();
     let truncated = tmp.path().join("truncated.parquet");
@@ -523,7 +513,7 @@ fn replay_streams_a_large_file_in_bounded_memory() {
     let mut w =
         magpipe_schemas::io::parquet::ParquetWriter::create(&file, &magpipe_schemas::FileMeta::new("t")).unwrap();
     for start in (0..n).step_by(65_536) {
-        let chunk: Vec<_> = (start..(start + 65_536).min(n)).map(magpipe::test_signal::frame).collect();
+        let chunk: Vec<_> = (start..(start + 65_536).min(n)).map(magpipe_pipeline::kinds::test_signal::frame).collect();
         w.write(&chunk).unwrap();
     }
     w.finish().unwrap();

@@ -253,27 +253,78 @@ fn shared_memory_left_by_a_killed_run_is_removed_by_the_next() {
     assert!(leftovers.is_empty(), "{leftovers:?}");
 }
 
-/// The `panic-on-seq` example stage. A full `cargo test` builds it beside
-/// the test binaries; a filtered run (`--test run`) builds it here.
+/// An example stage program (`tests/stages/`). A full `cargo test` builds
+/// it beside the test binaries; a filtered run (`--test run`) builds it here.
+fn example_stage(name: &str) -> PathBuf {
+    static BUILD: std::sync::Mutex<()> = std::sync::Mutex::new(());
+    let _one_at_a_time = BUILD.lock().unwrap_or_else(|e| e.into_inner());
+    let exe = std::env::current_exe().unwrap();
+    let path = exe.parent().and_then(Path::parent).unwrap().join("examples").join(name);
+    if !path.is_file() {
+        let cargo = std::env::var("CARGO").unwrap_or_else(|_| "cargo".into());
+        let ok = Command::new(cargo).args(["build", "--example", name]).current_dir(repo(".")).status().unwrap();
+        assert!(ok.success(), "cannot build the {name} example");
+    }
+    assert!(path.is_file(), "{} not built", path.display());
+    path
+}
+
 fn panic_stage() -> PathBuf {
-    static BUILT: std::sync::OnceLock<PathBuf> = std::sync::OnceLock::new();
-    BUILT
-        .get_or_init(|| {
-            let exe = std::env::current_exe().unwrap();
-            let path = exe.parent().and_then(Path::parent).unwrap().join("examples/panic-on-seq");
-            if !path.is_file() {
-                let cargo = std::env::var("CARGO").unwrap_or_else(|_| "cargo".into());
-                let ok = Command::new(cargo)
-                    .args(["build", "--example", "panic-on-seq"])
-                    .current_dir(repo("."))
-                    .status()
-                    .unwrap();
-                assert!(ok.success(), "cannot build the panic-on-seq example");
+    example_stage("panic-on-seq")
+}
+
+/// test-signal → correct (passport) → a custom stage on corrected frames.
+fn corrected_custom_pipeline(tmp: &Path, n: u64, input_type: &str) -> PathBuf {
+    let text = format!(
+        "[pipeline]\nname = \"custom-corrected\"\nrecord = [\"corrected\", \"copied\"]\n\n[[stage]]\nname = \"source\"\nkind = \"test-signal\"\noutputs = [\"raw\"]\nparams = {{ frames = {n} }}\n\n[[stage]]\nname = \"correct\"\nkind = \"correct\"\ninputs = [\"raw\"]\noutputs = [\"corrected\"]\nparams = {{ instrument = \"{}\", level = \"passport\" }}\n\n[[stage]]\nname = \"mine\"\nkind = \"custom\"\ncommand = \"{}\"\ninputs = [\"{}\"]\ninput_type = \"{input_type}\"\noutput_type = \"corrected_frame\"\noutputs = [\"copied\"]\nrestart = \"never\"\n",
+        repo("examples/scenarios/paper-instrument.toml").display(),
+        example_stage("copy-corrected").display(),
+        if input_type == "corrected_frame" { "corrected" } else { "raw" },
+    );
+    let path = tmp.join("custom-corrected.toml");
+    std::fs::write(&path, text).unwrap();
+    path
+}
+
+#[test]
+fn a_custom_stage_on_corrected_frames_runs_in_and_out() {
+    let tmp = tempfile::tempdir().unwrap();
+    let n = 50_000;
+    let p = corrected_custom_pipeline(tmp.path(), n, "corrected_frame");
+    let out = tmp.path().join("run");
+    let r = magpipe_run(&p, &out);
+    assert!(r.status.success(), "{}", String::from_utf8_lossy(&r.stderr));
+    // Both streams hold what the passport correction makes of each frame.
+    let inst =
+        magpipe_schemas::instrument::Instrument::load(&repo("examples/scenarios/paper-instrument.toml")).unwrap();
+    let correction = magpipe_correction::Correction::passport(&inst).unwrap();
+    let expect = |seq| {
+        let mut f = [magpipe_schemas::CorrectedFrame::default()];
+        correction.apply_slice(&[magpipe_pipeline::kinds::test_signal::frame(seq)], &mut f);
+        f[0]
+    };
+    for stream in ["corrected", "copied"] {
+        let mut next = 0;
+        for part in existing_parts(&out.join(stream)) {
+            for f in read_parquet::<magpipe_schemas::CorrectedFrame>(&part).unwrap().0 {
+                // Debug prints every f64 exactly (NaN as NaN): the same bits.
+                assert_eq!(format!("{f:?}"), format!("{:?}", expect(next)), "{stream} frame {next}");
+                next += 1;
             }
-            assert!(path.is_file(), "{} not built", path.display());
-            path
-        })
-        .clone()
+        }
+        assert_eq!(next, n, "{stream}");
+    }
+}
+
+#[test]
+fn a_custom_program_whose_frames_differ_from_its_entry_stops_naming_both_types() {
+    let tmp = tempfile::tempdir().unwrap();
+    // The entry says raw frames in; the program reads corrected frames.
+    let p = corrected_custom_pipeline(tmp.path(), 1000, "raw_frame");
+    let r = magpipe_run(&p, &tmp.path().join("run"));
+    let err = String::from_utf8_lossy(&r.stderr);
+    assert_eq!(r.status.code(), Some(1), "{err}");
+    assert!(err.contains("stream `raw` carries raw_frame frames, this program handles corrected_frame"), "{err}");
 }
 
 fn panicking_pipeline(tmp: &Path, policy: &str) -> PathBuf {

@@ -7,7 +7,7 @@
 
 use std::path::Path;
 
-use magpipe::calibrate::{CalibrateOptions, Calibrator};
+use magpipe_calibrate::{CalibrateOptions, Calibrator};
 use magpipe_correction::{Correction, Level};
 use magpipe_locate::{LocateConfig, Locator};
 use magpipe_schemas::calibration::Provenance;

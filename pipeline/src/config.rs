@@ -28,9 +28,11 @@
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
+use magpipe_schemas::FrameType;
 use serde::Deserialize;
 use toml::Spanned;
 
+use crate::kind::{ParamSource, Registry};
 use crate::stage::PanicPolicy;
 
 #[derive(Debug, Clone, Deserialize)]
@@ -93,20 +95,25 @@ pub struct StageSpec {
     pub command: Option<PathBuf>,
     /// Stream types of a `custom` stage (default `raw_frame`).
     #[serde(default)]
-    pub input_type: Option<String>,
+    pub input_type: Option<FrameType>,
     #[serde(default)]
-    pub output_type: Option<String>,
+    pub output_type: Option<FrameType>,
     #[serde(default)]
     pub inputs: Vec<Spanned<String>>,
     #[serde(default)]
     pub outputs: Vec<Spanned<String>>,
-    #[serde(default)]
-    pub params: toml::Table,
+    /// Checked against the kind's parameters when the pipeline is loaded.
+    #[serde(default = "no_params")]
+    pub params: Spanned<toml::Table>,
     #[serde(default)]
     pub on_panic: PanicPolicy,
     /// What the launcher does when the stage's process fails.
     #[serde(default)]
     pub restart: RestartPolicy,
+}
+
+fn no_params() -> Spanned<toml::Table> {
+    Spanned::new(0..0, toml::Table::new())
 }
 
 /// `restart = "never"`, or `restart = { on_failure = N }` (at most N
@@ -124,20 +131,6 @@ impl Default for RestartPolicy {
     }
 }
 
-/// What a stage kind accepts, for checking a pipeline before it runs.
-#[derive(Debug, Clone)]
-pub struct KindSpec {
-    pub name: &'static str,
-    /// Schema name of each input stream (`raw_frame`, …); `None` = any.
-    pub input_type: Option<&'static str>,
-    pub output_types: &'static [&'static str],
-    pub min_inputs: usize,
-    pub max_inputs: usize,
-    pub min_outputs: usize,
-    pub required_params: &'static [&'static str],
-    pub description: &'static str,
-}
-
 #[derive(Debug, thiserror::Error)]
 pub enum ConfigError {
     #[error("{path}: {source}")]
@@ -151,18 +144,18 @@ pub enum ConfigError {
 pub struct Pipeline {
     pub path: PathBuf,
     pub file: PipelineFile,
-    /// Stream name → (producing stage index, schema name).
-    pub streams: BTreeMap<String, (usize, String)>,
+    /// Stream name → (producing stage index, frame type).
+    pub streams: BTreeMap<String, (usize, FrameType)>,
 }
 
 impl Pipeline {
-    pub fn load(path: &Path, kinds: &[KindSpec]) -> Result<Self, ConfigError> {
+    pub fn load(path: &Path, kinds: &Registry) -> Result<Self, ConfigError> {
         let text =
             std::fs::read_to_string(path).map_err(|source| ConfigError::Io { path: path.to_path_buf(), source })?;
         Self::parse(path, &text, kinds)
     }
 
-    pub fn parse(path: &Path, text: &str, kinds: &[KindSpec]) -> Result<Self, ConfigError> {
+    pub fn parse(path: &Path, text: &str, kinds: &Registry) -> Result<Self, ConfigError> {
         let line_of = |span: std::ops::Range<usize>| text[..span.start.min(text.len())].matches('\n').count() + 1;
         let file: PipelineFile = toml::from_str(text).map_err(|e| ConfigError::Invalid {
             path: path.to_path_buf(),
@@ -174,16 +167,14 @@ impl Pipeline {
             line: line_of(span),
             message,
         };
-        let known = || kinds.iter().map(|k| k.name).chain(["custom"]).collect::<Vec<_>>().join(", ");
-
         // Every stream has exactly one producer, of a known type.
-        let mut streams: BTreeMap<String, (usize, String)> = BTreeMap::new();
+        let mut streams: BTreeMap<String, (usize, FrameType)> = BTreeMap::new();
         for (i, s) in file.stages.iter().enumerate() {
             let name = s.name.get_ref();
             if file.stages[..i].iter().any(|o| o.name.get_ref() == name) {
                 return Err(bad(s.name.span(), format!("a second stage named `{name}`")));
             }
-            let out_types: Vec<String> = match s.kind.get_ref().as_str() {
+            let out_types: Vec<FrameType> = match s.kind.get_ref().as_str() {
                 "custom" => {
                     if s.command.is_none() {
                         return Err(bad(
@@ -191,44 +182,48 @@ impl Pipeline {
                             format!("stage `{name}`: kind \"custom\" needs `command`, the program to run"),
                         ));
                     }
-                    vec![s.output_type.clone().unwrap_or_else(|| "raw_frame".into()); s.outputs.len()]
+                    vec![s.output_type.unwrap_or(FrameType::Raw); s.outputs.len()]
                 }
                 k => {
-                    let spec = kinds.iter().find(|x| x.name == k).ok_or_else(|| {
-                        bad(s.kind.span(), format!("stage `{name}`: unknown kind `{k}`; known kinds: {}", known()))
+                    let kind = kinds.get(k).ok_or_else(|| {
+                        bad(
+                            s.kind.span(),
+                            format!("stage `{name}`: unknown kind `{k}`; known kinds: {}", kinds.names()),
+                        )
                     })?;
-                    if s.outputs.len() < spec.min_outputs || s.outputs.len() > spec.output_types.len() {
+                    if s.input_type.is_some() || s.output_type.is_some() {
+                        return Err(bad(
+                            s.kind.span(),
+                            format!(
+                                "stage `{name}`: input_type/output_type are for kind \"custom\"; kind `{k}` has fixed frame types"
+                            ),
+                        ));
+                    }
+                    let spec = kind.ports();
+                    if s.outputs.len() < spec.min_outputs || s.outputs.len() > spec.outputs.len() {
                         return Err(bad(
                             s.name.span(),
                             format!(
                                 "stage `{name}`: kind `{k}` has {}..={} outputs, {} given",
                                 spec.min_outputs,
-                                spec.output_types.len(),
+                                spec.outputs.len(),
                                 s.outputs.len()
                             ),
                         ));
                     }
-                    if s.inputs.len() < spec.min_inputs || s.inputs.len() > spec.max_inputs {
+                    if s.inputs.len() < spec.min_inputs() || s.inputs.len() > spec.max_inputs {
                         return Err(bad(
                             s.name.span(),
                             format!(
                                 "stage `{name}`: kind `{k}` takes {}..={} inputs, {} given",
-                                spec.min_inputs,
+                                spec.min_inputs(),
                                 spec.max_inputs,
                                 s.inputs.len()
                             ),
                         ));
                     }
-                    if let Some(p) = spec.required_params.iter().find(|p| !s.params.contains_key(**p)) {
-                        return Err(bad(
-                            s.name.span(),
-                            format!(
-                                "stage `{name}`: missing parameter `{p}` (params = {{ {p} = … }}); kind `{k}`: {}",
-                                spec.description
-                            ),
-                        ));
-                    }
-                    spec.output_types[..s.outputs.len()].iter().map(|t| t.to_string()).collect()
+                    kind.check_params(&ParamSource { path, text, stage: s })?;
+                    spec.outputs[..s.outputs.len()].to_vec()
                 }
             };
             for (o, t) in s.outputs.iter().zip(out_types) {
@@ -248,8 +243,8 @@ impl Pipeline {
         // Every input exists and has the type the stage takes.
         for s in &file.stages {
             let want = match s.kind.get_ref().as_str() {
-                "custom" => Some(s.input_type.clone().unwrap_or_else(|| "raw_frame".into())),
-                k => kinds.iter().find(|x| x.name == k).and_then(|x| x.input_type.map(String::from)),
+                "custom" => Some(s.input_type.unwrap_or(FrameType::Raw)),
+                k => kinds.get(k).and_then(|x| x.ports().input),
             };
             for inp in &s.inputs {
                 let (_, ty) = streams.get(inp.get_ref()).ok_or_else(|| {
@@ -258,8 +253,8 @@ impl Pipeline {
                         format!("stage `{}`: no stage produces the input stream `{}`", s.name.get_ref(), inp.get_ref()),
                     )
                 })?;
-                if let Some(want) = &want
-                    && want != ty
+                if let Some(want) = want
+                    && want != *ty
                 {
                     return Err(bad(
                         inp.span(),
@@ -328,6 +323,25 @@ impl Pipeline {
         Ok(p)
     }
 
+    /// The pipeline as a `custom` stage's program sees it: the launcher has
+    /// checked the whole file; the program knows only its own streams, of
+    /// the types its entry declares (`input_type`, `output_type`).
+    pub fn for_custom_stage(path: &Path, stage: &str) -> Result<Self, ConfigError> {
+        let file = PipelineFile::load_unchecked(path)?;
+        let (i, spec) = file.stages.iter().enumerate().find(|(_, s)| s.name.get_ref() == stage).ok_or_else(|| {
+            ConfigError::Invalid { path: path.to_path_buf(), line: 0, message: format!("no stage `{stage}`") }
+        })?;
+        let input = spec.input_type.unwrap_or(FrameType::Raw);
+        let output = spec.output_type.unwrap_or(FrameType::Raw);
+        let streams = spec
+            .inputs
+            .iter()
+            .map(|s| (s.get_ref().clone(), (i, input)))
+            .chain(spec.outputs.iter().map(|s| (s.get_ref().clone(), (i, output))))
+            .collect();
+        Ok(Self { path: path.to_path_buf(), file, streams })
+    }
+
     /// Index of a stage on a cycle, if any.
     fn find_cycle(&self) -> Option<usize> {
         // 0 = unvisited, 1 = on the current path, 2 = done.
@@ -358,12 +372,6 @@ impl Pipeline {
 
     pub fn consumers(&self, stream: &str) -> usize {
         self.file.consumers(stream)
-    }
-
-    /// A path parameter of a stage, resolved against the pipeline file.
-    pub fn path_param(&self, stage: &StageSpec, key: &str) -> Option<PathBuf> {
-        let v = stage.params.get(key)?.as_str()?;
-        Some(self.path.parent().unwrap_or(Path::new(".")).join(v))
     }
 }
 
@@ -425,28 +433,27 @@ impl PipelineFile {
 mod tests {
     use super::*;
 
-    const KINDS: &[KindSpec] = &[
-        KindSpec {
-            name: "simulate",
-            input_type: None,
-            output_types: &["raw_frame", "truth_frame"],
-            min_inputs: 0,
-            max_inputs: 0,
-            min_outputs: 1,
-            required_params: &["scenario"],
-            description: "the digital twin",
-        },
-        KindSpec {
-            name: "passthrough",
-            input_type: Some("raw_frame"),
-            output_types: &["raw_frame"],
-            min_inputs: 1,
-            max_inputs: 1,
-            min_outputs: 1,
-            required_params: &[],
-            description: "copies frames",
-        },
-    ];
+    use crate::kind::{Kind, NoParams, Params, Ports, StageContext};
+    use crate::stage::{StageError, StageStats};
+
+    #[derive(Deserialize)]
+    #[serde(deny_unknown_fields)]
+    #[allow(dead_code)]
+    struct SimParams {
+        scenario: PathBuf,
+        seed: Option<u64>,
+    }
+    impl Params for SimParams {}
+
+    fn never<P>(_: &StageContext<'_>, _: P) -> Result<StageStats, StageError> {
+        unreachable!("the config tests run nothing")
+    }
+
+    static SIM: Kind<SimParams> =
+        Kind::new("simulate", "the digital twin", Ports::source(&[FrameType::Raw, FrameType::Truth]), never);
+    static PASS: Kind<NoParams> =
+        Kind::new("passthrough", "copies frames", Ports::filter(FrameType::Raw, &[FrameType::Raw]), never);
+    static KINDS: Registry = Registry::new(&[&SIM, &PASS]);
 
     const GOOD: &str = r#"
 [pipeline]
@@ -473,7 +480,7 @@ outputs = ["b"]
 "#;
 
     fn err(text: &str) -> (usize, String) {
-        match Pipeline::parse(Path::new("p.toml"), text, KINDS) {
+        match Pipeline::parse(Path::new("p.toml"), text, &KINDS) {
             Err(ConfigError::Invalid { line, message, .. }) => (line, message),
             other => panic!("expected an error, got {other:?}"),
         }
@@ -481,11 +488,11 @@ outputs = ["b"]
 
     #[test]
     fn a_good_pipeline_is_accepted() {
-        let p = Pipeline::parse(Path::new("p.toml"), GOOD, KINDS).unwrap();
+        let p = Pipeline::parse(Path::new("p.toml"), GOOD, &KINDS).unwrap();
         assert_eq!(p.consumers("raw"), 2);
         assert_eq!(p.consumers("a"), 1);
         assert_eq!(p.consumers("truth"), 0);
-        assert_eq!(p.streams["truth"].1, "truth_frame");
+        assert_eq!(p.streams["truth"].1, FrameType::Truth);
     }
 
     #[test]
@@ -493,7 +500,7 @@ outputs = ["b"]
         let text = GOOD
             .replace("name = \"a\"\n", "name = \"a\"\nrestart = \"never\"\n")
             .replace("name = \"b\"\n", "name = \"b\"\nrestart = { on_failure = { max_restarts = 7 } }\n");
-        let p = Pipeline::parse(Path::new("p.toml"), &text, KINDS).unwrap();
+        let p = Pipeline::parse(Path::new("p.toml"), &text, &KINDS).unwrap();
         assert_eq!(p.stage("a").unwrap().restart, RestartPolicy::Never);
         assert_eq!(p.stage("b").unwrap().restart, RestartPolicy::OnFailure { max_restarts: 7 });
         assert_eq!(p.stage("source").unwrap().restart, RestartPolicy::OnFailure { max_restarts: 3 });
@@ -516,7 +523,29 @@ outputs = ["b"]
 
         let (line, m) = err(&GOOD.replace("params = { scenario = \"s.toml\" }", ""));
         assert_eq!(line, 7, "{m}");
-        assert!(m.contains("missing parameter `scenario`"), "{m}");
+        assert!(m.contains("missing field `scenario`") && m.contains("accepts params scenario, seed"), "{m}");
+
+        // Params: a typo, a wrong type, in both table forms, each on its line.
+        let (line, m) =
+            err(&GOOD.replace("params = { scenario = \"s.toml\" }", "params = { scenario = \"s.toml\", sed = 4 }"));
+        assert_eq!(line, 10, "{m}");
+        assert!(m.contains("unknown field `sed`") && m.contains("scenario, seed"), "{m}");
+        let (line, m) = err(&GOOD
+            .replace("params = { scenario = \"s.toml\" }", "[stage.params]\nscenario = \"s.toml\"\nseed = \"one\"\n"));
+        assert_eq!(line, 12, "{m}");
+        assert!(m.contains("seed") || m.contains("expected u64"), "{m}");
+        let (line, m) = err(&GOOD.replace("outputs = [\"a\"]", "outputs = [\"a\"]\nparams = { x = 1 }"));
+        assert_eq!(line, 17, "{m}");
+        assert!(m.contains("unknown field `x`") && m.contains("takes no params"), "{m}");
+        let (line, m) = err(&GOOD.replace("outputs = [\"a\"]", "outputs = [\"a\"]\ninput_type = \"corrected_frame\""));
+        assert_eq!(line, 14, "{m}");
+        assert!(m.contains("are for kind \"custom\""), "{m}");
+        let (line, m) = err(&GOOD.replace(
+            "kind = \"passthrough\"\ninputs = [\"a\"]",
+            "kind = \"custom\"\ncommand = \"x\"\ninput_type = \"raw_frames\"\ninputs = [\"a\"]",
+        ));
+        assert_eq!(line, 22, "{m}");
+        assert!(m.contains("unknown frame type `raw_frames`") && m.contains("corrected_frame"), "{m}");
 
         let (_, m) = err(&GOOD.replace("record = [\"raw\", \"b\"]", "record = [\"raw\", \"zz\"]"));
         assert!(m.contains("`zz`"), "{m}");
@@ -537,7 +566,9 @@ outputs = ["b"]
         let (line, m) = err(&with("replay_frames = 20000\npart_rows = 15137"));
         assert_eq!(line, 6, "{m}");
         assert!(m.contains("part_rows = 15137 must be 1..=15136"), "{m}");
-        assert!(Pipeline::parse(Path::new("p.toml"), &with("replay_frames = 20000\npart_rows = 15136"), KINDS).is_ok());
+        assert!(
+            Pipeline::parse(Path::new("p.toml"), &with("replay_frames = 20000\npart_rows = 15136"), &KINDS).is_ok()
+        );
         let (line, m) = err(&with("replay_frames = 100"));
         assert_eq!(line, 5, "{m}");
         assert!(m.contains("replay_frames = 100 must be 1024..="), "{m}");

@@ -1,5 +1,8 @@
 //! Writing your own stage: a program built on this crate, started by
 //! `magpipe run` for a `kind = "custom"` stage with `command = "PROGRAM"`.
+//! Its frame types are those of its filter; the stage's entry declares them
+//! (`input_type`, `output_type`, default `raw_frame`) and a mismatch stops
+//! the stage with both names.
 //!
 //! ```no_run
 //! use magpipe_pipeline::custom::run_custom_filter;
@@ -13,12 +16,11 @@
 
 use std::path::PathBuf;
 
-use magpipe_schemas::RawFrame;
-
-use crate::config::{PipelineFile, StageSpec};
-use crate::stage::{Filter, RunOptions, StageStats, run_filter};
-use crate::transport::FrameSender;
-use crate::transport::shm::{Resume, ShmStreams, link_name};
+use crate::config::{Pipeline, StageSpec};
+use crate::frames::Frame;
+use crate::kind::StageContext;
+use crate::stage::Filter;
+use crate::transport::shm::ShmStreams;
 
 /// The arguments `magpipe run` gives every stage process.
 #[derive(Debug, Clone)]
@@ -49,39 +51,29 @@ impl StageArgs {
     }
 }
 
-/// Runs a one-input raw-frame filter as a stage process: reads the stage's
-/// entry in the pipeline file, connects its streams, runs to end of stream.
+/// Runs a one-input filter as a stage process: reads the stage's entry in
+/// the pipeline file, connects its streams, runs to end of stream.
 /// `make` builds the filter from the stage's entry (its `params`).
 pub fn run_custom_filter<F, M>(make: M) -> Result<(), Box<dyn std::error::Error>>
 where
-    F: Filter<In = RawFrame, Out = RawFrame>,
+    F: Filter,
+    F::In: Frame,
+    F::Out: Frame,
     M: FnOnce(&StageSpec) -> Result<F, Box<dyn std::error::Error>>,
 {
     crate::shutdown::install();
     let args = StageArgs::from_env()?;
-    let file = PipelineFile::load_unchecked(&args.pipeline)?;
-    let spec =
-        file.stage(&args.stage).ok_or_else(|| format!("{}: no stage `{}`", args.pipeline.display(), args.stage))?;
-    let input = spec.inputs.first().ok_or_else(|| format!("stage `{}` needs one input", args.stage))?;
+    let p = Pipeline::for_custom_stage(&args.pipeline, &args.stage)?;
+    let spec = p.stage(&args.stage).ok_or_else(|| format!("{}: no stage `{}`", args.pipeline.display(), args.stage))?;
+    if spec.inputs.len() != 1 {
+        return Err(format!("stage `{}` needs one input", args.stage).into());
+    }
     let mut filter = make(spec)?;
-    let shm = ShmStreams::for_stage(file.shm_options(&args.run_id))?;
-    let lossy = file.is_lossy(input.get_ref());
-    let mut rx =
-        shm.receiver_resuming::<RawFrame>(&link_name(input.get_ref(), &args.stage), Resume::for_filter(), lossy)?;
-    let mut outs = spec
-        .outputs
-        .iter()
-        .map(|o| shm.fan_out::<RawFrame>(o.get_ref(), &file.consumer_names(o.get_ref()), file.is_lossy(o.get_ref())))
-        .collect::<Result<Vec<_>, _>>()?;
-    let mut refs: Vec<&mut dyn FrameSender<RawFrame>> =
-        outs.iter_mut().map(|o| o as &mut dyn FrameSender<RawFrame>).collect();
-    let mut opts = RunOptions::new(&args.stage);
-    opts.panic_policy = spec.on_panic;
-    opts.consumers = spec.outputs.iter().map(|o| file.consumers(o.get_ref())).collect();
-    opts.input_lossy = file.is_lossy(input.get_ref());
-    let result = run_filter(&opts, &mut filter, &mut rx, &mut refs);
-    let result = crate::status::report(&args.run_dir, &args.stage, result, true, opts.input_lossy);
-    let stats: StageStats = match result {
+    let shm = ShmStreams::for_stage(p.file.shm_options(&args.run_id))?;
+    let ctx = StageContext::new(&p, spec, &shm, &args.run_id, &args.run_dir);
+    let result = ctx.run_filter(&mut filter);
+    let result = crate::status::report(&args.run_dir, &args.stage, result, true, ctx.opts.input_lossy);
+    let stats = match result {
         Ok(s) => s,
         Err(e @ crate::stage::StageError::Panicked { .. }) => {
             eprintln!("Error: {e}");

@@ -8,8 +8,13 @@
 
 pub mod config;
 pub mod custom;
+pub mod frames;
+mod introspect;
+pub mod kind;
+pub mod kinds;
 pub mod launcher;
 pub mod manifest;
+pub mod process;
 pub mod recorder;
 pub mod rundir;
 pub mod seq;
@@ -19,3 +24,9 @@ pub mod status;
 pub mod transport;
 
 pub use seq::{SeqEvent, SeqReport, SeqTracker};
+
+/// The README's "Writing a stage" example, compiled as a doctest so that it
+/// keeps building on this API.
+#[cfg(doctest)]
+#[doc = include_str!("../../README.md")]
+struct ReadmeExamples;

@@ -62,7 +62,7 @@ pub fn hash_inputs(
     let base = pipeline.parent().unwrap_or(Path::new("."));
     for s in &file.stages {
         let mut paths: Vec<(String, PathBuf)> =
-            s.params.iter().filter_map(|(k, v)| Some((k.clone(), base.join(v.as_str()?)))).collect();
+            s.params.get_ref().iter().filter_map(|(k, v)| Some((k.clone(), base.join(v.as_str()?)))).collect();
         if let Some(c) = &s.command {
             paths.push(("command".into(), base.join(c)));
         }

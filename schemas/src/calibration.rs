@@ -1,5 +1,5 @@
 //! The calibration file (`calibration.toml`, versioned): everything the three
-//! calibration stages of method.md produce, each parameter with its standard
+//! calibration stages of docs/method.md produce, each parameter with its standard
 //! deviation and estimability, and provenance. The twin writes its ground
 //! truth in the same format (`kind = "truth"`), so an estimate compares with
 //! truth name by name.
@@ -7,16 +7,16 @@
 //! Parameter groups and their names (radians, metres, nT; dimensionless where
 //! no unit is named):
 //!
-//! * `sensor.precal` — method.md eq. (5), `X1..X9`: [`PRECAL_PARAMS`].
+//! * `sensor.precal` — docs/method.md eq. (5), `X1..X9`: [`PRECAL_PARAMS`].
 //!   Corrected field `C = (I − U) Z − X_o`.
-//! * `sensor.pose` — method.md eq. (15), relative to the base sensor, in
+//! * `sensor.pose` — docs/method.md eq. (15), relative to the base sensor, in
 //!   the platform frame (= the base sensor's calibrated axes):
 //!   [`POSE_PARAMS`]. `position_m` is the calibrated position, platform
 //!   frame, origin where the instrument file puts it (the base sensor sits at
 //!   its nominal position by definition).
-//! * `bench.joint` — the whole-turn fit of method.md §5 (Project):
+//! * `bench.joint` — the whole-turn fit of docs/method.md §5 (Project):
 //!   [`BENCH_PARAMS`]; `bench.azimuth` — the per-azimuth filter results
-//!   (method.md Table 3).
+//!   (docs/method.md Table 3).
 
 use std::collections::BTreeMap;
 use std::path::Path;
@@ -109,13 +109,13 @@ pub enum ParamStatus {
     Estimated,
     /// Held at its a-priori value (not in the state vector).
     Fixed,
-    /// Removed by the estimability analysis (method.md eq. 16).
+    /// Removed by the estimability analysis (docs/method.md eq. 16).
     Dropped,
     /// A simulator's true value.
     Truth,
 }
 
-/// One parameter: value, 1σ, estimability `η = 1 − σ⁺/σ⁻` (method.md §6).
+/// One parameter: value, 1σ, estimability `η = 1 − σ⁺/σ⁻` (docs/method.md §6).
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct Param {
@@ -180,7 +180,7 @@ pub struct SensorCalibration {
     /// Absent for the base sensor, which defines the platform frame.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub pose: Option<PoseResult>,
-    /// The other variants that were fitted (method.md §6), for comparison;
+    /// The other variants that were fitted (docs/method.md §6), for comparison;
     /// `pose` is the one applied.
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub pose_variants: Vec<PoseResult>,
@@ -200,7 +200,7 @@ pub struct PrecalResult {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct PoseResult {
-    /// Which variant of method.md §6 (`3`, `6`, `9`, `12`), `sweep` (vector
+    /// Which variant of docs/method.md §6 (`3`, `6`, `9`, `12`), `sweep` (vector
     /// matching in the pre-calibration sweep), `6+sweep` (both combined) or
     /// `truth`.
     pub variant: String,
@@ -225,12 +225,12 @@ pub struct BenchCalibration {
     #[serde(default, rename = "azimuth")]
     pub azimuths: Vec<AzimuthResult>,
     /// Dipole declination and inclination of the paper's per-azimuth method
-    /// (`|M|` fixed, end of method.md §5), deg.
+    /// (`|M|` fixed, end of docs/method.md §5), deg.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub per_azimuth_direction_deg: Option<[f64; 2]>,
 }
 
-/// One stop of the turn (method.md Table 3).
+/// One stop of the turn (docs/method.md Table 3).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct AzimuthResult {
@@ -246,13 +246,13 @@ pub struct AzimuthResult {
     /// Setting error of this stop, true minus encoder, deg (whole-turn fit).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub azimuth_error_deg: Option<f64>,
-    /// The filter stopped because the residual grew (method.md eq. 13); the
+    /// The filter stopped because the residual grew (docs/method.md eq. 13); the
     /// position is the last good estimate.
     #[serde(default, skip_serializing_if = "std::ops::Not::not")]
     pub diverged: bool,
 }
 
-/// End of method.md §6: the calibrated system locates the dipole.
+/// End of docs/method.md §6: the calibrated system locates the dipole.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct ClosingCheck {

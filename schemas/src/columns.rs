@@ -1,14 +1,13 @@
 //! The column contract: every frame type's columns, with unit, frame and
-//! description, and its Arrow schema.
+//! description, declared once per type with [`record!`]: the column list
+//! and the `get`/`set` accessors come from the same lines, so they cannot
+//! disagree. The Arrow schema is in [`crate::io`] (feature `io`).
 //!
 //! Units are SI with fields in **nT** (never tesla), angles in degrees only
 //! where the column name says `_deg`. Each Arrow field carries metadata keys
 //! `unit`, `frame` and `description`; the schema carries [`FileMeta`].
 
 use std::collections::BTreeMap;
-use std::sync::{Arc, OnceLock};
-
-use arrow_schema::{DataType, Field, Schema, SchemaRef};
 
 use crate::frame::{CorrectedFrame, N_SENSORS, Phase, RawFrame, TargetFrame, TruthFrame, flags};
 
@@ -28,15 +27,6 @@ pub enum ColumnKind {
 }
 
 impl ColumnKind {
-    pub fn arrow_type(self) -> DataType {
-        match self {
-            ColumnKind::F64 => DataType::Float64,
-            ColumnKind::U64 => DataType::UInt64,
-            ColumnKind::U32 => DataType::UInt32,
-            ColumnKind::Phase => DataType::Utf8,
-        }
-    }
-
     /// What a reader expects, in words.
     pub fn expected(self) -> &'static str {
         match self {
@@ -61,7 +51,7 @@ pub struct Column {
 }
 
 impl Column {
-    fn new(
+    pub fn new(
         name: impl Into<String>,
         kind: ColumnKind,
         unit: &'static str,
@@ -107,8 +97,8 @@ impl Value {
     }
 }
 
-/// A frame type with a column contract. Implemented by [`RawFrame`] and
-/// [`TruthFrame`]; readers and writers are generic over it.
+/// A frame type with a column contract, implemented with [`record!`];
+/// readers and writers are generic over it.
 pub trait Record: Copy + Default + Send + Sync + 'static {
     /// Schema name written to files (`raw_frame`, `truth_frame`).
     const SCHEMA_NAME: &'static str;
@@ -126,201 +116,237 @@ pub trait Record: Copy + Default + Send + Sync + 'static {
 
 const AXES: [&str; 3] = ["x", "y", "z"];
 const NED: [&str; 3] = ["n", "e", "d"];
+const GRADIENT: [&str; 5] = ["xx", "xy", "xz", "yy", "yz"];
+const PHASE_DESCRIPTION: &str = "instrument phase: precal | bench | survey | idle";
 
-fn phase_column() -> Column {
-    Column::new("phase", ColumnKind::Phase, "1", "none", "instrument phase: precal | bench | survey | idle")
-}
+/// Implements [`Record`] for a frame type from one list of its fields.
+///
+/// Each line is a field, its array dimensions with an index name each
+/// (`b_nt[k: N_SENSORS][a: 3]`), its [`ColumnKind`] (the [`Value`] variant of
+/// the same name), and `(name, unit, frame, description)` of each column,
+/// which may use the index names. Columns are in field order, arrays
+/// row-major, so `get`, `set` and the column list are one declaration.
+#[macro_export]
+macro_rules! record {
+    ($ty:ident = $schema:literal, contiguous_seq = $contiguous:literal {
+        $( $field:ident $([$i:ident : $n:expr])* : $kind:ident => ($name:expr, $unit:expr, $frame:expr, $desc:expr $(,)?) ),* $(,)?
+    }) => {
+        impl $crate::columns::Record for $ty {
+            const SCHEMA_NAME: &'static str = $schema;
+            const CONTIGUOUS_SEQ: bool = $contiguous;
 
-fn raw_columns() -> &'static [Column] {
-    static COLS: OnceLock<Vec<Column>> = OnceLock::new();
-    COLS.get_or_init(|| {
-        let mut c = vec![
-            Column::new("seq", ColumnKind::U64, "1", "none", "sequence number, +1 per frame from the source"),
-            Column::new("t_s", ColumnKind::F64, "s", "none", "time since the start of the session"),
-        ];
-        for k in 0..N_SENSORS {
-            for a in AXES {
-                c.push(Column::new(
-                    format!("s{}_{a}_nt", k + 1),
-                    ColumnKind::F64,
-                    "nT",
-                    format!("sensor{}", k + 1),
-                    format!("fluxgate {} axis {a}, own axes, after the nominal (passport) conversion", k + 1),
-                ));
+            fn columns() -> &'static [$crate::columns::Column] {
+                static COLS: ::std::sync::OnceLock<Vec<$crate::columns::Column>> = ::std::sync::OnceLock::new();
+                COLS.get_or_init(|| {
+                    let mut cols = Vec::new();
+                    $( $crate::record!(@each [$([$i $n])*] {
+                        cols.push($crate::columns::Column::new(
+                            $name, $crate::columns::ColumnKind::$kind, $unit, $frame, $desc,
+                        ));
+                    }); )*
+                    cols
+                })
+            }
+
+            #[allow(unused_assignments)]
+            fn get(&self, col: usize) -> $crate::columns::Value {
+                let mut c = col;
+                $( $crate::record!(@get self, c, $field [$($n),*] $kind); )*
+                panic!("{} has {} columns, not column {col}", $schema, col - c)
+            }
+
+            #[allow(unused_assignments)]
+            fn set(&mut self, col: usize, value: $crate::columns::Value) {
+                let mut c = col;
+                $( $crate::record!(@set self, c, value, $field [$($n),*] $kind); )*
+                panic!("{} has {} columns, not column {col}", $schema, col - c)
+            }
+
+            fn seq(&self) -> u64 {
+                self.seq
             }
         }
-        c.push(Column::new(
-            "scalar_nt",
-            ColumnKind::F64,
+    };
+    (@each [] $body:block) => { $body };
+    (@each [[$i:ident $n:expr] $($rest:tt)*] $body:block) => {
+        for $i in 0..$n { $crate::record!(@each [$($rest)*] $body); }
+    };
+    (@get $s:ident, $c:ident, $f:ident [] $kind:ident) => {
+        if $c == 0 { return $crate::columns::Value::$kind($s.$f); }
+        $c -= 1;
+    };
+    (@get $s:ident, $c:ident, $f:ident [$n:expr] $kind:ident) => {
+        if $c < $n { return $crate::columns::Value::$kind($s.$f[$c]); }
+        $c -= $n;
+    };
+    (@get $s:ident, $c:ident, $f:ident [$n:expr, $m:expr] $kind:ident) => {
+        if $c < $n * $m { return $crate::columns::Value::$kind($s.$f[$c / $m][$c % $m]); }
+        $c -= $n * $m;
+    };
+    (@set $s:ident, $c:ident, $v:ident, $f:ident [$($n:expr),*] $kind:ident) => {
+        if $c < 1 $(* $n)* {
+            let $crate::columns::Value::$kind(x) = $v else {
+                panic!("field {} holds {} values, not {:?}", stringify!($f), stringify!($kind), $v)
+            };
+            $crate::record!(@place $s.$f, $c, [$($n),*]) = x;
+            return;
+        }
+        $c -= 1 $(* $n)*;
+    };
+    (@place $s:ident . $f:ident, $c:ident, []) => { $s.$f };
+    (@place $s:ident . $f:ident, $c:ident, [$n:expr]) => { $s.$f[$c] };
+    (@place $s:ident . $f:ident, $c:ident, [$n:expr, $m:expr]) => { $s.$f[$c / $m][$c % $m] };
+}
+
+record! {
+    RawFrame = "raw_frame", contiguous_seq = true {
+        seq: U64 => ("seq", "1", "none", "sequence number, +1 per frame from the source"),
+        t_s: F64 => ("t_s", "s", "none", "time since the start of the session"),
+        b_nt[k: N_SENSORS][a: 3]: F64 => (
+            format!("s{}_{}_nt", k + 1, AXES[a]),
             "nT",
-            "none",
-            "scalar (quantum) magnetometer; NaN when absent",
-        ));
-        c.push(Column::new("azimuth_deg", ColumnKind::F64, "deg", "bench", "bench encoder azimuth; NaN off the bench"));
-        c.push(Column::new(
+            format!("sensor{}", k + 1),
+            format!("fluxgate {} axis {}, own axes, after the nominal (passport) conversion", k + 1, AXES[a]),
+        ),
+        scalar_nt: F64 => ("scalar_nt", "nT", "none", "scalar (quantum) magnetometer; NaN when absent"),
+        azimuth_deg: F64 => ("azimuth_deg", "deg", "bench", "bench encoder azimuth; NaN off the bench"),
+        moment_am2: F64 => (
             "moment_am2",
-            ColumnKind::F64,
             "A·m²",
             "source",
             "signed instantaneous dipole moment from the measured coil current; 0 when off",
-        ));
-        c.push(phase_column());
-        c.push(Column::new("flags", ColumnKind::U32, "1", "none", flags::DESCRIPTION));
-        c
-    })
-}
-
-impl Record for RawFrame {
-    const SCHEMA_NAME: &'static str = "raw_frame";
-
-    fn columns() -> &'static [Column] {
-        raw_columns()
-    }
-
-    fn get(&self, col: usize) -> Value {
-        match col {
-            0 => Value::U64(self.seq),
-            1 => Value::F64(self.t_s),
-            2..=13 => Value::F64(self.b_nt[(col - 2) / 3][(col - 2) % 3]),
-            14 => Value::F64(self.scalar_nt),
-            15 => Value::F64(self.azimuth_deg),
-            16 => Value::F64(self.moment_am2),
-            17 => Value::Phase(self.phase),
-            18 => Value::U32(self.flags),
-            _ => unreachable!("RawFrame has 19 columns"),
-        }
-    }
-
-    fn set(&mut self, col: usize, value: Value) {
-        match (col, value) {
-            (0, Value::U64(v)) => self.seq = v,
-            (1, Value::F64(v)) => self.t_s = v,
-            (2..=13, Value::F64(v)) => self.b_nt[(col - 2) / 3][(col - 2) % 3] = v,
-            (14, Value::F64(v)) => self.scalar_nt = v,
-            (15, Value::F64(v)) => self.azimuth_deg = v,
-            (16, Value::F64(v)) => self.moment_am2 = v,
-            (17, Value::Phase(v)) => self.phase = v,
-            (18, Value::U32(v)) => self.flags = v,
-            _ => unreachable!("column {col} of RawFrame cannot hold {value:?}"),
-        }
-    }
-
-    fn seq(&self) -> u64 {
-        self.seq
+        ),
+        phase: Phase => ("phase", "1", "none", PHASE_DESCRIPTION),
+        flags: U32 => ("flags", "1", "none", flags::DESCRIPTION),
     }
 }
 
-fn truth_columns() -> &'static [Column] {
-    static COLS: OnceLock<Vec<Column>> = OnceLock::new();
-    COLS.get_or_init(|| {
-        let mut c = vec![
-            Column::new("seq", ColumnKind::U64, "1", "none", "sequence number of the raw frame this truth belongs to"),
-            Column::new("t_s", ColumnKind::F64, "s", "none", "time since the start of the session"),
-        ];
-        for (part, what) in
-            [("true", "true total field"), ("source", "field of the source (bench dipole or survey targets)")]
-        {
-            for k in 0..N_SENSORS {
-                for a in AXES {
-                    c.push(Column::new(
-                        format!("s{}_{a}_{part}_nt", k + 1),
-                        ColumnKind::F64,
-                        "nT",
-                        format!("sensor{}-calibrated", k + 1),
-                        format!("{what} at sensor {}, axis {a} of its calibrated axes, before noise", k + 1),
-                    ));
-                }
-            }
-        }
-        for a in NED {
-            c.push(Column::new(
-                format!("earth_{a}_nt"),
-                ColumnKind::F64,
-                "nT",
-                "lab-NED",
-                "Earth field at the platform origin",
-            ));
-        }
-        c.push(Column::new(
+record! {
+    TruthFrame = "truth_frame", contiguous_seq = true {
+        seq: U64 => ("seq", "1", "none", "sequence number of the raw frame this truth belongs to"),
+        t_s: F64 => ("t_s", "s", "none", "time since the start of the session"),
+        b_true_nt[k: N_SENSORS][a: 3]: F64 => (
+            format!("s{}_{}_true_nt", k + 1, AXES[a]),
+            "nT",
+            format!("sensor{}-calibrated", k + 1),
+            format!("true total field at sensor {}, axis {} of its calibrated axes, before noise", k + 1, AXES[a]),
+        ),
+        b_source_nt[k: N_SENSORS][a: 3]: F64 => (
+            format!("s{}_{}_source_nt", k + 1, AXES[a]),
+            "nT",
+            format!("sensor{}-calibrated", k + 1),
+            format!(
+                "field of the source (bench dipole or survey targets) at sensor {}, axis {} of its calibrated axes, before noise",
+                k + 1,
+                AXES[a]
+            ),
+        ),
+        earth_ned_nt[a: 3]: F64 => (format!("earth_{}_nt", NED[a]), "nT", "lab-NED", "Earth field at the platform origin"),
+        scalar_true_nt: F64 => (
             "scalar_true_nt",
-            ColumnKind::F64,
             "nT",
             "none",
             "true field magnitude at the scalar sensor, before noise",
-        ));
-        for a in ["heading", "pitch", "roll"] {
-            c.push(Column::new(
-                format!("{a}_deg"),
-                ColumnKind::F64,
-                "deg",
-                "lab-NED",
-                format!("platform attitude: {a} (R = Rz(heading)·Ry(pitch)·Rx(roll))"),
-            ));
-        }
-        for a in NED {
-            c.push(Column::new(format!("pos_{a}_m"), ColumnKind::F64, "m", "lab-NED", "platform origin position"));
-        }
-        c.push(Column::new(
-            "azimuth_true_deg",
-            ColumnKind::F64,
+        ),
+        attitude_deg[a: 3]: F64 => (
+            format!("{}_deg", ["heading", "pitch", "roll"][a]),
             "deg",
-            "bench",
-            "true turntable angle; NaN off the bench",
-        ));
-        c.push(Column::new("moment_true_am2", ColumnKind::F64, "A·m²", "source", "true signed dipole moment"));
-        c.push(phase_column());
-        c
-    })
+            "lab-NED",
+            format!("platform attitude: {} (R = Rz(heading)·Ry(pitch)·Rx(roll))", ["heading", "pitch", "roll"][a]),
+        ),
+        position_ned_m[a: 3]: F64 => (format!("pos_{}_m", NED[a]), "m", "lab-NED", "platform origin position"),
+        azimuth_true_deg: F64 => ("azimuth_true_deg", "deg", "bench", "true turntable angle; NaN off the bench"),
+        moment_true_am2: F64 => ("moment_true_am2", "A·m²", "source", "true signed dipole moment"),
+        phase: Phase => ("phase", "1", "none", PHASE_DESCRIPTION),
+    }
 }
 
-impl Record for TruthFrame {
-    const SCHEMA_NAME: &'static str = "truth_frame";
-
-    fn columns() -> &'static [Column] {
-        truth_columns()
+record! {
+    CorrectedFrame = "corrected_frame", contiguous_seq = true {
+        seq: U64 => ("seq", "1", "none", "sequence number of the raw frame"),
+        t_s: F64 => ("t_s", "s", "none", "time since the start of the session"),
+        b_nt[k: N_SENSORS][a: 3]: F64 => (
+            format!("s{}_{}_nt", k + 1, AXES[a]),
+            "nT",
+            "platform",
+            format!("calibrated field at sensor {}, platform axis {}; NaN when unusable", k + 1, AXES[a]),
+        ),
+        centre_nt[a: 3]: F64 => (
+            format!("centre_{}_nt", AXES[a]),
+            "nT",
+            "platform",
+            "field at the array centre from the linear-field fit",
+        ),
+        gradient_nt_per_m[g: 5]: F64 => (
+            format!("g_{}_nt_per_m", GRADIENT[g]),
+            "nT/m",
+            "platform",
+            format!(
+                "gradient tensor component G_{} = dB_{}/dx_{} (G_zz = -G_xx - G_yy)",
+                GRADIENT[g],
+                &GRADIENT[g][..1],
+                &GRADIENT[g][1..]
+            ),
+        ),
+        tensor_norm_nt_per_m: F64 => ("tensor_norm_nt_per_m", "nT/m", "none", "Frobenius norm of the tensor"),
+        nss_nt_per_m: F64 => (
+            "nss_nt_per_m",
+            "nT/m",
+            "none",
+            "normalised source strength sqrt(-l2^2 - l1*l3) of the tensor's eigenvalues l1 >= l2 >= l3",
+        ),
+        fit_residual_nt: F64 => (
+            "fit_residual_nt",
+            "nT",
+            "none",
+            "RMS misfit of the linear-field model over the sensors",
+        ),
+        phase: Phase => ("phase", "1", "none", PHASE_DESCRIPTION),
+        flags: U32 => ("flags", "1", "none", flags::DESCRIPTION),
     }
+}
 
-    fn get(&self, col: usize) -> Value {
-        match col {
-            0 => Value::U64(self.seq),
-            1 => Value::F64(self.t_s),
-            2..=13 => Value::F64(self.b_true_nt[(col - 2) / 3][(col - 2) % 3]),
-            14..=25 => Value::F64(self.b_source_nt[(col - 14) / 3][(col - 14) % 3]),
-            26..=28 => Value::F64(self.earth_ned_nt[col - 26]),
-            29 => Value::F64(self.scalar_true_nt),
-            30..=32 => Value::F64(self.attitude_deg[col - 30]),
-            33..=35 => Value::F64(self.position_ned_m[col - 33]),
-            36 => Value::F64(self.azimuth_true_deg),
-            37 => Value::F64(self.moment_true_am2),
-            38 => Value::Phase(self.phase),
-            _ => unreachable!("TruthFrame has 39 columns"),
-        }
-    }
-
-    fn set(&mut self, col: usize, value: Value) {
-        match (col, value) {
-            (0, Value::U64(v)) => self.seq = v,
-            (1, Value::F64(v)) => self.t_s = v,
-            (2..=13, Value::F64(v)) => self.b_true_nt[(col - 2) / 3][(col - 2) % 3] = v,
-            (14..=25, Value::F64(v)) => self.b_source_nt[(col - 14) / 3][(col - 14) % 3] = v,
-            (26..=28, Value::F64(v)) => self.earth_ned_nt[col - 26] = v,
-            (29, Value::F64(v)) => self.scalar_true_nt = v,
-            (30..=32, Value::F64(v)) => self.attitude_deg[col - 30] = v,
-            (33..=35, Value::F64(v)) => self.position_ned_m[col - 33] = v,
-            (36, Value::F64(v)) => self.azimuth_true_deg = v,
-            (37, Value::F64(v)) => self.moment_true_am2 = v,
-            (38, Value::Phase(v)) => self.phase = v,
-            _ => unreachable!("column {col} of TruthFrame cannot hold {value:?}"),
-        }
-    }
-
-    fn seq(&self) -> u64 {
-        self.seq
+record! {
+    TargetFrame = "target_frame", contiguous_seq = false {
+        seq: U64 => ("seq", "1", "none", "seq of the pass's strongest frame"),
+        t_s: F64 => ("t_s", "s", "none", "time of that frame"),
+        position_m[a: 3]: F64 => (
+            format!("pos_{}_m", AXES[a]),
+            "m",
+            "platform",
+            format!("target position from the array centre (platform frame at seq), axis {}", AXES[a]),
+        ),
+        position_sigma_m[a: 3]: F64 => (
+            format!("pos_sigma_{}_m", AXES[a]),
+            "m",
+            "platform",
+            format!("1-sigma of the target position, axis {}", AXES[a]),
+        ),
+        moment_am2[a: 3]: F64 => (
+            format!("moment_{}_am2", AXES[a]),
+            "A·m²",
+            "platform",
+            format!("target moment, axis {}", AXES[a]),
+        ),
+        moment_sigma_am2[a: 3]: F64 => (
+            format!("moment_sigma_{}_am2", AXES[a]),
+            "A·m²",
+            "platform",
+            format!("1-sigma of the target moment, axis {}", AXES[a]),
+        ),
+        nss_peak_nt_per_m: F64 => (
+            "nss_peak_nt_per_m",
+            "nT/m",
+            "none",
+            "peak normalised source strength of the pass",
+        ),
+        frames: U32 => ("frames", "1", "none", "frames in the pass"),
+        frames_used: U32 => ("frames_used", "1", "none", "frames around the peak used for the estimate"),
     }
 }
 
 /// File-level metadata: written into every Parquet file's schema metadata
-/// (keys `magpipe.*`), read back by [`FileMeta::from_schema_metadata`].
+/// (keys `magpipe.*`), read back by `FileMeta::from_schema_metadata` (feature `io`).
 #[derive(Debug, Clone, PartialEq, Default)]
 pub struct FileMeta {
     pub instrument_id: String,
@@ -355,230 +381,12 @@ impl FileMeta {
         }
         m
     }
-
-    pub fn from_schema_metadata(m: &arrow_schema::Metadata) -> Self {
-        let reserved =
-            ["schema", "schema_version", "software_version", "instrument_id", "calibration_id", "units", "created_utc"];
-        let get = |k: &str| m.get(&format!("magpipe.{k}")).cloned().unwrap_or_default();
-        let extra = m
-            .iter()
-            .filter_map(|(k, v)| k.strip_prefix("magpipe.").map(|k| (k, v)))
-            .filter(|(k, _)| !reserved.contains(k))
-            .map(|(k, v)| (k.to_string(), v.clone()))
-            .collect();
-        Self { instrument_id: get("instrument_id"), calibration_id: get("calibration_id"), extra }
-    }
-}
-
-/// The Arrow schema of record type `R`, with field and file metadata.
-pub fn arrow_schema<R: Record>(meta: &FileMeta) -> SchemaRef {
-    let fields: Vec<Field> = R::columns()
-        .iter()
-        .map(|c| {
-            let md = [
-                ("unit".to_string(), c.unit.to_string()),
-                ("frame".to_string(), c.frame.clone()),
-                ("description".to_string(), c.description.clone()),
-            ];
-            Field::new(&c.name, c.kind.arrow_type(), c.kind == ColumnKind::F64).with_metadata(md)
-        })
-        .collect();
-    Arc::new(Schema::new_with_metadata(fields, meta.to_schema_metadata(R::SCHEMA_NAME)))
 }
 
 /// The name of a phase code as written to files (`unknown` never occurs for
 /// frames built through [`Phase`]).
-pub(crate) fn phase_name(code: u8) -> &'static str {
+pub fn phase_name(code: u8) -> &'static str {
     Phase::from_code(code).map(Phase::as_str).unwrap_or("unknown")
-}
-
-const GRADIENT: [&str; 5] = ["xx", "xy", "xz", "yy", "yz"];
-
-fn corrected_columns() -> &'static [Column] {
-    static COLS: OnceLock<Vec<Column>> = OnceLock::new();
-    COLS.get_or_init(|| {
-        let mut c = vec![
-            Column::new("seq", ColumnKind::U64, "1", "none", "sequence number of the raw frame"),
-            Column::new("t_s", ColumnKind::F64, "s", "none", "time since the start of the session"),
-        ];
-        for k in 0..N_SENSORS {
-            for a in AXES {
-                c.push(Column::new(
-                    format!("s{}_{a}_nt", k + 1),
-                    ColumnKind::F64,
-                    "nT",
-                    "platform",
-                    format!("calibrated field at sensor {}, platform axis {a}; NaN when unusable", k + 1),
-                ));
-            }
-        }
-        for a in AXES {
-            c.push(Column::new(
-                format!("centre_{a}_nt"),
-                ColumnKind::F64,
-                "nT",
-                "platform",
-                "field at the array centre from the linear-field fit",
-            ));
-        }
-        for g in GRADIENT {
-            c.push(Column::new(
-                format!("g_{g}_nt_per_m"),
-                ColumnKind::F64,
-                "nT/m",
-                "platform",
-                format!("gradient tensor component G_{g} = dB_{}/dx_{} (G_zz = -G_xx - G_yy)", &g[..1], &g[1..]),
-            ));
-        }
-        c.push(Column::new("tensor_norm_nt_per_m", ColumnKind::F64, "nT/m", "none", "Frobenius norm of the tensor"));
-        c.push(Column::new(
-            "nss_nt_per_m",
-            ColumnKind::F64,
-            "nT/m",
-            "none",
-            "normalised source strength sqrt(-l2^2 - l1*l3) of the tensor's eigenvalues l1 >= l2 >= l3",
-        ));
-        c.push(Column::new(
-            "fit_residual_nt",
-            ColumnKind::F64,
-            "nT",
-            "none",
-            "RMS misfit of the linear-field model over the sensors",
-        ));
-        c.push(phase_column());
-        c.push(Column::new("flags", ColumnKind::U32, "1", "none", flags::DESCRIPTION));
-        c
-    })
-}
-
-impl Record for CorrectedFrame {
-    const SCHEMA_NAME: &'static str = "corrected_frame";
-
-    fn columns() -> &'static [Column] {
-        corrected_columns()
-    }
-
-    fn get(&self, col: usize) -> Value {
-        match col {
-            0 => Value::U64(self.seq),
-            1 => Value::F64(self.t_s),
-            2..=13 => Value::F64(self.b_nt[(col - 2) / 3][(col - 2) % 3]),
-            14..=16 => Value::F64(self.centre_nt[col - 14]),
-            17..=21 => Value::F64(self.gradient_nt_per_m[col - 17]),
-            22 => Value::F64(self.tensor_norm_nt_per_m),
-            23 => Value::F64(self.nss_nt_per_m),
-            24 => Value::F64(self.fit_residual_nt),
-            25 => Value::Phase(self.phase),
-            26 => Value::U32(self.flags),
-            _ => unreachable!("CorrectedFrame has 27 columns"),
-        }
-    }
-
-    fn set(&mut self, col: usize, value: Value) {
-        match (col, value) {
-            (0, Value::U64(v)) => self.seq = v,
-            (1, Value::F64(v)) => self.t_s = v,
-            (2..=13, Value::F64(v)) => self.b_nt[(col - 2) / 3][(col - 2) % 3] = v,
-            (14..=16, Value::F64(v)) => self.centre_nt[col - 14] = v,
-            (17..=21, Value::F64(v)) => self.gradient_nt_per_m[col - 17] = v,
-            (22, Value::F64(v)) => self.tensor_norm_nt_per_m = v,
-            (23, Value::F64(v)) => self.nss_nt_per_m = v,
-            (24, Value::F64(v)) => self.fit_residual_nt = v,
-            (25, Value::Phase(v)) => self.phase = v,
-            (26, Value::U32(v)) => self.flags = v,
-            _ => unreachable!("column {col} of CorrectedFrame cannot hold {value:?}"),
-        }
-    }
-
-    fn seq(&self) -> u64 {
-        self.seq
-    }
-}
-
-fn target_columns() -> &'static [Column] {
-    static COLS: OnceLock<Vec<Column>> = OnceLock::new();
-    COLS.get_or_init(|| {
-        let mut c = vec![
-            Column::new("seq", ColumnKind::U64, "1", "none", "seq of the pass's strongest frame"),
-            Column::new("t_s", ColumnKind::F64, "s", "none", "time of that frame"),
-        ];
-        for (stem, unit, what) in [
-            ("pos", "m", "target position from the array centre (platform frame at seq)"),
-            ("pos_sigma", "m", "1-sigma of the target position"),
-            ("moment", "A·m²", "target moment"),
-            ("moment_sigma", "A·m²", "1-sigma of the target moment"),
-        ] {
-            for a in AXES {
-                let suffix = if unit == "m" { "m" } else { "am2" };
-                c.push(Column::new(
-                    format!("{stem}_{a}_{suffix}"),
-                    ColumnKind::F64,
-                    unit,
-                    "platform",
-                    format!("{what}, axis {a}"),
-                ));
-            }
-        }
-        c.push(Column::new(
-            "nss_peak_nt_per_m",
-            ColumnKind::F64,
-            "nT/m",
-            "none",
-            "peak normalised source strength of the pass",
-        ));
-        c.push(Column::new("frames", ColumnKind::U32, "1", "none", "frames in the pass"));
-        c.push(Column::new(
-            "frames_used",
-            ColumnKind::U32,
-            "1",
-            "none",
-            "frames around the peak used for the estimate",
-        ));
-        c
-    })
-}
-
-impl Record for TargetFrame {
-    const SCHEMA_NAME: &'static str = "target_frame";
-    const CONTIGUOUS_SEQ: bool = false;
-
-    fn columns() -> &'static [Column] {
-        target_columns()
-    }
-
-    fn get(&self, col: usize) -> Value {
-        match col {
-            0 => Value::U64(self.seq),
-            1 => Value::F64(self.t_s),
-            2..=4 => Value::F64(self.position_m[col - 2]),
-            5..=7 => Value::F64(self.position_sigma_m[col - 5]),
-            8..=10 => Value::F64(self.moment_am2[col - 8]),
-            11..=13 => Value::F64(self.moment_sigma_am2[col - 11]),
-            14 => Value::F64(self.nss_peak_nt_per_m),
-            15 => Value::U32(self.frames),
-            16 => Value::U32(self.frames_used),
-            _ => unreachable!("TargetFrame has 17 columns"),
-        }
-    }
-
-    fn set(&mut self, col: usize, value: Value) {
-        match (col, value) {
-            (0, Value::U64(v)) => self.seq = v,
-            (1, Value::F64(v)) => self.t_s = v,
-            (2..=4, Value::F64(v)) => self.position_m[col - 2] = v,
-            (5..=7, Value::F64(v)) => self.position_sigma_m[col - 5] = v,
-            (8..=10, Value::F64(v)) => self.moment_am2[col - 8] = v,
-            (11..=13, Value::F64(v)) => self.moment_sigma_am2[col - 11] = v,
-            (14, Value::F64(v)) => self.nss_peak_nt_per_m = v,
-            (15, Value::U32(v)) => self.frames = v,
-            (16, Value::U32(v)) => self.frames_used = v,
-            _ => unreachable!("column {col} of TargetFrame cannot hold {value:?}"),
-        }
-    }
-
-    fn seq(&self) -> u64 {
-        self.seq
-    }
 }
 
 #[cfg(test)]
@@ -597,37 +405,69 @@ mod tests {
     fn column_names_are_unique_and_carry_their_unit() {
         names_are_unique::<RawFrame>();
         names_are_unique::<TruthFrame>();
-        for c in RawFrame::columns() {
+        names_are_unique::<CorrectedFrame>();
+        names_are_unique::<TargetFrame>();
+        for c in RawFrame::columns().iter().chain(CorrectedFrame::columns()).chain(TruthFrame::columns()) {
             if c.unit == "nT" {
                 assert!(c.name.ends_with("_nt"), "{}", c.name);
             }
+            if c.unit == "deg" {
+                assert!(c.name.ends_with("_deg"), "{}", c.name);
+            }
         }
-        assert_eq!(RawFrame::columns()[2].name, "s1_x_nt");
-        assert_eq!(RawFrame::columns()[13].name, "s4_z_nt");
+        // The on-disk order, which files written by earlier versions share.
+        let names = |cols: &[Column]| cols.iter().map(|c| c.name.clone()).collect::<Vec<_>>();
+        let raw = names(RawFrame::columns());
+        assert_eq!(raw.len(), 19);
+        assert_eq!((raw[2].as_str(), raw[13].as_str(), raw[17].as_str()), ("s1_x_nt", "s4_z_nt", "phase"));
+        let corrected = names(CorrectedFrame::columns());
+        assert_eq!(corrected.len(), 27);
+        assert_eq!((corrected[25].as_str(), corrected[26].as_str()), ("phase", "flags"));
+        assert_eq!(names(TruthFrame::columns()).len(), 39);
+        assert_eq!(names(TargetFrame::columns()).len(), 17);
     }
 
+    /// Every column reads back what was written to it, and writes only its
+    /// own field: all columns set to distinct values, then all read back.
     #[test]
-    fn get_and_set_agree_on_every_column() {
-        fn check<R: Record>() {
+    fn get_and_set_agree_on_every_column_of_every_frame_type() {
+        fn check<R: Record + std::fmt::Debug>() -> usize {
+            let value = |i: usize, kind: ColumnKind| match kind {
+                ColumnKind::F64 => Value::F64(i as f64 + 0.25),
+                ColumnKind::U64 => Value::U64(i as u64 + 7),
+                ColumnKind::U32 => Value::U32(i as u32 + 3),
+                ColumnKind::Phase => Value::Phase(Phase::Bench as u8),
+            };
             let mut r = R::default();
             for (i, c) in R::columns().iter().enumerate() {
-                let v = match c.kind {
-                    ColumnKind::F64 => Value::F64(i as f64 + 0.25),
-                    ColumnKind::U64 => Value::U64(i as u64 + 7),
-                    ColumnKind::U32 => Value::U32(i as u32 + 3),
-                    ColumnKind::Phase => Value::Phase(Phase::Bench as u8),
-                };
-                r.set(i, v);
-                assert_eq!(r.get(i), v, "{}", c.name);
+                r.set(i, value(i, c.kind));
+                assert_eq!(r.get(i), value(i, c.kind), "{} {}", R::SCHEMA_NAME, c.name);
             }
-            // Every column writes its own field: nothing was overwritten.
             for (i, c) in R::columns().iter().enumerate() {
-                if c.kind == ColumnKind::F64 {
-                    assert_eq!(r.get(i), Value::F64(i as f64 + 0.25), "{}", c.name);
-                }
+                assert_eq!(r.get(i), value(i, c.kind), "{} {} was overwritten", R::SCHEMA_NAME, c.name);
             }
+            // No field is left out: the columns' widths and the reserved
+            // padding make up the whole frame.
+            let width = |k: ColumnKind| match k {
+                ColumnKind::F64 | ColumnKind::U64 => 8,
+                ColumnKind::U32 => 4,
+                ColumnKind::Phase => 1,
+            };
+            let reserved = match R::SCHEMA_NAME {
+                "truth_frame" => 7,
+                "target_frame" => 0,
+                _ => 3,
+            };
+            let bytes: usize = R::columns().iter().map(|c| width(c.kind)).sum();
+            assert_eq!(bytes + reserved, std::mem::size_of::<R>(), "{}: a field has no column", R::SCHEMA_NAME);
+            // Past the last column there is none.
+            let n = R::columns().len();
+            assert!(std::panic::catch_unwind(|| R::default().get(n)).is_err(), "{}", R::SCHEMA_NAME);
+            n
         }
-        check::<RawFrame>();
-        check::<TruthFrame>();
+        assert_eq!(
+            check::<RawFrame>() + check::<TruthFrame>() + check::<CorrectedFrame>() + check::<TargetFrame>(),
+            102
+        );
     }
 }

@@ -8,14 +8,17 @@ pub enum SchemaError {
     #[error("{path}: {source}")]
     Io { path: PathBuf, source: std::io::Error },
 
+    #[cfg(feature = "io")]
     #[error(
         "{path}: not a readable Parquet file ({source}); a file whose writer was killed has no footer: recover it from its part files"
     )]
     Parquet { path: PathBuf, source: parquet::errors::ParquetError },
 
+    #[cfg(feature = "io")]
     #[error("{path}: cannot write: {source}")]
     Write { path: PathBuf, source: parquet::errors::ParquetError },
 
+    #[cfg(feature = "io")]
     #[error("{path}: {source}")]
     Arrow { path: PathBuf, source: arrow_schema::ArrowError },
 

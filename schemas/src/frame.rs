@@ -1,10 +1,12 @@
 //! Sample frames: the fixed-size records that flow between stages.
 //!
 //! A frame is `#[repr(C)]`, has no padding and no pointers, so it can be
-//! written straight into iceoryx2 shared memory ([`ZeroCopySend`]). The
+//! written straight into iceoryx2 shared memory (`ZeroCopySend`, feature `shm`). The
 //! batch form is a slice `[RawFrame]` (an iceoryx2 slice service, or a `Vec`
 //! over crossbeam).
 
+// The derive names the trait unqualified.
+#[cfg(feature = "shm")]
 use iceoryx2::prelude::ZeroCopySend;
 
 /// Number of vector sensors in a tensor magnetogradiometer frame.
@@ -14,7 +16,7 @@ pub const N_SENSORS: usize = 4;
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Default)]
 #[repr(u8)]
 pub enum Phase {
-    /// Pre-calibration sweep in a uniform field (method.md §4).
+    /// Pre-calibration sweep in a uniform field (docs/method.md §4).
     Precal = 0,
     /// Rotating-bench experiment with the dipole source (§5–§6).
     Bench = 1,
@@ -71,11 +73,12 @@ pub mod flags {
     pub const DESCRIPTION: &str = "bit k (0-3): sensor k+1 saturated; bit 4+k: sensor k+1 dropout (values NaN); bit 8: scalar dropout (NaN); bit 9: tensor from three sensors; bit 10: tensor invalid (NaN)";
 }
 
-/// One sample of the instrument, as delivered (method.md §1).
+/// One sample of the instrument, as delivered (docs/method.md §1).
 ///
 /// The vector readings are in nT in each sensor's own axes after the
 /// nominal (passport) conversion; nothing of the calibration is applied.
-#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
+#[derive(Debug, Clone, Copy, PartialEq)]
+#[cfg_attr(feature = "shm", derive(ZeroCopySend))]
 #[repr(C)]
 pub struct RawFrame {
     /// Sequence number, increasing by one per frame from the source.
@@ -136,7 +139,8 @@ impl RawFrame {
 /// sensor's field in the common platform frame (the base sensor's calibrated
 /// axes), and the linear-field fit across the array — the field at the
 /// array centre and the gradient tensor — with its invariants.
-#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
+#[derive(Debug, Clone, Copy, PartialEq)]
+#[cfg_attr(feature = "shm", derive(ZeroCopySend))]
 #[repr(C)]
 pub struct CorrectedFrame {
     pub seq: u64,
@@ -189,7 +193,8 @@ impl CorrectedFrame {
 /// A dipole target located from the tensor and the field as the platform
 /// passes it (one per pass: a run of frames whose normalised source strength
 /// exceeds the locator's threshold), at the pass's strongest frame.
-#[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+#[cfg_attr(feature = "shm", derive(ZeroCopySend))]
 #[repr(C)]
 pub struct TargetFrame {
     /// `seq` of the frame with the strongest signal.
@@ -210,7 +215,8 @@ pub struct TargetFrame {
 }
 
 /// Ground truth of the digital twin for one frame (same `seq`).
-#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
+#[derive(Debug, Clone, Copy, PartialEq)]
+#[cfg_attr(feature = "shm", derive(ZeroCopySend))]
 #[repr(C)]
 pub struct TruthFrame {
     pub seq: u64,
@@ -254,6 +260,54 @@ impl Default for TruthFrame {
             phase: Phase::Idle as u8,
             _reserved: [0; 7],
         }
+    }
+}
+
+/// The frame types a stream can carry, keyed by their schema name
+/// (`raw_frame`, …): what `pipeline.toml` and file metadata call them.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub enum FrameType {
+    Raw,
+    Corrected,
+    Target,
+    Truth,
+}
+
+impl FrameType {
+    pub const ALL: [FrameType; 4] = [FrameType::Raw, FrameType::Corrected, FrameType::Target, FrameType::Truth];
+
+    pub fn schema_name(self) -> &'static str {
+        use crate::columns::Record;
+        match self {
+            FrameType::Raw => RawFrame::SCHEMA_NAME,
+            FrameType::Corrected => CorrectedFrame::SCHEMA_NAME,
+            FrameType::Target => TargetFrame::SCHEMA_NAME,
+            FrameType::Truth => TruthFrame::SCHEMA_NAME,
+        }
+    }
+
+    pub fn from_schema_name(name: &str) -> Option<Self> {
+        Self::ALL.into_iter().find(|t| t.schema_name() == name)
+    }
+
+    /// `raw_frame, corrected_frame, …`, for error messages.
+    pub fn names() -> String {
+        Self::ALL.map(Self::schema_name).join(", ")
+    }
+}
+
+impl std::fmt::Display for FrameType {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.schema_name())
+    }
+}
+
+impl<'de> serde::Deserialize<'de> for FrameType {
+    fn deserialize<D: serde::Deserializer<'de>>(d: D) -> Result<Self, D::Error> {
+        let name = String::deserialize(d)?;
+        Self::from_schema_name(&name).ok_or_else(|| {
+            serde::de::Error::custom(format!("unknown frame type `{name}`; use one of {}", Self::names()))
+        })
     }
 }
 

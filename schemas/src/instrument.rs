@@ -11,7 +11,7 @@
 //! id = "s1"
 //! position_m = [0.25, 0.0, 0.0]    # nominal, platform frame
 //! range_nt = 100000.0              # saturation limit per axis
-//! [sensor.passport]                # B = K (u − Δ), method.md §7
+//! [sensor.passport]                # B = K (u − Δ), docs/method.md §7
 //! offset_nt = [1200.0, 2100.0, 2200.0]
 //! k = [[0.987, -0.0435, -0.0178], [0.0, 0.988, -0.0093], [0.0214, 0.0, 0.906]]
 //!
@@ -52,7 +52,7 @@ pub struct Instrument {
     pub id: String,
     #[serde(default)]
     pub description: String,
-    /// Id of the base sensor (method.md §5; sensor 2 in the paper).
+    /// Id of the base sensor (docs/method.md §5; sensor 2 in the paper).
     pub base_sensor: String,
     #[serde(rename = "sensor")]
     pub sensors: Vec<SensorSpec>,

@@ -191,7 +191,7 @@ fn parquet_errors_name_the_problem() {
 
 #[test]
 fn schema_carries_units_and_provenance() {
-    let schema = magpipe_schemas::columns::arrow_schema::<RawFrame>(&FileMeta::new("tmg-1"));
+    let schema = magpipe_schemas::io::arrow_schema::<RawFrame>(&FileMeta::new("tmg-1"));
     let f = schema.field_with_name("s3_z_nt").unwrap();
     assert_eq!(f.metadata().get("unit").map(String::as_str), Some("nT"));
     assert_eq!(f.metadata().get("frame").map(String::as_str), Some("sensor3"));
@@ -213,7 +213,7 @@ fn parquet_field_in_another_unit_is_refused() {
     use std::sync::Arc;
     let dir = tempfile::tempdir().unwrap();
     let p = dir.path().join("ut.parquet");
-    let good = magpipe_schemas::columns::arrow_schema::<RawFrame>(&FileMeta::new("x"));
+    let good = magpipe_schemas::io::arrow_schema::<RawFrame>(&FileMeta::new("x"));
     // Another tool wrote s1_y_nt with µT values and said so in the field metadata.
     let fields: Vec<arrow_schema::Field> = good
         .fields()

@@ -21,7 +21,8 @@ impl Filter for PanicOn {
 
 fn main() -> Result<(), Box<dyn std::error::Error>> {
     run_custom_filter(|spec| {
-        let seq = spec.params.get("panic_on").and_then(|v| v.as_integer()).ok_or("params.panic_on is required")?;
+        let seq =
+            spec.params.get_ref().get("panic_on").and_then(|v| v.as_integer()).ok_or("params.panic_on is required")?;
         Ok(PanicOn(seq as u64))
     })
 }

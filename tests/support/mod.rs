@@ -186,5 +186,5 @@ pub fn check_stream<R: Record>(dir: &Path, n: u64, expect: impl Fn(u64) -> R) ->
 }
 
 pub fn check_test_signal(dir: &Path, n: u64) -> Result<u64, String> {
-    check_stream::<RawFrame>(dir, n, magpipe::test_signal::frame)
+    check_stream::<RawFrame>(dir, n, magpipe_pipeline::kinds::test_signal::frame)
 }

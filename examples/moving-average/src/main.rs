@@ -55,7 +55,7 @@ impl Filter for MovingAverage {
 
 fn main() -> Result<(), Box<dyn std::error::Error>> {
     run_custom_filter(|spec| {
-        let window = spec.params.get("window").and_then(|v| v.as_integer()).unwrap_or(10);
+        let window = spec.params.get_ref().get("window").and_then(|v| v.as_integer()).unwrap_or(10);
         if window < 1 {
             return Err(format!("stage `{}`: params.window must be at least 1", spec.name.get_ref()).into());
         }

@@ -10,8 +10,53 @@ pub mod parquet;
 
 use std::path::Path;
 
-use crate::columns::{Column, Record, column_stem};
+use std::sync::Arc;
+
+use arrow_schema::{DataType, Field, Schema, SchemaRef};
+
+use crate::columns::{Column, ColumnKind, FileMeta, Record, column_stem};
 use crate::error::SchemaError;
+
+/// The Arrow type a column is stored as.
+pub fn arrow_type(kind: ColumnKind) -> DataType {
+    match kind {
+        ColumnKind::F64 => DataType::Float64,
+        ColumnKind::U64 => DataType::UInt64,
+        ColumnKind::U32 => DataType::UInt32,
+        ColumnKind::Phase => DataType::Utf8,
+    }
+}
+
+/// The Arrow schema of record type `R`, with field and file metadata.
+pub fn arrow_schema<R: Record>(meta: &FileMeta) -> SchemaRef {
+    let fields: Vec<Field> = R::columns()
+        .iter()
+        .map(|c| {
+            let md = [
+                ("unit".to_string(), c.unit.to_string()),
+                ("frame".to_string(), c.frame.clone()),
+                ("description".to_string(), c.description.clone()),
+            ];
+            Field::new(&c.name, arrow_type(c.kind), c.kind == ColumnKind::F64).with_metadata(md)
+        })
+        .collect();
+    Arc::new(Schema::new_with_metadata(fields, meta.to_schema_metadata(R::SCHEMA_NAME)))
+}
+
+impl FileMeta {
+    pub fn from_schema_metadata(m: &arrow_schema::Metadata) -> Self {
+        let reserved =
+            ["schema", "schema_version", "software_version", "instrument_id", "calibration_id", "units", "created_utc"];
+        let get = |k: &str| m.get(&format!("magpipe.{k}")).cloned().unwrap_or_default();
+        let extra = m
+            .iter()
+            .filter_map(|(k, v)| k.strip_prefix("magpipe.").map(|k| (k, v)))
+            .filter(|(k, _)| !reserved.contains(k))
+            .map(|(k, v)| (k.to_string(), v.clone()))
+            .collect();
+        Self { instrument_id: get("instrument_id"), calibration_id: get("calibration_id"), extra }
+    }
+}
 
 /// Reads a frame file, choosing the format by extension (`.parquet`, `.csv`).
 pub fn read_frames<R: Record>(path: &Path) -> Result<Vec<R>, SchemaError> {

@@ -21,7 +21,8 @@ use parquet::basic::{Compression, Encoding, ZstdLevel};
 use parquet::file::properties::WriterProperties;
 use parquet::schema::types::ColumnPath;
 
-use crate::columns::{ColumnKind, FileMeta, Record, Value, arrow_schema, phase_name};
+use super::arrow_schema;
+use crate::columns::{ColumnKind, FileMeta, Record, Value, phase_name};
 use crate::error::SchemaError;
 use crate::frame::Phase;
 
@@ -248,7 +249,7 @@ fn fill_column<R: Record>(
         path: path.to_path_buf(),
         column: col.name.clone(),
         found: array.data_type().to_string(),
-        expected: col.kind.arrow_type().to_string(),
+        expected: super::arrow_type(col.kind).to_string(),
     };
     let bad = |k: usize, value: String| SchemaError::BadValue {
         path: path.to_path_buf(),

@@ -1,4 +1,4 @@
-//! The whole-turn fit (method.md §5, **Project**): one state for the whole
+//! The whole-turn fit (docs/method.md §5, **Project**): one state for the whole
 //! turn — dipole position, base-sensor lever arm, dipole direction and
 //! moment, azimuth zero, the base sensor's tilt, the rotation axis' tilt,
 //! the Earth field with its drift, and each stop's setting

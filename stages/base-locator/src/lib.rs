@@ -1,11 +1,11 @@
-//! Stage 2 of the calibration, method.md §5: where the base sensor is
+//! Stage 2 of the calibration, docs/method.md §5: where the base sensor is
 //! relative to the dipole at every bench position, and the dipole direction.
 //!
 //! 1. [`reduction`]: the bench frames of each stop reduced to the source
 //!    field (regression on the recorded moment) and the Earth field, with
 //!    their covariances, for every sensor.
 //! 2. [`per_azimuth`]: the paper's iterated Potter filter, one azimuth at a
-//!    time (method.md Table 3), and the direction with `|M|` fixed.
+//!    time (docs/method.md Table 3), and the direction with `|M|` fixed.
 //! 3. [`joint`]: the whole turn at once, with its covariance (**Project**).
 //!    Its [`geometry::Geometry`] is what stage 3 builds on.
 
@@ -136,7 +136,7 @@ impl BaseLocation {
             .collect()
     }
 
-    /// The calibration-file form (method.md Table 3 rows, and the joint fit).
+    /// The calibration-file form (docs/method.md Table 3 rows, and the joint fit).
     pub fn to_calibration(&self) -> BenchCalibration {
         let x = &self.joint.fit.x;
         let azimuths = self

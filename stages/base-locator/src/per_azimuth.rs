@@ -1,4 +1,4 @@
-//! The paper's base locator, one azimuth at a time (method.md §5): the
+//! The paper's base locator, one azimuth at a time (docs/method.md §5): the
 //! iterated Potter filter (10)–(13) for the base sensor's position relative
 //! to the dipole, with the numerical Jacobian (8), then the dipole direction
 //! with `|M|` fixed.
@@ -7,7 +7,7 @@
 //! arm turned by the encoder angle, its axes those of the turntable, the
 //! dipole where the instrument file puts it. Every error of that picture is
 //! absorbed into the per-azimuth position, which is why the paper's
-//! corrections scatter by centimetres (method.md Table 3); the whole-turn
+//! corrections scatter by centimetres (docs/method.md Table 3); the whole-turn
 //! fit ([`crate::joint`]) models those errors instead.
 
 use magpipe_physics::dipole;
@@ -32,7 +32,7 @@ impl Default for PerAzimuthConfig {
     }
 }
 
-/// One azimuth's result (a row of method.md Table 3).
+/// One azimuth's result (a row of docs/method.md Table 3).
 #[derive(Debug, Clone, PartialEq)]
 pub struct AzimuthFix {
     pub azimuth_deg: f64,
@@ -115,7 +115,7 @@ pub fn locate(azimuth_deg: f64, stop: &CalibratedStop, nominal: &Nominal, cfg: &
     }
 }
 
-/// End of method.md §5: the dipole direction (declination, inclination, rad)
+/// End of docs/method.md §5: the dipole direction (declination, inclination, rad)
 /// with `|M|` fixed at its nominal value, by the same filter, from every stop
 /// at once. "With the sensor position relative to the source known": each
 /// stop's base-sensor position and axes are given by `known` (the whole-turn

@@ -1,5 +1,5 @@
 //! Reduction of the bench frames at each stop to the source field
-//! (method.md §5, first step).
+//! (docs/method.md §5, first step).
 //!
 //! Within one stop every field component of every sensor is regressed on the
 //! recorded moment `moment_am2` with an intercept: `Z = a + s·m`. The slope

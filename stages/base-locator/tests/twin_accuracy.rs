@@ -72,7 +72,7 @@ fn whole_turn_fit_beats_the_per_azimuth_filter_and_is_honest() {
         checked += 1;
     }
     assert!(checked >= 12, "{checked} parameters checked");
-    // Per azimuth (method.md Table 3): every error of the nominal picture
+    // Per azimuth (docs/method.md Table 3): every error of the nominal picture
     // (base tilt, direction, setting) lands in the position, centimetres;
     // the whole turn models them and is sub-millimetre.
     let mut worst_per_azimuth: f64 = 0.0;

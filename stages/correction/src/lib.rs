@@ -1,6 +1,6 @@
 //! Survey correction: a calibration file applied to every raw frame.
 //!
-//! Each sensor's reading goes through its pre-calibration (method.md eq. 5)
+//! Each sensor's reading goes through its pre-calibration (docs/method.md eq. 5)
 //! and its relative pose (eq. 15) into the common platform frame (the base
 //! sensor's calibrated axes); both are affine, so per sensor the whole chain
 //! is one precomputed `B = W Z + w`. The array's linear-field fit
@@ -10,6 +10,8 @@
 //! (`flags::TENSOR_FROM_THREE`); with fewer than three the tensor is NaN and
 //! flagged `TENSOR_INVALID` — never silently wrong.
 
+#[cfg(feature = "stage")]
+pub mod stage;
 pub mod tensor;
 
 use magpipe_physics::pose::RelativePose;

@@ -15,8 +15,11 @@
 //! the strongest frame, fitted on the pass's core (frames above a fraction of
 //! the peak): the position `q(t_peak)` (platform frame at the peak, from the
 //! array centre: the raw stream carries no navigation), the moment from
-//! method.md eq. (3) with the background removed, and standard errors from
+//! docs/method.md eq. (3) with the background removed, and standard errors from
 //! the fit's residuals.
+
+#[cfg(feature = "stage")]
+pub mod stage;
 
 use magpipe_physics::dipole;
 use magpipe_physics::tensor_invariants::nss_of_components;

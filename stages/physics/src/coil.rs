@@ -1,7 +1,7 @@
 //! A finite source coil: a plane current loop, as a regular polygon of
 //! straight segments (Biot–Savart, exact for the polygon). Used by the twin to
-//! show where the point-dipole model of method.md eq. (2) breaks down
-//! (method.md §8, conclusion 2).
+//! show where the point-dipole model of docs/method.md eq. (2) breaks down
+//! (docs/method.md §8, conclusion 2).
 
 use nalgebra::{Point3, Vector3};
 

@@ -1,4 +1,4 @@
-//! The point magnetic dipole: field (method.md eq. 2), inverse (eq. 3) and
+//! The point magnetic dipole: field (docs/method.md eq. 2), inverse (eq. 3) and
 //! Jacobians.
 //!
 //! `r_m` is always the vector **from the dipole to the observation point**, in
@@ -11,7 +11,7 @@ use nalgebra::{Matrix3, Vector3};
 /// `1e-7 T·m/A × 1e9 nT/T = 100`.
 pub const MU0_OVER_4PI_NT_M3_PER_AM2: f64 = 100.0;
 
-/// Induction of a dipole, method.md eq. (2):
+/// Induction of a dipole, docs/method.md eq. (2):
 /// `B = (μ0 |M| / (4π |r|³)) (3 e_r e_rᵀ − I) e_M`, in nT.
 ///
 /// Returns NaN components at `r = 0`, where the field is undefined.
@@ -33,7 +33,7 @@ pub fn jacobian_moment(r_m: &Vector3<f64>) -> Matrix3<f64> {
     (e * e.transpose() * 3.0 - Matrix3::identity()) * (MU0_OVER_4PI_NT_M3_PER_AM2 / (r2 * r))
 }
 
-/// Moment of the dipole that produces field `b_nt` at `r_m`, method.md eq. (3):
+/// Moment of the dipole that produces field `b_nt` at `r_m`, docs/method.md eq. (3):
 /// `M = (4π |r|³ / μ0) (3/2 e_r e_rᵀ − I) B`.
 pub fn moment_from_field(r_m: &Vector3<f64>, b_nt: &Vector3<f64>) -> Vector3<f64> {
     let r2 = r_m.norm_squared();
@@ -58,7 +58,7 @@ pub fn jacobian_position(r_m: &Vector3<f64>, m_am2: &Vector3<f64>) -> Matrix3<f6
     (outer + Matrix3::identity() * rm - radial) * (3.0 * MU0_OVER_4PI_NT_M3_PER_AM2 / r5)
 }
 
-/// Numerical Jacobian by central differences, method.md eq. (8):
+/// Numerical Jacobian by central differences, docs/method.md eq. (8):
 /// `∂B/∂r_j ≈ (B(r + δ e_j) − B(r − δ e_j)) / (2δ)`. The paper's filter uses
 /// this form; [`jacobian_position`] is the exact one.
 pub fn jacobian_position_numeric(r_m: &Vector3<f64>, m_am2: &Vector3<f64>, step_m: f64) -> Matrix3<f64> {

@@ -6,7 +6,7 @@
 //! `(x − μ)/σ⁻` to the cost; a parameter without one (`σ⁻ = ∞`) is
 //! constrained by the data only. The a-posteriori covariance
 //! `P = (JᵀJ + P₀⁻¹)⁻¹` gives each parameter's σ⁺ and its estimability
-//! `η = 1 − σ⁺/σ⁻` (method.md §6).
+//! `η = 1 − σ⁺/σ⁻` (docs/method.md §6).
 
 use nalgebra::{DMatrix, DVector};
 
@@ -20,7 +20,7 @@ pub struct ParamSpec {
     pub prior_sigma: f64,
     /// Held at `prior` when false (not in the state vector).
     pub free: bool,
-    /// Step of the central-difference Jacobian (method.md eq. 8).
+    /// Step of the central-difference Jacobian (docs/method.md eq. 8).
     pub step: f64,
 }
 

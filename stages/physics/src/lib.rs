@@ -1,5 +1,5 @@
 //! Physics and estimators shared by every magpipe stage: the dipole source
-//! (method.md §2), the sensor error models (eq. 5 and eq. 15), rotations, the
+//! (docs/method.md §2), the sensor error models (eq. 5 and eq. 15), rotations, the
 //! World Magnetic Model, Potter's square-root filter (eq. 10–11), dense
 //! least squares with priors and a spike gate.
 //!

@@ -1,4 +1,4 @@
-//! Pose of a sensor relative to the base sensor: method.md eq. (15).
+//! Pose of a sensor relative to the base sensor: docs/method.md eq. (15).
 //!
 //! The platform frame is the base sensor's calibrated axes. Sensor `i`'s
 //! calibrated reading `C` (after its own pre-calibration, eq. 5) of a field
@@ -20,7 +20,7 @@
 //! `β12 = α3, β13 = −α2, β21 = −α3, β23 = α1, β31 = α2, β32 = −α1`.
 //! Rotation and the antisymmetric part of `β` therefore describe the same
 //! motion; an estimator fits one or the other (the 9-parameter variant of
-//! method.md §6 keeps only `β`). In this convention a field with no
+//! docs/method.md §6 keeps only `β`). In this convention a field with no
 //! z-component cannot reveal `β13` and `β23` (they multiply `B_z`); these are
 //! the paper's `β31, β32` in its own index order.
 

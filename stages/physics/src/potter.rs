@@ -1,5 +1,5 @@
 //! Potter's square-root Kalman filter with sequential scalar measurements:
-//! method.md eqs. (10)–(11).
+//! docs/method.md eqs. (10)–(11).
 //!
 //! The covariance is carried as a square root `P = S Sᵀ`; each scalar
 //! measurement `z = hᵀ x + ρ`, `ρ ~ N(0, σ²)`, updates `x` and `S` in closed

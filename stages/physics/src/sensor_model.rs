@@ -5,10 +5,10 @@
 //! * [`Conversion`] — how an instrument turns the sensor's raw output `u` into
 //!   field units: `B = K (u − Δ)`, a general 3×3 `K` and an offset `Δ` (both
 //!   in nT units of `u`). The passport (factory) values and the true values of
-//!   a sensor are both of this form (method.md §7 table: `ΔX..ΔZ`, `Kx..Kzx`,
+//!   a sensor are both of this form (docs/method.md §7 table: `ΔX..ΔZ`, `Kx..Kzx`,
 //!   `K_ab` = row a, column b).
 //! * [`TriangularCorrection`] — the nine-parameter pre-calibration of
-//!   method.md eq. (5): `δZ = X_o + U Z` with `U` upper triangular, and the
+//!   docs/method.md eq. (5): `δZ = X_o + U Z` with `U` upper triangular, and the
 //!   corrected field `C = Z − δZ = (I − U) Z − X_o`.
 //!
 //! The data a sensor delivers are `Z = K_p (u − Δ_p)` (passport conversion),
@@ -137,7 +137,7 @@ impl TriangularCorrection {
 mod tests {
     use super::*;
 
-    /// Sensor 1 of method.md §7 (offsets in gauss → nT).
+    /// Sensor 1 of docs/method.md §7 (offsets in gauss → nT).
     fn paper_s1() -> (Conversion, Conversion) {
         let g = 1e5;
         let passport = Conversion {
@@ -171,7 +171,7 @@ mod tests {
 
     #[test]
     fn passport_error_is_of_order_1000_nt() {
-        // method.md §7: with passport values the error is of order 1000 nT.
+        // docs/method.md §7: with passport values the error is of order 1000 nT.
         let (passport, truth) = paper_s1();
         let b = Vector3::new(15e3, 2e3, 48e3);
         let u = truth.to_raw(&b).expect("invertible");

@@ -1,4 +1,4 @@
-//! Stage 1 of the calibration, method.md §4: the nine-parameter scalar
+//! Stage 1 of the calibration, docs/method.md §4: the nine-parameter scalar
 //! pre-calibration of each vector sensor (eq. 5), from frames of the
 //! pre-calibration sweep.
 //!

@@ -51,7 +51,7 @@ fn monomials(z: &Vector3<f64>) -> Vector10 {
     ])
 }
 
-/// `T = I − U` and `X_o` of method.md eq. (5) from `X` (scaled units).
+/// `T = I − U` and `X_o` of docs/method.md eq. (5) from `X` (scaled units).
 fn split(x: &Vector9) -> (Matrix3<f64>, Vector3<f64>) {
     let c = TriangularCorrection { x: (*x).into() };
     (c.matrix(), c.offset_nt())

@@ -1,4 +1,4 @@
-//! The bench estimate of one sensor's pose (method.md §6, eqs. 14–16): all
+//! The bench estimate of one sensor's pose (docs/method.md §6, eqs. 14–16): all
 //! bench positions combined, the state of eq. (15) or a variant of it,
 //! estimability `η = 1 − σ⁺/σ⁻`, and the automatic decomposition that drops
 //! poorly estimable parameters and re-estimates.
@@ -80,7 +80,7 @@ pub struct PoseConfig {
     /// A-priori σ of rotation angles and cross-angles, rad (the paper: 0.1).
     pub angle_sigma_rad: f64,
     pub displacement_sigma_m: f64,
-    /// Parameters with `η` below this are dropped (method.md eq. 16).
+    /// Parameters with `η` below this are dropped (docs/method.md eq. 16).
     pub estimability_threshold: f64,
 }
 
@@ -212,7 +212,7 @@ impl SensorProblem<'_> {
     }
 
     /// Fits `variant`, then drops the least estimable parameter while any is
-    /// below the threshold, re-estimating each time (method.md eq. 16).
+    /// below the threshold, re-estimating each time (docs/method.md eq. 16).
     pub fn fit_decomposed(&self, variant: Variant) -> Result<PoseFit, LsqError> {
         let mut specs = self.specs(variant);
         let mut dropped = Vec::new();

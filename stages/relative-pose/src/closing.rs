@@ -1,4 +1,4 @@
-//! The closing check (end of method.md §6): the calibrated gradiometer
+//! The closing check (end of docs/method.md §6): the calibrated gradiometer
 //! locates the dipole at every bench stop, from the four sensors' source
 //! fields at their calibrated positions; the position must match the
 //! whole-turn fit's dipole position and the moment the magnitude from the

@@ -1,4 +1,4 @@
-//! Stage 3 of the calibration, method.md §6: the pose of every other sensor
+//! Stage 3 of the calibration, docs/method.md §6: the pose of every other sensor
 //! relative to the base sensor, from the same bench stops as stage 2
 //! ([`bench_fit`]), from the pre-calibration sweep ([`sweep`]), and both
 //! combined; then the closing check ([`closing`]).

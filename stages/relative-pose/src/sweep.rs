@@ -1,5 +1,5 @@
 //! Rotation of each sensor relative to the base from the pre-calibration
-//! sweep (method.md §6, **Project**): when the whole array turns in a uniform
+//! sweep (docs/method.md §6, **Project**): when the whole array turns in a uniform
 //! field, all sensors see the same field vector at every attitude, so after
 //! each sensor's scalar calibration `C_i = R_relᵀ C_base` sample by sample.
 //! `R_rel` is the orthogonal Procrustes solution of `Σ |C_i − Q C_b|² → min`,

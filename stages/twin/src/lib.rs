@@ -3,7 +3,7 @@
 //!
 //! The twin is the independent truth of every calibration test: it hides the
 //! errors of a [`scenario::TruthSpec`] in raw data exactly as an instrument
-//! would deliver them (method.md §1: readings in each sensor's own axes after
+//! would deliver them (docs/method.md §1: readings in each sensor's own axes after
 //! the passport conversion), and writes the truth beside the data in the
 //! calibration-file format.
 //!
@@ -18,13 +18,16 @@
 //!    calibration (`magpipe_physics::sensor_model`);
 //! 3. white noise `N(0, σ²)` per axis, referred to the field;
 //! 4. the raw reading `Z = T⁻¹ (C + n + X_o)`, the inverse of the true
-//!    pre-calibration of method.md eq. (5); saturation clips at the sensor's
+//!    pre-calibration of docs/method.md eq. (5); saturation clips at the sensor's
 //!    range and sets the flag.
 
 pub mod earth;
 pub mod scenario;
+#[cfg(feature = "io")]
 pub mod session;
 pub mod sim;
+#[cfg(feature = "stage")]
+pub mod stage;
 pub mod truth;
 
 use std::path::PathBuf;

@@ -91,7 +91,7 @@ pub struct TruthSpec {
 #[serde(deny_unknown_fields)]
 pub struct SensorTruth {
     pub id: String,
-    /// True conversion `B = K (u − Δ)` (method.md §7 "calibrated" columns).
+    /// True conversion `B = K (u − Δ)` (docs/method.md §7 "calibrated" columns).
     pub offset_nt: [f64; 3],
     pub k: [[f64; 3]; 3],
     /// Mounting rotation of the sensor's axes relative to the platform
@@ -103,7 +103,7 @@ pub struct SensorTruth {
     pub displacement_m: [f64; 3],
 }
 
-/// The pre-calibration sweep (method.md §4).
+/// The pre-calibration sweep (docs/method.md §4).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct PrecalSpec {
@@ -133,7 +133,7 @@ pub enum Coverage {
     TwoAxis,
 }
 
-/// The rotating-bench experiment (method.md §5–§6).
+/// The rotating-bench experiment (docs/method.md §5–§6).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct BenchRun {

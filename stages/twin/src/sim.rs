@@ -20,7 +20,7 @@ use crate::scenario::{BenchRun, Coverage, LoadedScenario, SourceMode};
 /// The true state of one fluxgate.
 #[derive(Debug, Clone)]
 pub struct TrueSensor {
-    /// The true pre-calibration (method.md eq. 5): raw → calibrated axes.
+    /// The true pre-calibration (docs/method.md eq. 5): raw → calibrated axes.
     pub precal: TriangularCorrection,
     /// `R_platform_cal`: calibrated axes → platform (mechanical) axes.
     pub r_platform_cal: Rotation3<f64>,

@@ -79,7 +79,7 @@ fn true_calibration_leaves_the_configured_noise() {
     // Against the scalar sensor the scalar's own noise adds in quadrature.
     let ratio_s = rms(&vs_scalar) / (sigma * sigma + sigma_s * sigma_s).sqrt();
     assert!((0.95..=1.05).contains(&ratio_s), "vs scalar: {ratio_s}");
-    // The passport conversion alone is off by of order 1000 nT (method.md §7).
+    // The passport conversion alone is off by of order 1000 nT (docs/method.md §7).
     let p = rms(&passport);
     assert!((200.0..3000.0).contains(&p), "passport residual {p} nT");
 }

@@ -1,9 +1,7 @@
-//! The three calibration stages of method.md run in order on a stream of
+//! The three calibration stages of docs/method.md run in order on a stream of
 //! raw frames: pre-calibration (§4) and the bench reduction accumulate as
 //! frames arrive (constant memory), then the base locator (§5), the relative
 //! pose (§6) and the closing check run at the end of the stream.
-
-use std::path::Path;
 
 use magpipe_base_locator::geometry::Nominal;
 use magpipe_base_locator::reduction::{BenchReducer, ReductionConfig, ReductionCounts, ReductionError};
@@ -20,6 +18,10 @@ use magpipe_schemas::RawFrame;
 use magpipe_schemas::calibration::{Calibration, CalibrationKind, Provenance, SensorCalibration};
 use magpipe_schemas::instrument::Instrument;
 use nalgebra::Vector3;
+
+pub mod compare;
+#[cfg(feature = "stage")]
+pub mod stage;
 
 /// Where the reference magnitude of the pre-calibration comes from.
 #[derive(Debug, Clone, PartialEq)]
@@ -52,13 +54,13 @@ impl Default for CalibrateOptions {
 
 #[derive(Debug, thiserror::Error)]
 pub enum CalibrateError {
-    #[error("pre-calibration (method.md §4): {0}")]
+    #[error("pre-calibration (docs/method.md §4): {0}")]
     Precal(#[from] PrecalError),
-    #[error("bench reduction (method.md §5): {0}")]
+    #[error("bench reduction (docs/method.md §5): {0}")]
     Reduction(#[from] ReductionError),
-    #[error("base locator (method.md §5): {0}")]
+    #[error("base locator (docs/method.md §5): {0}")]
     Locator(#[from] LocatorError),
-    #[error("relative pose (method.md §6): {0}")]
+    #[error("relative pose (docs/method.md §6): {0}")]
     Pose(#[from] PoseError),
     #[error(transparent)]
     Schema(#[from] magpipe_schemas::SchemaError),
@@ -244,28 +246,11 @@ impl Calibrator {
     }
 }
 
-/// Calibrates a recorded session: `SESSION/raw.parquet` (or a raw-frame
-/// file given directly).
-pub fn calibrate_session(
-    session: &Path,
-    instrument: Instrument,
-    opts: CalibrateOptions,
-    provenance: Provenance,
-) -> Result<Report, CalibrateError> {
-    let file = if session.is_dir() { session.join("raw.parquet") } else { session.to_path_buf() };
-    let frames: Vec<RawFrame> = magpipe_schemas::io::read_frames(&file)?;
-    let mut c = Calibrator::new(instrument, opts)?;
-    for f in &frames {
-        c.push(f);
-    }
-    c.finish(provenance)
-}
-
 /// A human-readable summary of a calibration run.
 pub fn summary(r: &Report) -> String {
     use std::fmt::Write;
     let mut s = String::new();
-    let _ = writeln!(s, "pre-calibration (method.md §4): |C| − T residual RMS, nT");
+    let _ = writeln!(s, "pre-calibration (docs/method.md §4): |C| − T residual RMS, nT");
     for p in &r.precal {
         let _ = writeln!(
             s,
@@ -279,7 +264,8 @@ pub fn summary(r: &Report) -> String {
             p.counts.gated
         );
     }
-    let _ = writeln!(s, "base locator (method.md §5), per azimuth (Table 3): correction to the a-priori position, m");
+    let _ =
+        writeln!(s, "base locator (docs/method.md §5), per azimuth (Table 3): correction to the a-priori position, m");
     for f in &r.location.per_azimuth {
         let _ = writeln!(
             s,
@@ -315,7 +301,7 @@ pub fn summary(r: &Report) -> String {
         pdec.to_degrees(),
         pinc.to_degrees()
     );
-    let _ = writeln!(s, "relative pose (method.md §6), applied variant per sensor:");
+    let _ = writeln!(s, "relative pose (docs/method.md §6), applied variant per sensor:");
     for p in &r.poses {
         let f = p.selected();
         let pose = f.pose();

@@ -1,0 +1,416 @@
+//! Stage kinds: what `kind = "…"` in `pipeline.toml` names.
+//!
+//! A kind is a [`Kind<P>`]: its frame types in and out ([`Ports`]), a
+//! parameters struct `P` (serde, unknown keys denied) checked when the
+//! pipeline is loaded, and its `run`, which gets a [`StageContext`] with
+//! the stage's streams. The built-in kinds live beside their algorithms
+//! (`stages/<kind>/src/stage.rs`); the binary lists them in one registry.
+
+use std::fmt::Display;
+use std::marker::PhantomData;
+use std::path::{Path, PathBuf};
+
+use magpipe_schemas::FrameType;
+use serde::de::DeserializeOwned;
+
+use crate::config::{Pipeline, StageSpec};
+use crate::frames::Frame;
+use crate::stage::{Filter, RunOptions, Sink, Source, StageError, StageStats, run_filter, run_sink, run_source};
+use crate::transport::FrameSender;
+use crate::transport::shm::{Resume, ShmReceiver, ShmSender, ShmStreams, link_name};
+
+/// The streams a kind reads and writes.
+#[derive(Debug, Clone, Copy)]
+pub struct Ports {
+    /// Frame type of every input; `None` for a source.
+    pub input: Option<FrameType>,
+    pub max_inputs: usize,
+    /// Frame type of each output, in order.
+    pub outputs: &'static [FrameType],
+    pub min_outputs: usize,
+}
+
+impl Ports {
+    /// A source of `out` frames, one or more outputs.
+    pub const fn source(out: &'static [FrameType]) -> Self {
+        Self { input: None, max_inputs: 0, outputs: out, min_outputs: 1 }
+    }
+    /// One input of `input` frames, one or more outputs of `out` frames.
+    pub const fn filter(input: FrameType, out: &'static [FrameType]) -> Self {
+        Self { input: Some(input), max_inputs: 1, outputs: out, min_outputs: 1 }
+    }
+    /// One input of `input` frames, no outputs.
+    pub const fn sink(input: FrameType) -> Self {
+        Self { input: Some(input), max_inputs: 1, outputs: &[], min_outputs: 0 }
+    }
+    pub fn min_inputs(&self) -> usize {
+        usize::from(self.input.is_some())
+    }
+}
+
+/// A parameter's value that the kind refuses, found when the pipeline is
+/// loaded: `key` names the entry, `message` says what is wanted.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ParamProblem {
+    pub key: &'static str,
+    pub message: String,
+}
+
+impl ParamProblem {
+    pub fn new(key: &'static str, message: impl Into<String>) -> Self {
+        Self { key, message: message.into() }
+    }
+}
+
+/// What a kind's parameter check can see: where relative paths start.
+pub struct ParamContext<'a> {
+    /// The directory of the pipeline file.
+    pub base: &'a Path,
+}
+
+impl ParamContext<'_> {
+    /// `path` resolved against the pipeline file's directory.
+    pub fn resolve(&self, path: &Path) -> PathBuf {
+        self.base.join(path)
+    }
+
+    /// The file exists (resolved against the pipeline file).
+    pub fn existing(&self, key: &'static str, path: &Path) -> Result<PathBuf, ParamProblem> {
+        let full = self.resolve(path);
+        if full.exists() {
+            Ok(full)
+        } else {
+            Err(ParamProblem::new(key, format!("`{}` does not exist ({})", path.display(), full.display())))
+        }
+    }
+
+    /// `value` is finite and in `lo..=hi`.
+    pub fn within(&self, key: &'static str, value: f64, lo: f64, hi: f64, unit: &str) -> Result<(), ParamProblem> {
+        if value.is_finite() && (lo..=hi).contains(&value) {
+            Ok(())
+        } else {
+            Err(ParamProblem::new(key, format!("{key} = {value} must be in {lo}..={hi} {unit}")))
+        }
+    }
+}
+
+/// A kind's parameters: a serde struct with `#[serde(deny_unknown_fields)]`,
+/// plus the checks serde cannot express (ranges, files that must exist).
+pub trait Params: DeserializeOwned {
+    fn check(&self, _ctx: &ParamContext<'_>) -> Result<(), ParamProblem> {
+        Ok(())
+    }
+}
+
+/// A kind without parameters.
+#[derive(Debug, Clone, Copy, Default, serde::Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct NoParams {}
+
+impl Params for NoParams {}
+
+/// The `params` of one stage in the pipeline file, with where they are.
+pub struct ParamSource<'a> {
+    pub path: &'a Path,
+    pub text: &'a str,
+    pub stage: &'a StageSpec,
+}
+
+/// The object-safe face of a [`Kind`], for the registry.
+pub trait StageKind: Sync {
+    fn name(&self) -> &'static str;
+    fn description(&self) -> &'static str;
+    fn ports(&self) -> Ports;
+    /// The keys `params` accepts.
+    fn param_keys(&self) -> &'static [&'static str];
+    /// Checks the stage's `params` before anything starts; the error names
+    /// the file, the line and the accepted keys.
+    fn check_params(&self, src: &ParamSource<'_>) -> Result<(), crate::config::ConfigError>;
+    /// Runs the stage in this process until its streams end.
+    fn run(&self, ctx: &StageContext<'_>) -> Result<StageStats, StageError>;
+}
+
+/// A stage kind with parameters `P`.
+pub struct Kind<P> {
+    pub name: &'static str,
+    /// One line for `magpipe kinds` and error messages: what it does and
+    /// what its parameters mean, with units.
+    pub description: &'static str,
+    pub ports: Ports,
+    pub run: fn(&StageContext<'_>, P) -> Result<StageStats, StageError>,
+    _params: PhantomData<fn() -> P>,
+}
+
+impl<P> Kind<P> {
+    pub const fn new(
+        name: &'static str,
+        description: &'static str,
+        ports: Ports,
+        run: fn(&StageContext<'_>, P) -> Result<StageStats, StageError>,
+    ) -> Self {
+        Self { name, description, ports, run, _params: PhantomData }
+    }
+}
+
+impl<P: Params> StageKind for Kind<P> {
+    fn name(&self) -> &'static str {
+        self.name
+    }
+    fn description(&self) -> &'static str {
+        self.description
+    }
+    fn ports(&self) -> Ports {
+        self.ports
+    }
+    fn param_keys(&self) -> &'static [&'static str] {
+        crate::introspect::struct_fields::<P>()
+    }
+
+    fn check_params(&self, src: &ParamSource<'_>) -> Result<(), crate::config::ConfigError> {
+        let stage = src.stage;
+        let span = stage.params.span();
+        let line_of = |offset: usize| src.text[..offset.min(src.text.len())].matches('\n').count() + 1;
+        let keys = self.param_keys();
+        let accepted = if keys.is_empty() {
+            format!("kind `{}` takes no params", self.name)
+        } else {
+            format!("kind `{}` accepts params {}", self.name, keys.join(", "))
+        };
+        let invalid = |line: usize, message: String| crate::config::ConfigError::Invalid {
+            path: src.path.to_path_buf(),
+            line,
+            message: format!("stage `{}`: params: {message}; {accepted} ({})", stage.name.get_ref(), self.description),
+        };
+        // Without a better place: the `params` entry, or the stage's name.
+        let entry = if span.is_empty() { stage.name.span().start } else { span.start };
+        let params: P = match parse_spanned::<P>(src.text, span.clone()) {
+            Ok(p) => p,
+            Err((offset, message)) => return Err(invalid(line_of(offset.unwrap_or(entry)), message)),
+        };
+        let base = src.path.parent().unwrap_or(Path::new("."));
+        params.check(&ParamContext { base }).map_err(|p| {
+            let at = key_offset(src.text, span.clone(), p.key).unwrap_or(entry);
+            invalid(line_of(at), format!("{}: {}", p.key, p.message))
+        })
+    }
+
+    fn run(&self, ctx: &StageContext<'_>) -> Result<StageStats, StageError> {
+        let params = toml::Value::Table(ctx.spec.params.get_ref().clone())
+            .try_into::<P>()
+            .map_err(|e| ctx.failed(format_args!("params: {}", e.message())))?;
+        (self.run)(ctx, params)
+    }
+}
+
+/// Parses `P` from the params table at `span` of `text`, so that a serde
+/// error points at its key: `(byte offset, message)` on error.
+fn parse_spanned<P: DeserializeOwned>(text: &str, span: std::ops::Range<usize>) -> Result<P, (Option<usize>, String)> {
+    let region = &text[span.clone()];
+    let message = |e: &toml::de::Error| e.message().trim().to_string();
+    if span.is_empty() {
+        // No `params` at all.
+        return toml::from_str::<P>("").map_err(|e| (None, message(&e)));
+    }
+    if region.starts_with('{') {
+        // `params = { … }`: parse it as the value of a one-key document.
+        #[derive(serde::Deserialize)]
+        struct Doc<P> {
+            p: P,
+        }
+        const PREFIX: &str = "p = ";
+        let doc = format!("{PREFIX}{region}");
+        return toml::from_str::<Doc<P>>(&doc)
+            .map(|d| d.p)
+            .map_err(|e| (e.span().map(|s| span.start + s.start.saturating_sub(PREFIX.len())), message(&e)));
+    }
+    // `[stages.params]`: the table runs to the next header.
+    let body_start = span.end;
+    let rest = &text[body_start..];
+    let body_len = rest
+        .match_indices('\n')
+        .map(|(i, _)| i + 1)
+        .find(|&i| rest[i..].trim_start().starts_with('['))
+        .unwrap_or(rest.len());
+    toml::from_str::<P>(&rest[..body_len]).map_err(|e| (e.span().map(|s| body_start + s.start), message(&e)))
+}
+
+/// Where `key = …` is written in the params at `span`, if it is.
+fn key_offset(text: &str, span: std::ops::Range<usize>, key: &str) -> Option<usize> {
+    let from = span.start.min(text.len());
+    let rest = &text[from..];
+    let end = rest.find("[[").unwrap_or(rest.len());
+    let region = &rest[..end];
+    region
+        .match_indices(key)
+        .find(|(i, _)| {
+            let before = region[..*i].chars().next_back();
+            let after = region[i + key.len()..].trim_start();
+            !before.is_some_and(|c| c.is_alphanumeric() || c == '_') && after.starts_with('=')
+        })
+        .map(|(i, _)| from + i)
+}
+
+/// What a running stage has: its entry, its streams, where to write.
+pub struct StageContext<'a> {
+    pub pipeline: &'a Pipeline,
+    pub spec: &'a StageSpec,
+    pub shm: &'a ShmStreams,
+    pub opts: RunOptions,
+    pub run_id: &'a str,
+    pub run_dir: &'a Path,
+}
+
+impl<'a> StageContext<'a> {
+    /// The context of stage `spec` of `pipeline`: run options from its entry.
+    pub fn new(
+        pipeline: &'a Pipeline,
+        spec: &'a StageSpec,
+        shm: &'a ShmStreams,
+        run_id: &'a str,
+        run_dir: &'a Path,
+    ) -> Self {
+        let name = spec.name.get_ref();
+        let mut opts = RunOptions::new(name);
+        opts.panic_policy = spec.on_panic;
+        opts.consumers = spec.outputs.iter().map(|o| pipeline.consumers(o.get_ref())).collect();
+        opts.input_lossy = spec.inputs.iter().any(|i| pipeline.file.is_lossy(i.get_ref()));
+        Self { pipeline, spec, shm, opts, run_id, run_dir }
+    }
+
+    pub fn name(&self) -> &str {
+        self.spec.name.get_ref()
+    }
+
+    /// A path from `params`, resolved against the pipeline file.
+    pub fn path(&self, p: &Path) -> PathBuf {
+        self.pipeline.path.parent().unwrap_or(Path::new(".")).join(p)
+    }
+
+    /// This stage failed: `message` says why and what to do.
+    pub fn failed(&self, message: impl Display) -> StageError {
+        StageError::Failed { stage: self.name().to_string(), message: message.to_string() }
+    }
+
+    /// The producers of this stage's outputs, one fan-out per stream; each
+    /// stream must carry `T`.
+    pub fn outputs<T: Frame>(&self) -> Result<Vec<ShmSender<T>>, StageError> {
+        self.spec
+            .outputs
+            .iter()
+            .map(|o| {
+                let stream = o.get_ref();
+                self.expect_type::<T>(stream)?;
+                let file = &self.pipeline.file;
+                Ok(self.shm.fan_out::<T>(stream, &file.consumer_names(stream), file.is_lossy(stream))?)
+            })
+            .collect()
+    }
+
+    /// This stage's (only) input, resuming as `resume` says after a restart.
+    pub fn input<T: Frame>(&self, resume: Resume) -> Result<ShmReceiver<T>, StageError> {
+        let stream = self.spec.inputs.first().ok_or_else(|| self.failed("has no input"))?.get_ref();
+        self.expect_type::<T>(stream)?;
+        Ok(self.shm.receiver_resuming::<T>(&link_name(stream, self.name()), resume, self.opts.input_lossy)?)
+    }
+
+    fn expect_type<T: Frame>(&self, stream: &str) -> Result<(), StageError> {
+        match self.pipeline.streams.get(stream) {
+            Some((_, t)) if t.schema_name() == T::SCHEMA_NAME => Ok(()),
+            Some((_, t)) => Err(self.failed(format_args!(
+                "stream `{stream}` carries {t} frames, this program handles {}: set input_type/output_type to match",
+                T::SCHEMA_NAME
+            ))),
+            None => Err(self.failed(format_args!("no stream `{stream}` in the pipeline"))),
+        }
+    }
+
+    /// Runs `source` into every output until it ends.
+    pub fn run_source<S: Source>(&self, source: &mut S) -> Result<StageStats, StageError>
+    where
+        S::Out: Frame,
+    {
+        let mut outs = self.outputs::<S::Out>()?;
+        let mut refs: Vec<&mut dyn FrameSender<S::Out>> =
+            outs.iter_mut().map(|o| o as &mut dyn FrameSender<S::Out>).collect();
+        run_source(&self.opts, source, &mut refs)
+    }
+
+    /// Runs `filter` from the input to every output until the input ends.
+    /// A restarted filter continues from what its producer still holds
+    /// ([`Resume::for_filter`]); its consumers check nothing was lost.
+    pub fn run_filter<F: Filter>(&self, filter: &mut F) -> Result<StageStats, StageError>
+    where
+        F::In: Frame,
+        F::Out: Frame,
+    {
+        let mut rx = self.input::<F::In>(Resume::for_filter())?;
+        let mut outs = self.outputs::<F::Out>()?;
+        let mut refs: Vec<&mut dyn FrameSender<F::Out>> =
+            outs.iter_mut().map(|o| o as &mut dyn FrameSender<F::Out>).collect();
+        run_filter(&self.opts, filter, &mut rx, &mut refs)
+    }
+
+    /// Runs `sink` on the input until it ends; `resume` says where a
+    /// restarted sink must start (an accumulating sink: the stream's start).
+    pub fn run_sink<K: Sink>(&self, sink: &mut K, resume: Resume) -> Result<StageStats, StageError>
+    where
+        K::In: Frame,
+    {
+        let mut rx = self.input::<K::In>(resume)?;
+        run_sink(&self.opts, sink, &mut rx)
+    }
+}
+
+/// The kinds a binary knows, looked up by name.
+#[derive(Clone, Copy)]
+pub struct Registry {
+    kinds: &'static [&'static dyn StageKind],
+}
+
+impl Registry {
+    pub const fn new(kinds: &'static [&'static dyn StageKind]) -> Self {
+        Self { kinds }
+    }
+    pub fn get(&self, name: &str) -> Option<&'static dyn StageKind> {
+        self.kinds.iter().copied().find(|k| k.name() == name)
+    }
+    pub fn kinds(&self) -> &'static [&'static dyn StageKind] {
+        self.kinds
+    }
+    /// `a, b, c, custom`.
+    pub fn names(&self) -> String {
+        self.kinds.iter().map(|k| k.name()).chain(["custom"]).collect::<Vec<_>>().join(", ")
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[derive(Debug, serde::Deserialize)]
+    #[serde(deny_unknown_fields)]
+    #[allow(dead_code)]
+    struct P {
+        file: String,
+        threshold: Option<f64>,
+    }
+
+    #[test]
+    fn serde_errors_point_at_their_key_in_both_table_forms() {
+        let inline = "[[stages]]\nname = \"a\"\nparams = { file = \"x\",\n  threshold = \"q\" }\n";
+        let start = inline.find('{').unwrap();
+        let end = inline.rfind('}').unwrap() + 1;
+        let (at, m) = parse_spanned::<P>(inline, start..end).unwrap_err();
+        assert_eq!(inline[..at.unwrap()].matches('\n').count() + 1, 4, "{m}");
+        assert!(m.contains("expected f64"), "{m}");
+
+        let header =
+            "[[stages]]\nname = \"a\"\n[stages.params]\nfile = \"x\"\ntreshold = 4\n\n[[stages]]\nname = \"b\"\n";
+        let h = header.find("[stages.params]").unwrap();
+        let (at, m) = parse_spanned::<P>(header, h..h + "[stages.params]".len()).unwrap_err();
+        assert_eq!(header[..at.unwrap()].matches('\n').count() + 1, 5, "{m}");
+        assert!(m.contains("treshold") && m.contains("threshold"), "{m}");
+        assert_eq!(key_offset(header, h..h + 15, "file"), header.find("file"));
+        assert_eq!(key_offset(header, h..h + 15, "threshold"), None);
+    }
+}

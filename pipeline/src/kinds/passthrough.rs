@@ -1,0 +1,17 @@
+//! The `passthrough` kind: every raw frame from its input to its outputs.
+
+use magpipe_schemas::{FrameType, RawFrame};
+
+use crate::kind::{Kind, NoParams, Ports, StageContext};
+use crate::stage::{PassThrough, StageError, StageStats};
+
+pub static KIND: Kind<NoParams> = Kind::new(
+    "passthrough",
+    "copies every frame from its input to its output",
+    Ports::filter(FrameType::Raw, &[FrameType::Raw]),
+    run,
+);
+
+fn run(ctx: &StageContext<'_>, _: NoParams) -> Result<StageStats, StageError> {
+    ctx.run_filter(&mut PassThrough::<RawFrame>::default())
+}

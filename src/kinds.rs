@@ -1,0 +1,15 @@
+//! The stage kinds this binary runs: one line per kind, each defined beside
+//! its algorithm.
+
+use magpipe_pipeline::kind::Registry;
+
+pub static KINDS: Registry = Registry::new(&[
+    &magpipe_twin::stage::KIND,
+    &magpipe_pipeline::kinds::test_signal::KIND,
+    &magpipe_acquisition::replay::KIND,
+    &magpipe_acquisition::acquire::KIND,
+    &magpipe_pipeline::kinds::passthrough::KIND,
+    &magpipe_correction::stage::KIND,
+    &magpipe_locate::stage::KIND,
+    &magpipe_calibrate::stage::KIND,
+]);

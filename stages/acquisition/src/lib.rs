@@ -1,0 +1,5 @@
+//! Where raw frames come from: a live instrument ([`acquire`]) or a
+//! recording ([`replay`]). Both are stage kinds of the engine.
+
+pub mod acquire;
+pub mod replay;
