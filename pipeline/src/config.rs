@@ -112,6 +112,22 @@ pub struct StageSpec {
     pub restart: RestartPolicy,
 }
 
+impl StageSpec {
+    /// This stage's `params` as `P`: for a custom stage's own parameters,
+    /// which only its program knows. Give `P` `#[serde(deny_unknown_fields)]`
+    /// so that a typo is refused rather than defaulted.
+    pub fn params_as<P: serde::de::DeserializeOwned>(&self) -> Result<P, String> {
+        toml::Value::Table(self.params.get_ref().clone()).try_into::<P>().map_err(|e| {
+            format!(
+                "stage `{}`: params: {}; accepted: {}",
+                self.name.get_ref(),
+                e.message(),
+                crate::introspect::struct_fields::<P>().join(", ")
+            )
+        })
+    }
+}
+
 fn no_params() -> Spanned<toml::Table> {
     Spanned::new(0..0, toml::Table::new())
 }

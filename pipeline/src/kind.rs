@@ -183,9 +183,16 @@ impl<P: Params> StageKind for Kind<P> {
         };
         // Without a better place: the `params` entry, or the stage's name.
         let entry = if span.is_empty() { stage.name.span().start } else { span.start };
-        let params: P = match parse_spanned::<P>(src.text, span.clone()) {
+        // The table decides; the text only says where a refusal points.
+        let params: P = match toml::Value::Table(stage.params.get_ref().clone()).try_into::<P>() {
             Ok(p) => p,
-            Err((offset, message)) => return Err(invalid(line_of(offset.unwrap_or(entry)), message)),
+            Err(e) => {
+                let (offset, message) = match parse_spanned::<P>(src.text, span.clone()) {
+                    Err((Some(offset), message)) => (offset, message),
+                    _ => (entry, e.message().trim().to_string()),
+                };
+                return Err(invalid(line_of(offset), message));
+            }
         };
         let base = src.path.parent().unwrap_or(Path::new("."));
         params.check(&ParamContext { base }).map_err(|p| {

@@ -53,9 +53,18 @@ impl Filter for MovingAverage {
     }
 }
 
+/// `params` of the stage; a key it does not know is refused.
+#[derive(serde::Deserialize)]
+#[serde(deny_unknown_fields)]
+struct Params {
+    /// Frames averaged (default 10).
+    window: Option<u32>,
+}
+
 fn main() -> Result<(), Box<dyn std::error::Error>> {
     run_custom_filter(|spec| {
-        let window = spec.params.get_ref().get("window").and_then(|v| v.as_integer()).unwrap_or(10);
+        let p: Params = spec.params_as()?;
+        let window = p.window.unwrap_or(10);
         if window < 1 {
             return Err(format!("stage `{}`: params.window must be at least 1", spec.name.get_ref()).into());
         }

@@ -45,3 +45,22 @@ fn moving_average_stage_runs_in_a_pipeline() {
         assert_eq!(f.scalar_nt.to_bits(), source[i].scalar_nt.to_bits(), "other columns pass unchanged");
     }
 }
+
+#[test]
+fn a_typo_in_its_params_stops_the_stage_naming_the_key() {
+    let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("../..");
+    let magpipe = Path::new(env!("CARGO_BIN_EXE_moving-average")).with_file_name("magpipe");
+    let tmp = tempfile::tempdir().unwrap();
+    let text = std::fs::read_to_string(root.join("examples/pipelines/moving-average.toml")).unwrap();
+    let scenario = root.join("examples/scenarios/paper-bench.toml");
+    let text = text
+        .replace("../scenarios/paper-bench.toml", &scenario.display().to_string())
+        .replace("window = 10", "windw = 10");
+    let pipeline = tmp.path().join("typo.toml");
+    std::fs::write(&pipeline, text).unwrap();
+    let out =
+        Command::new(&magpipe).arg("run").arg(&pipeline).arg("--out").arg(tmp.path().join("run")).output().unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(1), "{err}");
+    assert!(err.contains("stage `smooth`: params: unknown field `windw`") && err.contains("accepted: window"), "{err}");
+}

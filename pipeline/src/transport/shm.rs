@@ -29,8 +29,10 @@
 //! * a publisher that sends before the subscriber's side of the connection
 //!   exists loses samples: iceoryx2 silently skips a sample that finds the
 //!   queue full while the receiver is not attached
-//!   (`NoConnectedReceiverAndBufferIsFull` is ignored in 0.10). Only a
-//!   consumer that has answered a `HELLO` is surely attached.
+//!   (`NoConnectedReceiverAndBufferIsFull` is ignored: iceoryx2 0.10.0,
+//!   `iceoryx2/src/port/details/sender.rs`, the delivery loop's match, "it is
+//!   no failure when we skip delivering data"). Only a consumer that has
+//!   answered a `HELLO` is surely attached.
 //! * a dead subscriber stalls a `RetryUntilDelivered` publisher: the
 //!   back-pressure handler gives up on a receiver after
 //!   [`ShmOptions::consumer_timeout`]; the sender then waits for the
