@@ -95,9 +95,9 @@ pub struct StageSpec {
     pub command: Option<PathBuf>,
     /// Stream types of a `custom` stage (default `raw_frame`).
     #[serde(default)]
-    pub input_type: Option<FrameType>,
+    pub input_type: Option<Spanned<FrameType>>,
     #[serde(default)]
-    pub output_type: Option<FrameType>,
+    pub output_type: Option<Spanned<FrameType>>,
     #[serde(default)]
     pub inputs: Vec<Spanned<String>>,
     #[serde(default)]
@@ -113,6 +113,16 @@ pub struct StageSpec {
 }
 
 impl StageSpec {
+    /// A custom stage's input frame type (default raw frames).
+    pub fn input_frame_type(&self) -> FrameType {
+        self.input_type.as_ref().map_or(FrameType::Raw, |t| *t.get_ref())
+    }
+
+    /// A custom stage's output frame type (default raw frames).
+    pub fn output_frame_type(&self) -> FrameType {
+        self.output_type.as_ref().map_or(FrameType::Raw, |t| *t.get_ref())
+    }
+
     /// This stage's `params` as `P`: for a custom stage's own parameters,
     /// which only its program knows. Give `P` `#[serde(deny_unknown_fields)]`
     /// so that a typo is refused rather than defaulted.
@@ -198,7 +208,7 @@ impl Pipeline {
                             format!("stage `{name}`: kind \"custom\" needs `command`, the program to run"),
                         ));
                     }
-                    vec![s.output_type.unwrap_or(FrameType::Raw); s.outputs.len()]
+                    vec![s.output_frame_type(); s.outputs.len()]
                 }
                 k => {
                     let kind = kinds.get(k).ok_or_else(|| {
@@ -207,9 +217,9 @@ impl Pipeline {
                             format!("stage `{name}`: unknown kind `{k}`; known kinds: {}", kinds.names()),
                         )
                     })?;
-                    if s.input_type.is_some() || s.output_type.is_some() {
+                    if let Some(t) = s.input_type.as_ref().or(s.output_type.as_ref()) {
                         return Err(bad(
-                            s.kind.span(),
+                            t.span(),
                             format!(
                                 "stage `{name}`: input_type/output_type are for kind \"custom\"; kind `{k}` has fixed frame types"
                             ),
@@ -259,7 +269,7 @@ impl Pipeline {
         // Every input exists and has the type the stage takes.
         for s in &file.stages {
             let want = match s.kind.get_ref().as_str() {
-                "custom" => Some(s.input_type.unwrap_or(FrameType::Raw)),
+                "custom" => Some(s.input_frame_type()),
                 k => kinds.get(k).and_then(|x| x.ports().input),
             };
             for inp in &s.inputs {
@@ -347,8 +357,8 @@ impl Pipeline {
         let (i, spec) = file.stages.iter().enumerate().find(|(_, s)| s.name.get_ref() == stage).ok_or_else(|| {
             ConfigError::Invalid { path: path.to_path_buf(), line: 0, message: format!("no stage `{stage}`") }
         })?;
-        let input = spec.input_type.unwrap_or(FrameType::Raw);
-        let output = spec.output_type.unwrap_or(FrameType::Raw);
+        let input = spec.input_frame_type();
+        let output = spec.output_frame_type();
         let streams = spec
             .inputs
             .iter()
@@ -554,7 +564,7 @@ outputs = ["b"]
         assert_eq!(line, 17, "{m}");
         assert!(m.contains("unknown field `x`") && m.contains("takes no params"), "{m}");
         let (line, m) = err(&GOOD.replace("outputs = [\"a\"]", "outputs = [\"a\"]\ninput_type = \"corrected_frame\""));
-        assert_eq!(line, 14, "{m}");
+        assert_eq!(line, 17, "{m}");
         assert!(m.contains("are for kind \"custom\""), "{m}");
         let (line, m) = err(&GOOD.replace(
             "kind = \"passthrough\"\ninputs = [\"a\"]",
