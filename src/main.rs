@@ -143,6 +143,10 @@ enum Command {
     ///
     /// Example: magpipe compare calibration.toml out/bench/truth.toml
     Compare { calibration: PathBuf, truth: PathBuf },
+    /// List the stage kinds a pipeline may name: their frame types in and out, their params.
+    ///
+    /// Example: magpipe kinds
+    Kinds,
     /// Convert raw frames between CSV and Parquet (by extension), checking the column contract.
     ///
     /// Example: magpipe convert recording.csv recording.parquet
@@ -182,6 +186,10 @@ fn main() -> Result<()> {
             field_model_sigma_nt,
         ),
         Command::Compare { calibration, truth } => compare(&calibration, &truth),
+        Command::Kinds => {
+            list_kinds();
+            Ok(())
+        }
         Command::Run { pipeline, out, replace } => run(&pipeline, out, replace),
         Command::Recover { run } => recover(&run),
         Command::Stage { pipeline, stage, record, run_id, run_dir } => {
@@ -409,6 +417,18 @@ fn calibrate(
     print!("{}", magpipe_calibrate::summary(&report));
     println!("calibration {} written to {}", report.calibration.id, out.display());
     Ok(())
+}
+
+fn list_kinds() {
+    for k in kinds::KINDS.kinds() {
+        let ports = k.ports();
+        let input = ports.input.map_or("(a source)".to_string(), |t| t.to_string());
+        let outputs: Vec<&str> = ports.outputs.iter().map(|t| t.schema_name()).collect();
+        let outputs = if outputs.is_empty() { "(a sink)".to_string() } else { outputs.join(", ") };
+        println!("{}\n  in: {input}\n  out: {outputs}\n  params: {}", k.name(), k.param_keys().join(", "));
+        println!("  {}\n", k.description());
+    }
+    println!("custom\n  your program (`command`), frames of `input_type`/`output_type` (default raw_frame)");
 }
 
 fn compare(calibration: &Path, truth_path: &Path) -> Result<()> {

@@ -31,11 +31,31 @@ fn run_ok(cmd: &mut Command) -> String {
 #[test]
 fn every_command_has_help_with_an_example() {
     let top = run_ok(magpipe().arg("--help"));
-    for sub in ["simulate", "inspect", "convert", "calibrate", "compare", "run"] {
+    for sub in ["simulate", "inspect", "convert", "calibrate", "compare", "run", "recover", "kinds"] {
         assert!(top.contains(sub), "{top}");
         let help = run_ok(magpipe().args([sub, "--help"]));
         assert!(help.contains("Example: magpipe"), "{sub}: {help}");
     }
+}
+
+#[test]
+fn kinds_lists_every_kind_with_its_frame_types_and_params() {
+    let out = run_ok(magpipe().arg("kinds"));
+    for (kind, frames, params) in [
+        ("simulate", "in: (a source)\n  out: raw_frame", "params: scenario, seed, phases"),
+        ("test-signal", "out: raw_frame", "params: frames, rate_hz"),
+        ("replay", "out: raw_frame", "params: file, rate, speed"),
+        ("acquire", "out: raw_frame", "params: listen, connect, udp, device, max_line_bytes, idle_timeout_s"),
+        ("passthrough", "in: raw_frame\n  out: raw_frame", "params: \n"),
+        ("correct", "in: raw_frame\n  out: corrected_frame", "params: instrument, calibration, level"),
+        ("locate", "in: corrected_frame\n  out: target_frame", "params: threshold_nt_per_m"),
+        ("calibrate", "in: raw_frame\n  out: (a sink)", "params: instrument, out, reference, variant"),
+    ] {
+        let entry =
+            out.split("\n\n").find(|e| e.starts_with(&format!("{kind}\n"))).unwrap_or_else(|| panic!("{kind}: {out}"));
+        assert!(entry.contains(frames) && format!("{entry}\n").contains(params), "{kind}: {entry}");
+    }
+    assert!(out.contains("\ncustom\n"), "{out}");
 }
 
 fn simulate(dir: &Path) -> String {
