@@ -61,6 +61,37 @@ fn kill9_of_a_recorder_at_full_speed_resumes_after_its_last_part() {
     kill_at_full_speed(3_000_000, &[("--record", "p3")], "p3", 600_000, &[]);
 }
 
+/// A restarted process reads only its own stage's params again: a recorder
+/// killed after another stage's input file went bad resumes all the same.
+#[test]
+fn a_restarted_recorder_does_not_recheck_other_stages_files() {
+    let tmp = tempfile::tempdir().unwrap();
+    let n = 2_000_000u64;
+    let instrument = tmp.path().join("instrument.toml");
+    std::fs::copy(repo("examples/scenarios/paper-instrument.toml"), &instrument).unwrap();
+    let text = format!(
+        "[pipeline]\nname = \"survey\"\nrecord = [\"corrected\"]\n\n[[stage]]\nname = \"source\"\nkind = \"test-signal\"\noutputs = [\"raw\"]\nparams = {{ frames = {n} }}\n\n[[stage]]\nname = \"correct\"\nkind = \"correct\"\ninputs = [\"raw\"]\noutputs = [\"corrected\"]\nparams = {{ level = \"passport\", instrument = \"{}\" }}\n",
+        instrument.display()
+    );
+    let p = pipeline(tmp.path(), "survey", &text);
+    let mut run = Run::start(&p, &tmp.path().join("run"), &[]);
+    wait_for_rows(&run.out.join("corrected"), 300_000, LONG);
+    // `correct` has loaded it; the launch check would now refuse it.
+    std::fs::write(&instrument, "not an instrument").unwrap();
+    kill9(run.pid("--record", "corrected").unwrap());
+    assert_eq!(run.wait(LONG), Some(0), "{}", run.log());
+    assert_eq!(restarts(&run.manifest(), "record:corrected"), 1);
+    let inst =
+        magpipe_schemas::instrument::Instrument::load(&repo("examples/scenarios/paper-instrument.toml")).unwrap();
+    let correction = magpipe_correction::Correction::passport(&inst).unwrap();
+    let expect = |seq| {
+        let mut out = [magpipe_schemas::CorrectedFrame::default()];
+        correction.apply_slice(&[magpipe_pipeline::kinds::test_signal::frame(seq)], &mut out);
+        out[0]
+    };
+    check_stream(&run.out.join("corrected"), n, expect).unwrap();
+}
+
 #[test]
 fn kill9_of_two_stages_at_once_at_full_speed_loses_nothing() {
     kill_at_full_speed(3_000_000, &[("--stage", "p1"), ("--stage", "p3")], "p3", 600_000, &["p1"]);

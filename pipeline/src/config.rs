@@ -175,13 +175,28 @@ pub struct Pipeline {
 }
 
 impl Pipeline {
+    /// Reads and checks the whole pipeline, every stage's params included:
+    /// what the launcher does before anything starts.
     pub fn load(path: &Path, kinds: &Registry) -> Result<Self, ConfigError> {
         let text =
             std::fs::read_to_string(path).map_err(|source| ConfigError::Io { path: path.to_path_buf(), source })?;
         Self::parse(path, &text, kinds)
     }
 
+    /// The pipeline as a stage process of a checked run reads it: its shape
+    /// again (kinds, streams, types), but not the other stages' params — a
+    /// restarted recorder must not fail on another stage's input file.
+    pub fn load_for_stage(path: &Path, kinds: &Registry) -> Result<Self, ConfigError> {
+        let text =
+            std::fs::read_to_string(path).map_err(|source| ConfigError::Io { path: path.to_path_buf(), source })?;
+        Self::parse_checking(path, &text, kinds, false)
+    }
+
     pub fn parse(path: &Path, text: &str, kinds: &Registry) -> Result<Self, ConfigError> {
+        Self::parse_checking(path, text, kinds, true)
+    }
+
+    fn parse_checking(path: &Path, text: &str, kinds: &Registry, params: bool) -> Result<Self, ConfigError> {
         let line_of = |span: std::ops::Range<usize>| text[..span.start.min(text.len())].matches('\n').count() + 1;
         let file: PipelineFile = toml::from_str(text).map_err(|e| ConfigError::Invalid {
             path: path.to_path_buf(),
@@ -248,7 +263,9 @@ impl Pipeline {
                             ),
                         ));
                     }
-                    kind.check_params(&ParamSource { path, text, stage: s })?;
+                    if params {
+                        kind.check_params(&ParamSource { path, text, stage: s })?;
+                    }
                     spec.outputs[..s.outputs.len()].to_vec()
                 }
             };

@@ -86,7 +86,7 @@ struct Ran {
 }
 
 fn run(kinds: &Registry, pipeline: &Path, role: Role<'_>, run_id: &str, run_dir: &Path) -> Result<Ran, ProcessError> {
-    let p = Pipeline::load(pipeline, kinds)?;
+    let p = Pipeline::load_for_stage(pipeline, kinds)?;
     let shm = ShmStreams::for_stage(p.file.shm_options(run_id))?;
     let name = match role {
         Role::Record(stream) => {
