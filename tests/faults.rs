@@ -61,6 +61,46 @@ fn kill9_of_a_recorder_at_full_speed_resumes_after_its_last_part() {
     kill_at_full_speed(3_000_000, &[("--record", "p3")], "p3", 600_000, &[]);
 }
 
+/// Processes killed again and again while they start, from the launch on
+/// (a process killed while creating a stream's service left it half made,
+/// and every later open failed with `HangsInCreation`): nothing is lost.
+#[test]
+fn processes_killed_as_they_restart_lose_nothing() {
+    let tmp = tempfile::tempdir().unwrap();
+    let n = 3_000_000;
+    let p = pipeline(tmp.path(), "chain", &chain(n, 2, &["p1", "p2"], ""));
+    // From the launch on: the first victims die while the run sets up.
+    let mut run = Run::start(&p, &tmp.path().join("run"), &[]);
+    let victims = [("--record", "p2"), ("--stage", "p1"), ("--record", "p1"), ("--stage", "p2")];
+    for round in 0..12u64 {
+        let (flag, name) = victims[(round % 4) as usize];
+        let started = Instant::now();
+        let pid = loop {
+            if let Some(pid) = run.pid(flag, name) {
+                break pid;
+            }
+            assert!(started.elapsed() < LONG, "{name} did not come back:\n{}", run.log());
+            std::thread::sleep(Duration::from_micros(200));
+        };
+        kill9(pid);
+        // The restart, killed again within its first milliseconds.
+        let started = Instant::now();
+        let pid2 = loop {
+            match run.pid(flag, name) {
+                Some(p) if p != pid => break p,
+                _ if started.elapsed() > LONG => panic!("{name} was not restarted:\n{}", run.log()),
+                _ => std::thread::sleep(Duration::from_micros(200)),
+            }
+        };
+        std::thread::sleep(Duration::from_millis(round % 5));
+        kill9(pid2);
+    }
+    assert_eq!(run.wait(LONG), Some(0), "{}", run.log());
+    for s in ["p1", "p2"] {
+        check_test_signal(&run.out.join(s), n).unwrap();
+    }
+}
+
 /// A restarted process reads only its own stage's params again: a recorder
 /// killed after another stage's input file went bad resumes all the same.
 #[test]

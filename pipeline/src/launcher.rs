@@ -32,6 +32,8 @@ pub enum LaunchError {
     Spawn { stage: String, program: String, source: std::io::Error },
     #[error("run directory {dir}: {message}")]
     Io { dir: PathBuf, message: String },
+    #[error(transparent)]
+    Transport(#[from] crate::transport::TransportError),
 }
 
 /// How to start the processes of a run.
@@ -243,6 +245,7 @@ pub fn run(pipeline: &Pipeline, launch: &Launch) -> Result<RunReport, LaunchErro
     };
     info.write(&launch.run_dir).map_err(io)?;
     sweep_stale_shm();
+    let (shm, held) = hold_services(pipeline, &launch.run_id)?;
     let began = Instant::now();
     crate::shutdown::install();
     let common: Vec<std::ffi::OsString> = vec![
@@ -295,6 +298,7 @@ pub fn run(pipeline: &Pipeline, launch: &Launch) -> Result<RunReport, LaunchErro
             RunEnd::Failed { stage: "launcher".into(), status: e.to_string() }
         }
     };
+    drop((held, shm));
     remove_run_shm(&launch.run_id);
     let processes: Vec<ProcessEnd> = procs
         .iter()
@@ -310,6 +314,36 @@ pub fn run(pipeline: &Pipeline, launch: &Launch) -> Result<RunReport, LaunchErro
             .map_err(io)?;
     drop(lock);
     Ok(RunReport { run_id: launch.run_id.clone(), run_dir: launch.run_dir.clone(), elapsed, processes, end, verdict })
+}
+
+/// Every link's services, created here before any stage starts
+/// ([`crate::transport::shm::HeldServices`]).
+fn hold_services(
+    pipeline: &Pipeline,
+    run_id: &str,
+) -> Result<(crate::transport::shm::ShmStreams, crate::transport::shm::HeldServices), LaunchError> {
+    use crate::frames::{Frame, FrameVisitor, with_frame_type};
+    use crate::transport::shm::{HeldServices, ShmStreams, link_name};
+    struct Hold<'a> {
+        shm: &'a ShmStreams,
+        link: String,
+        held: &'a mut HeldServices,
+    }
+    impl FrameVisitor for Hold<'_> {
+        type Output = Result<(), crate::transport::TransportError>;
+        fn visit<T: Frame>(self) -> Self::Output {
+            self.shm.hold_link::<T>(&self.link, self.held)
+        }
+    }
+    let shm = ShmStreams::new(pipeline.file.shm_options(run_id))?;
+    let mut held = HeldServices::default();
+    for (stream, (_, frame_type)) in &pipeline.streams {
+        for consumer in pipeline.file.consumer_names(stream) {
+            let link = link_name(stream, &consumer);
+            with_frame_type(*frame_type, Hold { shm: &shm, link, held: &mut held })?;
+        }
+    }
+    Ok((shm, held))
 }
 
 /// Time the stages get to drain after a shutdown request before they are killed.

@@ -23,7 +23,7 @@
 //! [`TransportError::Lost`] naming the stream and the missing range — never a
 //! silent skip.
 //!
-//! Three iceoryx2 0.10 behaviours lose or stall data unless handled
+//! Four iceoryx2 0.10 behaviours lose or stall data unless handled
 //! (`docs/engine.md`):
 //!
 //! * a publisher that sends before the subscriber's side of the connection
@@ -40,6 +40,9 @@
 //!   [`TransportError::ConsumerGone`], naming the frames not delivered.
 //! * a node's clean-up of dead nodes at creation can take a live node that is
 //!   still starting for dead: it is switched off (see [`ShmStreams::new`]).
+//! * a process killed while creating a service leaves it half made for
+//!   everyone: the launcher creates every link's services first
+//!   ([`HeldServices`]).
 
 use std::fmt::Debug;
 use std::time::{Duration, Instant};
@@ -165,7 +168,33 @@ fn restarted() -> bool {
     std::env::var_os(crate::launcher::RESTART_ENV).is_some()
 }
 
+/// Nodes on one link's services: the launcher, its producer and consumer,
+/// and their restarts while a dead predecessor is still registered.
+const MAX_NODES: usize = 8;
+
+/// The services of every link of a run, created by the launcher before any
+/// stage starts and held until the run ends. A process killed while
+/// creating a service leaves it half made, and iceoryx2 then refuses every
+/// later open with `HangsInCreation` (0.10.0: `service/builder/mod.rs`, the
+/// open loop waits `creation_timeout` and gives up); with the launcher as
+/// creator a stage only ever opens, and its restart finds the services whole.
+#[derive(Default)]
+pub struct HeldServices(Vec<Box<dyn std::any::Any>>);
+
 impl ShmStreams {
+    /// Creates (or opens) the services of link `link` carrying `T` and keeps
+    /// them in `held`.
+    pub fn hold_link<T: Debug + ZeroCopySend + Copy + 'static>(
+        &self,
+        link: &str,
+        held: &mut HeldServices,
+    ) -> Result<(), TransportError> {
+        let (pubsub, event) = self.services::<T>(link)?;
+        let ack = self.ack_service(link)?;
+        held.0.push(Box::new((pubsub, event, ack)));
+        Ok(())
+    }
+
     pub fn new(opts: ShmOptions) -> Result<Self, TransportError> {
         // iceoryx2 warns on stderr that it runs without a config file; that is intended.
         set_log_level_from_env_or(LogLevel::Error);
@@ -227,7 +256,7 @@ impl ShmStreams {
             .subscriber_max_borrowed_samples(2)
             .max_publishers(1)
             .max_subscribers(1)
-            .max_nodes(4)
+            .max_nodes(MAX_NODES)
             .open_or_create()
             .map_err(|e| err(&e))?;
         let event = self
@@ -236,7 +265,7 @@ impl ShmStreams {
             .event()
             .max_notifiers(2)
             .max_listeners(2)
-            .max_nodes(4)
+            .max_nodes(MAX_NODES)
             .open_or_create()
             .map_err(|e| err(&e))?;
         Ok((pubsub, event))
@@ -251,7 +280,7 @@ impl ShmStreams {
             .event()
             .max_notifiers(2)
             .max_listeners(2)
-            .max_nodes(4)
+            .max_nodes(MAX_NODES)
             .open_or_create()
             .map_err(|e| err(&e))
     }
