@@ -142,6 +142,8 @@ fn process_chain(run: &str, stages: usize, n: u64, batch: usize, pause_us: u64) 
     let t0 = Instant::now();
     run_sink(&RunOptions::new("sink"), &mut m, &mut rx).unwrap();
     let secs = t0.elapsed().as_secs_f64();
+    // The end is acknowledged when the receiver goes; the chain waits for it.
+    drop(rx);
     for mut k in kids {
         k.wait().unwrap();
     }
