@@ -109,11 +109,7 @@ fn a_restarted_recorder_does_not_recheck_other_stages_files() {
     let n = 2_000_000u64;
     let instrument = tmp.path().join("instrument.toml");
     std::fs::copy(repo("examples/scenarios/paper-instrument.toml"), &instrument).unwrap();
-    let text = format!(
-        "[pipeline]\nname = \"survey\"\nrecord = [\"corrected\"]\n\n[[stage]]\nname = \"source\"\nkind = \"test-signal\"\noutputs = [\"raw\"]\nparams = {{ frames = {n} }}\n\n[[stage]]\nname = \"correct\"\nkind = \"correct\"\ninputs = [\"raw\"]\noutputs = [\"corrected\"]\nparams = {{ level = \"passport\", instrument = \"{}\" }}\n",
-        instrument.display()
-    );
-    let p = pipeline(tmp.path(), "survey", &text);
+    let p = passport_survey(tmp.path(), n, &instrument);
     let mut run = Run::start(&p, &tmp.path().join("run"), &[]);
     wait_for_rows(&run.out.join("corrected"), 300_000, LONG);
     // `correct` has loaded it; the launch check would now refuse it.
@@ -121,15 +117,7 @@ fn a_restarted_recorder_does_not_recheck_other_stages_files() {
     kill9(run.pid("--record", "corrected").unwrap());
     assert_eq!(run.wait(LONG), Some(0), "{}", run.log());
     assert_eq!(restarts(&run.manifest(), "record:corrected"), 1);
-    let inst =
-        magpipe_schemas::instrument::Instrument::load(&repo("examples/scenarios/paper-instrument.toml")).unwrap();
-    let correction = magpipe_correction::Correction::passport(&inst).unwrap();
-    let expect = |seq| {
-        let mut out = [magpipe_schemas::CorrectedFrame::default()];
-        correction.apply_slice(&[magpipe_pipeline::kinds::test_signal::frame(seq)], &mut out);
-        out[0]
-    };
-    check_stream(&run.out.join("corrected"), n, expect).unwrap();
+    check_passport_survey(&run.out.join("corrected"), n);
 }
 
 #[test]
@@ -137,20 +125,19 @@ fn kill9_of_two_stages_at_once_at_full_speed_loses_nothing() {
     kill_at_full_speed(3_000_000, &[("--stage", "p1"), ("--stage", "p3")], "p3", 600_000, &["p1"]);
 }
 
-#[test]
-fn kill9_of_correct_late_in_a_long_survey_loses_nothing() {
-    let tmp = tempfile::tempdir().unwrap();
-    let n = 2_000_000u64;
+/// test-signal of `n` frames → `correct` (passport level, `instrument`),
+/// the corrected stream recorded.
+fn passport_survey(dir: &Path, n: u64, instrument: &Path) -> std::path::PathBuf {
     let text = format!(
         "[pipeline]\nname = \"survey\"\nrecord = [\"corrected\"]\n\n[[stage]]\nname = \"source\"\nkind = \"test-signal\"\noutputs = [\"raw\"]\nparams = {{ frames = {n} }}\n\n[[stage]]\nname = \"correct\"\nkind = \"correct\"\ninputs = [\"raw\"]\noutputs = [\"corrected\"]\nparams = {{ level = \"passport\", instrument = \"{}\" }}\n",
-        repo("examples/scenarios/paper-instrument.toml").display()
+        instrument.display()
     );
-    let p = pipeline(tmp.path(), "survey", &text);
-    let mut run = Run::start(&p, &tmp.path().join("run"), &[]);
-    wait_for_rows(&run.out.join("corrected"), 1_200_000, LONG);
-    kill9(run.pid("--stage", "correct").unwrap());
-    assert_eq!(run.wait(LONG), Some(0), "{}", run.log());
-    assert_eq!(restarts(&run.manifest(), "correct"), 1);
+    pipeline(dir, "survey", &text)
+}
+
+/// The recording holds exactly what the passport correction makes of each
+/// of the `n` test-signal frames, computed here.
+fn check_passport_survey(dir: &Path, n: u64) {
     let inst =
         magpipe_schemas::instrument::Instrument::load(&repo("examples/scenarios/paper-instrument.toml")).unwrap();
     let correction = magpipe_correction::Correction::passport(&inst).unwrap();
@@ -159,7 +146,20 @@ fn kill9_of_correct_late_in_a_long_survey_loses_nothing() {
         correction.apply_slice(&[magpipe_pipeline::kinds::test_signal::frame(seq)], &mut out);
         out[0]
     };
-    check_stream(&run.out.join("corrected"), n, expect).unwrap();
+    check_stream(dir, n, expect).unwrap();
+}
+
+#[test]
+fn kill9_of_correct_late_in_a_long_survey_loses_nothing() {
+    let tmp = tempfile::tempdir().unwrap();
+    let n = 2_000_000u64;
+    let p = passport_survey(tmp.path(), n, &repo("examples/scenarios/paper-instrument.toml"));
+    let mut run = Run::start(&p, &tmp.path().join("run"), &[]);
+    wait_for_rows(&run.out.join("corrected"), 1_200_000, LONG);
+    kill9(run.pid("--stage", "correct").unwrap());
+    assert_eq!(run.wait(LONG), Some(0), "{}", run.log());
+    assert_eq!(restarts(&run.manifest(), "correct"), 1);
+    check_passport_survey(&run.out.join("corrected"), n);
 }
 
 /// Serves `lines` to the first client of `port`, `per_s` lines a second.

@@ -84,6 +84,18 @@ impl ParamContext<'_> {
         }
     }
 
+    /// An optional `value`, when given, is finite and in `lo..=hi`.
+    pub fn within_opt(
+        &self,
+        key: &'static str,
+        value: Option<f64>,
+        lo: f64,
+        hi: f64,
+        unit: &str,
+    ) -> Result<(), ParamProblem> {
+        value.map_or(Ok(()), |v| self.within(key, v, lo, hi, unit))
+    }
+
     /// `value` is finite and in `lo..=hi`.
     pub fn within(&self, key: &'static str, value: f64, lo: f64, hi: f64, unit: &str) -> Result<(), ParamProblem> {
         if value.is_finite() && (lo..=hi).contains(&value) {

@@ -27,10 +27,7 @@ pub struct TestSignalParams {
 
 impl Params for TestSignalParams {
     fn check(&self, ctx: &ParamContext<'_>) -> Result<(), ParamProblem> {
-        match self.rate_hz {
-            Some(r) => ctx.within("rate_hz", r, 1e-3, 1e7, "Hz"),
-            None => Ok(()),
-        }
+        ctx.within_opt("rate_hz", self.rate_hz, 1e-3, 1e7, "Hz")
     }
 }
 

@@ -37,13 +37,8 @@ impl Params for AcquireParams {
         if let Some(d) = &self.device {
             ctx.existing("device", d)?;
         }
-        if let Some(n) = self.max_line_bytes {
-            ctx.within("max_line_bytes", n as f64, 64.0, 16.0 * 1024.0 * 1024.0, "bytes")?;
-        }
-        if let Some(s) = self.idle_timeout_s {
-            ctx.within("idle_timeout_s", s, 0.1, 86_400.0, "s")?;
-        }
-        Ok(())
+        ctx.within_opt("max_line_bytes", self.max_line_bytes.map(|n| n as f64), 64.0, 16.0 * 1024.0 * 1024.0, "bytes")?;
+        ctx.within_opt("idle_timeout_s", self.idle_timeout_s, 0.1, 86_400.0, "s")
     }
 }
 

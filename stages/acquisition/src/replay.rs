@@ -39,10 +39,7 @@ pub struct ReplayParams {
 impl Params for ReplayParams {
     fn check(&self, ctx: &ParamContext<'_>) -> Result<(), ParamProblem> {
         ctx.existing("file", &self.file)?;
-        if let Some(s) = self.speed {
-            ctx.within("speed", s, 1e-6, 1e6, "(a factor on the recorded rate)")?;
-        }
-        Ok(())
+        ctx.within_opt("speed", self.speed, 1e-6, 1e6, "(a factor on the recorded rate)")
     }
 }
 

@@ -23,10 +23,7 @@ pub struct LocateParams {
 
 impl Params for LocateParams {
     fn check(&self, ctx: &ParamContext<'_>) -> Result<(), ParamProblem> {
-        match self.threshold_nt_per_m {
-            Some(t) => ctx.within("threshold_nt_per_m", t, 1e-6, 1e6, "nT/m"),
-            None => Ok(()),
-        }
+        ctx.within_opt("threshold_nt_per_m", self.threshold_nt_per_m, 1e-6, 1e6, "nT/m")
     }
 }
 
