@@ -103,14 +103,6 @@ impl SurveyTruth {
     }
 }
 
-/// Calibration values without what differs between two runs (time, id).
-fn calibration_values(path: &Path) -> toml::Table {
-    let mut t: toml::Table = toml::from_str(&std::fs::read_to_string(path).unwrap()).unwrap();
-    t.remove("id");
-    t.remove("provenance");
-    t
-}
-
 struct World {
     tmp: tempfile::TempDir,
     survey: SurveyTruth,
@@ -122,19 +114,7 @@ impl World {
     fn new() -> Self {
         let tmp = tempfile::tempdir().unwrap();
         let session = simulate_session(tmp.path());
-        // The calibration of the whole session, computed without the engine.
-        let reference = tmp.path().join("reference.toml");
-        let cal = std::process::Command::new(exe())
-            .arg("calibrate")
-            .arg(&session)
-            .arg("--instrument")
-            .arg(instrument())
-            .arg("--out")
-            .arg(&reference)
-            .output()
-            .unwrap();
-        assert!(cal.status.success(), "{}", String::from_utf8_lossy(&cal.stderr));
-        let reference_calibration = calibration_values(&reference);
+        let reference_calibration = library_calibration(&session, &instrument());
         Self { survey: SurveyTruth::new(), session, reference_calibration, tmp }
     }
 }

@@ -222,25 +222,59 @@ fn kill9_of_the_recorder_behind_acquire_at_1000_lines_per_s_loses_nothing() {
     check_test_signal(&run.out.join("raw"), n).unwrap();
 }
 
-#[test]
-fn kill9_of_calibrate_late_stops_the_run_naming_the_lost_range() {
-    let tmp = tempfile::tempdir().unwrap();
-    let session = simulate_session(tmp.path());
-    // A replay buffer of 16 384 frames: by 30 000 frames the stream's start is gone.
-    let text = format!(
-        "[pipeline]\nname = \"bench\"\nrecord = [\"raw\"]\nreplay_frames = 16384\npart_rows = 10000\n\n[[stage]]\nname = \"source\"\nkind = \"replay\"\noutputs = [\"raw\"]\nparams = {{ file = \"{}\", rate = \"recorded\", speed = 100 }}\n\n[[stage]]\nname = \"calibrate\"\nkind = \"calibrate\"\ninputs = [\"raw\"]\nparams = {{ instrument = \"{}\", out = \"calibration.toml\" }}\n",
+/// `replay` of the simulated bench session → `calibrate`, with a replay
+/// buffer of 8 192 frames (the session is 8× longer); `tap` is a
+/// pass-through beside `calibrate` whose recording shows how far the
+/// stream has gone.
+fn bench_replay(session: &Path, record: &[&str]) -> String {
+    let record: Vec<String> = record.iter().map(|r| format!("\"{r}\"")).collect();
+    format!(
+        "[pipeline]\nname = \"bench\"\nrecord = [{}]\nreplay_frames = 8192\npart_rows = 3000\n\n[[stage]]\nname = \"source\"\nkind = \"replay\"\noutputs = [\"raw\"]\nparams = {{ file = \"{}\", rate = \"recorded\", speed = 100 }}\n\n[[stage]]\nname = \"tap\"\nkind = \"passthrough\"\ninputs = [\"raw\"]\noutputs = [\"copy\"]\n\n[[stage]]\nname = \"calibrate\"\nkind = \"calibrate\"\ninputs = [\"raw\"]\nparams = {{ instrument = \"{}\", out = \"calibration.toml\" }}\n",
+        record.join(", "),
         session.join("raw.parquet").display(),
         repo("examples/scenarios/paper-instrument.toml").display()
-    );
-    let p = pipeline(tmp.path(), "bench", &text);
+    )
+}
+
+/// Frames of the simulated bench session (`examples/scenarios/paper-bench.toml`).
+const BENCH_FRAMES: u64 = 66_000;
+
+#[test]
+fn kill9_of_calibrate_late_reads_the_recording_back_and_calibrates_the_whole_session() {
+    let tmp = tempfile::tempdir().unwrap();
+    let session = simulate_session(tmp.path());
+    let library = library_calibration(&session, &repo("examples/scenarios/paper-instrument.toml"));
+    let p = pipeline(tmp.path(), "bench", &bench_replay(&session, &["raw", "copy"]));
     let mut run = Run::start(&p, &tmp.path().join("run"), &[]);
-    // Well past the 16 384 frames the stream keeps, however loaded the machine.
-    wait_for_rows(&run.out.join("raw"), 30_000, LONG);
+    // Past 4× the replay buffer: the stream's start is long gone from it.
+    wait_for_rows(&run.out.join("copy"), 40_000, LONG);
+    kill9(run.pid("--stage", "calibrate").unwrap());
+    assert_eq!(run.wait(LONG), Some(0), "{}", run.log());
+    let m = run.manifest();
+    assert_eq!(restarts(&m, "calibrate"), 1, "{m}");
+    // The restarted process saw the whole session: read back, then replayed.
+    let s = m["stages"].as_array().unwrap().iter().find(|s| s["name"] == "calibrate").unwrap();
+    assert_eq!(s["report"]["frames_in"].as_u64(), Some(BENCH_FRAMES), "{s}");
+    assert_eq!(calibration_values(&run.out.join("calibration.toml")), library, "the same as the library's");
+    let sent: Vec<magpipe_schemas::RawFrame> =
+        magpipe_schemas::io::parquet::read_parquet(&session.join("raw.parquet")).unwrap().0;
+    assert_eq!(sent.len() as u64, BENCH_FRAMES);
+    check_stream(&run.out.join("raw"), BENCH_FRAMES, |seq| sent[seq as usize]).unwrap();
+}
+
+#[test]
+fn kill9_of_calibrate_late_without_a_recording_stops_the_run_naming_the_lost_range() {
+    let tmp = tempfile::tempdir().unwrap();
+    let session = simulate_session(tmp.path());
+    let p = pipeline(tmp.path(), "bench", &bench_replay(&session, &["copy"]));
+    let mut run = Run::start(&p, &tmp.path().join("run"), &[]);
+    wait_for_rows(&run.out.join("copy"), 40_000, LONG);
     kill9(run.pid("--stage", "calibrate").unwrap());
     let rc = run.wait(LONG);
     let log = run.log();
     assert_eq!(rc, Some(1), "{log}");
     assert!(log.contains("stream `raw/calibrate`: frames seq 0..="), "the lost range is named: {log}");
+    assert!(log.contains("record the stream"), "what to do is said: {log}");
     assert!(!run.out.join("calibration.toml").exists(), "no calibration from part of a session");
     let m = run.manifest();
     assert_eq!(m["status"], "failed");

@@ -20,7 +20,7 @@ use crate::config::{Pipeline, StageSpec};
 use crate::frames::Frame;
 use crate::kind::StageContext;
 use crate::stage::Filter;
-use crate::transport::shm::ShmStreams;
+use crate::transport::shm::{Resume, ShmStreams};
 
 /// The arguments `magpipe run` gives every stage process.
 #[derive(Debug, Clone)]
@@ -71,7 +71,7 @@ where
     let mut filter = make(spec)?;
     let shm = ShmStreams::for_stage(p.file.shm_options(&args.run_id))?;
     let ctx = StageContext::new(&p, spec, &shm, &args.run_id, &args.run_dir);
-    let result = ctx.run_filter(&mut filter);
+    let result = ctx.run_filter(&mut filter, Resume::for_filter());
     let result = crate::status::report(&args.run_dir, &args.stage, result, true, ctx.opts.input_lossy);
     let stats = match result {
         Ok(s) => s,

@@ -17,7 +17,8 @@ use crate::config::{Pipeline, StageSpec};
 use crate::frames::Frame;
 use crate::stage::{Filter, RunOptions, Sink, Source, StageError, StageStats, run_filter, run_sink, run_source};
 use crate::transport::FrameSender;
-use crate::transport::shm::{Resume, ShmReceiver, ShmSender, ShmStreams, link_name};
+use crate::input::Input;
+use crate::transport::shm::{Resume, ShmSender, ShmStreams, link_name};
 
 /// The streams a kind reads and writes.
 #[derive(Debug, Clone, Copy)]
@@ -326,10 +327,19 @@ impl<'a> StageContext<'a> {
     }
 
     /// This stage's (only) input, resuming as `resume` says after a restart.
-    pub fn input<T: Frame>(&self, resume: Resume) -> Result<ShmReceiver<T>, StageError> {
+    /// A restarted stage that needs the stream from its start
+    /// ([`Resume::FromStreamStart`]) first reads back the stream's recording,
+    /// if it is recorded: the producer's replay holds only its last frames.
+    pub fn input<T: Frame>(&self, resume: Resume) -> Result<Input<T>, StageError> {
         let stream = self.spec.inputs.first().ok_or_else(|| self.failed("has no input"))?.get_ref();
         self.expect_type::<T>(stream)?;
-        Ok(self.shm.receiver_resuming::<T>(&link_name(stream, self.name()), resume, self.opts.input_lossy)?)
+        let rx = self.shm.receiver_resuming::<T>(&link_name(stream, self.name()), resume, self.opts.input_lossy)?;
+        let restarted = crate::status::restart_number() > 0;
+        Ok(if restarted && resume == Resume::FromStreamStart && self.pipeline.file.is_recorded(stream) {
+            Input::read_back(rx, stream, self.run_dir.join(stream))
+        } else {
+            Input::live(rx)
+        })
     }
 
     fn expect_type<T: Frame>(&self, stream: &str) -> Result<(), StageError> {
@@ -354,15 +364,17 @@ impl<'a> StageContext<'a> {
         run_source(&self.opts, source, &mut refs)
     }
 
-    /// Runs `filter` from the input to every output until the input ends.
-    /// A restarted filter continues from what its producer still holds
-    /// ([`Resume::for_filter`]); its consumers check nothing was lost.
-    pub fn run_filter<F: Filter>(&self, filter: &mut F) -> Result<StageStats, StageError>
+    /// Runs `filter` from the input to every output until the input ends;
+    /// `resume` says where a restarted filter starts: a filter that keeps no
+    /// state across frames continues from what its producer still holds
+    /// ([`Resume::for_filter`]; its consumers check nothing was lost), one
+    /// whose state depends on the whole stream from its start.
+    pub fn run_filter<F: Filter>(&self, filter: &mut F, resume: Resume) -> Result<StageStats, StageError>
     where
         F::In: Frame,
         F::Out: Frame,
     {
-        let mut rx = self.input::<F::In>(Resume::for_filter())?;
+        let mut rx = self.input::<F::In>(resume)?;
         let mut outs = self.outputs::<F::Out>()?;
         let mut refs: Vec<&mut dyn FrameSender<F::Out>> =
             outs.iter_mut().map(|o| o as &mut dyn FrameSender<F::Out>).collect();

@@ -9,6 +9,7 @@
 pub mod config;
 pub mod custom;
 pub mod frames;
+pub mod input;
 mod introspect;
 pub mod kind;
 pub mod kinds;

@@ -31,6 +31,31 @@ pub fn simulate_session(dir: &Path) -> PathBuf {
     session
 }
 
+/// Calibration values without what differs between two runs (time, id).
+pub fn calibration_values(path: &Path) -> toml::Table {
+    let mut t: toml::Table = toml::from_str(&std::fs::read_to_string(path).unwrap()).unwrap();
+    t.remove("id");
+    t.remove("provenance");
+    t
+}
+
+/// The calibration of the whole `session` by `magpipe calibrate` (the
+/// library, no engine), as [`calibration_values`].
+pub fn library_calibration(session: &Path, instrument: &Path) -> toml::Table {
+    let out = session.with_file_name("library-calibration.toml");
+    let cal = Command::new(exe())
+        .arg("calibrate")
+        .arg(session)
+        .arg("--instrument")
+        .arg(instrument)
+        .arg("--out")
+        .arg(&out)
+        .output()
+        .unwrap();
+    assert!(cal.status.success(), "{}", String::from_utf8_lossy(&cal.stderr));
+    calibration_values(&out)
+}
+
 /// Writes `text` as `dir/NAME.toml`.
 pub fn pipeline(dir: &Path, name: &str, text: &str) -> PathBuf {
     let path = dir.join(format!("{name}.toml"));

@@ -4,6 +4,7 @@ use magpipe_schemas::{FrameType, RawFrame};
 
 use crate::kind::{Kind, NoParams, Ports, StageContext};
 use crate::stage::{PassThrough, StageError, StageStats};
+use crate::transport::shm::Resume;
 
 pub static KIND: Kind<NoParams> = Kind::new(
     "passthrough",
@@ -13,5 +14,5 @@ pub static KIND: Kind<NoParams> = Kind::new(
 );
 
 fn run(ctx: &StageContext<'_>, _: NoParams) -> Result<StageStats, StageError> {
-    ctx.run_filter(&mut PassThrough::<RawFrame>::default())
+    ctx.run_filter(&mut PassThrough::<RawFrame>::default(), Resume::for_filter())
 }

@@ -71,9 +71,11 @@ pub enum TransportError {
     #[error("stream `{stream}`: the consumer is gone; {frames} frames from seq {first_seq} were not delivered")]
     ConsumerGone { stream: String, first_seq: u64, frames: usize },
     #[error(
-        "stream `{stream}`: frames seq {first_seq}..={last_seq} are lost: the producer no longer holds them (it keeps the last `replay_frames` frames; raise it in [pipeline], or restart the run)"
+        "stream `{stream}`: frames seq {first_seq}..={last_seq} are lost: the producer no longer holds them (it keeps the last `replay_frames` frames) and no recording of the stream has them; record the stream (`record` in [pipeline]) so that a restarted stage reads it back, or raise `replay_frames`, and run again"
     )]
     Lost { stream: String, first_seq: u64, last_seq: u64 },
+    #[error("stream `{stream}`: reading its recording back after a restart: {path}: {message}")]
+    Recording { stream: String, path: std::path::PathBuf, message: String },
     #[error("stream `{stream}`: the producer is gone without ending the stream")]
     ProducerGone { stream: String },
     #[error("stream `{stream}`: no consumer connected within {waited:?}; is the next stage running?")]

@@ -424,6 +424,10 @@ pub enum Resume {
     /// What the producer still holds: a restarted stage that keeps no state
     /// across frames; its own consumers check that nothing they need is missing.
     FromReplay,
+    /// Frames `first..next` were read back from the stream's recording
+    /// ([`crate::input`]): the stream must have begun at `first`, and
+    /// `next` is needed next.
+    After { first: u64, next: u64 },
 }
 
 impl Resume {
@@ -755,7 +759,7 @@ pub struct ShmReceiver<T: Debug + ZeroCopySend + 'static> {
 const MAX_LATENCY_SAMPLES: usize = 1 << 16;
 
 impl<T: Debug + ZeroCopySend + Copy + HasSeq + 'static> ShmReceiver<T> {
-    fn on_start(&mut self, stream_first: u64) {
+    fn on_start(&mut self, stream_first: u64) -> Result<(), TransportError> {
         self.need = if self.started {
             // The producer was restarted: continue where delivery stopped.
             self.next
@@ -764,9 +768,25 @@ impl<T: Debug + ZeroCopySend + Copy + HasSeq + 'static> ShmReceiver<T> {
                 Resume::FromStreamStart => (stream_first != NO_SEQ).then_some(stream_first),
                 Resume::From(seq) => Some(seq),
                 Resume::FromReplay => None,
+                // What was read back must be the stream's beginning, not a later start.
+                Resume::After { first, .. } if stream_first != NO_SEQ && stream_first < first => {
+                    return Err(TransportError::Lost {
+                        stream: self.stream.clone(),
+                        first_seq: stream_first,
+                        last_seq: first - 1,
+                    });
+                }
+                Resume::After { next, .. } => Some(next),
             }
         };
         self.started = true;
+        Ok(())
+    }
+
+    /// Changes where this receiver resumes; only before it has read its first `START`.
+    pub fn set_resume(&mut self, resume: Resume) {
+        debug_assert!(!self.started, "the resume point is set before the first START");
+        self.resume = resume;
     }
 
     /// The part of `batch` to deliver, or the frames that cannot be.
@@ -804,7 +824,7 @@ impl<T: Debug + ZeroCopySend + Copy + HasSeq + 'static> ShmReceiver<T> {
                 BatchHeader::HELLO => {
                     self.ack.notify_with_custom_event_id(ACK).map_err(|e| shm_err(&self.stream)(&e))?;
                 }
-                BatchHeader::START => self.on_start(header.first_seq),
+                BatchHeader::START => self.on_start(header.first_seq)?,
                 // Before a START: the replay that follows it holds these.
                 _ if !self.started => {}
                 BatchHeader::DATA => {

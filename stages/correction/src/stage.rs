@@ -7,6 +7,7 @@ use std::path::PathBuf;
 
 use magpipe_pipeline::kind::{Kind, ParamContext, ParamProblem, Params, Ports, StageContext};
 use magpipe_pipeline::stage::{Filter, StageError, StageStats};
+use magpipe_pipeline::transport::shm::Resume;
 use magpipe_schemas::calibration::Calibration;
 use magpipe_schemas::instrument::Instrument;
 use magpipe_schemas::{CorrectedFrame, FrameType, RawFrame};
@@ -93,7 +94,7 @@ fn run(ctx: &StageContext<'_>, p: CorrectParams) -> Result<StageStats, StageErro
         log_path: ctx.run_dir.join(format!("{}.calibrations.json", ctx.name())),
         applied: Vec::new(),
     };
-    ctx.run_filter(&mut filter)
+    ctx.run_filter(&mut filter, Resume::for_filter())
 }
 
 /// The calibration file of a `correct` stage, watched for a new version.

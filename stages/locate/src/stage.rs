@@ -2,6 +2,7 @@
 
 use magpipe_pipeline::kind::{Kind, ParamContext, ParamProblem, Params, Ports, StageContext};
 use magpipe_pipeline::stage::{Filter, StageError, StageStats};
+use magpipe_pipeline::transport::shm::Resume;
 use magpipe_schemas::{CorrectedFrame, FrameType, TargetFrame};
 use serde::Deserialize;
 
@@ -32,7 +33,7 @@ fn run(ctx: &StageContext<'_>, p: LocateParams) -> Result<StageStats, StageError
     if let Some(t) = p.threshold_nt_per_m {
         cfg.threshold_nt_per_m = t;
     }
-    ctx.run_filter(&mut LocateFilter(Locator::new(cfg)))
+    ctx.run_filter(&mut LocateFilter(Locator::new(cfg)), Resume::for_filter())
 }
 
 struct LocateFilter(Locator);
