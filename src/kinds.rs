@@ -11,5 +11,7 @@ pub static KINDS: Registry = Registry::new(&[
     &magpipe_pipeline::kinds::passthrough::KIND,
     &magpipe_correction::stage::KIND,
     &magpipe_locate::stage::KIND,
-    &magpipe_calibrate::stage::KIND,
+    &magpipe_precal::stage::KIND,
+    &magpipe_base_locator::stage::KIND,
+    &magpipe_relative_pose::stage::KIND,
 ]);

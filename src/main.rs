@@ -422,7 +422,8 @@ fn calibrate(
 fn list_kinds() {
     for k in kinds::KINDS.kinds() {
         let ports = k.ports();
-        let input = ports.input.map_or("(a source)".to_string(), |t| t.to_string());
+        let inputs: Vec<&str> = ports.inputs.iter().map(|t| t.schema_name()).collect();
+        let input = if inputs.is_empty() { "(a source)".to_string() } else { inputs.join(", ") };
         let outputs: Vec<&str> = ports.outputs.iter().map(|t| t.schema_name()).collect();
         let outputs = if outputs.is_empty() { "(a sink)".to_string() } else { outputs.join(", ") };
         println!("{}\n  in: {input}\n  out: {outputs}\n  params: {}", k.name(), k.param_keys().join(", "));

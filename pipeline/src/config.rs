@@ -252,13 +252,14 @@ impl Pipeline {
                             ),
                         ));
                     }
-                    if s.inputs.len() < spec.min_inputs() || s.inputs.len() > spec.max_inputs {
+                    if s.inputs.len() != spec.inputs.len() {
+                        let types: Vec<&str> = spec.inputs.iter().map(|t| t.schema_name()).collect();
                         return Err(bad(
                             s.name.span(),
                             format!(
-                                "stage `{name}`: kind `{k}` takes {}..={} inputs, {} given",
-                                spec.min_inputs(),
-                                spec.max_inputs,
+                                "stage `{name}`: kind `{k}` takes {} inputs ({}), {} given",
+                                spec.inputs.len(),
+                                types.join(", "),
                                 s.inputs.len()
                             ),
                         ));
@@ -285,11 +286,12 @@ impl Pipeline {
         }
         // Every input exists and has the type the stage takes.
         for s in &file.stages {
-            let want = match s.kind.get_ref().as_str() {
-                "custom" => Some(s.input_frame_type()),
-                k => kinds.get(k).and_then(|x| x.ports().input),
+            let want: Vec<FrameType> = match s.kind.get_ref().as_str() {
+                "custom" => vec![s.input_frame_type(); s.inputs.len()],
+                k => kinds.get(k).map(|x| x.ports().inputs.to_vec()).unwrap_or_default(),
             };
-            for inp in &s.inputs {
+            for (n, inp) in s.inputs.iter().enumerate() {
+                let want = want.get(n).copied();
                 let (_, ty) = streams.get(inp.get_ref()).ok_or_else(|| {
                     bad(
                         inp.span(),
@@ -495,7 +497,7 @@ mod tests {
     static SIM: Kind<SimParams> =
         Kind::new("simulate", "the digital twin", Ports::source(&[FrameType::Raw, FrameType::Truth]), never);
     static PASS: Kind<NoParams> =
-        Kind::new("passthrough", "copies frames", Ports::filter(FrameType::Raw, &[FrameType::Raw]), never);
+        Kind::new("passthrough", "copies frames", Ports::filter(&[FrameType::Raw], &[FrameType::Raw]), never);
     static KINDS: Registry = Registry::new(&[&SIM, &PASS]);
 
     const GOOD: &str = r#"

@@ -4,7 +4,10 @@
 use std::fmt::Debug;
 
 use iceoryx2::prelude::ZeroCopySend;
-use magpipe_schemas::{CorrectedFrame, FrameType, RawFrame, Record, TargetFrame, TruthFrame};
+use magpipe_schemas::{
+    BaseRow, CorrectedFrame, FrameType, PoseRow, PrecalRow, PrecalibratedFrame, RawFrame, Record, StopRow, TargetFrame,
+    TruthFrame,
+};
 
 use crate::transport::HasSeq;
 
@@ -28,6 +31,11 @@ pub fn with_frame_type<V: FrameVisitor>(t: FrameType, v: V) -> V::Output {
         FrameType::Corrected => v.visit::<CorrectedFrame>(),
         FrameType::Target => v.visit::<TargetFrame>(),
         FrameType::Truth => v.visit::<TruthFrame>(),
+        FrameType::Precalibrated => v.visit::<PrecalibratedFrame>(),
+        FrameType::PrecalSolution => v.visit::<PrecalRow>(),
+        FrameType::BenchStop => v.visit::<StopRow>(),
+        FrameType::BaseSolution => v.visit::<BaseRow>(),
+        FrameType::PoseSolution => v.visit::<PoseRow>(),
     }
 }
 

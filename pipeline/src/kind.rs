@@ -23,9 +23,8 @@ use crate::transport::shm::{Resume, ShmSender, ShmStreams, link_name};
 /// The streams a kind reads and writes.
 #[derive(Debug, Clone, Copy)]
 pub struct Ports {
-    /// Frame type of every input; `None` for a source.
-    pub input: Option<FrameType>,
-    pub max_inputs: usize,
+    /// Frame type of each input, in order (every one is needed); none for a source.
+    pub inputs: &'static [FrameType],
     /// Frame type of each output, in order.
     pub outputs: &'static [FrameType],
     pub min_outputs: usize,
@@ -34,18 +33,15 @@ pub struct Ports {
 impl Ports {
     /// A source of `out` frames, one or more outputs.
     pub const fn source(out: &'static [FrameType]) -> Self {
-        Self { input: None, max_inputs: 0, outputs: out, min_outputs: 1 }
+        Self { inputs: &[], outputs: out, min_outputs: 1 }
     }
-    /// One input of `input` frames, one or more outputs of `out` frames.
-    pub const fn filter(input: FrameType, out: &'static [FrameType]) -> Self {
-        Self { input: Some(input), max_inputs: 1, outputs: out, min_outputs: 1 }
+    /// Inputs of `inputs` frames, one or more outputs of `out` frames.
+    pub const fn filter(inputs: &'static [FrameType], out: &'static [FrameType]) -> Self {
+        Self { inputs, outputs: out, min_outputs: 1 }
     }
-    /// One input of `input` frames, no outputs.
-    pub const fn sink(input: FrameType) -> Self {
-        Self { input: Some(input), max_inputs: 1, outputs: &[], min_outputs: 0 }
-    }
-    pub fn min_inputs(&self) -> usize {
-        usize::from(self.input.is_some())
+    /// Inputs of `inputs` frames, no outputs.
+    pub const fn sink(inputs: &'static [FrameType]) -> Self {
+        Self { inputs, outputs: &[], min_outputs: 0 }
     }
 }
 
@@ -326,12 +322,33 @@ impl<'a> StageContext<'a> {
             .collect()
     }
 
-    /// This stage's (only) input, resuming as `resume` says after a restart.
-    /// A restarted stage that needs the stream from its start
-    /// ([`Resume::FromStreamStart`]) first reads back the stream's recording,
-    /// if it is recorded: the producer's replay holds only its last frames.
+    /// The producer of output number `i`, if the pipeline gives the stage
+    /// that many outputs.
+    pub fn output_at<T: Frame>(&self, i: usize) -> Result<Option<ShmSender<T>>, StageError> {
+        let Some(o) = self.spec.outputs.get(i) else { return Ok(None) };
+        let stream = o.get_ref();
+        self.expect_type::<T>(stream)?;
+        let file = &self.pipeline.file;
+        Ok(Some(self.shm.fan_out::<T>(stream, &file.consumer_names(stream), file.is_lossy(stream))?))
+    }
+
+    /// The name of input number `i`'s stream.
+    pub fn input_name(&self, i: usize) -> &str {
+        self.spec.inputs.get(i).map_or("", |s| s.get_ref())
+    }
+
+    /// This stage's first input ([`StageContext::input_at`]).
     pub fn input<T: Frame>(&self, resume: Resume) -> Result<Input<T>, StageError> {
-        let stream = self.spec.inputs.first().ok_or_else(|| self.failed("has no input"))?.get_ref();
+        self.input_at(0, resume)
+    }
+
+    /// Input number `i`, resuming as `resume` says after a restart. A
+    /// restarted stage that needs the stream from its start
+    /// ([`Resume::FromStreamStart`]) first reads back the stream's
+    /// recording, if it is recorded: the producer's replay holds only its
+    /// last frames.
+    pub fn input_at<T: Frame>(&self, i: usize, resume: Resume) -> Result<Input<T>, StageError> {
+        let stream = self.spec.inputs.get(i).ok_or_else(|| self.failed(format_args!("has no input {}", i + 1)))?.get_ref();
         self.expect_type::<T>(stream)?;
         let rx = self.shm.receiver_resuming::<T>(&link_name(stream, self.name()), resume, self.opts.input_lossy)?;
         let restarted = crate::status::restart_number() > 0;
@@ -374,11 +391,31 @@ impl<'a> StageContext<'a> {
         F::In: Frame,
         F::Out: Frame,
     {
+        self.run_filter_outputs(filter, resume, 0..self.spec.outputs.len())
+    }
+
+    /// [`StageContext::run_filter`] into the outputs numbered `outputs`
+    /// only; the kind serves the others itself (outputs of other types).
+    pub fn run_filter_outputs<F: Filter>(
+        &self,
+        filter: &mut F,
+        resume: Resume,
+        outputs: std::ops::Range<usize>,
+    ) -> Result<StageStats, StageError>
+    where
+        F::In: Frame,
+        F::Out: Frame,
+    {
         let mut rx = self.input::<F::In>(resume)?;
-        let mut outs = self.outputs::<F::Out>()?;
+        let positions = outputs.clone();
+        let mut outs: Vec<ShmSender<F::Out>> =
+            outputs.filter_map(|i| self.output_at::<F::Out>(i).transpose()).collect::<Result<_, _>>()?;
         let mut refs: Vec<&mut dyn FrameSender<F::Out>> =
             outs.iter_mut().map(|o| o as &mut dyn FrameSender<F::Out>).collect();
-        run_filter(&self.opts, filter, &mut rx, &mut refs)
+        let mut stats = run_filter(&self.opts, filter, &mut rx, &mut refs)?;
+        let n = self.spec.outputs.len();
+        stats.sent = (0..n).map(|i| if positions.contains(&i) { stats.frames_out } else { 0 }).collect();
+        Ok(stats)
     }
 
     /// Runs `sink` on the input until it ends; `resume` says where a

@@ -256,12 +256,15 @@ pub fn write(
                 // A producer that was never restarted says how much it sent
                 // (each of its outputs gets every frame it sends).
                 let producer = file.stages.iter().find(|s| s.outputs.iter().any(|o| o.get_ref() == name));
-                if let Some(st) = producer.and_then(|s| statuses.get(s.name.get_ref()))
-                    && st.restart == 0
-                    && st.error.is_none()
-                    && st.frames_out != c.seq.frames
+                let sent = producer.and_then(|s| {
+                    let st = statuses.get(s.name.get_ref())?;
+                    let at = s.outputs.iter().position(|o| o.get_ref() == name)?;
+                    (st.restart == 0 && st.error.is_none()).then(|| st.sent.get(at).copied().unwrap_or(st.frames_out))
+                });
+                if let Some(sent) = sent
+                    && sent != c.seq.frames
                 {
-                    problems.push(format!("stream `{name}`: {} frames sent, {} recorded", st.frames_out, c.seq.frames));
+                    problems.push(format!("stream `{name}`: {sent} frames sent, {} recorded", c.seq.frames));
                 }
                 streams.insert(name.clone(), serde_json::to_value(&c).map_err(std::io::Error::other)?);
             }

@@ -75,6 +75,9 @@ pub enum StageError {
 pub struct StageStats {
     pub frames_in: u64,
     pub frames_out: u64,
+    /// Frames sent on each output, in the order of the stage's `outputs`
+    /// (empty: every output got `frames_out`).
+    pub sent: Vec<u64>,
     pub batches_in: u64,
     /// Receive calls that found nothing within the timeout.
     pub idle_waits: u64,
@@ -211,9 +214,7 @@ pub fn run_source<S: Source>(
             break;
         }
     }
-    for o in outputs.iter_mut() {
-        o.end()?;
-    }
+    end_all(outputs)?;
     stats.counters = source.counters();
     stats.backpressure_waits = outputs.iter().map(|o| o.backpressure_waits()).sum();
     stats.elapsed = start.elapsed();
@@ -368,12 +369,21 @@ where
         send_all(outputs, &out)?;
         stats.frames_out += out.len() as u64;
     }
-    for o in outputs.iter_mut() {
-        o.end()?;
-    }
+    end_all(outputs)?;
     stats.backpressure_waits = outputs.iter().map(|o| o.backpressure_waits()).sum();
     stats.elapsed = start.elapsed();
     Ok(stats)
+}
+
+/// Ends every output, then waits for the consumers of each.
+fn end_all<T>(outputs: &mut [&mut dyn FrameSender<T>]) -> Result<(), StageError> {
+    for o in outputs.iter_mut() {
+        o.end()?;
+    }
+    for o in outputs.iter_mut() {
+        o.await_consumers()?;
+    }
+    Ok(())
 }
 
 /// Runs a sink until end of stream.
@@ -392,6 +402,126 @@ where
         sink.interrupted()?
     } else {
         sink.finish()?
+    }
+    stats.elapsed = start.elapsed();
+    Ok(stats)
+}
+
+/// One input of a stage that reads several ([`run_inputs`]): its receiver
+/// and what the stage does with each batch. Each input's handler owns its
+/// own part of the stage's state, so the stage reads all its inputs at
+/// once: a producer that ends two of them is never waited on for one.
+pub struct Inlet<'a, T> {
+    stream: String,
+    rx: &'a mut dyn FrameReceiver<T>,
+    on_batch: Box<dyn FnMut(&[T]) -> Result<(), StageError> + 'a>,
+    seq: SeqTracker,
+    ended: bool,
+    batches: u64,
+}
+
+impl<'a, T: Copy + HasSeq> Inlet<'a, T> {
+    pub fn new(
+        stream: &str,
+        rx: &'a mut dyn FrameReceiver<T>,
+        on_batch: impl FnMut(&[T]) -> Result<(), StageError> + 'a,
+    ) -> Self {
+        Self { stream: stream.into(), rx, on_batch: Box::new(on_batch), seq: SeqTracker::new(), ended: false, batches: 0 }
+    }
+}
+
+/// An [`Inlet`] of any frame type.
+pub trait AnyInlet {
+    /// Receives what is there (waiting up to `timeout`) and hands it on.
+    fn poll(&mut self, opts: &RunOptions, timeout: Duration) -> Result<Received, StageError>;
+    fn ended(&self) -> bool;
+    fn producer_alive(&self) -> bool;
+    fn report(&self) -> (SeqReport, u64, u64);
+}
+
+impl<T: Copy + HasSeq> AnyInlet for Inlet<'_, T> {
+    fn poll(&mut self, opts: &RunOptions, timeout: Duration) -> Result<Received, StageError> {
+        let mut failure = None;
+        let (seq, stream, on_batch, batches) = (&mut self.seq, &self.stream, &mut self.on_batch, &mut self.batches);
+        let got = self.rx.receive(timeout, &mut |batch| {
+            if failure.is_some() {
+                return;
+            }
+            *batches += 1;
+            for f in batch {
+                match seq.observe(f.seq()) {
+                    SeqEvent::InOrder => {}
+                    SeqEvent::Gap { .. } if !T::CONTIGUOUS => {}
+                    e => {
+                        failure = Some(StageError::Failed {
+                            stage: opts.name.clone(),
+                            message: format!("input `{stream}`: {e:?}: frames were lost or repeated; the stage stops rather than compute on them"),
+                        });
+                        return;
+                    }
+                }
+            }
+            if let Err(e) = on_batch(batch) {
+                failure = Some(e);
+            }
+        })?;
+        if let Some(e) = failure {
+            return Err(e);
+        }
+        self.ended |= got == Received::End;
+        Ok(got)
+    }
+    fn ended(&self) -> bool {
+        self.ended
+    }
+    fn producer_alive(&self) -> bool {
+        self.rx.producer_alive()
+    }
+    fn report(&self) -> (SeqReport, u64, u64) {
+        (self.seq.report(), self.batches, self.rx.replayed())
+    }
+}
+
+/// Longest wait on one input while others are open.
+const INLET_WAIT: Duration = Duration::from_millis(2);
+
+/// Reads every input until each has ended (or, after a shutdown request,
+/// until their producers are gone: `interrupted`).
+pub fn run_inputs(opts: &RunOptions, inputs: &mut [&mut dyn AnyInlet]) -> Result<StageStats, StageError> {
+    let start = Instant::now();
+    let mut stats = StageStats::default();
+    let mut quiet_since: Option<Instant> = None;
+    while inputs.iter().any(|i| !i.ended()) {
+        let open = inputs.iter().filter(|i| !i.ended()).count() as u32;
+        let wait = (opts.receive_timeout / open).min(INLET_WAIT);
+        let mut got_any = false;
+        for i in inputs.iter_mut().filter(|i| !i.ended()) {
+            got_any |= matches!(i.poll(opts, wait)?, Received::Frames(_));
+        }
+        if got_any {
+            quiet_since = None;
+        } else if crate::shutdown::requested() {
+            let since = *quiet_since.get_or_insert_with(Instant::now);
+            if since.elapsed() >= opts.shutdown_idle && inputs.iter().any(|i| !i.ended() && !i.producer_alive()) {
+                tracing::warn!(stage = %opts.name, "stopping: an input's producer is gone without ending its stream");
+                stats.interrupted = true;
+                break;
+            }
+        }
+    }
+    for i in inputs.iter() {
+        let (seq, batches, replayed) = i.report();
+        stats.frames_in += seq.frames;
+        stats.batches_in += batches;
+        stats.replayed += replayed;
+        let r = &mut stats.input_seq;
+        r.frames += seq.frames;
+        r.gaps += seq.gaps;
+        r.missing += seq.missing;
+        r.duplicates += seq.duplicates;
+        r.out_of_order += seq.out_of_order;
+        r.first = r.first.or(seq.first);
+        r.last = r.last.or(seq.last);
     }
     stats.elapsed = start.elapsed();
     Ok(stats)

@@ -56,6 +56,9 @@ pub struct StageStatus {
     pub restart: u32,
     pub frames_in: u64,
     pub frames_out: u64,
+    /// Frames sent on each output, in the order of `outputs` (empty: each got `frames_out`).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub sent: Vec<u64>,
     /// The input's `seq` continuity (absent for a source).
     pub input_seq: Option<SeqCounts>,
     /// The input is lossy by choice: its gaps are not losses of the run.
@@ -81,6 +84,7 @@ impl StageStatus {
             restart: restart_number(),
             frames_in: stats.frames_in,
             frames_out: stats.frames_out,
+            sent: stats.sent.clone(),
             input_seq: has_input.then(|| stats.input_seq.into()),
             input_lossy,
             input_sparse: stats.input_sparse,

@@ -48,6 +48,9 @@ impl<E: FrameSender<RawFrame>> FrameSender<RawFrame> for Owned<E> {
     fn end(&mut self) -> Result<(), TransportError> {
         self.end.end()
     }
+    fn await_consumers(&mut self) -> Result<(), TransportError> {
+        self.end.await_consumers()
+    }
     fn backpressure_waits(&self) -> u64 {
         self.end.backpressure_waits()
     }
@@ -114,6 +117,7 @@ fn transfer(c: &dyn Carrier, n: u64, batch: u64, consumer_late: Duration, slow: 
                 seq = end;
             }
             tx.end().unwrap();
+            tx.await_consumers().unwrap();
             tx.backpressure_waits()
         });
         std::thread::sleep(consumer_late);
@@ -232,6 +236,7 @@ fn shm_lossy_link_never_makes_the_producer_wait() {
             let took = started.elapsed();
             // The end of the stream waits for room: it must not be dropped.
             tx.end().unwrap();
+            tx.await_consumers().unwrap();
             took
         });
         let node = ShmStreams::new(opts.clone()).unwrap();

@@ -9,7 +9,8 @@
 
 use std::collections::BTreeMap;
 
-use crate::frame::{CorrectedFrame, N_SENSORS, Phase, RawFrame, TargetFrame, TruthFrame, flags};
+pub use crate::frame::Name;
+use crate::frame::{CorrectedFrame, N_SENSORS, Phase, PrecalibratedFrame, RawFrame, TargetFrame, TruthFrame, flags};
 
 /// Version of the column contract written to every file.
 pub const SCHEMA_VERSION: &str = "1";
@@ -24,6 +25,9 @@ pub enum ColumnKind {
     U32,
     /// A [`Phase`], stored as its name (`precal`, `bench`, …).
     Phase,
+    /// A short text (a sensor id, a parameter name): a [`Name`] in the
+    /// frame, a string in files.
+    Name,
 }
 
 impl ColumnKind {
@@ -34,6 +38,7 @@ impl ColumnKind {
             ColumnKind::U64 => "a non-negative integer",
             ColumnKind::U32 => "a non-negative 32-bit integer",
             ColumnKind::Phase => "one of precal, bench, survey, idle",
+            ColumnKind::Name => "a text of at most 31 bytes",
         }
     }
 }
@@ -84,6 +89,7 @@ pub enum Value {
     U64(u64),
     U32(u32),
     Phase(u8),
+    Name(Name),
 }
 
 impl Value {
@@ -93,9 +99,11 @@ impl Value {
             Value::U64(v) => v as f64,
             Value::U32(v) => v as f64,
             Value::Phase(v) => v as f64,
+            Value::Name(_) => f64::NAN,
         }
     }
 }
+
 
 /// A frame type with a column contract, implemented with [`record!`];
 /// readers and writers are generic over it.
@@ -114,7 +122,7 @@ pub trait Record: Copy + Default + Send + Sync + 'static {
     fn seq(&self) -> u64;
 }
 
-const AXES: [&str; 3] = ["x", "y", "z"];
+pub(crate) const AXES: [&str; 3] = ["x", "y", "z"];
 const NED: [&str; 3] = ["n", "e", "d"];
 const GRADIENT: [&str; 5] = ["xx", "xy", "xz", "yy", "yz"];
 const PHASE_DESCRIPTION: &str = "instrument phase: precal | bench | survey | idle";
@@ -207,6 +215,35 @@ record! {
             "nT",
             format!("sensor{}", k + 1),
             format!("fluxgate {} axis {}, own axes, after the nominal (passport) conversion", k + 1, AXES[a]),
+        ),
+        scalar_nt: F64 => ("scalar_nt", "nT", "none", "scalar (quantum) magnetometer; NaN when absent"),
+        azimuth_deg: F64 => ("azimuth_deg", "deg", "bench", "bench encoder azimuth; NaN off the bench"),
+        moment_am2: F64 => (
+            "moment_am2",
+            "A·m²",
+            "source",
+            "signed instantaneous dipole moment from the measured coil current; 0 when off",
+        ),
+        phase: Phase => ("phase", "1", "none", PHASE_DESCRIPTION),
+        flags: U32 => ("flags", "1", "none", flags::DESCRIPTION),
+    }
+}
+
+record! {
+    PrecalibratedFrame = "precalibrated_frame", contiguous_seq = true {
+        seq: U64 => ("seq", "1", "none", "sequence number of the raw frame"),
+        t_s: F64 => ("t_s", "s", "none", "time since the start of the session"),
+        c_nt[k: N_SENSORS][a: 3]: F64 => (
+            format!("s{}_{}_nt", k + 1, AXES[a]),
+            "nT",
+            format!("sensor{}-calibrated", k + 1),
+            format!("sensor {} after its pre-calibration C = T Z - X_o (docs/method.md eq. 5), axis {} of its own calibrated axes; NaN when unusable", k + 1, AXES[a]),
+        ),
+        misfit_nt[k: N_SENSORS]: F64 => (
+            format!("s{}_misfit_nt", k + 1),
+            "nT",
+            "none",
+            format!("|C| - T of sensor {}: its pre-calibrated magnitude minus the reference magnitude; NaN without a reference", k + 1),
         ),
         scalar_nt: F64 => ("scalar_nt", "nT", "none", "scalar (quantum) magnetometer; NaN when absent"),
         azimuth_deg: F64 => ("azimuth_deg", "deg", "bench", "bench encoder azimuth; NaN off the bench"),
@@ -437,6 +474,7 @@ mod tests {
                 ColumnKind::U64 => Value::U64(i as u64 + 7),
                 ColumnKind::U32 => Value::U32(i as u32 + 3),
                 ColumnKind::Phase => Value::Phase(Phase::Bench as u8),
+                ColumnKind::Name => Value::Name(Name::new(&format!("n{i}")).unwrap()),
             };
             let mut r = R::default();
             for (i, c) in R::columns().iter().enumerate() {
@@ -452,10 +490,11 @@ mod tests {
                 ColumnKind::F64 | ColumnKind::U64 => 8,
                 ColumnKind::U32 => 4,
                 ColumnKind::Phase => 1,
+                ColumnKind::Name => 32,
             };
             let reserved = match R::SCHEMA_NAME {
                 "truth_frame" => 7,
-                "target_frame" => 0,
+                "target_frame" | "precal_solution" | "bench_stop" | "base_solution" | "pose_solution" => 0,
                 _ => 3,
             };
             let bytes: usize = R::columns().iter().map(|c| width(c.kind)).sum();
@@ -469,5 +508,12 @@ mod tests {
             check::<RawFrame>() + check::<TruthFrame>() + check::<CorrectedFrame>() + check::<TargetFrame>(),
             102
         );
+        use crate::solution::*;
+        // Counted by hand from the structs' fields.
+        assert_eq!(check::<PrecalibratedFrame>(), 23);
+        assert_eq!(check::<PrecalRow>(), 117);
+        assert_eq!(check::<StopRow>(), 26);
+        assert_eq!(check::<BaseRow>(), 31);
+        assert_eq!(check::<PoseRow>(), 71);
     }
 }

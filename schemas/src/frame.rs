@@ -12,6 +12,51 @@ use iceoryx2::prelude::ZeroCopySend;
 /// Number of vector sensors in a tensor magnetogradiometer frame.
 pub const N_SENSORS: usize = 4;
 
+/// A short text that fits in a fixed-size frame: at most 31 bytes of UTF-8,
+/// zero-padded.
+#[derive(Clone, Copy, PartialEq, Eq, Default, Hash)]
+#[cfg_attr(feature = "shm", derive(ZeroCopySend))]
+#[repr(C)]
+pub struct Name([u8; 32]);
+
+impl Name {
+    /// `text`, or `None` when it is longer than 31 bytes.
+    pub fn new(text: &str) -> Option<Self> {
+        let b = text.as_bytes();
+        (b.len() < 32).then(|| {
+            let mut n = [0u8; 32];
+            n[..b.len()].copy_from_slice(b);
+            Self(n)
+        })
+    }
+
+    /// `text`, cut at 31 bytes (on a character boundary).
+    pub fn truncated(text: &str) -> Self {
+        let mut end = text.len().min(31);
+        while !text.is_char_boundary(end) {
+            end -= 1;
+        }
+        Self::new(&text[..end]).unwrap_or_default()
+    }
+
+    pub fn as_str(&self) -> &str {
+        let len = self.0.iter().position(|&b| b == 0).unwrap_or(32);
+        std::str::from_utf8(&self.0[..len]).unwrap_or("")
+    }
+}
+
+impl std::fmt::Debug for Name {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "{:?}", self.as_str())
+    }
+}
+
+impl std::fmt::Display for Name {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.as_str())
+    }
+}
+
 /// What the instrument was doing when a frame was taken.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Default)]
 #[repr(u8)]
@@ -127,11 +172,10 @@ impl RawFrame {
         self.phase = phase as u8;
     }
 
-    /// Whether sensor `k` (0-based) is usable: not saturated, not dropped
-    /// out, all three axes finite.
+    /// Whether sensor `k` (0-based) is usable ([`SensorFrame::sensor_ok`]).
     #[inline(always)]
     pub fn sensor_ok(&self, k: usize) -> bool {
-        self.flags & (flags::saturated(k) | flags::dropout(k)) == 0 && self.b_nt[k].iter().all(|v| v.is_finite())
+        SensorFrame::sensor_ok(self, k)
     }
 }
 
@@ -263,6 +307,92 @@ impl Default for TruthFrame {
     }
 }
 
+/// One frame after each sensor's pre-calibration (docs/method.md §4, eq. 5):
+/// `C = T Z − X_o` per sensor, still in that sensor's own axes, and how far
+/// `|C|` is from the reference magnitude.
+#[derive(Debug, Clone, Copy, PartialEq)]
+#[cfg_attr(feature = "shm", derive(ZeroCopySend))]
+#[repr(C)]
+pub struct PrecalibratedFrame {
+    /// `seq` of the raw frame.
+    pub seq: u64,
+    pub t_s: f64,
+    /// `c_nt[k][axis]`: sensor `k+1` after its pre-calibration, its own
+    /// (calibrated) axes, nT; NaN when the sensor is unusable.
+    pub c_nt: [[f64; 3]; N_SENSORS],
+    /// `|C| − T` of sensor `k+1`, nT; NaN without a reference magnitude.
+    pub misfit_nt: [f64; N_SENSORS],
+    pub scalar_nt: f64,
+    pub azimuth_deg: f64,
+    pub moment_am2: f64,
+    /// The raw frame's [`flags`].
+    pub flags: u32,
+    pub phase: u8,
+    pub _reserved: [u8; 3],
+}
+
+impl Default for PrecalibratedFrame {
+    fn default() -> Self {
+        Self {
+            seq: 0,
+            t_s: 0.0,
+            c_nt: [[f64::NAN; 3]; N_SENSORS],
+            misfit_nt: [f64::NAN; N_SENSORS],
+            scalar_nt: f64::NAN,
+            azimuth_deg: f64::NAN,
+            moment_am2: 0.0,
+            flags: 0,
+            phase: Phase::Idle as u8,
+            _reserved: [0; 3],
+        }
+    }
+}
+
+/// What the calibration's reductions read of a frame: one vector per
+/// sensor and the bench channels. Raw and pre-calibrated frames both have
+/// them, so a reduction is written once.
+pub trait SensorFrame {
+    fn phase(&self) -> Option<Phase>;
+    fn t_s(&self) -> f64;
+    fn azimuth_deg(&self) -> f64;
+    fn moment_am2(&self) -> f64;
+    /// Sensor `k`'s vector, nT.
+    fn vector_nt(&self, k: usize) -> [f64; 3];
+    /// Whether sensor `k` (0-based) is usable: not saturated, not dropped
+    /// out, all three axes finite.
+    fn sensor_ok(&self, k: usize) -> bool;
+}
+
+macro_rules! sensor_frame {
+    ($ty:ident, $field:ident) => {
+        impl SensorFrame for $ty {
+            fn phase(&self) -> Option<Phase> {
+                Phase::from_code(self.phase)
+            }
+            fn t_s(&self) -> f64 {
+                self.t_s
+            }
+            fn azimuth_deg(&self) -> f64 {
+                self.azimuth_deg
+            }
+            fn moment_am2(&self) -> f64 {
+                self.moment_am2
+            }
+            fn vector_nt(&self, k: usize) -> [f64; 3] {
+                self.$field[k]
+            }
+            #[inline(always)]
+            fn sensor_ok(&self, k: usize) -> bool {
+                self.flags & (flags::saturated(k) | flags::dropout(k)) == 0
+                    && self.$field[k].iter().all(|v| v.is_finite())
+            }
+        }
+    };
+}
+
+sensor_frame!(RawFrame, b_nt);
+sensor_frame!(PrecalibratedFrame, c_nt);
+
 /// The frame types a stream can carry, keyed by their schema name
 /// (`raw_frame`, …): what `pipeline.toml` and file metadata call them.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
@@ -271,18 +401,39 @@ pub enum FrameType {
     Corrected,
     Target,
     Truth,
+    Precalibrated,
+    PrecalSolution,
+    BenchStop,
+    BaseSolution,
+    PoseSolution,
 }
 
 impl FrameType {
-    pub const ALL: [FrameType; 4] = [FrameType::Raw, FrameType::Corrected, FrameType::Target, FrameType::Truth];
+    pub const ALL: [FrameType; 9] = [
+        FrameType::Raw,
+        FrameType::Corrected,
+        FrameType::Target,
+        FrameType::Truth,
+        FrameType::Precalibrated,
+        FrameType::PrecalSolution,
+        FrameType::BenchStop,
+        FrameType::BaseSolution,
+        FrameType::PoseSolution,
+    ];
 
     pub fn schema_name(self) -> &'static str {
         use crate::columns::Record;
+        use crate::solution::*;
         match self {
             FrameType::Raw => RawFrame::SCHEMA_NAME,
             FrameType::Corrected => CorrectedFrame::SCHEMA_NAME,
             FrameType::Target => TargetFrame::SCHEMA_NAME,
             FrameType::Truth => TruthFrame::SCHEMA_NAME,
+            FrameType::Precalibrated => PrecalibratedFrame::SCHEMA_NAME,
+            FrameType::PrecalSolution => PrecalRow::SCHEMA_NAME,
+            FrameType::BenchStop => StopRow::SCHEMA_NAME,
+            FrameType::BaseSolution => BaseRow::SCHEMA_NAME,
+            FrameType::PoseSolution => PoseRow::SCHEMA_NAME,
         }
     }
 
@@ -326,6 +477,8 @@ mod tests {
         assert_eq!(std::mem::size_of::<CorrectedFrame>(), 208);
         // 8 + 8 + 4·24 + 8 + 4 + 4 bytes.
         assert_eq!(std::mem::size_of::<TargetFrame>(), 128);
+        // 8 + 8 + 96 + 32 + 3·8 + 4 + 1 + 3 bytes.
+        assert_eq!(std::mem::size_of::<PrecalibratedFrame>(), 176);
     }
 
     #[test]

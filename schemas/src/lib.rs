@@ -18,7 +18,12 @@ pub mod instrument;
 #[cfg(feature = "io")]
 pub mod io;
 pub mod provenance;
+pub mod solution;
 
 pub use columns::{FileMeta, Record};
 pub use error::SchemaError;
-pub use frame::{CorrectedFrame, FrameType, N_SENSORS, Phase, RawFrame, TargetFrame, TruthFrame};
+pub use frame::{
+    CorrectedFrame, FrameType, N_SENSORS, Name, Phase, PrecalibratedFrame, RawFrame, SensorFrame, TargetFrame,
+    TruthFrame,
+};
+pub use solution::{BaseRow, PoseRow, PrecalRow, StopRow};

@@ -9,7 +9,7 @@ use crate::transport::shm::Resume;
 pub static KIND: Kind<NoParams> = Kind::new(
     "passthrough",
     "copies every frame from its input to its output",
-    Ports::filter(FrameType::Raw, &[FrameType::Raw]),
+    Ports::filter(&[FrameType::Raw], &[FrameType::Raw]),
     run,
 );
 

@@ -35,6 +35,13 @@ pub trait FrameSender<T> {
     fn send(&mut self, frames: &[T]) -> Result<(), TransportError>;
     /// Ends the stream.
     fn end(&mut self) -> Result<(), TransportError>;
+    /// After [`FrameSender::end`]: waits until every consumer is done with
+    /// the stream, serving the restart of one that dies first. A stage ends
+    /// all its outputs before it waits on any: a consumer of two of them
+    /// finishes only when both have ended.
+    fn await_consumers(&mut self) -> Result<(), TransportError> {
+        Ok(())
+    }
     /// How many sends so far found the consumer's buffer full and waited.
     fn backpressure_waits(&self) -> u64 {
         0

@@ -695,8 +695,12 @@ impl<T: Debug + ZeroCopySend + Copy + HasSeq + 'static> FrameSender<T> for ShmSe
             }
             self.publish_or_recover(i, &[], BatchHeader::END)?;
         }
-        // Stay until every consumer has read the end: if one dies first, its
-        // restart asks for a replay, and only a live producer can answer.
+        Ok(())
+    }
+
+    /// Stays until every consumer has read the end: if one dies first, its
+    /// restart asks for a replay, and only a live producer can answer.
+    fn await_consumers(&mut self) -> Result<(), TransportError> {
         let start = Instant::now();
         let mut pending: Vec<usize> = (0..self.links.len()).filter(|&i| !self.links[i].lossy).collect();
         while !pending.is_empty() {

@@ -71,6 +71,7 @@ fn parse_cell(kind: ColumnKind, cell: &str) -> Option<Value> {
         ColumnKind::U64 => cell.parse().ok().map(Value::U64),
         ColumnKind::U32 => cell.parse().ok().map(Value::U32),
         ColumnKind::Phase => Phase::from_name(cell).map(|p| Value::Phase(p as u8)),
+        ColumnKind::Name => crate::columns::Name::new(cell).map(Value::Name),
     }
 }
 
@@ -81,6 +82,7 @@ pub fn format_cell(v: Value) -> String {
         Value::U64(x) => x.to_string(),
         Value::U32(x) => x.to_string(),
         Value::Phase(p) => phase_name(p).to_string(),
+        Value::Name(n) => n.to_string(),
     }
 }
 

@@ -23,7 +23,7 @@ pub fn arrow_type(kind: ColumnKind) -> DataType {
         ColumnKind::F64 => DataType::Float64,
         ColumnKind::U64 => DataType::UInt64,
         ColumnKind::U32 => DataType::UInt32,
-        ColumnKind::Phase => DataType::Utf8,
+        ColumnKind::Phase | ColumnKind::Name => DataType::Utf8,
     }
 }
 

@@ -22,7 +22,7 @@ use parquet::file::properties::WriterProperties;
 use parquet::schema::types::ColumnPath;
 
 use super::arrow_schema;
-use crate::columns::{ColumnKind, FileMeta, Record, Value, phase_name};
+use crate::columns::{ColumnKind, FileMeta, Name, Record, Value, phase_name};
 use crate::error::SchemaError;
 use crate::frame::Phase;
 
@@ -70,6 +70,10 @@ pub fn to_record_batch<R: Record>(frames: &[R], schema: &SchemaRef) -> Result<Re
                 ColumnKind::Phase => Arc::new(StringArray::from_iter_values(frames.iter().map(|f| match f.get(c) {
                     Value::Phase(p) => phase_name(p),
                     _ => "unknown",
+                }))),
+                ColumnKind::Name => Arc::new(StringArray::from_iter_values(frames.iter().map(|f| match f.get(c) {
+                    Value::Name(n) => n.to_string(),
+                    _ => String::new(),
                 }))),
             }
         })
@@ -314,6 +318,13 @@ fn fill_column<R: Record>(
                 let name = if a.is_null(k) { "" } else { a.value(k) };
                 let p = Phase::from_name(name).ok_or_else(|| bad(k, name.to_string()))?;
                 r.set(c, Value::Phase(p as u8));
+            }
+        }
+        ColumnKind::Name => {
+            let a = array.as_any().downcast_ref::<StringArray>().ok_or_else(wrong_type)?;
+            for (k, r) in rows.iter_mut().enumerate() {
+                let text = if a.is_null(k) { "" } else { a.value(k) };
+                r.set(c, Value::Name(Name::new(text).ok_or_else(|| bad(k, text.to_string()))?));
             }
         }
     }

@@ -119,8 +119,8 @@ pub struct JointFit {
     pub azimuths_deg: Vec<f64>,
     /// Reference time of the Earth drift (the first stop's mean time), s.
     pub t_ref_s: f64,
-    stops: Vec<StopInput>,
-    cfg: JointConfig,
+    pub(crate) stops: Vec<StopInput>,
+    pub(crate) cfg: JointConfig,
 }
 
 fn specs(nominal: &Nominal, stops: &[StopInput], priors: &Priors) -> (Vec<ParamSpec>, LeverBasis) {

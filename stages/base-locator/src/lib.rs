@@ -13,6 +13,9 @@ pub mod geometry;
 pub mod joint;
 pub mod per_azimuth;
 pub mod reduction;
+pub mod rows;
+#[cfg(feature = "stage")]
+pub mod stage;
 
 use magpipe_physics::least_squares::LsqError;
 use magpipe_physics::sensor_model::TriangularCorrection;
@@ -40,6 +43,18 @@ pub enum LocatorError {
 pub struct LocatorConfig {
     pub per_azimuth: PerAzimuthConfig,
     pub joint: JointConfig,
+}
+
+impl LocatorConfig {
+    /// The priors and Earth-model σ of `inst`'s bench, the latter overridden
+    /// by `field_model_sigma_nt`.
+    pub fn for_instrument(inst: &magpipe_schemas::instrument::Instrument, field_model_sigma_nt: Option<f64>) -> Self {
+        let mut joint = JointConfig::from_instrument(inst);
+        if let Some(s) = field_model_sigma_nt {
+            joint.earth_model_sigma_nt = s;
+        }
+        Self { joint, ..Default::default() }
+    }
 }
 
 /// The stage-2 result.

@@ -6,14 +6,18 @@
 //! `s` is the source field per unit measured moment; the intercept `a` is
 //! what does not follow the source — the Earth field — so DC on/off and AC
 //! sources are treated alike, and the residual scatter gives each stop its
-//! own noise estimate. The sums are taken on the raw readings; since the
-//! pre-calibration `C = T Z − X_o` is affine, the calibrated slope is `T s`
-//! and the calibrated intercept `T a − X_o`, so the reduction does not wait
-//! for the pre-calibration.
+//! own noise estimate. The reduction takes raw or pre-calibrated frames
+//! ([`SensorFrame`]); since the pre-calibration `C = T Z − X_o` is affine,
+//! the calibrated slope of raw sums is `T s` and the calibrated intercept
+//! `T a − X_o` ([`SensorStop::calibrated`]); the calibration chain reduces
+//! pre-calibrated frames, whose stops are already calibrated
+//! ([`TriangularCorrection::identity`]).
 
 use magpipe_physics::sensor_model::TriangularCorrection;
 use magpipe_physics::spike_gate::{GateConfig, HampelGate};
-use magpipe_schemas::frame::{N_SENSORS, Phase, RawFrame};
+use magpipe_schemas::frame::{N_SENSORS, Phase, SensorFrame};
+#[cfg(test)]
+use magpipe_schemas::frame::RawFrame;
 use nalgebra::{Matrix3, Vector3};
 
 /// Running regression sums of one sensor in one stop, about a reference
@@ -107,6 +111,22 @@ pub struct ReductionConfig {
     pub gate: Option<GateConfig>,
 }
 
+impl ReductionConfig {
+    /// For the bench of `inst`: a stop ends when the encoder moves by more
+    /// than 0.05°, at least 20 frames, a moment that varies by 0.1 % of the
+    /// nominal, and a spike gate at 8× the fluxgate noise (1 % of the
+    /// nominal moment on the moment channel).
+    pub fn for_instrument(inst: &magpipe_schemas::instrument::Instrument) -> Self {
+        let floor = 8.0 * inst.noise.fluxgate_nt.max(1e-3);
+        Self {
+            stop_tolerance_deg: 0.05,
+            min_stop_frames: 20,
+            min_moment_rms_am2: 1e-3 * inst.bench.moment_am2,
+            gate: Some(GateConfig { half_window: 5, k: 6.0, floor: [floor, floor, floor, 0.01 * inst.bench.moment_am2] }),
+        }
+    }
+}
+
 /// Counts over the bench phase.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
 pub struct ReductionCounts {
@@ -158,24 +178,25 @@ impl BenchReducer {
     }
 
     /// Takes a frame; frames of other phases are ignored.
-    pub fn push(&mut self, f: &RawFrame) {
+    pub fn push<F: SensorFrame>(&mut self, f: &F) {
         if f.phase() != Some(Phase::Bench) {
             return;
         }
         self.counts.frames += 1;
-        if !(f.azimuth_deg.is_finite() && f.moment_am2.is_finite()) {
+        let (azimuth_deg, moment_am2) = (f.azimuth_deg(), f.moment_am2());
+        if !(azimuth_deg.is_finite() && moment_am2.is_finite()) {
             self.counts.no_moment += 1;
             return;
         }
         let moved = self.current.as_ref().is_none_or(|c| {
-            let d = (f.azimuth_deg - c.azimuth_deg + 180.0).rem_euclid(360.0) - 180.0;
+            let d = (azimuth_deg - c.azimuth_deg + 180.0).rem_euclid(360.0) - 180.0;
             d.abs() > self.cfg.stop_tolerance_deg
         });
         if moved {
             self.close_stop();
             self.current = Some(Current {
-                azimuth_deg: f.azimuth_deg,
-                t_start_s: f.t_s,
+                azimuth_deg,
+                t_start_s: f.t_s(),
                 t_sum_s: 0.0,
                 frames: 0,
                 sums: vec![Sums::default(); N_SENSORS],
@@ -184,14 +205,14 @@ impl BenchReducer {
         }
         let Some(c) = self.current.as_mut() else { return };
         c.frames += 1;
-        c.t_sum_s += f.t_s;
+        c.t_sum_s += f.t_s();
         for k in 0..N_SENSORS {
             if !f.sensor_ok(k) {
                 self.counts.flagged += 1;
                 continue;
             }
-            let z = f.b_nt[k];
-            let sample = [z[0], z[1], z[2], f.moment_am2];
+            let z = f.vector_nt(k);
+            let sample = [z[0], z[1], z[2], moment_am2];
             let decided = match c.gates[k].as_mut() {
                 Some(g) => g.push(sample),
                 None => Some((sample, true)),

@@ -1,23 +1,24 @@
 //! The three calibration stages of docs/method.md run in order on a stream of
-//! raw frames: pre-calibration (§4) and the bench reduction accumulate as
-//! frames arrive (constant memory), then the base locator (§5), the relative
-//! pose (§6) and the closing check run at the end of the stream.
+//! raw frames in one process: pre-calibration (§4), then the bench reduction
+//! and the sweep's sums on the pre-calibrated frames, then the base locator
+//! (§5), the relative pose (§6) and the closing check at the end of the
+//! stream. The same code as the stage kinds `precal`, `base-locator` and
+//! `relative-pose`, so `magpipe calibrate` and the chain agree.
 
 use magpipe_base_locator::geometry::Nominal;
-use magpipe_base_locator::reduction::{BenchReducer, ReductionConfig, ReductionCounts, ReductionError};
+use magpipe_base_locator::reduction::{BenchReducer, ReductionConfig, ReductionCounts, ReductionError, StopData};
 use magpipe_base_locator::{BaseLocation, LocatorConfig, LocatorError};
 use magpipe_physics::geomagnetic::Site;
-use magpipe_physics::pose::RelativePose;
-use magpipe_physics::spike_gate::GateConfig;
-use magpipe_precal::{PrecalConfig, PrecalError, Precalibrator, Reference, SensorPrecal};
+use magpipe_physics::sensor_model::TriangularCorrection;
+use magpipe_precal::stream::PrecalStream;
+use magpipe_precal::{PrecalConfig, PrecalError, Reference, SensorPrecal};
 use magpipe_relative_pose::bench_fit::{PoseConfig, Variant};
-use magpipe_relative_pose::closing::{CalibratedSensor, Closing, closing_check};
+use magpipe_relative_pose::closing::Closing;
 use magpipe_relative_pose::sweep::SweepAccumulator;
-use magpipe_relative_pose::{PoseError, SensorPoses, sweep_pose_result, to_pose_result};
-use magpipe_schemas::RawFrame;
-use magpipe_schemas::calibration::{Calibration, CalibrationKind, Provenance, SensorCalibration};
+use magpipe_relative_pose::{PoseError, SensorPoses};
+use magpipe_schemas::calibration::{Calibration, Provenance};
 use magpipe_schemas::instrument::Instrument;
-use nalgebra::Vector3;
+use magpipe_schemas::{PrecalibratedFrame, RawFrame};
 
 pub mod compare;
 #[cfg(feature = "stage")]
@@ -81,15 +82,22 @@ pub struct Report {
     pub stops: Vec<magpipe_base_locator::reduction::StopData>,
 }
 
-/// The streaming front of the three stages.
+/// The three stages in one process, as the calibration chain runs them
+/// (`examples/pipelines/bench.toml`): the pre-calibration holds frames until
+/// the sweep's solution exists and passes pre-calibrated frames on; the bench
+/// reduction and the sweep's sums accumulate on those; the base locator, the
+/// relative pose and the closing check run at the end.
 pub struct Calibrator {
     instrument: Instrument,
     opts: CalibrateOptions,
-    precal: Precalibrator,
+    precal: PrecalStream,
     bench: BenchReducer,
     sweep: SweepAccumulator,
     frames: u64,
     precal_frames: u64,
+    out: Vec<PrecalibratedFrame>,
+    /// The pre-calibration failed when the sweep ended: reported by `finish`.
+    failed: Option<PrecalError>,
 }
 
 /// The running pre-calibration is solved and logged every this many sweep
@@ -99,44 +107,37 @@ pub const LIVE_EVERY: u64 = 6000;
 impl Calibrator {
     pub fn new(instrument: Instrument, opts: CalibrateOptions) -> Result<Self, CalibrateError> {
         let ids: Vec<String> = instrument.sensors.iter().map(|s| s.id.clone()).collect();
-        let noise = instrument.noise.fluxgate_nt;
         let reference = match &opts.reference {
             ReferenceChoice::Scalar => Reference::Scalar,
             ReferenceChoice::Fixed(m) => Reference::Fixed { magnitude_nt: *m },
             ReferenceChoice::Wmm(site) => Reference::from_site(site)?,
         };
-        let precal_noise = match reference {
-            Reference::Scalar => noise.hypot(instrument.noise.scalar_nt),
-            Reference::Fixed { .. } => noise,
-        };
-        let floor = 8.0 * noise.max(1e-3);
-        let bench = BenchReducer::new(ReductionConfig {
-            stop_tolerance_deg: 0.05,
-            min_stop_frames: 20,
-            min_moment_rms_am2: 1e-3 * instrument.bench.moment_am2,
-            // The moment channel's floor: 1 % of the nominal moment.
-            gate: Some(GateConfig {
-                half_window: 5,
-                k: 6.0,
-                floor: [floor, floor, floor, 0.01 * instrument.bench.moment_am2],
-            }),
-        });
         Ok(Self {
-            precal: Precalibrator::new(PrecalConfig::new(reference, precal_noise), &ids),
+            precal: PrecalStream::new(PrecalConfig::for_instrument(&instrument, reference), &ids),
+            bench: BenchReducer::new(ReductionConfig::for_instrument(&instrument)),
             sweep: SweepAccumulator::new(instrument.base_index()),
             instrument,
             opts,
-            bench,
             frames: 0,
             precal_frames: 0,
+            out: Vec::new(),
+            failed: None,
         })
     }
 
+    /// Takes a frame; a pre-calibration that fails when the sweep ends is
+    /// reported by [`Calibrator::finish`].
     pub fn push(&mut self, f: &RawFrame) {
         self.frames += 1;
-        self.precal.push(f);
-        self.bench.push(f);
-        self.sweep.push(f);
+        if self.failed.is_some() {
+            return;
+        }
+        self.out.clear();
+        if let Err(e) = self.precal.push(f, &mut self.out) {
+            self.failed = Some(e);
+            return;
+        }
+        self.take_out();
         if f.phase() == Some(magpipe_schemas::Phase::Precal) {
             self.precal_frames += 1;
             if self.precal_frames.is_multiple_of(LIVE_EVERY) {
@@ -152,98 +153,65 @@ impl Calibrator {
         }
     }
 
+    fn take_out(&mut self) {
+        for p in &self.out {
+            self.bench.push(p);
+            self.sweep.push(p);
+        }
+    }
+
     /// Runs stages 2 and 3 and writes nothing: the caller saves
     /// `report.calibration`.
-    pub fn finish(self, provenance: Provenance) -> Result<Report, CalibrateError> {
+    pub fn finish(mut self, provenance: Provenance) -> Result<Report, CalibrateError> {
+        if let Some(e) = self.failed.take() {
+            return Err(e.into());
+        }
+        self.out.clear();
+        self.precal.finish(&mut self.out)?;
+        self.take_out();
         let inst = &self.instrument;
-        let precal = self.precal.finish()?;
-        for p in &precal {
-            tracing::info!(
-                sensor = %p.id,
-                residual_rms_nt = p.residual_rms_nt,
-                linearised_residual_rms_nt = p.linearised_residual_rms_nt,
-                frames = p.counts.used,
-                flagged = p.counts.flagged,
-                gated = p.counts.gated,
-                "pre-calibration"
-            );
-        }
-        let corrections: Vec<_> = precal.iter().map(|p| p.correction).collect();
-        let with_cov: Vec<_> = precal.iter().map(|p| (p.correction, p.covariance)).collect();
+        let precal = self.precal.solution().map(<[_]>::to_vec).unwrap_or_default();
+        log_precal(&precal);
         let (stops, bench_counts) = self.bench.finish()?;
-        let base = inst.base_index();
-        let nominal = Nominal::from_instrument(inst);
-        let mut joint_cfg = magpipe_base_locator::joint::JointConfig::from_instrument(inst);
-        if let Some(s) = self.opts.field_model_sigma_nt {
-            joint_cfg.earth_model_sigma_nt = s;
-        }
-        let loc_cfg = LocatorConfig { joint: joint_cfg, ..Default::default() };
-        let location =
-            magpipe_base_locator::locate(&stops, base, &inst.base_sensor, &corrections[base], &nominal, &loc_cfg)?;
+        let loc_cfg = LocatorConfig::for_instrument(inst, self.opts.field_model_sigma_nt);
+        let location = locate_base(inst, &stops, &loc_cfg)?;
         let pose_cfg = PoseConfig { estimability_threshold: self.opts.estimability_threshold, ..Default::default() };
-        let sweep = Some(&self.sweep);
-        let poses = magpipe_relative_pose::estimate(
+        let poses = magpipe_relative_pose::estimate_precalibrated(
             inst,
+            &precal,
             &stops,
             &location,
-            &with_cov,
-            sweep,
+            &self.sweep,
             &pose_cfg,
             self.opts.pose_variant,
         )?;
-        // Closing check with the poses applied.
-        let cal_stops: Vec<_> =
-            (0..inst.sensors.len()).map(|k| location.sensor_stops(&stops, k, &corrections[k])).collect();
-        let sensors: Vec<CalibratedSensor> = (0..inst.sensors.len())
-            .map(|k| {
-                let (pose, position_m) = match poses.iter().find(|p| p.index == k) {
-                    Some(p) => (p.selected().pose(), p.selected().position_m()),
-                    None => (RelativePose::default(), Vector3::from(inst.sensors[k].position_m)),
-                };
-                CalibratedSensor { pose, position_m, stops: cal_stops[k].iter().map(|(j, s)| (*j, s)).collect() }
-            })
-            .collect();
-        let closing = closing_check(&location.joint, &sensors, inst.bench.moment_sigma_rel);
-        if let Some(c) = &closing {
-            let level = if c.check.passed { "passed" } else { "FAILED" };
-            tracing::info!(
-                position_error_m = c.check.position_error_m,
-                position_tolerance_m = c.check.position_tolerance_m,
-                moment_error_am2 = c.check.moment_error_am2,
-                moment_tolerance_am2 = c.check.moment_tolerance_am2,
-                "closing check {level}"
-            );
-        }
-        let mut calibration = Calibration::new(CalibrationKind::Estimate, &inst.id, &inst.base_sensor, provenance);
-        for (k, spec) in inst.sensors.iter().enumerate() {
-            let p = poses.iter().find(|p| p.index == k);
-            let (pose, pose_variants) = match p {
-                Some(p) => {
-                    let mut others: Vec<_> = p
-                        .fits
-                        .iter()
-                        .enumerate()
-                        .filter(|(i, _)| *i != p.selected)
-                        .map(|(_, f)| to_pose_result(f))
-                        .collect();
-                    if let Some(s) = &p.sweep {
-                        others.push(sweep_pose_result(s, spec.position_m, pose_cfg.angle_sigma_rad));
-                    }
-                    (Some(to_pose_result(p.selected())), others)
-                }
-                None => (None, Vec::new()),
-            };
-            calibration.sensors.push(SensorCalibration {
-                id: spec.id.clone(),
-                precal: Some(precal[k].to_result()),
-                pose,
-                pose_variants,
-            });
-        }
-        calibration.bench = Some(location.to_calibration());
-        calibration.closing_check = closing.as_ref().map(|c| c.check.clone());
+        let (calibration, closing) = magpipe_relative_pose::calibration::assemble(
+            inst, &precal, &location, &stops, &poses, &pose_cfg, provenance,
+        );
         Ok(Report { calibration, precal, location, poses, closing, bench_counts, frames: self.frames, stops })
     }
+}
+
+/// Logs each sensor's pre-calibration.
+pub fn log_precal(precal: &[SensorPrecal]) {
+    for p in precal {
+        tracing::info!(
+            sensor = %p.id,
+            residual_rms_nt = p.residual_rms_nt,
+            linearised_residual_rms_nt = p.linearised_residual_rms_nt,
+            frames = p.counts.used,
+            flagged = p.counts.flagged,
+            gated = p.counts.gated,
+            "pre-calibration"
+        );
+    }
+}
+
+/// Stage 2 on stops reduced from pre-calibrated frames.
+pub fn locate_base(inst: &Instrument, stops: &[StopData], cfg: &LocatorConfig) -> Result<BaseLocation, CalibrateError> {
+    let nominal = Nominal::from_instrument(inst);
+    let identity = TriangularCorrection::identity();
+    Ok(magpipe_base_locator::locate(stops, inst.base_index(), &inst.base_sensor, &identity, &nominal, cfg)?)
 }
 
 /// A human-readable summary of a calibration run.

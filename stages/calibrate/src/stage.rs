@@ -18,7 +18,7 @@ use crate::{CalibrateOptions, Calibrator, ReferenceChoice};
 pub static KIND: Kind<CalibrateParams> = Kind::new(
     "calibrate",
     "runs the three calibration stages on the stream (pre-calibration, base locator, relative pose) and writes the calibration file at its end; params: instrument = \"FILE.toml\", out = \"calibration.toml\" (in the run directory), optional reference = \"scalar\" (default) or a magnitude in nT, variant = \"6+sweep\" | \"12\" | \"9\" | \"6\" | \"3\"",
-    Ports::sink(FrameType::Raw),
+    Ports::sink(&[FrameType::Raw]),
     run,
 );
 

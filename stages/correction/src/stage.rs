@@ -18,7 +18,7 @@ use crate::{Correction, Level};
 pub static KIND: Kind<CorrectParams> = Kind::new(
     "correct",
     "applies a calibration file to every raw frame: calibrated vectors in the platform frame, field at the array centre, gradient tensor and its invariants, quality flags; params: instrument = \"FILE.toml\", calibration = \"calibration.toml\" (not for level passport), optional level = \"full\" (default) | \"precal\" | \"passport\"",
-    Ports::filter(FrameType::Raw, &[FrameType::Corrected]),
+    Ports::filter(&[FrameType::Raw], &[FrameType::Corrected]),
     run,
 );
 

@@ -11,7 +11,7 @@ use crate::{LocateConfig, Locator};
 pub static KIND: Kind<LocateParams> = Kind::new(
     "locate",
     "locates dipole targets as the platform passes them (Euler deconvolution of each pass, from the tensor and the centre field); params: optional threshold_nt_per_m (normalised source strength that starts a pass, default 5)",
-    Ports::filter(FrameType::Corrected, &[FrameType::Target]),
+    Ports::filter(&[FrameType::Corrected], &[FrameType::Target]),
     run,
 );
 

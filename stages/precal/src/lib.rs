@@ -17,6 +17,9 @@
 //! date: [`Reference::from_site`]).
 
 pub mod moments;
+#[cfg(feature = "stage")]
+pub mod stage;
+pub mod stream;
 
 use magpipe_physics::geomagnetic::{Site, wmm_ned_nt};
 use magpipe_physics::sensor_model::TriangularCorrection;
@@ -63,6 +66,18 @@ pub struct PrecalConfig {
 }
 
 impl PrecalConfig {
+    /// For the sensors of `inst` against `reference`: the noise of `|C| − T`
+    /// is the fluxgate's, with the scalar magnetometer's added when it is the
+    /// reference.
+    pub fn for_instrument(inst: &magpipe_schemas::instrument::Instrument, reference: Reference) -> Self {
+        let noise = inst.noise.fluxgate_nt;
+        let noise = match reference {
+            Reference::Scalar => noise.hypot(inst.noise.scalar_nt),
+            Reference::Fixed { .. } => noise,
+        };
+        Self::new(reference, noise)
+    }
+
     pub fn new(reference: Reference, noise_nt: f64) -> Self {
         let floor = 8.0 * noise_nt.max(1e-3);
         Self {

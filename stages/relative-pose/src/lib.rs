@@ -9,7 +9,10 @@
 //! index order.
 
 pub mod bench_fit;
+pub mod calibration;
 pub mod closing;
+#[cfg(feature = "stage")]
+pub mod stage;
 pub mod sweep;
 
 use magpipe_base_locator::BaseLocation;
@@ -52,8 +55,11 @@ impl SensorPoses {
 }
 
 /// Fits every variant (each with the decomposition) for every non-base
-/// sensor, given each sensor's pre-calibration and its covariance; `selected` picks the one to apply, by default `6+sweep` when the
-/// session has a sweep of the whole array and `12` otherwise.
+/// sensor. `stops` are reduced from pre-calibrated frames (each sensor's
+/// calibrated axes); `precal` is each sensor's pre-calibration and its
+/// covariance, which the sweep (sums of raw readings) needs; `selected`
+/// picks the variant to apply, by default `6+sweep` when the session has a
+/// sweep of the whole array and `12` otherwise.
 pub fn estimate(
     instrument: &Instrument,
     stops: &[StopData],
@@ -69,7 +75,7 @@ pub fn estimate(
         if k == base {
             continue;
         }
-        let cal = loc.sensor_stops(stops, k, &precal[k].0);
+        let cal = loc.sensor_stops(stops, k, &TriangularCorrection::identity());
         if cal.len() < 3 {
             return Err(PoseError::TooFewStops { sensor: spec.id.clone(), found: cal.len() });
         }
@@ -102,6 +108,23 @@ pub fn estimate(
         out.push(SensorPoses { id: spec.id.clone(), index: k, fits, sweep: sw, selected });
     }
     Ok(out)
+}
+
+/// [`estimate`] from each sensor's pre-calibration and the sweep's sums of
+/// pre-calibrated frames (the calibration chain's inputs).
+pub fn estimate_precalibrated(
+    instrument: &Instrument,
+    precal: &[magpipe_precal::SensorPrecal],
+    stops: &[StopData],
+    loc: &BaseLocation,
+    sweep: &SweepAccumulator,
+    cfg: &PoseConfig,
+    selected: Option<Variant>,
+) -> Result<Vec<SensorPoses>, PoseError> {
+    let corrections: Vec<_> = precal.iter().map(|p| p.correction).collect();
+    let with_cov: Vec<_> = precal.iter().map(|p| (p.correction, p.covariance)).collect();
+    let raw_sweep = sweep.uncalibrated(&corrections);
+    estimate(instrument, stops, loc, &with_cov, raw_sweep.as_ref(), cfg, selected)
 }
 
 /// What the dropped parameters restrict, in words.

@@ -3,12 +3,14 @@
 //! field, all sensors see the same field vector at every attitude, so after
 //! each sensor's scalar calibration `C_i = R_relᵀ C_base` sample by sample.
 //! `R_rel` is the orthogonal Procrustes solution of `Σ |C_i − Q C_b|² → min`,
-//! `Q = R_relᵀ`, from sums that accumulate in constant memory (on raw
-//! readings; the affine pre-calibration is applied to the sums).
+//! `Q = R_relᵀ`, from sums that accumulate in constant memory (of raw
+//! readings, or of pre-calibrated ones turned back into raw sums by
+//! [`SweepAccumulator::uncalibrated`]; the affine pre-calibration is
+//! applied to the sums).
 
 use magpipe_physics::rotation;
 use magpipe_physics::sensor_model::TriangularCorrection;
-use magpipe_schemas::frame::{N_SENSORS, Phase, RawFrame};
+use magpipe_schemas::frame::{N_SENSORS, Phase, SensorFrame};
 use nalgebra::{Matrix3, Rotation3, Vector3};
 
 #[derive(Debug, Clone, Default)]
@@ -49,16 +51,16 @@ impl SweepAccumulator {
     }
 
     /// Takes a frame; only pre-calibration frames with both sensors usable count.
-    pub fn push(&mut self, f: &RawFrame) {
+    pub fn push<F: SensorFrame>(&mut self, f: &F) {
         if f.phase() != Some(Phase::Precal) || !f.sensor_ok(self.base) {
             return;
         }
-        let zb = Vector3::from(f.b_nt[self.base]);
+        let zb = Vector3::from(f.vector_nt(self.base));
         for (k, p) in self.pairs.iter_mut().enumerate() {
             if k == self.base || !f.sensor_ok(k) {
                 continue;
             }
-            let zi = Vector3::from(f.b_nt[k]);
+            let zi = Vector3::from(f.vector_nt(k));
             let yi = zi - *p.ref_i.get_or_insert(zi);
             let yb = zb - *p.ref_b.get_or_insert(zb);
             p.n += 1.0;
@@ -68,6 +70,33 @@ impl SweepAccumulator {
             p.yb_yb += yb * yb.transpose();
             p.yi_yi += yi * yi.transpose();
         }
+    }
+
+    /// Sums taken on pre-calibrated readings (`C = T Z − X_o`), turned into
+    /// the sums of the raw readings they came from (`Z = T⁻¹ (C + X_o)`,
+    /// affine, so exactly), for [`SweepAccumulator::solve`], which applies
+    /// the corrections itself to carry their uncertainty into the
+    /// rotation's covariance. `None` when a correction is singular.
+    pub fn uncalibrated(&self, corrections: &[TriangularCorrection]) -> Option<Self> {
+        let inverse = |k: usize| corrections.get(k).and_then(|c| c.matrix().try_inverse());
+        let ab = inverse(self.base)?;
+        let ob = corrections[self.base].offset_nt();
+        let mut out = self.clone();
+        for (k, p) in out.pairs.iter_mut().enumerate() {
+            if k == self.base || p.n == 0.0 {
+                continue;
+            }
+            let ai = inverse(k)?;
+            let oi = corrections[k].offset_nt();
+            p.ref_i = p.ref_i.map(|r| ai * (r + oi));
+            p.ref_b = p.ref_b.map(|r| ab * (r + ob));
+            p.yi = ai * p.yi;
+            p.yb = ab * p.yb;
+            p.yi_yb = ai * p.yi_yb * ab.transpose();
+            p.yb_yb = ab * p.yb_yb * ab.transpose();
+            p.yi_yi = ai * p.yi_yi * ai.transpose();
+        }
+        Some(out)
     }
 
     /// Solves sensor `k` given both pre-calibrations and their covariances

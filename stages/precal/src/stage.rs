@@ -1,0 +1,148 @@
+//! The `precal` kind: raw frames in; out, every frame with each sensor's
+//! pre-calibrated vector (`precalibrated`, from the end of the sweep on) and
+//! the sweep's solution (`precal`, one row per sensor, sent once it exists).
+//! Its state depends on the whole sweep: a restart reads its input back from
+//! the recording ([`Resume::FromStreamStart`]).
+
+use std::path::PathBuf;
+
+use magpipe_pipeline::kind::{Kind, ParamContext, ParamProblem, Params, Ports, StageContext};
+use magpipe_pipeline::stage::{Filter, StageError, StageStats};
+use magpipe_pipeline::transport::FrameSender;
+use magpipe_pipeline::transport::shm::{Resume, ShmSender};
+use magpipe_schemas::instrument::Instrument;
+use magpipe_schemas::solution::PrecalRow;
+use magpipe_schemas::{FrameType, PrecalibratedFrame, RawFrame};
+use serde::Deserialize;
+
+use crate::stream::{PrecalStream, Pushed};
+use crate::{PrecalConfig, Reference};
+
+pub static KIND: Kind<PrecalParams> = Kind::new(
+    "precal",
+    "pre-calibrates every sensor on the sweep (docs/method.md §4); outputs: the pre-calibrated frames, then the solution (one row per sensor); params: instrument = \"FILE.toml\", optional reference = \"scalar\" (default) or a field magnitude in nT",
+    Ports {
+        inputs: &[FrameType::Raw],
+        outputs: &[FrameType::Precalibrated, FrameType::PrecalSolution],
+        min_outputs: 2,
+    },
+    run,
+);
+
+/// `reference = "scalar"` or a field magnitude in nT.
+#[derive(Debug, Clone, Deserialize)]
+#[serde(untagged)]
+pub enum ReferenceParam {
+    Named(String),
+    MagnitudeNt(f64),
+}
+
+impl ReferenceParam {
+    /// The reference it names, or the refusal.
+    pub fn reference(param: Option<&Self>) -> Result<Reference, ParamProblem> {
+        match param {
+            None => Ok(Reference::Scalar),
+            Some(ReferenceParam::Named(s)) if s == "scalar" => Ok(Reference::Scalar),
+            Some(ReferenceParam::MagnitudeNt(m)) if m.is_finite() && (1.0..=1e7).contains(m) => {
+                Ok(Reference::Fixed { magnitude_nt: *m })
+            }
+            Some(r) => {
+                let given = match r {
+                    ReferenceParam::Named(s) => format!("\"{s}\""),
+                    ReferenceParam::MagnitudeNt(m) => m.to_string(),
+                };
+                Err(ParamProblem::new(
+                    "reference",
+                    format!("reference = {given}: give \"scalar\" or a field magnitude in nT (1..=1e7)"),
+                ))
+            }
+        }
+    }
+}
+
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct PrecalParams {
+    /// The instrument file, relative to the pipeline file.
+    pub instrument: PathBuf,
+    pub reference: Option<ReferenceParam>,
+}
+
+impl Params for PrecalParams {
+    fn check(&self, ctx: &ParamContext<'_>) -> Result<(), ParamProblem> {
+        let path = ctx.existing("instrument", &self.instrument)?;
+        Instrument::load(&path).map_err(|e| ParamProblem::new("instrument", e.to_string()))?;
+        ReferenceParam::reference(self.reference.as_ref()).map(drop)
+    }
+}
+
+fn run(ctx: &StageContext<'_>, p: PrecalParams) -> Result<StageStats, StageError> {
+    let inst = Instrument::load(&ctx.path(&p.instrument)).map_err(|e| ctx.failed(e))?;
+    let reference = ReferenceParam::reference(p.reference.as_ref()).map_err(|e| ctx.failed(e.message))?;
+    let ids: Vec<String> = inst.sensors.iter().map(|s| s.id.clone()).collect();
+    let mut solution = ctx.output_at::<PrecalRow>(1)?.ok_or_else(|| ctx.failed("needs a second output for the solution"))?;
+    let consumers = ctx.opts.consumers.get(1).copied().unwrap_or(1);
+    solution.connect(consumers, ctx.opts.connect_timeout)?;
+    let mut filter = PrecalFilter {
+        stage: ctx.name().to_string(),
+        stream: PrecalStream::new(PrecalConfig::for_instrument(&inst, reference), &ids),
+        solution,
+        ended: false,
+        rows: 0,
+    };
+    let mut stats = ctx.run_filter_outputs(&mut filter, Resume::FromStreamStart, 0..1)?;
+    if !filter.ended {
+        // Stopped before its end: the solution stream ends without a solution.
+        filter.solution.end()?;
+    }
+    filter.solution.await_consumers()?;
+    stats.sent[1] = filter.rows;
+    Ok(stats)
+}
+
+struct PrecalFilter {
+    stage: String,
+    stream: PrecalStream,
+    solution: ShmSender<PrecalRow>,
+    ended: bool,
+    rows: u64,
+}
+
+impl PrecalFilter {
+    fn failed(&self, e: impl std::fmt::Display) -> StageError {
+        StageError::Failed { stage: self.stage.clone(), message: e.to_string() }
+    }
+
+    /// Sends the solution and ends its stream.
+    fn send_solution(&mut self) -> Result<(), StageError> {
+        let rows: Vec<PrecalRow> =
+            self.stream.solution().unwrap_or_default().iter().enumerate().map(|(k, s)| s.to_row(k)).collect();
+        self.solution.send(&rows)?;
+        self.solution.end()?;
+        self.ended = true;
+        self.rows = rows.len() as u64;
+        Ok(())
+    }
+}
+
+impl Filter for PrecalFilter {
+    type In = RawFrame;
+    type Out = PrecalibratedFrame;
+
+    fn process(&mut self, input: &[RawFrame], out: &mut Vec<PrecalibratedFrame>) -> Result<(), StageError> {
+        for f in input {
+            if self.stream.push(f, out).map_err(|e| self.failed(e))? == Pushed::Solved {
+                self.send_solution()?;
+            }
+        }
+        Ok(())
+    }
+
+    fn finish(&mut self, out: &mut Vec<PrecalibratedFrame>) -> Result<(), StageError> {
+        if self.stream.finish(out).map_err(|e| self.failed(e))? == Pushed::Solved {
+            self.send_solution()?;
+        }
+        Ok(())
+    }
+}
+

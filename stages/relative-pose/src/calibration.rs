@@ -1,0 +1,127 @@
+//! The calibration file from the three stages' results, with the closing
+//! check (docs/method.md §6), and the `pose` stream's rows.
+
+use magpipe_base_locator::BaseLocation;
+use magpipe_base_locator::reduction::StopData;
+use magpipe_physics::pose::RelativePose;
+use magpipe_physics::sensor_model::TriangularCorrection;
+use magpipe_precal::SensorPrecal;
+use magpipe_schemas::Name;
+use magpipe_schemas::calibration::{
+    Calibration, CalibrationKind, POSE_PARAMS, ParamStatus, PoseResult, Provenance, SensorCalibration,
+};
+use magpipe_schemas::instrument::Instrument;
+use magpipe_schemas::solution::{PoseRow, pose_status};
+use nalgebra::Vector3;
+
+use crate::bench_fit::PoseConfig;
+use crate::closing::{CalibratedSensor, Closing, closing_check};
+use crate::{SensorPoses, sweep_pose_result, to_pose_result};
+
+/// The calibration of `inst` from its sensors' pre-calibrations, the bench
+/// geometry and the poses (`stops` reduced from pre-calibrated frames), and
+/// the closing check with the poses applied.
+pub fn assemble(
+    inst: &Instrument,
+    precal: &[SensorPrecal],
+    location: &BaseLocation,
+    stops: &[StopData],
+    poses: &[SensorPoses],
+    pose_cfg: &PoseConfig,
+    provenance: Provenance,
+) -> (Calibration, Option<Closing>) {
+    let identity = TriangularCorrection::identity();
+    let cal_stops: Vec<_> = (0..inst.sensors.len()).map(|k| location.sensor_stops(stops, k, &identity)).collect();
+    let sensors: Vec<CalibratedSensor> = (0..inst.sensors.len())
+        .map(|k| {
+            let (pose, position_m) = match poses.iter().find(|p| p.index == k) {
+                Some(p) => (p.selected().pose(), p.selected().position_m()),
+                None => (RelativePose::default(), Vector3::from(inst.sensors[k].position_m)),
+            };
+            CalibratedSensor { pose, position_m, stops: cal_stops[k].iter().map(|(j, s)| (*j, s)).collect() }
+        })
+        .collect();
+    let closing = closing_check(&location.joint, &sensors, inst.bench.moment_sigma_rel);
+    if let Some(c) = &closing {
+        let level = if c.check.passed { "passed" } else { "FAILED" };
+        tracing::info!(
+            position_error_m = c.check.position_error_m,
+            position_tolerance_m = c.check.position_tolerance_m,
+            moment_error_am2 = c.check.moment_error_am2,
+            moment_tolerance_am2 = c.check.moment_tolerance_am2,
+            "closing check {level}"
+        );
+    }
+    let mut calibration = Calibration::new(CalibrationKind::Estimate, &inst.id, &inst.base_sensor, provenance);
+    for (k, spec) in inst.sensors.iter().enumerate() {
+        let (pose, pose_variants) = match poses.iter().find(|p| p.index == k) {
+            Some(p) => {
+                let (applied, others) = pose_results(p, spec.position_m, pose_cfg);
+                (Some(applied), others)
+            }
+            None => (None, Vec::new()),
+        };
+        calibration.sensors.push(SensorCalibration {
+            id: spec.id.clone(),
+            precal: precal.get(k).map(SensorPrecal::to_result),
+            pose,
+            pose_variants,
+        });
+    }
+    calibration.bench = Some(location.to_calibration());
+    calibration.closing_check = closing.as_ref().map(|c| c.check.clone());
+    (calibration, closing)
+}
+
+/// The applied variant's result, and the others (the sweep's rotation last).
+fn pose_results(p: &SensorPoses, nominal_position_m: [f64; 3], cfg: &PoseConfig) -> (PoseResult, Vec<PoseResult>) {
+    let mut others: Vec<_> =
+        p.fits.iter().enumerate().filter(|(i, _)| *i != p.selected).map(|(_, f)| to_pose_result(f)).collect();
+    if let Some(s) = &p.sweep {
+        others.push(sweep_pose_result(s, nominal_position_m, cfg.angle_sigma_rad));
+    }
+    (to_pose_result(p.selected()), others)
+}
+
+/// The `pose` stream: sensor by sensor, every variant (the sweep's rotation
+/// last), as the calibration file has them.
+pub fn pose_rows(inst: &Instrument, poses: &[SensorPoses], cfg: &PoseConfig) -> Vec<PoseRow> {
+    let mut rows = Vec::new();
+    for p in poses {
+        let nominal = inst.sensors.get(p.index).map_or([0.0; 3], |s| s.position_m);
+        let (applied, others) = pose_results(p, nominal, cfg);
+        let sweep = p.sweep.as_ref();
+        for (i, r) in std::iter::once(&applied).chain(&others).enumerate() {
+            let mut row = PoseRow {
+                seq: rows.len() as u64,
+                sensor: Name::truncated(&p.id),
+                variant: Name::truncated(&r.variant),
+                position_m: r.position_m,
+                chi2_per_measurement: r.chi2_per_measurement.unwrap_or(f64::NAN),
+                sensor_index: p.index as u32,
+                applied: u32::from(i == 0),
+                ..Default::default()
+            };
+            for (j, name) in POSE_PARAMS.iter().enumerate() {
+                let Some(param) = r.params.get(*name) else { continue };
+                row.value[j] = param.value;
+                row.sigma[j] = param.sigma.unwrap_or(f64::NAN);
+                row.estimability[j] = param.estimability.unwrap_or(f64::NAN);
+                row.status[j] = match param.status {
+                    ParamStatus::Dropped => pose_status::DROPPED,
+                    ParamStatus::Fixed => pose_status::FIXED,
+                    _ => pose_status::ESTIMATED,
+                };
+                row.dropped_order[j] = r.dropped.iter().position(|d| d == name).map_or(0, |o| o as u32 + 1);
+            }
+            if r.variant == "sweep"
+                && let Some(s) = sweep
+            {
+                row.residual_rms_nt = s.residual_rms_nt;
+                row.samples = s.samples;
+            }
+            rows.push(row);
+        }
+    }
+    rows
+}

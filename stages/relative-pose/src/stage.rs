@@ -1,0 +1,145 @@
+//! The `relative-pose` kind: reads the pre-calibrated frames (for the
+//! sweep's sums), the pre-calibration's solution, the bench stops and the
+//! base location, all at once; at their end fits every sensor's pose, runs
+//! the closing check, writes the calibration file and sends the `pose` rows.
+//! Its result depends on the whole of every input: a restart reads each back
+//! from its recording ([`Resume::FromStreamStart`]).
+
+use std::path::PathBuf;
+
+use magpipe_base_locator::geometry::Nominal;
+use magpipe_base_locator::rows::stops_from_rows;
+use magpipe_base_locator::{BaseLocation, LocatorConfig};
+use magpipe_pipeline::kind::{Kind, ParamContext, ParamProblem, Params, Ports, StageContext};
+use magpipe_pipeline::stage::{AnyInlet, Inlet, StageError, StageStats, run_inputs};
+use magpipe_pipeline::transport::FrameSender;
+use magpipe_pipeline::transport::shm::Resume;
+use magpipe_precal::SensorPrecal;
+use magpipe_schemas::calibration::Provenance;
+use magpipe_schemas::instrument::Instrument;
+use magpipe_schemas::solution::{BaseRow, PoseRow, PrecalRow, StopRow};
+use magpipe_schemas::{FrameType, PrecalibratedFrame};
+use serde::Deserialize;
+
+use crate::bench_fit::{PoseConfig, Variant};
+use crate::calibration::{assemble, pose_rows};
+use crate::estimate_precalibrated;
+use crate::sweep::SweepAccumulator;
+
+pub static KIND: Kind<RelativePoseParams> = Kind::new(
+    "relative-pose",
+    "fits every sensor's pose relative to the base sensor (docs/method.md §6), runs the closing check and writes the calibration file; inputs: the pre-calibrated frames, the pre-calibration's solution, the stops, the base location; output: the poses (one row per sensor and variant); params: instrument = \"FILE.toml\", out = \"calibration.toml\" (in the run directory), optional variant = \"6+sweep\" | \"12\" | \"9\" | \"6\" | \"3\"",
+    Ports {
+        inputs: &[FrameType::Precalibrated, FrameType::PrecalSolution, FrameType::BenchStop, FrameType::BaseSolution],
+        outputs: &[FrameType::PoseSolution],
+        min_outputs: 0,
+    },
+    run,
+);
+
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RelativePoseParams {
+    /// The instrument file, relative to the pipeline file.
+    pub instrument: PathBuf,
+    /// The calibration file to write, relative to the run directory.
+    pub out: PathBuf,
+    /// The pose variant to apply (docs/method.md §6).
+    pub variant: Option<String>,
+}
+
+impl RelativePoseParams {
+    fn variant(&self) -> Result<Option<Variant>, ParamProblem> {
+        self.variant
+            .as_deref()
+            .map(|v| {
+                Variant::from_name(v).ok_or_else(|| {
+                    ParamProblem::new("variant", format!("variant = \"{v}\": use \"3\", \"6\", \"9\", \"12\" or \"6+sweep\""))
+                })
+            })
+            .transpose()
+    }
+}
+
+impl Params for RelativePoseParams {
+    fn check(&self, ctx: &ParamContext<'_>) -> Result<(), ParamProblem> {
+        let path = ctx.existing("instrument", &self.instrument)?;
+        Instrument::load(&path).map_err(|e| ParamProblem::new("instrument", e.to_string()))?;
+        self.variant().map(drop)
+    }
+}
+
+fn run(ctx: &StageContext<'_>, p: RelativePoseParams) -> Result<StageStats, StageError> {
+    let inst = Instrument::load(&ctx.path(&p.instrument)).map_err(|e| ctx.failed(e))?;
+    let variant = p.variant().map_err(|e| ctx.failed(e.message))?;
+    let mut pose_out = ctx.output_at::<PoseRow>(0)?;
+    if let Some(o) = pose_out.as_mut() {
+        o.connect(ctx.opts.consumers.first().copied().unwrap_or(1), ctx.opts.connect_timeout)?;
+    }
+    let whole = Resume::FromStreamStart;
+    let mut frames_rx = ctx.input_at::<PrecalibratedFrame>(0, whole)?;
+    let mut precal_rx = ctx.input_at::<PrecalRow>(1, whole)?;
+    let mut stops_rx = ctx.input_at::<StopRow>(2, whole)?;
+    let mut base_rx = ctx.input_at::<BaseRow>(3, whole)?;
+    let mut sweep = SweepAccumulator::new(inst.base_index());
+    let (mut precal_rows, mut stop_rows, mut base_rows) = (Vec::new(), Vec::new(), Vec::new());
+    let mut stats = {
+        let mut frames = Inlet::new(ctx.input_name(0), &mut frames_rx, |b: &[PrecalibratedFrame]| {
+            b.iter().for_each(|f| sweep.push(f));
+            Ok(())
+        });
+        let mut precal = Inlet::new(ctx.input_name(1), &mut precal_rx, |b: &[PrecalRow]| {
+            precal_rows.extend_from_slice(b);
+            Ok(())
+        });
+        let mut stops = Inlet::new(ctx.input_name(2), &mut stops_rx, |b: &[StopRow]| {
+            stop_rows.extend_from_slice(b);
+            Ok(())
+        });
+        let mut base = Inlet::new(ctx.input_name(3), &mut base_rx, |b: &[BaseRow]| {
+            base_rows.extend_from_slice(b);
+            Ok(())
+        });
+        let mut inputs: [&mut dyn AnyInlet; 4] = [&mut frames, &mut precal, &mut stops, &mut base];
+        run_inputs(&ctx.opts, &mut inputs)?
+    };
+    let mut rows = Vec::new();
+    if stats.interrupted || precal_rows.is_empty() || base_rows.is_empty() {
+        tracing::warn!(stage = %ctx.name(), "an input stopped before its end or came without a result: no calibration is written from part of a session");
+    } else {
+        let failed = |e: &dyn std::fmt::Display| ctx.failed(e);
+        let precal: Vec<SensorPrecal> = precal_rows
+            .iter()
+            .map(|r| {
+                let id = inst.sensors.get(r.seq as usize).map_or(r.sensor.as_str(), |s| s.id.as_str());
+                SensorPrecal::from_row(r, id)
+            })
+            .collect();
+        let stops = stops_from_rows(&stop_rows).map_err(|e| failed(&e))?;
+        let loc_cfg = LocatorConfig::for_instrument(&inst, None);
+        let location = BaseLocation::from_rows(&base_rows, &stops, inst.base_index(), &loc_cfg.joint, &Nominal::from_instrument(&inst))
+            .map_err(|e| failed(&e))?;
+        let pose_cfg = PoseConfig::default();
+        let poses = estimate_precalibrated(&inst, &precal, &stops, &location, &sweep, &pose_cfg, variant)
+            .map_err(|e| failed(&format_args!("relative pose (docs/method.md §6): {e}")))?;
+        let provenance = Provenance {
+            software_version: magpipe_schemas::columns::SOFTWARE_VERSION.into(),
+            created_utc: magpipe_schemas::provenance::utc_now_rfc3339(),
+            source: format!("magpipe run {} (stage {})", ctx.pipeline.path.display(), ctx.name()),
+            inputs_sha256: Default::default(),
+        };
+        let (mut calibration, _) = assemble(&inst, &precal, &location, &stops, &poses, &pose_cfg, provenance);
+        let out = ctx.run_dir.join(&p.out);
+        calibration.save(&out).map_err(|e| failed(&e))?;
+        tracing::info!(id = %calibration.id, out = %out.display(), "calibration written");
+        rows = pose_rows(&inst, &poses, &pose_cfg);
+    }
+    if let Some(o) = pose_out.as_mut() {
+        o.send(&rows)?;
+        o.end()?;
+        o.await_consumers()?;
+    }
+    stats.frames_out = rows.len() as u64;
+    stats.sent = vec![stats.frames_out; ctx.spec.outputs.len()];
+    Ok(stats)
+}
