@@ -49,7 +49,13 @@ fn kinds_lists_every_kind_with_its_frame_types_and_params() {
         ("passthrough", "in: raw_frame\n  out: raw_frame", "params: \n"),
         ("correct", "in: raw_frame\n  out: corrected_frame", "params: instrument, calibration, level"),
         ("locate", "in: corrected_frame\n  out: target_frame", "params: threshold_nt_per_m"),
-        ("calibrate", "in: raw_frame\n  out: (a sink)", "params: instrument, out, reference, variant"),
+        ("precal", "in: raw_frame\n  out: precalibrated_frame, precal_solution", "params: instrument, reference"),
+        ("base-locator", "in: precalibrated_frame\n  out: bench_stop, base_solution", "params: instrument"),
+        (
+            "relative-pose",
+            "in: precalibrated_frame, precal_solution, bench_stop, base_solution\n  out: pose_solution",
+            "params: instrument, out, variant",
+        ),
     ] {
         let entry =
             out.split("\n\n").find(|e| e.starts_with(&format!("{kind}\n"))).unwrap_or_else(|| panic!("{kind}: {out}"));

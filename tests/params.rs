@@ -11,6 +11,8 @@ use support::exe;
 
 /// A source feeding the stage under test, for kinds that take an input.
 const RAW: &str = "[[stage]]\nname = \"up\"\nkind = \"test-signal\"\noutputs = [\"raw\"]\nparams = { frames = 10 }\n\n";
+const PRECALIBRATED: &str = "[[stage]]\nname = \"up\"\nkind = \"test-signal\"\noutputs = [\"raw\"]\nparams = { frames = 10 }\n\n[[stage]]\nname = \"p\"\nkind = \"precal\"\ninputs = [\"raw\"]\noutputs = [\"precalibrated\", \"solution\"]\nparams = { instrument = \"INSTRUMENT\" }\n\n";
+const LOCATED: &str = "[[stage]]\nname = \"up\"\nkind = \"test-signal\"\noutputs = [\"raw\"]\nparams = { frames = 10 }\n\n[[stage]]\nname = \"p\"\nkind = \"precal\"\ninputs = [\"raw\"]\noutputs = [\"precalibrated\", \"solution\"]\nparams = { instrument = \"INSTRUMENT\" }\n\n[[stage]]\nname = \"b\"\nkind = \"base-locator\"\ninputs = [\"precalibrated\"]\noutputs = [\"stops\", \"base\"]\nparams = { instrument = \"INSTRUMENT\" }\n\n";
 const CORRECTED: &str = "[[stage]]\nname = \"up\"\nkind = \"test-signal\"\noutputs = [\"raw\"]\nparams = { frames = 10 }\n\n[[stage]]\nname = \"c\"\nkind = \"correct\"\ninputs = [\"raw\"]\noutputs = [\"corrected\"]\nparams = { instrument = \"INSTRUMENT\", level = \"passport\" }\n\n";
 
 struct Case {
@@ -107,12 +109,34 @@ const CASES: &[Case] = &[
         no_file: None,
     },
     Case {
-        kind: "calibrate",
+        kind: "precal",
         upstream: RAW,
         inputs: "[\"raw\"]",
-        outputs: "[]",
+        outputs: "[\"precalibrated\", \"solution\"]",
+        good: "instrument = \"INSTRUMENT\"",
+        keys: "instrument, reference",
+        wrong_type: Some(("instrument = 3", "invalid type")),
+        missing: Some(("reference = \"scalar\"", "instrument")),
+        no_file: Some(("instrument = \"nope.toml\"", "instrument")),
+    },
+    Case {
+        kind: "base-locator",
+        upstream: PRECALIBRATED,
+        inputs: "[\"precalibrated\"]",
+        outputs: "[\"stops\", \"base\"]",
+        good: "instrument = \"INSTRUMENT\"",
+        keys: "instrument",
+        wrong_type: Some(("instrument = [1]", "invalid type")),
+        missing: Some(("", "instrument")),
+        no_file: Some(("instrument = \"nope.toml\"", "instrument")),
+    },
+    Case {
+        kind: "relative-pose",
+        upstream: LOCATED,
+        inputs: "[\"precalibrated\", \"solution\", \"stops\", \"base\"]",
+        outputs: "[\"pose\"]",
         good: "instrument = \"INSTRUMENT\", out = \"calibration.toml\"",
-        keys: "instrument, out, reference, variant",
+        keys: "instrument, out, variant",
         wrong_type: Some(("instrument = \"INSTRUMENT\", out = \"c.toml\", variant = 12", "invalid type")),
         missing: Some(("instrument = \"INSTRUMENT\"", "out")),
         no_file: Some(("instrument = \"nope.toml\", out = \"c.toml\"", "instrument")),
@@ -188,15 +212,15 @@ fn every_built_in_kind_refuses_bad_params_before_anything_starts_with_the_line_n
     let mut checks = 0;
     for case in CASES {
         // The good params pass the check and run. No instrument listens for
-        // `acquire`, and ten frames are no session to calibrate: those two
-        // start and then fail in their stage.
+        // `acquire`, and ten frames are no session to calibrate: those start
+        // and then fail in a stage (the calibration's first, `precal`, fails
+        // before the later ones have anything to fail on).
         let (t, _) = text(case, case.good, &replay);
+        let fail_in_a_stage = ["acquire", "precal", "base-locator", "relative-pose"];
         match launch(tmp.path(), &format!("{}-good", case.kind), &t) {
-            Ok(()) => assert!(!["acquire", "calibrate"].contains(&case.kind), "{}: ran without its input", case.kind),
-            Err((e, _)) => assert!(
-                ["acquire", "calibrate"].contains(&case.kind)
-                    && !e.contains(": params")
-                    && e.contains("stage `under-test` failed"),
+            Ok(()) => assert!(!fail_in_a_stage.contains(&case.kind), "{}: ran without its input", case.kind),
+            Err((e, started)) => assert!(
+                fail_in_a_stage.contains(&case.kind) && started && !e.contains(": params") && e.contains("` failed"),
                 "{}: good params refused: {e}",
                 case.kind
             ),
@@ -218,7 +242,7 @@ fn every_built_in_kind_refuses_bad_params_before_anything_starts_with_the_line_n
             checks += 1;
         }
     }
-    assert_eq!(checks, 8 + 7 + 6 + 5, "every case ran");
+    assert_eq!(checks, 10 + 9 + 8 + 7, "every case ran");
 }
 
 #[test]
@@ -233,15 +257,11 @@ fn values_out_of_range_are_refused_with_their_line() {
         ("replay", "file = \"REPLAY\", rate = \"fast\"", "unknown variant `fast`, expected `full` or `recorded`"),
         ("locate", "threshold_nt_per_m = 0", "threshold_nt_per_m = 0 must be in"),
         (
-            "calibrate",
+            "relative-pose",
             "instrument = \"INSTRUMENT\", out = \"c.toml\", variant = \"7\"",
             "use \"3\", \"6\", \"9\", \"12\" or \"6+sweep\"",
         ),
-        (
-            "calibrate",
-            "instrument = \"INSTRUMENT\", out = \"c.toml\", reference = -5",
-            "give \"scalar\" or a field magnitude in nT",
-        ),
+        ("precal", "instrument = \"INSTRUMENT\", reference = -5", "give \"scalar\" or a field magnitude in nT"),
         ("acquire", "udp = \"127.0.0.1:1\", idle_timeout_s = 0", "idle_timeout_s = 0 must be in 0.1..=86400 s"),
         ("simulate", "scenario = \"SCENARIO\", phases = [\"precal\", \"sruvey\"]", "unknown variant `sruvey`"),
     ];

@@ -1,5 +1,7 @@
 //! `magpipe run` end to end: stages as processes over shared memory.
 
+mod support;
+
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
 
@@ -7,6 +9,7 @@ use magpipe_pipeline::recorder::existing_parts;
 use magpipe_schemas::io::parquet::read_parquet;
 use magpipe_schemas::{RawFrame, TruthFrame};
 use magpipe_twin::{Scenario, Twin};
+use support::example_stage;
 
 fn repo(p: &str) -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join(p)
@@ -251,22 +254,6 @@ fn shared_memory_left_by_a_killed_run_is_removed_by_the_next() {
         .filter(|e| e.file_name().to_string_lossy().starts_with(&format!("mp_{run}_")))
         .collect();
     assert!(leftovers.is_empty(), "{leftovers:?}");
-}
-
-/// An example stage program (`tests/stages/`). A full `cargo test` builds
-/// it beside the test binaries; a filtered run (`--test run`) builds it here.
-fn example_stage(name: &str) -> PathBuf {
-    static BUILD: std::sync::Mutex<()> = std::sync::Mutex::new(());
-    let _one_at_a_time = BUILD.lock().unwrap_or_else(|e| e.into_inner());
-    let exe = std::env::current_exe().unwrap();
-    let path = exe.parent().and_then(Path::parent).unwrap().join("examples").join(name);
-    if !path.is_file() {
-        let cargo = std::env::var("CARGO").unwrap_or_else(|_| "cargo".into());
-        let ok = Command::new(cargo).args(["build", "--example", name]).current_dir(repo(".")).status().unwrap();
-        assert!(ok.success(), "cannot build the {name} example");
-    }
-    assert!(path.is_file(), "{} not built", path.display());
-    path
 }
 
 fn panic_stage() -> PathBuf {

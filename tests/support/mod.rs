@@ -21,14 +21,53 @@ pub fn exe() -> &'static str {
 
 /// Simulates the default bench session into `dir/session`.
 pub fn simulate_session(dir: &Path) -> PathBuf {
-    let session = dir.join("session");
+    simulate_scenario(dir, "paper-bench")
+}
+
+/// `magpipe simulate examples/scenarios/SCENARIO.toml` into `dir/SCENARIO`.
+pub fn simulate_scenario(dir: &Path, scenario: &str) -> PathBuf {
+    let session = dir.join(scenario);
     let sim = Command::new(exe())
-        .args(["simulate", &repo("examples/scenarios/paper-bench.toml").display().to_string(), "--out"])
+        .args(["simulate", &repo(&format!("examples/scenarios/{scenario}.toml")).display().to_string(), "--out"])
         .arg(&session)
         .output()
         .unwrap();
     assert!(sim.status.success(), "{}", String::from_utf8_lossy(&sim.stderr));
     session
+}
+
+/// The streams of the calibration chain, in order.
+pub const CHAIN_STREAMS: [&str; 6] = ["raw", "precalibrated", "precal", "stops", "base", "pose"];
+
+/// `replay` of `session/raw.parquet` (at `speed`× its recorded rate, or as
+/// fast as it goes) → `precal` → `base-locator` → `relative-pose` →
+/// `calibration.toml`, recording `record`; `extra` goes into `[pipeline]`.
+/// `between` is a stage reading `precalibrated` whose output `filtered` the
+/// base locator reads instead.
+pub fn calibration_chain(session: &Path, speed: Option<f64>, record: &[&str], extra: &str, between: Option<&str>) -> String {
+    let record: Vec<String> = record.iter().map(|r| format!("\"{r}\"")).collect();
+    let rate = match speed {
+        Some(s) => format!("rate = \"recorded\", speed = {s}"),
+        None => "rate = \"full\"".into(),
+    };
+    let instrument = repo("examples/scenarios/paper-instrument.toml").display().to_string();
+    let mut t = format!(
+        "[pipeline]\nname = \"bench\"\nrecord = [{}]\n{extra}\n\n[[stage]]\nname = \"source\"\nkind = \"replay\"\noutputs = [\"raw\"]\nparams = {{ file = \"{}\", {rate} }}\n\n[[stage]]\nname = \"precal\"\nkind = \"precal\"\ninputs = [\"raw\"]\noutputs = [\"precalibrated\", \"precal\"]\nparams = {{ instrument = \"{instrument}\" }}\n\n",
+        record.join(", "),
+        session.join("raw.parquet").display()
+    );
+    let located = match between {
+        Some(stage) => {
+            t.push_str(stage);
+            t.push_str("\n\n");
+            "filtered"
+        }
+        None => "precalibrated",
+    };
+    t.push_str(&format!(
+        "[[stage]]\nname = \"base-locator\"\nkind = \"base-locator\"\ninputs = [\"{located}\"]\noutputs = [\"stops\", \"base\"]\nparams = {{ instrument = \"{instrument}\" }}\n\n[[stage]]\nname = \"relative-pose\"\nkind = \"relative-pose\"\ninputs = [\"precalibrated\", \"precal\", \"stops\", \"base\"]\noutputs = [\"pose\"]\nparams = {{ instrument = \"{instrument}\", out = \"calibration.toml\" }}\n"
+    ));
+    t
 }
 
 /// Calibration values without what differs between two runs (time, id).
@@ -212,4 +251,18 @@ pub fn check_stream<R: Record>(dir: &Path, n: u64, expect: impl Fn(u64) -> R) ->
 
 pub fn check_test_signal(dir: &Path, n: u64) -> Result<u64, String> {
     check_stream::<RawFrame>(dir, n, magpipe_pipeline::kinds::test_signal::frame)
+}
+
+/// The binary of example stage `name` (`tests/stages/`), built now so a
+/// stale one from an older engine is never run.
+pub fn example_stage(name: &str) -> PathBuf {
+    static BUILD: std::sync::Mutex<()> = std::sync::Mutex::new(());
+    let _one_at_a_time = BUILD.lock().unwrap_or_else(|e| e.into_inner());
+    let exe = std::env::current_exe().unwrap();
+    let path = exe.parent().and_then(Path::parent).unwrap().join("examples").join(name);
+    let cargo = std::env::var("CARGO").unwrap_or_else(|_| "cargo".into());
+    let ok = Command::new(cargo).args(["build", "--example", name]).current_dir(repo(".")).status().unwrap();
+    assert!(ok.success(), "cannot build the {name} example");
+    assert!(path.is_file(), "{} not built", path.display());
+    path
 }

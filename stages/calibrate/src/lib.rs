@@ -21,8 +21,6 @@ use magpipe_schemas::instrument::Instrument;
 use magpipe_schemas::{PrecalibratedFrame, RawFrame};
 
 pub mod compare;
-#[cfg(feature = "stage")]
-pub mod stage;
 
 /// Where the reference magnitude of the pre-calibration comes from.
 #[derive(Debug, Clone, PartialEq)]
