@@ -37,7 +37,7 @@ enum Case {
     Chain,
     /// test-signal → correct → locate; raw, corrected, targets recorded.
     Survey,
-    /// the simulated bench session replayed → calibrate.
+    /// the simulated bench session replayed → precal → base-locator → relative-pose.
     Bench,
 }
 
@@ -63,12 +63,12 @@ fn survey_pipeline() -> String {
     )
 }
 
+/// The calibration chain on the session replayed at 150×, every stream
+/// recorded, every stage restarted as often as it is killed.
 fn bench_pipeline(session: &Path) -> String {
-    format!(
-        "[pipeline]\nname = \"bench\"\n\n[[stage]]\nname = \"source\"\nkind = \"replay\"\noutputs = [\"raw\"]\nparams = {{ file = \"{}\", rate = \"recorded\", speed = 150 }}\n\n[[stage]]\nname = \"calibrate\"\nkind = \"calibrate\"\ninputs = [\"raw\"]\nparams = {{ instrument = \"{}\", out = \"calibration.toml\" }}\nrestart = {{ on_failure = {{ max_restarts = 1000 }} }}\n",
-        session.join("raw.parquet").display(),
-        instrument().display()
-    )
+    let restart = "restart = { on_failure = { max_restarts = 1000 } }";
+    calibration_chain(session, Some(150.0), &CHAIN_STREAMS, "", None)
+        .replace("\nparams = { instrument", &format!("\n{restart}\nparams = {{ instrument"))
 }
 
 /// What a correct survey must record, computed here.
@@ -144,7 +144,17 @@ fn chaos_run(world: &World, case: Case, rng: &mut Rng, tally: &mut Tally) {
                 ("--record", "raw"),
             ],
         ),
-        Case::Bench => (bench_pipeline(&world.session), &[("--stage", "calibrate")]),
+        Case::Bench => (
+            bench_pipeline(&world.session),
+            &[
+                ("--stage", "precal"),
+                ("--stage", "base-locator"),
+                ("--stage", "relative-pose"),
+                ("--record", "precalibrated"),
+                ("--record", "stops"),
+                ("--record", "pose"),
+            ],
+        ),
     };
     let p = pipeline(world.tmp.path(), &format!("chaos-{k}"), &text);
     let mut run = Run::start(&p, &world.tmp.path().join(format!("run-{k}")), &[]);

@@ -6,7 +6,7 @@
 mod support;
 
 use std::io::Write;
-use std::path::Path;
+use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
 
 use support::*;
@@ -222,58 +222,115 @@ fn kill9_of_the_recorder_behind_acquire_at_1000_lines_per_s_loses_nothing() {
     check_test_signal(&run.out.join("raw"), n).unwrap();
 }
 
-/// `replay` of the simulated bench session → `calibrate`, with a replay
-/// buffer of 8 192 frames (the session is 8× longer); `tap` is a
-/// pass-through beside `calibrate` whose recording shows how far the
-/// stream has gone.
-fn bench_replay(session: &Path, record: &[&str]) -> String {
-    let record: Vec<String> = record.iter().map(|r| format!("\"{r}\"")).collect();
-    format!(
-        "[pipeline]\nname = \"bench\"\nrecord = [{}]\nreplay_frames = 8192\npart_rows = 3000\n\n[[stage]]\nname = \"source\"\nkind = \"replay\"\noutputs = [\"raw\"]\nparams = {{ file = \"{}\", rate = \"recorded\", speed = 100 }}\n\n[[stage]]\nname = \"tap\"\nkind = \"passthrough\"\ninputs = [\"raw\"]\noutputs = [\"copy\"]\n\n[[stage]]\nname = \"calibrate\"\nkind = \"calibrate\"\ninputs = [\"raw\"]\nparams = {{ instrument = \"{}\", out = \"calibration.toml\" }}\n",
-        record.join(", "),
-        session.join("raw.parquet").display(),
-        repo("examples/scenarios/paper-instrument.toml").display()
-    )
-}
+/// The calibration chain on the simulated bench session replayed at 100×,
+/// with a replay buffer of 8 192 frames: the session (66 000 frames) is 8×
+/// longer.
+const SMALL_BUFFER: &str = "replay_frames = 8192\npart_rows = 3000";
 
 /// Frames of the simulated bench session (`examples/scenarios/paper-bench.toml`).
 const BENCH_FRAMES: u64 = 66_000;
 
+/// Every row of every recorded stream of `run`, bit for bit the same as in `reference`.
+fn same_recordings(run: &Path, reference: &Path, streams: &[&str]) {
+    fn rows<R: magpipe_schemas::Record>(dir: &Path) -> Vec<R> {
+        magpipe_pipeline::recorder::existing_parts(dir)
+            .iter()
+            .flat_map(|p| magpipe_schemas::io::parquet::read_parquet::<R>(p).unwrap().0)
+            .collect()
+    }
+    fn same<R: magpipe_schemas::Record>(a: &Path, b: &Path, s: &str) {
+        let (x, y) = (rows::<R>(a), rows::<R>(b));
+        assert!(!y.is_empty(), "{s}: the reference recorded rows");
+        assert_eq!(x.len(), y.len(), "{s}: rows recorded");
+        assert!(x.iter().enumerate().all(|(i, r)| r.seq() == i as u64), "{s}: seq 0..n, each once");
+        assert!(x.iter().zip(&y).all(|(a, b)| same_bits(a, b)), "{s}: the rows of an uninterrupted run");
+    }
+    for s in streams {
+        let (a, b) = (run.join(s), reference.join(s));
+        match *s {
+            "raw" => same::<magpipe_schemas::RawFrame>(&a, &b, s),
+            "precalibrated" => same::<magpipe_schemas::PrecalibratedFrame>(&a, &b, s),
+            "precal" => same::<magpipe_schemas::PrecalRow>(&a, &b, s),
+            "stops" => same::<magpipe_schemas::StopRow>(&a, &b, s),
+            "base" => same::<magpipe_schemas::BaseRow>(&a, &b, s),
+            "pose" => same::<magpipe_schemas::PoseRow>(&a, &b, s),
+            other => panic!("no stream {other}"),
+        }
+    }
+}
+
+/// Runs the chain, kills `victims` once `watch` holds `after_rows` rows, and
+/// returns the run directory once it has ended with 0.
+fn kill_in_the_chain(dir: &Path, session: &Path, victims: &[(&str, &str)], watch: &str, after_rows: u64) -> PathBuf {
+    let p = pipeline(dir, "bench", &calibration_chain(session, Some(100.0), &CHAIN_STREAMS, SMALL_BUFFER, None));
+    let mut run = Run::start(&p, &dir.join("run"), &[]);
+    wait_for_rows(&run.out.join(watch), after_rows, LONG);
+    for (flag, name) in victims {
+        kill9(run.pid(flag, name).unwrap_or_else(|| panic!("{name} is not running")));
+    }
+    assert_eq!(run.wait(LONG), Some(0), "{}", run.log());
+    let m = run.manifest();
+    assert_eq!(m["status"], "complete", "{m}");
+    for (flag, name) in victims {
+        let proc_name = if *flag == "--record" { format!("record:{name}") } else { name.to_string() };
+        assert!(restarts(&m, &proc_name) >= 1, "{name} was restarted: {m}");
+    }
+    run.out.clone()
+}
+
+/// Past 4× the replay buffer: the stream's start is long gone from it.
+const LATE: u64 = 40_000;
+
 #[test]
-fn kill9_of_calibrate_late_reads_the_recording_back_and_calibrates_the_whole_session() {
+fn kill9_of_each_calibration_stage_late_gives_the_uninterrupted_calibration() {
     let tmp = tempfile::tempdir().unwrap();
     let session = simulate_session(tmp.path());
     let library = library_calibration(&session, &repo("examples/scenarios/paper-instrument.toml"));
-    let p = pipeline(tmp.path(), "bench", &bench_replay(&session, &["raw", "copy"]));
-    let mut run = Run::start(&p, &tmp.path().join("run"), &[]);
-    // Past 4× the replay buffer: the stream's start is long gone from it.
-    wait_for_rows(&run.out.join("copy"), 40_000, LONG);
-    kill9(run.pid("--stage", "calibrate").unwrap());
+    let reference = tmp.path().join("reference");
+    std::fs::create_dir(&reference).unwrap();
+    let p = pipeline(&reference, "bench", &calibration_chain(&session, None, &CHAIN_STREAMS, SMALL_BUFFER, None));
+    let mut run = Run::start(&p, &reference.join("run"), &[]);
     assert_eq!(run.wait(LONG), Some(0), "{}", run.log());
-    let m = run.manifest();
-    assert_eq!(restarts(&m, "calibrate"), 1, "{m}");
-    // The restarted process saw the whole session: read back, then replayed.
-    let s = m["stages"].as_array().unwrap().iter().find(|s| s["name"] == "calibrate").unwrap();
-    assert_eq!(s["report"]["frames_in"].as_u64(), Some(BENCH_FRAMES), "{s}");
-    assert_eq!(calibration_values(&run.out.join("calibration.toml")), library, "the same as the library's");
-    let sent: Vec<magpipe_schemas::RawFrame> =
-        magpipe_schemas::io::parquet::read_parquet(&session.join("raw.parquet")).unwrap().0;
-    assert_eq!(sent.len() as u64, BENCH_FRAMES);
-    check_stream(&run.out.join("raw"), BENCH_FRAMES, |seq| sent[seq as usize]).unwrap();
+    for (victim, watch) in [("precal", "raw"), ("base-locator", "precalibrated"), ("relative-pose", "precalibrated")] {
+        let dir = tmp.path().join(victim);
+        std::fs::create_dir(&dir).unwrap();
+        let out = kill_in_the_chain(&dir, &session, &[("--stage", victim)], watch, LATE);
+        // The restarted process saw its whole input: read back, then replayed.
+        let m = manifest(&out);
+        let s = m["stages"].as_array().unwrap().iter().find(|s| s["name"] == victim).unwrap();
+        assert!(s["report"]["frames_in"].as_u64().unwrap() >= BENCH_FRAMES, "{victim}: {s}");
+        assert_eq!(calibration_values(&out.join("calibration.toml")), library, "{victim} killed: the library's calibration");
+        same_recordings(&out, &run.out, &CHAIN_STREAMS);
+    }
 }
 
 #[test]
-fn kill9_of_calibrate_late_without_a_recording_stops_the_run_naming_the_lost_range() {
+fn kill9_of_every_intermediate_recorder_late_records_every_row_once() {
     let tmp = tempfile::tempdir().unwrap();
     let session = simulate_session(tmp.path());
-    let p = pipeline(tmp.path(), "bench", &bench_replay(&session, &["copy"]));
+    let reference = tmp.path().join("reference");
+    std::fs::create_dir(&reference).unwrap();
+    let p = pipeline(&reference, "bench", &calibration_chain(&session, None, &CHAIN_STREAMS, SMALL_BUFFER, None));
+    let mut run = Run::start(&p, &reference.join("run"), &[]);
+    assert_eq!(run.wait(LONG), Some(0), "{}", run.log());
+    let victims: Vec<(&str, &str)> = CHAIN_STREAMS[1..].iter().map(|s| ("--record", *s)).collect();
+    let out = kill_in_the_chain(tmp.path(), &session, &victims, "precalibrated", LATE);
+    same_recordings(&out, &run.out, &CHAIN_STREAMS);
+}
+
+#[test]
+fn kill9_of_precal_late_without_a_recording_of_its_input_stops_the_run_naming_the_lost_range() {
+    let tmp = tempfile::tempdir().unwrap();
+    let session = simulate_session(tmp.path());
+    let record = &CHAIN_STREAMS[1..];
+    let p = pipeline(tmp.path(), "bench", &calibration_chain(&session, Some(100.0), record, SMALL_BUFFER, None));
     let mut run = Run::start(&p, &tmp.path().join("run"), &[]);
-    wait_for_rows(&run.out.join("copy"), 40_000, LONG);
-    kill9(run.pid("--stage", "calibrate").unwrap());
+    wait_for_rows(&run.out.join("precalibrated"), LATE, LONG);
+    kill9(run.pid("--stage", "precal").unwrap());
     let rc = run.wait(LONG);
     let log = run.log();
     assert_eq!(rc, Some(1), "{log}");
-    assert!(log.contains("stream `raw/calibrate`: frames seq 0..="), "the lost range is named: {log}");
+    assert!(log.contains("stream `raw/precal`: frames seq 0..="), "the lost range is named: {log}");
     assert!(log.contains("record the stream"), "what to do is said: {log}");
     assert!(!run.out.join("calibration.toml").exists(), "no calibration from part of a session");
     let m = run.manifest();

@@ -495,7 +495,10 @@ pub fn run_inputs(opts: &RunOptions, inputs: &mut [&mut dyn AnyInlet]) -> Result
         let open = inputs.iter().filter(|i| !i.ended()).count() as u32;
         let wait = (opts.receive_timeout / open).min(INLET_WAIT);
         let mut got_any = false;
-        for i in inputs.iter_mut().filter(|i| !i.ended()) {
+        for i in inputs.iter_mut() {
+            // An ended input is still answered: its producer, restarted,
+            // connects to every consumer again before it replays.
+            let wait = if i.ended() { Duration::ZERO } else { wait };
             got_any |= matches!(i.poll(opts, wait)?, Received::Frames(_));
         }
         if got_any {

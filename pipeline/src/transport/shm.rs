@@ -816,18 +816,22 @@ impl<T: Debug + ZeroCopySend + Copy + HasSeq + 'static> ShmReceiver<T> {
 
     fn drain(&mut self, on_batch: &mut dyn FnMut(&[T])) -> Result<usize, TransportError> {
         let mut n = 0;
-        while !self.ended {
+        loop {
             let Some(sample) = self.subscriber.receive().map_err(|e| shm_err(&self.stream)(&e))? else {
                 break;
             };
             let header = *sample.user_header();
             match header.kind {
-                // Acknowledged when this receiver is dropped, once the stage
-                // has done all it does with the stream (see `Drop`).
-                BatchHeader::END if self.started => self.ended = true,
+                // Answered after the end too: a producer restarted while this
+                // consumer still works on other inputs connects it again.
                 BatchHeader::HELLO => {
                     self.ack.notify_with_custom_event_id(ACK).map_err(|e| shm_err(&self.stream)(&e))?;
                 }
+                // After the end: a restarted producer's replay of what was delivered.
+                _ if self.ended => self.replayed += sample.payload().len() as u64,
+                // Acknowledged when this receiver is dropped, once the stage
+                // has done all it does with the stream (see `Drop`).
+                BatchHeader::END if self.started => self.ended = true,
                 BatchHeader::START => self.on_start(header.first_seq)?,
                 // Before a START: the replay that follows it holds these.
                 _ if !self.started => {}

@@ -113,13 +113,13 @@ impl PrecalFilter {
         StageError::Failed { stage: self.stage.clone(), message: e.to_string() }
     }
 
-    /// Sends the solution and ends its stream.
+    /// Sends the solution. Its stream ends with the frames' stream, not
+    /// now: its consumers stay until the stage ends, so a restart of this
+    /// stage finds them all to replay to.
     fn send_solution(&mut self) -> Result<(), StageError> {
         let rows: Vec<PrecalRow> =
             self.stream.solution().unwrap_or_default().iter().enumerate().map(|(k, s)| s.to_row(k)).collect();
         self.solution.send(&rows)?;
-        self.solution.end()?;
-        self.ended = true;
         self.rows = rows.len() as u64;
         Ok(())
     }
@@ -142,6 +142,8 @@ impl Filter for PrecalFilter {
         if self.stream.finish(out).map_err(|e| self.failed(e))? == Pushed::Solved {
             self.send_solution()?;
         }
+        self.solution.end()?;
+        self.ended = true;
         Ok(())
     }
 }
