@@ -29,7 +29,29 @@ pub trait Source {
 pub trait Filter {
     type In;
     type Out;
+    /// Every input frame makes exactly one output frame, written by
+    /// [`Filter::process_into`]: the runner lends the filter the output's
+    /// shared memory, so no batch is made and copied in between.
+    const ONE_TO_ONE: bool = false;
     fn process(&mut self, input: &[Self::In], out: &mut Vec<Self::Out>) -> Result<(), StageError>;
+    /// For a [`Filter::ONE_TO_ONE`] filter: the output of `input`, one frame
+    /// each, into `out` (as long as `input`). By default through
+    /// [`Filter::process`].
+    fn process_into(&mut self, input: &[Self::In], out: &mut [Self::Out]) -> Result<(), StageError>
+    where
+        Self::Out: Copy,
+    {
+        let mut made = Vec::with_capacity(input.len());
+        self.process(input, &mut made)?;
+        if made.len() != out.len() {
+            return Err(StageError::Failed {
+                stage: String::new(),
+                message: format!("a one-to-one filter made {} frames of {}", made.len(), input.len()),
+            });
+        }
+        out.copy_from_slice(&made);
+        Ok(())
+    }
     /// Called once at end of stream, to flush what the filter holds.
     fn finish(&mut self, _out: &mut Vec<Self::Out>) -> Result<(), StageError> {
         Ok(())
@@ -352,12 +374,41 @@ pub fn run_filter<F: Filter>(
 ) -> Result<StageStats, StageError>
 where
     F::In: Copy + HasSeq,
+    F::Out: Copy + Default,
 {
     let start = Instant::now();
     connect(opts, outputs)?;
     let mut stats = StageStats::default();
     let mut out = Vec::new();
-    drive(opts, input, &mut stats, |batch, stats| {
+    drive(opts, input, &mut stats, |mut batch, stats| {
+        if F::ONE_TO_ONE && outputs.len() == 1 {
+            // Straight into the output's memory; a panic there sends nothing
+            // of its range, which with the rest takes the guarded path below.
+            let mut failed = None;
+            let mut sent = 0;
+            outputs[0].send_into(batch.len(), &mut |range, slot| {
+                let end = range.end;
+                match catch_unwind(AssertUnwindSafe(|| filter.process_into(&batch[range], slot))) {
+                    Ok(Ok(())) => {
+                        sent = end;
+                        true
+                    }
+                    Ok(Err(e)) => {
+                        failed = Some(e);
+                        false
+                    }
+                    Err(_) => false,
+                }
+            })?;
+            stats.frames_out += sent as u64;
+            if let Some(e) = failed {
+                return Err(e);
+            }
+            batch = &batch[sent..];
+            if batch.is_empty() {
+                return Ok(());
+            }
+        }
         out.clear();
         guarded(opts, batch, &mut out, stats, &mut |b, o| filter.process(b, o))?;
         stats.frames_out += out.len() as u64;
@@ -537,8 +588,13 @@ pub struct PassThrough<T>(std::marker::PhantomData<T>);
 impl<T: Copy> Filter for PassThrough<T> {
     type In = T;
     type Out = T;
+    const ONE_TO_ONE: bool = true;
     fn process(&mut self, input: &[T], out: &mut Vec<T>) -> Result<(), StageError> {
         out.extend_from_slice(input);
+        Ok(())
+    }
+    fn process_into(&mut self, input: &[T], out: &mut [T]) -> Result<(), StageError> {
+        out.copy_from_slice(input);
         Ok(())
     }
 }

@@ -54,6 +54,25 @@ impl Filter for Fragile {
     }
 }
 
+/// [`Fragile`] writing straight into the output's memory (one frame per frame).
+struct FragileInPlace;
+
+impl Filter for FragileInPlace {
+    type In = RawFrame;
+    type Out = RawFrame;
+    const ONE_TO_ONE: bool = true;
+    fn process(&mut self, input: &[RawFrame], out: &mut Vec<RawFrame>) -> Result<(), StageError> {
+        Fragile.process(input, out)
+    }
+    fn process_into(&mut self, input: &[RawFrame], out: &mut [RawFrame]) -> Result<(), StageError> {
+        for (f, o) in input.iter().zip(out) {
+            assert!(f.seq != 1234, "bad frame");
+            *o = *f;
+        }
+        Ok(())
+    }
+}
+
 fn chain<F: Filter<In = RawFrame, Out = RawFrame> + Send>(
     n: u64,
     filter: F,
@@ -92,10 +111,13 @@ fn a_chain_of_threads_delivers_every_frame_once_in_order() {
 
 #[test]
 fn a_panic_skips_exactly_that_frame_under_policy_skip() {
+    let want: Vec<u64> = (0..5_000).filter(|&s| s != 1234).collect();
     let (got, mid) = chain(5_000, Fragile, PanicPolicy::Skip);
     mid.unwrap();
-    let want: Vec<u64> = (0..5_000).filter(|&s| s != 1234).collect();
     assert_eq!(got.unwrap(), want);
+    let (got, mid) = chain(5_000, FragileInPlace, PanicPolicy::Skip);
+    mid.unwrap();
+    assert_eq!(got.unwrap(), want, "a one-to-one filter too");
 }
 
 #[test]

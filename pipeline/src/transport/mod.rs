@@ -33,6 +33,21 @@ pub trait FrameSender<T> {
     /// Sends `frames` (in one or more batches), waiting while the consumer's
     /// buffer is full.
     fn send(&mut self, frames: &[T]) -> Result<(), TransportError>;
+    /// Sends `n` frames that `fill` writes straight into the transport's
+    /// memory, a range of them at a time (`fill(range, slots)`; it returns
+    /// `false` to send nothing of that range and stop). By default through
+    /// a batch and [`FrameSender::send`].
+    fn send_into(
+        &mut self,
+        n: usize,
+        fill: &mut dyn FnMut(std::ops::Range<usize>, &mut [T]) -> bool,
+    ) -> Result<(), TransportError>
+    where
+        T: Default + Clone,
+    {
+        let mut batch = vec![T::default(); n];
+        if fill(0..n, &mut batch) { self.send(&batch) } else { Ok(()) }
+    }
     /// Ends the stream.
     fn end(&mut self) -> Result<(), TransportError>;
     /// After [`FrameSender::end`]: waits until every consumer is done with

@@ -675,6 +675,57 @@ impl<T: Debug + ZeroCopySend + Copy + HasSeq + 'static> FrameSender<T> for ShmSe
         Ok(())
     }
 
+    /// Each range is written into a sample loaned from the first link's
+    /// publisher; the other links and the replay ring copy from it, and the
+    /// sample itself goes to the first link last (had its consumer gone, the
+    /// ring then holds the range for its restart).
+    fn send_into(
+        &mut self,
+        n: usize,
+        fill: &mut dyn FnMut(std::ops::Range<usize>, &mut [T]) -> bool,
+    ) -> Result<(), TransportError>
+    where
+        T: Default + Clone,
+    {
+        for i in 0..self.links.len() {
+            self.serve_replay_request(i)?;
+        }
+        let mut from = 0;
+        while from < n {
+            let range = from..(from + self.max_batch).min(n);
+            from = range.end;
+            let name = self.links[0].name.clone();
+            let mut sample = self.links[0].publisher.loan_slice(range.len()).map_err(|e| shm_err(&name)(&e))?;
+            if !fill(range, sample.payload_mut()) {
+                return Ok(());
+            }
+            let first = sample.payload()[0].seq();
+            self.stream_first.get_or_insert(first);
+            for i in 1..self.links.len() {
+                self.publish_or_recover(i, sample.payload(), BatchHeader::DATA)?;
+            }
+            self.ring.push(sample.payload());
+            *sample.user_header_mut() = BatchHeader { first_seq: first, kind: BatchHeader::DATA, _reserved: 0, sent_ns: wall_ns() };
+            let len = sample.payload().len();
+            let lossy = self.links[0].lossy;
+            let delivered = match sample.send() {
+                Ok(r) => {
+                    self.links[0].notifier.notify().map_err(|e| shm_err(&name)(&e))?;
+                    r > 0 || lossy
+                }
+                Err(_) => false,
+            };
+            if !delivered {
+                if lossy || !self.replays() {
+                    return Err(TransportError::ConsumerGone { stream: name, first_seq: first, frames: len });
+                }
+                // The ring holds this range: the restarted consumer gets it with the replay.
+                self.recover(0, &[])?;
+            }
+        }
+        Ok(())
+    }
+
     fn end(&mut self) -> Result<(), TransportError> {
         for i in 0..self.links.len() {
             self.serve_replay_request(i)?;

@@ -169,7 +169,13 @@ impl CorrectFilter {
 impl Filter for CorrectFilter {
     type In = RawFrame;
     type Out = CorrectedFrame;
+    const ONE_TO_ONE: bool = true;
     fn process(&mut self, input: &[RawFrame], out: &mut Vec<CorrectedFrame>) -> Result<(), StageError> {
+        let start = out.len();
+        out.resize(start + input.len(), CorrectedFrame::default());
+        self.process_into(input, &mut out[start..])
+    }
+    fn process_into(&mut self, input: &[RawFrame], out: &mut [CorrectedFrame]) -> Result<(), StageError> {
         let Some(first) = input.first() else { return Ok(()) };
         if let Some(next) = self.watch.as_mut().and_then(CalibrationWatch::poll) {
             self.correction = next;
@@ -177,9 +183,7 @@ impl Filter for CorrectFilter {
         } else if self.applied.is_empty() {
             self.record(first.seq)?;
         }
-        let start = out.len();
-        out.resize(start + input.len(), CorrectedFrame::default());
-        self.correction.apply_slice(input, &mut out[start..]);
+        self.correction.apply_slice(input, out);
         Ok(())
     }
 }
