@@ -105,7 +105,8 @@ fn a_users_stage_between_precal_and_the_base_locator_is_what_the_locator_reads()
     assert_eq!(filtered.len(), pre.len());
     assert!(filtered.iter().all(|f| f.seq % 2 == 0 || !f.c_nt[1][0].is_finite()), "the filter ran");
     // The stops the chain recorded are the reduction of the filtered frames.
-    let inst = magpipe_schemas::instrument::Instrument::load(&repo("examples/scenarios/paper-instrument.toml")).unwrap();
+    let inst =
+        magpipe_schemas::instrument::Instrument::load(&repo("examples/scenarios/paper-instrument.toml")).unwrap();
     let reduce = |frames: &[PrecalibratedFrame]| {
         let mut r = magpipe_base_locator::reduction::BenchReducer::new(
             magpipe_base_locator::reduction::ReductionConfig::for_instrument(&inst),

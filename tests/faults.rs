@@ -299,7 +299,11 @@ fn kill9_of_each_calibration_stage_late_gives_the_uninterrupted_calibration() {
         let m = manifest(&out);
         let s = m["stages"].as_array().unwrap().iter().find(|s| s["name"] == victim).unwrap();
         assert!(s["report"]["frames_in"].as_u64().unwrap() >= BENCH_FRAMES, "{victim}: {s}");
-        assert_eq!(calibration_values(&out.join("calibration.toml")), library, "{victim} killed: the library's calibration");
+        assert_eq!(
+            calibration_values(&out.join("calibration.toml")),
+            library,
+            "{victim} killed: the library's calibration"
+        );
         same_recordings(&out, &run.out, &CHAIN_STREAMS);
     }
 }

@@ -2,7 +2,8 @@
 //! `cargo bench -p magpipe-pipeline --bench chain`.
 //!
 //! * frames/s through a chain of 5 pass-through stages (7 processes over
-//!   iceoryx2; the same chain as threads over crossbeam);
+//!   iceoryx2, with and without the replay buffers that serve restarts; the
+//!   same chain as threads over crossbeam);
 //! * one hop: the framework over iceoryx2, raw iceoryx2 publish-subscribe
 //!   with no framework (busy-polling subscriber), and a Unix pipe of the same
 //!   bytes;
@@ -79,9 +80,15 @@ fn percentile(v: &mut [f64], p: f64) -> f64 {
 }
 
 /// Runs whose id ends in `s` spin 200 µs before sleeping.
+/// The endpoints of run `run`: a run id ending in `s` spins before it
+/// sleeps, one ending in `n` keeps no replay buffer (what the buffer costs).
 fn shm(run: &str) -> ShmStreams {
     let spin = if run.ends_with('s') { Duration::from_micros(200) } else { Duration::ZERO };
-    ShmStreams::new(ShmOptions { max_batch: BATCH, spin, ..ShmOptions::new(run) }).expect("iceoryx2 node")
+    let mut opts = ShmOptions { max_batch: BATCH, spin, ..ShmOptions::new(run) };
+    if run.ends_with('n') {
+        opts.replay_frames = 0;
+    }
+    ShmStreams::new(opts).expect("iceoryx2 node")
 }
 
 /// Child process roles.
@@ -296,6 +303,12 @@ fn main() {
     // Run ids `<pid hex>p…`: `magpipe run` sweeps what a killed bench leaves.
     let id = format!("{:x}p", std::process::id());
     let n = 2_000_000;
+    // One case alone, for a profiler: `MAGPIPE_BENCH_CASE=hop`.
+    if std::env::var("MAGPIPE_BENCH_CASE").is_ok_and(|c| c == "hop") {
+        let (hop1, _) = process_chain(&format!("{id}b"), 0, 10 * n, BATCH, 0);
+        println!("1 hop, framework over iceoryx2: {hop1:.0} frames/s");
+        return;
+    }
     println!(
         "RawFrame = {} bytes, batches of {BATCH}, {n} frames per throughput case",
         std::mem::size_of::<RawFrame>()
@@ -303,12 +316,16 @@ fn main() {
     let (chain5, _) = process_chain(&format!("{id}a"), 5, n, BATCH, 0);
     let threads5 = thread_chain(5, n);
     let (hop1, _) = process_chain(&format!("{id}b"), 0, n, BATCH, 0);
+    let (chain5_bare, _) = process_chain(&format!("{id}hn"), 5, n, BATCH, 0);
+    let (hop1_bare, _) = process_chain(&format!("{id}in"), 0, n, BATCH, 0);
     let (raw1, _) = raw_iceoryx2(&format!("{id}c"), n, BATCH, 0);
     let pipe1 = pipe(n);
     println!("{:<44} {:>14}", "case", "frames/s");
     println!("{:<44} {:>14.0}", "5 pass-through processes over iceoryx2", chain5);
+    println!("{:<44} {:>14.0}", "  the same without replay buffers", chain5_bare);
     println!("{:<44} {:>14.0}", "5 pass-through threads over crossbeam", threads5);
     println!("{:<44} {:>14.0}", "1 hop, framework over iceoryx2", hop1);
+    println!("{:<44} {:>14.0}", "  the same without a replay buffer", hop1_bare);
     println!("{:<44} {:>14.0}", "1 hop, raw iceoryx2 (busy-poll)", raw1);
     println!("{:<44} {:>14.0}", "1 hop, Unix pipe of the same bytes", pipe1);
     println!(

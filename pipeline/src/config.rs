@@ -71,7 +71,7 @@ pub struct PipelineHeader {
 }
 
 fn default_part_rows() -> Spanned<u64> {
-    Spanned::new(0..0, 65_536)
+    Spanned::new(0..0, 16_384)
 }
 
 fn default_part_seconds() -> Spanned<f64> {

@@ -78,8 +78,10 @@ impl<T: Frame> Input<T> {
             }
             let Some((frames, path)) = self.reading.as_mut() else { unreachable!("a part is open") };
             self.buf.clear();
-            let more = frames.next_chunk(&mut self.buf).map_err(|e| {
-                TransportError::Recording { stream: self.stream.clone(), path: path.clone(), message: e.to_string() }
+            let more = frames.next_chunk(&mut self.buf).map_err(|e| TransportError::Recording {
+                stream: self.stream.clone(),
+                path: path.clone(),
+                message: e.to_string(),
             })?;
             let path = path.clone();
             if !more {
@@ -94,7 +96,10 @@ impl<T: Frame> Input<T> {
                     && HasSeq::seq(f) != next
                     && T::CONTIGUOUS
                 {
-                    return Err(self.err(&path, format_args!("seq {} follows seq {}: the recording has a gap", HasSeq::seq(f), next - 1)));
+                    return Err(self.err(
+                        &path,
+                        format_args!("seq {} follows seq {}: the recording has a gap", HasSeq::seq(f), next - 1),
+                    ));
                 }
                 self.first.get_or_insert(HasSeq::seq(f));
                 self.next = Some(HasSeq::seq(f) + 1);

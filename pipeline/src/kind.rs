@@ -15,9 +15,9 @@ use serde::de::DeserializeOwned;
 
 use crate::config::{Pipeline, StageSpec};
 use crate::frames::Frame;
+use crate::input::Input;
 use crate::stage::{Filter, RunOptions, Sink, Source, StageError, StageStats, run_filter, run_sink, run_source};
 use crate::transport::FrameSender;
-use crate::input::Input;
 use crate::transport::shm::{Resume, ShmSender, ShmStreams, link_name};
 
 /// The streams a kind reads and writes.
@@ -348,7 +348,8 @@ impl<'a> StageContext<'a> {
     /// recording, if it is recorded: the producer's replay holds only its
     /// last frames.
     pub fn input_at<T: Frame>(&self, i: usize, resume: Resume) -> Result<Input<T>, StageError> {
-        let stream = self.spec.inputs.get(i).ok_or_else(|| self.failed(format_args!("has no input {}", i + 1)))?.get_ref();
+        let stream =
+            self.spec.inputs.get(i).ok_or_else(|| self.failed(format_args!("has no input {}", i + 1)))?.get_ref();
         self.expect_type::<T>(stream)?;
         let rx = self.shm.receiver_resuming::<T>(&link_name(stream, self.name()), resume, self.opts.input_lossy)?;
         let restarted = crate::status::restart_number() > 0;

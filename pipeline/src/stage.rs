@@ -477,7 +477,14 @@ impl<'a, T: Copy + HasSeq> Inlet<'a, T> {
         rx: &'a mut dyn FrameReceiver<T>,
         on_batch: impl FnMut(&[T]) -> Result<(), StageError> + 'a,
     ) -> Self {
-        Self { stream: stream.into(), rx, on_batch: Box::new(on_batch), seq: SeqTracker::new(), ended: false, batches: 0 }
+        Self {
+            stream: stream.into(),
+            rx,
+            on_batch: Box::new(on_batch),
+            seq: SeqTracker::new(),
+            ended: false,
+            batches: 0,
+        }
     }
 }
 

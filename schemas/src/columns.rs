@@ -104,7 +104,6 @@ impl Value {
     }
 }
 
-
 /// A frame type with a column contract, implemented with [`record!`];
 /// readers and writers are generic over it.
 pub trait Record: Copy + Default + Send + Sync + 'static {

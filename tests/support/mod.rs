@@ -44,7 +44,13 @@ pub const CHAIN_STREAMS: [&str; 6] = ["raw", "precalibrated", "precal", "stops",
 /// `calibration.toml`, recording `record`; `extra` goes into `[pipeline]`.
 /// `between` is a stage reading `precalibrated` whose output `filtered` the
 /// base locator reads instead.
-pub fn calibration_chain(session: &Path, speed: Option<f64>, record: &[&str], extra: &str, between: Option<&str>) -> String {
+pub fn calibration_chain(
+    session: &Path,
+    speed: Option<f64>,
+    record: &[&str],
+    extra: &str,
+    between: Option<&str>,
+) -> String {
     let record: Vec<String> = record.iter().map(|r| format!("\"{r}\"")).collect();
     let rate = match speed {
         Some(s) => format!("rate = \"recorded\", speed = {s}"),

@@ -139,9 +139,15 @@ impl ShmOptions {
     }
 }
 
-/// Frames a sender keeps for a restarted consumer by default (18.9 MB of raw
-/// frames, 27.3 MB of corrected frames per stream).
-pub const REPLAY_FRAMES: usize = 1 << 17;
+/// Frames a sender keeps for a restarted consumer by default (4.7 MB of raw
+/// frames, 6.8 MB of corrected frames per stream). Enough for a recorder's
+/// open part and what is in flight; a stage that needs more of its input
+/// reads the input's recording back. Measured (`cargo bench -p
+/// magpipe-pipeline --bench chain`): copying every batch into a buffer of
+/// 2¹⁷ frames cost the 5-process chain 40 % of its throughput (5.4 M
+/// against 8.6 M frames/s without), one of 2¹⁵ about 25 %: it is streamed
+/// through memory, and one that fits the caches costs less.
+pub const REPLAY_FRAMES: usize = 1 << 15;
 
 type PubSub<T> = iceoryx2::service::port_factory::publish_subscribe::PortFactory<ipc::Service, [T], BatchHeader>;
 type EventFactory = iceoryx2::service::port_factory::event::PortFactory<ipc::Service>;
@@ -329,6 +335,7 @@ impl ShmStreams {
             ring: ReplayRing::new(if lossy { 0 } else { self.opts.replay_frames }),
             stream_first: None,
             restart_wait: self.opts.restart_wait,
+            replies_checked: Instant::now(),
         }
     }
 
@@ -578,9 +585,27 @@ pub struct ShmSender<T: Debug + ZeroCopySend + 'static> {
     /// `seq` of the first frame this stream carried.
     stream_first: Option<u64>,
     restart_wait: Duration,
+    /// When the consumers' answers were last looked at.
+    replies_checked: Instant,
 }
 
+/// How often a sending producer looks for a restarted consumer's request:
+/// a look is a system call, and until it is served the consumer only
+/// ignores what it gets.
+const REPLY_CHECK: Duration = Duration::from_millis(1);
+
 impl<T: Debug + ZeroCopySend + Copy + HasSeq + 'static> ShmSender<T> {
+    /// Serves restarted consumers' requests, at most every [`REPLY_CHECK`].
+    fn serve_replay_requests(&mut self) -> Result<(), TransportError> {
+        if self.replies_checked.elapsed() >= REPLY_CHECK {
+            for i in 0..self.links.len() {
+                self.serve_replay_request(i)?;
+            }
+            self.replies_checked = Instant::now();
+        }
+        Ok(())
+    }
+
     /// Connects link `i` (again): handshake, `START`, the whole ring. A
     /// consumer that vanishes meanwhile is waited for, up to `restart_wait`.
     fn start_link(&mut self, i: usize, timeout: Duration) -> Result<(), TransportError> {
@@ -662,9 +687,7 @@ impl<T: Debug + ZeroCopySend + Copy + HasSeq + 'static> FrameSender<T> for ShmSe
     }
 
     fn send(&mut self, frames: &[T]) -> Result<(), TransportError> {
-        for i in 0..self.links.len() {
-            self.serve_replay_request(i)?;
-        }
+        self.serve_replay_requests()?;
         for chunk in frames.chunks(self.max_batch) {
             self.stream_first.get_or_insert(chunk[0].seq());
             for i in 0..self.links.len() {
@@ -687,9 +710,7 @@ impl<T: Debug + ZeroCopySend + Copy + HasSeq + 'static> FrameSender<T> for ShmSe
     where
         T: Default + Clone,
     {
-        for i in 0..self.links.len() {
-            self.serve_replay_request(i)?;
-        }
+        self.serve_replay_requests()?;
         let mut from = 0;
         while from < n {
             let range = from..(from + self.max_batch).min(n);
@@ -705,7 +726,8 @@ impl<T: Debug + ZeroCopySend + Copy + HasSeq + 'static> FrameSender<T> for ShmSe
                 self.publish_or_recover(i, sample.payload(), BatchHeader::DATA)?;
             }
             self.ring.push(sample.payload());
-            *sample.user_header_mut() = BatchHeader { first_seq: first, kind: BatchHeader::DATA, _reserved: 0, sent_ns: wall_ns() };
+            *sample.user_header_mut() =
+                BatchHeader { first_seq: first, kind: BatchHeader::DATA, _reserved: 0, sent_ns: wall_ns() };
             let len = sample.payload().len();
             let lossy = self.links[0].lossy;
             let delivered = match sample.send() {
@@ -950,16 +972,21 @@ impl<T: Debug + ZeroCopySend + Copy + HasSeq + 'static> FrameReceiver<T> for Shm
             }
         }
         if n == 0 && !self.ended {
-            // Notifications that came before this call are counted, so none is missed.
-            match self.listener.timed_wait(|_| {}, timeout) {
-                // A signal (a shutdown request) woke the wait: the stage decides what it means.
-                Ok(_) | Err(ListenerWaitError::InterruptSignal) => {}
-                Err(e) => return Err(shm_err(&self.stream)(&e)),
-            }
+            // The listener is level-triggered: drop the notifications of what
+            // was read before, then look again (data may have come with the
+            // last of them), and only then sleep. While data flows no call
+            // reaches the listener at all.
+            let _ = self.listener.try_wait(|_| {});
             n = self.drain(on_batch)?;
+            if n == 0 && !self.ended {
+                match self.listener.timed_wait(|_| {}, timeout) {
+                    // A signal (a shutdown request) woke the wait: the stage decides what it means.
+                    Ok(_) | Err(ListenerWaitError::InterruptSignal) => {}
+                    Err(e) => return Err(shm_err(&self.stream)(&e)),
+                }
+                n = self.drain(on_batch)?;
+            }
         }
-        // Drain the notifications of what was just read: the listener is level-triggered.
-        let _ = self.listener.try_wait(|_| {});
         Ok(match (n, self.ended) {
             (0, true) => Received::End,
             (0, false) => Received::Idle,

@@ -15,9 +15,9 @@
 
 use magpipe_physics::sensor_model::TriangularCorrection;
 use magpipe_physics::spike_gate::{GateConfig, HampelGate};
-use magpipe_schemas::frame::{N_SENSORS, Phase, SensorFrame};
 #[cfg(test)]
 use magpipe_schemas::frame::RawFrame;
+use magpipe_schemas::frame::{N_SENSORS, Phase, SensorFrame};
 use nalgebra::{Matrix3, Vector3};
 
 /// Running regression sums of one sensor in one stop, about a reference
@@ -122,7 +122,11 @@ impl ReductionConfig {
             stop_tolerance_deg: 0.05,
             min_stop_frames: 20,
             min_moment_rms_am2: 1e-3 * inst.bench.moment_am2,
-            gate: Some(GateConfig { half_window: 5, k: 6.0, floor: [floor, floor, floor, 0.01 * inst.bench.moment_am2] }),
+            gate: Some(GateConfig {
+                half_window: 5,
+                k: 6.0,
+                floor: [floor, floor, floor, 0.01 * inst.bench.moment_am2],
+            }),
         }
     }
 }

@@ -5,16 +5,16 @@
 
 use magpipe_physics::least_squares::{Fit, ParamSpec};
 use magpipe_physics::sensor_model::TriangularCorrection;
+use magpipe_schemas::Name;
 use magpipe_schemas::frame::N_SENSORS;
 use magpipe_schemas::solution::{BaseRow, StopRow, base_kind};
-use magpipe_schemas::Name;
 use nalgebra::{DMatrix, DVector, Matrix3, Vector3};
 
+use crate::BaseLocation;
 use crate::geometry::{LeverBasis, Nominal};
 use crate::joint::{JointConfig, JointFit, StopInput};
 use crate::per_azimuth::AzimuthFix;
 use crate::reduction::{SensorStop, StopData};
-use crate::BaseLocation;
 
 #[derive(Debug, thiserror::Error)]
 pub enum RowsError {
@@ -152,7 +152,12 @@ impl BaseLocation {
             }
         }
         for (i, r) in f.residuals.iter().enumerate() {
-            push(BaseRow { kind: Name::truncated(base_kind::RESIDUAL), index: i as u32, value: *r, ..Default::default() });
+            push(BaseRow {
+                kind: Name::truncated(base_kind::RESIDUAL),
+                index: i as u32,
+                value: *r,
+                ..Default::default()
+            });
         }
         let ((dec, inc), residual) = self.per_azimuth_direction;
         push(BaseRow {
@@ -192,7 +197,10 @@ impl BaseLocation {
         for r in of(base_kind::COVARIANCE) {
             let (i, j) = (r.index as usize, r.index2 as usize);
             if i >= n || j >= n {
-                return Err(invalid("base", format!("row seq {}: covariance entry ({i}, {j}) of {n} parameters", r.seq)));
+                return Err(invalid(
+                    "base",
+                    format!("row seq {}: covariance entry ({i}, {j}) of {n} parameters", r.seq),
+                ));
             }
             covariance[(i, j)] = r.value;
             seen += 1;
@@ -215,7 +223,10 @@ impl BaseLocation {
             .collect();
         let stop_indices: Vec<usize> = of(base_kind::AZIMUTH).map(|r| r.index2 as usize).collect();
         if let Some(&i) = stop_indices.iter().find(|&&i| i >= stops.len()) {
-            return Err(invalid("base", format!("an azimuth row names stop {i}; the stops stream has {}", stops.len())));
+            return Err(invalid(
+                "base",
+                format!("an azimuth row names stop {i}; the stops stream has {}", stops.len()),
+            ));
         }
         let identity = TriangularCorrection::identity();
         let mut inputs = Vec::with_capacity(stop_indices.len());
@@ -223,7 +234,11 @@ impl BaseLocation {
             let st = stops[i].sensors.get(base).and_then(|o| o.as_ref()).ok_or_else(|| {
                 invalid("base", format!("stop {i} was used by the whole turn but has no base-sensor row in `stops`"))
             })?;
-            inputs.push(StopInput { azimuth_deg: stops[i].azimuth_deg, t_mean_s: stops[i].t_mean_s, base: st.calibrated(&identity) });
+            inputs.push(StopInput {
+                azimuth_deg: stops[i].azimuth_deg,
+                t_mean_s: stops[i].t_mean_s,
+                base: st.calibrated(&identity),
+            });
         }
         let fit = Fit {
             x: DVector::from_iterator(n, params.iter().map(|r| r.value)),

@@ -25,7 +25,11 @@ use crate::{LocatorConfig, locate};
 pub static KIND: Kind<BaseLocatorParams> = Kind::new(
     "base-locator",
     "reduces the bench stops of pre-calibrated frames and locates the base sensor and the dipole direction (docs/method.md §5); outputs: the stops, then the location (Table 3 rows and the whole-turn fit); params: instrument = \"FILE.toml\"",
-    Ports { inputs: &[FrameType::Precalibrated], outputs: &[FrameType::BenchStop, FrameType::BaseSolution], min_outputs: 2 },
+    Ports {
+        inputs: &[FrameType::Precalibrated],
+        outputs: &[FrameType::BenchStop, FrameType::BaseSolution],
+        min_outputs: 2,
+    },
     run,
 );
 
@@ -103,7 +107,8 @@ impl Sink for BaseLocatorSink {
 
     fn finish(&mut self) -> Result<(), StageError> {
         let Some(reducer) = self.reducer.take() else { return Ok(()) };
-        let (stops, counts) = reducer.finish().map_err(|e| self.failed(format_args!("bench reduction (docs/method.md §5): {e}")))?;
+        let (stops, counts) =
+            reducer.finish().map_err(|e| self.failed(format_args!("bench reduction (docs/method.md §5): {e}")))?;
         tracing::info!(stops = stops.len(), flagged = counts.flagged, gated = counts.gated, "bench stops reduced");
         let ids: Vec<String> = self.inst.sensors.iter().map(|s| s.id.clone()).collect();
         let rows = stop_rows(&stops, &ids);

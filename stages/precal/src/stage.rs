@@ -80,7 +80,8 @@ fn run(ctx: &StageContext<'_>, p: PrecalParams) -> Result<StageStats, StageError
     let inst = Instrument::load(&ctx.path(&p.instrument)).map_err(|e| ctx.failed(e))?;
     let reference = ReferenceParam::reference(p.reference.as_ref()).map_err(|e| ctx.failed(e.message))?;
     let ids: Vec<String> = inst.sensors.iter().map(|s| s.id.clone()).collect();
-    let mut solution = ctx.output_at::<PrecalRow>(1)?.ok_or_else(|| ctx.failed("needs a second output for the solution"))?;
+    let mut solution =
+        ctx.output_at::<PrecalRow>(1)?.ok_or_else(|| ctx.failed("needs a second output for the solution"))?;
     let consumers = ctx.opts.consumers.get(1).copied().unwrap_or(1);
     solution.connect(consumers, ctx.opts.connect_timeout)?;
     let mut filter = PrecalFilter {
@@ -147,4 +148,3 @@ impl Filter for PrecalFilter {
         Ok(())
     }
 }
-

@@ -69,7 +69,10 @@ impl PrecalStream {
             if sweep {
                 self.late_sweep += 1;
                 if self.late_sweep == 1 {
-                    tracing::warn!(seq = f.seq, "pre-calibration frames after the sweep's solution are not used in it: record the whole sweep in one piece");
+                    tracing::warn!(
+                        seq = f.seq,
+                        "pre-calibration frames after the sweep's solution are not used in it: record the whole sweep in one piece"
+                    );
                 }
             }
             out.push(self.apply(f));

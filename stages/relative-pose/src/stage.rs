@@ -54,7 +54,10 @@ impl RelativePoseParams {
             .as_deref()
             .map(|v| {
                 Variant::from_name(v).ok_or_else(|| {
-                    ParamProblem::new("variant", format!("variant = \"{v}\": use \"3\", \"6\", \"9\", \"12\" or \"6+sweep\""))
+                    ParamProblem::new(
+                        "variant",
+                        format!("variant = \"{v}\": use \"3\", \"6\", \"9\", \"12\" or \"6+sweep\""),
+                    )
                 })
             })
             .transpose()
@@ -117,8 +120,14 @@ fn run(ctx: &StageContext<'_>, p: RelativePoseParams) -> Result<StageStats, Stag
             .collect();
         let stops = stops_from_rows(&stop_rows).map_err(|e| failed(&e))?;
         let loc_cfg = LocatorConfig::for_instrument(&inst, None);
-        let location = BaseLocation::from_rows(&base_rows, &stops, inst.base_index(), &loc_cfg.joint, &Nominal::from_instrument(&inst))
-            .map_err(|e| failed(&e))?;
+        let location = BaseLocation::from_rows(
+            &base_rows,
+            &stops,
+            inst.base_index(),
+            &loc_cfg.joint,
+            &Nominal::from_instrument(&inst),
+        )
+        .map_err(|e| failed(&e))?;
         let pose_cfg = PoseConfig::default();
         let poses = estimate_precalibrated(&inst, &precal, &stops, &location, &sweep, &pose_cfg, variant)
             .map_err(|e| failed(&format_args!("relative pose (docs/method.md §6): {e}")))?;
