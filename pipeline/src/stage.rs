@@ -458,6 +458,9 @@ where
     Ok(stats)
 }
 
+/// What a stage does with each batch of one of its inputs.
+type OnBatch<'a, T> = dyn FnMut(&[T]) -> Result<(), StageError> + 'a;
+
 /// One input of a stage that reads several ([`run_inputs`]): its receiver
 /// and what the stage does with each batch. Each input's handler owns its
 /// own part of the stage's state, so the stage reads all its inputs at
@@ -465,7 +468,7 @@ where
 pub struct Inlet<'a, T> {
     stream: String,
     rx: &'a mut dyn FrameReceiver<T>,
-    on_batch: Box<dyn FnMut(&[T]) -> Result<(), StageError> + 'a>,
+    on_batch: Box<OnBatch<'a, T>>,
     seq: SeqTracker,
     ended: bool,
     batches: u64,

@@ -710,6 +710,11 @@ impl<T: Debug + ZeroCopySend + Copy + HasSeq + 'static> FrameSender<T> for ShmSe
     where
         T: Default + Clone,
     {
+        if self.links.is_empty() {
+            // A stream nobody reads: there is no memory to lend.
+            let mut batch = vec![T::default(); n];
+            return if fill(0..n, &mut batch) { self.send(&batch) } else { Ok(()) };
+        }
         self.serve_replay_requests()?;
         let mut from = 0;
         while from < n {
