@@ -310,16 +310,7 @@ impl<'a> StageContext<'a> {
     /// The producers of this stage's outputs, one fan-out per stream; each
     /// stream must carry `T`.
     pub fn outputs<T: Frame>(&self) -> Result<Vec<ShmSender<T>>, StageError> {
-        self.spec
-            .outputs
-            .iter()
-            .map(|o| {
-                let stream = o.get_ref();
-                self.expect_type::<T>(stream)?;
-                let file = &self.pipeline.file;
-                Ok(self.shm.fan_out::<T>(stream, &file.consumer_names(stream), file.is_lossy(stream))?)
-            })
-            .collect()
+        (0..self.spec.outputs.len()).filter_map(|i| self.output_at::<T>(i).transpose()).collect()
     }
 
     /// The producer of output number `i`, if the pipeline gives the stage
@@ -383,10 +374,11 @@ impl<'a> StageContext<'a> {
     }
 
     /// Runs `filter` from the input to every output until the input ends;
-    /// `resume` says where a restarted filter starts: a filter that keeps no
+    /// `resume` says where a restarted filter starts: one that keeps no
     /// state across frames continues from what its producer still holds
     /// ([`Resume::for_filter`]; its consumers check nothing was lost), one
-    /// whose state depends on the whole stream from its start.
+    /// whose state depends on the whole stream from its start
+    /// ([`Resume::FromStreamStart`], read back from the recording).
     pub fn run_filter<F: Filter>(&self, filter: &mut F, resume: Resume) -> Result<StageStats, StageError>
     where
         F::In: Frame,

@@ -84,6 +84,26 @@ impl SeqTracker {
         event
     }
 
+    /// Takes a whole batch at once when it simply continues the stream
+    /// (each `seq` one more than the last): `true`. Otherwise nothing is
+    /// taken and the caller observes its frames one by one.
+    pub fn observe_run(&mut self, seqs: impl ExactSizeIterator<Item = u64> + Clone) -> bool {
+        let n = seqs.len() as u64;
+        let mut it = seqs.clone();
+        let Some(first) = it.next() else { return true };
+        if self.report.last.is_some_and(|l| l.checked_add(1) != Some(first)) {
+            return false;
+        }
+        if !seqs.enumerate().all(|(i, s)| first.checked_add(i as u64) == Some(s)) {
+            return false;
+        }
+        let r = &mut self.report;
+        r.first.get_or_insert(first);
+        r.frames += n;
+        r.last = Some(first + n - 1);
+        true
+    }
+
     pub fn report(&self) -> SeqReport {
         self.report
     }
@@ -112,5 +132,23 @@ mod tests {
         assert_eq!((r.frames, r.gaps, r.missing, r.duplicates, r.out_of_order), (6, 1, 2, 1, 1));
         assert_eq!((r.first, r.last), (Some(5), Some(10)));
         assert!(!r.is_clean());
+    }
+
+    #[test]
+    fn a_run_is_taken_whole_only_when_it_continues_the_stream() {
+        let mut t = SeqTracker::new();
+        assert!(t.observe_run([3, 4, 5, 6].into_iter()));
+        assert!(t.observe_run([7, 8].into_iter()));
+        assert!(!t.observe_run([10, 11].into_iter()), "a gap");
+        assert!(!t.observe_run([9, 10, 10].into_iter()), "a duplicate inside");
+        assert!(!t.observe_run([8, 9].into_iter()), "a repeat");
+        let r = t.report();
+        assert_eq!((r.frames, r.first, r.last), (6, Some(3), Some(8)));
+        assert!(r.is_clean());
+        // What was refused is observed frame by frame, as before.
+        for s in [9, 10, 10] {
+            t.observe(s);
+        }
+        assert_eq!((t.report().frames, t.report().duplicates), (9, 1));
     }
 }

@@ -269,7 +269,8 @@ fn drive<T: Copy + HasSeq>(
             }
             stats.batches_in += 1;
             stats.frames_in += batch.len() as u64;
-            for f in batch {
+            let in_order = seq.observe_run(batch.iter().map(|f| f.seq()));
+            for f in batch.iter().filter(|_| !in_order) {
                 match seq.observe(f.seq()) {
                     SeqEvent::InOrder => {}
                     SeqEvent::Gap { .. } if !T::CONTIGUOUS => {}
@@ -394,7 +395,12 @@ where
                         true
                     }
                     Ok(Err(e)) => {
-                        failed = Some(e);
+                        failed = Some(match e {
+                            StageError::Failed { stage, message } if stage.is_empty() => {
+                                StageError::Failed { stage: opts.name.clone(), message }
+                            }
+                            e => e,
+                        });
                         false
                     }
                     Err(_) => false,
@@ -509,7 +515,8 @@ impl<T: Copy + HasSeq> AnyInlet for Inlet<'_, T> {
                 return;
             }
             *batches += 1;
-            for f in batch {
+            let in_order = seq.observe_run(batch.iter().map(|f| f.seq()));
+            for f in batch.iter().filter(|_| !in_order) {
                 match seq.observe(f.seq()) {
                     SeqEvent::InOrder => {}
                     SeqEvent::Gap { .. } if !T::CONTIGUOUS => {}

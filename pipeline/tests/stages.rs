@@ -1,12 +1,13 @@
 //! The stage runners over channels: a source → filter → sink chain as
-//! threads, and a filter that panics on one frame.
+//! threads, a filter that panics on one frame, a stage with two inputs.
 
 use std::time::Duration;
 
 use magpipe_pipeline::stage::{
-    Filter, PanicPolicy, PassThrough, RunOptions, Sink, Source, StageError, run_filter, run_sink, run_source,
+    AnyInlet, Filter, Inlet, PanicPolicy, PassThrough, RunOptions, Sink, Source, StageError, run_filter, run_inputs,
+    run_sink, run_source,
 };
-use magpipe_pipeline::transport::channel;
+use magpipe_pipeline::transport::{FrameSender, channel};
 use magpipe_schemas::RawFrame;
 
 struct Counter {
@@ -132,4 +133,83 @@ fn a_panic_stops_the_stage_with_the_seq_under_policy_stop() {
     }
     // Downstream sees the producer vanish without an end: an error, not a silent short stream.
     assert!(got.is_err());
+}
+
+/// A gap in one of two inputs stops the stage, naming that input.
+#[test]
+fn a_gap_in_one_of_two_inputs_stops_the_stage_naming_it() {
+    let t = Duration::from_secs(5);
+    let (mut a_tx, mut a_rx) = channel::stream::<RawFrame>("a", 2, t);
+    let (mut b_tx, mut b_rx) = channel::stream::<RawFrame>("b", 2, t);
+    std::thread::scope(|s| {
+        s.spawn(move || {
+            // Interleaved, and more than either buffer holds: reading one
+            // input to its end before the other would never finish.
+            for k in 0..100u64 {
+                let batch: Vec<RawFrame> =
+                    (k * 10..k * 10 + 10).map(|seq| RawFrame { seq, ..Default::default() }).collect();
+                // The consumer stops at the gap and goes: sends then fail.
+                if a_tx.send(&batch).is_err() || b_tx.send(&batch[..5]).is_err() {
+                    return;
+                }
+            }
+            let _ = (a_tx.end(), b_tx.end());
+        });
+        let (mut a, mut b) = (Vec::new(), Vec::new());
+        let stats = {
+            let mut ia = Inlet::new("a", &mut a_rx, |f: &[RawFrame]| {
+                a.extend(f.iter().map(|f| f.seq));
+                Ok(())
+            });
+            let mut ib = Inlet::new("b", &mut b_rx, |f: &[RawFrame]| {
+                b.extend(f.iter().map(|f| f.seq));
+                Ok(())
+            });
+            run_inputs(&RunOptions::new("two"), &mut [&mut ia as &mut dyn AnyInlet, &mut ib]).unwrap_err()
+        };
+        drop((a_rx, b_rx));
+        // b's frames jump by 5 every 5: a gap, which stops the stage naming the input.
+        let StageError::Failed { stage, message } = stats else { panic!("{stats:?}") };
+        assert_eq!(stage, "two");
+        assert!(message.contains("input `b`") && message.contains("Gap"), "{message}");
+        assert_eq!(b, (0..5).collect::<Vec<_>>(), "nothing after the gap is handed on");
+    });
+}
+
+/// Two inputs that one producer fills in turn and ends together, more than
+/// either buffer holds: reading one to its end before the other would never
+/// finish; read at once, both come whole.
+#[test]
+fn a_stage_with_two_inputs_gets_every_frame_of_each() {
+    let t = Duration::from_secs(5);
+    let (mut a_tx, mut a_rx) = channel::stream::<RawFrame>("a", 2, t);
+    let (mut b_tx, mut b_rx) = channel::stream::<RawFrame>("b", 2, t);
+    std::thread::scope(|s| {
+        s.spawn(move || {
+            for k in 0..100u64 {
+                let batch: Vec<RawFrame> =
+                    (k * 10..k * 10 + 10).map(|seq| RawFrame { seq, ..Default::default() }).collect();
+                a_tx.send(&batch).unwrap();
+                b_tx.send(&batch).unwrap();
+            }
+            a_tx.end().unwrap();
+            b_tx.end().unwrap();
+        });
+        let (mut a, mut b) = (Vec::new(), Vec::new());
+        let stats = {
+            let mut ia = Inlet::new("a", &mut a_rx, |f: &[RawFrame]| {
+                a.extend(f.iter().map(|f| f.seq));
+                Ok(())
+            });
+            let mut ib = Inlet::new("b", &mut b_rx, |f: &[RawFrame]| {
+                b.extend(f.iter().map(|f| f.seq));
+                Ok(())
+            });
+            run_inputs(&RunOptions::new("two"), &mut [&mut ia as &mut dyn AnyInlet, &mut ib]).unwrap()
+        };
+        assert_eq!(a, (0..1000).collect::<Vec<_>>());
+        assert_eq!(b, (0..1000).collect::<Vec<_>>());
+        assert_eq!(stats.frames_in, 2000);
+        assert!(stats.input_seq.is_clean() && !stats.interrupted);
+    });
 }
