@@ -255,3 +255,52 @@ fn shm_lossy_link_never_makes_the_producer_wait() {
         assert!(got < 20_000, "the consumer fell behind, so some frames were dropped: got {got}");
     });
 }
+
+/// A consumer that read frames `first..next` from the stream's recording
+/// (a restarted stage, `magpipe_pipeline::input`) continues at `next`, and
+/// only if the recording began where the stream began.
+#[test]
+fn shm_continues_after_what_was_read_back_and_refuses_a_recording_that_starts_late() {
+    use magpipe_pipeline::transport::shm::Resume;
+    static RUN: AtomicU64 = AtomicU64::new(0);
+    for (first, next) in [(0, 500), (100, 500)] {
+        let id = format!("{:x}pb{}", std::process::id(), RUN.fetch_add(1, Ordering::Relaxed));
+        let opts = ShmOptions { replay_frames: 4096, restart_wait: Duration::from_secs(1), ..ShmOptions::new(&id) };
+        std::thread::scope(|s| {
+            let producer = s.spawn(|| {
+                let node = ShmStreams::new(opts.clone()).unwrap();
+                let mut tx = node.sender::<RawFrame>("s")?;
+                tx.connect(1, Duration::from_secs(10))?;
+                tx.send(&frames(0..1000))?;
+                tx.end()?;
+                tx.await_consumers()
+            });
+            let node = ShmStreams::new(opts.clone()).unwrap();
+            let mut rx = node.receiver_resuming::<RawFrame>("s", Resume::After { first, next }, false).unwrap();
+            let mut got = Vec::new();
+            let deadline = Instant::now() + Duration::from_secs(20);
+            let end = loop {
+                assert!(Instant::now() < deadline, "the stream did not end");
+                match rx.receive(Duration::from_millis(50), &mut |b| got.extend(b.iter().map(|f| f.seq))) {
+                    Ok(Received::End) => break Ok(()),
+                    Ok(_) => {}
+                    Err(e) => break Err(e),
+                }
+            };
+            drop(rx);
+            if first == 0 {
+                end.unwrap();
+                assert_eq!(got, (500..1000).collect::<Vec<_>>(), "from `next` on, each once");
+                producer.join().unwrap().unwrap();
+            } else {
+                match end {
+                    Err(TransportError::Lost { first_seq: 0, last_seq: 99, .. }) => {}
+                    other => panic!("expected frames 0..=99 named lost, got {other:?}"),
+                }
+                assert!(got.is_empty(), "nothing is delivered after a recording that starts late");
+                // The producer waits for a consumer that will not come back; its error is expected.
+                let _ = producer.join().unwrap();
+            }
+        });
+    }
+}

@@ -416,6 +416,10 @@ impl ShmStreams {
             need: None,
             next: None,
             replayed: 0,
+            read_back_from: match resume {
+                Resume::After { first, .. } => Some(first),
+                _ => None,
+            },
         })
     }
 }
@@ -835,6 +839,10 @@ pub struct ShmReceiver<T: Debug + ZeroCopySend + 'static> {
     next: Option<u64>,
     /// Frames skipped because they were already delivered.
     replayed: u64,
+    /// [`Resume::After`]: where the recording read back began; the stream
+    /// must not hold an earlier frame (checked on the first `START` that
+    /// says where the stream began, or else on the first frame).
+    read_back_from: Option<u64>,
 }
 
 /// Latency samples kept between two reports (one per batch).
@@ -850,25 +858,34 @@ impl<T: Debug + ZeroCopySend + Copy + HasSeq + 'static> ShmReceiver<T> {
                 Resume::FromStreamStart => (stream_first != NO_SEQ).then_some(stream_first),
                 Resume::From(seq) => Some(seq),
                 Resume::FromReplay => None,
-                // What was read back must be the stream's beginning, not a later start.
-                Resume::After { first, .. } if stream_first != NO_SEQ && stream_first < first => {
-                    return Err(TransportError::Lost {
-                        stream: self.stream.clone(),
-                        first_seq: stream_first,
-                        last_seq: first - 1,
-                    });
-                }
                 Resume::After { next, .. } => Some(next),
             }
         };
         self.started = true;
+        if stream_first != NO_SEQ {
+            self.check_read_back(stream_first)?;
+        }
         Ok(())
+    }
+
+    /// What was read back must be the stream's beginning, not a later start.
+    fn check_read_back(&mut self, stream_first: u64) -> Result<(), TransportError> {
+        match self.read_back_from.take() {
+            Some(first) if stream_first < first => {
+                Err(TransportError::Lost { stream: self.stream.clone(), first_seq: stream_first, last_seq: first - 1 })
+            }
+            _ => Ok(()),
+        }
     }
 
     /// Changes where this receiver resumes; only before it has read its first `START`.
     pub fn set_resume(&mut self, resume: Resume) {
         debug_assert!(!self.started, "the resume point is set before the first START");
         self.resume = resume;
+        self.read_back_from = match resume {
+            Resume::After { first, .. } => Some(first),
+            _ => None,
+        };
     }
 
     /// The part of `batch` to deliver, or the frames that cannot be.
@@ -914,6 +931,9 @@ impl<T: Debug + ZeroCopySend + Copy + HasSeq + 'static> ShmReceiver<T> {
                 // Before a START: the replay that follows it holds these.
                 _ if !self.started => {}
                 BatchHeader::DATA => {
+                    if let Some(f) = sample.payload().first() {
+                        self.check_read_back(f.seq())?;
+                    }
                     let batch = self.fresh(sample.payload())?;
                     if let Some(last) = batch.last() {
                         n += batch.len();
