@@ -318,6 +318,7 @@ fn main() {
     let (hop1, _) = process_chain(&format!("{id}b"), 0, n, BATCH, 0);
     let (chain5_bare, _) = process_chain(&format!("{id}hn"), 5, n, BATCH, 0);
     let (hop1_bare, _) = process_chain(&format!("{id}in"), 0, n, BATCH, 0);
+    let (hop1_spin, _) = process_chain(&format!("{id}js"), 0, n, BATCH, 0);
     let (raw1, _) = raw_iceoryx2(&format!("{id}c"), n, BATCH, 0);
     let pipe1 = pipe(n);
     println!("{:<44} {:>14}", "case", "frames/s");
@@ -326,12 +327,14 @@ fn main() {
     println!("{:<44} {:>14.0}", "5 pass-through threads over crossbeam", threads5);
     println!("{:<44} {:>14.0}", "1 hop, framework over iceoryx2", hop1);
     println!("{:<44} {:>14.0}", "  the same without a replay buffer", hop1_bare);
+    println!("{:<44} {:>14.0}", "  the same spinning 200 µs before it sleeps", hop1_spin);
     println!("{:<44} {:>14.0}", "1 hop, raw iceoryx2 (busy-poll)", raw1);
     println!("{:<44} {:>14.0}", "1 hop, Unix pipe of the same bytes", pipe1);
     println!(
-        "ratios: processes/threads {:.2}, framework/raw iceoryx2 {:.2}, framework/pipe {:.2}",
+        "ratios: processes/threads {:.2}, framework/raw iceoryx2 {:.2} (both polling: {:.2}), framework/pipe {:.2}",
         chain5 / threads5,
         hop1 / raw1,
+        hop1_spin / raw1,
         hop1 / pipe1
     );
 
