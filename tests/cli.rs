@@ -173,12 +173,23 @@ fn calibrate_then_compare_with_the_truth() {
 }
 
 #[test]
-fn calibrate_runs_as_a_pipeline_stage() {
+fn the_bench_pipeline_calibrates_with_a_process_per_stage_and_records_every_stream() {
     let dir = tempfile::tempdir().unwrap();
     run_ok(magpipe().args(["run"]).arg(repo("examples/pipelines/bench.toml")).arg("--out").arg(dir.path()));
     let c = Calibration::load(&dir.path().join("calibration.toml")).expect("written by the stage");
     assert!(c.closing_check.as_ref().is_some_and(|k| k.passed));
     assert_eq!(c.sensors.len(), 4);
+    let m: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(dir.path().join("manifest.json")).unwrap()).unwrap();
+    let processes: Vec<&str> = m["processes"].as_array().unwrap().iter().filter_map(|p| p["name"].as_str()).collect();
+    for stage in ["bench", "precal", "base-locator", "relative-pose"] {
+        assert!(processes.contains(&stage), "{stage} ran as its own process: {processes:?}");
+    }
+    for stream in ["raw", "precalibrated", "precal", "stops", "base", "pose"] {
+        let parts = magpipe_pipeline::recorder::existing_parts(&dir.path().join(stream));
+        assert!(!parts.is_empty(), "{stream} recorded");
+        assert!(processes.contains(&format!("record:{stream}").as_str()), "{stream}'s recorder: {processes:?}");
+    }
 }
 
 #[test]
