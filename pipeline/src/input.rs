@@ -22,7 +22,7 @@ use crate::recorder::existing_parts;
 use crate::transport::shm::{Resume, ShmReceiver};
 use crate::transport::{FrameReceiver, HasSeq, Received, TransportError};
 
-/// Frames handed to the stage per receive call while reading back.
+/// Largest batch handed to the stage while reading back.
 const CHUNK: usize = 4096;
 
 /// A stage's receiver, which may first deliver the recorded parts of its stream.
