@@ -4,8 +4,8 @@
 use std::time::Duration;
 
 use magpipe_pipeline::stage::{
-    AnyInlet, Filter, Inlet, PanicPolicy, PassThrough, RunOptions, Sink, Source, StageError, run_filter, run_inputs,
-    run_sink, run_source,
+    AnyInlet, Filter, Inlet, PanicPolicy, PassThrough, RunOptions, Sink, Source, StageError, StageStats, run_filter,
+    run_inputs, run_sink, run_source,
 };
 use magpipe_pipeline::transport::{FrameSender, channel};
 use magpipe_schemas::RawFrame;
@@ -135,28 +135,28 @@ fn a_panic_stops_the_stage_with_the_seq_under_policy_stop() {
     assert!(got.is_err());
 }
 
-/// A gap in one of two inputs stops the stage, naming that input.
-#[test]
-fn a_gap_in_one_of_two_inputs_stops_the_stage_naming_it() {
+/// A producer sends batches of 10 to input `a` and the first `b_len` of
+/// each to `b`, in turn, more than either buffer holds, and ends both; one
+/// stage reads both with `run_inputs`. What each input handed on, and how
+/// the stage ended.
+fn two_inputs(b_len: usize) -> (Vec<u64>, Vec<u64>, Result<StageStats, StageError>) {
     let t = Duration::from_secs(5);
     let (mut a_tx, mut a_rx) = channel::stream::<RawFrame>("a", 2, t);
     let (mut b_tx, mut b_rx) = channel::stream::<RawFrame>("b", 2, t);
     std::thread::scope(|s| {
         s.spawn(move || {
-            // Interleaved, and more than either buffer holds: reading one
-            // input to its end before the other would never finish.
             for k in 0..100u64 {
                 let batch: Vec<RawFrame> =
                     (k * 10..k * 10 + 10).map(|seq| RawFrame { seq, ..Default::default() }).collect();
-                // The consumer stops at the gap and goes: sends then fail.
-                if a_tx.send(&batch).is_err() || b_tx.send(&batch[..5]).is_err() {
+                // A stage that stopped is gone: sends then fail.
+                if a_tx.send(&batch).is_err() || b_tx.send(&batch[..b_len]).is_err() {
                     return;
                 }
             }
             let _ = (a_tx.end(), b_tx.end());
         });
         let (mut a, mut b) = (Vec::new(), Vec::new());
-        let stats = {
+        let result = {
             let mut ia = Inlet::new("a", &mut a_rx, |f: &[RawFrame]| {
                 a.extend(f.iter().map(|f| f.seq));
                 Ok(())
@@ -165,51 +165,33 @@ fn a_gap_in_one_of_two_inputs_stops_the_stage_naming_it() {
                 b.extend(f.iter().map(|f| f.seq));
                 Ok(())
             });
-            run_inputs(&RunOptions::new("two"), &mut [&mut ia as &mut dyn AnyInlet, &mut ib]).unwrap_err()
+            run_inputs(&RunOptions::new("two"), &mut [&mut ia as &mut dyn AnyInlet, &mut ib])
         };
         drop((a_rx, b_rx));
-        // b's frames jump by 5 every 5: a gap, which stops the stage naming the input.
-        let StageError::Failed { stage, message } = stats else { panic!("{stats:?}") };
-        assert_eq!(stage, "two");
-        assert!(message.contains("input `b`") && message.contains("Gap"), "{message}");
-        assert_eq!(b, (0..5).collect::<Vec<_>>(), "nothing after the gap is handed on");
-    });
+        (a, b, result)
+    })
 }
 
-/// Two inputs that one producer fills in turn and ends together, more than
-/// either buffer holds: reading one to its end before the other would never
-/// finish; read at once, both come whole.
+/// A gap in one of two inputs stops the stage, naming that input.
+#[test]
+fn a_gap_in_one_of_two_inputs_stops_the_stage_naming_it() {
+    // b's frames jump by 5 every 5: a gap.
+    let (_, b, result) = two_inputs(5);
+    let Err(StageError::Failed { stage, message }) = result else { panic!("{result:?}") };
+    assert_eq!(stage, "two");
+    assert!(message.contains("input `b`") && message.contains("Gap"), "{message}");
+    assert_eq!(b, (0..5).collect::<Vec<_>>(), "nothing after the gap is handed on");
+}
+
+/// Two inputs that one producer fills in turn and ends together: reading
+/// one to its end before the other would never finish; read at once, both
+/// come whole.
 #[test]
 fn a_stage_with_two_inputs_gets_every_frame_of_each() {
-    let t = Duration::from_secs(5);
-    let (mut a_tx, mut a_rx) = channel::stream::<RawFrame>("a", 2, t);
-    let (mut b_tx, mut b_rx) = channel::stream::<RawFrame>("b", 2, t);
-    std::thread::scope(|s| {
-        s.spawn(move || {
-            for k in 0..100u64 {
-                let batch: Vec<RawFrame> =
-                    (k * 10..k * 10 + 10).map(|seq| RawFrame { seq, ..Default::default() }).collect();
-                a_tx.send(&batch).unwrap();
-                b_tx.send(&batch).unwrap();
-            }
-            a_tx.end().unwrap();
-            b_tx.end().unwrap();
-        });
-        let (mut a, mut b) = (Vec::new(), Vec::new());
-        let stats = {
-            let mut ia = Inlet::new("a", &mut a_rx, |f: &[RawFrame]| {
-                a.extend(f.iter().map(|f| f.seq));
-                Ok(())
-            });
-            let mut ib = Inlet::new("b", &mut b_rx, |f: &[RawFrame]| {
-                b.extend(f.iter().map(|f| f.seq));
-                Ok(())
-            });
-            run_inputs(&RunOptions::new("two"), &mut [&mut ia as &mut dyn AnyInlet, &mut ib]).unwrap()
-        };
-        assert_eq!(a, (0..1000).collect::<Vec<_>>());
-        assert_eq!(b, (0..1000).collect::<Vec<_>>());
-        assert_eq!(stats.frames_in, 2000);
-        assert!(stats.input_seq.is_clean() && !stats.interrupted);
-    });
+    let (a, b, result) = two_inputs(10);
+    let stats = result.unwrap();
+    assert_eq!(a, (0..1000).collect::<Vec<_>>());
+    assert_eq!(b, (0..1000).collect::<Vec<_>>());
+    assert_eq!(stats.frames_in, 2000);
+    assert!(stats.input_seq.is_clean() && !stats.interrupted);
 }

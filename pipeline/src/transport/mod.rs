@@ -45,8 +45,7 @@ pub trait FrameSender<T> {
     where
         T: Default + Clone,
     {
-        let mut batch = vec![T::default(); n];
-        if fill(0..n, &mut batch) { self.send(&batch) } else { Ok(()) }
+        send_through_batch(self, n, fill)
     }
     /// Ends the stream.
     fn end(&mut self) -> Result<(), TransportError>;
@@ -61,6 +60,17 @@ pub trait FrameSender<T> {
     fn backpressure_waits(&self) -> u64 {
         0
     }
+}
+
+/// [`FrameSender::send_into`] through one batch and [`FrameSender::send`],
+/// for a transport with no memory to lend.
+pub fn send_through_batch<T: Default + Clone, S: FrameSender<T> + ?Sized>(
+    sender: &mut S,
+    n: usize,
+    fill: &mut dyn FnMut(std::ops::Range<usize>, &mut [T]) -> bool,
+) -> Result<(), TransportError> {
+    let mut batch = vec![T::default(); n];
+    if fill(0..n, &mut batch) { sender.send(&batch) } else { Ok(()) }
 }
 
 /// The consuming end of a stream.

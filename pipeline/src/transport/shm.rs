@@ -716,8 +716,7 @@ impl<T: Debug + ZeroCopySend + Copy + HasSeq + 'static> FrameSender<T> for ShmSe
     {
         if self.links.is_empty() {
             // A stream nobody reads: there is no memory to lend.
-            let mut batch = vec![T::default(); n];
-            return if fill(0..n, &mut batch) { self.send(&batch) } else { Ok(()) };
+            return super::send_through_batch(self, n, fill);
         }
         self.serve_replay_requests()?;
         let mut from = 0;
