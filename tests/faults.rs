@@ -308,6 +308,59 @@ fn kill9_of_each_calibration_stage_late_gives_the_uninterrupted_calibration() {
     }
 }
 
+/// The same at full speed, two calibration stages killed at once: the
+/// default session at 1 kHz (660 000 frames, 80× the replay buffer),
+/// replayed as fast as it goes, `precal` and `relative-pose` killed
+/// together once 300 000 pre-calibrated frames are recorded.
+#[test]
+fn kill9_of_two_calibration_stages_at_once_at_full_speed_gives_the_library_calibration() {
+    let tmp = tempfile::tempdir().unwrap();
+    let scenario = std::fs::read_to_string(repo("examples/scenarios/paper-bench.toml"))
+        .unwrap()
+        .replace("rate_hz = 100.0", "rate_hz = 1000.0")
+        .replace(
+            "instrument = \"paper-instrument.toml\"",
+            &format!("instrument = \"{}\"", repo("examples/scenarios/paper-instrument.toml").display()),
+        );
+    let scenario_path = tmp.path().join("bench-1khz.toml");
+    std::fs::write(&scenario_path, scenario).unwrap();
+    let session = tmp.path().join("session");
+    let sim = std::process::Command::new(exe())
+        .arg("simulate")
+        .arg(&scenario_path)
+        .arg("--out")
+        .arg(&session)
+        .output()
+        .unwrap();
+    assert!(sim.status.success(), "{}", String::from_utf8_lossy(&sim.stderr));
+    let library = library_calibration(&session, &repo("examples/scenarios/paper-instrument.toml"));
+    let p = pipeline(tmp.path(), "bench", &calibration_chain(&session, None, &CHAIN_STREAMS, SMALL_BUFFER, None));
+    let mut run = Run::start(&p, &tmp.path().join("run"), &[]);
+    wait_for_rows(&run.out.join("precalibrated"), 300_000, LONG);
+    let victims = ["precal", "relative-pose"];
+    let pids: Vec<i32> = victims.iter().map(|v| run.pid("--stage", v).unwrap_or_else(|| panic!("{v} runs"))).collect();
+    pids.into_iter().for_each(kill9);
+    assert_eq!(run.wait(LONG), Some(0), "{}", run.log());
+    let m = run.manifest();
+    assert_eq!(m["status"], "complete", "{m}");
+    for v in victims {
+        assert!(restarts(&m, v) >= 1, "{v} was restarted: {m}");
+    }
+    assert_eq!(calibration_values(&run.out.join("calibration.toml")), library, "the library's calibration");
+    // Every frame of the session once in both frame streams.
+    let sent = magpipe_schemas::io::parquet::row_count(&session.join("raw.parquet")).unwrap();
+    assert!(sent >= 600_000, "{sent}");
+    for s in ["raw", "precalibrated"] {
+        let r = &m["streams"][s];
+        assert_eq!(
+            (r["frames"].as_u64(), r["first_seq"].as_u64(), r["last_seq"].as_u64()),
+            (Some(sent), Some(0), Some(sent - 1)),
+            "{s}: {r}"
+        );
+        assert!(r["gaps"] == 0 && r["duplicates"] == 0 && r["out_of_order"] == 0, "{s}: {r}");
+    }
+}
+
 #[test]
 fn kill9_of_every_intermediate_recorder_late_records_every_row_once() {
     let tmp = tempfile::tempdir().unwrap();
