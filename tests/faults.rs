@@ -120,6 +120,38 @@ fn a_restarted_recorder_does_not_recheck_other_stages_files() {
     check_passport_survey(&run.out.join("corrected"), n);
 }
 
+/// The last moments of a stage process: its work done, its report about to
+/// be written or written, its producers not yet told that it read their
+/// ends (each moment widened by `MAGPIPE_TEST_END_PAUSE_MS`). A kill there
+/// once ended the run non-zero ("killed after its producers had ended") or
+/// left a restart waiting for a producer that had gone.
+#[test]
+fn kill9_of_stages_that_finished_but_have_not_said_so_loses_nothing_and_ends_0() {
+    let tmp = tempfile::tempdir().unwrap();
+    let n = 300_000;
+    let p = pipeline(tmp.path(), "chain", &chain(n, 2, &["p2"], ""));
+    let mut run = Run::start_with_env(&p, &tmp.path().join("run"), &[], &[("MAGPIPE_TEST_END_PAUSE_MS", "1500")]);
+    let report = |name: &str| run.out.join(".magpipe").join(format!("{name}.0.json"));
+    let started = Instant::now();
+    while !report("record_p2").exists() {
+        assert!(started.elapsed() < LONG, "record:p2 wrote no report:\n{}", run.log());
+        std::thread::sleep(Duration::from_millis(2));
+    }
+    // Report written, the end of `p2` not yet acknowledged.
+    kill9(run.pid("--record", "p2").expect("record:p2 holds its acknowledgement"));
+    // `p2` then hears of the end from the launcher and pauses before its report.
+    std::thread::sleep(Duration::from_millis(400));
+    assert!(!report("p2").exists(), "p2 is before its report");
+    kill9(run.pid("--stage", "p2").expect("p2 is finishing"));
+    assert_eq!(run.wait(LONG), Some(0), "{}", run.log());
+    let m = run.manifest();
+    assert_eq!(m["status"], "complete", "{m}");
+    // The recorder was done: not restarted. `p2` was not: its restart replays
+    // to nobody (its only consumer has every frame) and ends.
+    assert_eq!((restarts(&m, "record:p2"), restarts(&m, "p2")), (0, 1), "{m}");
+    check_test_signal(&run.out.join("p2"), n).unwrap();
+}
+
 #[test]
 fn kill9_of_two_stages_at_once_at_full_speed_loses_nothing() {
     kill_at_full_speed(3_000_000, &[("--stage", "p1"), ("--stage", "p3")], "p3", 600_000, &["p1"]);

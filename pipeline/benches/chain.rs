@@ -2,11 +2,11 @@
 //! `cargo bench -p magpipe-pipeline --bench chain`.
 //!
 //! * frames/s through a chain of 5 pass-through stages (7 processes over
-//!   iceoryx2, with and without the replay buffers that serve restarts; the
-//!   same chain as threads over crossbeam);
+//!   iceoryx2, keeping for restarts what unrecorded streams keep and what
+//!   recorded ones keep; the same chain as threads over crossbeam);
 //! * one hop: the framework over iceoryx2, raw iceoryx2 publish-subscribe
-//!   with no framework (busy-polling subscriber), and a Unix pipe of the same
-//!   bytes;
+//!   with no framework (busy-polling subscriber, reading the first frame of
+//!   each batch or every frame's `seq`), and a Unix pipe of the same bytes;
 //! * per-hop latency p50/p99 at a low rate (one frame every 100 µs), the
 //!   framework against raw iceoryx2.
 //!
@@ -20,38 +20,63 @@ use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 use iceoryx2::prelude::*;
 use magpipe_pipeline::stage::{PassThrough, RunOptions, Sink, Source, StageError, run_filter, run_sink, run_source};
 use magpipe_pipeline::transport::channel;
-use magpipe_pipeline::transport::shm::{ShmOptions, ShmStreams, link_name};
+use magpipe_pipeline::transport::shm::{Keep, ShmOptions, ShmStreams, link_name};
 use magpipe_schemas::RawFrame;
 
 const BATCH: usize = 256;
+/// Rounds of the throughput cases; each case reports its median.
+const ROUNDS: usize = 5;
 
 fn now_ns() -> f64 {
     SystemTime::now().duration_since(UNIX_EPOCH).map(|d| d.as_nanos() as f64).unwrap_or(0.0)
 }
 
 /// Frames stamped with the send time in `t_s` (ns), `n` in all, `batch` at a
-/// time, with an optional pause between batches.
+/// time, with an optional pause between batches; written straight into the
+/// output's memory unless `through_vec`.
 struct Stamped {
     next: u64,
     n: u64,
     batch: usize,
     pause: Duration,
+    through_vec: bool,
 }
 
-impl Source for Stamped {
-    type Out = RawFrame;
-    fn next_batch(&mut self, out: &mut Vec<RawFrame>) -> Result<bool, StageError> {
+impl Stamped {
+    fn new(n: u64, batch: usize, pause: Duration, through_vec: bool) -> Self {
+        Self { next: 0, n, batch, pause, through_vec }
+    }
+
+    fn due(&mut self) -> usize {
         if !self.pause.is_zero() {
             let until = Instant::now() + self.pause;
             while Instant::now() < until {
                 std::hint::spin_loop();
             }
         }
-        let end = (self.next + self.batch as u64).min(self.n);
+        self.batch.min((self.n - self.next) as usize)
+    }
+}
+
+impl Source for Stamped {
+    type Out = RawFrame;
+    fn next_batch(&mut self, out: &mut Vec<RawFrame>) -> Result<bool, StageError> {
+        let end = self.next + self.due() as u64;
         let t = now_ns();
         out.extend((self.next..end).map(|seq| RawFrame { seq, t_s: t, ..Default::default() }));
         self.next = end;
         Ok(self.next < self.n)
+    }
+    fn next_len(&mut self) -> Option<usize> {
+        (!self.through_vec).then(|| self.due())
+    }
+    fn next_into(&mut self, out: &mut [RawFrame]) -> Result<(), StageError> {
+        let t = now_ns();
+        for (slot, seq) in out.iter_mut().zip(self.next..) {
+            *slot = RawFrame { seq, t_s: t, ..Default::default() };
+        }
+        self.next += out.len() as u64;
+        Ok(())
     }
 }
 
@@ -79,16 +104,16 @@ fn percentile(v: &mut [f64], p: f64) -> f64 {
     v[((v.len() - 1) as f64 * p) as usize]
 }
 
-/// Runs whose id ends in `s` spin 200 µs before sleeping.
-/// The endpoints of run `run`: a run id ending in `s` spins before it
-/// sleeps, one ending in `n` keeps no replay buffer (what the buffer costs).
-fn shm(run: &str) -> ShmStreams {
+/// The endpoints of run `run` and what its senders keep for restarts: a
+/// run id ending in `s` spins 200 µs before it sleeps; one ending in `k`
+/// keeps what a recorded stream keeps (`replay_frames`), any other what an
+/// unrecorded one does (what is in flight); in one ending in `v` the source
+/// makes its batches in a `Vec` that is copied into shared memory.
+fn shm(run: &str) -> (ShmStreams, Keep) {
     let spin = if run.ends_with('s') { Duration::from_micros(200) } else { Duration::ZERO };
-    let mut opts = ShmOptions { max_batch: BATCH, spin, ..ShmOptions::new(run) };
-    if run.ends_with('n') {
-        opts.replay_frames = 0;
-    }
-    ShmStreams::new(opts).expect("iceoryx2 node")
+    let opts = ShmOptions { max_batch: BATCH, spin, ..ShmOptions::new(run) };
+    let keep = if run.ends_with('k') { Keep::Recorded } else { Keep::InFlight };
+    (ShmStreams::new(opts).expect("iceoryx2 node"), keep)
 }
 
 /// Child process roles.
@@ -99,16 +124,16 @@ fn child(role: &str) {
         "source" => {
             let (n, batch, pause_us): (u64, usize, u64) =
                 (parts[2].parse().unwrap(), parts[3].parse().unwrap(), parts[4].parse().unwrap());
-            let streams = shm(run);
-            let mut tx = streams.fan_out::<RawFrame>("s0", &["c1".into()], false).unwrap();
-            let mut src = Stamped { next: 0, n, batch, pause: Duration::from_micros(pause_us) };
+            let (streams, keep) = shm(run);
+            let mut tx = streams.fan_out::<RawFrame>("s0", &["c1".into()], keep).unwrap();
+            let mut src = Stamped::new(n, batch, Duration::from_micros(pause_us), run.ends_with('v'));
             run_source(&RunOptions::new("source"), &mut src, &mut [&mut tx]).unwrap();
         }
         "stage" => {
             let k: usize = parts[2].parse().unwrap();
-            let streams = shm(run);
+            let (streams, keep) = shm(run);
             let mut rx = streams.receiver::<RawFrame>(&link_name(&format!("s{k}"), &format!("c{}", k + 1))).unwrap();
-            let mut tx = streams.fan_out::<RawFrame>(&format!("s{}", k + 1), &[format!("c{}", k + 2)], false).unwrap();
+            let mut tx = streams.fan_out::<RawFrame>(&format!("s{}", k + 1), &[format!("c{}", k + 2)], keep).unwrap();
             run_filter(&RunOptions::new("stage"), &mut PassThrough::<RawFrame>::default(), &mut rx, &mut [&mut tx])
                 .unwrap();
         }
@@ -143,7 +168,7 @@ fn process_chain(run: &str, stages: usize, n: u64, batch: usize, pause_us: u64) 
     for k in 0..stages {
         kids.push(spawn(format!("stage:{run}:{k}")));
     }
-    let streams = shm(run);
+    let (streams, _) = shm(run);
     let mut rx = streams.receiver::<RawFrame>(&link_name(&format!("s{stages}"), &format!("c{}", stages + 1))).unwrap();
     let mut m = Measure::default();
     let t0 = Instant::now();
@@ -165,12 +190,8 @@ fn thread_chain(stages: usize, n: u64) -> f64 {
     let frames = std::thread::scope(|s| {
         let (mut tx0, mut rx_prev) = ends.remove(0);
         s.spawn(move || {
-            run_source(
-                &RunOptions::new("source"),
-                &mut Stamped { next: 0, n, batch: BATCH, pause: Duration::ZERO },
-                &mut [&mut tx0],
-            )
-            .unwrap()
+            run_source(&RunOptions::new("source"), &mut Stamped::new(n, BATCH, Duration::ZERO, false), &mut [&mut tx0])
+                .unwrap()
         });
         for _ in 0..stages {
             let (mut tx, rx) = ends.remove(0);
@@ -246,7 +267,12 @@ fn raw_publisher(run: &str, n: u64, batch: usize, pause: Duration) {
     end.send().unwrap();
 }
 
+/// Raw iceoryx2 publish-subscribe; a run id ending in `q` reads the `seq`
+/// of every frame it gets, as any consumer reads its frames (otherwise it
+/// reads the first frame of each batch only, and the frames' memory never
+/// moves to its core).
 fn raw_iceoryx2(run: &str, n: u64, batch: usize, pause_us: u64) -> (f64, Vec<f64>) {
+    let read_all = run.ends_with('q');
     let (_node, svc) = raw_service(run);
     let sub = svc.subscriber_builder().create().unwrap();
     let mut kid = spawn(format!("raw-pub:{run}:{n}:{batch}:{pause_us}"));
@@ -260,6 +286,11 @@ fn raw_iceoryx2(run: &str, n: u64, batch: usize, pause_us: u64) -> (f64, Vec<f64
             }
             lat.push(now_ns() - s.payload()[0].t_s);
             t0.get_or_insert_with(Instant::now);
+            if read_all {
+                let expect = s.payload()[0].seq;
+                let in_order = s.payload().iter().zip(expect..).all(|(f, seq)| f.seq == seq);
+                assert!(std::hint::black_box(in_order), "raw iceoryx2 frames out of order");
+            }
             got += s.payload().len() as u64;
         }
     }
@@ -303,38 +334,62 @@ fn main() {
     // Run ids `<pid hex>p…`: `magpipe run` sweeps what a killed bench leaves.
     let id = format!("{:x}p", std::process::id());
     let n = 2_000_000;
-    // One case alone, for a profiler: `MAGPIPE_BENCH_CASE=hop`.
-    if std::env::var("MAGPIPE_BENCH_CASE").is_ok_and(|c| c == "hop") {
-        let (hop1, _) = process_chain(&format!("{id}b"), 0, 10 * n, BATCH, 0);
-        println!("1 hop, framework over iceoryx2: {hop1:.0} frames/s");
-        return;
+    // One case alone, for a profiler: `MAGPIPE_BENCH_CASE=hop` or `chain`.
+    match std::env::var("MAGPIPE_BENCH_CASE").as_deref() {
+        Ok("hop") => {
+            let (hop1, _) = process_chain(&format!("{id}b"), 0, 10 * n, BATCH, 0);
+            println!("1 hop, framework over iceoryx2: {hop1:.0} frames/s");
+            return;
+        }
+        Ok("chain") => {
+            let (chain5, _) = process_chain(&format!("{id}a"), 5, 5 * n, BATCH, 0);
+            println!("5 pass-through processes over iceoryx2: {chain5:.0} frames/s");
+            return;
+        }
+        _ => {}
     }
     println!(
-        "RawFrame = {} bytes, batches of {BATCH}, {n} frames per throughput case",
+        "RawFrame = {} bytes, batches of {BATCH}, {n} frames per throughput case (10× for one hop), \
+         median of {ROUNDS} rounds, the cases interleaved",
         std::mem::size_of::<RawFrame>()
     );
-    let (chain5, _) = process_chain(&format!("{id}a"), 5, n, BATCH, 0);
-    let threads5 = thread_chain(5, n);
-    let (hop1, _) = process_chain(&format!("{id}b"), 0, n, BATCH, 0);
-    let (chain5_bare, _) = process_chain(&format!("{id}hn"), 5, n, BATCH, 0);
-    let (hop1_bare, _) = process_chain(&format!("{id}in"), 0, n, BATCH, 0);
-    let (hop1_spin, _) = process_chain(&format!("{id}js"), 0, n, BATCH, 0);
-    let (raw1, _) = raw_iceoryx2(&format!("{id}c"), n, BATCH, 0);
-    let pipe1 = pipe(n);
-    println!("{:<44} {:>14}", "case", "frames/s");
-    println!("{:<44} {:>14.0}", "5 pass-through processes over iceoryx2", chain5);
-    println!("{:<44} {:>14.0}", "  the same without replay buffers", chain5_bare);
-    println!("{:<44} {:>14.0}", "5 pass-through threads over crossbeam", threads5);
-    println!("{:<44} {:>14.0}", "1 hop, framework over iceoryx2", hop1);
-    println!("{:<44} {:>14.0}", "  the same without a replay buffer", hop1_bare);
-    println!("{:<44} {:>14.0}", "  the same spinning 200 µs before it sleeps", hop1_spin);
-    println!("{:<44} {:>14.0}", "1 hop, raw iceoryx2 (busy-poll)", raw1);
-    println!("{:<44} {:>14.0}", "1 hop, Unix pipe of the same bytes", pipe1);
+    let hop_n = 10 * n;
+    // Each case's run id starts with its letter(s), then the round.
+    type Case<'a> = (&'a str, &'a dyn Fn(&str) -> f64);
+    let cases: [Case; 10] = [
+        ("5 pass-through processes over iceoryx2", &|r| process_chain(&format!("{id}{r}a"), 5, n, BATCH, 0).0),
+        ("  the same, every stream kept as if recorded", &|r| process_chain(&format!("{id}{r}hk"), 5, n, BATCH, 0).0),
+        ("5 pass-through threads over crossbeam", &|_| thread_chain(5, n)),
+        ("1 hop, framework over iceoryx2", &|r| process_chain(&format!("{id}{r}b"), 0, hop_n, BATCH, 0).0),
+        ("  the same, kept as if recorded", &|r| process_chain(&format!("{id}{r}ik"), 0, hop_n, BATCH, 0).0),
+        ("  the same, the source's batches copied in", &|r| process_chain(&format!("{id}{r}kv"), 0, hop_n, BATCH, 0).0),
+        ("  the same spinning 200 µs before it sleeps", &|r| {
+            process_chain(&format!("{id}{r}js"), 0, hop_n, BATCH, 0).0
+        }),
+        ("1 hop, raw iceoryx2 (busy-poll)", &|r| raw_iceoryx2(&format!("{id}{r}c"), hop_n, BATCH, 0).0),
+        ("  the same reading every frame's seq", &|r| raw_iceoryx2(&format!("{id}{r}cq"), hop_n, BATCH, 0).0),
+        ("1 hop, Unix pipe of the same bytes", &|_| pipe(hop_n)),
+    ];
+    let mut rates = vec![Vec::new(); cases.len()];
+    for round in 0..ROUNDS {
+        for (k, (_, run)) in cases.iter().enumerate() {
+            rates[k].push(run(&format!("r{round}")));
+        }
+    }
+    let median: Vec<f64> = rates.iter_mut().map(|v| percentile(v, 0.5)).collect();
+    println!("{:<44} {:>14} {:>14} {:>14}", "case", "frames/s", "min", "max");
+    for ((name, _), (m, v)) in cases.iter().zip(median.iter().zip(&rates)) {
+        println!("{name:<44} {m:>14.0} {:>14.0} {:>14.0}", v[0], v[v.len() - 1]);
+    }
+    let [chain5, _, threads5, hop1, _, _, hop1_spin, raw1, raw1_read, pipe1] = median[..] else { unreachable!() };
     println!(
-        "ratios: processes/threads {:.2}, framework/raw iceoryx2 {:.2} (both polling: {:.2}), framework/pipe {:.2}",
+        "ratios of medians: processes/threads {:.2}, framework/raw iceoryx2 {:.2} (both polling: {:.2}; \
+         raw reading every frame: {:.2}, both polling {:.2}), framework/pipe {:.2}",
         chain5 / threads5,
         hop1 / raw1,
         hop1_spin / raw1,
+        hop1 / raw1_read,
+        hop1_spin / raw1_read,
         hop1 / pipe1
     );
 

@@ -63,9 +63,10 @@ pub struct PipelineHeader {
     /// becomes readable too (0.1 s to one day).
     #[serde(default = "default_part_seconds")]
     pub part_seconds: Spanned<f64>,
-    /// Frames every stream keeps for a restarted consumer (memory: this
-    /// many frames per stream: 144 B each for raw frames, 208 B for
-    /// corrected frames).
+    /// Frames every recorded stream keeps for a restarted consumer (memory:
+    /// this many frames per stream: 144 B each for raw frames, 208 B for
+    /// corrected frames); a stream that is not recorded keeps what is in
+    /// flight ([`crate::transport::shm::Keep`]).
     #[serde(default = "default_replay_frames")]
     pub replay_frames: Spanned<u64>,
 }

@@ -20,7 +20,7 @@ use crate::config::{Pipeline, StageSpec};
 use crate::frames::Frame;
 use crate::kind::StageContext;
 use crate::stage::Filter;
-use crate::transport::shm::{Resume, ShmStreams};
+use crate::transport::shm::{self, Resume, ShmStreams};
 
 /// The arguments `magpipe run` gives every stage process.
 #[derive(Debug, Clone)]
@@ -71,8 +71,11 @@ where
     let mut filter = make(spec)?;
     let shm = ShmStreams::for_stage(p.file.shm_options(&args.run_id))?;
     let ctx = StageContext::new(&p, spec, &shm, &args.run_id, &args.run_dir);
+    // The producers stay until the report is written (see `crate::process`).
+    shm::hold_end_acks();
     let result = ctx.run_filter(&mut filter, Resume::for_filter());
     let result = crate::status::report(&args.run_dir, &args.stage, result, true, ctx.opts.input_lossy);
+    shm::release_end_acks();
     let stats = match result {
         Ok(s) => s,
         Err(e @ crate::stage::StageError::Panicked { .. }) => {

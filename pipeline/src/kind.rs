@@ -18,7 +18,7 @@ use crate::frames::Frame;
 use crate::input::Input;
 use crate::stage::{Filter, RunOptions, Sink, Source, StageError, StageStats, run_filter, run_sink, run_source};
 use crate::transport::FrameSender;
-use crate::transport::shm::{Resume, ShmSender, ShmStreams, link_name};
+use crate::transport::shm::{Keep, Resume, ShmSender, ShmStreams, link_name};
 
 /// The streams a kind reads and writes.
 #[derive(Debug, Clone, Copy)]
@@ -320,7 +320,19 @@ impl<'a> StageContext<'a> {
         let stream = o.get_ref();
         self.expect_type::<T>(stream)?;
         let file = &self.pipeline.file;
-        Ok(Some(self.shm.fan_out::<T>(stream, &file.consumer_names(stream), file.is_lossy(stream))?))
+        let mut consumers = file.consumer_names(stream);
+        if crate::status::restart_number() > 0 {
+            // A consumer that finished has every frame: it will not answer again.
+            consumers.retain(|c| !crate::status::finished(self.run_dir, c));
+        }
+        let keep = if file.is_lossy(stream) {
+            Keep::Lossy
+        } else if file.is_recorded(stream) {
+            Keep::Recorded
+        } else {
+            Keep::InFlight
+        };
+        Ok(Some(self.shm.fan_out::<T>(stream, &consumers, keep)?))
     }
 
     /// The name of input number `i`'s stream.

@@ -23,6 +23,7 @@ use std::time::{Duration, Instant};
 use crate::config::{Pipeline, RestartPolicy};
 use crate::manifest::{ProcessEnd, RunEnd, RunInfo, Verdict};
 use crate::rundir::{Contents, RunDirError};
+use crate::transport::shm::{HeldServices, ShmStreams, link_name};
 
 #[derive(Debug, thiserror::Error)]
 pub enum LaunchError {
@@ -88,8 +89,14 @@ fn remove_matching(dir: &Path, pred: &dyn Fn(&str) -> bool) -> usize {
     for e in std::fs::read_dir(dir).into_iter().flatten().flatten() {
         let path = e.path();
         if path.is_dir() {
-            n += remove_matching(&path, pred);
-            let _ = std::fs::remove_dir(&path); // only succeeds once empty
+            let inside = remove_matching(&path, pred);
+            // Only a directory that held files of a dead run: a live node's
+            // directory is empty for a moment while it is made, and another
+            // run's sweep removing it then failed that node's creation.
+            if inside > 0 {
+                let _ = std::fs::remove_dir(&path); // only succeeds once empty
+            }
+            n += inside;
         } else if e.file_name().to_str().is_some_and(pred) && std::fs::remove_file(&path).is_ok() {
             n += 1;
         }
@@ -151,10 +158,15 @@ struct Proc {
     /// The processes that make its inputs: once they have all ended, a
     /// restart would wait for a replay nobody can send.
     producers: Vec<String>,
+    /// The links it reads.
+    inputs: Vec<String>,
     child: Child,
     /// Final exit status, once it will not be restarted.
     exit: Option<String>,
 }
+
+/// How a process that ended well is reported (the manifest's `exit`).
+pub const EXIT_OK: &str = "exit status 0";
 
 /// Exit status of a stage that panicked on a frame (policy `stop`): it is
 /// not restarted, since it would panic on the same frame again.
@@ -263,11 +275,12 @@ pub fn run(pipeline: &Pipeline, launch: &Launch) -> Result<RunReport, LaunchErro
                    program: PathBuf,
                    mut args: Vec<std::ffi::OsString>,
                    restart: RestartPolicy,
-                   producers: Vec<String>|
+                   producers: Vec<String>,
+                   inputs: Vec<String>|
      -> Result<(), LaunchError> {
         args.extend(common.iter().cloned());
         let child = start(&name, &program, &args, 0)?;
-        procs.push(Proc { name, program, args, restart, restarts: 0, producers, child, exit: None });
+        procs.push(Proc { name, program, args, restart, restarts: 0, producers, inputs, child, exit: None });
         Ok(())
     };
     let mut started = Ok(());
@@ -276,8 +289,9 @@ pub fn run(pipeline: &Pipeline, launch: &Launch) -> Result<RunReport, LaunchErro
         // A recorder restarts as the stage that makes its stream does.
         let policy = pipeline.streams.get(stream).map(|(i, _)| pipeline.file.stages[*i].restart).unwrap_or_default();
         let producers = producer_of(stream).into_iter().collect();
-        started = started
-            .and_then(|()| add(crate::config::recorder_name(stream), launch.exe.clone(), args, policy, producers));
+        let name = crate::config::recorder_name(stream);
+        let inputs = vec![link_name(stream, &name)];
+        started = started.and_then(|()| add(name, launch.exe.clone(), args, policy, producers, inputs));
     }
     for s in &pipeline.file.stages {
         let (program, mut args): (PathBuf, Vec<std::ffi::OsString>) = match &s.command {
@@ -286,12 +300,13 @@ pub fn run(pipeline: &Pipeline, launch: &Launch) -> Result<RunReport, LaunchErro
         };
         args.extend(["--stage".into(), s.name.get_ref().into()]);
         let producers = s.inputs.iter().filter_map(|i| producer_of(i.get_ref())).collect();
-        started = started.and_then(|()| add(s.name.get_ref().clone(), program, args, s.restart, producers));
+        let inputs = s.inputs.iter().map(|i| link_name(i.get_ref(), s.name.get_ref())).collect();
+        started = started.and_then(|()| add(s.name.get_ref().clone(), program, args, s.restart, producers, inputs));
     }
     let sources: Vec<String> =
         pipeline.file.stages.iter().filter(|s| s.inputs.is_empty()).map(|s| s.name.get_ref().clone()).collect();
     let end = match started {
-        Ok(()) => supervise(&mut procs, &sources),
+        Ok(()) => supervise(&mut procs, &sources, &launch.run_dir, &shm),
         Err(e) => {
             tracing::error!("{e}");
             stop_all(&mut procs);
@@ -318,12 +333,8 @@ pub fn run(pipeline: &Pipeline, launch: &Launch) -> Result<RunReport, LaunchErro
 
 /// Every link's services, created here before any stage starts
 /// ([`crate::transport::shm::HeldServices`]).
-fn hold_services(
-    pipeline: &Pipeline,
-    run_id: &str,
-) -> Result<(crate::transport::shm::ShmStreams, crate::transport::shm::HeldServices), LaunchError> {
+fn hold_services(pipeline: &Pipeline, run_id: &str) -> Result<(ShmStreams, HeldServices), LaunchError> {
     use crate::frames::{Frame, FrameVisitor, with_frame_type};
-    use crate::transport::shm::{HeldServices, ShmStreams, link_name};
     struct Hold<'a> {
         shm: &'a ShmStreams,
         link: String,
@@ -377,7 +388,7 @@ fn stop_all(procs: &mut [Proc]) {
 /// the others to stop: the sources end their streams, the rest drain (a
 /// stage whose producer is gone stops when its input falls silent), and
 /// what is still running after [`SHUTDOWN_GRACE`] is killed.
-fn supervise(procs: &mut [Proc], sources: &[String]) -> RunEnd {
+fn supervise(procs: &mut [Proc], sources: &[String], run_dir: &Path, shm: &ShmStreams) -> RunEnd {
     let mut stopping: Option<Instant> = None;
     let mut end = RunEnd::Finished;
     while procs.iter().any(|p| p.exit.is_none()) {
@@ -401,7 +412,7 @@ fn supervise(procs: &mut [Proc], sources: &[String]) -> RunEnd {
         }
         for i in 0..procs.len() {
             let finished: Vec<String> =
-                procs.iter().filter(|q| q.exit.as_deref() == Some("exit status 0")).map(|q| q.name.clone()).collect();
+                procs.iter().filter(|q| q.exit.as_deref() == Some(EXIT_OK)).map(|q| q.name.clone()).collect();
             let p = &mut procs[i];
             if p.exit.is_some() {
                 continue;
@@ -417,6 +428,24 @@ fn supervise(procs: &mut [Proc], sources: &[String]) -> RunEnd {
             // an error exit (bad input, lost frames, a panic) would repeat.
             let killed = status.code().is_none();
             let fed = p.producers.is_empty() || p.producers.iter().any(|n| !finished.contains(n));
+            // Killed after its report: its work is done, but its producers
+            // may not have heard that it read their ends (it says so only
+            // once the report is written): tell them for it.
+            let done = killed
+                && crate::status::StageStatus::latest(run_dir, &p.name)
+                    .is_some_and(|s| s.restart == p.restarts && s.error.is_none() && !s.interrupted);
+            if done {
+                // Its ports are gone with it; a notifier of ours takes the place of its own.
+                shm.cleanup_dead_nodes();
+                for link in &p.inputs {
+                    if let Err(e) = shm.acknowledge_end_of(link) {
+                        tracing::debug!(stage = %p.name, "acknowledging the end of {link}: {e}");
+                    }
+                }
+                tracing::debug!(stage = %p.name, "killed after it had finished");
+                p.exit = Some(EXIT_OK.into());
+                continue;
+            }
             if killed && !fed {
                 tracing::error!(stage = %p.name, "killed after its producers had ended: nobody can replay its input");
             }
@@ -451,4 +480,25 @@ fn supervise(procs: &mut [Proc], sources: &[String]) -> RunEnd {
         std::thread::sleep(Duration::from_millis(20));
     }
     end
+}
+
+#[cfg(test)]
+mod tests {
+    use super::remove_matching;
+
+    #[test]
+    fn a_sweep_removes_a_dead_runs_files_and_leaves_a_live_nodes_empty_directory() {
+        let root = tempfile::tempdir().unwrap();
+        let dead = root.path().join("nodes/111");
+        let live = root.path().join("nodes/222");
+        std::fs::create_dir_all(&dead).unwrap();
+        std::fs::create_dir_all(&live).unwrap();
+        std::fs::write(dead.join("mp_dead_node.details"), "").unwrap();
+        std::fs::write(root.path().join("nodes/mp_live_x.node_monitor"), "").unwrap();
+        let removed = remove_matching(root.path(), &|name: &str| name.starts_with("mp_dead_"));
+        assert_eq!(removed, 1);
+        assert!(!dead.exists(), "the dead run's directory goes with its files");
+        assert!(live.exists(), "a live node's directory, empty while it is made, stays");
+        assert!(root.path().join("nodes/mp_live_x.node_monitor").exists());
+    }
 }

@@ -201,7 +201,7 @@ pub fn write(
                 }
             }
         }
-        if p.exit != "exit status 0" && status.as_ref().is_none_or(|s| s.error.is_none()) {
+        if p.exit != crate::launcher::EXIT_OK && status.as_ref().is_none_or(|s| s.error.is_none()) {
             problems.push(format!("`{}` ended with {}", p.name, p.exit));
         }
         stages.push(serde_json::json!({
@@ -343,7 +343,7 @@ pub fn recover(run_dir: &Path) -> Result<Verdict, String> {
     for p in &mut processes {
         if let Some(s) = StageStatus::latest(run_dir, &p.name) {
             p.restarts = s.restart;
-            p.exit = if s.error.is_some() { "failed".into() } else { "exit status 0".into() };
+            p.exit = if s.error.is_some() { "failed".into() } else { crate::launcher::EXIT_OK.into() };
         }
     }
     write(run_dir, &file, &info, &processes, &RunEnd::LauncherLost, None)

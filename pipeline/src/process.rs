@@ -12,7 +12,7 @@ use crate::recorder::PartRecorder;
 use crate::stage::{RunOptions, StageError, StageStats, run_sink};
 use crate::status::StageStatus;
 use crate::transport::TransportError;
-use crate::transport::shm::{ShmStreams, link_name};
+use crate::transport::shm::{self, ShmStreams, link_name};
 
 #[derive(Debug, thiserror::Error)]
 pub enum ProcessError {
@@ -52,14 +52,20 @@ pub fn stage_main(
 ) -> Result<(), ProcessError> {
     crate::shutdown::install();
     let name = role.name();
+    // The producers stay until this report is written: a process killed
+    // after it has its report is done, and the launcher says so for it.
+    shm::hold_end_acks();
     let result = run(kinds, pipeline, role, run_id, run_dir);
     let status = match &result {
         Ok(r) => StageStatus::from_stats(&name, &r.stats, r.has_input, r.input_lossy),
         Err(e) => StageStatus::failed(&name, e),
     };
+    test_end_pause();
     if let Err(e) = status.write(run_dir) {
         tracing::error!(stage = %name, "cannot write the stage report: {e}");
     }
+    test_end_pause();
+    shm::release_end_acks();
     let s = result?.stats;
     tracing::debug!(
         stage = %name,
@@ -76,6 +82,14 @@ pub fn stage_main(
         "stage done"
     );
     Ok(())
+}
+
+/// Fault tests widen the moments around the report, before and after it
+/// is written, to kill a process there: `MAGPIPE_TEST_END_PAUSE_MS`.
+fn test_end_pause() {
+    if let Some(ms) = std::env::var("MAGPIPE_TEST_END_PAUSE_MS").ok().and_then(|v| v.parse().ok()) {
+        std::thread::sleep(std::time::Duration::from_millis(ms));
+    }
 }
 
 /// What a stage process did.

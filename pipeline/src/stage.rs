@@ -18,6 +18,19 @@ pub trait Source {
     type Out;
     /// Appends the next frames to `out`; `false` when there are no more.
     fn next_batch(&mut self, out: &mut Vec<Self::Out>) -> Result<bool, StageError>;
+    /// A source that knows how many frames it makes next (a generator, not
+    /// a reader) says so here, `Some(0)` at the end; the runner then lends
+    /// it the output's shared memory for [`Source::next_into`], so no batch
+    /// is made and copied in between. `None`: frames come by
+    /// [`Source::next_batch`].
+    fn next_len(&mut self) -> Option<usize> {
+        None
+    }
+    /// After [`Source::next_len`] said `n`: writes the next `out.len()`
+    /// frames (a part of the `n`, in order) into `out`.
+    fn next_into(&mut self, _out: &mut [Self::Out]) -> Result<(), StageError> {
+        Err(StageError::Failed { stage: String::new(), message: "next_len without next_into".into() })
+    }
     /// What the source counted and did not pass on (malformed lines, …),
     /// for the stage's report and the run manifest.
     fn counters(&self) -> Vec<(&'static str, u64)> {
@@ -206,6 +219,14 @@ fn send_all<T>(outputs: &mut [&mut dyn FrameSender<T>], frames: &[T]) -> Result<
     Ok(())
 }
 
+/// An error from a stage's own code, which does not know its stage's name.
+fn named(e: StageError, stage: &str) -> StageError {
+    match e {
+        StageError::Failed { stage: s, message } if s.is_empty() => StageError::Failed { stage: stage.into(), message },
+        e => e,
+    }
+}
+
 fn panic_text(p: Box<dyn std::any::Any + Send>) -> String {
     p.downcast_ref::<&str>()
         .map(|s| s.to_string())
@@ -218,7 +239,10 @@ pub fn run_source<S: Source>(
     opts: &RunOptions,
     source: &mut S,
     outputs: &mut [&mut dyn FrameSender<S::Out>],
-) -> Result<StageStats, StageError> {
+) -> Result<StageStats, StageError>
+where
+    S::Out: Default + Clone,
+{
     let start = Instant::now();
     connect(opts, outputs)?;
     let mut stats = StageStats::default();
@@ -227,6 +251,26 @@ pub fn run_source<S: Source>(
         if crate::shutdown::requested() {
             tracing::info!(stage = %opts.name, frames = stats.frames_out, "shutdown requested: ending the stream");
             break;
+        }
+        if let [output] = outputs
+            && let Some(n) = source.next_len()
+        {
+            if n == 0 {
+                break;
+            }
+            let mut failed = None;
+            output.send_into(n, &mut |_, slots| match source.next_into(slots) {
+                Ok(()) => true,
+                Err(e) => {
+                    failed = Some(e);
+                    false
+                }
+            })?;
+            if let Some(e) = failed {
+                return Err(named(e, &opts.name));
+            }
+            stats.frames_out += n as u64;
+            continue;
         }
         buf.clear();
         let more = source.next_batch(&mut buf)?;
@@ -395,12 +439,7 @@ where
                         true
                     }
                     Ok(Err(e)) => {
-                        failed = Some(match e {
-                            StageError::Failed { stage, message } if stage.is_empty() => {
-                                StageError::Failed { stage: opts.name.clone(), message }
-                            }
-                            e => e,
-                        });
+                        failed = Some(named(e, &opts.name));
                         false
                     }
                     Err(_) => false,

@@ -128,6 +128,15 @@ impl StageStatus {
     }
 }
 
+/// Whether stage `name` has finished in this run: one of its processes
+/// wrote the report of a complete run (its inputs read to their ends, its
+/// outputs to their consumers' ends). A killed process that had finished
+/// is restarted only to say so ([`crate::process`]); a restarted producer
+/// has nothing to send it.
+pub fn finished(run_dir: &Path, name: &str) -> bool {
+    StageStatus::latest(run_dir, name).is_some_and(|s| s.error.is_none() && !s.interrupted)
+}
+
 /// Which restart of its stage this process is (0: the first process).
 pub fn restart_number() -> u32 {
     std::env::var(crate::launcher::RESTART_ENV).ok().and_then(|v| v.parse().ok()).unwrap_or(0)

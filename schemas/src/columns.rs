@@ -106,7 +106,16 @@ impl Value {
 
 /// A frame type with a column contract, implemented with [`record!`];
 /// readers and writers are generic over it.
-pub trait Record: Copy + Default + Send + Sync + 'static {
+///
+/// # Safety
+///
+/// The type is `#[repr(C)]` plain data made of its columns only (the
+/// agreement test checks that the columns' widths and padding make up the
+/// whole struct), each of a [`ColumnKind`]'s type (`f64`, `u64`, `u32`,
+/// [`Phase`](crate::Phase), [`Name`](crate::Name)), so all-zero bytes are a
+/// value of it. A shared-memory sender relies on that to lend its memory
+/// to a stage to be written without setting it first.
+pub unsafe trait Record: Copy + Default + Send + Sync + 'static {
     /// Schema name written to files (`raw_frame`, `truth_frame`).
     const SCHEMA_NAME: &'static str;
     /// Whether a stream of these frames carries every `seq` (a frame per
@@ -138,7 +147,9 @@ macro_rules! record {
     ($ty:ident = $schema:literal, contiguous_seq = $contiguous:literal {
         $( $field:ident $([$i:ident : $n:expr])* : $kind:ident => ($name:expr, $unit:expr, $frame:expr, $desc:expr $(,)?) ),* $(,)?
     }) => {
-        impl $crate::columns::Record for $ty {
+        // SAFETY: `get` and `set` below give every field a column kind's
+        // type; the agreement test checks there are no other fields.
+        unsafe impl $crate::columns::Record for $ty {
             const SCHEMA_NAME: &'static str = $schema;
             const CONTIGUOUS_SEQ: bool = $contiguous;
 

@@ -135,6 +135,11 @@ pub struct Run {
 
 impl Run {
     pub fn start(pipeline: &Path, out: &Path, extra: &[&str]) -> Self {
+        Self::start_with_env(pipeline, out, extra, &[])
+    }
+
+    /// [`Run::start`] with `env` set for the launcher and its stages.
+    pub fn start_with_env(pipeline: &Path, out: &Path, extra: &[&str], env: &[(&str, &str)]) -> Self {
         let log = out.with_extension("log");
         let child = Command::new(exe())
             .arg("run")
@@ -142,6 +147,7 @@ impl Run {
             .arg("--out")
             .arg(out)
             .args(extra)
+            .envs(env.iter().copied())
             .stdout(Stdio::null())
             .stderr(std::fs::File::create(&log).unwrap())
             .spawn()

@@ -44,9 +44,10 @@ struct TestSignalSource {
     paced: Option<(std::time::Instant, f64)>,
 }
 
-impl Source for TestSignalSource {
-    type Out = RawFrame;
-    fn next_batch(&mut self, out: &mut Vec<RawFrame>) -> Result<bool, StageError> {
+impl TestSignalSource {
+    /// Frames due now: all there are at full speed (in batches), or what
+    /// the rate makes due, after a sleep if none is.
+    fn due(&mut self) -> usize {
         let batch = match self.paced {
             None => 4096,
             Some((start, rate_hz)) => {
@@ -57,10 +58,27 @@ impl Source for TestSignalSource {
                 due.saturating_sub(self.next).clamp(1, 4096)
             }
         };
-        let end = (self.next + batch).min(self.frames);
+        ((self.next + batch).min(self.frames) - self.next) as usize
+    }
+}
+
+impl Source for TestSignalSource {
+    type Out = RawFrame;
+    fn next_batch(&mut self, out: &mut Vec<RawFrame>) -> Result<bool, StageError> {
+        let end = self.next + self.due() as u64;
         out.extend((self.next..end).map(frame));
         self.next = end;
         Ok(self.next < self.frames)
+    }
+    fn next_len(&mut self) -> Option<usize> {
+        Some(self.due())
+    }
+    fn next_into(&mut self, out: &mut [RawFrame]) -> Result<(), StageError> {
+        for (slot, seq) in out.iter_mut().zip(self.next..) {
+            *slot = frame(seq);
+        }
+        self.next += out.len() as u64;
+        Ok(())
     }
 }
 

@@ -11,8 +11,8 @@
 //!
 //! # Exactly once across restarts
 //!
-//! A sender keeps the last [`ShmOptions::replay_frames`] frames it sent (a
-//! ring counted in frames, whatever the batch sizes). Every (re)connection of
+//! A sender keeps the last frames it sent (a ring counted in frames,
+//! whatever the batch sizes; how many: [`Keep`]). Every (re)connection of
 //! a link is the same handshake: `HELLO` probes until the consumer answers,
 //! then a `START` marker carrying the first `seq` the stream ever had, then
 //! the whole ring, then new batches. A consumer ignores data that reaches it
@@ -44,7 +44,9 @@
 //!   everyone: the launcher creates every link's services first
 //!   ([`HeldServices`]).
 
+use std::cell::RefCell;
 use std::fmt::Debug;
+use std::rc::Rc;
 use std::time::{Duration, Instant};
 
 use iceoryx2::port::BackpressureAction;
@@ -110,9 +112,10 @@ pub struct ShmOptions {
     /// How long a receiver polls before it sleeps on the event (0: sleep at
     /// once, no CPU while idle; a few tens of µs buy low latency at high rates).
     pub spin: Duration,
-    /// Frames a sender keeps to replay to a restarted consumer (0: none; a
-    /// consumer that stops reading is an error). Memory: this many frames
-    /// per stream, shared by its consumers.
+    /// Frames a sender of a recorded stream ([`Keep::Recorded`]) keeps to
+    /// replay to a restarted consumer (0: none; a consumer that stops
+    /// reading is an error). Memory: this many frames per stream, shared by
+    /// its consumers.
     pub replay_frames: usize,
     /// How long a sender waits for a dead consumer to come back.
     pub restart_wait: Duration,
@@ -139,14 +142,15 @@ impl ShmOptions {
     }
 }
 
-/// Frames a sender keeps for a restarted consumer by default (4.7 MB of raw
-/// frames, 6.8 MB of corrected frames per stream). Enough for a recorder's
-/// open part and what is in flight; a stage that needs more of its input
-/// reads the input's recording back. Measured (`cargo bench -p
-/// magpipe-pipeline --bench chain`): copying every batch into a buffer of
-/// 2¹⁷ frames cost the 5-process chain 40 % of its throughput (5.4 M
-/// against 8.6 M frames/s without), one of 2¹⁵ about 25 %: it is streamed
-/// through memory, and one that fits the caches costs less.
+/// Frames the sender of a recorded stream keeps for a restarted consumer by
+/// default (4.7 MB of raw frames, 6.8 MB of corrected frames per stream).
+/// Enough for a recorder's open part and what is in flight; a stage that
+/// needs more of its input reads the input's recording back. Measured
+/// (`cargo bench -p magpipe-pipeline --bench chain`): copying every batch
+/// into a buffer of 2¹⁵ frames on every stream cost the 5-process chain a
+/// third of its throughput (5.0 M against 7.5 M frames/s with in-flight
+/// buffers, [`Keep::InFlight`]): it is streamed through memory, and one
+/// that fits the caches costs less.
 pub const REPLAY_FRAMES: usize = 1 << 15;
 
 type PubSub<T> = iceoryx2::service::port_factory::publish_subscribe::PortFactory<ipc::Service, [T], BatchHeader>;
@@ -291,12 +295,13 @@ impl ShmStreams {
             .map_err(|e| err(&e))
     }
 
-    /// A sender of the single-consumer stream `stream`.
+    /// A sender of the single-consumer stream `stream`, keeping
+    /// [`Keep::Recorded`].
     pub fn sender<T: Debug + ZeroCopySend + Copy + HasSeq + 'static>(
         &self,
         stream: &str,
     ) -> Result<ShmSender<T>, TransportError> {
-        Ok(self.sender_of(vec![self.link(stream, false)?]))
+        Ok(self.sender_of(vec![self.link(stream, false)?], Keep::Recorded))
     }
 
     /// A sender that drops a batch for a consumer whose buffer is full
@@ -305,12 +310,11 @@ impl ShmStreams {
         &self,
         stream: &str,
     ) -> Result<ShmSender<T>, TransportError> {
-        Ok(self.sender_of(vec![self.link(stream, true)?]))
+        Ok(self.sender_of(vec![self.link(stream, true)?], Keep::Lossy))
     }
 
     /// A sender of `stream` to each of `consumers` (stage names), one
-    /// single-subscriber link each; `lossy` drops batches for a consumer
-    /// that falls behind instead of waiting.
+    /// single-subscriber link each, keeping `keep` for their restarts.
     ///
     /// Measured here: with two subscribers on one service, one in four
     /// concurrent runs lost one batch (the 16th, as the subscriber buffer
@@ -320,19 +324,25 @@ impl ShmStreams {
         &self,
         stream: &str,
         consumers: &[String],
-        lossy: bool,
+        keep: Keep,
     ) -> Result<ShmSender<T>, TransportError> {
+        let lossy = keep == Keep::Lossy;
         let links = consumers.iter().map(|c| self.link(&link_name(stream, c), lossy)).collect::<Result<_, _>>()?;
-        Ok(self.sender_of(links))
+        Ok(self.sender_of(links, keep))
     }
 
-    fn sender_of<T: Debug + ZeroCopySend + Copy + 'static>(&self, links: Vec<Link<T>>) -> ShmSender<T> {
-        let lossy = links.iter().all(|l| l.lossy);
+    fn sender_of<T: Debug + ZeroCopySend + Copy + 'static>(&self, links: Vec<Link<T>>, keep: Keep) -> ShmSender<T> {
+        let replay = match keep {
+            _ if links.is_empty() => 0,
+            Keep::Lossy => 0,
+            Keep::InFlight => self.opts.in_flight_frames(),
+            Keep::Recorded => self.opts.replay_frames,
+        };
         ShmSender {
             links,
             max_batch: self.opts.max_batch,
             config: self.config.clone(),
-            ring: ReplayRing::new(if lossy { 0 } else { self.opts.replay_frames }),
+            ring: ReplayRing::new(replay),
             stream_first: None,
             restart_wait: self.opts.restart_wait,
             replies_checked: Instant::now(),
@@ -374,6 +384,16 @@ impl ShmStreams {
         Ok(Link { publisher, notifier, acks, pubsub, name: name.into(), lossy, waits, replay_requested: false })
     }
 
+    /// Tells the producer of link `link` that its end was read: for the
+    /// restart of a consumer that had finished and was killed before it
+    /// could say so.
+    pub fn acknowledge_end_of(&self, link: &str) -> Result<(), TransportError> {
+        let err = shm_err(link);
+        let ack = self.ack_service(link)?.notifier_builder().create().map_err(|e| err(&e))?;
+        ack.notify_with_custom_event_id(END_ACK).map_err(|e| err(&e))?;
+        Ok(())
+    }
+
     /// A receiver that continues as [`Resume::for_filter`] says.
     pub fn receiver<T: Debug + ZeroCopySend + Copy + HasSeq + 'static>(
         &self,
@@ -404,7 +424,7 @@ impl ShmStreams {
             config: self.config.clone(),
             subscriber,
             listener,
-            ack,
+            ack: Rc::new(ack),
             stream: stream.into(),
             ended: false,
             end_acked: false,
@@ -422,6 +442,23 @@ impl ShmStreams {
             },
         })
     }
+}
+
+/// What a sender keeps of what it sent, for the restart of a consumer.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Keep {
+    /// Nothing: a lossy stream drops batches for a consumer that falls
+    /// behind, and a dead consumer is not waited for.
+    Lossy,
+    /// What a consumer can hold that it has not passed on
+    /// ([`ShmOptions::in_flight_frames`]): all that the restart of a stage
+    /// without state across batches needs, since its own consumers resume
+    /// where they stopped. A stream that is not recorded.
+    InFlight,
+    /// [`ShmOptions::replay_frames`]: also a recorder's open part, and what
+    /// follows the recording for a stage that reads it back. A recorded
+    /// stream.
+    Recorded,
 }
 
 /// Which frames a (re)started consumer needs; what comes before is skipped.
@@ -680,7 +717,7 @@ impl<T: Debug + ZeroCopySend + Copy + HasSeq + 'static> ShmSender<T> {
     }
 }
 
-impl<T: Debug + ZeroCopySend + Copy + HasSeq + 'static> FrameSender<T> for ShmSender<T> {
+impl<T: Debug + ZeroCopySend + Copy + magpipe_schemas::Record> FrameSender<T> for ShmSender<T> {
     fn backpressure_waits(&self) -> u64 {
         self.links.iter().map(|l| l.waits.load(std::sync::atomic::Ordering::Relaxed)).sum()
     }
@@ -724,10 +761,20 @@ impl<T: Debug + ZeroCopySend + Copy + HasSeq + 'static> FrameSender<T> for ShmSe
             let range = from..(from + self.max_batch).min(n);
             from = range.end;
             let name = self.links[0].name.clone();
-            let mut sample = self.links[0].publisher.loan_slice(range.len()).map_err(|e| shm_err(&name)(&e))?;
-            if !fill(range, sample.payload_mut()) {
+            let mut sample = self.links[0].publisher.loan_slice_uninit(range.len()).map_err(|e| shm_err(&name)(&e))?;
+            let slots = sample.payload_mut();
+            // SAFETY: the loaned memory holds frames: the data segment is
+            // zero-filled when it is made, all-zero bytes are a `T`
+            // (`Record`'s contract), and only whole `T`s are written into
+            // it. So it is lent as frames to be overwritten without being
+            // set first (a pass over cold shared memory less per batch:
+            // ~20 % of the CPU of the 5-process chain, measured with perf).
+            let slots = unsafe { std::slice::from_raw_parts_mut(slots.as_mut_ptr().cast::<T>(), slots.len()) };
+            if !fill(range, slots) {
                 return Ok(());
             }
+            // SAFETY: every slot holds a `T` (above), now those `fill` wrote.
+            let mut sample = unsafe { sample.assume_init() };
             let first = sample.payload()[0].seq();
             self.stream_first.get_or_insert(first);
             for i in 1..self.links.len() {
@@ -820,7 +867,7 @@ pub struct ShmReceiver<T: Debug + ZeroCopySend + 'static> {
     config: Config,
     subscriber: Subscriber<ipc::Service, [T], BatchHeader>,
     listener: Listener<ipc::Service>,
-    ack: Notifier<ipc::Service>,
+    ack: Rc<Notifier<ipc::Service>>,
     stream: String,
     ended: bool,
     end_acked: bool,
@@ -950,14 +997,37 @@ impl<T: Debug + ZeroCopySend + Copy + HasSeq + 'static> ShmReceiver<T> {
     }
 }
 
+thread_local! {
+    /// End acknowledgements held back until the process's report is
+    /// written (`None`: each is sent when its receiver is done).
+    static HELD_END_ACKS: RefCell<Option<Vec<Rc<Notifier<ipc::Service>>>>> = const { RefCell::new(None) };
+}
+
+/// From now on this thread's receivers hold their end acknowledgement
+/// back until [`release_end_acks`]. A stage process does this so that its
+/// producers stay until its report is written: killed before, it is
+/// restarted and served again; killed after, its restart finds the report
+/// and has nothing left to do (`crate::process`).
+pub fn hold_end_acks() {
+    HELD_END_ACKS.with(|h| h.borrow_mut().get_or_insert_with(Vec::new).clear());
+}
+
+/// Sends the end acknowledgements held since [`hold_end_acks`].
+pub fn release_end_acks() {
+    for ack in HELD_END_ACKS.with(|h| h.borrow_mut().take()).into_iter().flatten() {
+        let _ = ack.notify_with_custom_event_id(END_ACK);
+    }
+}
+
 /// The end of the stream is acknowledged only when the consumer is done
-/// with it (its sink finished, its own outputs ended): until then its
-/// producer stays, so a consumer killed while finishing is restarted and
-/// served again; one killed after has nothing left to do.
+/// with it (its sink finished, its own outputs ended, and in a stage
+/// process its report written): until then its producer stays, so a
+/// consumer killed while finishing is restarted and served again.
 impl<T: Debug + ZeroCopySend + 'static> ShmReceiver<T> {
     fn ack_end(&mut self) {
         if self.ended && !self.end_acked {
-            self.end_acked = self.ack.notify_with_custom_event_id(END_ACK).is_ok();
+            let held = HELD_END_ACKS.with(|h| h.borrow_mut().as_mut().map(|acks| acks.push(self.ack.clone())));
+            self.end_acked = held.is_some() || self.ack.notify_with_custom_event_id(END_ACK).is_ok();
         }
     }
 }
