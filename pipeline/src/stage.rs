@@ -27,7 +27,8 @@ pub trait Source {
         None
     }
     /// After [`Source::next_len`] said `n`: writes the next `out.len()`
-    /// frames (a part of the `n`, in order) into `out`.
+    /// frames (a part of the `n`, in order) into `out`, every one of them
+    /// (it holds earlier frames).
     fn next_into(&mut self, _out: &mut [Self::Out]) -> Result<(), StageError> {
         Err(StageError::Failed { stage: String::new(), message: "next_len without next_into".into() })
     }
@@ -48,8 +49,8 @@ pub trait Filter {
     const ONE_TO_ONE: bool = false;
     fn process(&mut self, input: &[Self::In], out: &mut Vec<Self::Out>) -> Result<(), StageError>;
     /// For a [`Filter::ONE_TO_ONE`] filter: the output of `input`, one frame
-    /// each, into `out` (as long as `input`). By default through
-    /// [`Filter::process`].
+    /// each, into `out` (as long as `input`; it holds earlier frames, so
+    /// write every one). By default through [`Filter::process`].
     fn process_into(&mut self, input: &[Self::In], out: &mut [Self::Out]) -> Result<(), StageError>
     where
         Self::Out: Copy,

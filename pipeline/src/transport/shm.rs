@@ -891,6 +891,12 @@ pub struct ShmReceiver<T: Debug + ZeroCopySend + 'static> {
     read_back_from: Option<u64>,
 }
 
+/// How long a receiver that finds nothing gives its core away and looks
+/// again before it sleeps on the event: at full speed the next batch comes
+/// within it, so neither end pays for a sleep and a wake-up per batch; idle,
+/// it costs this once per batch.
+const LINGER: Duration = Duration::from_micros(20);
+
 /// Latency samples kept between two reports (one per batch).
 const MAX_LATENCY_SAMPLES: usize = 1 << 16;
 
@@ -1058,10 +1064,14 @@ impl<T: Debug + ZeroCopySend + Copy + HasSeq + 'static> FrameReceiver<T> for Shm
 
     fn receive(&mut self, timeout: Duration, on_batch: &mut dyn FnMut(&[T])) -> Result<Received, TransportError> {
         let mut n = self.drain(on_batch)?;
-        if n == 0 && !self.ended && !self.spin.is_zero() {
-            let until = Instant::now() + self.spin;
+        if n == 0 && !self.ended {
+            let until = Instant::now() + self.spin.max(LINGER);
             while n == 0 && !self.ended && Instant::now() < until {
-                std::hint::spin_loop();
+                if self.spin.is_zero() {
+                    std::thread::yield_now();
+                } else {
+                    std::hint::spin_loop();
+                }
                 n = self.drain(on_batch)?;
             }
         }

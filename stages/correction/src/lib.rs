@@ -175,6 +175,7 @@ impl Correction {
         out.t_s = f.t_s;
         out.flags = f.flags;
         out.phase = f.phase;
+        out._reserved = [0; 3];
         let mut mask = 0usize;
         for k in 0..N_SENSORS {
             out.b_nt[k] = if f.sensor_ok(k) {
