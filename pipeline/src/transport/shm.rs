@@ -148,7 +148,7 @@ impl ShmOptions {
 /// needs more of its input reads the input's recording back. Measured
 /// (`cargo bench -p magpipe-pipeline --bench chain`): copying every batch
 /// into a buffer of 2¹⁵ frames on every stream cost the 5-process chain a
-/// third of its throughput (5.0 M against 7.5 M frames/s with in-flight
+/// third of its throughput (6.7 M against 9.8 M frames/s with in-flight
 /// buffers, [`Keep::InFlight`]): it is streamed through memory, and one
 /// that fits the caches costs less.
 pub const REPLAY_FRAMES: usize = 1 << 15;
@@ -384,9 +384,9 @@ impl ShmStreams {
         Ok(Link { publisher, notifier, acks, pubsub, name: name.into(), lossy, waits, replay_requested: false })
     }
 
-    /// Tells the producer of link `link` that its end was read: for the
-    /// restart of a consumer that had finished and was killed before it
-    /// could say so.
+    /// Tells the producer of link `link` that its end was read: the
+    /// launcher says it for a consumer that had finished and was killed
+    /// before it could say so itself.
     pub fn acknowledge_end_of(&self, link: &str) -> Result<(), TransportError> {
         let err = shm_err(link);
         let ack = self.ack_service(link)?.notifier_builder().create().map_err(|e| err(&e))?;
@@ -1012,8 +1012,8 @@ thread_local! {
 /// From now on this thread's receivers hold their end acknowledgement
 /// back until [`release_end_acks`]. A stage process does this so that its
 /// producers stay until its report is written: killed before, it is
-/// restarted and served again; killed after, its restart finds the report
-/// and has nothing left to do (`crate::process`).
+/// restarted and served again; killed after, it has nothing left to do and
+/// the launcher acknowledges for it (`crate::launcher`).
 pub fn hold_end_acks() {
     HELD_END_ACKS.with(|h| h.borrow_mut().get_or_insert_with(Vec::new).clear());
 }
