@@ -130,9 +130,9 @@ impl StageStatus {
 
 /// Whether stage `name` has finished in this run: one of its processes
 /// wrote the report of a complete run (its inputs read to their ends, its
-/// outputs to their consumers' ends). A killed process that had finished
-/// is restarted only to say so ([`crate::process`]); a restarted producer
-/// has nothing to send it.
+/// outputs to their consumers' ends). A process killed after that is not
+/// restarted (the launcher acknowledges its inputs' ends for it); a
+/// restarted producer has nothing to send it.
 pub fn finished(run_dir: &Path, name: &str) -> bool {
     StageStatus::latest(run_dir, name).is_some_and(|s| s.error.is_none() && !s.interrupted)
 }
