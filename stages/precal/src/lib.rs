@@ -103,6 +103,28 @@ pub enum PrecalError {
     Coverage { sensor: String, detail: String },
     #[error("reference magnitude: {0}")]
     Reference(String),
+    #[error(
+        "sensor `{sensor}`: its readings (RMS magnitude {raw_rms_nt:.3e} nT) and the reference magnitude (RMS {reference_rms_nt:.3e} nT) differ by a factor of {factor:.2e}: {likely}. A sensor's passport errors change its magnitude by far less than 3×"
+    )]
+    Units { sensor: String, raw_rms_nt: f64, reference_rms_nt: f64, factor: f64, likely: String },
+}
+
+/// Readings and reference that disagree by more than this factor (either
+/// way) are in different units, not a badly calibrated sensor.
+const UNIT_FACTOR: f64 = 3.0;
+
+/// The likely unit mistake behind readings `ratio` times the reference.
+fn unit_mistake(ratio: f64) -> String {
+    // One nT in each unit people record fields in.
+    const UNITS: [(&str, f64); 4] = [("gauss", 1e5), ("µT", 1e3), ("mG", 1e2), ("T", 1e9)];
+    let near_one = |x: f64| x.ln().abs() < UNIT_FACTOR.ln();
+    if let Some((unit, nt)) = UNITS.iter().find(|(_, nt)| near_one(ratio * nt)) {
+        format!("the readings look like {unit} (1 {unit} = {nt:e} nT): convert them to nT")
+    } else if let Some((unit, nt)) = UNITS.iter().find(|(_, nt)| near_one(ratio / nt)) {
+        format!("the reference looks like {unit} (1 {unit} = {nt:e} nT): give it in nT")
+    } else {
+        "the readings are not in nT (raw counts, or a wrong scale factor): convert them to nT".into()
+    }
 }
 
 /// Counts of one sensor's frames.
@@ -251,6 +273,16 @@ fn solve(cfg: &PrecalConfig, s: &SensorState) -> Result<SensorPrecal, PrecalErro
     let m = s.moments.as_ref().filter(|m| m.frames >= MIN_FRAMES).ok_or_else(too_few)?;
     let s0 = m.scale_nt;
     let t_rms = m.t_rms();
+    let ratio = m.z_rms() / t_rms;
+    if ratio.is_finite() && !(1.0 / UNIT_FACTOR..=UNIT_FACTOR).contains(&ratio) {
+        return Err(PrecalError::Units {
+            sensor: s.id.clone(),
+            raw_rms_nt: m.z_rms() * s0,
+            reference_rms_nt: t_rms * s0,
+            factor: ratio,
+            likely: unit_mistake(ratio),
+        });
+    }
     let coverage = |detail: String| PrecalError::Coverage { sensor: s.id.clone(), detail };
     let singular = || coverage("any parameter (singular normal equations)".into());
     // Start from the paper's linearised solution (6)–(7) or the quadric fit,

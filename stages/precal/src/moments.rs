@@ -156,6 +156,12 @@ impl Moments {
         (self.s_t2[9] / self.frames.max(1) as f64).sqrt()
     }
 
+    /// RMS of the readings' magnitude `|Z|`, in the same scaled units.
+    pub fn z_rms(&self) -> f64 {
+        // Row 9 of Σ m mᵀ holds Σ m (its monomial is 1): the first three are Σ z².
+        ((self.s[(0, 9)] + self.s[(1, 9)] + self.s[(2, 9)]) / self.frames.max(1) as f64).sqrt()
+    }
+
     /// The Gauss–Newton normal matrix `Dᵀ S D` at `x` (scaled units).
     pub fn normal_at(&self, x: &Vector9) -> Matrix9 {
         let d = phi_jacobian(x);

@@ -56,3 +56,49 @@ fn real_mems_sweep_with_a_fixed_reference_magnitude() {
     assert!(a < 0.03, "calibrated spread {a}");
     assert!(est.counts.used > 2900);
 }
+
+/// The real sweep's three channels, in gauss as recorded.
+fn sweep_gauss() -> Vec<Vector3<f64>> {
+    let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/data/lsm9ds1/sweep.csv");
+    let text = std::fs::read_to_string(&path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+    text.lines()
+        .skip(1)
+        .filter_map(|l| {
+            let v: Vec<f64> = l.split(',').filter_map(|x| x.trim().parse().ok()).collect();
+            (v.len() == 3).then(|| Vector3::new(v[0], v[1], v[2]))
+        })
+        .collect()
+}
+
+/// Pre-calibrates readings `samples` (taken as nT) against a fixed reference.
+fn precal_of(samples: &[Vector3<f64>], reference_nt: f64) -> Result<(), magpipe_precal::PrecalError> {
+    let mut cfg = PrecalConfig::new(Reference::Fixed { magnitude_nt: reference_nt }, 300.0);
+    cfg.coverage_max_sigma_nt = 500.0;
+    let mut p = Precalibrator::new(cfg, &["lsm9ds1".to_string()]);
+    for (i, z) in samples.iter().enumerate() {
+        let mut f = RawFrame { seq: i as u64, t_s: i as f64, ..Default::default() };
+        f.set_phase(Phase::Precal);
+        f.b_nt[0] = (*z).into();
+        p.push(&f);
+    }
+    p.finish().map(|_| ())
+}
+
+#[test]
+fn readings_or_a_reference_in_gauss_are_refused_naming_the_unit() {
+    let gauss = sweep_gauss();
+    assert_eq!(gauss.len(), 3000);
+    let nt: Vec<Vector3<f64>> = gauss.iter().map(|z| z * GAUSS_NT).collect();
+    // Readings left in gauss against a reference in nT.
+    let e = precal_of(&gauss, 0.47 * GAUSS_NT).expect_err("gauss readings refused").to_string();
+    assert!(e.contains("the readings look like gauss") && e.contains("convert them to nT"), "{e}");
+    // Readings in nT against a reference left in gauss.
+    let e = precal_of(&nt, 0.47).expect_err("a gauss reference refused").to_string();
+    assert!(e.contains("the reference looks like gauss"), "{e}");
+    // Readings in raw counts (a 16-bit MEMS at ±4 G: 6842 counts per gauss) name no unit.
+    let counts: Vec<Vector3<f64>> = gauss.iter().map(|z| z * 6842.0).collect();
+    let e = precal_of(&counts, 0.47 * GAUSS_NT).expect_err("counts refused").to_string();
+    assert!(e.contains("not in nT (raw counts"), "{e}");
+    // The same readings in nT against the reference in nT calibrate.
+    precal_of(&nt, 0.47 * GAUSS_NT).expect("nT against nT calibrates");
+}
