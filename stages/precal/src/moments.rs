@@ -158,7 +158,7 @@ impl Moments {
 
     /// RMS of the readings' magnitude `|Z|`, in the same scaled units.
     pub fn z_rms(&self) -> f64 {
-        // Row 9 of Σ m mᵀ holds Σ m (its monomial is 1): the first three are Σ z².
+        // Column 9 of Σ m mᵀ is Σ m (its monomial is 1); its first three are Σ z².
         ((self.s[(0, 9)] + self.s[(1, 9)] + self.s[(2, 9)]) / self.frames.max(1) as f64).sqrt()
     }
 
