@@ -433,7 +433,7 @@ fn supervise(procs: &mut [Proc], sources: &[String], run_dir: &Path, shm: &ShmSt
             // once the report is written): tell them for it.
             let done = killed
                 && crate::status::StageStatus::latest(run_dir, &p.name)
-                    .is_some_and(|s| s.restart == p.restarts && s.error.is_none() && !s.interrupted);
+                    .is_some_and(|s| s.restart == p.restarts && s.completed());
             if done {
                 // Its ports are gone with it; a notifier of ours takes the place of its own.
                 shm.cleanup_dead_nodes();

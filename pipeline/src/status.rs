@@ -96,6 +96,11 @@ impl StageStatus {
         }
     }
 
+    /// The process ran to the end of its inputs, without an error.
+    pub fn completed(&self) -> bool {
+        self.error.is_none() && !self.interrupted
+    }
+
     pub fn failed(name: &str, error: &dyn std::fmt::Display) -> Self {
         Self { name: name.into(), restart: restart_number(), error: Some(error.to_string()), ..Default::default() }
     }
@@ -134,7 +139,7 @@ impl StageStatus {
 /// restarted (the launcher acknowledges its inputs' ends for it); a
 /// restarted producer has nothing to send it.
 pub fn finished(run_dir: &Path, name: &str) -> bool {
-    StageStatus::latest(run_dir, name).is_some_and(|s| s.error.is_none() && !s.interrupted)
+    StageStatus::latest(run_dir, name).is_some_and(|s| s.completed())
 }
 
 /// Which restart of its stage this process is (0: the first process).

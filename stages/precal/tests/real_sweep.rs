@@ -5,7 +5,7 @@
 
 use std::path::Path;
 
-use magpipe_precal::{PrecalConfig, Precalibrator, Reference};
+use magpipe_precal::{PrecalConfig, PrecalError, Precalibrator, Reference, SensorPrecal};
 use magpipe_schemas::{Phase, RawFrame};
 use nalgebra::Vector3;
 
@@ -18,29 +18,9 @@ fn spread(v: &[f64]) -> f64 {
 
 #[test]
 fn real_mems_sweep_with_a_fixed_reference_magnitude() {
-    let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/data/lsm9ds1/sweep.csv");
-    let text = std::fs::read_to_string(&path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
-    let samples: Vec<Vector3<f64>> = text
-        .lines()
-        .skip(1)
-        .filter_map(|l| {
-            let v: Vec<f64> = l.split(',').filter_map(|x| x.trim().parse().ok()).collect();
-            (v.len() == 3).then(|| Vector3::new(v[0], v[1], v[2]) * GAUSS_NT)
-        })
-        .collect();
+    let samples: Vec<Vector3<f64>> = sweep_gauss().iter().map(|z| z * GAUSS_NT).collect();
     assert_eq!(samples.len(), 3000);
-    // The MEMS noise is tens of nT: the coverage check and the spike gate
-    // are set for it.
-    let mut cfg = PrecalConfig::new(Reference::Fixed { magnitude_nt: 0.47 * GAUSS_NT }, 300.0);
-    cfg.coverage_max_sigma_nt = 500.0;
-    let mut p = Precalibrator::new(cfg, &["lsm9ds1".to_string()]);
-    for (i, z) in samples.iter().enumerate() {
-        let mut f = RawFrame { seq: i as u64, t_s: i as f64, ..Default::default() };
-        f.set_phase(Phase::Precal);
-        f.b_nt[0] = (*z).into();
-        p.push(&f);
-    }
-    let est = p.finish().expect("calibrates").remove(0);
+    let est = precal_of(&samples, 0.47 * GAUSS_NT).expect("calibrates");
     let before: Vec<f64> = samples.iter().map(|z| z.norm()).collect();
     let after: Vec<f64> = samples.iter().map(|z| est.correction.apply(z).norm()).collect();
     let (b, a) = (spread(&before), spread(&after));
@@ -70,8 +50,10 @@ fn sweep_gauss() -> Vec<Vector3<f64>> {
         .collect()
 }
 
-/// Pre-calibrates readings `samples` (taken as nT) against a fixed reference.
-fn precal_of(samples: &[Vector3<f64>], reference_nt: f64) -> Result<(), magpipe_precal::PrecalError> {
+/// Pre-calibrates readings `samples` (taken as nT) against a fixed
+/// reference. The MEMS noise is tens of nT: the coverage check and the
+/// spike gate are set for it.
+fn precal_of(samples: &[Vector3<f64>], reference_nt: f64) -> Result<SensorPrecal, PrecalError> {
     let mut cfg = PrecalConfig::new(Reference::Fixed { magnitude_nt: reference_nt }, 300.0);
     cfg.coverage_max_sigma_nt = 500.0;
     let mut p = Precalibrator::new(cfg, &["lsm9ds1".to_string()]);
@@ -81,7 +63,7 @@ fn precal_of(samples: &[Vector3<f64>], reference_nt: f64) -> Result<(), magpipe_
         f.b_nt[0] = (*z).into();
         p.push(&f);
     }
-    p.finish().map(|_| ())
+    Ok(p.finish()?.remove(0))
 }
 
 #[test]
