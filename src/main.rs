@@ -13,7 +13,8 @@ use magpipe_relative_pose::bench_fit::Variant;
 use magpipe_schemas::calibration::{Calibration, Provenance};
 use magpipe_schemas::frame::Phase;
 use magpipe_schemas::instrument::Instrument;
-use magpipe_schemas::io::{csv, parquet, read_frames};
+use magpipe_schemas::io::csv::{Mapping, Scaled};
+use magpipe_schemas::io::{Absent, csv, parquet, read_frames, read_frames_with};
 use magpipe_schemas::{FileMeta, RawFrame};
 use magpipe_twin::session::{WriteOptions, write_session};
 use magpipe_twin::{Scenario, Twin};
@@ -149,13 +150,60 @@ enum Command {
     Kinds,
     /// Convert raw frames between CSV and Parquet (by extension), checking the column contract.
     ///
+    /// Columns the input lacks get their defaults (`seq` the row number, numbers NaN,
+    /// `flags` 0, `phase` idle), each one stated. A CSV from another tool is mapped
+    /// onto the contract with --map and --scale.
+    ///
     /// Example: magpipe convert recording.csv recording.parquet
+    ///
+    /// Example: magpipe convert mag.csv sweep.csv --map time=t_s,mx=s1_x_nt,my=s1_y_nt,mz=s1_z_nt --scale gauss
     Convert {
         input: PathBuf,
         output: PathBuf,
         /// Instrument id to record in a Parquet output's metadata.
         #[arg(long, default_value = "unknown")]
         instrument_id: String,
+        /// Rename CSV columns onto the contract: SRC=DST, comma-separated or repeated.
+        #[arg(long, value_delimiter = ',')]
+        map: Vec<String>,
+        /// Scale CSV numbers after renaming: UNIT (gauss, G, mG, µT, uT, T) or a factor for
+        /// every field column (the `_nt` ones), or COLUMN=UNIT|FACTOR for one; repeatable.
+        #[arg(long)]
+        scale: Vec<String>,
+    },
+    /// Pre-calibrate a recorded sweep on its own: one to four sensors, no bench needed.
+    ///
+    /// Fits the nine parameters of docs/method.md eq. (5) for every sensor with readings
+    /// in the sweep's frames (phase `precal`; every frame when the file has no `phase`
+    /// column), judges the sweep's coverage from its own data and prints every parameter
+    /// with its σ, the misfit before and after, and what was left out. Writes the
+    /// calibration file's pre-calibration part, which `correct` with level = "precal"
+    /// applies to the sensors it covers.
+    ///
+    /// Example: magpipe precal sweep.csv --reference 49500 --out precal.toml
+    Precal {
+        /// The sweep: a raw-frame file (.csv or .parquet), or a session directory (raw.parquet).
+        sweep: PathBuf,
+        /// Reference magnitude: `scalar` (the scalar magnetometer), a fixed magnitude in nT,
+        /// or `wmm:LAT,LON,ALT_M,YYYY-MM-DD` (World Magnetic Model).
+        #[arg(long)]
+        reference: String,
+        /// Where to write the pre-calibration file.
+        #[arg(long)]
+        out: PathBuf,
+        /// White noise of |C| − T expected, nT: only the spike gate's first guess (σ come
+        /// from the fit's own residual, coverage from the orientations).
+        #[arg(long, default_value_t = 1.0)]
+        noise_nt: f64,
+        /// Sensor ids for s1, s2, …, comma-separated (default s1..s4, or the instrument's).
+        #[arg(long, value_delimiter = ',')]
+        sensors: Vec<String>,
+        /// An instrument file, for its sensor ids and instrument id (optional).
+        #[arg(long)]
+        instrument: Option<PathBuf>,
+        /// Instrument id to write (default: the file's metadata, the instrument's, or `unknown`).
+        #[arg(long)]
+        instrument_id: Option<String>,
     },
 }
 
@@ -167,7 +215,12 @@ fn main() -> Result<()> {
     match Cli::parse().command {
         Command::Simulate { scenario, out, seed, csv } => simulate(&scenario, &out, seed, csv),
         Command::Inspect { file } => inspect(&file),
-        Command::Convert { input, output, instrument_id } => convert(&input, &output, &instrument_id),
+        Command::Convert { input, output, instrument_id, map, scale } => {
+            convert(&input, &output, &instrument_id, &map, &scale)
+        }
+        Command::Precal { sweep, reference, out, noise_nt, sensors, instrument, instrument_id } => {
+            precal(&sweep, &reference, &out, noise_nt, sensors, instrument, instrument_id)
+        }
         Command::Calibrate {
             session,
             instrument,
@@ -339,8 +392,17 @@ fn inspect(file: &Path) -> Result<()> {
     Ok(())
 }
 
-fn convert(input: &Path, output: &Path, instrument_id: &str) -> Result<()> {
-    let frames: Vec<RawFrame> = read_frames(input)?;
+fn convert(input: &Path, output: &Path, instrument_id: &str, map: &[String], scale: &[String]) -> Result<()> {
+    let mapping = parse_mapping(map, scale)?;
+    let (frames, defaulted) = if mapping == Mapping::default() {
+        read_frames_with::<RawFrame>(input, Absent::Default)?
+    } else {
+        if input.extension().and_then(|e| e.to_str()) != Some("csv") {
+            bail!("{}: --map and --scale apply to CSV input", input.display());
+        }
+        csv::read_csv_mapped::<RawFrame>(input, &mapping, Absent::Default)?
+    };
+    log_defaulted(input, &defaulted);
     match output.extension().and_then(|e| e.to_str()) {
         Some("parquet") => {
             let meta = FileMeta::new(instrument_id).with("converted_from", input.display().to_string());
@@ -350,6 +412,123 @@ fn convert(input: &Path, output: &Path, instrument_id: &str) -> Result<()> {
         _ => bail!("{}: name the output *.parquet or *.csv", output.display()),
     }
     println!("{} frames: {} -> {}", frames.len(), input.display(), output.display());
+    Ok(())
+}
+
+/// `--map SRC=DST` and `--scale [COLUMN=]UNIT|FACTOR` as a CSV mapping.
+fn parse_mapping(map: &[String], scale: &[String]) -> Result<Mapping> {
+    let pair = |s: &str, what: &str| -> Result<(String, String)> {
+        let (a, b) = s.split_once('=').with_context(|| format!("{what} `{s}`: expected NAME=VALUE"))?;
+        Ok((a.trim().to_string(), b.trim().to_string()))
+    };
+    let factor = |v: &str| -> Result<f64> {
+        let f = magpipe_schemas::units::nt_per(v).or_else(|| v.parse().ok());
+        match f {
+            Some(f) if f.is_finite() && f != 0.0 => Ok(f),
+            _ => bail!("--scale `{v}`: give a unit (gauss, G, mG, µT, uT, T, nT) or a non-zero factor"),
+        }
+    };
+    let rename = map.iter().map(|m| pair(m, "--map")).collect::<Result<_>>()?;
+    let scale = scale
+        .iter()
+        .map(|s| match s.split_once('=') {
+            Some((col, v)) => Ok((Scaled::Column(col.trim().to_string()), factor(v.trim())?)),
+            None => Ok((Scaled::Fields, factor(s.trim())?)),
+        })
+        .collect::<Result<_>>()?;
+    Ok(Mapping { rename, scale })
+}
+
+/// States each column a file lacked and what its rows got.
+fn log_defaulted(path: &Path, defaulted: &[magpipe_schemas::io::Defaulted]) {
+    if !defaulted.is_empty() {
+        let list: Vec<String> = defaulted.iter().map(ToString::to_string).collect();
+        tracing::info!("{}: columns not in the file, defaulted: {}", path.display(), list.join(", "));
+    }
+}
+
+#[allow(clippy::too_many_arguments)]
+fn precal(
+    sweep: &Path,
+    reference: &str,
+    out: &Path,
+    noise_nt: f64,
+    sensors: Vec<String>,
+    instrument: Option<PathBuf>,
+    instrument_id: Option<String>,
+) -> Result<()> {
+    use magpipe_precal::standalone::precal_sweep;
+    use magpipe_precal::{PrecalConfig, Reference};
+    if !(noise_nt > 0.0 && noise_nt.is_finite()) {
+        bail!("--noise-nt must be a positive number of nT, got {noise_nt}");
+    }
+    let file = if sweep.is_dir() { sweep.join("raw.parquet") } else { sweep.to_path_buf() };
+    let inst = instrument.as_deref().map(Instrument::load).transpose()?;
+    let ids: Vec<String> = match (&inst, sensors.is_empty()) {
+        (_, false) => sensors,
+        (Some(i), true) => i.sensors.iter().map(|s| s.id.clone()).collect(),
+        (None, true) => (1..=magpipe_schemas::frame::N_SENSORS).map(|k| format!("s{k}")).collect(),
+    };
+    if ids.len() > magpipe_schemas::frame::N_SENSORS {
+        bail!("--sensors names {} sensors; a frame has {}", ids.len(), magpipe_schemas::frame::N_SENSORS);
+    }
+    let reference = match parse_reference(reference)? {
+        ReferenceChoice::Scalar => Reference::Scalar,
+        ReferenceChoice::Fixed(m) => Reference::Fixed { magnitude_nt: m },
+        ReferenceChoice::Wmm(site) => Reference::from_site(&site)?,
+    };
+    let _span = tracing::info_span!("precal", sweep = %file.display()).entered();
+    let (mut frames, defaulted) = read_frames_with::<RawFrame>(&file, Absent::Default)?;
+    log_defaulted(&file, &defaulted);
+    check_sensor_columns(&file, &defaulted)?;
+    // A file of one sweep need not say so: without a `phase` column, or
+    // with every row idle, every row is the sweep.
+    if frames.iter().all(|f| f.phase() == Some(Phase::Idle)) {
+        tracing::info!(
+            "{}: no rows of phase `precal`, none of another: every row is taken as the sweep",
+            file.display()
+        );
+        frames.iter_mut().for_each(|f| f.set_phase(Phase::Precal));
+    }
+    let meta_id = match file.extension().and_then(|e| e.to_str()) {
+        Some("parquet") => parquet::ParquetFrames::<RawFrame>::open(&file).ok().map(|r| r.meta.instrument_id),
+        _ => None,
+    };
+    let instrument_id = instrument_id
+        .or(meta_id.filter(|id| !id.is_empty()))
+        .or(inst.as_ref().map(|i| i.id.clone()))
+        .unwrap_or_else(|| "unknown".into());
+    let result = precal_sweep(&frames, &ids, &PrecalConfig::new(reference, noise_nt))?;
+    let mut inputs = std::collections::BTreeMap::new();
+    inputs.insert("sweep".to_string(), magpipe_schemas::provenance::sha256_file(&file)?);
+    let provenance = Provenance {
+        software_version: magpipe_schemas::columns::SOFTWARE_VERSION.into(),
+        created_utc: magpipe_schemas::provenance::utc_now_rfc3339(),
+        source: format!("magpipe precal {}", sweep.display()),
+        inputs_sha256: inputs,
+    };
+    let mut cal = result.to_calibration(&instrument_id, provenance);
+    cal.save(out)?;
+    print!("{}", result.summary());
+    println!("pre-calibration {} written to {}", cal.id, out.display());
+    Ok(())
+}
+
+/// A sensor with some of its three axis columns and not the others is a
+/// mapping mistake, not a sensor left unused.
+fn check_sensor_columns(file: &Path, defaulted: &[magpipe_schemas::io::Defaulted]) -> Result<()> {
+    for k in 1..=magpipe_schemas::frame::N_SENSORS {
+        let axes = ["x", "y", "z"].map(|a| format!("s{k}_{a}_nt"));
+        let absent: Vec<&String> = axes.iter().filter(|c| defaulted.iter().any(|d| &d.column == *c)).collect();
+        if !absent.is_empty() && absent.len() < 3 {
+            let names: Vec<&str> = absent.iter().map(|c| c.as_str()).collect();
+            bail!(
+                "{}: sensor {k} has some of its axes but not {}: name all three (s{k}_x_nt, s{k}_y_nt, s{k}_z_nt)",
+                file.display(),
+                names.join(", ")
+            );
+        }
+    }
     Ok(())
 }
 

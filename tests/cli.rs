@@ -31,7 +31,7 @@ fn run_ok(cmd: &mut Command) -> String {
 #[test]
 fn every_command_has_help_with_an_example() {
     let top = run_ok(magpipe().arg("--help"));
-    for sub in ["simulate", "inspect", "convert", "calibrate", "compare", "run", "recover", "kinds"] {
+    for sub in ["simulate", "inspect", "convert", "precal", "calibrate", "compare", "run", "recover", "kinds"] {
         assert!(top.contains(sub), "{top}");
         let help = run_ok(magpipe().args([sub, "--help"]));
         assert!(help.contains("Example: magpipe"), "{sub}: {help}");
@@ -49,7 +49,11 @@ fn kinds_lists_every_kind_with_its_frame_types_and_params() {
         ("passthrough", "in: raw_frame\n  out: raw_frame", "params: \n"),
         ("correct", "in: raw_frame\n  out: corrected_frame", "params: instrument, calibration, level"),
         ("locate", "in: corrected_frame\n  out: target_frame", "params: threshold_nt_per_m"),
-        ("precal", "in: raw_frame\n  out: precalibrated_frame, precal_solution", "params: instrument, reference"),
+        (
+            "precal",
+            "in: raw_frame\n  out: precalibrated_frame, precal_solution",
+            "params: instrument, reference, sensors",
+        ),
         ("base-locator", "in: precalibrated_frame\n  out: bench_stop, base_solution", "params: instrument"),
         (
             "relative-pose",

@@ -521,7 +521,7 @@ mod tests {
         use crate::solution::*;
         // Counted by hand from the structs' fields.
         assert_eq!(check::<PrecalibratedFrame>(), 23);
-        assert_eq!(check::<PrecalRow>(), 117);
+        assert_eq!(check::<PrecalRow>(), 126);
         assert_eq!(check::<StopRow>(), 26);
         assert_eq!(check::<BaseRow>(), 31);
         assert_eq!(check::<PoseRow>(), 71);

@@ -22,11 +22,18 @@ pub enum SchemaError {
     #[error("{path}: {source}")]
     Arrow { path: PathBuf, source: arrow_schema::ArrowError },
 
-    #[error("{path}: missing column `{column}` ({expected}); a {schema} file needs the columns {all}")]
+    #[error(
+        "{path}: missing column `{column}` ({expected}); a {schema} file needs the columns {all}. A file with other column names or units converts with `magpipe convert IN OUT --map SRC=DST,… --scale UNIT`"
+    )]
     MissingColumn { path: PathBuf, column: String, expected: String, schema: &'static str, all: String },
 
     #[error(
-        "{path}: column `{found}` is in the wrong unit: expected `{column}` in {expected_unit}; convert it (1 µT = 1000 nT, 1 G = 100000 nT) and rename the column"
+        "{path}: none of the field columns of a {schema} file ({expected}) is there; the file has {found}. Rename and scale them: `magpipe convert IN OUT --map SRC=DST,… --scale UNIT`"
+    )]
+    NoFieldColumns { path: PathBuf, schema: &'static str, expected: String, found: String },
+
+    #[error(
+        "{path}: column `{found}` is in the wrong unit: expected `{column}` in {expected_unit}; convert it (1 µT = 1000 nT, 1 G = 100000 nT) and rename the column: `magpipe convert IN OUT --map {found}={column} --scale UNIT`"
     )]
     WrongUnit { path: PathBuf, column: String, found: String, expected_unit: &'static str },
 

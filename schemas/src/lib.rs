@@ -19,6 +19,7 @@ pub mod instrument;
 pub mod io;
 pub mod provenance;
 pub mod solution;
+pub mod units;
 
 pub use columns::{FileMeta, Record};
 pub use error::SchemaError;

@@ -28,6 +28,8 @@ pub struct PrecalRow {
     pub covariance: [[f64; 9]; 9],
     /// The paper's linearised solution, eqs. (6)–(7).
     pub linearised: [f64; 9],
+    /// σ of each over its σ were it the only unknown (coverage check).
+    pub inflation: [f64; 9],
     pub residual_rms_nt: f64,
     pub linearised_residual_rms_nt: f64,
     pub iterations: u64,
@@ -77,6 +79,12 @@ record! {
             precal_unit(j),
             "sensor",
             format!("X{} of the paper's linearised solution, eqs. (6)-(7)", j + 1),
+        ),
+        inflation[j: 9]: F64 => (
+            format!("inflation_{}", PRECAL_PARAMS[j]),
+            "1",
+            "none",
+            format!("sigma of X{} over its sigma were it the only unknown (coverage check, docs/method.md section 4)", j + 1),
         ),
         residual_rms_nt: F64 => ("residual_rms_nt", "nT", "none", "RMS of |C| - T over the frames used, exact solution"),
         linearised_residual_rms_nt: F64 => (

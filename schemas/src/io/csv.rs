@@ -4,25 +4,85 @@
 
 use std::path::Path;
 
+use super::{Absent, Defaulted};
 use crate::columns::{ColumnKind, Record, Value, phase_name};
 use crate::error::SchemaError;
 use crate::frame::Phase;
 
 /// Reads every frame of a CSV file.
 pub fn read_csv<R: Record>(path: &Path) -> Result<Vec<R>, SchemaError> {
+    read_csv_with(path, Absent::Refuse).map(|(f, _)| f)
+}
+
+/// Reads every frame of a CSV file, with a policy for absent columns.
+pub fn read_csv_with<R: Record>(path: &Path, absent: Absent) -> Result<(Vec<R>, Vec<Defaulted>), SchemaError> {
+    read_csv_mapped(path, &Mapping::default(), absent)
+}
+
+/// How the columns of a CSV from another tool map onto the contract.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct Mapping {
+    /// A header name in the file → the contract's column name.
+    pub rename: Vec<(String, String)>,
+    /// Factors the numbers are multiplied by, applied after renaming.
+    pub scale: Vec<(Scaled, f64)>,
+}
+
+/// Which columns a factor of [`Mapping::scale`] applies to.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum Scaled {
+    /// Every field column of the contract in the file (unit nT).
+    Fields,
+    /// One column of the contract.
+    Column(String),
+}
+
+/// Reads every frame of a CSV file whose columns `mapping` renames and scales.
+pub fn read_csv_mapped<R: Record>(
+    path: &Path,
+    mapping: &Mapping,
+    absent: Absent,
+) -> Result<(Vec<R>, Vec<Defaulted>), SchemaError> {
     let file = std::fs::File::open(path).map_err(|source| SchemaError::Io { path: path.to_path_buf(), source })?;
-    read_csv_from(path, std::io::BufReader::new(file))
+    read_csv_from(path, std::io::BufReader::new(file), mapping, absent)
 }
 
 /// Reads CSV frames from any reader; `path` names the source in errors.
-pub fn read_csv_from<R: Record, T: std::io::Read>(path: &Path, input: T) -> Result<Vec<R>, SchemaError> {
+pub fn read_csv_from<R: Record, T: std::io::Read>(
+    path: &Path,
+    input: T,
+    mapping: &Mapping,
+    absent: Absent,
+) -> Result<(Vec<R>, Vec<Defaulted>), SchemaError> {
     let mut rdr = ::csv::ReaderBuilder::new().flexible(true).trim(::csv::Trim::All).from_reader(input);
     let broken =
         |row: u64, line: u64, message: String| SchemaError::BrokenRow { path: path.to_path_buf(), row, line, message };
     let header = rdr.headers().map_err(|e| broken(0, 1, format!("unreadable header: {e}")))?.clone();
-    let names: Vec<&str> = header.iter().collect();
-    let index = super::locate_columns::<R>(path, &names)?;
+    let mut names: Vec<&str> = header.iter().collect();
+    let invalid =
+        |field: &str, message: String| SchemaError::Invalid { path: path.to_path_buf(), field: field.into(), message };
+    for (from, to) in &mapping.rename {
+        let i = names.iter().position(|n| n == from).ok_or_else(|| {
+            invalid("--map", format!("no column `{from}` to rename to `{to}`; the header is {}", names.join(",")))
+        })?;
+        names[i] = to;
+    }
+    let located = super::locate_columns::<R>(path, &names, absent)?;
     let cols = R::columns();
+    let mut factor = vec![1.0; cols.len()];
+    for (target, f) in &mapping.scale {
+        let is_field = |c: usize| cols[c].kind == ColumnKind::F64 && cols[c].unit == "nT";
+        match target {
+            Scaled::Fields => (0..cols.len()).filter(|&c| is_field(c)).for_each(|c| factor[c] *= f),
+            Scaled::Column(name) => {
+                let c = cols.iter().position(|c| &c.name == name).filter(|&c| cols[c].kind == ColumnKind::F64);
+                let c = c.ok_or_else(|| {
+                    invalid("--scale", format!("`{name}` is not a numeric column of a {} file", R::SCHEMA_NAME))
+                })?;
+                factor[c] *= f;
+            }
+        }
+    }
     let mut out = Vec::new();
     let mut rec = ::csv::StringRecord::new();
     let mut row = 0u64;
@@ -48,7 +108,9 @@ pub fn read_csv_from<R: Record, T: std::io::Read>(path: &Path, input: T) -> Resu
             ));
         }
         let mut frame = R::default();
-        for (c, &i) in index.iter().enumerate() {
+        located.fill_absent(&mut frame, row - 1);
+        for (c, i) in located.index.iter().enumerate() {
+            let Some(&i) = i.as_ref() else { continue };
             let cell = &rec[i];
             let value = parse_cell(cols[c].kind, cell).ok_or_else(|| SchemaError::BadValue {
                 path: path.to_path_buf(),
@@ -57,11 +119,11 @@ pub fn read_csv_from<R: Record, T: std::io::Read>(path: &Path, input: T) -> Resu
                 value: cell.to_string(),
                 expected: cols[c].kind.expected(),
             })?;
-            frame.set(c, value);
+            frame.set(c, if let Value::F64(v) = value { Value::F64(v * factor[c]) } else { value });
         }
         out.push(frame);
     }
-    Ok(out)
+    Ok((out, located.defaulted))
 }
 
 fn parse_cell(kind: ColumnKind, cell: &str) -> Option<Value> {

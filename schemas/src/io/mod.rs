@@ -14,7 +14,7 @@ use std::sync::Arc;
 
 use arrow_schema::{DataType, Field, Schema, SchemaRef};
 
-use crate::columns::{Column, ColumnKind, FileMeta, Record, column_stem};
+use crate::columns::{Column, ColumnKind, FileMeta, Record, Value, column_stem};
 use crate::error::SchemaError;
 
 /// The Arrow type a column is stored as.
@@ -58,11 +58,86 @@ impl FileMeta {
     }
 }
 
+/// What a reader does with a column of the contract that a file lacks.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum Absent {
+    /// The file is refused, naming the column (recordings, streams).
+    #[default]
+    Refuse,
+    /// Every row gets the column's default ([`Defaulted`]): for files from
+    /// other tools, which carry only what they measured. A column there in
+    /// another unit is still refused, and so is a file with none of the
+    /// columns.
+    Default,
+}
+
+/// A column a file lacked, and what each row got instead.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Defaulted {
+    pub column: String,
+    /// In words: `the row number from 0`, `NaN (missing)`, `0`, `idle`.
+    pub value: String,
+}
+
+impl std::fmt::Display for Defaulted {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "`{}` = {}", self.column, self.value)
+    }
+}
+
+/// Where each column of `R` is in a file, `None` for one to default.
+pub(crate) struct Located {
+    pub index: Vec<Option<usize>>,
+    pub defaulted: Vec<Defaulted>,
+}
+
+impl Located {
+    /// Sets every absent column of `frame`, row `row` (from 0) of the file.
+    pub fn fill_absent<R: Record>(&self, frame: &mut R, row: u64) {
+        for (c, i) in self.index.iter().enumerate() {
+            if i.is_none() {
+                frame.set(c, absent_value::<R>(c, row));
+            }
+        }
+    }
+}
+
+/// The value an absent column takes: `seq` counts rows, a number is
+/// missing (NaN), anything else is the frame type's default.
+fn absent_value<R: Record>(c: usize, row: u64) -> Value {
+    let col = &R::columns()[c];
+    match col.kind {
+        ColumnKind::U64 if col.name == "seq" => Value::U64(row),
+        ColumnKind::F64 => Value::F64(f64::NAN),
+        _ => R::default().get(c),
+    }
+}
+
+fn absent_words<R: Record>(c: usize) -> String {
+    let col = &R::columns()[c];
+    match col.kind {
+        ColumnKind::U64 if col.name == "seq" => "the row number from 0".into(),
+        ColumnKind::F64 => "NaN (missing)".into(),
+        _ => csv::format_cell(R::default().get(c)),
+    }
+}
+
 /// Reads a frame file, choosing the format by extension (`.parquet`, `.csv`).
 pub fn read_frames<R: Record>(path: &Path) -> Result<Vec<R>, SchemaError> {
+    read_frames_with(path, Absent::Refuse).map(|(f, _)| f)
+}
+
+/// [`read_frames`] with a policy for absent columns; also says which
+/// columns were defaulted.
+pub fn read_frames_with<R: Record>(path: &Path, absent: Absent) -> Result<(Vec<R>, Vec<Defaulted>), SchemaError> {
     match path.extension().and_then(|e| e.to_str()) {
-        Some("csv") => csv::read_csv(path),
-        Some("parquet") | Some("pq") => parquet::read_parquet(path).map(|(f, _)| f),
+        Some("csv") => csv::read_csv_with(path, absent),
+        Some("parquet") | Some("pq") => {
+            let mut reader = parquet::ParquetFrames::<R>::open_with(path, absent)?;
+            let mut out = Vec::new();
+            while reader.next_chunk(&mut out)? {}
+            Ok((out, reader.defaulted().to_vec()))
+        }
         _ => Err(SchemaError::Invalid {
             path: path.to_path_buf(),
             field: "file name".into(),
@@ -72,17 +147,39 @@ pub fn read_frames<R: Record>(path: &Path) -> Result<Vec<R>, SchemaError> {
 }
 
 /// Finds each expected column among `names`; the error names the first one
-/// missing, and says so when it is there in another unit.
-pub(crate) fn locate_columns<R: Record>(path: &Path, names: &[&str]) -> Result<Vec<usize>, SchemaError> {
-    R::columns()
-        .iter()
-        .map(|col| {
-            if let Some(i) = names.iter().position(|n| *n == col.name) {
-                return Ok(i);
-            }
-            Err(missing::<R>(path, col, names))
-        })
-        .collect()
+/// missing (unless `absent` defaults it), and says so when it is there in
+/// another unit.
+pub(crate) fn locate_columns<R: Record>(path: &Path, names: &[&str], absent: Absent) -> Result<Located, SchemaError> {
+    let mut located = Located { index: Vec::new(), defaulted: Vec::new() };
+    let mut first_missing = None;
+    for (c, col) in R::columns().iter().enumerate() {
+        if let Some(i) = names.iter().position(|n| *n == col.name) {
+            located.index.push(Some(i));
+            continue;
+        }
+        let e = missing::<R>(path, col, names);
+        if absent == Absent::Refuse || matches!(e, SchemaError::WrongUnit { .. }) {
+            return Err(e);
+        }
+        first_missing.get_or_insert(e);
+        located.index.push(None);
+        located.defaulted.push(Defaulted { column: col.name.clone(), value: absent_words::<R>(c) });
+    }
+    // Defaults stand in for what a file does not measure, never for the
+    // measurement itself.
+    let fields: Vec<usize> = (0..R::columns().len()).filter(|&c| R::columns()[c].unit == "nT").collect();
+    if !fields.is_empty() && fields.iter().all(|&c| located.index[c].is_none()) {
+        return Err(SchemaError::NoFieldColumns {
+            path: path.to_path_buf(),
+            schema: R::SCHEMA_NAME,
+            expected: fields.iter().map(|&c| R::columns()[c].name.as_str()).collect::<Vec<_>>().join(", "),
+            found: names.join(","),
+        });
+    }
+    match first_missing {
+        Some(e) if located.index.iter().all(Option::is_none) => Err(e),
+        _ => Ok(located),
+    }
 }
 
 fn missing<R: Record>(path: &Path, col: &Column, names: &[&str]) -> SchemaError {

@@ -159,7 +159,7 @@ pub fn read_parquet<R: Record>(path: &Path) -> Result<(Vec<R>, FileMeta), Schema
 pub struct ParquetFrames<R: Record> {
     path: PathBuf,
     reader: parquet::arrow::arrow_reader::ParquetRecordBatchReader,
-    index: Vec<usize>,
+    located: super::Located,
     /// Rows read so far (for error messages).
     rows: u64,
     pub meta: FileMeta,
@@ -173,14 +173,25 @@ const READ_BATCH_ROWS: usize = 8192;
 
 impl<R: Record> ParquetFrames<R> {
     pub fn open(path: &Path) -> Result<Self, SchemaError> {
+        Self::open_with(path, super::Absent::Refuse)
+    }
+
+    /// The columns the file lacked and what their rows get.
+    pub fn defaulted(&self) -> &[super::Defaulted] {
+        &self.located.defaulted
+    }
+
+    /// [`Self::open`] with a policy for absent columns.
+    pub fn open_with(path: &Path, absent: super::Absent) -> Result<Self, SchemaError> {
         let file = File::open(path).map_err(|source| SchemaError::Io { path: path.to_path_buf(), source })?;
         let builder = ParquetRecordBatchReaderBuilder::try_new(file).map_err(pq_err(path))?;
         let schema = builder.schema().clone();
         let meta = FileMeta::from_schema_metadata(schema.metadata());
         let total_rows = builder.metadata().file_metadata().num_rows().max(0) as u64;
         let names: Vec<&str> = schema.fields().iter().map(|f| f.name().as_str()).collect();
-        let index = super::locate_columns::<R>(path, &names)?;
-        for (col, &i) in R::columns().iter().zip(&index) {
+        let located = super::locate_columns::<R>(path, &names, absent)?;
+        for (col, i) in R::columns().iter().zip(&located.index) {
+            let Some(&i) = i.as_ref() else { continue };
             let field = schema.field(i);
             if let Some(unit) = field.metadata().get("unit")
                 && unit != col.unit
@@ -194,7 +205,7 @@ impl<R: Record> ParquetFrames<R> {
             }
         }
         let reader = builder.with_batch_size(READ_BATCH_ROWS).build().map_err(pq_err(path))?;
-        Ok(Self { path: path.to_path_buf(), reader, index, rows: 0, meta, total_rows, _record: PhantomData })
+        Ok(Self { path: path.to_path_buf(), reader, located, rows: 0, meta, total_rows, _record: PhantomData })
     }
 
     /// Appends the next rows to `out`; `false` once the file is exhausted.
@@ -203,7 +214,13 @@ impl<R: Record> ParquetFrames<R> {
         let batch = batch.map_err(|source| SchemaError::Arrow { path: self.path.clone(), source })?;
         let start = out.len();
         out.resize(start + batch.num_rows(), R::default());
-        for (c, &i) in self.index.iter().enumerate() {
+        if !self.located.defaulted.is_empty() {
+            for (k, frame) in out[start..].iter_mut().enumerate() {
+                self.located.fill_absent(frame, self.rows + k as u64);
+            }
+        }
+        for (c, i) in self.located.index.iter().enumerate() {
+            let Some(&i) = i.as_ref() else { continue };
             fill_column(&self.path, c, batch.column(i).as_ref(), self.rows, &mut out[start..])?;
         }
         self.rows += batch.num_rows() as u64;

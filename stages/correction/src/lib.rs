@@ -65,6 +65,11 @@ pub struct Correction {
     w: [Matrix3<f64>; N_SENSORS],
     offset: [Vector3<f64>; N_SENSORS],
     fit: TensorFit,
+    /// Bit `k`: sensor `k` is corrected (a pre-calibration-only file may
+    /// cover some sensors; the others are left out of every frame).
+    covered: usize,
+    /// Ids of the sensors left out, for the log.
+    pub left_out: Vec<String>,
     /// Id of the calibration applied (`passport` for none).
     pub calibration_id: String,
     pub level: Level,
@@ -95,13 +100,25 @@ impl Correction {
         let mut w = [Matrix3::identity(); N_SENSORS];
         let mut offset = [Vector3::zeros(); N_SENSORS];
         let mut positions = [Vector3::zeros(); N_SENSORS];
+        let mut covered = 0;
+        let mut left_out = Vec::new();
         for (k, spec) in inst.sensors.iter().enumerate().take(N_SENSORS) {
             positions[k] = Vector3::from(spec.position_m);
             if level == Level::Passport {
+                covered |= 1 << k;
                 continue;
             }
             let missing = |what| CorrectionError::Missing { sensor: spec.id.clone(), what };
-            let s = cal.sensor(&spec.id).ok_or_else(|| missing("entry"))?;
+            let Some(s) = cal.sensor(&spec.id) else {
+                // A pre-calibration of some sensors corrects those; a full
+                // calibration must cover the whole array.
+                if level == Level::PrecalOnly {
+                    left_out.push(spec.id.clone());
+                    continue;
+                }
+                return Err(missing("entry"));
+            };
+            covered |= 1 << k;
             let p = s.precal.as_ref().ok_or_else(|| missing("pre-calibration"))?;
             let precal =
                 TriangularCorrection { x: group_values(&p.params, &PRECAL_PARAMS, &spec.id, "pre-calibration")? };
@@ -134,7 +151,7 @@ impl Correction {
             return Err(CorrectionError::Geometry);
         }
         let calibration_id = if level == Level::Passport { "passport".to_string() } else { cal.id.clone() };
-        Ok(Self { w, offset, fit, calibration_id, level })
+        Ok(Self { w, offset, fit, covered, left_out, calibration_id, level })
     }
 
     /// For data with no calibration at all: the passport conversion and the
@@ -178,7 +195,7 @@ impl Correction {
         out._reserved = [0; 3];
         let mut mask = 0usize;
         for k in 0..N_SENSORS {
-            out.b_nt[k] = if f.sensor_ok(k) {
+            out.b_nt[k] = if f.sensor_ok(k) && self.covered & (1 << k) != 0 {
                 mask |= 1 << k;
                 (self.w[k] * Vector3::from(f.b_nt[k]) + self.offset[k]).into()
             } else {

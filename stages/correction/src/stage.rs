@@ -86,6 +86,12 @@ fn run(ctx: &StageContext<'_>, p: CorrectParams) -> Result<StageStats, StageErro
         }
     };
     tracing::info!(calibration = %correction.calibration_id, ?level, "correction");
+    if !correction.left_out.is_empty() {
+        tracing::info!(
+            "the calibration covers only some sensors: {} left out of every frame (NaN)",
+            correction.left_out.join(", ")
+        );
+    }
     let watch = calibration.map(|path| CalibrationWatch::new(path, inst.clone(), level));
     let mut filter = CorrectFilter {
         stage: ctx.name().to_string(),

@@ -167,3 +167,29 @@ fn a_calibration_for_another_instrument_is_refused() {
     let e = Correction::new(&cal, &twin.loaded.instrument, Level::Full).unwrap_err().to_string();
     assert!(e.contains("`other`") && e.contains(&twin.loaded.instrument.id), "{e}");
 }
+
+#[test]
+fn a_precal_of_some_sensors_corrects_those_and_leaves_the_others_out() {
+    let (twin, raw, _) = survey(true);
+    let inst = &twin.loaded.instrument;
+    // The true pre-calibration of the first and third sensor only, as
+    // `magpipe precal` writes it for a sweep with two sensors.
+    let mut cal = twin.truth_calibration();
+    let keep = [inst.sensors[0].id.clone(), inst.sensors[2].id.clone()];
+    cal.sensors.retain(|s| keep.contains(&s.id));
+    cal.sensors.iter_mut().for_each(|s| s.pose = None);
+    cal.base_sensor = keep[0].clone();
+    let e = Correction::new(&cal, inst, Level::Full).expect_err("a full correction needs every sensor");
+    assert!(e.to_string().contains(&inst.sensors[1].id), "{e}");
+    let c = Correction::new(&cal, inst, Level::PrecalOnly).expect("a partial pre-calibration");
+    assert_eq!(c.left_out, vec![inst.sensors[1].id.clone(), inst.sensors[3].id.clone()]);
+    for r in raw.iter().take(2000) {
+        let out = c.apply(r);
+        for k in [0, 2] {
+            let want = twin.sensors[k].precal.apply(&Vector3::from(r.b_nt[k]));
+            assert!((Vector3::from(out.b_nt[k]) - want).norm() < 1e-6, "sensor {k}");
+        }
+        assert!(out.b_nt[1].iter().chain(&out.b_nt[3]).all(|v| v.is_nan()));
+        assert_ne!(out.flags & flags::TENSOR_INVALID, 0, "two sensors make no tensor");
+    }
+}

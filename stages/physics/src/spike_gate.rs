@@ -10,11 +10,18 @@
 //! successive differences (median, and 1.4826 × MAD / √2), so a steady
 //! rotation does not widen the gate, and a step between two static attitudes
 //! passes because one side agrees. The first and last sample of a stream have
-//! no neighbours on one side and pass unchecked. A sample within half the
-//! floor of the mean of its two neighbours passes at once (the common case,
-//! and what keeps the gate cheap).
-
-use std::collections::VecDeque;
+//! no neighbours on one side and pass unchecked.
+//!
+//! The noise also comes from the stream itself: a running mean of each
+//! channel's `|x − (x₋₁ + x₊₁)/2|` (about σ for white noise; each value
+//! clipped at a few times the mean, so spikes hardly move it) widens the
+//! limit to `k` times it, and the recording's step (the smallest non-zero
+//! change seen, the quantisation of a digital sensor) raises the floor to
+//! three steps. So a sensor noisier than its configuration says, or one
+//! that toggles a bit while still, is not gated sample after sample. A
+//! sample within half that floor, or five running noise levels, of the
+//! mean of its two neighbours passes at once: the common case, and what
+//! keeps the gate cheap on any noise.
 
 /// Channels gated together.
 pub const CHANNELS: usize = 4;
@@ -30,9 +37,19 @@ pub struct GateConfig {
 #[derive(Debug, Clone)]
 pub struct HampelGate {
     cfg: GateConfig,
-    /// Samples `base .. base + len`.
-    buf: VecDeque<[f64; CHANNELS]>,
-    base: u64,
+    /// Running mean of each channel's clipped `|x − (x₋₁ + x₊₁)/2|`.
+    noise: [f64; CHANNELS],
+    /// Smallest non-zero change between successive samples, per channel.
+    step: [f64; CHANNELS],
+    /// Updates of `noise` so far.
+    updates: u64,
+    /// A ring: sample `i` at `i & mask`, holding `next − half_window ..
+    /// end` (the decided ones still needed as left neighbours).
+    ring: Vec<[f64; CHANNELS]>,
+    mask: u64,
+    /// Samples pushed.
+    end: u64,
+    /// The next sample to decide.
     next: u64,
     /// Scratch space reused by every decision.
     scratch: [Vec<f64>; 3],
@@ -41,47 +58,80 @@ pub struct HampelGate {
 impl HampelGate {
     pub fn new(cfg: GateConfig) -> Self {
         let n = 2 * cfg.half_window + 2;
+        let size = n.next_power_of_two();
         Self {
             cfg,
-            buf: VecDeque::with_capacity(n),
-            base: 0,
+            // Until the stream says otherwise, the floor stands for 8σ.
+            noise: cfg.floor.map(|f| f / 8.0),
+            step: [f64::INFINITY; CHANNELS],
+            updates: 0,
+            ring: vec![[0.0; CHANNELS]; size],
+            mask: size as u64 - 1,
+            end: 0,
             next: 0,
             scratch: [Vec::with_capacity(n), Vec::with_capacity(n), Vec::with_capacity(n)],
         }
     }
 
+    #[inline(always)]
+    fn at(&self, i: u64) -> &[f64; CHANNELS] {
+        &self.ring[(i & self.mask) as usize]
+    }
+
     /// Adds a sample; returns the sample `half_window` back, decided.
     pub fn push(&mut self, sample: [f64; CHANNELS]) -> Option<([f64; CHANNELS], bool)> {
-        self.buf.push_back(sample);
-        let end = self.base + self.buf.len() as u64;
-        (end > self.next + self.cfg.half_window as u64).then(|| self.decide(end))
+        if self.end > 0 {
+            let last = *self.at(self.end - 1);
+            for c in 0..CHANNELS {
+                let d = (sample[c] - last[c]).abs();
+                if d > 0.0 && d < self.step[c] {
+                    self.step[c] = d;
+                }
+            }
+        }
+        self.ring[(self.end & self.mask) as usize] = sample;
+        self.end += 1;
+        (self.end > self.next + self.cfg.half_window as u64).then(|| self.decide())
     }
 
     /// Decides the samples still waiting for their right-hand neighbours.
     pub fn flush(&mut self) -> Vec<([f64; CHANNELS], bool)> {
-        let end = self.base + self.buf.len() as u64;
         let mut out = Vec::new();
-        while self.next < end {
-            out.push(self.decide(end));
+        while self.next < self.end {
+            out.push(self.decide());
         }
         out
     }
 
-    fn decide(&mut self, end: u64) -> ([f64; CHANNELS], bool) {
+    fn decide(&mut self) -> ([f64; CHANNELS], bool) {
         let h = self.cfg.half_window as u64;
-        let lo = self.next.saturating_sub(h).max(self.base);
-        let hi = (self.next + h + 1).min(end);
-        let centre = self.buf[(self.next - self.base) as usize];
+        let (next, end) = (self.next, self.end);
+        let lo = next.saturating_sub(h);
+        let hi = (next + h + 1).min(end);
+        let centre = *self.at(next);
         let mut ok = true;
-        let at = |i: u64, c: usize| self.buf[(i - self.base) as usize][c];
-        // Fast path: a sample within half the floor of the mean of its two
-        // neighbours on every channel is no spike (nor is a neighbour).
-        let quiet = lo < self.next
-            && self.next + 1 < hi
-            && (0..CHANNELS).all(|c| {
-                (centre[c] - 0.5 * (at(self.next - 1, c) + at(self.next + 1, c))).abs() <= 0.5 * self.cfg.floor[c]
-            });
-        if !quiet && hi - lo >= 3 && lo < self.next && self.next + 1 < hi {
+        let inner = lo < next && next + 1 < hi;
+        // Fast path: a sample near the mean of its two neighbours on every
+        // channel is no spike (nor is a neighbour).
+        let mut quiet = inner;
+        let mut floor = self.cfg.floor;
+        if inner {
+            let (before, after) = (*self.at(next - 1), *self.at(next + 1));
+            // A plain mean of the first samples replaces the configured
+            // guess; clipping starts once it rests on enough of them.
+            let rate = 1.0 / (self.updates + 1).min(MEMORY) as f64;
+            let clip = if self.updates < WARM_UP { f64::INFINITY } else { CLIP };
+            self.updates += 1;
+            for c in 0..CHANNELS {
+                let d = (centre[c] - 0.5 * (before[c] + after[c])).abs();
+                self.noise[c] += (d.min((clip * self.noise[c]).max(self.step[c])) - self.noise[c]) * rate;
+                floor[c] = floor[c].max(QUANTA * self.step[c]).max(self.cfg.k * self.noise[c]);
+                quiet &= d <= (0.5 * floor[c]).max(FAST * self.noise[c]);
+            }
+        }
+        if inner && !quiet {
+            let ring = &self.ring;
+            let at = |i: u64, c: usize| ring[(i & self.mask) as usize][c];
             let [d, left, right] = &mut self.scratch;
             for (c, &centre_c) in centre.iter().enumerate() {
                 // Successive differences give the local slope and, robustly,
@@ -97,11 +147,11 @@ impl HampelGate {
                 // step between attitudes leaves one side that agrees.
                 left.clear();
                 right.clear();
-                left.extend((lo..self.next).map(|i| at(i, c)));
-                right.extend((self.next + 1..hi).map(|i| at(i, c)));
+                left.extend((lo..next).map(|i| at(i, c)));
+                right.extend((next + 1..hi).map(|i| at(i, c)));
                 let from_left = median(left) + slope * (left.len() as f64 + 1.0) / 2.0;
                 let from_right = median(right) - slope * (right.len() as f64 + 1.0) / 2.0;
-                let limit = (self.cfg.k * sigma).max(self.cfg.floor[c]) + slope.abs();
+                let limit = (self.cfg.k * sigma).max(floor[c]) + slope.abs();
                 if (centre_c - from_left).abs() > limit && (centre_c - from_right).abs() > limit {
                     ok = false;
                     break;
@@ -109,13 +159,22 @@ impl HampelGate {
             }
         }
         self.next += 1;
-        while self.base + h < self.next && !self.buf.is_empty() {
-            self.buf.pop_front();
-            self.base += 1;
-        }
         (centre, ok)
     }
 }
+
+/// A sample within this many running noise levels of its neighbours' mean
+/// is quiet (3.9σ of that difference for white noise: the slow path runs
+/// for about one sample in 2500 per channel).
+const FAST: f64 = 5.0;
+/// Each update of the running noise is clipped at this many times it.
+const CLIP: f64 = 3.0;
+/// The running noise is a mean of about this many samples.
+const MEMORY: u64 = 64;
+/// Samples before the running noise is clipped.
+const WARM_UP: u64 = 16;
+/// The floor is at least this many quantisation steps.
+const QUANTA: f64 = 3.0;
 
 /// Median of a short slice (an insertion sort: windows hold a dozen values).
 fn median(v: &mut [f64]) -> f64 {

@@ -2,7 +2,9 @@
 //! 10⁶ pre-calibration frames of the twin (generated beforehand, not
 //! timed) pushed through the streaming pre-calibration of all four sensors,
 //! with and without the spike gate, then solved. Reports seconds per sensor
-//! per 10⁶ frames.
+//! per 10⁶ frames. Twice: the twin's fluxgates (1 nT of noise, stated
+//! honestly), and MEMS-like data (300 nT of white noise added), stated
+//! honestly and stated as 1 nT.
 
 use std::path::Path;
 use std::time::Instant;
@@ -10,6 +12,9 @@ use std::time::Instant;
 use magpipe_precal::{PrecalConfig, Precalibrator, Reference};
 use magpipe_schemas::RawFrame;
 use magpipe_twin::{Scenario, Twin};
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+use rand_distr::{Distribution, Normal};
 
 const FRAMES: usize = 1_000_000;
 
@@ -30,27 +35,38 @@ fn main() {
     })
     .expect("generate");
     let ids: Vec<String> = twin.loaded.instrument.sensors.iter().map(|s| s.id.clone()).collect();
-    for gated in [true, false] {
-        let mut cfg = PrecalConfig::new(Reference::Scalar, 1.005);
-        if !gated {
-            cfg.gate = None;
+    let clean = frames.clone();
+    let mut rng = ChaCha8Rng::seed_from_u64(7);
+    let noise = Normal::new(0.0, 300.0).expect("a normal distribution");
+    for f in &mut frames {
+        for v in f.b_nt.iter_mut().flatten() {
+            *v += noise.sample(&mut rng);
         }
-        let started = Instant::now();
-        let mut pc = Precalibrator::new(cfg, &ids);
-        for f in &frames {
-            pc.push(f);
+    }
+    for (data, frames, stated_nt) in [("clean", &clean, 1.005), ("noisy", &frames, 300.0), ("noisy", &frames, 1.005)] {
+        for gated in [true, false] {
+            let mut cfg = PrecalConfig::new(Reference::Scalar, stated_nt);
+            if !gated {
+                cfg.gate = None;
+            }
+            let started = Instant::now();
+            let mut pc = Precalibrator::new(cfg, &ids);
+            for f in frames {
+                pc.push(f);
+            }
+            let pushed = started.elapsed().as_secs_f64();
+            let est = pc.finish().expect("solves");
+            let total = started.elapsed().as_secs_f64();
+            println!(
+                "{data} ({stated_nt} nT stated), {} frames, 4 sensors, gate {}: accumulate {:.3} s, solve {:.4} s → {:.3} s per sensor per 10⁶ frames (residual {:.1} nT, gated {})",
+                frames.len(),
+                if gated { "on " } else { "off" },
+                pushed,
+                total - pushed,
+                total / 4.0 * 1e6 / frames.len() as f64,
+                est[0].residual_rms_nt,
+                est[0].counts.gated,
+            );
         }
-        let pushed = started.elapsed().as_secs_f64();
-        let est = pc.finish().expect("solves");
-        let total = started.elapsed().as_secs_f64();
-        println!(
-            "{} frames, 4 sensors, gate {}: accumulate {:.3} s, solve {:.4} s → {:.3} s per sensor per 10⁶ frames (residual {:.3} nT)",
-            frames.len(),
-            if gated { "on " } else { "off" },
-            pushed,
-            total - pushed,
-            total / 4.0 * 1e6 / frames.len() as f64,
-            est[0].residual_rms_nt
-        );
     }
 }

@@ -19,6 +19,7 @@
 pub mod moments;
 #[cfg(feature = "stage")]
 pub mod stage;
+pub mod standalone;
 pub mod stream;
 
 use magpipe_physics::geomagnetic::{Site, wmm_ned_nt};
@@ -55,10 +56,11 @@ pub struct PrecalConfig {
     pub noise_nt: f64,
     /// Spike gate; `None` turns it off.
     pub gate: Option<GateConfig>,
-    /// The coverage check refuses a sweep that would leave any parameter's
-    /// standard error, expressed as its effect on a field of the reference
-    /// magnitude, above this, nT.
-    pub coverage_max_sigma_nt: f64,
+    /// The coverage check refuses a sweep in which any parameter's standard
+    /// error is more than this many times what it would be if that parameter
+    /// were the only unknown (√ of its variance inflation factor): a
+    /// property of the orientations alone, whatever the noise.
+    pub coverage_max_inflation: f64,
     /// Gauss–Newton stops when no parameter moves by more than this
     /// fraction of its standard error.
     pub tolerance: f64,
@@ -84,7 +86,7 @@ impl PrecalConfig {
             reference,
             noise_nt,
             gate: Some(GateConfig { half_window: 5, k: 6.0, floor: [floor; CHANNELS] }),
-            coverage_max_sigma_nt: 5.0,
+            coverage_max_inflation: COVERAGE_MAX_INFLATION,
             tolerance: 1e-4,
             max_iterations: 50,
         }
@@ -97,10 +99,12 @@ pub enum PrecalError {
         "sensor `{sensor}`: {used} usable pre-calibration frames ({flagged} flagged or non-finite, {no_reference} without a reference magnitude, {gated} spikes); at least {needed} are needed — does the session have a `precal` phase?"
     )]
     TooFewFrames { sensor: String, used: u64, flagged: u64, no_reference: u64, gated: u64, needed: u64 },
+    #[error("sensor `{sensor}`: the pre-calibration sweep does not determine {detail}: {advice}")]
+    Coverage { sensor: String, detail: String, advice: String },
     #[error(
-        "sensor `{sensor}`: the pre-calibration sweep does not determine {detail}. Turn the sensor through more orientations (every axis pointing both along and against the field)"
+        "none of the sensors ({sensors}) has a finite reading in the {frames} frames of the sweep (phase `precal`): are the columns named s1_x_nt, s1_y_nt, s1_z_nt, …?"
     )]
-    Coverage { sensor: String, detail: String },
+    NoReadings { sensors: String, frames: u64 },
     #[error("reference magnitude: {0}")]
     Reference(String),
     #[error(
@@ -109,18 +113,28 @@ pub enum PrecalError {
     Units { sensor: String, raw_rms_nt: f64, reference_rms_nt: f64, factor: f64, likely: String },
 }
 
+/// Default of [`PrecalConfig::coverage_max_inflation`]. Measured (docs/method.md
+/// §4): full-sphere sweeps, real and simulated, inflate no parameter by more
+/// than 4.4×, a sweep confined to one hemisphere by 9×; a turn about one
+/// axis, or level flight with ±20° of pitch and roll, by 40× or more even
+/// with 1000 nT of noise.
+pub const COVERAGE_MAX_INFLATION: f64 = 20.0;
+
+/// A sweep whose readings spread less than this fraction of the field
+/// along some direction turned the sensor about that direction only.
+const FLAT_SPREAD: f64 = 0.15;
+
 /// Readings and reference that disagree by more than this factor (either
 /// way) are in different units, not a badly calibrated sensor.
 const UNIT_FACTOR: f64 = 3.0;
 
 /// The likely unit mistake behind readings `ratio` times the reference.
 fn unit_mistake(ratio: f64) -> String {
-    // One nT in each unit people record fields in.
-    const UNITS: [(&str, f64); 4] = [("gauss", 1e5), ("µT", 1e3), ("mG", 1e2), ("T", 1e9)];
     let near_one = |x: f64| x.ln().abs() < UNIT_FACTOR.ln();
-    if let Some((unit, nt)) = UNITS.iter().find(|(_, nt)| near_one(ratio * nt)) {
+    let units = || magpipe_schemas::units::FIELD_UNITS.iter().filter(|(unit, nt)| *nt > 1.0 && *unit != "uT");
+    if let Some((unit, nt)) = units().find(|(_, nt)| near_one(ratio * nt)) {
         format!("the readings look like {unit} (1 {unit} = {nt:e} nT): convert them to nT")
-    } else if let Some((unit, nt)) = UNITS.iter().find(|(_, nt)| near_one(ratio / nt)) {
+    } else if let Some((unit, nt)) = units().find(|(_, nt)| near_one(ratio / nt)) {
         format!("the reference looks like {unit} (1 {unit} = {nt:e} nT): give it in nT")
     } else {
         "the readings are not in nT (raw counts, or a wrong scale factor): convert them to nT".into()
@@ -155,6 +169,9 @@ pub struct SensorPrecal {
     pub linearised_residual_rms_nt: f64,
     pub iterations: usize,
     pub counts: Counts,
+    /// Per parameter, σ over what it would be were it the only unknown
+    /// (√ variance inflation): how well the orientations separate it.
+    pub inflation: [f64; 9],
 }
 
 impl SensorPrecal {
@@ -171,6 +188,8 @@ impl SensorPrecal {
 
 struct SensorState {
     id: String,
+    /// Which of the frame's sensors (`b_nt[slot]`) this is.
+    slot: usize,
     gate: Option<HampelGate>,
     moments: Option<Moments>,
     counts: Counts,
@@ -186,18 +205,31 @@ pub struct Precalibrator {
 const MIN_FRAMES: u64 = 30;
 
 impl Precalibrator {
+    /// For the frame's sensors `s1, s2, …`, named `sensor_ids`.
     pub fn new(cfg: PrecalConfig, sensor_ids: &[String]) -> Self {
-        let sensors = sensor_ids
+        let slots: Vec<(usize, String)> = sensor_ids.iter().cloned().enumerate().collect();
+        Self::for_slots(cfg, &slots)
+    }
+
+    /// For some of the frame's sensors: `(slot, id)` reads `b_nt[slot]`.
+    pub fn for_slots(cfg: PrecalConfig, slots: &[(usize, String)]) -> Self {
+        let sensors = slots
             .iter()
-            .take(N_SENSORS)
-            .map(|id| SensorState {
+            .filter(|(slot, _)| *slot < N_SENSORS)
+            .map(|(slot, id)| SensorState {
                 id: id.clone(),
+                slot: *slot,
                 gate: cfg.gate.map(HampelGate::new),
                 moments: None,
                 counts: Counts::default(),
             })
             .collect();
         Self { cfg, sensors }
+    }
+
+    /// The frame slot of each sensor, in the order of the solutions.
+    pub fn slots(&self) -> Vec<usize> {
+        self.sensors.iter().map(|s| s.slot).collect()
     }
 
     /// Takes a frame; frames of other phases than `precal` are ignored.
@@ -210,7 +242,8 @@ impl Precalibrator {
             Reference::Scalar => None,
             Reference::Fixed { magnitude_nt } => Some(magnitude_nt),
         };
-        for (k, s) in self.sensors.iter_mut().enumerate() {
+        for s in &mut self.sensors {
+            let k = s.slot;
             if !f.sensor_ok(k) {
                 s.counts.flagged += 1;
                 continue;
@@ -283,7 +316,7 @@ fn solve(cfg: &PrecalConfig, s: &SensorState) -> Result<SensorPrecal, PrecalErro
             likely: unit_mistake(ratio),
         });
     }
-    let coverage = |detail: String| PrecalError::Coverage { sensor: s.id.clone(), detail };
+    let coverage = |detail: String| PrecalError::Coverage { sensor: s.id.clone(), detail, advice: turn_advice(m) };
     let singular = || coverage("any parameter (singular normal equations)".into());
     // Start from the paper's linearised solution (6)–(7) or the quadric fit,
     // whichever fits better: the paper's is good for passport errors of
@@ -295,19 +328,28 @@ fn solve(cfg: &PrecalConfig, s: &SensorState) -> Result<SensorPrecal, PrecalErro
         .min_by(|a, b| m.cost(a).total_cmp(&m.cost(b)))
         .ok_or_else(singular)?;
     let sol = m.solve(&start, cfg.tolerance, cfg.max_iterations).ok_or_else(singular)?;
-    // Coverage: the standard errors the configured noise would give at the
-    // solution, each as its effect on a field of the reference magnitude.
     let inv = sol.normal.try_inverse().ok_or_else(singular)?;
-    let var_nominal = (2.0 * t_rms * cfg.noise_nt.max(1e-6) / s0).powi(2);
-    let effect_nt = |j: usize, var: f64| if j < 3 { var.sqrt() * s0 } else { var.sqrt() * t_rms * s0 };
-    let poor: Vec<String> = (0..9)
-        .filter_map(|j| {
-            let e = effect_nt(j, var_nominal * inv[(j, j)]);
-            (e.is_nan() || e > cfg.coverage_max_sigma_nt).then(|| format!("{} (σ ≈ {e:.3e} nT)", PRECAL_PARAMS[j]))
-        })
-        .collect();
+    // Coverage from the orientations alone: each parameter's variance
+    // inflation `N_jj (N⁻¹)_jj` (1 when it is independent of the others).
+    // Noise scales N and N⁻¹ oppositely, so no noise level, stated or
+    // estimated, can make a degenerate sweep pass or a full one fail.
+    // A negative product (rounding in a near-singular inverse) gives NaN: poor.
+    let inflation: [f64; 9] = std::array::from_fn(|j| (sol.normal[(j, j)] * inv[(j, j)]).sqrt());
+    // NaN (a singular direction) counts as poor.
+    let mut poor: Vec<usize> =
+        (0..9).filter(|&j| inflation[j].is_nan() || inflation[j] > cfg.coverage_max_inflation).collect();
     if !poor.is_empty() {
-        return Err(coverage(poor.join(", ")));
+        // The worst three name the trouble; the rest are counted.
+        poor.sort_by(|&a, &b| inflation[b].total_cmp(&inflation[a]));
+        let mut detail: Vec<String> = poor
+            .iter()
+            .take(3)
+            .map(|&j| format!("{} (σ {:.0}× what it would be alone)", PRECAL_PARAMS[j], inflation[j]))
+            .collect();
+        if poor.len() > 3 {
+            detail.push(format!("{} more parameters", poor.len() - 3));
+        }
+        return Err(coverage(detail.join(", ")));
     }
     let x_lin = x_lin.unwrap_or(start);
     let n = m.frames as f64;
@@ -327,7 +369,34 @@ fn solve(cfg: &PrecalConfig, s: &SensorState) -> Result<SensorPrecal, PrecalErro
         linearised_residual_rms_nt: geo_rms(m.cost(&x_lin)),
         iterations: sol.iterations,
         counts: s.counts,
+        inflation,
     })
+}
+
+/// What turn the sweep lacks, from the spread of its raw readings.
+fn turn_advice(m: &Moments) -> String {
+    let (_, cov) = m.reading_spread();
+    let eig = cov.symmetric_eigen();
+    let k = eig.eigenvalues.imin();
+    let mut axis: Vector3<f64> = eig.eigenvectors.column(k).into_owned();
+    let i = axis.iamax();
+    if axis[i] < 0.0 {
+        axis = -axis;
+    }
+    let spread = eig.eigenvalues[k].max(0.0).sqrt() / m.t_rms();
+    let name = if axis[i] > 0.9 { format!(" (about its {} axis)", ["x", "y", "z"][i]) } else { String::new() };
+    let dir = format!("({:.2}, {:.2}, {:.2}){name}", axis.x, axis.y, axis.z);
+    if spread < FLAT_SPREAD {
+        format!(
+            "along the sensor direction {dir} its readings hardly change ({:.1} % of the field): the sweep turned it about that direction only (level flight, a turntable). Also tilt it, so that this direction points along and against the field",
+            100.0 * spread
+        )
+    } else {
+        format!(
+            "its orientations cover too little of the sphere (the readings spread least along {dir}, {:.0} % of the field). Turn it through more orientations, every axis pointing both along and against the field",
+            100.0 * spread
+        )
+    }
 }
 
 /// The Cramér–Rao bound of `X1..X9` (offsets in nT) for a sweep: the

@@ -162,6 +162,18 @@ impl Moments {
         ((self.s[(0, 9)] + self.s[(1, 9)] + self.s[(2, 9)]) / self.frames.max(1) as f64).sqrt()
     }
 
+    /// Mean and covariance of the raw readings `Z`, scaled units: how far
+    /// the sweep turned the sensor, and about which axis it did not.
+    pub fn reading_spread(&self) -> (Vector3<f64>, Matrix3<f64>) {
+        // Column 9 of Σ m mᵀ holds Σ m: Σ zᵢ², Σ 2zᵢzⱼ, Σ zᵢ.
+        let n = self.frames.max(1) as f64;
+        let c = |i: usize| self.s[(i, 9)] / n;
+        let mean = Vector3::new(c(6), c(7), c(8));
+        let second =
+            Matrix3::new(c(0), c(3) / 2.0, c(4) / 2.0, c(3) / 2.0, c(1), c(5) / 2.0, c(4) / 2.0, c(5) / 2.0, c(2));
+        (mean, second - mean * mean.transpose())
+    }
+
     /// The Gauss–Newton normal matrix `Dᵀ S D` at `x` (scaled units).
     pub fn normal_at(&self, x: &Vector9) -> Matrix9 {
         let d = phi_jacobian(x);

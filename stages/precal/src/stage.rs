@@ -20,7 +20,7 @@ use crate::{PrecalConfig, Reference};
 
 pub static KIND: Kind<PrecalParams> = Kind::new(
     "precal",
-    "pre-calibrates every sensor on the sweep (docs/method.md §4); outputs: the pre-calibrated frames, then the solution (one row per sensor); params: instrument = \"FILE.toml\", optional reference = \"scalar\" (default) or a field magnitude in nT",
+    "pre-calibrates every sensor on the sweep (docs/method.md §4); outputs: the pre-calibrated frames, then the solution (one row per sensor); params: instrument = \"FILE.toml\", optional reference = \"scalar\" (default) or a field magnitude in nT, optional sensors = [ids] (default: all)",
     Ports {
         inputs: &[FrameType::Raw],
         outputs: &[FrameType::Precalibrated, FrameType::PrecalSolution],
@@ -66,12 +66,40 @@ pub struct PrecalParams {
     /// The instrument file, relative to the pipeline file.
     pub instrument: PathBuf,
     pub reference: Option<ReferenceParam>,
+    /// Ids of the instrument's sensors to pre-calibrate (default: all); the
+    /// others stay NaN in the pre-calibrated frames and have no row.
+    pub sensors: Option<Vec<String>>,
+}
+
+impl PrecalParams {
+    /// `(slot, id)` of each sensor to pre-calibrate, or the id not in the
+    /// instrument.
+    fn slots(&self, inst: &Instrument) -> Result<Vec<(usize, String)>, ParamProblem> {
+        let all: Vec<(usize, String)> = inst.sensors.iter().map(|s| s.id.clone()).enumerate().collect();
+        let Some(wanted) = &self.sensors else { return Ok(all) };
+        if wanted.is_empty() {
+            return Err(ParamProblem::new("sensors", "name at least one sensor, or leave `sensors` out for all"));
+        }
+        wanted
+            .iter()
+            .map(|id| {
+                all.iter().find(|(_, a)| a == id).cloned().ok_or_else(|| {
+                    let ids: Vec<&str> = all.iter().map(|(_, a)| a.as_str()).collect();
+                    ParamProblem::new(
+                        "sensors",
+                        format!("`{id}` is not a sensor of the instrument ({})", ids.join(", ")),
+                    )
+                })
+            })
+            .collect()
+    }
 }
 
 impl Params for PrecalParams {
     fn check(&self, ctx: &ParamContext<'_>) -> Result<(), ParamProblem> {
         let path = ctx.existing("instrument", &self.instrument)?;
-        Instrument::load(&path).map_err(|e| ParamProblem::new("instrument", e.to_string()))?;
+        let inst = Instrument::load(&path).map_err(|e| ParamProblem::new("instrument", e.to_string()))?;
+        self.slots(&inst)?;
         ReferenceParam::reference(self.reference.as_ref()).map(drop)
     }
 }
@@ -79,14 +107,14 @@ impl Params for PrecalParams {
 fn run(ctx: &StageContext<'_>, p: PrecalParams) -> Result<StageStats, StageError> {
     let inst = Instrument::load(&ctx.path(&p.instrument)).map_err(|e| ctx.failed(e))?;
     let reference = ReferenceParam::reference(p.reference.as_ref()).map_err(|e| ctx.failed(e.message))?;
-    let ids: Vec<String> = inst.sensors.iter().map(|s| s.id.clone()).collect();
+    let slots = p.slots(&inst).map_err(|e| ctx.failed(e.message))?;
     let mut solution =
         ctx.output_at::<PrecalRow>(1)?.ok_or_else(|| ctx.failed("needs a second output for the solution"))?;
     let consumers = ctx.opts.consumers.get(1).copied().unwrap_or(1);
     solution.connect(consumers, ctx.opts.connect_timeout)?;
     let mut filter = PrecalFilter {
         stage: ctx.name().to_string(),
-        stream: PrecalStream::new(PrecalConfig::for_instrument(&inst, reference), &ids),
+        stream: PrecalStream::for_slots(PrecalConfig::for_instrument(&inst, reference), &slots),
         solution,
         ended: false,
         rows: 0,
@@ -118,8 +146,9 @@ impl PrecalFilter {
     /// now: its consumers stay until the stage ends, so a restart of this
     /// stage finds them all to replay to.
     fn send_solution(&mut self) -> Result<(), StageError> {
+        let slots = self.stream.slots();
         let rows: Vec<PrecalRow> =
-            self.stream.solution().unwrap_or_default().iter().enumerate().map(|(k, s)| s.to_row(k)).collect();
+            self.stream.solution().unwrap_or_default().iter().zip(slots).map(|(s, &k)| s.to_row(k)).collect();
         self.solution.send(&rows)?;
         self.rows = rows.len() as u64;
         Ok(())

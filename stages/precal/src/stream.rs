@@ -6,7 +6,7 @@
 //! frames of the sweep and what precedes it.
 
 use magpipe_physics::sensor_model::TriangularCorrection;
-use magpipe_schemas::frame::{N_SENSORS, Phase, PrecalibratedFrame, RawFrame, flags};
+use magpipe_schemas::frame::{Phase, PrecalibratedFrame, RawFrame, flags};
 use magpipe_schemas::solution::PrecalRow;
 use magpipe_schemas::{Name, SensorFrame};
 use nalgebra::Vector3;
@@ -28,6 +28,8 @@ pub enum Pushed {
 
 pub struct PrecalStream {
     reference: Reference,
+    /// The frame slot of each sensor solved.
+    slots: Vec<usize>,
     precal: Option<Precalibrator>,
     solution: Option<Vec<SensorPrecal>>,
     held: Vec<RawFrame>,
@@ -38,9 +40,18 @@ pub struct PrecalStream {
 
 impl PrecalStream {
     pub fn new(cfg: PrecalConfig, sensor_ids: &[String]) -> Self {
+        let slots: Vec<(usize, String)> = sensor_ids.iter().cloned().enumerate().collect();
+        Self::for_slots(cfg, &slots)
+    }
+
+    /// For some of the frame's sensors ([`Precalibrator::for_slots`]); the
+    /// others stay NaN in the pre-calibrated frames.
+    pub fn for_slots(cfg: PrecalConfig, slots: &[(usize, String)]) -> Self {
+        let precal = Precalibrator::for_slots(cfg.clone(), slots);
         Self {
             reference: cfg.reference,
-            precal: Some(Precalibrator::new(cfg, sensor_ids)),
+            slots: precal.slots(),
+            precal: Some(precal),
             solution: None,
             held: Vec::new(),
             swept: false,
@@ -51,6 +62,11 @@ impl PrecalStream {
     /// The sweep's solution, once it exists.
     pub fn solution(&self) -> Option<&[SensorPrecal]> {
         self.solution.as_deref()
+    }
+
+    /// The frame slot of each sensor of the solution.
+    pub fn slots(&self) -> &[usize] {
+        &self.slots
     }
 
     /// Every sensor solved on the sweep so far, while it runs (for a live view).
@@ -128,7 +144,7 @@ impl PrecalStream {
             ..Default::default()
         };
         let Some(solution) = &self.solution else { return p };
-        for (k, s) in solution.iter().enumerate().take(N_SENSORS) {
+        for (&k, s) in self.slots.iter().zip(solution) {
             if !SensorFrame::sensor_ok(f, k) {
                 continue;
             }
@@ -150,6 +166,7 @@ impl SensorPrecal {
             sigma: self.sigma,
             covariance: std::array::from_fn(|i| std::array::from_fn(|j| self.covariance[(i, j)])),
             linearised: self.linearised.x,
+            inflation: self.inflation,
             residual_rms_nt: self.residual_rms_nt,
             linearised_residual_rms_nt: self.linearised_residual_rms_nt,
             iterations: self.iterations as u64,
@@ -172,6 +189,7 @@ impl SensorPrecal {
             linearised_residual_rms_nt: r.linearised_residual_rms_nt,
             iterations: r.iterations as usize,
             counts: Counts { used: r.frames_used, flagged: r.flagged, no_reference: r.no_reference, gated: r.gated },
+            inflation: r.inflation,
         }
     }
 }
@@ -192,6 +210,7 @@ mod tests {
             linearised_residual_rms_nt: 20.5,
             iterations: 4,
             counts: Counts { used: 1000, flagged: 3, no_reference: 2, gated: 1 },
+            inflation: std::array::from_fn(|j| 1.0 + j as f64 / 3.0),
         };
         assert_eq!(SensorPrecal::from_row(&s.to_row(2), "fluxgate-1"), s);
         assert_eq!(s.to_row(2).seq, 2);

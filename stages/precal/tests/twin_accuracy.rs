@@ -101,7 +101,9 @@ fn a_sweep_about_one_axis_is_refused_with_the_parameters_it_misses() {
     p.dwell_s = 5.0;
     let (_, est) = run(loaded, Reference::Scalar);
     let e = est.expect_err("heading-only sweep").to_string();
-    assert!(e.contains("does not determine") && e.contains("offset_z_nt") && e.contains("more orientations"), "{e}");
+    // The twin's sensors are level: the heading turn is about their z axis.
+    assert!(e.contains("does not determine") && e.contains("what it would be alone"), "{e}");
+    assert!(e.contains("about its z axis") && e.contains("Also tilt it"), "{e}");
 }
 
 #[test]
