@@ -14,7 +14,7 @@ use magpipe_schemas::calibration::{Calibration, Provenance};
 use magpipe_schemas::frame::Phase;
 use magpipe_schemas::instrument::Instrument;
 use magpipe_schemas::io::csv::{Mapping, Scaled};
-use magpipe_schemas::io::{Absent, csv, parquet, read_frames, read_frames_with};
+use magpipe_schemas::io::{Absent, csv, parquet, read_frames_with};
 use magpipe_schemas::{FileMeta, RawFrame};
 use magpipe_twin::session::{WriteOptions, write_session};
 use magpipe_twin::{Scenario, Twin};
@@ -360,9 +360,11 @@ fn recover(run_dir: &Path) -> Result<()> {
 }
 
 fn inspect(file: &Path) -> Result<()> {
-    let (frames, meta) = match file.extension().and_then(|e| e.to_str()) {
-        Some("parquet") => parquet::read_parquet::<RawFrame>(file)?,
-        _ => (read_frames::<RawFrame>(file)?, FileMeta::default()),
+    let (frames, defaulted) = read_frames_with::<RawFrame>(file, Absent::Default)?;
+    log_defaulted(file, &defaulted);
+    let meta = match file.extension().and_then(|e| e.to_str()) {
+        Some("parquet") => parquet::ParquetFrames::<RawFrame>::open_with(file, Absent::Default)?.meta,
+        _ => FileMeta::default(),
     };
     println!("{}: {} raw frames", file.display(), frames.len());
     if !meta.instrument_id.is_empty() {
@@ -491,7 +493,9 @@ fn precal(
         frames.iter_mut().for_each(|f| f.set_phase(Phase::Precal));
     }
     let meta_id = match file.extension().and_then(|e| e.to_str()) {
-        Some("parquet") => parquet::ParquetFrames::<RawFrame>::open(&file).ok().map(|r| r.meta.instrument_id),
+        Some("parquet") => {
+            Some(parquet::ParquetFrames::<RawFrame>::open_with(&file, Absent::Default)?.meta.instrument_id)
+        }
         _ => None,
     };
     let instrument_id = instrument_id
@@ -588,7 +592,8 @@ fn calibrate(
         .collect(),
     };
     let _span = tracing::info_span!("calibrate", session = %session.display()).entered();
-    let frames: Vec<RawFrame> = read_frames(&raw)?;
+    let (frames, defaulted) = read_frames_with::<RawFrame>(&raw, Absent::Default)?;
+    log_defaulted(&raw, &defaulted);
     let mut c = Calibrator::new(inst, opts)?;
     frames.iter().for_each(|f| c.push(f));
     let mut report = c.finish(provenance)?;

@@ -130,20 +130,24 @@ fn convert_names_what_it_cannot_map() {
     assert!(e.contains("sensor 1 has some of its axes but not s1_z_nt"), "{e}");
 }
 
-#[test]
-fn the_precal_kind_calibrates_the_one_sensor_a_live_stream_has() {
+/// A real sweep as a raw-frame Parquet file of phase `precal`, sensor 1 only.
+fn sweep_parquet(dir: &Path, file: &str) -> Vec<magpipe_schemas::RawFrame> {
     use magpipe_schemas::io::csv::{Mapping, Scaled, read_csv_mapped};
     use magpipe_schemas::io::{Absent, parquet};
-    use magpipe_schemas::{FileMeta, Phase, PrecalibratedFrame, RawFrame};
-    let dir = tempfile::tempdir().expect("tempdir");
+    use magpipe_schemas::{FileMeta, Phase, RawFrame};
     let mapping = Mapping {
         rename: TO_NT.iter().map(|m| m.split_once('=').expect("a pair")).map(|(a, b)| (a.into(), b.into())).collect(),
         scale: vec![(Scaled::Fields, 1e5)],
     };
-    let (mut frames, _) =
-        read_csv_mapped::<RawFrame>(&hmc("full-sphere.csv"), &mapping, Absent::Default).expect("the sweep reads");
+    let (mut frames, _) = read_csv_mapped::<RawFrame>(&hmc(file), &mapping, Absent::Default).expect("the sweep reads");
     frames.iter_mut().for_each(|f| f.set_phase(Phase::Precal));
-    parquet::write_parquet(&dir.path().join("sweep.parquet"), &frames, &FileMeta::new("tmg-paper")).expect("write");
+    parquet::write_parquet(&dir.join("sweep.parquet"), &frames, &FileMeta::new("tmg-paper")).expect("write");
+    frames
+}
+
+/// A pipeline: `sweep.parquet` replayed into a `precal` of sensor s1, both
+/// its streams recorded.
+fn one_sensor_pipeline(dir: &Path) {
     let instrument = Path::new(env!("CARGO_MANIFEST_DIR")).join("examples/scenarios/paper-instrument.toml");
     let pipeline = format!(
         "[pipeline]\nname = \"one\"\nrecord = [\"precalibrated\", \"precal\"]\n\n\
@@ -152,7 +156,16 @@ fn the_precal_kind_calibrates_the_one_sensor_a_live_stream_has() {
          params = {{ instrument = \"{}\", reference = 50000, sensors = [\"s1\"] }}\n",
         instrument.display()
     );
-    std::fs::write(dir.path().join("one.toml"), pipeline).expect("write");
+    std::fs::write(dir.join("one.toml"), pipeline).expect("write");
+}
+
+#[test]
+fn the_precal_kind_calibrates_the_one_sensor_a_live_stream_has() {
+    use magpipe_schemas::PrecalibratedFrame;
+    use magpipe_schemas::io::parquet;
+    let dir = tempfile::tempdir().expect("tempdir");
+    let frames = sweep_parquet(dir.path(), "full-sphere.csv");
+    one_sensor_pipeline(dir.path());
     ok(&magpipe(&["run", "one.toml", "--out", "run"], dir.path()));
     let parts = |stream: &str| magpipe_pipeline::recorder::existing_parts(&dir.path().join("run").join(stream));
     let mut solution = Vec::new();
@@ -172,4 +185,16 @@ fn the_precal_kind_calibrates_the_one_sensor_a_live_stream_has() {
     let spread = (n.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / n.len() as f64).sqrt() / mean;
     assert!((spread / 0.004603 - 1.0).abs() < 0.01, "spread {spread}");
     assert!(c.iter().all(|f| f.c_nt[1..].iter().flatten().all(|v| v.is_nan())), "the other sensors stay NaN");
+}
+
+#[test]
+fn a_live_sweep_about_one_axis_stops_the_run_once_without_restarts() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    sweep_parquet(dir.path(), "rotate-about-z.csv");
+    one_sensor_pipeline(dir.path());
+    let out = magpipe(&["run", "one.toml", "--out", "run"], dir.path());
+    let log = text(&out.stderr);
+    assert_eq!(out.status.code(), Some(1), "{log}");
+    assert_eq!(log.matches("about its z axis").count(), 1, "the refusal, once: {log}");
+    assert!(!log.contains("restarting"), "a refused sweep is not restarted: {log}");
 }

@@ -147,7 +147,9 @@ pub struct ReductionCounts {
 
 #[derive(Debug, thiserror::Error)]
 pub enum ReductionError {
-    #[error("the session has no bench frames (phase `bench` with a finite azimuth_deg and moment_am2)")]
+    #[error(
+        "the session has no bench frames (phase `bench` with a finite azimuth_deg and moment_am2); a sweep alone is pre-calibrated with `magpipe precal SWEEP --reference … --out precal.toml`"
+    )]
     NoBenchFrames,
     #[error(
         "no bench stop has a varying source moment ({stops} stops): moment_am2 must switch (DC on/off) or alternate (AC) within each stop — is the moment column recorded?"

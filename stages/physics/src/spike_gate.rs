@@ -196,10 +196,74 @@ mod tests {
     use super::*;
 
     fn run(samples: &[[f64; CHANNELS]]) -> Vec<bool> {
-        let mut g = HampelGate::new(GateConfig { half_window: 5, k: 5.0, floor: [5.0; CHANNELS] });
+        run_with(samples, GateConfig { half_window: 5, k: 5.0, floor: [5.0; CHANNELS] })
+    }
+
+    fn run_with(samples: &[[f64; CHANNELS]], cfg: GateConfig) -> Vec<bool> {
+        let mut g = HampelGate::new(cfg);
         let mut out: Vec<bool> = samples.iter().filter_map(|s| g.push(*s)).map(|(_, ok)| ok).collect();
         out.extend(g.flush().into_iter().map(|(_, ok)| ok));
         out
+    }
+
+    /// A deterministic stand-in for white noise: the sum of four uniforms
+    /// (σ ≈ 0.577 × `scale`), from a xorshift generator.
+    fn noise(state: &mut u64, scale: f64) -> f64 {
+        (0..4)
+            .map(|_| {
+                *state ^= *state << 13;
+                *state ^= *state >> 7;
+                *state ^= *state << 17;
+                (*state >> 11) as f64 / (1u64 << 53) as f64 - 0.5
+            })
+            .sum::<f64>()
+            * scale
+    }
+
+    #[test]
+    fn noise_far_above_the_configured_floor_is_measured_not_gated() {
+        // Configured for 1 nT (floor 8 nT); the sensor has 300 nT.
+        let mut state = 0x9e37_79b9_7f4a_7c15;
+        let sigma = 300.0;
+        let mut s: Vec<[f64; CHANNELS]> = (0..20_000)
+            .map(|i| {
+                let turn = i as f64 * 2e-3;
+                [
+                    30_000.0 * turn.cos() + noise(&mut state, sigma / 0.577),
+                    30_000.0 * turn.sin() + noise(&mut state, sigma / 0.577),
+                    10_000.0 + noise(&mut state, sigma / 0.577),
+                    50_000.0,
+                ]
+            })
+            .collect();
+        let mut g = HampelGate::new(GateConfig { half_window: 5, k: 6.0, floor: [8.0; CHANNELS] });
+        let clean: usize = s.iter().filter_map(|x| g.push(*x)).filter(|(_, ok)| !ok).count()
+            + g.flush().iter().filter(|(_, ok)| !ok).count();
+        assert!(clean <= 2, "{clean} of 20 000 gated (at most 0.01 %)");
+        // Spikes of 20σ are still found, once the noise is known.
+        let at: Vec<usize> = (1..=20).map(|k| k * 900).collect();
+        for &i in &at {
+            s[i][i % 3] += 20.0 * sigma;
+        }
+        let ok = run_with(&s, GateConfig { half_window: 5, k: 6.0, floor: [8.0; CHANNELS] });
+        let rejected: Vec<usize> = (0..s.len()).filter(|&i| !ok[i]).collect();
+        assert!(at.iter().all(|i| rejected.contains(i)), "rejected {rejected:?}");
+        assert!(rejected.len() <= at.len() + 2, "{rejected:?}");
+    }
+
+    #[test]
+    fn a_still_digital_sensor_toggling_its_last_bit_is_not_gated() {
+        // 92 nT steps (an HMC5883L's), configured for 1 nT: every toggle is
+        // 11 floors high, and three steps of the recording.
+        let mut state = 7u64;
+        let s: Vec<[f64; CHANNELS]> = (0..10_000)
+            .map(|_| {
+                let bit = |st: &mut u64| if noise(st, 1.0) > 0.35 { 92.0 } else { 0.0 };
+                [24_104.0 + bit(&mut state), -33_672.0 + bit(&mut state), -38_900.0 + bit(&mut state), 50_000.0]
+            })
+            .collect();
+        let ok = run_with(&s, GateConfig { half_window: 5, k: 6.0, floor: [8.0; CHANNELS] });
+        assert_eq!(ok.iter().filter(|ok| !**ok).count(), 0);
     }
 
     #[test]
