@@ -207,12 +207,35 @@ enum Command {
     },
 }
 
-fn main() -> Result<()> {
+fn main() -> std::process::ExitCode {
+    use std::io::IsTerminal;
     tracing_subscriber::fmt()
         .with_env_filter(tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()))
         .with_writer(std::io::stderr)
+        // Colour codes only for a person at a terminal, not into files and pipes.
+        .with_ansi(std::io::stderr().is_terminal())
         .init();
-    match Cli::parse().command {
+    match run_command(Cli::parse().command) {
+        Ok(()) => std::process::ExitCode::SUCCESS,
+        // One paragraph: the error and its causes, never a backtrace (what
+        // a user gets wrong is not a bug to trace).
+        Err(e) => {
+            // Causes the message does not already say (many of ours quote
+            // their source).
+            let mut text = e.to_string();
+            for cause in e.chain().skip(1).map(ToString::to_string) {
+                if !text.contains(&cause) {
+                    text = format!("{text}: {cause}");
+                }
+            }
+            eprintln!("Error: {text}");
+            std::process::ExitCode::FAILURE
+        }
+    }
+}
+
+fn run_command(command: Command) -> Result<()> {
+    match command {
         Command::Simulate { scenario, out, seed, csv } => simulate(&scenario, &out, seed, csv),
         Command::Inspect { file } => inspect(&file),
         Command::Convert { input, output, instrument_id, map, scale } => {

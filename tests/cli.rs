@@ -145,10 +145,14 @@ fn bad_input_fails_with_the_file_named() {
     let tmp = tempfile::tempdir().unwrap();
     let bad = tmp.path().join("bad.csv");
     std::fs::write(&bad, "seq,t_s\n1,0.0\n").unwrap();
-    let out = magpipe().arg("inspect").arg(&bad).output().unwrap();
+    // Even with backtraces asked for, a user's mistake is one paragraph,
+    // without colour codes in a pipe.
+    let out = magpipe().arg("inspect").arg(&bad).env("RUST_BACKTRACE", "1").output().unwrap();
     assert!(!out.status.success());
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(err.contains("bad.csv") && err.contains("s1_x_nt"), "{err}");
+    assert_eq!(err.trim_end().lines().count(), 1, "{err}");
+    assert!(!err.contains("backtrace") && !err.contains('\x1b'), "{err}");
 }
 
 #[test]
@@ -179,7 +183,12 @@ fn calibrate_then_compare_with_the_truth() {
 #[test]
 fn the_bench_pipeline_calibrates_with_a_process_per_stage_and_records_every_stream() {
     let dir = tempfile::tempdir().unwrap();
-    run_ok(magpipe().args(["run"]).arg(repo("examples/pipelines/bench.toml")).arg("--out").arg(dir.path()));
+    let out = magpipe().args(["run"]).arg(repo("examples/pipelines/bench.toml")).arg("--out").arg(dir.path()).output();
+    let out = out.expect("magpipe runs");
+    let log = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "{log}");
+    // The clean default session needs no action: no warning.
+    assert!(!log.contains("WARN"), "{log}");
     let c = Calibration::load(&dir.path().join("calibration.toml")).expect("written by the stage");
     assert!(c.closing_check.as_ref().is_some_and(|k| k.passed));
     assert_eq!(c.sensors.len(), 4);

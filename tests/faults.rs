@@ -623,6 +623,10 @@ fn udp_at_full_speed_ends_and_counts_what_it_lost() {
     let tmp = tempfile::tempdir().unwrap();
     let port = std::net::UdpSocket::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port();
     let p = acquire_pipeline(tmp.path(), &format!("udp = \"127.0.0.1:{port}\", idle_timeout_s = 1"));
+    // Made before the stage starts: on a loaded machine making them took
+    // longer than the stage's idle timeout after the probe below.
+    let n = 200_000u64;
+    let lines: Vec<Vec<u8>> = (0..n).map(signal_line).collect();
     let mut run = Run::start(&p, &tmp.path().join("run"), &[]);
     let sock = std::net::UdpSocket::bind("127.0.0.1:0").unwrap();
     sock.connect(("127.0.0.1", port)).unwrap();
@@ -634,8 +638,6 @@ fn udp_at_full_speed_ends_and_counts_what_it_lost() {
     {
         assert!(Instant::now() < deadline, "the stage never bound its port");
     }
-    let n = 200_000u64;
-    let lines: Vec<Vec<u8>> = (0..n).map(signal_line).collect();
     // Unpaced; the last line alone and late, so the count can see the tail; no END.
     for chunk in lines[..n as usize - 1].chunks(20) {
         let _ = sock.send(&chunk.concat());

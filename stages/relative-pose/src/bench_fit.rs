@@ -238,13 +238,6 @@ impl SensorProblem<'_> {
     }
 
     fn finish(&self, variant: Variant, fit: Fit, specs: Vec<ParamSpec>, dropped: Vec<(usize, f64)>) -> PoseFit {
-        if fit.misfit_scale > 3.0 {
-            tracing::warn!(
-                variant = variant.name(),
-                chi2_per_dof = fit.misfit_scale,
-                "the pose model leaves residuals well above the noise (finite coil? site gradient?); σ scaled up"
-            );
-        }
         let covariance = self.consider(variant, &fit, &specs);
         PoseFit { variant, fit, covariance, specs, dropped, nominal_position_m: self.nominal_position_m }
     }

@@ -105,9 +105,41 @@ pub fn estimate(
             fits.push(f);
         }
         let selected = fits.iter().position(|f| f.variant == want).unwrap_or(0);
+        warn_on_misfit(&spec.id, &fits[selected], &fits);
         out.push(SensorPoses { id: spec.id.clone(), index: k, fits, sweep: sw, selected });
     }
     Ok(out)
+}
+
+/// Residuals well above the noise in the variant applied (the others are
+/// for comparison: a variant without displacement misfits by design) are
+/// worth a warning, naming a variant that fits where one does.
+fn warn_on_misfit(sensor: &str, applied: &PoseFit, fits: &[PoseFit]) {
+    let chi2 = applied.fit.misfit_scale;
+    if chi2 <= 3.0 {
+        return;
+    }
+    let better = fits
+        .iter()
+        .filter(|f| f.fit.misfit_scale < chi2 / 3.0)
+        .min_by(|a, b| a.fit.misfit_scale.total_cmp(&b.fit.misfit_scale));
+    match better {
+        Some(b) => tracing::warn!(
+            sensor,
+            variant = applied.variant.name(),
+            chi2_per_dof = chi2,
+            "the applied pose variant leaves residuals well above the noise; variant {} fits them (χ²/dof {:.2}): its extra parameters are what the data need (--variant {}); σ scaled up",
+            b.variant.name(),
+            b.fit.misfit_scale,
+            b.variant.name()
+        ),
+        None => tracing::warn!(
+            sensor,
+            variant = applied.variant.name(),
+            chi2_per_dof = chi2,
+            "the applied pose variant leaves residuals well above the noise and no variant fits better: a field the dipole model lacks (finite coil? site gradient?); σ scaled up"
+        ),
+    }
 }
 
 /// [`estimate`] from each sensor's pre-calibration and the sweep's sums of
