@@ -340,8 +340,10 @@ fn run(pipeline: &Path, out: Option<PathBuf>, replace: bool) -> Result<()> {
         v.path.display()
     );
     for r in &p.file.pipeline.record {
-        let parts = magpipe_pipeline::recorder::existing_parts(&report.run_dir.join(r.get_ref()));
-        println!("  {:<12} {} parts in {}", r.get_ref(), parts.len(), report.run_dir.join(r.get_ref()).display());
+        let dir = report.run_dir.join(r.get_ref());
+        let parts = magpipe_pipeline::recorder::existing_parts(&dir);
+        println!("  {:<12} {} parts in {}", r.get_ref(), parts.len(), dir.display());
+        print_targets(&parts);
     }
     // A failed stage has printed its own error; the manifest lists the rest.
     if !matches!(report.end, RunEnd::Failed { .. }) {
@@ -365,6 +367,33 @@ fn run(pipeline: &Path, out: Option<PathBuf>, replace: bool) -> Result<()> {
             std::process::exit(EXIT_INCOMPLETE)
         }
         RunEnd::Finished => Ok(()),
+    }
+}
+
+/// The targets of a recorded `target_frame` stream, one line each (what a
+/// surveyor looks for first); nothing for streams of other types.
+fn print_targets(parts: &[PathBuf]) {
+    use magpipe_schemas::TargetFrame;
+    let is_targets = parts.first().and_then(|p| parquet::schema_name(p).ok()).as_deref()
+        == Some(<TargetFrame as magpipe_schemas::Record>::SCHEMA_NAME);
+    if !is_targets {
+        return;
+    }
+    let mut targets: Vec<TargetFrame> = Vec::new();
+    for part in parts {
+        match parquet::read_parquet::<TargetFrame>(part) {
+            Ok((t, _)) => targets.extend(t),
+            Err(e) => tracing::warn!("{e}"),
+        }
+    }
+    for t in &targets {
+        let [x, y, z] = t.position_m;
+        let [sx, sy, sz] = t.position_sigma_m;
+        let m = t.moment_am2.iter().map(|v| v * v).sum::<f64>().sqrt();
+        println!(
+            "    target at t {:.2} s: ({x:+.2} ± {sx:.2}, {y:+.2} ± {sy:.2}, {z:+.2} ± {sz:.2}) m from the array centre, |m| {m:.2} A·m², peak NSS {:.1} nT/m",
+            t.t_s, t.nss_peak_nt_per_m
+        );
     }
 }
 

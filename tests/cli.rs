@@ -218,7 +218,7 @@ fn survey_pipeline_corrects_with_the_bench_calibration() {
     let pipeline = dir.path().join("survey.toml");
     std::fs::write(&pipeline, text).unwrap();
     let survey = dir.path().join("survey");
-    run_ok(magpipe().arg("run").arg(&pipeline).arg("--out").arg(&survey));
+    let printed = run_ok(magpipe().arg("run").arg(&pipeline).arg("--out").arg(&survey));
     let mut frames: Vec<magpipe_schemas::CorrectedFrame> = Vec::new();
     for part in magpipe_pipeline::recorder::existing_parts(&survey.join("corrected")) {
         frames.extend(parquet::read_parquet::<magpipe_schemas::CorrectedFrame>(&part).unwrap().0);
@@ -236,6 +236,10 @@ fn survey_pipeline_corrects_with_the_bench_calibration() {
         targets.extend(parquet::read_parquet::<magpipe_schemas::TargetFrame>(&part).unwrap().0);
     }
     assert!((3..=7).contains(&targets.len()), "{} targets", targets.len());
+    // The run's own summary lists each one.
+    assert_eq!(printed.matches("    target at t ").count(), targets.len(), "{printed}");
+    let first = format!("target at t {:.2} s: ({:+.2} ± ", targets[0].t_s, targets[0].position_m[0]);
+    assert!(printed.contains(&first), "{first} in {printed}");
     let strongest = targets.iter().max_by(|a, b| a.nss_peak_nt_per_m.total_cmp(&b.nss_peak_nt_per_m)).unwrap();
     // 2.5 m below the array (z down), moment about 5 A·m².
     let depth = strongest.position_m[2];
