@@ -57,11 +57,15 @@ enum Command {
         #[arg(long)]
         csv: bool,
     },
-    /// Describe a frame file: schema metadata, row counts per phase, seq continuity.
+    /// Describe a frame file, a recorded stream or a whole run: schema and units, rows, seq continuity, time span.
+    ///
+    /// Raw-frame files also get their row counts per phase and flags.
     ///
     /// Example: magpipe inspect out/bench/raw.parquet
+    ///
+    /// Example: magpipe inspect out/bench
     Inspect {
-        /// A raw-frame file (.parquet or .csv).
+        /// A frame file (.parquet of any frame type, or a raw-frame .csv), a stream folder, or a run directory.
         file: PathBuf,
     },
     /// Run a pipeline: every stage as its own process over shared memory, recorded streams to Parquet.
@@ -411,7 +415,118 @@ fn recover(run_dir: &Path) -> Result<()> {
     Ok(())
 }
 
-fn inspect(file: &Path) -> Result<()> {
+/// Describes a frame file (CSV or Parquet, any frame type), a recorded
+/// stream's folder, or a whole run directory.
+fn inspect(path: &Path) -> Result<()> {
+    if !path.exists() {
+        bail!("{}: no such file or directory", path.display());
+    }
+    if path.is_dir() {
+        let parts = magpipe_pipeline::recorder::existing_parts(path);
+        if !parts.is_empty() {
+            return inspect_stream(path, &parts, true);
+        }
+        let mut streams: Vec<(PathBuf, Vec<PathBuf>)> = std::fs::read_dir(path)
+            .with_context(|| format!("{}: cannot list it", path.display()))?
+            .filter_map(|e| e.ok().map(|e| e.path()))
+            .filter(|p| p.is_dir())
+            .map(|p| {
+                let parts = magpipe_pipeline::recorder::existing_parts(&p);
+                (p, parts)
+            })
+            .filter(|(_, parts)| !parts.is_empty())
+            .collect();
+        streams.sort();
+        if streams.is_empty() {
+            bail!(
+                "{}: neither a run directory (folders of part-*.parquet) nor a stream folder (part-*.parquet)",
+                path.display()
+            );
+        }
+        if let Ok(text) = std::fs::read_to_string(path.join("manifest.json"))
+            && let Ok(m) = serde_json::from_str::<serde_json::Value>(&text)
+        {
+            println!(
+                "{}: run {} of pipeline `{}`, {} ({} s)",
+                path.display(),
+                m["run_id"].as_str().unwrap_or("?"),
+                m["pipeline"].as_str().unwrap_or("?"),
+                m["status"].as_str().unwrap_or("?"),
+                m["elapsed_s"].as_f64().map_or("?".into(), |s| format!("{s:.2}"))
+            );
+        } else {
+            println!(
+                "{}: {} recorded streams, no manifest (a run still going, or whose launcher died: magpipe recover)",
+                path.display(),
+                streams.len()
+            );
+        }
+        for (dir, parts) in &streams {
+            inspect_stream(dir, parts, false)?;
+        }
+        return Ok(());
+    }
+    let is_raw = match path.extension().and_then(|e| e.to_str()) {
+        Some("parquet") | Some("pq") => {
+            parquet::schema_name(path)? == <RawFrame as magpipe_schemas::Record>::SCHEMA_NAME
+        }
+        _ => true,
+    };
+    if is_raw {
+        return inspect_raw(path);
+    }
+    inspect_stream(path, &[path.to_path_buf()], true)
+}
+
+/// One stream from its parts: type, rows, `seq` continuity as its contract
+/// defines it, time span; with `fields`, every column and its unit.
+fn inspect_stream(name: &Path, parts: &[PathBuf], fields: bool) -> Result<()> {
+    let mut rows = 0u64;
+    let mut seq = SeqTracker::new();
+    let mut span: Option<(f64, f64)> = None;
+    let mut first = None;
+    for part in parts {
+        let d = parquet::describe(part)?;
+        rows += d.rows;
+        for s in d.seqs.iter().flatten() {
+            seq.observe(*s);
+        }
+        if let Some((a, b)) = d.t_span_s {
+            span = Some(span.map_or((a, b), |(lo, hi)| (lo.min(a), hi.max(b))));
+        }
+        first.get_or_insert(d);
+    }
+    let Some(d) = first else { return Ok(()) };
+    let contiguous = magpipe_schemas::FrameType::from_schema_name(&d.schema).map(|t| t.contiguous_seq());
+    let r = seq.report();
+    let seq_text = match (contiguous, r.first, r.last) {
+        (Some(false), Some(a), Some(b)) => {
+            format!(
+                "seq {a}..={b}, sparse by its contract; {} duplicates, {} out of order",
+                r.duplicates, r.out_of_order
+            )
+        }
+        (_, Some(_), Some(_)) => r.to_string(),
+        _ => "no seq".into(),
+    };
+    println!("{}: {} ({} parts), {rows} rows; {seq_text}", name.display(), d.schema, parts.len());
+    if let Some((a, b)) = span {
+        println!("  t_s {a} .. {b}");
+    }
+    let known = |id: &str| !id.is_empty() && id != "unknown" && id != "none";
+    if known(&d.meta.instrument_id) || known(&d.meta.calibration_id) {
+        println!("  instrument {}  calibration {}", d.meta.instrument_id, d.meta.calibration_id);
+    }
+    if fields {
+        for (field, ty, unit) in &d.fields {
+            println!("  {field:<28} {ty:<8} {unit}");
+        }
+    }
+    Ok(())
+}
+
+/// A raw-frame file: phases, flags, `seq` continuity, time span.
+fn inspect_raw(file: &Path) -> Result<()> {
     let (frames, defaulted) = read_frames_with::<RawFrame>(file, Absent::Default)?;
     log_defaulted(file, &defaulted);
     let meta = match file.extension().and_then(|e| e.to_str()) {

@@ -236,6 +236,20 @@ fn survey_pipeline_corrects_with_the_bench_calibration() {
         targets.extend(parquet::read_parquet::<magpipe_schemas::TargetFrame>(&part).unwrap().0);
     }
     assert!((3..=7).contains(&targets.len()), "{} targets", targets.len());
+    // `inspect` describes any stream's part, a stream folder and a run.
+    let corrected = magpipe_pipeline::recorder::existing_parts(&survey.join("corrected"));
+    let text = run_ok(magpipe().arg("inspect").arg(&corrected[0]));
+    assert!(text.contains("corrected_frame (1 parts), 10000 rows") && text.contains("0 gaps"), "{text}");
+    assert!(text.contains("nss_nt_per_m") && text.contains("nT/m"), "{text}");
+    let text = run_ok(magpipe().arg("inspect").arg(&survey));
+    assert!(text.contains("of pipeline `survey`, complete"), "{text}");
+    for stream in ["raw: raw_frame", "corrected: corrected_frame", "targets: target_frame"] {
+        assert!(text.contains(stream), "{stream}: {text}");
+    }
+    assert!(text.contains("sparse by its contract; 0 duplicates"), "{text}");
+    let missing = magpipe().arg("inspect").arg(dir.path().join("nothere")).output().unwrap();
+    let err = String::from_utf8_lossy(&missing.stderr);
+    assert!(!missing.status.success() && err.contains("nothere: no such file or directory"), "{err}");
     // The run's own summary lists each one.
     assert_eq!(printed.matches("    target at t ").count(), targets.len(), "{printed}");
     let first = format!("target at t {:.2} s: ({:+.2} ± ", targets[0].t_s, targets[0].position_m[0]);

@@ -437,6 +437,23 @@ impl FrameType {
         }
     }
 
+    /// Whether a stream of this type carries every `seq` ([`crate::columns::Record::CONTIGUOUS_SEQ`]).
+    pub fn contiguous_seq(self) -> bool {
+        use crate::columns::Record;
+        use crate::solution::*;
+        match self {
+            FrameType::Raw => RawFrame::CONTIGUOUS_SEQ,
+            FrameType::Corrected => CorrectedFrame::CONTIGUOUS_SEQ,
+            FrameType::Target => TargetFrame::CONTIGUOUS_SEQ,
+            FrameType::Truth => TruthFrame::CONTIGUOUS_SEQ,
+            FrameType::Precalibrated => PrecalibratedFrame::CONTIGUOUS_SEQ,
+            FrameType::PrecalSolution => PrecalRow::CONTIGUOUS_SEQ,
+            FrameType::BenchStop => StopRow::CONTIGUOUS_SEQ,
+            FrameType::BaseSolution => BaseRow::CONTIGUOUS_SEQ,
+            FrameType::PoseSolution => PoseRow::CONTIGUOUS_SEQ,
+        }
+    }
+
     pub fn from_schema_name(name: &str) -> Option<Self> {
         Self::ALL.into_iter().find(|t| t.schema_name() == name)
     }

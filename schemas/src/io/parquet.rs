@@ -362,3 +362,62 @@ pub fn schema_name(path: &Path) -> Result<String, SchemaError> {
     let builder = ParquetRecordBatchReaderBuilder::try_new(file).map_err(pq_err(path))?;
     Ok(builder.schema().metadata().get("magpipe.schema").cloned().unwrap_or_else(|| "unknown".into()))
 }
+
+/// What a Parquet file of any frame type holds, without decoding its rows
+/// into frames (`magpipe inspect`).
+#[derive(Debug, Clone)]
+pub struct Described {
+    /// `magpipe.schema` (`raw_frame`, …), or `unknown`.
+    pub schema: String,
+    /// Each field's name, Arrow type and `unit` metadata (empty when none).
+    pub fields: Vec<(String, String, String)>,
+    pub rows: u64,
+    pub meta: FileMeta,
+    /// The `seq` column, when there is one.
+    pub seqs: Option<Vec<u64>>,
+    /// Smallest and largest finite `t_s`, when there is such a column.
+    pub t_span_s: Option<(f64, f64)>,
+}
+
+pub fn describe(path: &Path) -> Result<Described, SchemaError> {
+    let file = File::open(path).map_err(|source| SchemaError::Io { path: path.to_path_buf(), source })?;
+    let builder = ParquetRecordBatchReaderBuilder::try_new(file).map_err(pq_err(path))?;
+    let schema = builder.schema().clone();
+    let rows = builder.metadata().file_metadata().num_rows().max(0) as u64;
+    let fields = schema
+        .fields()
+        .iter()
+        .map(|f| {
+            let unit = f.metadata().get("unit").cloned().unwrap_or_default();
+            (f.name().clone(), f.data_type().to_string(), unit)
+        })
+        .collect();
+    let has = |name: &str| schema.fields().iter().any(|f| f.name() == name);
+    let seqs = if has("seq") { Some(read_seqs(path)?) } else { None };
+    let t_span_s = match schema.fields().iter().position(|f| f.name() == "t_s") {
+        None => None,
+        Some(i) => {
+            let file = File::open(path).map_err(|source| SchemaError::Io { path: path.to_path_buf(), source })?;
+            let builder = ParquetRecordBatchReaderBuilder::try_new(file).map_err(pq_err(path))?;
+            let mask = parquet::arrow::ProjectionMask::roots(builder.parquet_schema(), [i]);
+            let mut span: Option<(f64, f64)> = None;
+            for batch in builder.with_projection(mask).build().map_err(pq_err(path))? {
+                let batch = batch.map_err(|source| SchemaError::Arrow { path: path.to_path_buf(), source })?;
+                if let Some(a) = batch.column(0).as_any().downcast_ref::<Float64Array>() {
+                    for t in a.iter().flatten().filter(|t| t.is_finite()) {
+                        span = Some(span.map_or((t, t), |(lo, hi)| (lo.min(t), hi.max(t))));
+                    }
+                }
+            }
+            span
+        }
+    };
+    Ok(Described {
+        schema: schema.metadata().get("magpipe.schema").cloned().unwrap_or_else(|| "unknown".into()),
+        fields,
+        rows,
+        meta: FileMeta::from_schema_metadata(schema.metadata()),
+        seqs,
+        t_span_s,
+    })
+}
