@@ -10,7 +10,8 @@
 //! a spike gate (`magpipe_physics::spike_gate`) and counted; flagged and non-finite samples are
 //! skipped and counted. Standard errors come from the final normal matrix
 //! scaled by the residual variance. A coverage check refuses a sweep whose
-//! orientations do not determine all nine parameters.
+//! orientations do not determine all nine parameters (eq. 7a), naming the
+//! turn it lacks; readings and reference in different units are refused.
 //!
 //! The reference magnitude `T` is the scalar magnetometer, or a fixed value
 //! (from the configuration, or from the World Magnetic Model at the site and
@@ -52,7 +53,8 @@ impl Reference {
 pub struct PrecalConfig {
     pub reference: Reference,
     /// Expected white noise of `|C| − T` (fluxgate and reference together),
-    /// nT: the gate floor and the coverage check's prediction use it.
+    /// nT: only a prior, the spike gate's floor and first guess (σ come from
+    /// the fit's residual, the coverage check from the attitudes).
     pub noise_nt: f64,
     /// Spike gate; `None` turns it off.
     pub gate: Option<GateConfig>,
@@ -329,13 +331,13 @@ fn solve(cfg: &PrecalConfig, s: &SensorState) -> Result<SensorPrecal, PrecalErro
         .ok_or_else(singular)?;
     let sol = m.solve(&start, cfg.tolerance, cfg.max_iterations).ok_or_else(singular)?;
     let inv = sol.normal.try_inverse().ok_or_else(singular)?;
-    // Coverage from the orientations alone: each parameter's variance
-    // inflation `N_jj (N⁻¹)_jj` (1 when it is independent of the others).
-    // Noise scales N and N⁻¹ oppositely, so no noise level, stated or
-    // estimated, can make a degenerate sweep pass or a full one fail.
-    // A negative product (rounding in a near-singular inverse) gives NaN: poor.
+    // Coverage from the orientations alone, eq. (7a): √ of each parameter's
+    // variance inflation `N_jj (N⁻¹)_jj` (1 when it is independent of the
+    // others). Noise scales N and N⁻¹ oppositely, so no noise level, stated
+    // or estimated, can make a degenerate sweep pass or a full one fail. A
+    // negative product (rounding in a near-singular inverse) gives NaN,
+    // which counts as poor.
     let inflation: [f64; 9] = std::array::from_fn(|j| (sol.normal[(j, j)] * inv[(j, j)]).sqrt());
-    // NaN (a singular direction) counts as poor.
     let mut poor: Vec<usize> =
         (0..9).filter(|&j| inflation[j].is_nan() || inflation[j] > cfg.coverage_max_inflation).collect();
     if !poor.is_empty() {
