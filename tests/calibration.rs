@@ -131,6 +131,27 @@ fn estimability_flags_exactly_the_terms_a_horizontal_field_cannot_show() {
 }
 
 #[test]
+fn the_bench_only_variants_that_leave_the_sweep_disagreeing_fail_the_closing_check() {
+    // On the paper's planar geometry variant 12 applies cross-angles the
+    // bench sees poorly (σ up to 20 mrad): in the sweep's uniform field the
+    // sensors then disagree with the base by hundreds of nT, and the check
+    // says so; 6+sweep leaves nothing beyond the noise.
+    let mut excess = Vec::new();
+    for variant in [Variant::V6Sweep, Variant::V6, Variant::V12] {
+        let opts = CalibrateOptions { pose_variant: Some(variant), ..Default::default() };
+        let (_, r) = calibrate(paper_bench(), opts);
+        let check = r.expect("calibrates").closing.expect("a closing check").check;
+        let e = check.sweep_excess_nt.expect("a sweep");
+        eprintln!("variant {}: sweep excess {e:.3} nT, passed {}", variant.name(), check.passed);
+        excess.push((e, check.passed));
+    }
+    assert!(excess[0].0 < 0.05 && excess[0].1, "6+sweep: {:?}", excess[0]);
+    // Bench-only rotations: about 0.9 nT, under the 4 nT the noise allows.
+    assert!((0.6..1.1).contains(&excess[1].0) && excess[1].1, "6: {:?}", excess[1]);
+    assert!(excess[2].0 > 300.0 && !excess[2].1, "12: {:?}", excess[2]);
+}
+
+#[test]
 fn sessions_missing_a_phase_the_moment_or_azimuths_are_refused() {
     let mut l = paper_bench();
     l.scenario.precal = None;

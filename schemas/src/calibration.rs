@@ -263,6 +263,18 @@ pub struct ClosingCheck {
     pub position_tolerance_m: f64,
     pub moment_error_am2: f64,
     pub moment_tolerance_am2: f64,
+    /// In the pre-calibration sweep (a uniform field): the worst sensor's
+    /// disagreement with the base sensor beyond what the best rotation
+    /// leaves, RMS per component, nT — the field error the applied pose
+    /// puts into every survey frame.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub sweep_excess_nt: Option<f64>,
+    /// Its sensor.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub sweep_sensor: Option<String>,
+    /// What the stated noise allows: 4 × the fluxgate noise, nT.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub sweep_tolerance_nt: Option<f64>,
 }
 
 impl Calibration {

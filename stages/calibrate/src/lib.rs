@@ -184,7 +184,14 @@ impl Calibrator {
             self.opts.pose_variant,
         )?;
         let (calibration, closing) = magpipe_relative_pose::calibration::assemble(
-            inst, &precal, &location, &stops, &poses, &pose_cfg, provenance,
+            inst,
+            &precal,
+            &location,
+            &stops,
+            &poses,
+            &self.sweep,
+            &pose_cfg,
+            provenance,
         );
         Ok(Report { calibration, precal, location, poses, closing, bench_counts, frames: self.frames, stops })
     }
@@ -316,6 +323,15 @@ pub fn summary(r: &Report) -> String {
             c.check.moment_tolerance_am2,
             c.check.stops
         );
+        if let (Some(e), Some(t), Some(id)) =
+            (c.check.sweep_excess_nt, c.check.sweep_tolerance_nt, &c.check.sweep_sensor)
+        {
+            let _ = writeln!(
+                s,
+                "  sweep: the applied poses leave {e:.2} nT per component of disagreement with the base sensor in a uniform field (worst: {id}; tolerance {t:.2} nT){}",
+                if e > t { ": the pose is wrong for survey use" } else { "" }
+            );
+        }
     }
     s
 }

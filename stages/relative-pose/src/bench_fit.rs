@@ -120,6 +120,19 @@ impl PoseFit {
         self.covariance[(i, i)].max(0.0).sqrt()
     }
 
+    /// `M` of `C = M B` as this variant models it: first order with
+    /// cross-angles (variants 9 and 12, as fitted and as `correct` applies
+    /// them), the exact rotation otherwise.
+    pub fn reading_matrix(&self) -> Matrix3<f64> {
+        let pose = self.pose();
+        match self.variant {
+            Variant::V9 | Variant::V12 => {
+                Matrix3::identity() + pose.cross_matrix() - magpipe_physics::rotation::skew(&pose.rotation_rad)
+            }
+            _ => pose.reading_matrix(true),
+        }
+    }
+
     pub fn position_m(&self) -> Vector3<f64> {
         self.nominal_position_m + self.pose().displacement_m
     }

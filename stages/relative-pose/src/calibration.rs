@@ -15,18 +15,21 @@ use magpipe_schemas::solution::{PoseRow, pose_status};
 use nalgebra::Vector3;
 
 use crate::bench_fit::PoseConfig;
-use crate::closing::{CalibratedSensor, Closing, closing_check};
+use crate::closing::{CalibratedSensor, Closing, closing_check, sweep_agreement};
+use crate::sweep::SweepAccumulator;
 use crate::{SensorPoses, sweep_pose_result, to_pose_result};
 
 /// The calibration of `inst` from its sensors' pre-calibrations, the bench
 /// geometry and the poses (`stops` reduced from pre-calibrated frames), and
 /// the closing check with the poses applied.
+#[allow(clippy::too_many_arguments)]
 pub fn assemble(
     inst: &Instrument,
     precal: &[SensorPrecal],
     location: &BaseLocation,
     stops: &[StopData],
     poses: &[SensorPoses],
+    sweep: &SweepAccumulator,
     pose_cfg: &PoseConfig,
     provenance: Provenance,
 ) -> (Calibration, Option<Closing>) {
@@ -41,14 +44,18 @@ pub fn assemble(
             CalibratedSensor { pose, position_m, stops: cal_stops[k].iter().map(|(j, s)| (*j, s)).collect() }
         })
         .collect();
-    let closing = closing_check(&location.joint, &sensors, inst.bench.moment_sigma_rel);
-    if let Some(c) = &closing {
+    let mut closing = closing_check(&location.joint, &sensors, inst.bench.moment_sigma_rel);
+    if let Some(c) = &mut closing {
+        let applied: Vec<_> = poses.iter().map(|p| (p.index, p.id.clone(), p.selected().reading_matrix())).collect();
+        sweep_agreement(&mut c.check, sweep, &applied, inst.noise.fluxgate_nt);
         let level = if c.check.passed { "passed" } else { "FAILED" };
         tracing::info!(
             position_error_m = c.check.position_error_m,
             position_tolerance_m = c.check.position_tolerance_m,
             moment_error_am2 = c.check.moment_error_am2,
             moment_tolerance_am2 = c.check.moment_tolerance_am2,
+            sweep_excess_nt = c.check.sweep_excess_nt,
+            sweep_tolerance_nt = c.check.sweep_tolerance_nt,
             "closing check {level}"
         );
     }

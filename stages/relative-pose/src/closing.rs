@@ -111,10 +111,40 @@ pub fn closing_check(joint: &JointFit, sensors: &[CalibratedSensor], moment_sigm
             position_tolerance_m,
             moment_error_am2,
             moment_tolerance_am2,
+            sweep_excess_nt: None,
+            sweep_sensor: None,
+            sweep_tolerance_nt: None,
         },
         position_m,
         position_cov,
         moment_am2,
         moment_sigma_am2,
     })
+}
+
+/// The sweep part of the closing check: each sensor's field, through its
+/// applied pose, against the base sensor's over the pre-calibration sweep.
+/// A pose error `δ` (rad) in a field `B` leaves `≈ δ B` in every frame; the
+/// best rotation leaves noise and field non-uniformity, which are no fault
+/// of the pose. Fails the check when the excess of the worst sensor is above
+/// [`TOLERANCE_SIGMAS`] × the fluxgate noise.
+pub fn sweep_agreement(
+    check: &mut ClosingCheck,
+    sweep: &crate::sweep::SweepAccumulator,
+    sensors: &[(usize, String, Matrix3<f64>)],
+    fluxgate_noise_nt: f64,
+) {
+    let worst = sensors
+        .iter()
+        .filter_map(|(k, id, m)| {
+            let (rms, best) = sweep.agreement_rms_nt(*k, m)?;
+            Some((id, (rms * rms - best * best).max(0.0).sqrt()))
+        })
+        .max_by(|a, b| a.1.total_cmp(&b.1));
+    let Some((id, excess)) = worst else { return };
+    let tolerance = TOLERANCE_SIGMAS * fluxgate_noise_nt;
+    check.sweep_excess_nt = Some(excess);
+    check.sweep_sensor = Some(id.clone());
+    check.sweep_tolerance_nt = Some(tolerance);
+    check.passed &= excess <= tolerance;
 }

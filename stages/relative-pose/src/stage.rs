@@ -137,7 +137,7 @@ fn run(ctx: &StageContext<'_>, p: RelativePoseParams) -> Result<StageStats, Stag
             source: format!("magpipe run {} (stage {})", ctx.pipeline.path.display(), ctx.name()),
             inputs_sha256: Default::default(),
         };
-        let (mut calibration, _) = assemble(&inst, &precal, &location, &stops, &poses, &pose_cfg, provenance);
+        let (mut calibration, _) = assemble(&inst, &precal, &location, &stops, &poses, &sweep, &pose_cfg, provenance);
         let out = ctx.run_dir.join(&p.out);
         calibration.save(&out).map_err(|e| failed(&e))?;
         tracing::info!(id = %calibration.id, out = %out.display(), "calibration written");

@@ -133,11 +133,29 @@ impl SweepAccumulator {
         Some(r)
     }
 
-    fn solve_given(&self, k: usize, ci: &TriangularCorrection, cb: &TriangularCorrection) -> Option<SweepRotation> {
+    /// For sums of pre-calibrated readings: the RMS per component of
+    /// `C_k − M C_b` over the sweep, nT, with `M` a pose's reading matrix
+    /// (`C_k = M B`, the base's `C_b = B`), and the same for the best
+    /// rotation (what noise and field non-uniformity leave). In a uniform
+    /// field a right pose leaves no more than the best; `None` without
+    /// samples.
+    pub fn agreement_rms_nt(&self, k: usize, m: &Matrix3<f64>) -> Option<(f64, f64)> {
+        let id = TriangularCorrection::identity();
+        let best = self.solve_given(k, &id, &id)?;
+        let (ii, bb, a, n) = self.second_moments(k, &id, &id);
+        let sse = (ii.trace() - 2.0 * (m * a.transpose()).trace() + (m * bb * m.transpose()).trace()).max(0.0);
+        Some(((sse / (3.0 * n)).sqrt(), best.residual_rms_nt))
+    }
+
+    /// `Σ C_k C_kᵀ`, `Σ C_b C_bᵀ`, `Σ C_k C_bᵀ` and the count, with each
+    /// sensor's pre-calibration applied to the sums.
+    fn second_moments(
+        &self,
+        k: usize,
+        ci: &TriangularCorrection,
+        cb: &TriangularCorrection,
+    ) -> (Matrix3<f64>, Matrix3<f64>, Matrix3<f64>, f64) {
         let p = &self.pairs[k];
-        if p.n < 3.0 || k == self.base {
-            return None;
-        }
         let (ti, tb) = (ci.matrix(), cb.matrix());
         // C = T (ref + y) − o = T y + c.
         let c_i = ti * p.ref_i.unwrap_or_default() - ci.offset_nt();
@@ -155,6 +173,15 @@ impl SweepAccumulator {
         let a = cross(&ti, &tb, &p.yi_yb, &si, &sb, &c_i, &c_b);
         let bb = cross(&tb, &tb, &p.yb_yb, &sb, &sb, &c_b, &c_b);
         let ii = cross(&ti, &ti, &p.yi_yi, &si, &si, &c_i, &c_i);
+        (ii, bb, a, p.n)
+    }
+
+    fn solve_given(&self, k: usize, ci: &TriangularCorrection, cb: &TriangularCorrection) -> Option<SweepRotation> {
+        let p = &self.pairs[k];
+        if p.n < 3.0 || k == self.base {
+            return None;
+        }
+        let (ii, bb, a, _) = self.second_moments(k, ci, cb);
         let svd = a.svd(true, true);
         let (u, v_t) = (svd.u?, svd.v_t?);
         let d = Matrix3::from_diagonal(&Vector3::new(1.0, 1.0, (u * v_t).determinant().signum()));
