@@ -232,7 +232,7 @@ fn main() -> std::process::ExitCode {
                     text = format!("{text}: {cause}");
                 }
             }
-            eprintln!("Error: {text}");
+            magpipe_pipeline::process::print_error(&text);
             std::process::ExitCode::FAILURE
         }
     }
@@ -281,7 +281,7 @@ fn run_command(command: Command) -> Result<()> {
             };
             match stage_main(&kinds::KINDS, &pipeline, role, &run_id, &run_dir) {
                 Err(e @ ProcessError::Stage(magpipe_pipeline::stage::StageError::Panicked { .. })) => {
-                    eprintln!("Error: {e}");
+                    magpipe_pipeline::process::print_error(&e.to_string());
                     std::process::exit(magpipe_pipeline::launcher::EXIT_PANICKED);
                 }
                 r => Ok(r?),

@@ -79,7 +79,7 @@ where
     let stats = match result {
         Ok(s) => s,
         Err(e @ crate::stage::StageError::Panicked { .. }) => {
-            eprintln!("Error: {e}");
+            crate::process::print_error(&e.to_string());
             std::process::exit(crate::launcher::EXIT_PANICKED);
         }
         Err(e) => return Err(e.into()),

@@ -160,3 +160,12 @@ impl FrameVisitor for Recorder<'_> {
         run_sink(&opts, &mut rec, &mut rx)
     }
 }
+
+/// Prints `Error: {text}` to stderr in one write: a run's processes share
+/// the launcher's stderr, and a message written in pieces (as `eprintln!`
+/// of a formatted error does, unbuffered) interleaves with their log lines.
+pub fn print_error(text: &str) {
+    use std::io::Write;
+    let line = format!("Error: {text}\n");
+    let _ = std::io::stderr().lock().write_all(line.as_bytes());
+}
