@@ -89,36 +89,49 @@ impl std::fmt::Display for Defaulted {
 pub(crate) struct Located {
     pub index: Vec<Option<usize>>,
     pub defaulted: Vec<Defaulted>,
+    /// What each absent column gets, decided once for the whole file.
+    fill: Vec<(usize, Fill)>,
+}
+
+/// The value an absent column takes: `seq` counts rows, a number is
+/// missing (NaN), anything else is the frame type's default.
+#[derive(Debug, Clone, Copy)]
+enum Fill {
+    RowNumber,
+    Value(Value),
+}
+
+impl Fill {
+    fn of<R: Record>(c: usize) -> Self {
+        let col = &R::columns()[c];
+        match col.kind {
+            ColumnKind::U64 if col.name == "seq" => Fill::RowNumber,
+            ColumnKind::F64 => Fill::Value(Value::F64(f64::NAN)),
+            _ => Fill::Value(R::default().get(c)),
+        }
+    }
+
+    fn words(self) -> String {
+        match self {
+            Fill::RowNumber => "the row number from 0".into(),
+            Fill::Value(Value::F64(v)) if v.is_nan() => "NaN (missing)".into(),
+            Fill::Value(v) => csv::format_cell(v),
+        }
+    }
 }
 
 impl Located {
     /// Sets every absent column of `frame`, row `row` (from 0) of the file.
     pub fn fill_absent<R: Record>(&self, frame: &mut R, row: u64) {
-        for (c, i) in self.index.iter().enumerate() {
-            if i.is_none() {
-                frame.set(c, absent_value::<R>(c, row));
-            }
+        for &(c, fill) in &self.fill {
+            frame.set(
+                c,
+                match fill {
+                    Fill::RowNumber => Value::U64(row),
+                    Fill::Value(v) => v,
+                },
+            );
         }
-    }
-}
-
-/// The value an absent column takes: `seq` counts rows, a number is
-/// missing (NaN), anything else is the frame type's default.
-fn absent_value<R: Record>(c: usize, row: u64) -> Value {
-    let col = &R::columns()[c];
-    match col.kind {
-        ColumnKind::U64 if col.name == "seq" => Value::U64(row),
-        ColumnKind::F64 => Value::F64(f64::NAN),
-        _ => R::default().get(c),
-    }
-}
-
-fn absent_words<R: Record>(c: usize) -> String {
-    let col = &R::columns()[c];
-    match col.kind {
-        ColumnKind::U64 if col.name == "seq" => "the row number from 0".into(),
-        ColumnKind::F64 => "NaN (missing)".into(),
-        _ => csv::format_cell(R::default().get(c)),
     }
 }
 
@@ -150,7 +163,7 @@ pub fn read_frames_with<R: Record>(path: &Path, absent: Absent) -> Result<(Vec<R
 /// missing (unless `absent` defaults it), and says so when it is there in
 /// another unit.
 pub(crate) fn locate_columns<R: Record>(path: &Path, names: &[&str], absent: Absent) -> Result<Located, SchemaError> {
-    let mut located = Located { index: Vec::new(), defaulted: Vec::new() };
+    let mut located = Located { index: Vec::new(), defaulted: Vec::new(), fill: Vec::new() };
     let mut first_missing = None;
     for (c, col) in R::columns().iter().enumerate() {
         if let Some(i) = names.iter().position(|n| *n == col.name) {
@@ -162,8 +175,10 @@ pub(crate) fn locate_columns<R: Record>(path: &Path, names: &[&str], absent: Abs
             return Err(e);
         }
         first_missing.get_or_insert(e);
+        let fill = Fill::of::<R>(c);
         located.index.push(None);
-        located.defaulted.push(Defaulted { column: col.name.clone(), value: absent_words::<R>(c) });
+        located.fill.push((c, fill));
+        located.defaulted.push(Defaulted { column: col.name.clone(), value: fill.words() });
     }
     // Defaults stand in for what a file does not measure, never for the
     // measurement itself.
