@@ -334,11 +334,17 @@ fn main() {
     // Run ids `<pid hex>p…`: `magpipe run` sweeps what a killed bench leaves.
     let id = format!("{:x}p", std::process::id());
     let n = 2_000_000;
-    // One case alone, for a profiler: `MAGPIPE_BENCH_CASE=hop` or `chain`.
+    // One case alone, for a profiler: `MAGPIPE_BENCH_CASE=hop`, `raw`, `rawq` or `chain`.
     match std::env::var("MAGPIPE_BENCH_CASE").as_deref() {
         Ok("hop") => {
             let (hop1, _) = process_chain(&format!("{id}b"), 0, 10 * n, BATCH, 0);
             println!("1 hop, framework over iceoryx2: {hop1:.0} frames/s");
+            return;
+        }
+        Ok(case @ ("raw" | "rawq")) => {
+            let run = if case == "raw" { format!("{id}c") } else { format!("{id}cq") };
+            let (raw1, _) = raw_iceoryx2(&run, 10 * n, BATCH, 0);
+            println!("1 hop, raw iceoryx2 ({case}): {raw1:.0} frames/s");
             return;
         }
         Ok("chain") => {

@@ -20,7 +20,7 @@ use magpipe_schemas::io::parquet::ParquetFrames;
 use crate::frames::Frame;
 use crate::recorder::existing_parts;
 use crate::transport::shm::{Resume, ShmReceiver};
-use crate::transport::{FrameReceiver, HasSeq, Received, TransportError};
+use crate::transport::{FrameReceiver, HasSeq, OnBatch, Received, Seqs, TransportError};
 
 /// Largest batch handed to the stage while reading back.
 const CHUNK: usize = 4096;
@@ -110,11 +110,11 @@ impl<T: Frame> Input<T> {
 }
 
 impl<T: Frame> FrameReceiver<T> for Input<T> {
-    fn receive(&mut self, timeout: Duration, on_batch: &mut dyn FnMut(&[T])) -> Result<Received, TransportError> {
+    fn receive(&mut self, timeout: Duration, on_batch: &mut OnBatch<'_, T>) -> Result<Received, TransportError> {
         if !self.live {
             if self.next_chunk()? {
                 for chunk in self.buf.chunks(CHUNK) {
-                    on_batch(chunk);
+                    on_batch(chunk, Seqs::of(chunk));
                 }
                 return Ok(Received::Frames(self.buf.len()));
             }

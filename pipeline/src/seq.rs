@@ -88,19 +88,26 @@ impl SeqTracker {
     /// (each `seq` one more than the last): `true`. Otherwise nothing is
     /// taken and the caller observes its frames one by one.
     pub fn observe_run(&mut self, seqs: impl ExactSizeIterator<Item = u64> + Clone) -> bool {
-        let n = seqs.len() as u64;
+        let n = seqs.len();
         let mut it = seqs.clone();
         let Some(first) = it.next() else { return true };
-        if self.report.last.is_some_and(|l| l.checked_add(1) != Some(first)) {
-            return false;
+        seqs.enumerate().all(|(i, s)| first.checked_add(i as u64) == Some(s)) && self.observe_consecutive(first, n)
+    }
+
+    /// [`SeqTracker::observe_run`] of `n` frames known to be numbered
+    /// `first, first + 1, …` (their producer checked them).
+    pub fn observe_consecutive(&mut self, first: u64, n: usize) -> bool {
+        if n == 0 {
+            return true;
         }
-        if !seqs.enumerate().all(|(i, s)| first.checked_add(i as u64) == Some(s)) {
+        let Some(last) = first.checked_add(n as u64 - 1) else { return false };
+        if self.report.last.is_some_and(|l| l.checked_add(1) != Some(first)) {
             return false;
         }
         let r = &mut self.report;
         r.first.get_or_insert(first);
-        r.frames += n;
-        r.last = Some(first + n - 1);
+        r.frames += n as u64;
+        r.last = Some(last);
         true
     }
 

@@ -11,7 +11,7 @@ use std::panic::{AssertUnwindSafe, catch_unwind};
 use std::time::{Duration, Instant};
 
 use crate::seq::{SeqEvent, SeqReport, SeqTracker};
-use crate::transport::{FrameReceiver, FrameSender, HasSeq, Received, TransportError};
+use crate::transport::{FrameReceiver, FrameSender, HasSeq, Received, Seqs, TransportError};
 
 /// Produces frames until it returns `false`.
 pub trait Source {
@@ -295,6 +295,16 @@ const SEQ_WARNINGS: u64 = 5;
 const REPORT_EVERY: Duration = Duration::from_secs(10);
 
 /// Receives until end of stream, handing each batch to `on_batch`.
+/// Takes `batch` into `seq` at once when it continues the stream (`true`);
+/// otherwise the caller observes its frames one by one. Each frame's `seq`
+/// is read only when the producer did not vouch for them.
+fn observe_whole<T: HasSeq>(seq: &mut SeqTracker, batch: &[T], seqs: Seqs) -> bool {
+    match (seqs, batch.first()) {
+        (Seqs::Consecutive, Some(first)) => seq.observe_consecutive(first.seq(), batch.len()),
+        _ => seq.observe_run(batch.iter().map(HasSeq::seq)),
+    }
+}
+
 fn drive<T: Copy + HasSeq>(
     opts: &RunOptions,
     input: &mut dyn FrameReceiver<T>,
@@ -308,13 +318,13 @@ fn drive<T: Copy + HasSeq>(
     let mut failure = None;
     let mut quiet_since: Option<Instant> = None;
     loop {
-        let got = input.receive(opts.receive_timeout, &mut |batch| {
+        let got = input.receive(opts.receive_timeout, &mut |batch, seqs| {
             if failure.is_some() {
                 return;
             }
             stats.batches_in += 1;
             stats.frames_in += batch.len() as u64;
-            let in_order = seq.observe_run(batch.iter().map(|f| f.seq()));
+            let in_order = observe_whole(&mut seq, batch, seqs);
             for f in batch.iter().filter(|_| !in_order) {
                 match seq.observe(f.seq()) {
                     SeqEvent::InOrder => {}
@@ -550,12 +560,12 @@ impl<T: Copy + HasSeq> AnyInlet for Inlet<'_, T> {
     fn poll(&mut self, opts: &RunOptions, timeout: Duration) -> Result<Received, StageError> {
         let mut failure = None;
         let (seq, stream, on_batch, batches) = (&mut self.seq, &self.stream, &mut self.on_batch, &mut self.batches);
-        let got = self.rx.receive(timeout, &mut |batch| {
+        let got = self.rx.receive(timeout, &mut |batch, seqs| {
             if failure.is_some() {
                 return;
             }
             *batches += 1;
-            let in_order = seq.observe_run(batch.iter().map(|f| f.seq()));
+            let in_order = observe_whole(seq, batch, seqs);
             for f in batch.iter().filter(|_| !in_order) {
                 match seq.observe(f.seq()) {
                     SeqEvent::InOrder => {}

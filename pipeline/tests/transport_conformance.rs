@@ -6,8 +6,10 @@ use std::sync::Mutex;
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::time::{Duration, Instant};
 
+use magpipe_pipeline::seq::SeqTracker;
+use magpipe_pipeline::stage::{RunOptions, Sink, StageError, run_sink};
 use magpipe_pipeline::transport::shm::{ShmOptions, ShmStreams};
-use magpipe_pipeline::transport::{FrameReceiver, FrameSender, Received, TransportError, channel};
+use magpipe_pipeline::transport::{FrameReceiver, FrameSender, OnBatch, Received, Seqs, TransportError, channel};
 use magpipe_schemas::RawFrame;
 
 type Tx = Box<dyn FrameSender<RawFrame>>;
@@ -57,7 +59,7 @@ impl<E: FrameSender<RawFrame>> FrameSender<RawFrame> for Owned<E> {
 }
 
 impl<E: FrameReceiver<RawFrame>> FrameReceiver<RawFrame> for Owned<E> {
-    fn receive(&mut self, t: Duration, f: &mut dyn FnMut(&[RawFrame])) -> Result<Received, TransportError> {
+    fn receive(&mut self, t: Duration, f: &mut OnBatch<'_, RawFrame>) -> Result<Received, TransportError> {
         self.end.receive(t, f)
     }
     fn acknowledge_end(&mut self) {
@@ -127,7 +129,7 @@ fn transfer(c: &dyn Carrier, n: u64, batch: u64, consumer_late: Duration, slow: 
         let deadline = Instant::now() + Duration::from_secs(60);
         loop {
             assert!(Instant::now() < deadline, "transfer did not finish");
-            match rx.receive(Duration::from_millis(200), &mut |b| got.extend(b.iter().map(|f| f.seq))).unwrap() {
+            match rx.receive(Duration::from_millis(200), &mut |b, _| got.extend(b.iter().map(|f| f.seq))).unwrap() {
                 Received::End => break,
                 _ => {
                     calls += 1;
@@ -176,7 +178,7 @@ fn check_stalled_consumer(c: &dyn Carrier) {
         let mut rx = c.receiver();
         let mut first = 0;
         while first == 0 {
-            if let Received::Frames(n) = rx.receive(Duration::from_millis(100), &mut |_| {}).unwrap() {
+            if let Received::Frames(n) = rx.receive(Duration::from_millis(100), &mut |_, _| {}).unwrap() {
                 first = n;
             }
         }
@@ -189,6 +191,80 @@ fn check_stalled_consumer(c: &dyn Carrier) {
         }
         assert!(took >= Duration::from_millis(200), "gave up after {took:?}, before the timeout");
     });
+}
+
+const DISCONTINUOUS: [&[u64]; 6] = [&[0, 1, 2, 3], &[4, 5, 5, 6], &[7, 8], &[12, 13, 14], &[15, 13], &[16, 17]];
+
+/// Sends [`DISCONTINUOUS`] in its batches and ends the stream.
+fn send_discontinuous(c: &dyn Carrier) {
+    let mut tx = c.sender();
+    tx.connect(1, Duration::from_secs(10)).unwrap();
+    for batch in DISCONTINUOUS {
+        let frames: Vec<RawFrame> = batch.iter().map(|&seq| RawFrame { seq, ..Default::default() }).collect();
+        tx.send(&frames).unwrap();
+    }
+    tx.end().unwrap();
+    tx.await_consumers().unwrap();
+}
+
+/// Frames that skip, repeat or go back, inside a batch or across two: the
+/// producer vouches only for the consecutive batches (`a`), and a stage
+/// counts every discontinuity as it would reading each frame (`b`).
+fn check_discontinuities_are_seen(a: &dyn Carrier, b: &dyn Carrier) {
+    std::thread::scope(|s| {
+        s.spawn(|| send_discontinuous(a));
+        let mut rx = a.receiver();
+        let (mut vouched, mut got) = (Vec::new(), Vec::new());
+        let deadline = Instant::now() + Duration::from_secs(20);
+        let mut on_batch = |frames: &[RawFrame], v| {
+            vouched.push(v);
+            got.extend(frames.iter().map(|f| f.seq));
+        };
+        while rx.receive(Duration::from_millis(100), &mut on_batch).unwrap() != Received::End {
+            assert!(Instant::now() < deadline, "the stream did not end");
+        }
+        rx.acknowledge_end();
+        use Seqs::{Consecutive as C, Unchecked as U};
+        assert_eq!(vouched, [C, U, C, C, U, C]);
+        assert_eq!(got, DISCONTINUOUS.concat());
+    });
+    let stats = std::thread::scope(|s| {
+        s.spawn(|| send_discontinuous(b));
+        let mut rx = b.receiver();
+        run_sink(&RunOptions::new("sink"), &mut SeenSeqs::default(), &mut *rx).unwrap()
+    });
+    let mut one_by_one = SeqTracker::new();
+    DISCONTINUOUS.concat().into_iter().for_each(|seq| {
+        one_by_one.observe(seq);
+    });
+    let r = stats.input_seq;
+    assert_eq!(r, one_by_one.report());
+    // 5 repeated; 9..=11 missing (across batches the producer vouched for); 13 after 15.
+    assert_eq!((r.duplicates, r.gaps, r.missing, r.out_of_order), (1, 1, 3, 1), "{r}");
+}
+
+#[derive(Default)]
+struct SeenSeqs(Vec<u64>);
+
+impl Sink for SeenSeqs {
+    type In = RawFrame;
+    fn write(&mut self, frames: &[RawFrame]) -> Result<(), StageError> {
+        self.0.extend(frames.iter().map(|f| f.seq));
+        Ok(())
+    }
+    fn finish(&mut self) -> Result<(), StageError> {
+        Ok(())
+    }
+}
+
+#[test]
+fn shm_producer_vouches_only_for_consecutive_batches_and_a_stage_sees_every_discontinuity() {
+    check_discontinuities_are_seen(&Shm::new(Duration::from_secs(5)), &Shm::new(Duration::from_secs(5)));
+}
+
+#[test]
+fn channel_producer_vouches_only_for_consecutive_batches_and_a_stage_sees_every_discontinuity() {
+    check_discontinuities_are_seen(&Chan::new(Duration::from_secs(5)), &Chan::new(Duration::from_secs(5)));
 }
 
 #[test]
@@ -242,11 +318,11 @@ fn shm_lossy_link_never_makes_the_producer_wait() {
         let node = ShmStreams::new(opts.clone()).unwrap();
         let mut rx = node.receiver::<RawFrame>("display").unwrap();
         // Attach (answering the HELLO), then fall behind: read nothing for a while.
-        while rx.receive(Duration::from_millis(50), &mut |_| {}).unwrap() == Received::Idle {}
+        while rx.receive(Duration::from_millis(50), &mut |_, _| {}).unwrap() == Received::Idle {}
         std::thread::sleep(Duration::from_millis(1500));
         let mut got = 0;
         let deadline = Instant::now() + Duration::from_secs(20);
-        while rx.receive(Duration::from_millis(100), &mut |b| got += b.len()).unwrap() != Received::End {
+        while rx.receive(Duration::from_millis(100), &mut |b, _| got += b.len()).unwrap() != Received::End {
             assert!(Instant::now() < deadline, "the end of a lossy stream must still arrive");
         }
         let took = producer.join().unwrap();
@@ -281,7 +357,7 @@ fn shm_continues_after_what_was_read_back_and_refuses_a_recording_that_starts_la
             let deadline = Instant::now() + Duration::from_secs(20);
             let end = loop {
                 assert!(Instant::now() < deadline, "the stream did not end");
-                match rx.receive(Duration::from_millis(50), &mut |b| got.extend(b.iter().map(|f| f.seq))) {
+                match rx.receive(Duration::from_millis(50), &mut |b, _| got.extend(b.iter().map(|f| f.seq))) {
                     Ok(Received::End) => break Ok(()),
                     Ok(_) => {}
                     Err(e) => break Err(e),

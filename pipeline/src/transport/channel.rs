@@ -4,10 +4,10 @@ use std::time::Duration;
 
 use crossbeam_channel::{Receiver, RecvTimeoutError, Sender, bounded};
 
-use super::{FrameReceiver, FrameSender, HasSeq, Received, TransportError};
+use super::{FrameReceiver, FrameSender, HasSeq, OnBatch, Received, Seqs, TransportError};
 
 enum Message<T> {
-    Batch(Vec<T>),
+    Batch(Vec<T>, Seqs),
     End,
 }
 
@@ -53,7 +53,7 @@ impl<T: Copy + Send + HasSeq> FrameSender<T> for ChannelSender<T> {
             return Ok(());
         }
         self.waits += u64::from(self.tx.is_full());
-        self.tx.send_timeout(Message::Batch(frames.to_vec()), self.consumer_timeout).map_err(|_| {
+        self.tx.send_timeout(Message::Batch(frames.to_vec(), Seqs::of(frames)), self.consumer_timeout).map_err(|_| {
             TransportError::ConsumerGone {
                 stream: self.stream.clone(),
                 first_seq: frames[0].seq(),
@@ -72,7 +72,7 @@ impl<T: Copy + Send + HasSeq> FrameSender<T> for ChannelSender<T> {
 }
 
 impl<T: Copy + Send> FrameReceiver<T> for ChannelReceiver<T> {
-    fn receive(&mut self, timeout: Duration, on_batch: &mut dyn FnMut(&[T])) -> Result<Received, TransportError> {
+    fn receive(&mut self, timeout: Duration, on_batch: &mut OnBatch<'_, T>) -> Result<Received, TransportError> {
         if self.ended {
             return Ok(Received::End);
         }
@@ -86,9 +86,9 @@ impl<T: Copy + Send> FrameReceiver<T> for ChannelReceiver<T> {
         let mut n = 0;
         for m in std::iter::once(first).chain(self.rx.try_iter()) {
             match m {
-                Message::Batch(b) => {
+                Message::Batch(b, seqs) => {
                     n += b.len();
-                    on_batch(&b);
+                    on_batch(&b, seqs);
                 }
                 Message::End => {
                     self.ended = true;

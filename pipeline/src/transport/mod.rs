@@ -24,6 +24,29 @@ pub enum Received {
     End,
 }
 
+/// What the producer vouches for about a batch's `seq`s, so that a
+/// consumer knows nothing is missing inside it without reading every frame:
+/// the producer reads them as it sends, from memory it has just written,
+/// where a consumer would pull each frame's memory over to its core only to
+/// check it (a third of one hop's throughput over shared memory).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Seqs {
+    /// Each `seq` is one more than the one before it.
+    Consecutive,
+    /// Not known: the consumer reads every frame's `seq`.
+    Unchecked,
+}
+
+impl Seqs {
+    pub fn of<T: HasSeq>(frames: &[T]) -> Self {
+        let consecutive = match frames.first() {
+            Some(f) => frames.iter().zip(f.seq()..).all(|(g, s)| g.seq() == s),
+            None => true,
+        };
+        if consecutive { Seqs::Consecutive } else { Seqs::Unchecked }
+    }
+}
+
 /// The producing end of a stream.
 pub trait FrameSender<T> {
     /// Waits until `consumers` consumers are connected (at most `timeout`).
@@ -73,11 +96,15 @@ pub fn send_through_batch<T: Default + Clone, S: FrameSender<T> + ?Sized>(
     if fill(0..n, &mut batch) { sender.send(&batch) } else { Ok(()) }
 }
 
+/// What a receiver hands each batch to.
+pub type OnBatch<'a, T> = dyn FnMut(&[T], Seqs) + 'a;
+
 /// The consuming end of a stream.
 pub trait FrameReceiver<T> {
     /// Waits up to `timeout` for data and hands every batch that is there to
-    /// `on_batch`, in order. Uses no CPU while waiting.
-    fn receive(&mut self, timeout: Duration, on_batch: &mut dyn FnMut(&[T])) -> Result<Received, TransportError>;
+    /// `on_batch`, in order, with what its producer vouches for about its
+    /// `seq`s. Uses no CPU while waiting.
+    fn receive(&mut self, timeout: Duration, on_batch: &mut OnBatch<'_, T>) -> Result<Received, TransportError>;
     /// Moves the send-to-delivery times (µs, one per batch) measured since
     /// the last call into `out`; a transport that does not measure adds none.
     fn take_latencies_us(&mut self, _out: &mut Vec<f64>) {}

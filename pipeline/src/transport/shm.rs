@@ -58,7 +58,7 @@ use iceoryx2::port::update_connections::UpdateConnections;
 use iceoryx2::prelude::*;
 
 use super::ring::ReplayRing;
-use super::{FrameReceiver, FrameSender, HasSeq, Received, TransportError};
+use super::{FrameReceiver, FrameSender, HasSeq, OnBatch, Received, Seqs, TransportError};
 
 /// Marks a batch as data, a connection's start, or the end of the stream.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, ZeroCopySend)]
@@ -70,7 +70,8 @@ pub struct BatchHeader {
     /// [`BatchHeader::DATA`], [`BatchHeader::END`], [`BatchHeader::HELLO`]
     /// or [`BatchHeader::START`].
     pub kind: u32,
-    pub _reserved: u32,
+    /// [`BatchHeader::CONSECUTIVE`] or 0.
+    pub flags: u32,
     /// Wall-clock send time, ns since the Unix epoch (for hop latency).
     pub sent_ns: u64,
 }
@@ -96,6 +97,17 @@ impl BatchHeader {
     pub const HELLO: u32 = 2;
     /// Begins a connection: the replay and new batches follow.
     pub const START: u32 = 3;
+    /// In `flags`: the frames' `seq`s are consecutive ([`Seqs::Consecutive`]).
+    pub const CONSECUTIVE: u32 = 1;
+
+    fn new(kind: u32, first_seq: u64, seqs: Seqs) -> Self {
+        let flags = if seqs == Seqs::Consecutive { Self::CONSECUTIVE } else { 0 };
+        Self { first_seq, kind, flags, sent_ns: wall_ns() }
+    }
+
+    fn seqs(&self) -> Seqs {
+        if self.flags & Self::CONSECUTIVE != 0 { Seqs::Consecutive } else { Seqs::Unchecked }
+    }
 }
 
 /// Settings shared by every endpoint of a run.
@@ -526,7 +538,7 @@ impl<T: Debug + ZeroCopySend + Copy + HasSeq + 'static> Link<T> {
             frames: frames.len(),
         };
         let mut sample = self.publisher.loan_slice_uninit(frames.len()).map_err(|e| shm_err(&self.name)(&e))?;
-        *sample.user_header_mut() = BatchHeader { first_seq, kind, _reserved: 0, sent_ns: wall_ns() };
+        *sample.user_header_mut() = BatchHeader::new(kind, first_seq, Seqs::of(frames));
         let sample = sample.write_from_slice(frames);
         let recipients = sample.send().map_err(|_| gone())?;
         self.notifier.notify().map_err(|e| shm_err(&self.name)(&e))?;
@@ -781,8 +793,8 @@ impl<T: Debug + ZeroCopySend + Copy + magpipe_schemas::Record> FrameSender<T> fo
                 self.publish_or_recover(i, sample.payload(), BatchHeader::DATA)?;
             }
             self.ring.push(sample.payload());
-            *sample.user_header_mut() =
-                BatchHeader { first_seq: first, kind: BatchHeader::DATA, _reserved: 0, sent_ns: wall_ns() };
+            // The frames were just written here: checking them costs this core little.
+            *sample.user_header_mut() = BatchHeader::new(BatchHeader::DATA, first, Seqs::of(sample.payload()));
             let len = sample.payload().len();
             let lossy = self.links[0].lossy;
             let delivered = match sample.send() {
@@ -961,7 +973,7 @@ impl<T: Debug + ZeroCopySend + Copy + HasSeq + 'static> ShmReceiver<T> {
         Ok(rest)
     }
 
-    fn drain(&mut self, on_batch: &mut dyn FnMut(&[T])) -> Result<usize, TransportError> {
+    fn drain(&mut self, on_batch: &mut OnBatch<'_, T>) -> Result<usize, TransportError> {
         let mut n = 0;
         loop {
             let Some(sample) = self.subscriber.receive().map_err(|e| shm_err(&self.stream)(&e))? else {
@@ -983,14 +995,20 @@ impl<T: Debug + ZeroCopySend + Copy + HasSeq + 'static> ShmReceiver<T> {
                 // Before a START: the replay that follows it holds these.
                 _ if !self.started => {}
                 BatchHeader::DATA => {
-                    if let Some(f) = sample.payload().first() {
-                        self.check_read_back(f.seq())?;
+                    let (frames, seqs) = (sample.payload(), header.seqs());
+                    if !frames.is_empty() {
+                        self.check_read_back(header.first_seq)?;
                     }
-                    let batch = self.fresh(sample.payload())?;
+                    let batch = self.fresh(frames)?;
                     if let Some(last) = batch.last() {
                         n += batch.len();
-                        self.next = Some(last.seq() + 1);
-                        on_batch(batch);
+                        // Vouched for, the end is known without reading the last frame.
+                        let end = match seqs {
+                            Seqs::Consecutive => header.first_seq + frames.len() as u64,
+                            Seqs::Unchecked => last.seq() + 1,
+                        };
+                        self.next = Some(end);
+                        on_batch(batch, seqs);
                         if self.latencies_us.len() < MAX_LATENCY_SAMPLES {
                             self.latencies_us.push(wall_ns().saturating_sub(header.sent_ns) as f64 / 1e3);
                         }
@@ -1062,7 +1080,7 @@ impl<T: Debug + ZeroCopySend + Copy + HasSeq + 'static> FrameReceiver<T> for Shm
         self.pubsub.dynamic_config().number_of_publishers() > 0
     }
 
-    fn receive(&mut self, timeout: Duration, on_batch: &mut dyn FnMut(&[T])) -> Result<Received, TransportError> {
+    fn receive(&mut self, timeout: Duration, on_batch: &mut OnBatch<'_, T>) -> Result<Received, TransportError> {
         let mut n = self.drain(on_batch)?;
         if n == 0 && !self.ended {
             let until = Instant::now() + self.spin.max(LINGER);
