@@ -1,15 +1,18 @@
 //! Monte-Carlo accuracy of the three calibration stages on the twin
 //! (`paper-bench`, survey left out): `cargo bench --bench calibration_mc`.
 //! `MAGPIPE_MC_RUNS` sets the number of runs (default 100), each with its
-//! own seed (new attitudes, noise, setting errors, moment bias).
+//! own seed (new attitudes, noise, setting errors, moment bias);
+//! `MAGPIPE_MC_SCENARIO` another scenario of `examples/scenarios`
+//! (`paper-bench-harsh`).
 //!
 //! For every parameter it prints the true value (first run), the mean and
 //! RMS error over the runs, the mean reported σ, and the Cramér–Rao bound of
 //! the scenario (pre-calibration: from each run's noise-free readings; bench:
 //! the whole-turn model's information at the true state; poses: the applied
 //! fit's information at the true pose and bench state, the bench's bound
-//! carried in; the mean over the runs of the bound's variance). Ratios near 1 in the last two columns mean
-//! efficient estimates with honest covariances.
+//! carried in; the mean over the runs of the bound's variance). Ratios near 1 in the RMS/CRB and RMS/σ columns
+//! mean efficient estimates with honest covariances; `bias/SE`, the mean
+//! error over its standard error (mean σ / √runs), beyond ±3 means a bias.
 
 use std::collections::BTreeMap;
 use std::path::Path;
@@ -36,14 +39,15 @@ struct Acc {
 
 fn main() {
     let runs: u64 = std::env::var("MAGPIPE_MC_RUNS").ok().and_then(|v| v.parse().ok()).unwrap_or(100);
-    let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("examples/scenarios/paper-bench.toml");
+    let name = std::env::var("MAGPIPE_MC_SCENARIO").unwrap_or_else(|_| "paper-bench".into());
+    let path = Path::new(env!("CARGO_MANIFEST_DIR")).join(format!("examples/scenarios/{name}.toml"));
     let mut acc: BTreeMap<String, Acc> = BTreeMap::new();
     let mut order: Vec<String> = Vec::new();
     let mut direction_err2 = 0.0;
     let mut position_err2 = 0.0;
     let started = Instant::now();
     for seed in 1..=runs {
-        let mut loaded = Scenario::load(&path).expect("paper-bench loads");
+        let mut loaded = Scenario::load(&path).expect("the scenario loads");
         loaded.scenario.seed = seed;
         loaded.scenario.survey = None;
         let twin = Twin::new(loaded).expect("twin");
@@ -139,10 +143,10 @@ fn main() {
         position_err2 += pe.norm_squared();
     }
     let secs = started.elapsed().as_secs_f64();
-    println!("Monte-Carlo over {runs} runs of paper-bench ({secs:.1} s, {:.2} s per run)", secs / runs as f64);
+    println!("Monte-Carlo over {runs} runs of {name} ({secs:.1} s, {:.2} s per run)", secs / runs as f64);
     println!(
-        "{:<34} {:>15} {:>11} {:>11} {:>11} {:>11} {:>8} {:>8}",
-        "parameter", "true (run 1)", "mean err", "RMS err", "mean σ", "CRB", "RMS/CRB", "RMS/σ"
+        "{:<34} {:>15} {:>11} {:>11} {:>11} {:>11} {:>8} {:>8} {:>8}",
+        "parameter", "true (run 1)", "mean err", "RMS err", "mean σ", "CRB", "RMS/CRB", "RMS/σ", "bias/SE"
     );
     for key in &order {
         let a = &acc[key];
@@ -150,7 +154,7 @@ fn main() {
         let sigma = a.sigma / a.n;
         let crb = (a.crb_n > 0.0).then(|| (a.crb_var / a.crb_n).sqrt());
         println!(
-            "{:<34} {:>15.8} {:>11.3e} {:>11.3e} {:>11.3e} {:>11} {:>8} {:>8.2}",
+            "{:<34} {:>15.8} {:>11.3e} {:>11.3e} {:>11.3e} {:>11} {:>8} {:>8.2} {:>8.1}",
             key,
             a.truth_first.unwrap_or(f64::NAN),
             a.err / a.n,
@@ -158,7 +162,8 @@ fn main() {
             sigma,
             crb.map_or("—".into(), |c| format!("{c:.3e}")),
             crb.map_or("—".into(), |c| format!("{:.2}", rms / c)),
-            rms / sigma
+            rms / sigma,
+            a.err / a.n / (sigma / a.n.sqrt())
         );
     }
     println!(

@@ -32,7 +32,13 @@
 //! azimuth_sigma_deg = 0.01             # setting accuracy per stop (default 0.05)
 //! dipole_position_sigma_m = 0.05       # accuracy of dipole_position_m (default)
 //! field_model_sigma_nt = 0.5           # Earth field non-uniformity over a turn (default)
+//! coil_radius_m = 0.1                  # source coil's radius (default 0: a point dipole)
 //! ```
+//!
+//! A file may start from another and change only what differs (a second
+//! lab's bench for the same instrument): `base = "paper-instrument.toml"`
+//! (relative to this file) takes that file's tables, and this file's keys
+//! replace theirs, table by table; an array (`[[sensor]]`) is replaced whole.
 
 use std::path::Path;
 
@@ -123,6 +129,10 @@ pub struct BenchSpec {
     /// circle, irregular variation), nT, 1σ per component.
     #[serde(default = "default_field_model_sigma_nt")]
     pub field_model_sigma_nt: f64,
+    /// Radius of the source coil, m: the base locator fits a circular loop
+    /// of this radius (docs/method.md eq. 2a); 0 is a point dipole.
+    #[serde(default)]
+    pub coil_radius_m: f64,
 }
 
 fn default_field_model_sigma_nt() -> f64 {
@@ -159,10 +169,11 @@ impl Instrument {
         Self::parse(path, &text)
     }
 
-    /// Parses and validates; `path` names the source in errors.
+    /// Parses and validates; `path` names the source in errors, and its
+    /// folder is where a `base` file is found.
     pub fn parse(path: &Path, text: &str) -> Result<Self, SchemaError> {
-        let inst: Self =
-            toml::from_str(text).map_err(|source| SchemaError::Toml { path: path.to_path_buf(), source })?;
+        let table = with_base(path, text, 0)?;
+        let inst: Self = table.try_into().map_err(|source| SchemaError::Toml { path: path.to_path_buf(), source })?;
         inst.validate(path)?;
         Ok(inst)
     }
@@ -231,6 +242,16 @@ impl Instrument {
         if !bench_numbers.into_iter().all(|v| v.is_finite()) || b.moment_am2 <= 0.0 {
             return bad("bench", "every number must be finite and moment_am2 positive".into());
         }
+        let dipole_distance_m = b.dipole_position_m.iter().map(|v| v * v).sum::<f64>().sqrt();
+        if !(b.coil_radius_m >= 0.0 && b.coil_radius_m < 0.5 * dipole_distance_m) {
+            return bad(
+                "bench.coil_radius_m",
+                format!(
+                    "{} m: must be at least 0 (a point dipole) and well below the coil's distance ({dipole_distance_m:.3} m)",
+                    b.coil_radius_m
+                ),
+            );
+        }
         if ![b.moment_sigma_rel, b.azimuth_sigma_deg, b.dipole_position_sigma_m, b.field_model_sigma_nt]
             .iter()
             .all(|v| *v > 0.0 && v.is_finite())
@@ -242,6 +263,39 @@ impl Instrument {
             );
         }
         Ok(())
+    }
+}
+
+/// Files a `base` chain may hold (a loop of bases is refused at this depth).
+const MAX_BASES: usize = 8;
+
+/// `text` as a table, over the table of its `base` file if it names one.
+fn with_base(path: &Path, text: &str, depth: usize) -> Result<toml::Table, SchemaError> {
+    let mut table: toml::Table =
+        toml::from_str(text).map_err(|source| SchemaError::Toml { path: path.to_path_buf(), source })?;
+    let Some(base) = table.remove("base") else { return Ok(table) };
+    let bad = |message: String| SchemaError::Invalid { path: path.to_path_buf(), field: "base".into(), message };
+    let toml::Value::String(base) = base else { return Err(bad("must be a file name".into())) };
+    if depth >= MAX_BASES {
+        return Err(bad(format!("more than {MAX_BASES} files deep: do the bases name each other?")));
+    }
+    let base_path = path.parent().unwrap_or(Path::new(".")).join(base);
+    let base_text =
+        std::fs::read_to_string(&base_path).map_err(|source| SchemaError::Io { path: base_path.clone(), source })?;
+    let mut merged = with_base(&base_path, &base_text, depth + 1)?;
+    merge(&mut merged, table);
+    Ok(merged)
+}
+
+/// `over`'s keys replace `under`'s; tables merge key by key.
+fn merge(under: &mut toml::Table, over: toml::Table) {
+    for (key, value) in over {
+        match (under.get_mut(&key), value) {
+            (Some(toml::Value::Table(u)), toml::Value::Table(o)) => merge(u, o),
+            (_, value) => {
+                under.insert(key, value);
+            }
+        }
     }
 }
 
@@ -312,6 +366,32 @@ moment_am2 = 100.0
         assert!(e.to_string().contains("twice"), "{e}");
         let e = Instrument::parse(p, &EXAMPLE.replace("fluxgate_nt", "fluxgate_ut")).unwrap_err();
         assert!(e.to_string().contains("bad.toml") && e.to_string().contains("fluxgate_ut"), "{e}");
+    }
+
+    #[test]
+    fn a_file_on_a_base_changes_only_what_it_names() {
+        let dir = tempfile::tempdir().unwrap();
+        std::fs::write(dir.path().join("lab-a.toml"), EXAMPLE).unwrap();
+        let text =
+            "format = \"magpipe-instrument\"\nbase = \"lab-a.toml\"\n[bench]\ncoil_radius_m = 0.1\nmoment_am2 = 50.0\n";
+        let b = dir.path().join("lab-b.toml");
+        std::fs::write(&b, text).unwrap();
+        let a = Instrument::parse(Path::new("lab-a.toml"), EXAMPLE).unwrap();
+        let inst = Instrument::load(&b).expect("a file on a base");
+        assert_eq!((inst.bench.coil_radius_m, inst.bench.moment_am2), (0.1, 50.0));
+        let mut want = a.clone();
+        (want.bench.coil_radius_m, want.bench.moment_am2) = (0.1, 50.0);
+        assert_eq!(inst, want, "everything else from the base");
+        // A missing base is named; bases naming each other are refused.
+        std::fs::write(&b, text.replace("lab-a", "lab-x")).unwrap();
+        let e = Instrument::load(&b).unwrap_err().to_string();
+        assert!(e.contains("lab-x.toml"), "{e}");
+        std::fs::write(&b, text.replace("lab-a", "lab-b")).unwrap();
+        let e = Instrument::load(&b).unwrap_err().to_string();
+        assert!(e.contains("base") && e.contains("deep"), "{e}");
+        // A coil as large as its distance is refused.
+        std::fs::write(&b, text.replace("0.1", "2.0")).unwrap();
+        assert!(Instrument::load(&b).unwrap_err().to_string().contains("coil_radius_m"));
     }
 
     #[test]

@@ -9,7 +9,7 @@
 //! `R_lab_platform(ψ) = R_lab_tt(ψ) · R_tt_base`, with `R_tt_base` from the
 //! azimuth zero (heading) and the base tilts (pitch, roll).
 
-use magpipe_physics::{dipole, rotation};
+use magpipe_physics::{coil, rotation};
 use nalgebra::{DVector, Rotation3, Vector3};
 
 /// Index of each global parameter in the state vector of the whole-turn
@@ -64,6 +64,8 @@ pub struct Nominal {
     pub declination_rad: f64,
     pub inclination_rad: f64,
     pub moment_am2: f64,
+    /// The source coil's radius, m (0: a point dipole).
+    pub coil_radius_m: f64,
 }
 
 impl Nominal {
@@ -76,6 +78,7 @@ impl Nominal {
             declination_rad: b.dipole_declination_deg.to_radians(),
             inclination_rad: b.dipole_inclination_deg.to_radians(),
             moment_am2: b.moment_am2,
+            coil_radius_m: b.coil_radius_m,
         }
     }
 
@@ -108,6 +111,8 @@ pub struct Geometry {
     pub earth_drift: Vector3<f64>,
     /// Base sensor's nominal position, platform frame, m.
     pub base_position_m: Vector3<f64>,
+    /// The source coil's radius, m (0: a point dipole).
+    pub coil_radius_m: f64,
 }
 
 impl Geometry {
@@ -122,6 +127,7 @@ impl Geometry {
             earth_nt: Vector3::new(x[EARTH], x[EARTH + 1], x[EARTH + 2]),
             earth_drift: Vector3::new(x[EARTH_DRIFT], x[EARTH_DRIFT + 1], x[EARTH_DRIFT + 2]),
             base_position_m: nominal.base_position_m,
+            coil_radius_m: nominal.coil_radius_m,
         }
     }
 
@@ -138,10 +144,17 @@ impl Geometry {
     }
 
     /// Source field per unit measured moment at platform point `p_m`, in the
-    /// platform frame, nT per A·m².
+    /// platform frame, nT per A·m²: a point dipole (eq. 2), or the coil's
+    /// circular loop (eq. 2a; a 10 cm coil at 2.5 m is 1.2e-3 off a dipole,
+    /// which biases the dipole's distance by millimetres).
     pub fn source_field(&self, psi_rad: f64, p_m: &Vector3<f64>) -> Vector3<f64> {
         let r = self.r_lab_platform(psi_rad);
-        r.inverse() * dipole::field_nt(&(self.lab_position(psi_rad, p_m) - self.dipole_m), &self.moment_per_reading)
+        r.inverse() * self.source_at(&(self.lab_position(psi_rad, p_m) - self.dipole_m), &self.moment_per_reading)
+    }
+
+    /// The source's field at `r_m` from its centre (lab axes) for moment `m_am2`.
+    pub fn source_at(&self, r_m: &Vector3<f64>, m_am2: &Vector3<f64>) -> Vector3<f64> {
+        coil::circular_loop_field_nt(r_m, m_am2, self.coil_radius_m)
     }
 
     /// The Earth field `dt_s` after the reference time, platform frame.

@@ -51,7 +51,10 @@ fn simulate(loaded: LoadedScenario) -> Run {
 }
 
 fn run_locator(r: &Run) -> BaseLocation {
-    let inst = &r.twin.loaded.instrument;
+    locate_with(r, &r.twin.loaded.instrument)
+}
+
+fn locate_with(r: &Run, inst: &magpipe_schemas::instrument::Instrument) -> BaseLocation {
     let b = inst.base_index();
     let cfg =
         LocatorConfig { joint: magpipe_base_locator::joint::JointConfig::from_instrument(inst), ..Default::default() };
@@ -93,6 +96,37 @@ fn whole_turn_fit_beats_the_per_azimuth_filter_and_is_honest() {
     // with the whole turn's direction.
     let ((dec, _), residual) = loc.per_azimuth_direction;
     assert!((dec - est["dipole_declination_rad"].value).abs() < 1e-4 && residual < 1.0, "{dec} {residual}");
+}
+
+/// paper-bench-harsh's source is a coil of 10 cm radius at 2.5 m: fitted
+/// as a point dipole, the dipole's distance comes out 1.9 mm long (10 σ,
+/// 100-run Monte-Carlo); fitted as the coil its instrument file states
+/// (docs/method.md eq. 2a), no bias is left that 12 sessions can see.
+#[test]
+fn a_coil_fitted_as_the_coil_leaves_the_dipole_distance_unbiased() {
+    let seeds = 12;
+    let (mut coil_err, mut point_err, mut sigma) = (0.0, 0.0, 0.0);
+    for seed in 1..=seeds {
+        let mut loaded = scenario("paper-bench-harsh.toml");
+        loaded.scenario.seed = seed;
+        let r = simulate(loaded);
+        let inst = &r.twin.loaded.instrument;
+        assert_eq!(inst.bench.coil_radius_m, 0.1, "harsh-lab-instrument.toml states the coil");
+        let truth = r.truth.bench.as_ref().unwrap().joint["dipole_n_m"].value;
+        let est = locate_with(&r, inst).joint.to_group();
+        coil_err += est["dipole_n_m"].value - truth;
+        sigma += est["dipole_n_m"].sigma.unwrap();
+        let mut point = inst.clone();
+        point.bench.coil_radius_m = 0.0;
+        point_err += locate_with(&r, &point).joint.to_group()["dipole_n_m"].value - truth;
+    }
+    let n = seeds as f64;
+    let (coil_mean, point_mean, se) = (coil_err / n, point_err / n, sigma / n / n.sqrt());
+    eprintln!(
+        "dipole_n mean error: coil {coil_mean:.2e} m, point dipole {point_mean:.2e} m, standard error {se:.1e} m"
+    );
+    assert!(coil_mean.abs() < 3.0 * se, "fitted as the coil: {coil_mean:e} m, SE {se:e}");
+    assert!((1.5e-3..2.3e-3).contains(&point_mean), "as a point dipole (1.9 mm measured): {point_mean:e}");
 }
 
 #[test]

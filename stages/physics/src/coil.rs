@@ -1,7 +1,12 @@
-//! A finite source coil: a plane current loop, as a regular polygon of
-//! straight segments (Biot–Savart, exact for the polygon). Used by the twin to
-//! show where the point-dipole model of docs/method.md eq. (2) breaks down
-//! (docs/method.md §8, conclusion 2).
+//! A finite source coil.
+//!
+//! * [`CurrentLoop`]: a plane current loop as a regular polygon of straight
+//!   segments (Biot–Savart, exact for the polygon). The twin's coil: it shows
+//!   where the point-dipole model of docs/method.md eq. (2) breaks down
+//!   (docs/method.md §8, conclusion 2).
+//! * [`circular_loop_field_nt`]: a circular loop's field as its multipole
+//!   series (docs/method.md eq. 2a), the model the base locator fits when the
+//!   instrument file gives the coil's radius.
 
 use nalgebra::{Point3, Vector3};
 
@@ -55,10 +60,92 @@ impl CurrentLoop {
     }
 }
 
+/// Field in nT at `r_m` (from the loop's centre) of a circular current loop
+/// of `radius_m` whose moment (current × area, along the axis by the
+/// right-hand rule) is `m_am2`: the exterior multipole series of
+/// docs/method.md eq. (2a),
+///
+/// `B = μ0/4π Σ_l c_l [(l+1) P_l(u) e_r − P_l′(u) (e_M − u e_r)] / r^(l+2)`,
+/// `u = e_r·e_M`, odd `l = 2j+1`, `c_l = |M| a^(2j) · 2 C(−3/2, j) / (l+1)`,
+///
+/// the potential whose axial field is the loop's closed form
+/// `μ0 I a² / (2 (a² + z²)^(3/2))`. `l = 1` is the point dipole; the first
+/// correction is `−¾ (a/r)²` of it. Summed until a term is below 1e-16 of
+/// the dipole's; it converges outside the loop's sphere (`r > a`), and is
+/// NaN inside it, where no sensor of a bench sits.
+pub fn circular_loop_field_nt(r_m: &Vector3<f64>, m_am2: &Vector3<f64>, radius_m: f64) -> Vector3<f64> {
+    let r = r_m.norm();
+    let m = m_am2.norm();
+    if radius_m == 0.0 || m == 0.0 {
+        return crate::dipole::field_nt(r_m, m_am2);
+    }
+    if r <= radius_m {
+        return Vector3::repeat(f64::NAN);
+    }
+    let (e_r, e_m) = (r_m / r, m_am2 / m);
+    let u = e_r.dot(&e_m);
+    let x = (radius_m / r).powi(2);
+    // Legendre P_l(u) and P_l′(u) by recurrence, from l = 0 and 1.
+    let (mut p_prev, mut p) = (1.0, u);
+    let (mut dp_prev, mut dp) = (0.0, 1.0);
+    let mut binom = 1.0; // C(−3/2, j)
+    let mut scale = 1.0; // (a/r)^(2j)
+    let mut b = Vector3::zeros();
+    for j in 0..200 {
+        let l = (2 * j + 1) as f64;
+        let c = 2.0 * binom / (l + 1.0) * scale;
+        let term = (e_r * ((l + 1.0) * p) - (e_m - e_r * u) * dp) * c;
+        b += term;
+        if term.norm() < 1e-16 * b.norm() {
+            break;
+        }
+        // Two steps of the recurrences: l → l+1 → l+2.
+        for k in [l, l + 1.0] {
+            let next = ((2.0 * k + 1.0) * u * p - k * p_prev) / (k + 1.0);
+            let dnext = dp_prev + (2.0 * k + 1.0) * p;
+            (p_prev, p, dp_prev, dp) = (p, next, dp, dnext);
+        }
+        binom *= (-1.5 - j as f64) / (j as f64 + 1.0);
+        scale *= x;
+    }
+    b * (MU0_OVER_4PI_NT_M3_PER_AM2 * m / (r * r * r))
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
     use crate::dipole;
+
+    /// Independent truth: Biot–Savart of a 4000-gon (a circle to 3e-7).
+    #[test]
+    fn the_circular_loop_series_is_biot_savart_of_a_circle() {
+        let axis = Vector3::new(0.3, -0.5, 0.81);
+        let a = 0.1;
+        let coil = CurrentLoop::new(Point3::origin(), axis, a, 4000);
+        let m = axis.normalize() * 100.0;
+        let mut worst: f64 = 0.0;
+        for (dir, dist) in [
+            (Vector3::new(1.0, 0.2, -0.3), 0.25),
+            (Vector3::new(-0.2, 1.0, 0.4), 0.5),
+            (axis, 0.3),
+            (-axis, 1.0),
+            (Vector3::new(0.5, 0.5, -0.2), 2.5),
+            (Vector3::new(0.9, -0.1, 0.05), 6.0),
+        ] {
+            let x = dir.normalize() * dist;
+            let exact = coil.field_nt(&Point3::from(x), 100.0);
+            let series = circular_loop_field_nt(&x, &m, a);
+            let rel = (series - exact).norm() / exact.norm();
+            worst = worst.max(rel);
+            // Where the finite size shows (0.02–20 % of the field here).
+            let point = dipole::field_nt(&x, &m);
+            assert!((point - exact).norm() / exact.norm() > 1e-4, "at {dist} m the test would not see the coil");
+        }
+        assert!(worst < 1e-6, "series vs Biot–Savart: {worst:e}");
+        assert!(circular_loop_field_nt(&(axis * 0.05), &m, a).x.is_nan(), "inside the loop's sphere");
+        let x = Vector3::new(1.0, 2.0, -0.5);
+        assert_eq!(circular_loop_field_nt(&x, &m, 0.0), dipole::field_nt(&x, &m));
+    }
 
     #[test]
     fn on_axis_field_matches_circular_loop_closed_form() {

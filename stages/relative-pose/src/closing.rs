@@ -6,7 +6,6 @@
 
 use magpipe_base_locator::joint::JointFit;
 use magpipe_base_locator::reduction::CalibratedStop;
-use magpipe_physics::dipole;
 use magpipe_physics::least_squares::{self, Options, ParamSpec};
 use magpipe_physics::pose::RelativePose;
 use magpipe_schemas::calibration::ClosingCheck;
@@ -67,7 +66,7 @@ pub fn closing_check(joint: &JointFit, sensors: &[CalibratedSensor], moment_sigm
             let m = Vector3::new(x[3], x[4], x[5]);
             let mut out = DVector::zeros(3 * obs.len());
             for (i, (p, b, _)) in obs.iter().enumerate() {
-                out.rows_mut(3 * i, 3).copy_from(&(whiten[i] * (dipole::field_nt(&(p - q), &m) - b)));
+                out.rows_mut(3 * i, 3).copy_from(&(whiten[i] * (g.source_at(&(p - q), &m) - b)));
             }
             out
         };
