@@ -294,7 +294,6 @@ const SEQ_WARNINGS: u64 = 5;
 /// How often a running stage logs its counters.
 const REPORT_EVERY: Duration = Duration::from_secs(10);
 
-/// Receives until end of stream, handing each batch to `on_batch`.
 /// Takes `batch` into `seq` at once when it continues the stream (`true`);
 /// otherwise the caller observes its frames one by one. Each frame's `seq`
 /// is read only when the producer did not vouch for them.
@@ -305,6 +304,7 @@ fn observe_whole<T: HasSeq>(seq: &mut SeqTracker, batch: &[T], seqs: Seqs) -> bo
     }
 }
 
+/// Receives until end of stream, handing each batch to `on_batch`.
 fn drive<T: Copy + HasSeq>(
     opts: &RunOptions,
     input: &mut dyn FrameReceiver<T>,

@@ -39,8 +39,9 @@ pub enum Seqs {
 
 impl Seqs {
     pub fn of<T: HasSeq>(frames: &[T]) -> Self {
+        // Checked sums: a frame's `seq` may be anything a file held, u64::MAX included.
         let consecutive = match frames.first() {
-            Some(f) => frames.iter().zip(f.seq()..).all(|(g, s)| g.seq() == s),
+            Some(f) => frames.iter().enumerate().all(|(i, g)| f.seq().checked_add(i as u64) == Some(g.seq())),
             None => true,
         };
         if consecutive { Seqs::Consecutive } else { Seqs::Unchecked }
@@ -155,5 +156,25 @@ impl<R: magpipe_schemas::Record> HasSeq for R {
     const CONTIGUOUS: bool = R::CONTIGUOUS_SEQ;
     fn seq(&self) -> u64 {
         magpipe_schemas::Record::seq(self)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::Seqs;
+    use magpipe_schemas::RawFrame;
+
+    fn frames(seqs: &[u64]) -> Vec<RawFrame> {
+        seqs.iter().map(|&seq| RawFrame { seq, ..Default::default() }).collect()
+    }
+
+    #[test]
+    fn only_consecutive_numbers_are_vouched_for_even_at_the_end_of_u64() {
+        assert_eq!(Seqs::of(&frames(&[7, 8, 9])), Seqs::Consecutive);
+        assert_eq!(Seqs::of(&frames(&[u64::MAX - 1, u64::MAX])), Seqs::Consecutive);
+        assert_eq!(Seqs::of(&frames(&[u64::MAX, 0])), Seqs::Unchecked);
+        assert_eq!(Seqs::of(&frames(&[7, 9])), Seqs::Unchecked);
+        assert_eq!(Seqs::of(&frames(&[7, 7])), Seqs::Unchecked);
+        assert_eq!(Seqs::of(&frames(&[])), Seqs::Consecutive);
     }
 }

@@ -1004,8 +1004,8 @@ impl<T: Debug + ZeroCopySend + Copy + HasSeq + 'static> ShmReceiver<T> {
                         n += batch.len();
                         // Vouched for, the end is known without reading the last frame.
                         let end = match seqs {
-                            Seqs::Consecutive => header.first_seq + frames.len() as u64,
-                            Seqs::Unchecked => last.seq() + 1,
+                            Seqs::Consecutive => header.first_seq.saturating_add(frames.len() as u64),
+                            Seqs::Unchecked => last.seq().saturating_add(1),
                         };
                         self.next = Some(end);
                         on_batch(batch, seqs);

@@ -85,7 +85,10 @@ pub fn write_session(twin: &Twin, dir: &Path, opts: WriteOptions) -> Result<Sess
     }
     twin.truth_calibration().save(&dir.join("truth.toml"))?;
     let to = dir.join("instrument.toml");
-    std::fs::copy(&loaded.instrument_path, &to).map_err(io(&to))?;
+    let text = std::fs::read_to_string(&loaded.instrument_path).map_err(io(&loaded.instrument_path))?;
+    // A file on a base is written resolved: no base file lies beside the copy.
+    let on_base = text.parse::<toml::Table>().is_ok_and(|t| t.contains_key("base"));
+    std::fs::write(&to, if on_base { loaded.instrument.to_toml() } else { text }).map_err(io(&to))?;
     // The copy points at the instrument file beside it, so the directory is self-contained.
     let mut scenario = loaded.scenario.clone();
     scenario.instrument = "instrument.toml".into();

@@ -35,6 +35,9 @@ fn simulate(twin: &Twin) -> Session {
     let (truth, _) = read_parquet::<TruthFrame>(&dir.path().join("truth_frames.parquet")).unwrap();
     assert_eq!(raw.len() as u64, summary.frames);
     let cal = Calibration::load(&dir.path().join("truth.toml")).unwrap();
+    // The session's copy stands alone, also of a file on a base (harsh's).
+    let inst = magpipe_schemas::instrument::Instrument::load(&dir.path().join("instrument.toml")).unwrap();
+    assert_eq!(inst, twin.loaded.instrument, "the session's instrument file");
     Session { raw, truth, cal, _dir: dir }
 }
 
