@@ -106,7 +106,7 @@ fn main() {
                     stops: cal.iter().map(|(j, s)| SensorStop { joint_stop: *j, stop: s }).collect(),
                     nominal_position_m: Vector3::from(inst.sensors[k].position_m),
                     sweep: p.sweep.as_ref(),
-                    cfg: PoseConfig::default(),
+                    cfg: PoseConfig::for_instrument(&inst),
                 };
                 let pc = problem.cramer_rao(p.selected(), &x_true, &x, &c);
                 for (i, n) in POSE_PARAMS.iter().enumerate() {

@@ -130,6 +130,48 @@ fn estimability_flags_exactly_the_terms_a_horizontal_field_cannot_show() {
     }
 }
 
+/// docs/method.md eq. (16a): after the η decomposition, a parameter known
+/// worse than the instrument's `[tolerance]` for its type is not applied.
+/// The truth here is the same session fitted with no tolerance at all:
+/// variant 12 on the paper's planar bench knows the x- and y-rotations and
+/// their cross-angle partners only to 1–20 mrad, and exactly those above
+/// the tolerance must go, each with the σ it had.
+#[test]
+fn variant_12_applies_no_parameter_known_worse_than_its_tolerance() {
+    let opts = CalibrateOptions { pose_variant: Some(Variant::V12), ..Default::default() };
+    let mut loose = paper_bench();
+    loose.instrument.tolerance.rotation_rad = 1.0;
+    loose.instrument.tolerance.cross_angle_rad = 1.0;
+    loose.instrument.tolerance.displacement_m = 1.0;
+    let (_, free) = calibrate(loose, opts.clone());
+    let free = free.expect("calibrates");
+    let (_, held) = calibrate(paper_bench(), opts);
+    let held = held.expect("calibrates");
+    let name = |i: usize| magpipe_schemas::calibration::POSE_PARAMS[i];
+    let mut dropped_by_sigma = 0;
+    for (f, h) in free.poses.iter().zip(&held.poses) {
+        let f12 = f.fits.iter().find(|x| x.variant == Variant::V12).expect("variant 12");
+        let h12 = h.fits.iter().find(|x| x.variant == Variant::V12).expect("variant 12");
+        assert!(f12.dropped.iter().all(|d| d.above_tolerance.is_none()), "nothing beyond a tolerance of 1");
+        let mut want: Vec<(&str, f64)> =
+            (0..12).filter(|&i| f12.specs[i].free && f12.sigma(i) > 1e-3).map(|i| (name(i), f12.sigma(i))).collect();
+        let mut got: Vec<(&str, f64)> =
+            h12.dropped.iter().filter_map(|d| d.above_tolerance.map(|(s, _)| (name(d.index), s))).collect();
+        want.sort_by(|a, b| a.0.cmp(b.0));
+        got.sort_by(|a, b| a.0.cmp(b.0));
+        assert_eq!(got, want, "{}", f.id);
+        dropped_by_sigma += got.len();
+        let restriction = magpipe_relative_pose::restriction(&h12.dropped);
+        assert!(
+            got.iter().all(|(n, _)| restriction.contains(n)) && restriction.contains("[tolerance]"),
+            "{restriction}"
+        );
+    }
+    // Measured: 10 — the x- and y-rotations and their cross-angle partners,
+    // σ 2.5–20 mrad (s1 keeps its y pair at 0.9 mrad).
+    assert!((8..=12).contains(&dropped_by_sigma), "{dropped_by_sigma} dropped for their σ");
+}
+
 #[test]
 fn the_bench_only_variants_that_leave_the_sweep_disagreeing_fail_the_closing_check() {
     // On the paper's planar geometry variant 12 applies cross-angles the

@@ -33,6 +33,11 @@
 //! dipole_position_sigma_m = 0.05       # accuracy of dipole_position_m (default)
 //! field_model_sigma_nt = 0.5           # Earth field non-uniformity over a turn (default)
 //! coil_radius_m = 0.1                  # source coil's radius (default 0: a point dipole)
+//!
+//! [tolerance]                     # a pose parameter known worse is not applied (defaults)
+//! rotation_rad = 1e-3
+//! cross_angle_rad = 1e-3
+//! displacement_m = 1e-3
 //! ```
 //!
 //! A file may start from another and change only what differs (a second
@@ -65,6 +70,31 @@ pub struct Instrument {
     pub scalar: ScalarSpec,
     pub noise: NoiseSpec,
     pub bench: BenchSpec,
+    #[serde(default)]
+    pub tolerance: ToleranceSpec,
+}
+
+/// How well a pose parameter must be known to be applied (σ, 1σ): one
+/// known worse is held at its nominal value and reported as dropped. The
+/// defaults are what a machined mounting guarantees without any
+/// calibration, a milliradian and a millimetre: an estimate looser than the
+/// drawing adds nothing but its error (and the closing check then says
+/// whether the calibration is fit for use).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ToleranceSpec {
+    /// Rotation angles of a sensor's axes, rad.
+    pub rotation_rad: f64,
+    /// Cross-angles (non-orthogonality between sensors' axes), rad.
+    pub cross_angle_rad: f64,
+    /// Sensor displacements, m.
+    pub displacement_m: f64,
+}
+
+impl Default for ToleranceSpec {
+    fn default() -> Self {
+        Self { rotation_rad: 1e-3, cross_angle_rad: 1e-3, displacement_m: 1e-3 }
+    }
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -241,6 +271,10 @@ impl Instrument {
         ]);
         if !bench_numbers.into_iter().all(|v| v.is_finite()) || b.moment_am2 <= 0.0 {
             return bad("bench", "every number must be finite and moment_am2 positive".into());
+        }
+        let t = &self.tolerance;
+        if ![t.rotation_rad, t.cross_angle_rad, t.displacement_m].iter().all(|v| *v > 0.0 && v.is_finite()) {
+            return bad("tolerance", "rotation_rad, cross_angle_rad and displacement_m must be positive".into());
         }
         let dipole_distance_m = b.dipole_position_m.iter().map(|v| v * v).sum::<f64>().sqrt();
         if !(b.coil_radius_m >= 0.0 && b.coil_radius_m < 0.5 * dipole_distance_m) {

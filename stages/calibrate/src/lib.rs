@@ -173,7 +173,8 @@ impl Calibrator {
         let (stops, bench_counts) = self.bench.finish()?;
         let loc_cfg = LocatorConfig::for_instrument(inst, self.opts.field_model_sigma_nt);
         let location = locate_base(inst, &stops, &loc_cfg)?;
-        let pose_cfg = PoseConfig { estimability_threshold: self.opts.estimability_threshold, ..Default::default() };
+        let pose_cfg =
+            PoseConfig { estimability_threshold: self.opts.estimability_threshold, ..PoseConfig::for_instrument(inst) };
         let poses = magpipe_relative_pose::estimate_precalibrated(
             inst,
             &precal,
@@ -296,7 +297,7 @@ pub fn summary(r: &Report) -> String {
         for other in &p.fits {
             if !other.dropped.is_empty() {
                 let names: Vec<&str> =
-                    other.dropped.iter().map(|(i, _)| magpipe_schemas::calibration::POSE_PARAMS[*i]).collect();
+                    other.dropped.iter().map(|d| magpipe_schemas::calibration::POSE_PARAMS[d.index]).collect();
                 let _ = writeln!(s, "       variant {:<8} dropped {}", other.variant.name(), names.join(", "));
             }
         }

@@ -29,6 +29,7 @@ use magpipe_base_locator::reduction::CalibratedStop;
 use magpipe_physics::least_squares::{self, Fit, LsqError, Options, ParamSpec, numeric_jacobian, whitener};
 use magpipe_physics::pose::RelativePose;
 use magpipe_schemas::calibration::POSE_PARAMS;
+use magpipe_schemas::instrument::ToleranceSpec;
 use nalgebra::{DMatrix, DVector, Matrix3, Vector3};
 
 use crate::sweep::SweepRotation;
@@ -82,12 +83,47 @@ pub struct PoseConfig {
     pub displacement_sigma_m: f64,
     /// Parameters with `η` below this are dropped (docs/method.md eq. 16).
     pub estimability_threshold: f64,
+    /// Parameters whose σ exceeds their type's tolerance are dropped too
+    /// (docs/method.md eq. 16a).
+    pub tolerance: ToleranceSpec,
 }
 
 impl Default for PoseConfig {
     fn default() -> Self {
-        Self { angle_sigma_rad: 0.1, displacement_sigma_m: 0.05, estimability_threshold: 0.7 }
+        Self {
+            angle_sigma_rad: 0.1,
+            displacement_sigma_m: 0.05,
+            estimability_threshold: 0.7,
+            tolerance: ToleranceSpec::default(),
+        }
     }
+}
+
+impl PoseConfig {
+    /// The defaults with `inst`'s tolerances.
+    pub fn for_instrument(inst: &magpipe_schemas::instrument::Instrument) -> Self {
+        Self { tolerance: inst.tolerance, ..Self::default() }
+    }
+
+    /// The tolerance of parameter `i` of eq. (15).
+    pub fn tolerance_of(&self, i: usize) -> f64 {
+        match i {
+            0..=2 => self.tolerance.rotation_rad,
+            3..=5 => self.tolerance.displacement_m,
+            _ => self.tolerance.cross_angle_rad,
+        }
+    }
+}
+
+/// A parameter the decomposition held at its a-priori value.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Dropped {
+    /// Index into eq. (15)'s 12 parameters.
+    pub index: usize,
+    /// Its `η` when it was dropped.
+    pub eta: f64,
+    /// Dropped for its σ (σ, tolerance), not for its `η`.
+    pub above_tolerance: Option<(f64, f64)>,
 }
 
 /// One stop of one sensor: which whole-turn stop it is and the sensor's
@@ -106,8 +142,8 @@ pub struct PoseFit {
     /// `fit.covariance` plus the bench geometry's consider term.
     pub covariance: DMatrix<f64>,
     pub specs: Vec<ParamSpec>,
-    /// Dropped by the decomposition, in order, with their `η` when dropped.
-    pub dropped: Vec<(usize, f64)>,
+    /// Dropped by the decomposition, in order.
+    pub dropped: Vec<Dropped>,
     pub nominal_position_m: Vector3<f64>,
 }
 
@@ -225,11 +261,15 @@ impl SensorProblem<'_> {
     }
 
     /// Fits `variant`, then drops the least estimable parameter while any is
-    /// below the threshold, re-estimating each time (docs/method.md eq. 16).
+    /// below the threshold, re-estimating each time (docs/method.md eq. 16);
+    /// then every parameter whose σ exceeds its tolerance at once, and
+    /// re-estimates once (eq. 16a): dropped one by one, each would leave a
+    /// misfit that inflates the σ of the rest, and the cascade would drop
+    /// what the bench does see.
     pub fn fit_decomposed(&self, variant: Variant) -> Result<PoseFit, LsqError> {
         let mut specs = self.specs(variant);
         let mut dropped = Vec::new();
-        loop {
+        let fit = loop {
             let fit = self.fit_specs(variant, &specs)?;
             // Prefer dropping a cross-angle over a rotation angle in a near
             // tie: in variant 12 they are the redundant pairs.
@@ -240,17 +280,31 @@ impl SensorProblem<'_> {
                     let key = |(i, e): (usize, f64)| e + if i < 3 { 0.05 } else { 0.0 };
                     key(*a).total_cmp(&key(*b))
                 });
-            match worst {
-                Some((i, e)) => {
-                    specs[i] = specs[i].clone().fixed();
-                    dropped.push((i, e));
-                }
-                None => return Ok(self.finish(variant, fit, specs, dropped)),
-            }
+            let Some((i, eta)) = worst else { break fit };
+            specs[i] = specs[i].clone().fixed();
+            dropped.push(Dropped { index: i, eta, above_tolerance: None });
+        };
+        // σ as reported: the bench geometry's uncertainty included.
+        let covariance = self.consider(variant, &fit, &specs);
+        let mut beyond: Vec<(usize, f64, f64)> = (0..12)
+            .filter(|&i| specs[i].free)
+            .map(|i| (i, covariance[(i, i)].max(0.0).sqrt(), self.cfg.tolerance_of(i)))
+            .filter(|&(_, sigma, tol)| sigma > tol)
+            .collect();
+        if beyond.is_empty() {
+            return Ok(self.finish(variant, fit, specs, dropped));
         }
+        beyond.sort_by(|a, b| (b.1 / b.2).total_cmp(&(a.1 / a.2)));
+        for (i, sigma, tol) in beyond {
+            specs[i] = specs[i].clone().fixed();
+            let eta = fit.estimability[i].unwrap_or(f64::NAN);
+            dropped.push(Dropped { index: i, eta, above_tolerance: Some((sigma, tol)) });
+        }
+        let fit = self.fit_specs(variant, &specs)?;
+        Ok(self.finish(variant, fit, specs, dropped))
     }
 
-    fn finish(&self, variant: Variant, fit: Fit, specs: Vec<ParamSpec>, dropped: Vec<(usize, f64)>) -> PoseFit {
+    fn finish(&self, variant: Variant, fit: Fit, specs: Vec<ParamSpec>, dropped: Vec<Dropped>) -> PoseFit {
         let covariance = self.consider(variant, &fit, &specs);
         PoseFit { variant, fit, covariance, specs, dropped, nominal_position_m: self.nominal_position_m }
     }

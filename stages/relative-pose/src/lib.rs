@@ -24,7 +24,7 @@ use magpipe_schemas::calibration::{POSE_PARAMS, Param, ParamStatus, PoseResult};
 use magpipe_schemas::instrument::Instrument;
 use nalgebra::Vector3;
 
-use bench_fit::{PoseConfig, PoseFit, SensorProblem, SensorStop, Variant};
+use bench_fit::{Dropped, PoseConfig, PoseFit, SensorProblem, SensorStop, Variant};
 use sweep::{SweepAccumulator, SweepRotation};
 
 #[derive(Debug, thiserror::Error)]
@@ -160,12 +160,13 @@ pub fn estimate_precalibrated(
 }
 
 /// What the dropped parameters restrict, in words.
-pub fn restriction(dropped: &[(usize, f64)]) -> String {
+pub fn restriction(dropped: &[Dropped]) -> String {
     let mut parts = Vec::new();
-    let vertical: Vec<&str> = dropped
+    let (by_sigma, by_eta): (Vec<&Dropped>, Vec<&Dropped>) = dropped.iter().partition(|d| d.above_tolerance.is_some());
+    let vertical: Vec<&str> = by_eta
         .iter()
-        .filter(|(i, _)| *i >= 6 && CROSS_ANGLE_INDEX[*i - 6].1 == 2)
-        .map(|(i, _)| POSE_PARAMS[*i])
+        .filter(|d| d.index >= 6 && CROSS_ANGLE_INDEX[d.index - 6].1 == 2)
+        .map(|d| POSE_PARAMS[d.index])
         .collect();
     if !vertical.is_empty() {
         parts.push(format!(
@@ -173,15 +174,27 @@ pub fn restriction(dropped: &[(usize, f64)]) -> String {
             vertical.join(", ")
         ));
     }
-    let other: Vec<String> = dropped
+    let other: Vec<String> = by_eta
         .iter()
-        .filter(|(i, _)| !vertical.contains(&POSE_PARAMS[*i]))
-        .map(|(i, e)| format!("{} (η {e:.2})", POSE_PARAMS[*i]))
+        .filter(|d| !vertical.contains(&POSE_PARAMS[d.index]))
+        .map(|d| format!("{} (η {:.2})", POSE_PARAMS[d.index], d.eta))
         .collect();
     if !other.is_empty() {
         parts.push(format!(
             "{} dropped: redundant with the rotation angles or not seen by the bench; held at their a-priori values",
             other.join(", ")
+        ));
+    }
+    let loose: Vec<String> = by_sigma
+        .iter()
+        .filter_map(|d| {
+            d.above_tolerance.map(|(s, t)| format!("{} (σ {s:.2e}, tolerance {t:.0e})", POSE_PARAMS[d.index]))
+        })
+        .collect();
+    if !loose.is_empty() {
+        parts.push(format!(
+            "{} known worse than the instrument's [tolerance]: not applied, held at their nominal values; the bench does not determine them well enough for the gradiometer (use the sweep, variant 6+sweep, or a bench geometry that sees them)",
+            loose.join(", ")
         ));
     }
     parts.join("; ")
@@ -193,9 +206,9 @@ pub fn to_pose_result(f: &PoseFit) -> PoseResult {
         .iter()
         .enumerate()
         .map(|(i, name)| {
-            let dropped = f.dropped.iter().find(|(j, _)| *j == i);
-            let p = if let Some((_, e)) = dropped {
-                Param { value: f.fit.x[i], sigma: None, estimability: Some(*e), status: ParamStatus::Dropped }
+            let dropped = f.dropped.iter().find(|d| d.index == i);
+            let p = if let Some(d) = dropped {
+                Param { value: f.fit.x[i], sigma: None, estimability: Some(d.eta), status: ParamStatus::Dropped }
             } else if f.specs[i].free {
                 let s = f.sigma(i);
                 Param::estimate(f.fit.x[i], s, Some(1.0 - s / f.specs[i].prior_sigma))
@@ -209,7 +222,7 @@ pub fn to_pose_result(f: &PoseFit) -> PoseResult {
         variant: f.variant.name().into(),
         position_m: f.position_m().into(),
         params,
-        dropped: f.dropped.iter().map(|(i, _)| POSE_PARAMS[*i].to_string()).collect(),
+        dropped: f.dropped.iter().map(|d| POSE_PARAMS[d.index].to_string()).collect(),
         restriction: restriction(&f.dropped),
         chi2_per_measurement: Some(f.fit.chi2_per_measurement()),
     }

@@ -128,7 +128,7 @@ fn run(ctx: &StageContext<'_>, p: RelativePoseParams) -> Result<StageStats, Stag
             &Nominal::from_instrument(&inst),
         )
         .map_err(|e| failed(&e))?;
-        let pose_cfg = PoseConfig::default();
+        let pose_cfg = PoseConfig::for_instrument(&inst);
         let poses = estimate_precalibrated(&inst, &precal, &stops, &location, &sweep, &pose_cfg, variant)
             .map_err(|e| failed(&format_args!("relative pose (docs/method.md §6): {e}")))?;
         let provenance = Provenance {
