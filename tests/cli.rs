@@ -180,6 +180,36 @@ fn calibrate_then_compare_with_the_truth() {
     assert!(!bad.status.success() && String::from_utf8_lossy(&bad.stderr).contains("--variant `7`"));
 }
 
+/// The warnings of a misfitting variant name the cause: variant 3 fits no
+/// displacement, and each sensor's warning gives the displacement variant 6
+/// finds, which is the twin's true one.
+#[test]
+fn a_pose_variant_that_misfits_warns_with_the_cause_the_data_point_to() {
+    let dir = tempfile::tempdir().unwrap();
+    simulate(dir.path());
+    let cal = dir.path().join("calibration.toml");
+    let out = magpipe().arg("calibrate").arg(dir.path()).args(["--variant", "3", "--out"]).arg(&cal).output().unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    let truth = Calibration::load(&dir.path().join("truth.toml")).unwrap();
+    let mut named = 0;
+    for s in truth.sensors.iter().filter(|s| s.id != truth.base_sensor) {
+        let p = &s.pose.as_ref().unwrap().params;
+        let d = ["displacement_x_m", "displacement_y_m", "displacement_z_m"].map(|n| p[n].value);
+        let true_mm = d.iter().map(|v| v * v).sum::<f64>().sqrt() * 1e3;
+        let line = err.lines().find(|l| l.contains("WARN") && l.contains(&format!("sensor=\"{}\"", s.id)));
+        let line = line.unwrap_or_else(|| panic!("no warning for {}: {err}", s.id));
+        assert!(line.contains("fits no displacement") && line.contains("--variant 6"), "{line}");
+        let mm: f64 =
+            line.split(" mm from its nominal").next().and_then(|h| h.rsplit(' ').next()).unwrap().parse().unwrap();
+        assert!((mm / true_mm - 1.0).abs() < 0.02, "{}: {mm} mm said, {true_mm} mm true", s.id);
+        named += 1;
+    }
+    assert_eq!(named, 3);
+    // The per-azimuth table says in words why it swings.
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(stdout.contains("why they swing") && stdout.contains("tilted by"), "{stdout}");
+}
+
 #[test]
 fn the_bench_pipeline_calibrates_with_a_process_per_stage_and_records_every_stream() {
     let dir = tempfile::tempdir().unwrap();

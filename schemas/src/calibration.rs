@@ -228,6 +228,10 @@ pub struct BenchCalibration {
     /// (`|M|` fixed, end of docs/method.md §5), deg.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub per_azimuth_direction_deg: Option<[f64; 2]>,
+    /// Why the per-azimuth positions swing around the turn, in words
+    /// (empty when they do not).
+    #[serde(default, skip_serializing_if = "String::is_empty")]
+    pub per_azimuth_swing: String,
 }
 
 /// One stop of the turn (docs/method.md Table 3).

@@ -57,6 +57,15 @@ impl LocatorConfig {
     }
 }
 
+/// [`BaseLocation::per_azimuth_swing`].
+#[derive(Debug, Clone, PartialEq)]
+pub struct PerAzimuthSwing {
+    /// Largest distance of a per-azimuth position from the whole turn's, m.
+    pub worst_m: f64,
+    pub at_deg: f64,
+    pub words: String,
+}
+
 /// The stage-2 result.
 #[derive(Debug, Clone)]
 pub struct BaseLocation {
@@ -122,7 +131,7 @@ pub fn locate(
     if joint.fit.misfit_scale > 3.0 {
         tracing::warn!(
             chi2_per_dof = joint.fit.misfit_scale,
-            "the whole-turn model leaves residuals well above the noise (finite coil? site gradient? raise bench.field_model_sigma_nt); σ scaled up"
+            "the whole-turn model leaves residuals well above the noise: a source coil whose radius the instrument file does not state (bench.coil_radius_m), or a lab field less uniform than bench.field_model_sigma_nt says (a site gradient); σ scaled up"
         );
     }
     let g = joint.geometry();
@@ -173,6 +182,51 @@ impl BaseLocation {
             joint: self.joint.to_group(),
             azimuths,
             per_azimuth_direction_deg: Some([dec.to_degrees(), inc.to_degrees()]),
+            per_azimuth_swing: self.per_azimuth_swing().map(|s| s.words).unwrap_or_default(),
         }
+    }
+
+    /// How far the per-azimuth positions stray from the whole turn's, and
+    /// why; `None` when within 3 σ of it (or 1 mm).
+    ///
+    /// Each stop gives three field components for three position unknowns,
+    /// so each row fits its stop exactly whatever the geometry: the row's
+    /// residual says nothing. What the per-azimuth model holds at nominal —
+    /// the base sensor's axes (tilt, azimuth zero) and the moment's
+    /// direction — the whole turn estimates, and a field direction that is
+    /// off reads as a displaced position.
+    pub fn per_azimuth_swing(&self) -> Option<PerAzimuthSwing> {
+        let g = self.joint.geometry();
+        let x = &self.joint.fit.x;
+        let base = &self.joint.nominal.base_position_m;
+        let (mut worst_m, mut at_deg, mut sigma_m) = (0.0, f64::NAN, 0.0f64);
+        for (k, f) in self.per_azimuth.iter().enumerate() {
+            let whole = g.lab_position(self.joint.psi_rad(x, k), base) - g.dipole_m;
+            let off = (f.position_m - whole).norm();
+            sigma_m = sigma_m.max(f.sigma_m.norm());
+            if off > worst_m {
+                (worst_m, at_deg) = (off, f.azimuth_deg);
+            }
+        }
+        if worst_m <= (3.0 * sigma_m).max(1e-3) {
+            return None;
+        }
+        use geometry::index::*;
+        let nominal = &self.joint.nominal;
+        let mrad = |v: f64| v * 1e3;
+        let words = format!(
+            "the per-azimuth positions stray up to {:.1} mm from the whole turn's (at {at_deg:.0}°) although each fits its stop exactly: \
+             that model holds the base sensor's axes and the moment's direction at their nominal values, and the whole turn finds \
+             the base tilted by ({:+.2}, {:+.2}) mrad, its azimuth zero at {:+.2} mrad and the moment's declination {:+.2} mrad, \
+             inclination {:+.2} mrad from nominal; a field direction that is off reads as a displaced position. \
+             The whole-turn solution is the bench's answer",
+            worst_m * 1e3,
+            mrad(x[BASE_TILT_X]),
+            mrad(x[BASE_TILT_Y]),
+            mrad(x[AZIMUTH_ZERO]),
+            mrad(x[DECLINATION] - nominal.declination_rad),
+            mrad(x[INCLINATION] - nominal.inclination_rad),
+        );
+        Some(PerAzimuthSwing { worst_m, at_deg, words })
     }
 }

@@ -92,6 +92,13 @@ fn whole_turn_fit_beats_the_per_azimuth_filter_and_is_honest() {
     let joint_err = (g.dipole_m - d_true).norm();
     eprintln!("per-azimuth worst position error {worst_per_azimuth:.4} m; whole-turn dipole error {joint_err:.5} m");
     assert!(worst_per_azimuth > 0.01 && joint_err < 1e-3, "{worst_per_azimuth} {joint_err}");
+    // The swing is said in words, and its size is the truth's: the rows
+    // stray from the whole turn as far as they stray from the true positions.
+    let swing = loc.per_azimuth_swing().expect("the per-azimuth rows swing");
+    eprintln!("{:.4} m vs truth {worst_per_azimuth:.4} m: {}", swing.worst_m, swing.words);
+    assert!((swing.worst_m / worst_per_azimuth - 1.0).abs() < 0.1, "{} vs {worst_per_azimuth}", swing.worst_m);
+    assert!(swing.words.contains("tilted") && swing.words.contains("whole-turn solution"), "{}", swing.words);
+    assert_eq!(loc.to_calibration().per_azimuth_swing, swing.words);
     // The direction with |M| fixed, at the whole turn's positions, agrees
     // with the whole turn's direction.
     let ((dec, _), residual) = loc.per_azimuth_direction;

@@ -252,6 +252,9 @@ pub fn summary(r: &Report) -> String {
             if f.diverged { "  DIVERGED (last good estimate)" } else { "" }
         );
     }
+    if let Some(swing) = r.location.per_azimuth_swing() {
+        let _ = writeln!(s, "  why they swing: {}", swing.words);
+    }
     let g = r.location.joint.to_group();
     let v = |n: &str| g.get(n).map_or((f64::NAN, f64::NAN), |p| (p.value, p.sigma.unwrap_or(f64::NAN)));
     let (dn, sdn) = v("dipole_n_m");

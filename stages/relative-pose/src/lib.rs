@@ -128,7 +128,8 @@ fn warn_on_misfit(sensor: &str, applied: &PoseFit, fits: &[PoseFit]) {
             sensor,
             variant = applied.variant.name(),
             chi2_per_dof = chi2,
-            "the applied pose variant leaves residuals well above the noise; variant {} fits them (χ²/dof {:.2}): its extra parameters are what the data need (--variant {}); σ scaled up",
+            "the applied pose variant leaves residuals well above the noise: {}; variant {} fits them (χ²/dof {:.2}, --variant {}); σ scaled up",
+            misfit_cause(applied, b),
             b.variant.name(),
             b.fit.misfit_scale,
             b.variant.name()
@@ -137,9 +138,31 @@ fn warn_on_misfit(sensor: &str, applied: &PoseFit, fits: &[PoseFit]) {
             sensor,
             variant = applied.variant.name(),
             chi2_per_dof = chi2,
-            "the applied pose variant leaves residuals well above the noise and no variant fits better: a field the dipole model lacks (finite coil? site gradient?); σ scaled up"
+            "the applied pose variant leaves residuals well above the noise and no variant fits better: a field the source model lacks (a site gradient across the array, or a coil whose radius bench.coil_radius_m does not state); σ scaled up"
         ),
     }
+}
+
+/// What `better` models that `applied` lacks, in words.
+fn misfit_cause(applied: &PoseFit, better: &PoseFit) -> String {
+    let has_displacement = |f: &PoseFit| f.specs[3..6].iter().any(|p| p.free);
+    let first_order = |f: &PoseFit| matches!(f.variant, Variant::V9 | Variant::V12);
+    if has_displacement(better) && !has_displacement(applied) {
+        let d = better.pose().displacement_m;
+        return format!(
+            "the sensor sits {:.1} mm from its nominal position and variant {} fits no displacement",
+            d.norm() * 1e3,
+            applied.variant.name()
+        );
+    }
+    if first_order(applied) && !first_order(better) {
+        let deg = better.pose().rotation_rad.norm().to_degrees();
+        return format!(
+            "its mounting is rotated by {deg:.2}°, more than the first-order model of variant {} holds",
+            applied.variant.name()
+        );
+    }
+    format!("variant {} lacks parameters these data need", applied.variant.name())
 }
 
 /// [`estimate`] from each sensor's pre-calibration and the sweep's sums of

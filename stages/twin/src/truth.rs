@@ -152,7 +152,12 @@ impl Twin {
                     diverged: false,
                 })
                 .collect();
-            cal.bench = Some(BenchCalibration { joint, azimuths, per_azimuth_direction_deg: None });
+            cal.bench = Some(BenchCalibration {
+                joint,
+                azimuths,
+                per_azimuth_direction_deg: None,
+                per_azimuth_swing: String::new(),
+            });
         }
         cal
     }
