@@ -228,11 +228,13 @@ fn check_discontinuities_are_seen(a: &dyn Carrier, b: &dyn Carrier) {
         assert_eq!(vouched, [C, U, C, C, U, C]);
         assert_eq!(got, DISCONTINUOUS.concat());
     });
+    let mut seen = SeenSeqs::default();
     let stats = std::thread::scope(|s| {
         s.spawn(|| send_discontinuous(b));
         let mut rx = b.receiver();
-        run_sink(&RunOptions::new("sink"), &mut SeenSeqs::default(), &mut *rx).unwrap()
+        run_sink(&RunOptions::new("sink"), &mut seen, &mut *rx).unwrap()
     });
+    assert_eq!(seen.0, DISCONTINUOUS.concat(), "the stage hands every frame on, as it came");
     let mut one_by_one = SeqTracker::new();
     DISCONTINUOUS.concat().into_iter().for_each(|seq| {
         one_by_one.observe(seq);
