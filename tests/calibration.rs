@@ -19,6 +19,13 @@ fn paper_bench() -> LoadedScenario {
     l
 }
 
+fn harsh() -> LoadedScenario {
+    let mut l = Scenario::load(&Path::new(env!("CARGO_MANIFEST_DIR")).join("examples/scenarios/paper-bench-harsh.toml"))
+        .expect("harsh loads");
+    l.scenario.survey = None;
+    l
+}
+
 fn calibrate(loaded: LoadedScenario, opts: CalibrateOptions) -> (Twin, Result<Report, CalibrateError>) {
     let twin = Twin::new(loaded).expect("twin");
     let mut c = Calibrator::new(twin.loaded.instrument.clone(), opts).expect("calibrator");
@@ -234,4 +241,97 @@ fn faulty_frames_are_skipped_and_counted_and_the_result_holds() {
     for row in compare(&r.calibration, &truth) {
         assert!(row.z().abs() < 5.0, "{} {} err/σ {}", row.group, row.name, row.z());
     }
+}
+
+/// Held-out prediction (docs/method.md eq. 17a) of `r`'s bench stops with
+/// each non-base sensor's reading matrix and position from `pose_of`.
+fn held_out_with(
+    r: &Report,
+    inst: &magpipe_schemas::instrument::Instrument,
+    pose_of: impl Fn(usize) -> (nalgebra::Matrix3<f64>, Vector3<f64>),
+) -> magpipe_schemas::calibration::HeldOutCheck {
+    use magpipe_relative_pose::closing::{CalibratedSensor, held_out};
+    let identity = magpipe_physics::sensor_model::TriangularCorrection::identity();
+    let base = inst.base_index();
+    let stops: Vec<_> = (0..inst.sensors.len()).map(|k| r.location.sensor_stops(&r.stops, k, &identity)).collect();
+    let sensors: Vec<CalibratedSensor> = (0..inst.sensors.len())
+        .map(|k| {
+            let (reading, position_m) =
+                if k == base { (nalgebra::Matrix3::identity(), Vector3::from(inst.sensors[k].position_m)) } else { pose_of(k) };
+            CalibratedSensor {
+                pose: Default::default(),
+                reading,
+                position_m,
+                stops: stops[k].iter().map(|(j, s)| (*j, s)).collect(),
+            }
+        })
+        .collect();
+    held_out(&r.location.joint, &sensors, base).expect("a held-out check")
+}
+
+#[test]
+fn held_out_stops_are_predicted_within_the_noise_and_a_pose_off_by_a_milliradian_is_not() {
+    use magpipe_physics::pose::RelativePose;
+    use magpipe_schemas::calibration::POSE_PARAMS;
+    let mut truth_chi2 = Vec::new();
+    for (harsh_lab, seed) in [(false, 1), (false, 2), (false, 3), (false, 4), (true, 1), (true, 2)] {
+        let mut l = if harsh_lab { harsh() } else { paper_bench() };
+        l.scenario.seed = seed;
+        let name = format!("{} seed {seed}", l.scenario.name);
+        let (twin, r) = calibrate(l, CalibrateOptions::default());
+        let r = r.expect("calibrates");
+        let inst = &twin.loaded.instrument;
+        let truth = twin.truth_calibration();
+        let true_pose = |k: usize| {
+            let p = truth.sensor(&inst.sensors[k].id).and_then(|s| s.pose.as_ref()).expect("a true pose");
+            let v: Vec<f64> = POSE_PARAMS.iter().map(|n| p.params.get(*n).map_or(0.0, |x| x.value)).collect();
+            RelativePose {
+                rotation_rad: Vector3::new(v[0], v[1], v[2]),
+                displacement_m: Vector3::new(v[3], v[4], v[5]),
+                cross_angles_rad: std::array::from_fn(|i| v[6 + i]),
+            }
+        };
+        let applied = |k: usize| {
+            let p = r.poses.iter().find(|p| p.index == k).expect("a pose").selected();
+            (p.reading_matrix(), p.position_m())
+        };
+        let true_check = held_out_with(&r, inst, |k| {
+            let p = true_pose(k);
+            (p.reading_matrix(true), Vector3::from(inst.sensors[k].position_m) + p.displacement_m)
+        });
+        let estimate = held_out_with(&r, inst, applied);
+        eprintln!(
+            "{name}: χ²/dof true {:.2}, estimate {:.2} (limit {:.2}); field {:.3} nT (expected {:.3})",
+            true_check.chi2_per_dof,
+            estimate.chi2_per_dof,
+            estimate.chi2_per_dof_limit,
+            estimate.field_rms_nt,
+            estimate.field_expected_nt
+        );
+        let filed = r.calibration.closing_check.as_ref().and_then(|c| c.held_out.clone());
+        assert_eq!(filed.as_ref(), Some(&estimate), "{name}: the file holds the check of the applied poses");
+        assert!(true_check.passed && estimate.passed, "{name}: {true_check:?} {estimate:?}");
+        truth_chi2.push(true_check.chi2_per_dof);
+        if seed != 1 {
+            continue;
+        }
+        // Each axis of each sensor turned by 1 mrad: measured χ²/dof 28–53
+        // (0.3–0.46 nT of field error against 0.05 of noise).
+        let base = inst.base_index();
+        for k in (0..inst.sensors.len()).filter(|&k| k != base) {
+            for axis in 0..3 {
+                let bad = held_out_with(&r, inst, |j| {
+                    let (m, p) = applied(j);
+                    let turn = nalgebra::Rotation3::from_scaled_axis(Vector3::ith(axis, 1e-3));
+                    if j == k { (m * turn.matrix(), p) } else { (m, p) }
+                });
+                let id = &inst.sensors[k].id;
+                assert!(!bad.passed && bad.chi2_per_dof > 22.0, "{name} {id} axis {axis}: {bad:?}");
+            }
+        }
+    }
+    // σ honesty: the true calibration's held-out misfit is what the
+    // covariances say (measured mean 0.97 over these six; 0.71–1.46 each).
+    let mean = truth_chi2.iter().sum::<f64>() / truth_chi2.len() as f64;
+    assert!((0.8..1.2).contains(&mean), "mean χ²/dof of the true calibrations {mean:.3}: {truth_chi2:?}");
 }

@@ -279,6 +279,36 @@ pub struct ClosingCheck {
     /// What the stated noise allows: 4 × the fluxgate noise, nT.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub sweep_tolerance_nt: Option<f64>,
+    /// Each bench stop predicted from the others (leave-one-azimuth-out).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub held_out: Option<HeldOutCheck>,
+}
+
+/// The bench stops predicted one at a time by the calibration under test:
+/// the whole-turn geometry fitted without the stop, the applied poses, the
+/// stop's setting from the base sensor there (docs/method.md eq. 17a).
+/// Figures are at the nominal moment, in the platform frame.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct HeldOutCheck {
+    pub passed: bool,
+    pub stops: u32,
+    /// `χ²` of the predicted source fields over its degrees of freedom,
+    /// against the measurement and geometry covariances.
+    pub chi2_per_dof: f64,
+    /// The largest `χ²/dof` allowed: 1 + 4σ of one stop's spread (the
+    /// stops share the geometry, so their χ² are not independent).
+    pub chi2_per_dof_limit: f64,
+    /// RMS per component of measured minus predicted source field over
+    /// every sensor and stop, nT, and what the covariances make of it.
+    pub field_rms_nt: f64,
+    pub field_expected_nt: f64,
+    /// RMS per component of that error's difference from the base
+    /// sensor's, over their distance, nT/m, and its expected value.
+    pub gradient_rms_nt_per_m: f64,
+    pub gradient_expected_nt_per_m: f64,
+    /// The stop predicted worst: its azimuth, deg, and `χ²/dof`.
+    pub worst_azimuth_deg: f64,
+    pub worst_chi2_per_dof: f64,
 }
 
 impl Calibration {

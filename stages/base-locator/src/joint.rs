@@ -313,6 +313,39 @@ impl JointFit {
         Some(x)
     }
 
+    /// The stops the fit used, in its order.
+    pub fn stops(&self) -> &[StopInput] {
+        &self.stops
+    }
+
+    /// The same fit without stop `k`: the geometry a held-out stop is
+    /// predicted from (the closing check's leave-one-azimuth-out).
+    pub fn without_stop(&self, k: usize) -> Result<JointFit, LsqError> {
+        let mut stops = self.stops.clone();
+        stops.remove(k);
+        fit(&self.nominal, &stops, &self.cfg)
+    }
+
+    /// The turntable angle of a stop this fit did not use, from the base
+    /// sensor's source and Earth fields there, with its σ (rad): the
+    /// encoder reading plus a setting error under its prior.
+    pub fn held_out_psi(&self, stop: &StopInput) -> Result<(f64, f64), LsqError> {
+        let g = self.geometry();
+        let (ws, wi) = whiteners(std::slice::from_ref(stop), &self.cfg)[0];
+        let dt_s = stop.t_mean_s - self.t_ref_s;
+        let base_p = self.nominal.base_position_m;
+        let model = |x: &DVector<f64>| {
+            let psi = stop.azimuth_deg.to_radians() + x[0];
+            let mut r = DVector::zeros(6);
+            r.rows_mut(0, 3).copy_from(&(ws * (g.source_field(psi, &base_p) - stop.base.slope)));
+            r.rows_mut(3, 3).copy_from(&(wi * (g.earth_field(psi, dt_s) - stop.base.intercept)));
+            r
+        };
+        let spec = [ParamSpec::new("azimuth_error_rad", 0.0, self.cfg.priors.azimuth_setting_rad, 1e-7)];
+        let f = least_squares::fit(&model, &spec, Options::default())?;
+        Ok((stop.azimuth_deg.to_radians() + f.x[0], f.sigma[0]))
+    }
+
     /// Covariance of the global parameters and setting errors (the whole state).
     pub fn covariance(&self) -> &DMatrix<f64> {
         &self.fit.covariance

@@ -336,6 +336,21 @@ pub fn summary(r: &Report) -> String {
                 if e > t { ": the pose is wrong for survey use" } else { "" }
             );
         }
+        if let Some(h) = &c.check.held_out {
+            let _ = writeln!(
+                s,
+                "  each stop predicted without it: χ²/dof {:.2} (limit {:.2}; worst {:.2} at {:.0}°), field error {:.3} nT, gradient error {:.3} nT/m per component (the covariances say {:.3} nT, {:.3} nT/m){}",
+                h.chi2_per_dof,
+                h.chi2_per_dof_limit,
+                h.worst_chi2_per_dof,
+                h.worst_azimuth_deg,
+                h.field_rms_nt,
+                h.gradient_rms_nt_per_m,
+                h.field_expected_nt,
+                h.gradient_expected_nt_per_m,
+                if h.passed { "" } else { ": the calibration does not predict its own bench" }
+            );
+        }
     }
     s
 }

@@ -12,10 +12,10 @@ use magpipe_schemas::calibration::{
 };
 use magpipe_schemas::instrument::Instrument;
 use magpipe_schemas::solution::{PoseRow, pose_status};
-use nalgebra::Vector3;
+use nalgebra::{Matrix3, Vector3};
 
 use crate::bench_fit::PoseConfig;
-use crate::closing::{CalibratedSensor, Closing, closing_check, sweep_agreement};
+use crate::closing::{CalibratedSensor, Closing, closing_check, held_out, sweep_agreement};
 use crate::sweep::SweepAccumulator;
 use crate::{SensorPoses, sweep_pose_result, to_pose_result};
 
@@ -37,17 +37,24 @@ pub fn assemble(
     let cal_stops: Vec<_> = (0..inst.sensors.len()).map(|k| location.sensor_stops(stops, k, &identity)).collect();
     let sensors: Vec<CalibratedSensor> = (0..inst.sensors.len())
         .map(|k| {
-            let (pose, position_m) = match poses.iter().find(|p| p.index == k) {
-                Some(p) => (p.selected().pose(), p.selected().position_m()),
-                None => (RelativePose::default(), Vector3::from(inst.sensors[k].position_m)),
+            let (pose, reading, position_m) = match poses.iter().find(|p| p.index == k) {
+                Some(p) => (p.selected().pose(), p.selected().reading_matrix(), p.selected().position_m()),
+                None => (RelativePose::default(), Matrix3::identity(), Vector3::from(inst.sensors[k].position_m)),
             };
-            CalibratedSensor { pose, position_m, stops: cal_stops[k].iter().map(|(j, s)| (*j, s)).collect() }
+            CalibratedSensor {
+                pose,
+                reading,
+                position_m,
+                stops: cal_stops[k].iter().map(|(j, s)| (*j, s)).collect(),
+            }
         })
         .collect();
     let mut closing = closing_check(&location.joint, &sensors, inst.bench.moment_sigma_rel);
     if let Some(c) = &mut closing {
         let applied: Vec<_> = poses.iter().map(|p| (p.index, p.id.clone(), p.selected().reading_matrix())).collect();
         sweep_agreement(&mut c.check, sweep, &applied, inst.noise.fluxgate_nt);
+        c.check.held_out = held_out(&location.joint, &sensors, inst.base_index());
+        c.check.passed &= c.check.held_out.as_ref().is_none_or(|h| h.passed);
         let level = if c.check.passed { "passed" } else { "FAILED" };
         tracing::info!(
             position_error_m = c.check.position_error_m,
@@ -56,6 +63,7 @@ pub fn assemble(
             moment_tolerance_am2 = c.check.moment_tolerance_am2,
             sweep_excess_nt = c.check.sweep_excess_nt,
             sweep_tolerance_nt = c.check.sweep_tolerance_nt,
+            held_out_chi2_per_dof = c.check.held_out.as_ref().map(|h| h.chi2_per_dof),
             "closing check {level}"
         );
     }

@@ -2,14 +2,16 @@
 //! locates the dipole at every bench stop, from the four sensors' source
 //! fields at their calibrated positions; the position must match the
 //! whole-turn fit's dipole position and the moment the magnitude from the
-//! coil current, within tolerances from the covariances.
+//! coil current, within tolerances from the covariances; each stop
+//! predicted from the others ([`held_out`], eq. 17a); the sweep's vector
+//! agreement ([`sweep_agreement`]).
 
 use magpipe_base_locator::joint::JointFit;
 use magpipe_base_locator::reduction::CalibratedStop;
 use magpipe_physics::least_squares::{self, Options, ParamSpec};
 use magpipe_physics::pose::RelativePose;
-use magpipe_schemas::calibration::ClosingCheck;
-use nalgebra::{DVector, Matrix3, Vector3};
+use magpipe_schemas::calibration::{ClosingCheck, HeldOutCheck};
+use nalgebra::{DMatrix, DVector, Matrix3, Vector3};
 
 /// How many standard deviations the check allows.
 pub const TOLERANCE_SIGMAS: f64 = 4.0;
@@ -17,6 +19,8 @@ pub const TOLERANCE_SIGMAS: f64 = 4.0;
 /// One sensor as calibrated: pose (identity for the base) and position.
 pub struct CalibratedSensor<'a> {
     pub pose: RelativePose,
+    /// `M` of `C = M B` as the calibration applies it.
+    pub reading: Matrix3<f64>,
     pub position_m: Vector3<f64>,
     /// Its stops, by whole-turn stop index.
     pub stops: Vec<(usize, &'a CalibratedStop)>,
@@ -47,7 +51,7 @@ pub fn closing_check(joint: &JointFit, sensors: &[CalibratedSensor], moment_sigm
         let mut obs: Vec<(Vector3<f64>, Vector3<f64>, Matrix3<f64>)> = Vec::new();
         for s in sensors {
             let Some((_, st)) = s.stops.iter().find(|(j, _)| *j == k) else { continue };
-            let Some(inv) = s.pose.reading_matrix(true).try_inverse() else { continue };
+            let Some(inv) = s.reading.try_inverse() else { continue };
             let cov = inv * st.slope_cov * inv.transpose() * (m_nom * m_nom);
             obs.push((s.position_m, inv * st.slope * m_nom, cov));
         }
@@ -113,11 +117,112 @@ pub fn closing_check(joint: &JointFit, sensors: &[CalibratedSensor], moment_sigm
             sweep_excess_nt: None,
             sweep_sensor: None,
             sweep_tolerance_nt: None,
+            held_out: None,
         },
         position_m,
         position_cov,
         moment_am2,
         moment_sigma_am2,
+    })
+}
+
+/// Each stop of the turn predicted by the calibration under test without
+/// it (docs/method.md eq. 17a): the whole-turn geometry fitted to the other
+/// stops, the stop's turntable angle from the base sensor's source and Earth
+/// fields there, then every sensor's source field through its applied pose
+/// at its calibrated position, against what it measured. The covariance of
+/// a stop's misfit is the measurements' plus the geometry's (the held-out
+/// fit's covariance and the angle's σ, carried through the prediction); a
+/// calibrated pose is judged by what it predicts, not by its own σ. Fails
+/// when `χ²/dof` exceeds 1 by more than [`TOLERANCE_SIGMAS`] of one stop's spread.
+/// `None` with fewer than four stops.
+pub fn held_out(joint: &JointFit, sensors: &[CalibratedSensor], base: usize) -> Option<HeldOutCheck> {
+    let n_stops = joint.stops().len();
+    if n_stops < 4 {
+        return None;
+    }
+    let m_nom = joint.nominal.moment_am2;
+    let (mut chi2, mut dof, mut used) = (0.0, 0.0, 0u32);
+    let (mut field, mut field_exp, mut n_field) = (0.0, 0.0, 0.0);
+    let (mut grad, mut grad_exp, mut n_grad) = (0.0, 0.0, 0.0);
+    let mut worst = (f64::NAN, f64::NEG_INFINITY);
+    for k in 0..n_stops {
+        let Ok(fit) = joint.without_stop(k) else { continue };
+        let stop = &joint.stops()[k];
+        let Ok((psi, psi_sigma)) = fit.held_out_psi(stop) else { continue };
+        let here: Vec<(usize, &CalibratedSensor, &CalibratedStop)> = sensors
+            .iter()
+            .enumerate()
+            .filter_map(|(i, s)| s.stops.iter().find(|(j, _)| *j == k).map(|(_, st)| (i, s, *st)))
+            .collect();
+        if here.len() < 2 {
+            continue;
+        }
+        let predict = |x: &DVector<f64>, psi: f64| {
+            let g = magpipe_base_locator::geometry::Geometry::from_state(x, &fit.basis, &fit.nominal);
+            let mut out = DVector::zeros(3 * here.len());
+            for (a, (_, s, _)) in here.iter().enumerate() {
+                out.rows_mut(3 * a, 3).copy_from(&(s.reading * g.source_field(psi, &s.position_m) * m_nom));
+            }
+            out
+        };
+        let x = &fit.fit.x;
+        let pred = predict(x, psi);
+        let mut misfit = DVector::zeros(pred.len());
+        let mut cov = DMatrix::zeros(pred.len(), pred.len());
+        for (a, (_, _, st)) in here.iter().enumerate() {
+            misfit.rows_mut(3 * a, 3).copy_from(&(st.slope * m_nom - pred.rows(3 * a, 3)));
+            cov.view_mut((3 * a, 3 * a), (3, 3)).copy_from(&(st.slope_cov * (m_nom * m_nom)));
+        }
+        let steps: Vec<f64> = fit.params.iter().map(|p| if p.free { p.step } else { 0.0 }).collect();
+        let jx = least_squares::numeric_jacobian(&|x| predict(x, psi), x, &steps, pred.len());
+        let h = 1e-7;
+        let jpsi = (predict(x, psi + h) - predict(x, psi - h)) / (2.0 * h);
+        cov += &jx * fit.covariance() * jx.transpose() + &jpsi * jpsi.transpose() * psi_sigma.powi(2);
+        let Some(inv) = cov.clone().try_inverse() else { continue };
+        let c = (misfit.transpose() * &inv * &misfit)[(0, 0)];
+        let d = (pred.len() - 1) as f64;
+        chi2 += c;
+        dof += d;
+        used += 1;
+        if c / d > worst.1 {
+            worst = (stop.azimuth_deg, c / d);
+        }
+        let Some(b) = here.iter().position(|(i, _, _)| *i == base) else { continue };
+        for (a, (i, s, _)) in here.iter().enumerate() {
+            if *i == base {
+                continue;
+            }
+            field += misfit.rows(3 * a, 3).norm_squared();
+            field_exp += cov.view((3 * a, 3 * a), (3, 3)).trace();
+            n_field += 3.0;
+            let d_m = (s.position_m - here[b].1.position_m).norm();
+            let diff = misfit.rows(3 * a, 3) - misfit.rows(3 * b, 3);
+            let var = cov.view((3 * a, 3 * a), (3, 3)).trace() + cov.view((3 * b, 3 * b), (3, 3)).trace()
+                - 2.0 * cov.view((3 * a, 3 * b), (3, 3)).trace();
+            grad += diff.norm_squared() / (d_m * d_m);
+            grad_exp += var / (d_m * d_m);
+            n_grad += 3.0;
+        }
+    }
+    if used == 0 || n_field == 0.0 {
+        return None;
+    }
+    let chi2_per_dof = chi2 / dof;
+    // The stops share the geometry fitted from the others, so their χ² are
+    // not independent: the limit takes the spread of one stop's.
+    let chi2_per_dof_limit = 1.0 + TOLERANCE_SIGMAS * (2.0 * f64::from(used) / dof).sqrt();
+    Some(HeldOutCheck {
+        passed: chi2_per_dof <= chi2_per_dof_limit,
+        stops: used,
+        chi2_per_dof,
+        chi2_per_dof_limit,
+        field_rms_nt: (field / n_field).sqrt(),
+        field_expected_nt: (field_exp / n_field).sqrt(),
+        gradient_rms_nt_per_m: (grad / n_grad).sqrt(),
+        gradient_expected_nt_per_m: (grad_exp / n_grad).sqrt(),
+        worst_azimuth_deg: worst.0,
+        worst_chi2_per_dof: worst.1,
     })
 }
 

@@ -60,6 +60,7 @@ fn a_pose_off_by_a_milliradian_fails_the_sweep_check_and_the_true_one_passes() {
             sweep_excess_nt: None,
             sweep_sensor: None,
             sweep_tolerance_nt: None,
+            held_out: None,
         };
         let sensors: Vec<(usize, String, Matrix3<f64>)> = others
             .iter()
