@@ -113,6 +113,21 @@ enum Command {
         #[arg(long)]
         run_dir: PathBuf,
     },
+    /// Write a run's report: one HTML page with its figures inline, no network needed.
+    ///
+    /// The calibration (verdict, |C| − T before and after per sensor, the sweep's coverage,
+    /// every parameter with σ and η, the bench, the relative pose, the closing check) and the
+    /// survey (field, tensor, targets with their σ), every number read from the run's files.
+    /// `magpipe run` writes it by itself at the end of a run that has either.
+    ///
+    /// Example: magpipe report out/bench
+    Report {
+        /// The run directory.
+        run: PathBuf,
+        /// Where to write the page (default: RUN/report.html).
+        #[arg(long)]
+        out: Option<PathBuf>,
+    },
     /// Calibrate a recorded session: pre-calibration, base locator, relative pose, closing check.
     ///
     /// Runs the three stages of docs/method.md in order on SESSION/raw.parquet (or a raw-frame
@@ -272,6 +287,11 @@ fn run_command(command: Command) -> Result<()> {
         }
         Command::Run { pipeline, out, replace } => run(&pipeline, out, replace),
         Command::Recover { run } => recover(&run),
+        Command::Report { run, out } => {
+            let w = magpipe_report::write(&run, out.as_deref())?;
+            println!("report {}", w.path.display());
+            Ok(())
+        }
         Command::Stage { pipeline, stage, record, run_id, run_dir } => {
             use magpipe_pipeline::process::{ProcessError, Role, stage_main};
             let role = match (&stage, &record) {
@@ -349,6 +369,15 @@ fn run(pipeline: &Path, out: Option<PathBuf>, replace: bool) -> Result<()> {
         println!("  {:<12} {} parts in {}", r.get_ref(), parts.len(), dir.display());
         print_targets(&parts);
     }
+    if matches!(report.end, RunEnd::Finished) {
+        print_calibration(&report.run_dir.join("calibration.toml"));
+        if magpipe_report::has_content(&report.run_dir) {
+            match magpipe_report::write(&report.run_dir, None) {
+                Ok(w) => println!("report {}", w.path.display()),
+                Err(e) => tracing::warn!("the report was not written: {e}; the recordings are complete"),
+            }
+        }
+    }
     // A failed stage has printed its own error; the manifest lists the rest.
     if !matches!(report.end, RunEnd::Failed { .. }) {
         for problem in &v.problems {
@@ -372,6 +401,25 @@ fn run(pipeline: &Path, out: Option<PathBuf>, replace: bool) -> Result<()> {
         }
         RunEnd::Finished => Ok(()),
     }
+}
+
+/// The verdict of a calibration the run wrote, in one line.
+fn print_calibration(path: &Path) {
+    let Ok(cal) = magpipe_schemas::calibration::Calibration::load(path) else { return };
+    let Some(c) = &cal.closing_check else {
+        println!("calibration {} (pre-calibration only) in {}", cal.id, path.display());
+        return;
+    };
+    let mut figures =
+        vec![format!("dipole {:.2} mm off (tolerance {:.2})", c.position_error_m * 1e3, c.position_tolerance_m * 1e3)];
+    if let Some(h) = &c.held_out {
+        figures.push(format!("stops predicted at χ²/dof {:.2} (limit {:.2})", h.chi2_per_dof, h.chi2_per_dof_limit));
+    }
+    if let (Some(e), Some(t)) = (c.sweep_excess_nt, c.sweep_tolerance_nt) {
+        figures.push(format!("sweep agreement {e:.3} nT (tolerance {t:.1})"));
+    }
+    let verdict = if c.passed { "PASSED" } else { "FAILED — repeat the calibration" };
+    println!("calibration {}: closing check {verdict}: {}; in {}", cal.id, figures.join(", "), path.display());
 }
 
 /// The targets of a recorded `target_frame` stream, one line each (what a

@@ -20,8 +20,9 @@ fn paper_bench() -> LoadedScenario {
 }
 
 fn harsh() -> LoadedScenario {
-    let mut l = Scenario::load(&Path::new(env!("CARGO_MANIFEST_DIR")).join("examples/scenarios/paper-bench-harsh.toml"))
-        .expect("harsh loads");
+    let mut l =
+        Scenario::load(&Path::new(env!("CARGO_MANIFEST_DIR")).join("examples/scenarios/paper-bench-harsh.toml"))
+            .expect("harsh loads");
     l.scenario.survey = None;
     l
 }
@@ -256,8 +257,11 @@ fn held_out_with(
     let stops: Vec<_> = (0..inst.sensors.len()).map(|k| r.location.sensor_stops(&r.stops, k, &identity)).collect();
     let sensors: Vec<CalibratedSensor> = (0..inst.sensors.len())
         .map(|k| {
-            let (reading, position_m) =
-                if k == base { (nalgebra::Matrix3::identity(), Vector3::from(inst.sensors[k].position_m)) } else { pose_of(k) };
+            let (reading, position_m) = if k == base {
+                (nalgebra::Matrix3::identity(), Vector3::from(inst.sensors[k].position_m))
+            } else {
+                pose_of(k)
+            };
             CalibratedSensor {
                 pose: Default::default(),
                 reading,

@@ -41,12 +41,7 @@ pub fn assemble(
                 Some(p) => (p.selected().pose(), p.selected().reading_matrix(), p.selected().position_m()),
                 None => (RelativePose::default(), Matrix3::identity(), Vector3::from(inst.sensors[k].position_m)),
             };
-            CalibratedSensor {
-                pose,
-                reading,
-                position_m,
-                stops: cal_stops[k].iter().map(|(j, s)| (*j, s)).collect(),
-            }
+            CalibratedSensor { pose, reading, position_m, stops: cal_stops[k].iter().map(|(j, s)| (*j, s)).collect() }
         })
         .collect();
     let mut closing = closing_check(&location.joint, &sensors, inst.bench.moment_sigma_rel);
