@@ -319,7 +319,9 @@ fn simulate(scenario: &Path, out: &Path, seed: Option<u64>, csv: bool) -> Result
     let started = Instant::now();
     let _span = tracing::info_span!("simulate", scenario = %scenario.display()).entered();
     tracing::info!(frames = twin.frame_count(), "simulating");
-    let s = write_session(&twin, out, WriteOptions { csv })?;
+    let bar = progress_bar(twin.frame_count(), "simulating");
+    let s = write_session(&twin, out, WriteOptions { csv }, |n| bar.set_position(n))?;
+    bar.finish_and_clear();
     let secs = started.elapsed().as_secs_f64();
     println!(
         "wrote {} frames to {} in {secs:.2} s ({:.0} frames/s)",
@@ -338,6 +340,18 @@ fn simulate(scenario: &Path, out: &Path, seed: Option<u64>, csv: bool) -> Result
     }
     println!("truth: {}", out.join("truth.toml").display());
     Ok(())
+}
+
+/// A bar of `total` frames on stderr, drawn only when stderr is a terminal
+/// (a pipe or a file gets nothing) and cleared when done.
+fn progress_bar(total: u64, what: &'static str) -> indicatif::ProgressBar {
+    let bar = indicatif::ProgressBar::new(total).with_message(what);
+    if let Ok(style) =
+        indicatif::ProgressStyle::with_template("{msg} [{bar:40}] {human_pos}/{human_len} frames, {eta} left")
+    {
+        bar.set_style(style.progress_chars("=> "));
+    }
+    bar
 }
 
 /// Exit status of a run that finished but lost or duplicated frames.
@@ -810,7 +824,12 @@ fn calibrate(
     let (frames, defaulted) = read_frames_with::<RawFrame>(&raw, Absent::Default)?;
     log_defaulted(&raw, &defaulted);
     let mut c = Calibrator::new(inst, opts)?;
-    frames.iter().for_each(|f| c.push(f));
+    let bar = progress_bar(frames.len() as u64, "calibrating");
+    for chunk in frames.chunks(8192) {
+        chunk.iter().for_each(|f| c.push(f));
+        bar.inc(chunk.len() as u64);
+    }
+    bar.finish_and_clear();
     let mut report = c.finish(provenance)?;
     report.calibration.save(out)?;
     print!("{}", magpipe_calibrate::summary(&report));

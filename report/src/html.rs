@@ -32,7 +32,6 @@ pub struct Page {
 }
 
 impl Page {
-
     pub fn heading(&mut self, level: u8, text: &str) {
         let _ = write!(self.body, "<h{level}>{}</h{level}>", escape(text));
     }

@@ -140,7 +140,7 @@ impl Calibrator {
             self.precal_frames += 1;
             if self.precal_frames.is_multiple_of(LIVE_EVERY) {
                 for p in self.precal.snapshot().into_iter().flatten() {
-                    tracing::info!(
+                    tracing::debug!(
                         sensor = %p.id,
                         frames = p.counts.used,
                         residual_rms_nt = p.residual_rms_nt,

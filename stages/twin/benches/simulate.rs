@@ -76,7 +76,7 @@ fn main() {
         let gen_rate = n as f64 / t0.elapsed().as_secs_f64();
         let dir = tempfile::tempdir().expect("temp dir");
         let t1 = Instant::now();
-        write_session(&twin, dir.path(), WriteOptions::default()).expect("session writes");
+        write_session(&twin, dir.path(), WriteOptions::default(), |_| {}).expect("session writes");
         let io_rate = n as f64 / t1.elapsed().as_secs_f64();
         println!("{name:<24} {n:>10} {gen_rate:>16.0} {io_rate:>22.0}");
         std::hint::black_box(check);

@@ -33,8 +33,14 @@ pub struct WriteOptions {
     pub csv: bool,
 }
 
-/// Simulates `twin` into `dir` (created if needed).
-pub fn write_session(twin: &Twin, dir: &Path, opts: WriteOptions) -> Result<SessionSummary, TwinError> {
+/// Simulates `twin` into `dir` (created if needed); `on_frames` hears the
+/// count written so far after each chunk (a progress bar).
+pub fn write_session(
+    twin: &Twin,
+    dir: &Path,
+    opts: WriteOptions,
+    mut on_frames: impl FnMut(u64),
+) -> Result<SessionSummary, TwinError> {
     let io = |path: &Path| {
         let path = path.to_path_buf();
         move |source| TwinError::Io { path, source }
@@ -75,6 +81,7 @@ pub fn write_session(twin: &Twin, dir: &Path, opts: WriteOptions) -> Result<Sess
             summary.saturated_frames += u64::from(f.flags & 0xf != 0);
         }
         summary.frames += raw.len() as u64;
+        on_frames(summary.frames);
         Ok(())
     })?;
     raw_w.finish()?;

@@ -30,7 +30,7 @@ struct Session {
 
 fn simulate(twin: &Twin) -> Session {
     let dir = tempfile::tempdir().unwrap();
-    let summary = write_session(twin, dir.path(), WriteOptions::default()).unwrap();
+    let summary = write_session(twin, dir.path(), WriteOptions::default(), |_| {}).unwrap();
     let (raw, _) = read_parquet::<RawFrame>(&dir.path().join("raw.parquet")).unwrap();
     let (truth, _) = read_parquet::<TruthFrame>(&dir.path().join("truth_frames.parquet")).unwrap();
     assert_eq!(raw.len() as u64, summary.frames);
