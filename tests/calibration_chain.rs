@@ -124,26 +124,52 @@ fn a_users_stage_between_precal_and_the_base_locator_is_what_the_locator_reads()
     assert!(out.join("calibration.toml").exists());
 }
 
-/// Each query of docs/outputs.md runs on a fresh run with DuckDB and
-/// returns rows; together they read every stream of the chain.
+/// Each query and snippet of docs/outputs.md runs on fresh runs (the chain,
+/// then the survey corrected with its calibration) with DuckDB and pandas
+/// and returns rows; together they read every stream of both pipelines.
 #[test]
-fn the_duckdb_queries_of_the_outputs_guide_run_on_a_fresh_run() {
-    let probe = std::process::Command::new("python3").args(["-c", "import duckdb"]).status();
+fn the_queries_and_snippets_of_the_outputs_guide_run_on_fresh_runs() {
+    let probe = std::process::Command::new("python3").args(["-c", "import duckdb, pandas, pyarrow"]).status();
     assert!(
         probe.is_ok_and(|s| s.success()),
-        "this test needs python3 with duckdb: pip install duckdb (as .ci/run does)"
+        "this test needs python3 with duckdb, pandas and pyarrow: pip install duckdb pandas pyarrow (as .ci/run does)"
     );
     let tmp = tempfile::tempdir().unwrap();
     let session = simulate_session(tmp.path());
-    let out = run_chain(tmp.path(), &session, None, &CHAIN_STREAMS);
+    let chain = run_chain(tmp.path(), &session, None, &CHAIN_STREAMS);
+    // The survey example with the chain's calibration and absolute paths.
+    let text = std::fs::read_to_string(repo("examples/pipelines/survey.toml"))
+        .unwrap()
+        .replace("../../out/bench/calibration.toml", chain.join("calibration.toml").to_str().unwrap())
+        .replace("../scenarios/", repo("examples/scenarios/").to_str().unwrap());
+    let survey_pipeline = tmp.path().join("survey.toml");
+    std::fs::write(&survey_pipeline, text).unwrap();
+    let mut run = Run::start(&survey_pipeline, &tmp.path().join("survey"), &[]);
+    assert_eq!(run.wait(LONG), Some(0), "{}", run.log());
+    let survey = run.out.clone();
+    let run_of = |block: &str| {
+        let of_survey = ["RUN/corrected", "RUN/targets", "RUN/manifest.json"].iter().any(|s| block.contains(s));
+        if of_survey { survey.clone() } else { chain.clone() }
+    };
     let guide = std::fs::read_to_string(repo("docs/outputs.md")).unwrap();
-    let queries: Vec<&str> = guide.split("```sql\n").skip(1).filter_map(|b| b.split("```").next()).collect();
-    for s in CHAIN_STREAMS {
-        assert!(queries.iter().any(|q| q.contains(&format!("'RUN/{s}/"))), "docs/outputs.md has a query on {s}");
+    let blocks = |lang: &str| -> Vec<String> {
+        guide.split(&format!("```{lang}\n")).skip(1).filter_map(|b| b.split("```").next()).map(String::from).collect()
+    };
+    let (queries, snippets) = (blocks("sql"), blocks("python"));
+    for s in CHAIN_STREAMS.iter().chain(&["corrected", "targets"]) {
+        let on = |b: &String| b.contains(&format!("'RUN/{s}/")) || b.contains(&format!("\"RUN/{s}"));
+        assert!(queries.iter().any(on), "docs/outputs.md has a query on {s}");
+        assert!(snippets.iter().any(on), "docs/outputs.md has a pandas snippet on {s}");
     }
-    let script = "import sys, duckdb\nfor q in sys.argv[2:]:\n    rows = duckdb.sql(q.replace('RUN', sys.argv[1])).fetchall()\n    assert rows, q\n    print(len(rows))\n";
-    let r = std::process::Command::new("python3").args(["-c", script]).arg(&out).args(&queries).output().unwrap();
-    assert!(r.status.success(), "{}", String::from_utf8_lossy(&r.stderr));
-    let counts: Vec<usize> = String::from_utf8_lossy(&r.stdout).lines().map(|l| l.parse().unwrap()).collect();
-    assert_eq!(counts.len(), queries.len());
+    let script = "import sys, duckdb\nrows = duckdb.sql(sys.argv[2].replace('RUN', sys.argv[1])).fetchall()\nassert rows, sys.argv[2]\n";
+    for q in &queries {
+        let r = std::process::Command::new("python3").args(["-c", script]).arg(run_of(q)).arg(q).output().unwrap();
+        assert!(r.status.success(), "{q}\n{}", String::from_utf8_lossy(&r.stderr));
+    }
+    for snippet in &snippets {
+        let code = snippet.replace("RUN", run_of(snippet).to_str().unwrap());
+        let r = std::process::Command::new("python3").args(["-c", &code]).output().unwrap();
+        assert!(r.status.success(), "{snippet}\n{}", String::from_utf8_lossy(&r.stderr));
+        assert!(!r.stdout.is_empty(), "{snippet} printed nothing");
+    }
 }
