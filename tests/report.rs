@@ -144,6 +144,39 @@ fn the_main_command_ends_with_a_short_summary_and_two_reports_that_a_browser_dra
         let x = format!("<td>{:+.2} ± {:.2}</td>", t.position_m[0], t.position_sigma_m[0]);
         assert!(survey_page.contains(&x), "target at seq {} ({x}) not in the table", t.seq);
     }
+    // Table 2: the passport composed with the pre-calibration gives the
+    // twin's true offsets (a rotation the scalar sweep cannot see leaves K's
+    // off-diagonal terms apart, docs/method.md §4).
+    let scenario: toml::Table =
+        toml::from_str(&std::fs::read_to_string(repo("examples/scenarios/paper-bench.toml")).unwrap()).unwrap();
+    let truth: Vec<f64> = scenario["truth"]["sensor"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .flat_map(|s| s["offset_nt"].as_array().unwrap().iter().map(|v| v.as_float().unwrap()))
+        .collect();
+    let shown: Vec<f64> = ["ΔX", "ΔY", "ΔZ"]
+        .iter()
+        .flat_map(|row| {
+            let cell = format!("<td class=\"l\">{row}</td><td>");
+            let values: Vec<f64> = bench_page
+                .split(cell.as_str())
+                .skip(1)
+                .map(|rest| {
+                    let after = rest.split("</td><td>").nth(1).expect("two columns");
+                    after.split(" nT").next().unwrap().parse::<f64>().expect("a number")
+                })
+                .collect();
+            values
+        })
+        .collect();
+    assert_eq!(shown.len(), 12, "three offsets of four sensors");
+    // Row-major per axis in `shown`, sensor-major in `truth`.
+    for (i, v) in shown.iter().enumerate() {
+        let (axis, sensor) = (i / 4, i % 4);
+        let t = truth[3 * sensor + axis];
+        assert!((v - t).abs() < 0.15, "sensor {} axis {axis}: {v} nT against the true {t} nT", sensor + 1);
+    }
     // In the browser: each page loads without a console message, each
     // figure has data drawn in it.
     let profile = dir.path().join("chromium-profile");

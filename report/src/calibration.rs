@@ -3,8 +3,11 @@
 
 use std::path::Path;
 
+use magpipe_physics::sensor_model::TriangularCorrection;
+use magpipe_schemas::calibration::PRECAL_PARAMS;
 use magpipe_schemas::calibration::{Calibration, ClosingCheck, Param, ParamGroup, ParamStatus, PoseResult};
 use magpipe_schemas::frame::Phase;
+use magpipe_schemas::instrument::{Instrument, Passport};
 use magpipe_schemas::solution::base_kind;
 use magpipe_schemas::{BaseRow, PrecalibratedFrame, RawFrame};
 
@@ -69,6 +72,7 @@ fn precal(page: &mut Page, run: &Path, cal: &Calibration) -> Result<(), ReportEr
     if raw.is_empty() || pre.is_empty() {
         page.note("The run recorded no sweep frames in `raw` and `precalibrated`: figures of |C| − T left out.");
     }
+    let inst = Instrument::load(&run.join("instrument.toml")).ok().filter(|i| i.id == cal.instrument_id);
     let mut before_series = Vec::new();
     for (k, s) in cal.sensors.iter().enumerate() {
         let Some(p) = &s.precal else { continue };
@@ -128,6 +132,12 @@ fn precal(page: &mut Page, run: &Path, cal: &Calibration) -> Result<(), ReportEr
             before_series.push(Series::dots(s.id.clone(), color, plot::thin(&before, MAX_POINTS / 2)));
         }
         param_table(page, &p.params);
+        if let Some(spec) = inst.as_ref().and_then(|i| i.sensors.iter().find(|x| x.id == s.id)) {
+            passport_table(page, &spec.passport, &p.params);
+        }
+    }
+    if inst.is_none() {
+        page.note("No instrument.toml in the run directory: the passport comparison (Table 2) is left out.");
     }
     if !before_series.is_empty() {
         page.heading(3, "All sensors before pre-calibration");
@@ -200,6 +210,36 @@ fn param_table(page: &mut Page, params: &ParamGroup) {
         })
         .collect();
     page.table(&["parameter", "value", "σ", "unit", "estimability η", "status"], &rows);
+}
+
+/// Table 2 of docs/method.md: the passport conversion `B = K (u − Δ)` beside
+/// the one the pre-calibration makes of it, `C = (I − U) Z − X_o` with
+/// `Z = K_p (u − Δ_p)`: `K = (I − U) K_p`, `Δ = Δ_p + K⁻¹ X_o`.
+fn passport_table(page: &mut Page, passport: &Passport, params: &ParamGroup) {
+    let x: Option<Vec<f64>> = PRECAL_PARAMS.iter().map(|n| params.get(*n).map(|p| p.value)).collect();
+    let Some(x) = x else { return };
+    let t = TriangularCorrection { x: std::array::from_fn(|i| x[i]) };
+    let k_p = nalgebra::Matrix3::from_fn(|r, c| passport.k[r][c]);
+    let k = t.matrix() * k_p;
+    let Some(k_inv) = k.try_inverse() else { return };
+    let delta = nalgebra::Vector3::from(passport.offset_nt) + k_inv * t.offset_nt();
+    let axes = ["x", "y", "z"];
+    let mut rows: Vec<Vec<Cell>> = (0..3)
+        .map(|i| {
+            vec![
+                text(format!("Δ{}", axes[i].to_uppercase())),
+                text(format!("{:.1} nT", passport.offset_nt[i])),
+                text(format!("{:.1} nT", delta[i])),
+            ]
+        })
+        .collect();
+    for r in 0..3 {
+        for c in 0..3 {
+            let name = if r == c { format!("K{}", axes[r]) } else { format!("K{}{}", axes[r], axes[c]) };
+            rows.push(vec![text(name), text(format!("{:.4}", passport.k[r][c])), text(format!("{:.4}", k[(r, c)]))]);
+        }
+    }
+    page.table(&["Table 2", "passport", "after pre-calibration"], &rows);
 }
 
 fn bench(page: &mut Page, run: &Path, cal: &Calibration) -> Result<(), ReportError> {

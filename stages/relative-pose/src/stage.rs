@@ -140,6 +140,10 @@ fn run(ctx: &StageContext<'_>, p: RelativePoseParams) -> Result<StageStats, Stag
         let (mut calibration, _) = assemble(&inst, &precal, &location, &stops, &poses, &sweep, &pose_cfg, provenance);
         let out = ctx.run_dir.join(&p.out);
         calibration.save(&out).map_err(|e| failed(&e))?;
+        // The instrument it calibrates, as read (a `base` resolved), so the
+        // run directory holds the passport the report compares against.
+        let inst_out = out.with_file_name("instrument.toml");
+        std::fs::write(&inst_out, inst.to_toml()).map_err(|e| failed(&format_args!("{}: {e}", inst_out.display())))?;
         tracing::info!(id = %calibration.id, out = %out.display(), "calibration written");
         rows = pose_rows(&inst, &poses, &pose_cfg);
     }
