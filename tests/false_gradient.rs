@@ -140,6 +140,6 @@ fn on_a_harsh_lab_the_calibrated_array_sees_the_site_gradient_as_the_true_calibr
     assert!((0.8..1.2).contains(&(g_full / g_true)), "estimate {g_full} against true {g_true} nT/m");
     // What remains is the calibration's own error in the tensor: measured
     // 0.52 nT/m, mostly the site gradient's pull on the sweep's rotations
-    // (docs/method.md §6, "Site gradient"), against 0.3 on the clean bench.
+    // (docs/method.md §6, "Site gradient"); 0.05 on the clean bench.
     assert!(diff < 0.63, "the estimate's tensor differs from the true calibration's by {diff} nT/m");
 }
