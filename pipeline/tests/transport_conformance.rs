@@ -382,3 +382,70 @@ fn shm_continues_after_what_was_read_back_and_refuses_a_recording_that_starts_la
         });
     }
 }
+
+/// A restarted consumer that read frames `0..next` back and is busy when its
+/// producer replays (a slow read-back): the replay times out, the producer
+/// connects again and sends its `START` and ring a second time. Neither
+/// replay may deliver a frame the consumer already has (once a second
+/// `START` reset the resume point: 7063 frames delivered twice in
+/// `tests/faults.rs`).
+#[test]
+fn shm_a_second_replay_to_a_busy_restarted_consumer_delivers_nothing_twice() {
+    use magpipe_pipeline::transport::shm::Resume;
+    let id = format!("{:x}pr", std::process::id());
+    let opts = ShmOptions {
+        replay_frames: 4096,
+        buffer_batches: 2,
+        consumer_timeout: Duration::from_millis(100),
+        restart_wait: Duration::from_secs(10),
+        ..ShmOptions::new(&id)
+    };
+    std::thread::scope(|s| {
+        let (killed_tx, killed_rx) = std::sync::mpsc::channel::<()>();
+        let opts_tx = opts.clone();
+        let producer = s.spawn(move || {
+            let node = ShmStreams::new(opts_tx).unwrap();
+            let mut tx = node.sender::<RawFrame>("s")?;
+            tx.connect(1, Duration::from_secs(10))?;
+            tx.send(&frames(0..1000))?;
+            killed_rx.recv().unwrap();
+            tx.send(&frames(1000..1500))?;
+            tx.end()?;
+            tx.await_consumers()
+        });
+        // The first consumer takes all 1000 frames, then dies.
+        let node = ShmStreams::new(opts.clone()).unwrap();
+        {
+            let mut rx = node.receiver::<RawFrame>("s").unwrap();
+            let mut n = 0;
+            while n < 1000 {
+                rx.receive(Duration::from_millis(50), &mut |b, _| n += b.len()).unwrap();
+            }
+        }
+        killed_tx.send(()).unwrap();
+        // The producer finds it gone and waits for its restart.
+        std::thread::sleep(Duration::from_millis(500));
+        // Its restart has 0..1000 from the recording and answers the
+        // producer's first probe, then is busy long enough for the replay to
+        // time out.
+        let mut rx = node.receiver_resuming::<RawFrame>("s", Resume::After { first: 0, next: 1000 }, false).unwrap();
+        let mut got = Vec::new();
+        let deadline = Instant::now() + Duration::from_secs(5);
+        while Instant::now() < deadline && got.is_empty() {
+            rx.receive(Duration::from_millis(10), &mut |b, _| got.extend(b.iter().map(|f| f.seq))).unwrap();
+            std::thread::sleep(Duration::from_millis(400));
+        }
+        let deadline = Instant::now() + Duration::from_secs(20);
+        loop {
+            assert!(Instant::now() < deadline, "the stream did not end");
+            let r = rx.receive(Duration::from_millis(50), &mut |b, _| got.extend(b.iter().map(|f| f.seq))).unwrap();
+            if matches!(r, Received::End) {
+                break;
+            }
+        }
+        rx.acknowledge_end();
+        drop(rx);
+        assert_eq!(got, (1000..1500).collect::<Vec<_>>(), "from `next` on, each once");
+        producer.join().unwrap().unwrap();
+    });
+}

@@ -86,3 +86,49 @@ pub(crate) fn read_stream<R: magpipe_schemas::Record>(dir: &Path) -> Result<Vec<
     }
     Ok(out)
 }
+
+#[cfg(test)]
+mod tests {
+    use magpipe_schemas::calibration::{
+        Calibration, CalibrationKind, PRECAL_PARAMS, Param, PrecalResult, Provenance, SensorCalibration,
+    };
+
+    use super::*;
+
+    #[test]
+    fn errors_name_what_the_user_gave() {
+        let dir = tempfile::tempdir().unwrap();
+        let missing = dir.path().join("nothere");
+        let e = write(&missing, None).unwrap_err().to_string();
+        assert!(e.contains("nothere: no such run directory"), "{e}");
+        let e = write(dir.path(), None).unwrap_err().to_string();
+        assert!(e.contains("nothing to report") && e.contains("calibration.toml"), "{e}");
+    }
+
+    /// A pre-calibration alone (`magpipe precal`'s file) in a folder
+    /// without streams: the page says what it holds and what it lacks.
+    #[test]
+    fn a_calibration_without_streams_still_reports_its_parameters() {
+        let dir = tempfile::tempdir().unwrap();
+        let mut cal = Calibration::new(CalibrationKind::Estimate, "tmg-x", "s1", Provenance::default());
+        cal.sensors.push(SensorCalibration {
+            id: "s1".into(),
+            precal: Some(PrecalResult {
+                residual_rms_nt: Some(1.25),
+                frames_used: Some(3000),
+                params: PRECAL_PARAMS.iter().map(|n| (n.to_string(), Param::estimate(0.5, 0.01, None))).collect(),
+            }),
+            pose: None,
+            pose_variants: Vec::new(),
+        });
+        cal.save(&dir.path().join("calibration.toml")).unwrap();
+        let w = write(dir.path(), None).unwrap();
+        assert_eq!(w.calibration_passed, Some(true));
+        assert!(!w.survey);
+        let page = std::fs::read_to_string(&w.path).unwrap();
+        assert!(page.contains("pre-calibration only"), "the verdict");
+        assert!(page.contains("1.250 nT over 3000 frames"), "the residual, from the file");
+        assert!(page.contains("recorded no sweep frames") && page.contains("No instrument.toml"), "what it lacks");
+        assert!(page.contains("offset_x_nt") && page.contains("+0.500"), "the parameter table");
+    }
+}

@@ -914,17 +914,17 @@ const MAX_LATENCY_SAMPLES: usize = 1 << 16;
 
 impl<T: Debug + ZeroCopySend + Copy + HasSeq + 'static> ShmReceiver<T> {
     fn on_start(&mut self, stream_first: u64) -> Result<(), TransportError> {
-        self.need = if self.started {
-            // The producer was restarted: continue where delivery stopped.
-            self.next
-        } else {
-            match self.resume {
-                Resume::FromStreamStart => (stream_first != NO_SEQ).then_some(stream_first),
-                Resume::From(seq) => Some(seq),
-                Resume::FromReplay => None,
-                Resume::After { next, .. } => Some(next),
-            }
+        let from_resume = match self.resume {
+            Resume::FromStreamStart => (stream_first != NO_SEQ).then_some(stream_first),
+            Resume::From(seq) => Some(seq),
+            Resume::FromReplay => None,
+            Resume::After { next, .. } => Some(next),
         };
+        // A later `START` (the producer restarted, or its replay timed out
+        // while this consumer was busy and it connected again): continue
+        // where delivery stopped — or, when the replays so far held only
+        // frames this consumer already had, where the resume point says.
+        self.need = if self.started { self.next.or(from_resume) } else { from_resume };
         self.started = true;
         if stream_first != NO_SEQ {
             self.check_read_back(stream_first)?;
