@@ -354,6 +354,41 @@ fn progress_bar(total: u64, what: &'static str) -> indicatif::ProgressBar {
     bar
 }
 
+/// The bar of a run: the frames its sources have sent of those they will
+/// (the ones that know: a simulation, a replay), from their progress files.
+struct ProgressWatch {
+    stop: std::sync::Arc<std::sync::atomic::AtomicBool>,
+    thread: std::thread::JoinHandle<()>,
+}
+
+impl ProgressWatch {
+    fn start(run_dir: PathBuf, sources: Vec<String>) -> Self {
+        use magpipe_pipeline::status::Progress;
+        let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+        let flag = stop.clone();
+        let thread = std::thread::spawn(move || {
+            let bar = progress_bar(0, "running");
+            while !flag.load(std::sync::atomic::Ordering::Relaxed) {
+                let seen: Vec<Progress> = sources.iter().filter_map(|s| Progress::read(&run_dir, s)).collect();
+                let total: u64 = seen.iter().map(|p| p.total).sum();
+                if total > 0 {
+                    bar.set_length(total);
+                    bar.set_position(seen.iter().map(|p| p.frames).sum());
+                }
+                std::thread::park_timeout(std::time::Duration::from_millis(100));
+            }
+            bar.finish_and_clear();
+        });
+        Self { stop, thread }
+    }
+
+    fn stop(self) {
+        self.stop.store(true, std::sync::atomic::Ordering::Relaxed);
+        self.thread.thread().unpark();
+        let _ = self.thread.join();
+    }
+}
+
 /// Exit status of a run that finished but lost or duplicated frames.
 const EXIT_INCOMPLETE: i32 = 3;
 /// Exit status of an interrupted run (128 + SIGINT, as shells report it).
@@ -368,7 +403,12 @@ fn run(pipeline: &Path, out: Option<PathBuf>, replace: bool) -> Result<()> {
     let run_dir = out.unwrap_or_else(|| PathBuf::from("out").join(&run_id));
     let launch = Launch { exe: std::env::current_exe()?, run_id, run_dir, replace };
     let _span = tracing::info_span!("run", pipeline = %p.file.pipeline.name, run_id = %launch.run_id).entered();
-    let report = magpipe_pipeline::launcher::run(&p, &launch)?;
+    let sources: Vec<String> =
+        p.file.stages.iter().filter(|s| s.inputs.is_empty()).map(|s| s.name.get_ref().clone()).collect();
+    let watch = ProgressWatch::start(launch.run_dir.clone(), sources);
+    let report = magpipe_pipeline::launcher::run(&p, &launch);
+    watch.stop();
+    let report = report?;
     let v = &report.verdict;
     println!(
         "run {} {} in {:.2} s; manifest {}",

@@ -290,6 +290,9 @@ impl<'a> StageContext<'a> {
         opts.panic_policy = spec.on_panic;
         opts.consumers = spec.outputs.iter().map(|o| pipeline.consumers(o.get_ref())).collect();
         opts.input_lossy = spec.inputs.iter().any(|i| pipeline.file.is_lossy(i.get_ref()));
+        if spec.inputs.is_empty() {
+            opts.progress_file = Some(crate::status::Progress::path(run_dir, name));
+        }
         Self { pipeline, spec, shm, opts, run_id, run_dir }
     }
 

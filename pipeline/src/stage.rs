@@ -37,6 +37,11 @@ pub trait Source {
     fn counters(&self) -> Vec<(&'static str, u64)> {
         Vec::new()
     }
+    /// How many frames it makes in all, when that is known (a recording, a
+    /// simulated session): the run's progress bar is drawn from it.
+    fn total_frames(&self) -> Option<u64> {
+        None
+    }
 }
 
 /// Turns input frames into output frames.
@@ -190,6 +195,9 @@ pub struct RunOptions {
     /// After a shutdown request, an input silent this long whose producer
     /// is gone is taken as ended: the stage finishes, marked interrupted.
     pub shutdown_idle: Duration,
+    /// Where a source with [`Source::total_frames`] keeps its progress
+    /// ([`crate::status::Progress`]) for the launcher's bar; `None`: nowhere.
+    pub progress_file: Option<std::path::PathBuf>,
 }
 
 impl RunOptions {
@@ -202,6 +210,7 @@ impl RunOptions {
             receive_timeout: Duration::from_millis(500),
             input_lossy: false,
             shutdown_idle: Duration::from_secs(2),
+            progress_file: None,
         }
     }
 }
@@ -248,7 +257,15 @@ where
     connect(opts, outputs)?;
     let mut stats = StageStats::default();
     let mut buf = Vec::new();
+    let mut progress = opts
+        .progress_file
+        .as_ref()
+        .zip(source.total_frames())
+        .map(|(path, total)| crate::status::ProgressWriter::new(path, total));
     loop {
+        if let Some(p) = progress.as_mut() {
+            p.update(stats.frames_out);
+        }
         if crate::shutdown::requested() {
             tracing::info!(stage = %opts.name, frames = stats.frames_out, "shutdown requested: ending the stream");
             break;
@@ -280,6 +297,9 @@ where
         if !more {
             break;
         }
+    }
+    if let Some(p) = progress.as_mut() {
+        p.finish(stats.frames_out);
     }
     end_all(outputs)?;
     stats.counters = source.counters();

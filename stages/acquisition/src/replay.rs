@@ -62,9 +62,6 @@ struct ReplaySource {
     paced: Option<(std::time::Instant, f64)>,
     first_t_s: Option<f64>,
     total: u64,
-    sent: u64,
-    /// Last progress line, when stdout is a terminal.
-    progress: Option<std::time::Instant>,
 }
 
 impl ReplaySource {
@@ -99,9 +96,7 @@ impl ReplaySource {
             }
         }
         let files = if buf.is_empty() { files } else { Default::default() };
-        use std::io::IsTerminal;
-        let progress = std::io::stdout().is_terminal().then(std::time::Instant::now);
-        Ok(Self { files, reader: None, buf, pos: 0, paced, first_t_s: None, total, sent: 0, progress })
+        Ok(Self { files, reader: None, buf, pos: 0, paced, first_t_s: None, total })
     }
 
     /// Refills `buf` from the files; `false` when they are exhausted.
@@ -119,22 +114,6 @@ impl ReplaySource {
             }
             let Some(next) = self.files.pop_front() else { return Ok(false) };
             self.reader = Some(magpipe_schemas::io::parquet::ParquetFrames::open(&next).map_err(failed)?);
-        }
-    }
-
-    fn show_progress(&mut self) {
-        let Some(last) = self.progress.as_mut() else { return };
-        let done = self.sent == self.total;
-        if last.elapsed() > std::time::Duration::from_millis(250) || done {
-            *last = std::time::Instant::now();
-            let pct = 100.0 * self.sent as f64 / self.total.max(1) as f64;
-            let bar = "#".repeat((pct / 5.0) as usize);
-            print!("\rreplay [{bar:<20}] {}/{} frames ({pct:.0} %)", self.sent, self.total);
-            if done {
-                println!();
-            }
-            use std::io::Write;
-            let _ = std::io::stdout().flush();
         }
     }
 }
@@ -156,9 +135,11 @@ impl Source for ReplaySource {
             }
         }
         out.extend_from_slice(batch);
-        self.sent += batch.len() as u64;
         self.pos = end;
-        self.show_progress();
         Ok(true)
+    }
+
+    fn total_frames(&self) -> Option<u64> {
+        Some(self.total)
     }
 }

@@ -68,15 +68,17 @@ fn run(ctx: &StageContext<'_>, p: SimulateParams) -> Result<StageStats, StageErr
 /// keeps memory flat however long the session.
 struct SimSource {
     rx: crossbeam_channel::Receiver<Vec<RawFrame>>,
+    total: u64,
 }
 
 impl SimSource {
     fn start(twin: Twin) -> Self {
+        let total = twin.frame_count();
         let (tx, rx) = crossbeam_channel::bounded(4);
         std::thread::spawn(move || {
             let _ = twin.generate(4096, |raw: &[RawFrame], _: &[TruthFrame]| tx.send(raw.to_vec()));
         });
-        Self { rx }
+        Self { rx, total }
     }
 }
 
@@ -90,5 +92,9 @@ impl Source for SimSource {
             }
             Err(_) => Ok(false),
         }
+    }
+
+    fn total_frames(&self) -> Option<u64> {
+        Some(self.total)
     }
 }
