@@ -5,8 +5,8 @@ use std::fmt::Debug;
 
 use iceoryx2::prelude::ZeroCopySend;
 use magpipe_schemas::{
-    BaseRow, CorrectedFrame, FrameType, PoseRow, PrecalRow, PrecalibratedFrame, RawFrame, Record, StopRow, TargetFrame,
-    TruthFrame,
+    BaseRow, CorrectedFrame, FrameType, NavFrame, PoseRow, PrecalRow, PrecalibratedFrame, RawFrame, Record, StopRow,
+    TargetFrame, TruthFrame,
 };
 
 use crate::transport::HasSeq;
@@ -36,6 +36,7 @@ pub fn with_frame_type<V: FrameVisitor>(t: FrameType, v: V) -> V::Output {
         FrameType::BenchStop => v.visit::<StopRow>(),
         FrameType::BaseSolution => v.visit::<BaseRow>(),
         FrameType::PoseSolution => v.visit::<PoseRow>(),
+        FrameType::Nav => v.visit::<NavFrame>(),
     }
 }
 

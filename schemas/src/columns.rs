@@ -10,7 +10,9 @@
 use std::collections::BTreeMap;
 
 pub use crate::frame::Name;
-use crate::frame::{CorrectedFrame, N_SENSORS, Phase, PrecalibratedFrame, RawFrame, TargetFrame, TruthFrame, flags};
+use crate::frame::{
+    CorrectedFrame, N_SENSORS, NavFrame, Phase, PrecalibratedFrame, RawFrame, TargetFrame, TruthFrame, flags,
+};
 
 /// Version of the column contract written to every file.
 pub const SCHEMA_VERSION: &str = "1";
@@ -354,6 +356,43 @@ record! {
 }
 
 record! {
+    NavFrame = "nav_frame", contiguous_seq = true {
+        seq: U64 => ("seq", "1", "none", "sequence number, +1 per navigation sample"),
+        t_s: F64 => ("t_s", "s", "none", "time on the magnetic frames' clock"),
+        geodetic[a: 3]: F64 => (
+            ["lat_deg", "lon_deg", "height_m"][a],
+            ["deg", "deg", "m"][a],
+            "WGS84",
+            ["latitude of the navigation reference point", "longitude of the navigation reference point", "ellipsoidal height of the navigation reference point"][a],
+        ),
+        enu_m[a: 3]: F64 => (
+            format!("{}_m", ["east", "north", "up"][a]),
+            "m",
+            "local-ENU",
+            format!("{} of the navigation reference point from the survey's origin; NaN when geodetic", ["east", "north", "up"][a]),
+        ),
+        attitude_deg[a: 3]: F64 => (
+            format!("{}_deg", ["roll", "pitch", "heading"][a]),
+            "deg",
+            "NED",
+            format!("{} of the platform axes in north-east-down; NaN when a quaternion is given", ["roll", "pitch", "heading"][a]),
+        ),
+        quaternion[a: 4]: F64 => (
+            format!("q_{}", ["w", "x", "y", "z"][a]),
+            "1",
+            "NED",
+            format!("attitude quaternion platform to north-east-down, component {}; NaN when angles are given", ["w", "x", "y", "z"][a]),
+        ),
+        velocity_ned_m_s[a: 3]: F64 => (
+            format!("vel_{}_m_s", NED[a]),
+            "m/s",
+            "NED",
+            format!("velocity, {} component; NaN when absent", NED[a]),
+        ),
+    }
+}
+
+record! {
     TargetFrame = "target_frame", contiguous_seq = false {
         seq: U64 => ("seq", "1", "none", "seq of the pass's strongest frame"),
         t_s: F64 => ("t_s", "s", "none", "time of that frame"),
@@ -504,7 +543,9 @@ mod tests {
             };
             let reserved = match R::SCHEMA_NAME {
                 "truth_frame" => 7,
-                "target_frame" | "precal_solution" | "bench_stop" | "base_solution" | "pose_solution" => 0,
+                "target_frame" | "precal_solution" | "bench_stop" | "base_solution" | "pose_solution" | "nav_frame" => {
+                    0
+                }
                 _ => 3,
             };
             let bytes: usize = R::columns().iter().map(|c| width(c.kind)).sum();
@@ -525,5 +566,6 @@ mod tests {
         assert_eq!(check::<StopRow>(), 26);
         assert_eq!(check::<BaseRow>(), 31);
         assert_eq!(check::<PoseRow>(), 71);
+        assert_eq!(check::<crate::frame::NavFrame>(), 18);
     }
 }

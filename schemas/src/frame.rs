@@ -258,6 +258,46 @@ pub struct TargetFrame {
     pub frames_used: u32,
 }
 
+/// A navigation sample of the platform (GNSS position, INS attitude), on
+/// the magnetic frames' clock (`t_s`). A position is either geodetic or
+/// local, an attitude either angles or a quaternion: the other form's
+/// columns are NaN (or absent from a file).
+#[derive(Debug, Clone, Copy, PartialEq)]
+#[cfg_attr(feature = "shm", derive(ZeroCopySend))]
+#[repr(C)]
+pub struct NavFrame {
+    /// Sequence number, +1 per sample of the navigation source.
+    pub seq: u64,
+    pub t_s: f64,
+    /// WGS84 latitude and longitude, deg, and ellipsoidal height, m, of the
+    /// navigation reference point.
+    pub geodetic: [f64; 3],
+    /// East, north, up of the reference point from the survey's origin, m.
+    pub enu_m: [f64; 3],
+    /// Roll, pitch, heading of the platform axes in north-east-down, deg
+    /// (heading from north towards east).
+    pub attitude_deg: [f64; 3],
+    /// The same as a unit quaternion `w, x, y, z` turning platform axes
+    /// into north-east-down.
+    pub quaternion: [f64; 4],
+    /// Velocity north, east, down, m/s.
+    pub velocity_ned_m_s: [f64; 3],
+}
+
+impl Default for NavFrame {
+    fn default() -> Self {
+        Self {
+            seq: 0,
+            t_s: 0.0,
+            geodetic: [f64::NAN; 3],
+            enu_m: [f64::NAN; 3],
+            attitude_deg: [f64::NAN; 3],
+            quaternion: [f64::NAN; 4],
+            velocity_ned_m_s: [f64::NAN; 3],
+        }
+    }
+}
+
 /// Ground truth of the digital twin for one frame (same `seq`).
 #[derive(Debug, Clone, Copy, PartialEq)]
 #[cfg_attr(feature = "shm", derive(ZeroCopySend))]
@@ -406,10 +446,11 @@ pub enum FrameType {
     BenchStop,
     BaseSolution,
     PoseSolution,
+    Nav,
 }
 
 impl FrameType {
-    pub const ALL: [FrameType; 9] = [
+    pub const ALL: [FrameType; 10] = [
         FrameType::Raw,
         FrameType::Corrected,
         FrameType::Target,
@@ -419,6 +460,7 @@ impl FrameType {
         FrameType::BenchStop,
         FrameType::BaseSolution,
         FrameType::PoseSolution,
+        FrameType::Nav,
     ];
 
     pub fn schema_name(self) -> &'static str {
@@ -434,6 +476,7 @@ impl FrameType {
             FrameType::BenchStop => StopRow::SCHEMA_NAME,
             FrameType::BaseSolution => BaseRow::SCHEMA_NAME,
             FrameType::PoseSolution => PoseRow::SCHEMA_NAME,
+            FrameType::Nav => NavFrame::SCHEMA_NAME,
         }
     }
 
@@ -451,6 +494,7 @@ impl FrameType {
             FrameType::BenchStop => StopRow::CONTIGUOUS_SEQ,
             FrameType::BaseSolution => BaseRow::CONTIGUOUS_SEQ,
             FrameType::PoseSolution => PoseRow::CONTIGUOUS_SEQ,
+            FrameType::Nav => NavFrame::CONTIGUOUS_SEQ,
         }
     }
 
@@ -496,6 +540,8 @@ mod tests {
         assert_eq!(std::mem::size_of::<TargetFrame>(), 128);
         // 8 + 8 + 96 + 32 + 3·8 + 4 + 1 + 3 bytes.
         assert_eq!(std::mem::size_of::<PrecalibratedFrame>(), 176);
+        // 8 + 8 + 3·24 + 32 + 24 bytes.
+        assert_eq!(std::mem::size_of::<NavFrame>(), 144);
     }
 
     #[test]

@@ -38,6 +38,10 @@
 //! rotation_rad = 1e-3
 //! cross_angle_rad = 1e-3
 //! displacement_m = 1e-3
+//!
+//! [navigation]                    # GNSS/INS reference point and axes (defaults 0)
+//! lever_m = [0.0, 0.0, -0.4]      # the array centre from the reference point, its axes, m
+//! boresight_deg = [0.0, 0.0, 0.0] # array axes turned into the navigation's (rotation vector)
 //! ```
 //!
 //! A file may start from another and change only what differs (a second
@@ -72,6 +76,20 @@ pub struct Instrument {
     pub bench: BenchSpec,
     #[serde(default)]
     pub tolerance: ToleranceSpec,
+    #[serde(default)]
+    pub navigation: NavigationSpec,
+}
+
+/// How the array sits relative to the navigation (GNSS/INS) reference
+/// point and axes: the array centre is `lever_m` from the reference point,
+/// in the navigation's platform axes; the array's axes (the base sensor's
+/// calibrated axes, in which `correct` writes its frames) turn into the
+/// navigation's by the rotation vector `boresight_deg`.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, Default)]
+#[serde(deny_unknown_fields, default)]
+pub struct NavigationSpec {
+    pub lever_m: [f64; 3],
+    pub boresight_deg: [f64; 3],
 }
 
 /// How well a pose parameter must be known to be applied (σ, 1σ): one
