@@ -262,12 +262,7 @@ fn held_out_with(
             } else {
                 pose_of(k)
             };
-            CalibratedSensor {
-                pose: Default::default(),
-                reading,
-                position_m,
-                stops: stops[k].iter().map(|(j, s)| (*j, s)).collect(),
-            }
+            CalibratedSensor { reading, position_m, stops: stops[k].iter().map(|(j, s)| (*j, s)).collect() }
         })
         .collect();
     held_out(&r.location.joint, &sensors, base).expect("a held-out check")

@@ -74,8 +74,19 @@ fn precal(page: &mut Page, run: &Path, cal: &Calibration) -> Result<(), ReportEr
     }
     let inst = Instrument::load(&run.join("instrument.toml")).ok().filter(|i| i.id == cal.instrument_id);
     let mut before_series = Vec::new();
-    for (k, s) in cal.sensors.iter().enumerate() {
+    for (i, s) in cal.sensors.iter().enumerate() {
         let Some(p) = &s.precal else { continue };
+        // The sensor's slot in the frames: by the instrument file, or by
+        // order when the calibration covers every slot (a pre-calibration of
+        // some sensors only lists those).
+        let slot = match &inst {
+            Some(inst) => inst.sensors.iter().position(|x| x.id == s.id),
+            None => (cal.sensors.len() == magpipe_schemas::N_SENSORS).then_some(i),
+        };
+        let (k, raw, pre) = match slot {
+            Some(k) => (k, raw.as_slice(), pre.as_slice()),
+            None => (i, &[][..], &[][..]),
+        };
         let color = PALETTE[k % PALETTE.len()];
         let before: Vec<(f64, f64)> = raw
             .iter()

@@ -21,7 +21,7 @@ pub enum NavError {
     )]
     Incomplete { row: usize, seq: u64 },
     #[error(
-        "navigation row {row} (seq {seq}) is geodetic, but the stream began in local east/north/up: use one form throughout"
+        "navigation row {row} (seq {seq}) gives its position in the other form than the first row (geodetic, or local east/north/up): use one form throughout"
     )]
     MixedPositions { row: usize, seq: u64 },
     #[error(
@@ -75,6 +75,9 @@ impl NavTrack {
                     f.ned_of(&Geodetic::from_deg(r.geodetic[0], r.geodetic[1], r.geodetic[2]))
                 }
                 None if r.enu_m.iter().all(|v| v.is_finite()) => Vector3::new(r.enu_m[1], r.enu_m[0], -r.enu_m[2]),
+                Some(_) if r.enu_m.iter().all(|v| v.is_finite()) => {
+                    return Err(NavError::MixedPositions { row, seq: r.seq });
+                }
                 None if r.geodetic.iter().all(|v| v.is_finite()) => {
                     return Err(NavError::MixedPositions { row, seq: r.seq });
                 }

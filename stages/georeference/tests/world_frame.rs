@@ -72,6 +72,11 @@ fn navigation_at_its_own_rate_is_joined_by_time_and_other_clocks_are_refused() {
     let e = NavTrack::new(&bad, None).unwrap_err().to_string();
     assert!(e.contains("row 11 (seq 10)") && e.contains("time order"), "{e}");
     let mut bad = nav.clone();
+    bad[7].geodetic = [f64::NAN; 3];
+    bad[7].enu_m = [1.0, 2.0, 3.0];
+    let e = NavTrack::new(&bad, None).unwrap_err().to_string();
+    assert!(e.contains("row 7") && e.contains("one form throughout"), "{e}");
+    let mut bad = nav.clone();
     bad[5].attitude_deg[2] = f64::NAN;
     let e = NavTrack::new(&bad, None).unwrap_err().to_string();
     assert!(e.contains("row 5") && e.contains("no attitude"), "{e}");

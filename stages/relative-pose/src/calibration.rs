@@ -3,7 +3,6 @@
 
 use magpipe_base_locator::BaseLocation;
 use magpipe_base_locator::reduction::StopData;
-use magpipe_physics::pose::RelativePose;
 use magpipe_physics::sensor_model::TriangularCorrection;
 use magpipe_precal::SensorPrecal;
 use magpipe_schemas::Name;
@@ -37,11 +36,11 @@ pub fn assemble(
     let cal_stops: Vec<_> = (0..inst.sensors.len()).map(|k| location.sensor_stops(stops, k, &identity)).collect();
     let sensors: Vec<CalibratedSensor> = (0..inst.sensors.len())
         .map(|k| {
-            let (pose, reading, position_m) = match poses.iter().find(|p| p.index == k) {
-                Some(p) => (p.selected().pose(), p.selected().reading_matrix(), p.selected().position_m()),
-                None => (RelativePose::default(), Matrix3::identity(), Vector3::from(inst.sensors[k].position_m)),
+            let (reading, position_m) = match poses.iter().find(|p| p.index == k) {
+                Some(p) => (p.selected().reading_matrix(), p.selected().position_m()),
+                None => (Matrix3::identity(), Vector3::from(inst.sensors[k].position_m)),
             };
-            CalibratedSensor { pose, reading, position_m, stops: cal_stops[k].iter().map(|(j, s)| (*j, s)).collect() }
+            CalibratedSensor { reading, position_m, stops: cal_stops[k].iter().map(|(j, s)| (*j, s)).collect() }
         })
         .collect();
     let mut closing = closing_check(&location.joint, &sensors, inst.bench.moment_sigma_rel);

@@ -9,16 +9,14 @@
 use magpipe_base_locator::joint::JointFit;
 use magpipe_base_locator::reduction::CalibratedStop;
 use magpipe_physics::least_squares::{self, Options, ParamSpec};
-use magpipe_physics::pose::RelativePose;
 use magpipe_schemas::calibration::{ClosingCheck, HeldOutCheck};
 use nalgebra::{DMatrix, DVector, Matrix3, Vector3};
 
 /// How many standard deviations the check allows.
 pub const TOLERANCE_SIGMAS: f64 = 4.0;
 
-/// One sensor as calibrated: pose (identity for the base) and position.
+/// One sensor as calibrated: its pose (identity for the base) and position.
 pub struct CalibratedSensor<'a> {
-    pub pose: RelativePose,
     /// `M` of `C = M B` as the calibration applies it.
     pub reading: Matrix3<f64>,
     pub position_m: Vector3<f64>,
