@@ -6,6 +6,7 @@
 
 pub mod geodesy;
 pub mod nav;
+pub mod targets;
 
 use magpipe_physics::rotation;
 use magpipe_schemas::instrument::NavigationSpec;

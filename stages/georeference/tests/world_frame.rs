@@ -184,3 +184,76 @@ fn a_navigation_file_with_only_its_own_columns_reads_and_joins() {
     let (h, _, _) = rotation::heading_pitch_roll(&s.attitude.to_rotation_matrix());
     assert!((h.to_degrees() - 45.0).abs() < 1e-9);
 }
+
+/// The default survey: one 5 A·m² dipole under five lines flown in
+/// alternating headings; the locator finds it once per line, in the array's
+/// axes at each pass. In the world frame the five are one target.
+#[test]
+fn the_passes_over_one_dipole_merge_into_one_target_at_its_true_position() {
+    use magpipe_georeference::targets::{MergeConfig, merge, to_world};
+    use magpipe_locate::{LocateConfig, Locator};
+    let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../examples/scenarios/paper-bench.toml");
+    let mut l = Scenario::load(&path).unwrap();
+    l.scenario.precal = None;
+    l.scenario.bench = None;
+    let truth_target = Vector3::from(l.scenario.survey.as_ref().unwrap().targets[0].position_ned_m);
+    let twin = Twin::new(l).unwrap();
+    let inst = &twin.loaded.instrument;
+    let (raw, truth) = twin.generate_all();
+    let correction = Correction::new(&twin.truth_calibration(), inst, Level::Full).unwrap();
+    let nav: Vec<NavFrame> = truth
+        .iter()
+        .step_by(10)
+        .enumerate()
+        .map(|(i, t)| NavFrame {
+            seq: i as u64,
+            t_s: t.t_s,
+            enu_m: [t.position_ned_m[1], t.position_ned_m[0], -t.position_ned_m[2]],
+            attitude_deg: [t.attitude_deg[2], t.attitude_deg[1], t.attitude_deg[0]],
+            ..Default::default()
+        })
+        .collect();
+    let track = NavTrack::new(&nav, None).unwrap();
+    let mounting = Mounting { boresight: twin.sensors[inst.base_index()].r_platform_cal, lever_m: Vector3::zeros() };
+    let mut locator = Locator::new(LocateConfig::default());
+    let mut found = Vec::new();
+    for f in &raw {
+        if let Some(t) = locator.push(&correction.apply(f)) {
+            found.push(t);
+        }
+    }
+    found.extend(locator.finish());
+    let solutions: Vec<_> = found.iter().filter_map(|t| Some(to_world(t, &track.at(t.t_s).ok()?, &mounting))).collect();
+    for s in &solutions {
+        let e = s.position_ned_m - truth_target;
+        let sd = s.position_cov_m2.diagonal().map(f64::sqrt);
+        eprintln!(
+            "pass at {:.1} s: error ({:+.2}, {:+.2}, {:+.2}) m, σ ({:.2}, {:.2}, {:.2})",
+            s.t_s, e.x, e.y, e.z, sd.x, sd.y, sd.z
+        );
+    }
+    let merged = merge(&solutions, &MergeConfig::default());
+    for m in &merged {
+        let e = m.position_ned_m - truth_target;
+        let sd = m.position_cov_m2.diagonal().map(f64::sqrt);
+        eprintln!(
+            "merged {:?}: error ({:+.3}, {:+.3}, {:+.3}) m, σ ({:.3}, {:.3}, {:.3}), χ²/dof {:.1}",
+            m.passes, e.x, e.y, e.z, sd.x, sd.y, sd.z, m.chi2_per_dof
+        );
+    }
+    assert_eq!(merged.len(), 1, "one source, one target");
+    let m = &merged[0];
+    assert_eq!(m.passes.len(), found.len(), "every pass belongs to it");
+    assert_eq!(found.len(), 5);
+    // Measured: error (−0.11, −0.06, −0.11) m against σ (0.09, 0.10, 0.06)
+    // (the combination's, widened by χ²/dof 4.9: the locator's σ of a single
+    // pass are optimistic), RMS error 1.2× the mean σ.
+    let e = m.position_ned_m - truth_target;
+    let sd = m.position_cov_m2.diagonal().map(f64::sqrt);
+    let ratio = (e.norm_squared() / 3.0).sqrt() / (sd.sum() / 3.0);
+    assert!((0.6..1.5).contains(&ratio), "RMS error over mean σ {ratio}");
+    assert!((0..3).all(|i| e[i].abs() < 2.5 * sd[i]), "error {e} against σ {sd}");
+    assert!((3.0..7.0).contains(&m.chi2_per_dof), "χ²/dof {}", m.chi2_per_dof);
+    // 0.167 m from the truth; the best single pass was 0.149, the worst 1.9.
+    assert!(e.norm() < 0.2, "{e}");
+}
