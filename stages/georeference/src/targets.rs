@@ -6,6 +6,7 @@
 use magpipe_schemas::TargetFrame;
 use nalgebra::{Matrix3, Vector3};
 
+use crate::geodesy::LocalFrame;
 use crate::{Mounting, NavSample};
 
 /// One pass's solution in NED.
@@ -131,6 +132,42 @@ fn combine(passes: &[&WorldSolution]) -> MergedTarget {
     }
 }
 
+/// The targets as a GeoJSON `FeatureCollection` (RFC 7946: WGS84
+/// longitude, latitude, height), for a GIS: each a `Point` with its NED
+/// position and σ from the local origin, moment, passes and `χ²/dof` as
+/// properties.
+pub fn geojson(targets: &[MergedTarget], frame: &LocalFrame) -> serde_json::Value {
+    let features: Vec<serde_json::Value> = targets
+        .iter()
+        .enumerate()
+        .map(|(i, t)| {
+            let g = frame.geodetic_of(&t.position_ned_m);
+            let sigma = t.position_cov_m2.diagonal().map(f64::sqrt);
+            serde_json::json!({
+                "type": "Feature",
+                "geometry": {
+                    "type": "Point",
+                    "coordinates": [g.lon_rad.to_degrees(), g.lat_rad.to_degrees(), g.height_m],
+                },
+                "properties": {
+                    "target": i + 1,
+                    "north_m": t.position_ned_m.x,
+                    "east_m": t.position_ned_m.y,
+                    "down_m": t.position_ned_m.z,
+                    "sigma_north_m": sigma.x,
+                    "sigma_east_m": sigma.y,
+                    "sigma_down_m": sigma.z,
+                    "moment_am2": t.moment_ned_am2.norm(),
+                    "moment_ned_am2": [t.moment_ned_am2.x, t.moment_ned_am2.y, t.moment_ned_am2.z],
+                    "passes_seq": t.passes,
+                    "chi2_per_dof": if t.chi2_per_dof.is_finite() { serde_json::json!(t.chi2_per_dof) } else { serde_json::Value::Null },
+                },
+            })
+        })
+        .collect();
+    serde_json::json!({ "type": "FeatureCollection", "features": features })
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -164,5 +201,18 @@ mod tests {
         // Two passes of σ 0.1 m that differ by (0.05, 0.1, 0.05) m: χ² 0.75
         // over 3 dof, under 1, so σ is the plain combination 0.1/√2.
         assert!((m[1].position_cov_m2[(0, 0)].sqrt() - 0.1 / 2f64.sqrt()).abs() < 1e-12);
+        // On a map: 3 m east of a point at 55.75° N, 150 m up, is 3/((N + h) cos φ) of longitude.
+        use crate::geodesy::{Geodetic, LocalFrame};
+        let frame = LocalFrame::new(Geodetic::from_deg(55.75, 37.62, 150.0));
+        let mut east = m[0].clone();
+        east.position_ned_m = Vector3::new(0.0, 3.0, 0.0);
+        let g = geojson(&[m[0].clone(), east], &frame);
+        let c = &g["features"][1]["geometry"]["coordinates"];
+        let e2 = 0.006_694_379_990_14_f64;
+        let n_m = 6_378_137.0 / (1.0 - e2 * 55.75f64.to_radians().sin().powi(2)).sqrt();
+        let dlon_deg = (3.0 / ((n_m + 150.0) * 55.75f64.to_radians().cos())).to_degrees();
+        assert!((c[0].as_f64().unwrap() - 37.62 - dlon_deg).abs() < 1e-9, "{c}");
+        assert!((c[1].as_f64().unwrap() - 55.75).abs() < 1e-6 && (c[2].as_f64().unwrap() - 150.0).abs() < 1e-3);
+        assert_eq!(g["features"][0]["properties"]["passes_seq"], serde_json::json!([1, 2, 4]));
     }
 }
