@@ -137,13 +137,7 @@ fn the_queries_and_snippets_of_the_outputs_guide_run_on_fresh_runs() {
     let tmp = tempfile::tempdir().unwrap();
     let session = simulate_session(tmp.path());
     let chain = run_chain(tmp.path(), &session, None, &CHAIN_STREAMS);
-    // The survey example with the chain's calibration and absolute paths.
-    let text = std::fs::read_to_string(repo("examples/pipelines/survey.toml"))
-        .unwrap()
-        .replace("../../out/bench/calibration.toml", chain.join("calibration.toml").to_str().unwrap())
-        .replace("../scenarios/", repo("examples/scenarios/").to_str().unwrap());
-    let survey_pipeline = tmp.path().join("survey.toml");
-    std::fs::write(&survey_pipeline, text).unwrap();
+    let survey_pipeline = survey_pipeline(tmp.path(), &chain.join("calibration.toml"));
     let mut run = Run::start(&survey_pipeline, &tmp.path().join("survey"), &[]);
     assert_eq!(run.wait(LONG), Some(0), "{}", run.log());
     let survey = run.out.clone();

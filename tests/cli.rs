@@ -1,19 +1,18 @@
 //! The `magpipe` binary end to end: help texts, simulate → files that other
 //! tools read, convert, inspect.
 
-use std::path::{Path, PathBuf};
+mod support;
+
+use std::path::Path;
 use std::process::Command;
 
 use magpipe_schemas::calibration::{Calibration, CalibrationKind};
 use magpipe_schemas::io::{csv, parquet};
 use magpipe_schemas::{RawFrame, TruthFrame};
+use support::{repo, survey_pipeline};
 
 fn magpipe() -> Command {
-    Command::new(env!("CARGO_BIN_EXE_magpipe"))
-}
-
-fn repo(p: &str) -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join(p)
+    Command::new(support::exe())
 }
 
 fn run_ok(cmd: &mut Command) -> String {
@@ -245,13 +244,7 @@ fn survey_pipeline_corrects_with_the_bench_calibration() {
     let dir = tempfile::tempdir().unwrap();
     let bench = dir.path().join("bench");
     run_ok(magpipe().args(["run"]).arg(repo("examples/pipelines/bench.toml")).arg("--out").arg(&bench));
-    // The example's pipeline with the calibration and scenario paths made absolute.
-    let text = std::fs::read_to_string(repo("examples/pipelines/survey.toml"))
-        .unwrap()
-        .replace("../../out/bench/calibration.toml", bench.join("calibration.toml").to_str().unwrap())
-        .replace("../scenarios/", repo("examples/scenarios/").to_str().unwrap());
-    let pipeline = dir.path().join("survey.toml");
-    std::fs::write(&pipeline, text).unwrap();
+    let pipeline = survey_pipeline(dir.path(), &bench.join("calibration.toml"));
     let survey = dir.path().join("survey");
     let printed = run_ok(magpipe().arg("run").arg(&pipeline).arg("--out").arg(&survey));
     let mut frames: Vec<magpipe_schemas::CorrectedFrame> = Vec::new();

@@ -100,12 +100,7 @@ fn the_main_command_ends_with_a_short_summary_and_two_reports_that_a_browser_dra
     let bench = dir.path().join("bench");
     let (bench_out, bench_err) =
         run_ok(Command::new(exe()).arg("run").arg(repo("examples/pipelines/bench.toml")).arg("--out").arg(&bench));
-    let text = std::fs::read_to_string(repo("examples/pipelines/survey.toml"))
-        .unwrap()
-        .replace("../../out/bench/calibration.toml", bench.join("calibration.toml").to_str().unwrap())
-        .replace("../scenarios/", repo("examples/scenarios/").to_str().unwrap());
-    let pipeline = dir.path().join("survey.toml");
-    std::fs::write(&pipeline, text).unwrap();
+    let pipeline = support::survey_pipeline(dir.path(), &bench.join("calibration.toml"));
     let survey = dir.path().join("survey");
     let (survey_out, survey_err) = run_ok(Command::new(exe()).arg("run").arg(&pipeline).arg("--out").arg(&survey));
     // The console: no warning on the clean default, a summary each, the

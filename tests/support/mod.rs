@@ -278,3 +278,15 @@ pub fn example_stage(name: &str) -> PathBuf {
     assert!(path.is_file(), "{} not built", path.display());
     path
 }
+
+/// `examples/pipelines/survey.toml` written into `dir` with its calibration
+/// replaced by `calibration` and its scenario paths made absolute.
+pub fn survey_pipeline(dir: &Path, calibration: &Path) -> PathBuf {
+    let text = std::fs::read_to_string(repo("examples/pipelines/survey.toml"))
+        .unwrap()
+        .replace("../../out/bench/calibration.toml", calibration.to_str().unwrap())
+        .replace("../scenarios/", repo("examples/scenarios/").to_str().unwrap());
+    let path = dir.join("survey.toml");
+    std::fs::write(&path, text).unwrap();
+    path
+}

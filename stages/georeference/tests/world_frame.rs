@@ -12,6 +12,22 @@ use magpipe_schemas::{NavFrame, Phase};
 use magpipe_twin::{Scenario, Twin};
 use nalgebra::{Matrix3, Rotation3, UnitQuaternion, Vector3};
 
+/// An INS at 10 Hz: the twin's true position and attitude of the platform.
+fn ins_from_truth(truth: &[magpipe_schemas::TruthFrame]) -> Vec<NavFrame> {
+    truth
+        .iter()
+        .step_by(10)
+        .enumerate()
+        .map(|(i, t)| NavFrame {
+            seq: i as u64,
+            t_s: t.t_s,
+            enu_m: [t.position_ned_m[1], t.position_ned_m[0], -t.position_ned_m[2]],
+            attitude_deg: [t.attitude_deg[2], t.attitude_deg[1], t.attitude_deg[0]],
+            ..Default::default()
+        })
+        .collect()
+}
+
 /// A turning, rolling, accelerating platform: position NED and attitude at `t_s`.
 fn truth_at(t_s: f64) -> (Vector3<f64>, Rotation3<f64>) {
     let position = Vector3::new(2.0 * t_s, 0.5 * t_s * t_s, -0.1 * t_s);
@@ -98,19 +114,7 @@ fn the_tensor_in_north_east_down_is_the_same_in_either_heading_and_is_the_lab_gr
     let (raw, truth) = twin.generate_all();
     assert!(raw.iter().all(|f| f.phase() == Some(Phase::Survey)));
     let correction = Correction::new(&twin.truth_calibration(), inst, Level::Full).unwrap();
-    // The INS at 10 Hz: the twin's true attitude and position of the platform.
-    let nav: Vec<NavFrame> = truth
-        .iter()
-        .step_by(10)
-        .enumerate()
-        .map(|(i, t)| NavFrame {
-            seq: i as u64,
-            t_s: t.t_s,
-            enu_m: [t.position_ned_m[1], t.position_ned_m[0], -t.position_ned_m[2]],
-            attitude_deg: [t.attitude_deg[2], t.attitude_deg[1], t.attitude_deg[0]],
-            ..Default::default()
-        })
-        .collect();
+    let nav = ins_from_truth(&truth);
     let track = NavTrack::new(&nav, None).unwrap();
     track.check_overlap(raw[0].t_s, raw[raw.len() - 1].t_s).unwrap();
     // `correct` writes the base sensor's calibrated axes: their rotation
@@ -201,18 +205,7 @@ fn the_passes_over_one_dipole_merge_into_one_target_at_its_true_position() {
     let inst = &twin.loaded.instrument;
     let (raw, truth) = twin.generate_all();
     let correction = Correction::new(&twin.truth_calibration(), inst, Level::Full).unwrap();
-    let nav: Vec<NavFrame> = truth
-        .iter()
-        .step_by(10)
-        .enumerate()
-        .map(|(i, t)| NavFrame {
-            seq: i as u64,
-            t_s: t.t_s,
-            enu_m: [t.position_ned_m[1], t.position_ned_m[0], -t.position_ned_m[2]],
-            attitude_deg: [t.attitude_deg[2], t.attitude_deg[1], t.attitude_deg[0]],
-            ..Default::default()
-        })
-        .collect();
+    let nav = ins_from_truth(&truth);
     let track = NavTrack::new(&nav, None).unwrap();
     let mounting = Mounting { boresight: twin.sensors[inst.base_index()].r_platform_cal, lever_m: Vector3::zeros() };
     let mut locator = Locator::new(LocateConfig::default());
