@@ -74,7 +74,7 @@ fn main() {
             let mut loc = Locator::new(LocateConfig::default());
             let mut corrected = vec![Default::default(); raw.len()];
             c.apply_slice(&raw, &mut corrected);
-            let mut found: Vec<TargetFrame> = corrected.iter().filter_map(|f| loc.push(f)).collect();
+            let mut found: Vec<TargetFrame> = corrected.iter().flat_map(|f| loc.push(f)).collect();
             found.extend(loc.finish());
             row.surveys += 1;
             row.passes += found.len();

@@ -89,7 +89,7 @@ impl SurveyTruth {
                 (start..(start + 4096).min(SURVEY_FRAMES)).map(magpipe_pipeline::kinds::test_signal::frame).collect();
             let mut out = vec![magpipe_schemas::CorrectedFrame::default(); raw.len()];
             correction.apply_slice(&raw, &mut out);
-            targets.extend(out.iter().filter_map(|f| locator.push(f)));
+            targets.extend(out.iter().flat_map(|f| locator.push(f)));
         }
         targets.extend(locator.finish());
         assert!(targets.len() >= 3, "the test signal must give the locator passes to find: {}", targets.len());

@@ -247,46 +247,76 @@ fn survey_pipeline_corrects_with_the_bench_calibration() {
     let pipeline = survey_pipeline(dir.path(), &bench.join("calibration.toml"));
     let survey = dir.path().join("survey");
     let printed = run_ok(magpipe().arg("run").arg(&pipeline).arg("--out").arg(&survey));
-    let mut frames: Vec<magpipe_schemas::CorrectedFrame> = Vec::new();
-    for part in magpipe_pipeline::recorder::existing_parts(&survey.join("corrected")) {
-        frames.extend(parquet::read_parquet::<magpipe_schemas::CorrectedFrame>(&part).unwrap().0);
-    }
-    assert_eq!(frames.len(), 10_000);
+    let read = |stream: &str| -> Vec<magpipe_schemas::CorrectedFrame> {
+        let mut out = Vec::new();
+        for part in magpipe_pipeline::recorder::existing_parts(&survey.join(stream)) {
+            out.extend(parquet::read_parquet::<magpipe_schemas::CorrectedFrame>(&part).unwrap().0);
+        }
+        out
+    };
+    let frames = read("corrected");
+    let scenario = magpipe_twin::Scenario::load(&repo("examples/scenarios/survey-grid.toml")).unwrap();
+    let mut only_survey = scenario.clone();
+    only_survey.scenario.precal = None;
+    only_survey.scenario.bench = None;
+    let twin = magpipe_twin::Twin::new(only_survey).unwrap();
+    assert_eq!(frames.len() as u64, twin.frame_count());
     assert!(
         frames.iter().enumerate().all(|(i, f)| f.seq == i as u64 && f.gradient_nt_per_m.iter().all(|g| g.is_finite()))
     );
-    // The survey passes a 5 A·m² target 2.5 m below: the tensor sees it, and
-    // the locator reports it once per line that passes within reach.
-    let peak = frames.iter().map(|f| f.nss_nt_per_m).fold(0.0, f64::max);
-    assert!((20.0..80.0).contains(&peak), "peak NSS {peak} nT/m");
-    let mut targets: Vec<magpipe_schemas::TargetFrame> = Vec::new();
-    for part in magpipe_pipeline::recorder::existing_parts(&survey.join("targets")) {
-        targets.extend(parquet::read_parquet::<magpipe_schemas::TargetFrame>(&part).unwrap().0);
+    // Every frame placed on the map, in the same order.
+    let mut geo: Vec<magpipe_schemas::GeoFrame> = Vec::new();
+    for part in magpipe_pipeline::recorder::existing_parts(&survey.join("geo")) {
+        geo.extend(parquet::read_parquet::<magpipe_schemas::GeoFrame>(&part).unwrap().0);
     }
-    assert!((3..=7).contains(&targets.len()), "{} targets", targets.len());
+    assert_eq!(geo.len(), frames.len());
+    assert!(
+        geo.iter()
+            .zip(&frames)
+            .all(|(g, f)| g.seq == f.seq && g.flags & magpipe_schemas::frame::flags::NAV_MISSING == 0)
+    );
+    // The four buried dipoles of the grid, each one point target within
+    // 0.2 m (measured: 0.01–0.15 m with the bench's own calibration).
+    let mut targets: Vec<magpipe_schemas::GeoTargetFrame> = Vec::new();
+    for part in magpipe_pipeline::recorder::existing_parts(&survey.join("targets")) {
+        targets.extend(parquet::read_parquet::<magpipe_schemas::GeoTargetFrame>(&part).unwrap().0);
+    }
+    let points: Vec<_> =
+        targets.iter().filter(|t| t.quality & magpipe_schemas::target_quality::NOT_A_DIPOLE == 0).collect();
+    let truth = &scenario.scenario.survey.as_ref().unwrap().targets;
+    assert_eq!(points.len(), truth.len(), "{targets:?}");
+    for d in truth {
+        let d = nalgebra::Vector3::from(d.position_ned_m);
+        let e =
+            points.iter().map(|t| (nalgebra::Vector3::from(t.position_ned_m) - d).norm()).fold(f64::INFINITY, f64::min);
+        assert!(e < 0.2, "dipole at {d}: nearest target {e:.2} m away");
+    }
+    assert!(targets.len() > points.len(), "the pipe is reported, as not a dipole");
+    let geojson: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(survey.join("targets.geojson")).unwrap()).unwrap();
+    assert_eq!(geojson["features"].as_array().unwrap().len(), targets.len());
     // `inspect` describes any stream's part, a stream folder and a run.
     let corrected = magpipe_pipeline::recorder::existing_parts(&survey.join("corrected"));
     let text = run_ok(magpipe().arg("inspect").arg(&corrected[0]));
-    assert!(text.contains("corrected_frame (1 parts), 10000 rows") && text.contains("0 gaps"), "{text}");
+    assert!(text.contains("corrected_frame (1 parts)") && text.contains("0 gaps"), "{text}");
     assert!(text.contains("nss_nt_per_m") && text.contains("nT/m"), "{text}");
     let text = run_ok(magpipe().arg("inspect").arg(&survey));
     assert!(text.contains("of pipeline `survey`, complete"), "{text}");
-    for stream in ["raw: raw_frame", "corrected: corrected_frame", "targets: target_frame"] {
+    for stream in
+        ["raw: raw_frame", "nav: nav_frame", "corrected: corrected_frame", "geo: geo_frame", "targets: geo_target"]
+    {
         assert!(text.contains(stream), "{stream}: {text}");
     }
-    assert!(text.contains("sparse by its contract; 0 duplicates"), "{text}");
     let missing = magpipe().arg("inspect").arg(dir.path().join("nothere")).output().unwrap();
     let err = String::from_utf8_lossy(&missing.stderr);
     assert!(!missing.status.success() && err.contains("nothere: no such file or directory"), "{err}");
-    // The run's own summary lists each one.
-    assert_eq!(printed.matches("    target at t ").count(), targets.len(), "{printed}");
-    let first = format!("target at t {:.2} s: ({:+.2} ± ", targets[0].t_s, targets[0].position_m[0]);
-    assert!(printed.contains(&first), "{first} in {printed}");
-    let strongest = targets.iter().max_by(|a, b| a.nss_peak_nt_per_m.total_cmp(&b.nss_peak_nt_per_m)).unwrap();
-    // 2.5 m below the array (z down), moment about 5 A·m².
-    let depth = strongest.position_m[2];
-    let m = strongest.moment_am2.iter().map(|v| v * v).sum::<f64>().sqrt();
-    assert!((2.2..2.8).contains(&depth) && (3.5..6.5).contains(&m), "{strongest:?}");
+    // The run's own summary lists each point target on the map, the others
+    // in one line.
+    assert_eq!(printed.matches("(dipole, ").count(), points.len(), "{printed}");
+    assert_eq!(printed.matches("are not dipoles").count(), 1, "{printed}");
+    let t = points[0];
+    let line = format!("{:.7}° {:.7}°, north {:+.2} ± ", t.geodetic[0], t.geodetic[1], t.position_ned_m[0]);
+    assert!(printed.contains(&line), "{line} in {printed}");
 }
 
 #[test]

@@ -8,7 +8,7 @@ mod support;
 use std::path::{Path, PathBuf};
 use std::process::Command;
 
-use magpipe_schemas::TargetFrame;
+use magpipe_schemas::GeoTargetFrame;
 use magpipe_schemas::calibration::Calibration;
 use magpipe_schemas::io::parquet::read_parquet;
 use support::{exe, repo};
@@ -130,14 +130,15 @@ fn the_main_command_ends_with_a_short_summary_and_two_reports_that_a_browser_dra
     // The numbers are the files': the verdict's figures, every target.
     let held = cal.closing_check.as_ref().and_then(|c| c.held_out.as_ref()).expect("a held-out check");
     assert!(bench_page.contains(&format!("χ²/dof {:.2} (limit {:.2})", held.chi2_per_dof, held.chi2_per_dof_limit)));
-    let mut targets: Vec<TargetFrame> = Vec::new();
+    let mut targets: Vec<GeoTargetFrame> = Vec::new();
     for part in magpipe_pipeline::recorder::existing_parts(&survey.join("targets")) {
-        targets.extend(read_parquet::<TargetFrame>(&part).unwrap().0);
+        targets.extend(read_parquet::<GeoTargetFrame>(&part).unwrap().0);
     }
     assert!(!targets.is_empty());
     for t in &targets {
-        let x = format!("<td>{:+.2} ± {:.2}</td>", t.position_m[0], t.position_sigma_m[0]);
-        assert!(survey_page.contains(&x), "target at seq {} ({x}) not in the table", t.seq);
+        let north = format!("<td>{:+.2} ± {:.2}</td>", t.position_ned_m[0], t.position_sigma_m[0]);
+        let on_map = format!("<td>{:.7}, {:.7}</td>", t.geodetic[0], t.geodetic[1]);
+        assert!(survey_page.contains(&north) && survey_page.contains(&on_map), "target {} not in the table", t.seq);
     }
     // Table 2: the passport composed with the pre-calibration gives the
     // twin's true offsets (a rotation the scalar sweep cannot see leaves K's
@@ -177,7 +178,7 @@ fn the_main_command_ends_with_a_short_summary_and_two_reports_that_a_browser_dra
     let profile = dir.path().join("chromium-profile");
     let shots = dir.path().join("shots");
     std::fs::create_dir_all(&shots).unwrap();
-    for (name, run, page, expected) in [("bench", &bench, &bench_page, 20), ("survey", &survey, &survey_page, 4)] {
+    for (name, run, page, expected) in [("bench", &bench, &bench_page, 20), ("survey", &survey, &survey_page, 5)] {
         let (_, log) = screenshot(&run.join("report.html"), (1280, 2000), &profile);
         let console: Vec<&str> = log.lines().filter(|l| l.contains("CONSOLE")).collect();
         assert!(console.is_empty(), "{name}: the page logged {console:?}");

@@ -55,7 +55,7 @@ fn survey_targets_are_located_and_calibration_matters() {
         ("passport values", Correction::passport(&inst).unwrap()),
     ] {
         let mut loc = Locator::new(LocateConfig::default());
-        let mut found: Vec<TargetFrame> = sraw.iter().filter_map(|f| loc.push(&c.apply(f))).collect();
+        let mut found: Vec<TargetFrame> = sraw.iter().flat_map(|f| loc.push(&c.apply(f))).collect();
         found.extend(loc.finish());
         // The strongest pass (the line right over the target).
         let best = found.iter().max_by(|a, b| a.nss_peak_nt_per_m.total_cmp(&b.nss_peak_nt_per_m));

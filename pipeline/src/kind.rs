@@ -310,12 +310,6 @@ impl<'a> StageContext<'a> {
         StageError::Failed { stage: self.name().to_string(), message: message.to_string() }
     }
 
-    /// The producers of this stage's outputs, one fan-out per stream; each
-    /// stream must carry `T`.
-    pub fn outputs<T: Frame>(&self) -> Result<Vec<ShmSender<T>>, StageError> {
-        (0..self.spec.outputs.len()).filter_map(|i| self.output_at::<T>(i).transpose()).collect()
-    }
-
     /// The producer of output number `i`, if the pipeline gives the stage
     /// that many outputs.
     pub fn output_at<T: Frame>(&self, i: usize) -> Result<Option<ShmSender<T>>, StageError> {
@@ -382,10 +376,28 @@ impl<'a> StageContext<'a> {
     where
         S::Out: Frame,
     {
-        let mut outs = self.outputs::<S::Out>()?;
+        self.run_source_outputs(source, 0..self.spec.outputs.len())
+    }
+
+    /// [`StageContext::run_source`] into the outputs numbered `outputs`
+    /// only; the kind serves the others itself (outputs of other types).
+    pub fn run_source_outputs<S: Source>(
+        &self,
+        source: &mut S,
+        outputs: std::ops::Range<usize>,
+    ) -> Result<StageStats, StageError>
+    where
+        S::Out: Frame,
+    {
+        let positions = outputs.clone();
+        let mut outs: Vec<ShmSender<S::Out>> =
+            outputs.filter_map(|i| self.output_at::<S::Out>(i).transpose()).collect::<Result<_, _>>()?;
         let mut refs: Vec<&mut dyn FrameSender<S::Out>> =
             outs.iter_mut().map(|o| o as &mut dyn FrameSender<S::Out>).collect();
-        run_source(&self.opts, source, &mut refs)
+        let mut stats = run_source(&self.opts, source, &mut refs)?;
+        let n = self.spec.outputs.len();
+        stats.sent = (0..n).map(|i| if positions.contains(&i) { stats.frames_out } else { 0 }).collect();
+        Ok(stats)
     }
 
     /// Runs `filter` from the input to every output until the input ends;

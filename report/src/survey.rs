@@ -1,10 +1,12 @@
 //! The survey part of a report: from the `corrected` and `targets` streams
-//! and the calibrations the correction applied.
+//! and the calibrations the correction applied; in the world frame (a map,
+//! the targets on it) when the run has a `geo` stream.
 
 use std::path::Path;
 
 use magpipe_schemas::frame::flags;
-use magpipe_schemas::{CorrectedFrame, TargetFrame};
+use magpipe_schemas::io::parquet::schema_name;
+use magpipe_schemas::{CorrectedFrame, GeoFrame, GeoTargetFrame, Record, TargetFrame, target_quality};
 
 use crate::html::{Page, text};
 use crate::plot::{self, Axes, PALETTE, Range, Series};
@@ -12,26 +14,47 @@ use crate::{ReportError, read_stream};
 
 const MAX_POINTS: usize = 2000;
 
+/// The schema of a recorded stream's first part, if it has one.
+fn stream_schema(dir: &Path) -> Option<String> {
+    let mut parts: Vec<_> = std::fs::read_dir(dir).ok()?.filter_map(|e| e.ok().map(|e| e.path())).collect();
+    parts.sort();
+    parts.iter().find(|p| p.extension().is_some_and(|x| x == "parquet")).and_then(|p| schema_name(p).ok())
+}
+
 pub fn section(page: &mut Page, run: &Path) -> Result<(), ReportError> {
     page.heading(2, "Survey");
     let corrected: Vec<CorrectedFrame> =
         if run.join("corrected").is_dir() { read_stream(&run.join("corrected"))? } else { Vec::new() };
-    let targets: Vec<TargetFrame> =
-        if run.join("targets").is_dir() { read_stream(&run.join("targets"))? } else { Vec::new() };
+    let world = stream_schema(&run.join("targets")).as_deref() == Some(GeoTargetFrame::SCHEMA_NAME);
+    let (targets, world_targets): (Vec<TargetFrame>, Vec<GeoTargetFrame>) = match (run.join("targets").is_dir(), world)
+    {
+        (false, _) => (Vec::new(), Vec::new()),
+        (true, false) => (read_stream(&run.join("targets"))?, Vec::new()),
+        (true, true) => (Vec::new(), read_stream(&run.join("targets"))?),
+    };
     let applied = calibrations(run)?;
     let invalid = corrected.iter().filter(|f| f.flags & flags::TENSOR_INVALID != 0).count();
     let problems = problems(run)?;
+    let points = world_targets.iter().filter(|t| t.quality & target_quality::NOT_A_DIPOLE == 0).count();
+    let located = if world {
+        format!("{points} point targets, {} other sources", world_targets.len() - points)
+    } else {
+        format!("{} targets located", targets.len())
+    };
     let counts = format!(
-        "{} frames corrected{}; {} of them without a valid tensor; {} targets located",
+        "{} frames corrected{}; {} of them without a valid tensor; {located}",
         corrected.len(),
         if applied.is_empty() { String::new() } else { format!(" with {}", applied.join(", then ")) },
         invalid,
-        targets.len()
     );
     if problems.is_empty() {
         page.verdict(true, &format!("Survey complete: every frame arrived once. {counts}."));
     } else {
         page.verdict(false, &format!("Survey INCOMPLETE: {}. {counts}.", problems.join("; ")));
+    }
+    if run.join("geo").is_dir() {
+        let geo: Vec<GeoFrame> = read_stream(&run.join("geo"))?;
+        return world_section(page, &geo, &world_targets);
     }
     if !corrected.is_empty() {
         let frames = plot::thin(&corrected, MAX_POINTS);
@@ -110,6 +133,109 @@ pub fn section(page: &mut Page, run: &Path) -> Result<(), ReportError> {
         })
         .collect();
     page.table(&["target", "t, s", "seq", "x, m", "y, m", "z, m", "|m|, A·m²", "peak NSS, nT/m", "frames used"], &rows);
+    Ok(())
+}
+
+/// The survey on the map: the track, the field and tensor along it in
+/// north-east-down, the targets where they are.
+fn world_section(page: &mut Page, geo: &[GeoFrame], targets: &[GeoTargetFrame]) -> Result<(), ReportError> {
+    let placed: Vec<GeoFrame> = geo.iter().filter(|g| g.flags & flags::NAV_MISSING == 0).copied().collect::<Vec<_>>();
+    let frames = plot::thin(&placed, MAX_POINTS);
+    let series = |f: &dyn Fn(&GeoFrame) -> f64| frames.iter().map(|g| (g.t_s, f(g))).collect::<Vec<_>>();
+    let missing = geo.len() - placed.len();
+    page.note(&format!(
+        "Positions from the navigation, east and north of the survey origin; vectors and tensor in north-east-down.{}",
+        if missing > 0 { format!(" {missing} frames had no navigation and are not drawn.") } else { String::new() }
+    ));
+    let is_point = |t: &&GeoTargetFrame| t.quality & target_quality::NOT_A_DIPOLE == 0;
+    let mut map = vec![Series::line(
+        "track",
+        PALETTE[2],
+        frames.iter().map(|g| (g.position_ned_m[1], g.position_ned_m[0])).collect(),
+    )];
+    map.push(Series::dots(
+        "point targets",
+        PALETTE[0],
+        targets.iter().filter(is_point).map(|t| (t.position_ned_m[1], t.position_ned_m[0])).collect(),
+    ));
+    map.push(Series::dots(
+        "not dipoles (lines, other sources)",
+        PALETTE[3],
+        targets.iter().filter(|t| !is_point(t)).map(|t| (t.position_ned_m[1], t.position_ned_m[0])).collect(),
+    ));
+    let names = ["nn", "ne", "nd", "ee", "ed"];
+    page.figures(vec![
+        plot::xy(&Axes { title: "Track and targets", x: "east, m", y: "north, m" }, &map, Range::Data, Range::Data)?,
+        plot::xy(
+            &Axes { title: "Normalised source strength along the track", x: "t, s", y: "NSS, nT/m" },
+            &[Series::line("NSS", PALETTE[3], series(&|g| g.nss_nt_per_m))],
+            Range::Data,
+            Range::Data,
+        )?,
+        plot::xy(
+            &Axes { title: "Total-field anomaly |B| − |B main| (World Magnetic Model)", x: "t, s", y: "nT" },
+            &[Series::line("anomaly", PALETTE[1], series(&|g| g.anomaly_total_nt))],
+            Range::Data,
+            Range::Data,
+        )?,
+        plot::xy(
+            &Axes { title: "Gradient tensor, north-east-down", x: "t, s", y: "nT/m" },
+            &names
+                .iter()
+                .enumerate()
+                .map(|(i, n)| Series::line(format!("G{n}"), PALETTE[i], series(&|g| g.gradient_ned_nt_per_m[i])))
+                .collect::<Vec<_>>(),
+            Range::Data,
+            Range::Data,
+        )?,
+    ]);
+    if targets.is_empty() {
+        page.paragraph("No target was located.");
+        return Ok(());
+    }
+    page.heading(3, "Targets");
+    // On the map the point targets' σ are centimetres: their own figure.
+    let sigma = |axis: usize| -> Vec<(f64, f64)> {
+        targets.iter().filter(is_point).map(|t| (t.seq as f64, 100.0 * t.position_sigma_m[axis])).collect()
+    };
+    if targets.iter().any(|t| is_point(&t)) {
+        page.figures(vec![plot::xy(
+            &Axes { title: "Point targets: position σ", x: "target", y: "σ, cm" },
+            &[
+                Series::dots("north", PALETTE[0], sigma(0)),
+                Series::dots("east", PALETTE[1], sigma(1)),
+                Series::dots("down", PALETTE[2], sigma(2)),
+            ],
+            Range::Data,
+            Range::Fixed(
+                0.0,
+                100.0 * targets.iter().filter(is_point).flat_map(|t| t.position_sigma_m).fold(0.0, f64::max) * 1.2,
+            ),
+        )?]);
+    }
+    let pm = |v: f64, s: f64| format!("{v:+.2} ± {s:.2}");
+    let rows: Vec<_> = targets
+        .iter()
+        .map(|t| {
+            let m = t.moment_ned_am2;
+            vec![
+                text(t.seq.to_string()),
+                text(if is_point(&t) { "dipole".to_string() } else { "not a dipole".to_string() }),
+                text(format!("{:.7}, {:.7}", t.geodetic[0], t.geodetic[1])),
+                text(pm(t.position_ned_m[0], t.position_sigma_m[0])),
+                text(pm(t.position_ned_m[1], t.position_sigma_m[1])),
+                text(pm(t.position_ned_m[2], t.position_sigma_m[2])),
+                text(format!("{:.2}", (m[0] * m[0] + m[1] * m[1] + m[2] * m[2]).sqrt())),
+                text(t.passes.to_string()),
+                text(format!("{:.2}", t.misfit_rel)),
+                text(format!("{:.2}", t.middle_eigenvalue_ratio)),
+            ]
+        })
+        .collect();
+    page.table(
+        &["target", "kind", "lat, lon, deg", "north, m", "east, m", "down, m", "|m|, A·m²", "passes", "misfit", "λ₂/λ"],
+        &rows,
+    );
     Ok(())
 }
 

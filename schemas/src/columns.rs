@@ -11,7 +11,8 @@ use std::collections::BTreeMap;
 
 pub use crate::frame::Name;
 use crate::frame::{
-    CorrectedFrame, N_SENSORS, NavFrame, Phase, PrecalibratedFrame, RawFrame, TargetFrame, TruthFrame, flags,
+    CorrectedFrame, GeoFrame, GeoTargetFrame, N_SENSORS, NavFrame, Phase, PrecalibratedFrame, RawFrame, TargetFrame,
+    TruthFrame, flags, target_quality,
 };
 
 /// Version of the column contract written to every file.
@@ -135,6 +136,9 @@ pub unsafe trait Record: Copy + Default + Send + Sync + 'static {
 pub(crate) const AXES: [&str; 3] = ["x", "y", "z"];
 const NED: [&str; 3] = ["n", "e", "d"];
 const GRADIENT: [&str; 5] = ["xx", "xy", "xz", "yy", "yz"];
+const GRADIENT_NED: [&str; 5] = ["nn", "ne", "nd", "ee", "ed"];
+const GEODETIC: [&str; 3] = ["lat_deg", "lon_deg", "height_m"];
+const GEODETIC_UNIT: [&str; 3] = ["deg", "deg", "m"];
 const PHASE_DESCRIPTION: &str = "instrument phase: precal | bench | survey | idle";
 
 /// Implements [`Record`] for a frame type from one list of its fields.
@@ -393,6 +397,127 @@ record! {
 }
 
 record! {
+    GeoFrame = "geo_frame", contiguous_seq = true {
+        seq: U64 => ("seq", "1", "none", "sequence number of the corrected frame"),
+        t_s: F64 => ("t_s", "s", "none", "time since the start of the session"),
+        position_ned_m[a: 3]: F64 => (
+            format!("pos_{}_m", NED[a]),
+            "m",
+            "local-NED",
+            format!("array centre from the survey origin, {} component; NaN without navigation", NED[a]),
+        ),
+        geodetic[a: 3]: F64 => (
+            GEODETIC[a],
+            GEODETIC_UNIT[a],
+            "WGS84",
+            format!("array centre, {}; NaN without a geodetic origin", ["latitude", "longitude", "ellipsoidal height"][a]),
+        ),
+        quaternion[a: 4]: F64 => (
+            format!("q_{}", ["w", "x", "y", "z"][a]),
+            "1",
+            "NED",
+            format!("attitude quaternion, the array's axes into north-east-down, component {}", ["w", "x", "y", "z"][a]),
+        ),
+        b_ned_nt[k: N_SENSORS][a: 3]: F64 => (
+            format!("s{}_{}_nt", k + 1, NED[a]),
+            "nT",
+            "NED",
+            format!("calibrated field at sensor {}, {} component; NaN when unusable", k + 1, NED[a]),
+        ),
+        centre_ned_nt[a: 3]: F64 => (
+            format!("centre_{}_nt", NED[a]),
+            "nT",
+            "NED",
+            "field at the array centre from the linear-field fit",
+        ),
+        gradient_ned_nt_per_m[g: 5]: F64 => (
+            format!("g_{}_nt_per_m", GRADIENT_NED[g]),
+            "nT/m",
+            "NED",
+            format!(
+                "gradient tensor component G_{} = dB_{}/dx_{} in north-east-down (G_dd = -G_nn - G_ee)",
+                GRADIENT_NED[g],
+                &GRADIENT_NED[g][..1],
+                &GRADIENT_NED[g][1..]
+            ),
+        ),
+        nss_nt_per_m: F64 => ("nss_nt_per_m", "nT/m", "none", "normalised source strength of the tensor"),
+        main_field_ned_nt[a: 3]: F64 => (
+            format!("main_{}_nt", NED[a]),
+            "nT",
+            "NED",
+            "World Magnetic Model main field at the array centre; NaN without a survey date and geodetic position",
+        ),
+        anomaly_total_nt: F64 => (
+            "anomaly_total_nt",
+            "nT",
+            "none",
+            "total-field anomaly |B_centre| - |B_main|",
+        ),
+        flags: U32 => ("flags", "1", "none", flags::DESCRIPTION),
+        phase: Phase => ("phase", "1", "none", PHASE_DESCRIPTION),
+    }
+}
+
+record! {
+    GeoTargetFrame = "geo_target", contiguous_seq = true {
+        seq: U64 => ("seq", "1", "none", "target number, from 0 in the order found"),
+        t_s: F64 => ("t_s", "s", "none", "time of the peak of the target's first pass"),
+        position_ned_m[a: 3]: F64 => (
+            format!("pos_{}_m", NED[a]),
+            "m",
+            "local-NED",
+            format!("target position from the survey origin, {} component", NED[a]),
+        ),
+        position_sigma_m[a: 3]: F64 => (
+            format!("pos_sigma_{}_m", NED[a]),
+            "m",
+            "local-NED",
+            format!("1-sigma of the target position, {} component", NED[a]),
+        ),
+        geodetic[a: 3]: F64 => (
+            GEODETIC[a],
+            GEODETIC_UNIT[a],
+            "WGS84",
+            format!("target {}; NaN without a geodetic origin", ["latitude", "longitude", "ellipsoidal height"][a]),
+        ),
+        moment_ned_am2[a: 3]: F64 => (
+            format!("moment_{}_am2", NED[a]),
+            "A·m²",
+            "NED",
+            format!("target moment, {} component", NED[a]),
+        ),
+        moment_sigma_am2[a: 3]: F64 => (
+            format!("moment_sigma_{}_am2", NED[a]),
+            "A·m²",
+            "NED",
+            format!("1-sigma of the moment, {} component", NED[a]),
+        ),
+        nss_peak_nt_per_m: F64 => ("nss_peak_nt_per_m", "nT/m", "none", "strongest normalised source strength over its passes"),
+        chi2_per_dof: F64 => (
+            "chi2_per_dof",
+            "1",
+            "none",
+            "chi-square per degree of freedom of the passes' positions about the merged one; NaN for one pass",
+        ),
+        misfit_rel: F64 => (
+            "misfit_rel",
+            "1",
+            "none",
+            "what the dipole fit leaves of the sensors' differences beyond their noise over what it explains, RMS, best pass; large when the source is not a dipole",
+        ),
+        middle_eigenvalue_ratio: F64 => (
+            "middle_eigenvalue_ratio",
+            "1",
+            "none",
+            "the tensor's middle eigenvalue over its largest, in magnitude, largest over the passes: near 0 for a line source, 0.3-0.5 for a dipole",
+        ),
+        passes: U32 => ("passes", "1", "none", "passes merged into the target"),
+        quality: U32 => ("quality", "1", "none", target_quality::DESCRIPTION),
+    }
+}
+
+record! {
     TargetFrame = "target_frame", contiguous_seq = false {
         seq: U64 => ("seq", "1", "none", "seq of the pass's strongest frame"),
         t_s: F64 => ("t_s", "s", "none", "time of that frame"),
@@ -543,9 +668,8 @@ mod tests {
             };
             let reserved = match R::SCHEMA_NAME {
                 "truth_frame" => 7,
-                "target_frame" | "precal_solution" | "bench_stop" | "base_solution" | "pose_solution" | "nav_frame" => {
-                    0
-                }
+                "target_frame" | "precal_solution" | "bench_stop" | "base_solution" | "pose_solution" | "nav_frame"
+                | "geo_target" => 0,
                 _ => 3,
             };
             let bytes: usize = R::columns().iter().map(|c| width(c.kind)).sum();
@@ -567,5 +691,7 @@ mod tests {
         assert_eq!(check::<BaseRow>(), 31);
         assert_eq!(check::<PoseRow>(), 71);
         assert_eq!(check::<crate::frame::NavFrame>(), 18);
+        assert_eq!(check::<GeoFrame>(), 39);
+        assert_eq!(check::<GeoTargetFrame>(), 23);
     }
 }

@@ -112,10 +112,13 @@ pub mod flags {
     /// Corrected frames: too few usable sensors, tensor and centre field are
     /// NaN: bit 10.
     pub const TENSOR_INVALID: u32 = 1 << 10;
+    /// Geo frames: no navigation at the frame's time (before the first or
+    /// after the last sample): position, attitude and NED values are NaN: bit 11.
+    pub const NAV_MISSING: u32 = 1 << 11;
     /// All bits defined by this schema version.
-    pub const KNOWN: u32 = 0x7ff;
+    pub const KNOWN: u32 = 0xfff;
     /// Text for the schema metadata.
-    pub const DESCRIPTION: &str = "bit k (0-3): sensor k+1 saturated; bit 4+k: sensor k+1 dropout (values NaN); bit 8: scalar dropout (NaN); bit 9: tensor from three sensors; bit 10: tensor invalid (NaN)";
+    pub const DESCRIPTION: &str = "bit k (0-3): sensor k+1 saturated; bit 4+k: sensor k+1 dropout (values NaN); bit 8: scalar dropout (NaN); bit 9: tensor from three sensors; bit 10: tensor invalid (NaN); bit 11: no navigation at this time (world-frame values NaN)";
 }
 
 /// One sample of the instrument, as delivered (docs/method.md §1).
@@ -298,6 +301,133 @@ impl Default for NavFrame {
     }
 }
 
+/// A corrected frame in the world frame (docs/method.md §9): the array
+/// centre placed from the navigation, vectors and tensor turned into
+/// north-east-down at the frame's attitude, the main field beside them.
+#[derive(Debug, Clone, Copy, PartialEq)]
+#[cfg_attr(feature = "shm", derive(ZeroCopySend))]
+#[repr(C)]
+pub struct GeoFrame {
+    /// `seq` of the corrected frame.
+    pub seq: u64,
+    pub t_s: f64,
+    /// The array centre from the survey's origin, north-east-down, m.
+    pub position_ned_m: [f64; 3],
+    /// The array centre on WGS84: latitude, longitude (deg), ellipsoidal
+    /// height (m); NaN when the navigation is local without a stated origin.
+    pub geodetic: [f64; 3],
+    /// The array's axes into north-east-down as a unit quaternion `w, x,
+    /// y, z` (no trigonometry per frame; heading is `atan2(2(wz + xy),
+    /// 1 − 2(y² + z²))`).
+    pub quaternion: [f64; 4],
+    /// Each sensor's calibrated field, NED, nT.
+    pub b_ned_nt: [[f64; 3]; N_SENSORS],
+    pub centre_ned_nt: [f64; 3],
+    /// `G_ij = ∂B_i/∂x_j` in NED, nT/m: `nn, ne, nd, ee, ed` (`dd = −nn − ee`).
+    pub gradient_ned_nt_per_m: [f64; 5],
+    /// Normalised source strength (rotation invariant), nT/m.
+    pub nss_nt_per_m: f64,
+    /// The World Magnetic Model's main field at the centre, NED, nT; NaN
+    /// without a survey date and a geodetic position.
+    pub main_field_ned_nt: [f64; 3],
+    /// Total-field anomaly `|B_centre| − |B_main|`, nT.
+    pub anomaly_total_nt: f64,
+    /// The corrected frame's flags plus [`flags::NAV_MISSING`].
+    pub flags: u32,
+    pub phase: u8,
+    pub _reserved: [u8; 3],
+}
+
+impl Default for GeoFrame {
+    fn default() -> Self {
+        Self {
+            seq: 0,
+            t_s: 0.0,
+            position_ned_m: [f64::NAN; 3],
+            geodetic: [f64::NAN; 3],
+            quaternion: [f64::NAN; 4],
+            b_ned_nt: [[f64::NAN; 3]; N_SENSORS],
+            centre_ned_nt: [f64::NAN; 3],
+            gradient_ned_nt_per_m: [f64::NAN; 5],
+            nss_nt_per_m: f64::NAN,
+            main_field_ned_nt: [f64::NAN; 3],
+            anomaly_total_nt: f64::NAN,
+            flags: 0,
+            phase: Phase::Idle as u8,
+            _reserved: [0; 3],
+        }
+    }
+}
+
+/// A target in the world frame: the passes that saw one source, merged
+/// (docs/method.md §9 eq. 22).
+#[derive(Debug, Clone, Copy, PartialEq)]
+#[cfg_attr(feature = "shm", derive(ZeroCopySend))]
+#[repr(C)]
+pub struct GeoTargetFrame {
+    /// Target number, 0, 1, … in the order the survey found them.
+    pub seq: u64,
+    /// Time of the peak of its first pass.
+    pub t_s: f64,
+    /// From the survey's origin, north-east-down, m, and 1σ per axis.
+    pub position_ned_m: [f64; 3],
+    pub position_sigma_m: [f64; 3],
+    /// Latitude, longitude (deg), ellipsoidal height (m); NaN without a
+    /// geodetic origin.
+    pub geodetic: [f64; 3],
+    /// Moment, NED, A·m², and 1σ per axis.
+    pub moment_ned_am2: [f64; 3],
+    pub moment_sigma_am2: [f64; 3],
+    /// Strongest normalised source strength over its passes, nT/m.
+    pub nss_peak_nt_per_m: f64,
+    /// `χ²/dof` of the passes' positions about the merged one; NaN for one pass.
+    pub chi2_per_dof: f64,
+    /// How far the field is from a dipole's: what the dipole fit leaves of
+    /// the sensors' differences beyond their noise, over what it explains
+    /// (RMS, best pass): below 0.15 for a dipole, 0.3 and more for a line.
+    pub misfit_rel: f64,
+    /// The tensor's middle eigenvalue over its largest (magnitudes, the
+    /// largest over the passes): a line's field does not change along it,
+    /// so near 0; 0.3–0.5 for a dipole.
+    pub middle_eigenvalue_ratio: f64,
+    /// Passes merged into it.
+    pub passes: u32,
+    /// [`target_quality`] bits.
+    pub quality: u32,
+}
+
+impl Default for GeoTargetFrame {
+    fn default() -> Self {
+        Self {
+            seq: 0,
+            t_s: 0.0,
+            position_ned_m: [f64::NAN; 3],
+            position_sigma_m: [f64::NAN; 3],
+            geodetic: [f64::NAN; 3],
+            moment_ned_am2: [f64::NAN; 3],
+            moment_sigma_am2: [f64::NAN; 3],
+            nss_peak_nt_per_m: f64::NAN,
+            chi2_per_dof: f64::NAN,
+            misfit_rel: f64::NAN,
+            middle_eigenvalue_ratio: f64::NAN,
+            passes: 0,
+            quality: 0,
+        }
+    }
+}
+
+/// Bits of [`GeoTargetFrame::quality`].
+pub mod target_quality {
+    /// The field is not a dipole's (`misfit_rel` above the locator's
+    /// limit, or `middle_eigenvalue_ratio` below its: a line): a pipe, a
+    /// cable, several sources; the position is where the fit put it, not a
+    /// point to dig at: bit 0.
+    pub const NOT_A_DIPOLE: u32 = 1;
+    /// The passes disagree more than their σ (`χ²/dof` above 10): bit 1.
+    pub const PASSES_DISAGREE: u32 = 1 << 1;
+    pub const DESCRIPTION: &str = "bit 0: the field is not a dipole's (misfit_rel above, or middle_eigenvalue_ratio below, its limit: a line or several sources, not a point target); bit 1: the passes disagree beyond their sigma (chi2_per_dof > 10)";
+}
+
 /// Ground truth of the digital twin for one frame (same `seq`).
 #[derive(Debug, Clone, Copy, PartialEq)]
 #[cfg_attr(feature = "shm", derive(ZeroCopySend))]
@@ -447,10 +577,12 @@ pub enum FrameType {
     BaseSolution,
     PoseSolution,
     Nav,
+    Geo,
+    GeoTarget,
 }
 
 impl FrameType {
-    pub const ALL: [FrameType; 10] = [
+    pub const ALL: [FrameType; 12] = [
         FrameType::Raw,
         FrameType::Corrected,
         FrameType::Target,
@@ -461,6 +593,8 @@ impl FrameType {
         FrameType::BaseSolution,
         FrameType::PoseSolution,
         FrameType::Nav,
+        FrameType::Geo,
+        FrameType::GeoTarget,
     ];
 
     pub fn schema_name(self) -> &'static str {
@@ -477,6 +611,8 @@ impl FrameType {
             FrameType::BaseSolution => BaseRow::SCHEMA_NAME,
             FrameType::PoseSolution => PoseRow::SCHEMA_NAME,
             FrameType::Nav => NavFrame::SCHEMA_NAME,
+            FrameType::Geo => GeoFrame::SCHEMA_NAME,
+            FrameType::GeoTarget => GeoTargetFrame::SCHEMA_NAME,
         }
     }
 
@@ -495,6 +631,8 @@ impl FrameType {
             FrameType::BaseSolution => BaseRow::CONTIGUOUS_SEQ,
             FrameType::PoseSolution => PoseRow::CONTIGUOUS_SEQ,
             FrameType::Nav => NavFrame::CONTIGUOUS_SEQ,
+            FrameType::Geo => GeoFrame::CONTIGUOUS_SEQ,
+            FrameType::GeoTarget => GeoTargetFrame::CONTIGUOUS_SEQ,
         }
     }
 

@@ -220,7 +220,7 @@ impl Instrument {
     /// Parses and validates; `path` names the source in errors, and its
     /// folder is where a `base` file is found.
     pub fn parse(path: &Path, text: &str) -> Result<Self, SchemaError> {
-        let table = with_base(path, text, 0)?;
+        let table = with_base(path, text)?;
         let inst: Self = table.try_into().map_err(|source| SchemaError::Toml { path: path.to_path_buf(), source })?;
         inst.validate(path)?;
         Ok(inst)
@@ -321,8 +321,15 @@ impl Instrument {
 /// Files a `base` chain may hold (a loop of bases is refused at this depth).
 const MAX_BASES: usize = 8;
 
-/// `text` as a table, over the table of its `base` file if it names one.
-fn with_base(path: &Path, text: &str, depth: usize) -> Result<toml::Table, SchemaError> {
+/// `text` (of the file `path`) as a table, over the table of its `base`
+/// file if it names one (relative to `path`'s folder), and so on: a file
+/// changes only what it names, table by table (instrument and scenario
+/// files both).
+pub fn with_base(path: &Path, text: &str) -> Result<toml::Table, SchemaError> {
+    with_base_at(path, text, 0)
+}
+
+fn with_base_at(path: &Path, text: &str, depth: usize) -> Result<toml::Table, SchemaError> {
     let mut table: toml::Table =
         toml::from_str(text).map_err(|source| SchemaError::Toml { path: path.to_path_buf(), source })?;
     let Some(base) = table.remove("base") else { return Ok(table) };
@@ -334,7 +341,7 @@ fn with_base(path: &Path, text: &str, depth: usize) -> Result<toml::Table, Schem
     let base_path = path.parent().unwrap_or(Path::new(".")).join(base);
     let base_text =
         std::fs::read_to_string(&base_path).map_err(|source| SchemaError::Io { path: base_path.clone(), source })?;
-    let mut merged = with_base(&base_path, &base_text, depth + 1)?;
+    let mut merged = with_base_at(&base_path, &base_text, depth + 1)?;
     merge(&mut merged, table);
     Ok(merged)
 }

@@ -1,13 +1,18 @@
 //! Targets in the world frame, merged across passes (docs/method.md §9
-//! eq. 22): each pass's solution turned into NED at its frame's pose; the
-//! solutions of one source, seen from several lines, combined into one
-//! target by their inverse covariances.
+//! eqs. 22–24): each pass located where the navigation put the array — in
+//! the world frame the track need not be straight nor the attitude steady
+//! (eq. 23) — or a platform-frame solution turned into NED at its frame's
+//! pose; the solutions of one source, seen from several lines, combined
+//! into one target by their inverse covariances (eq. 22); how far each is
+//! from a dipole, said (eq. 24).
 
-use magpipe_schemas::TargetFrame;
-use nalgebra::{Matrix3, Vector3};
+use magpipe_locate::{LocateConfig, Passes, centred_means};
+use magpipe_physics::dipole;
+use magpipe_schemas::{GeoFrame, GeoTargetFrame, N_SENSORS, TargetFrame, target_quality};
+use nalgebra::{DMatrix, DVector, Matrix3, SMatrix, Vector3};
 
-use crate::geodesy::LocalFrame;
-use crate::{Mounting, NavSample};
+use crate::{Mounting, NavSample, tensor};
+use magpipe_physics::geodesy::Geodetic;
 
 /// One pass's solution in NED.
 #[derive(Debug, Clone, PartialEq)]
@@ -19,6 +24,20 @@ pub struct WorldSolution {
     pub position_ned_m: Vector3<f64>,
     pub position_cov_m2: Matrix3<f64>,
     pub moment_ned_am2: Vector3<f64>,
+    pub moment_cov_am4: Matrix3<f64>,
+    /// Peak normalised source strength of the pass, nT/m.
+    pub nss_peak_nt_per_m: f64,
+    /// The fit's residual over the anomaly it explains (eq. 24); NaN when
+    /// not known.
+    pub misfit_rel: f64,
+    /// A point of the pass on WGS84 — the array centre at the peak, from
+    /// the local origin and as latitude/longitude — that places the target
+    /// on the map; `None` without a geodetic origin.
+    pub anchor: Option<(Vector3<f64>, Geodetic)>,
+    /// The tensor's middle eigenvalue over its largest (magnitudes),
+    /// median over the pass (eq. 24): near 0 for a line source, whose field
+    /// does not change along it; 0.3–0.5 for a dipole. NaN when not known.
+    pub middle_eigenvalue_ratio: f64,
 }
 
 /// The solution of `t` at the pose `nav` of its frame: the array centre
@@ -28,14 +47,314 @@ pub fn to_world(t: &TargetFrame, nav: &NavSample, mounting: &Mounting) -> WorldS
     let r_platform = nav.attitude.to_rotation_matrix();
     let m = (r_platform * mounting.boresight).into_inner();
     let centre = nav.position_ned_m + r_platform * mounting.lever_m;
-    let cov = Matrix3::from_diagonal(&Vector3::from(t.position_sigma_m).map(|s| s * s));
+    let cov = |s: [f64; 3]| m * Matrix3::from_diagonal(&Vector3::from(s).map(|s| s * s)) * m.transpose();
     WorldSolution {
         seq: t.seq,
         t_s: t.t_s,
         position_ned_m: centre + m * Vector3::from(t.position_m),
-        position_cov_m2: m * cov * m.transpose(),
+        position_cov_m2: cov(t.position_sigma_m),
         moment_ned_am2: m * Vector3::from(t.moment_am2),
+        moment_cov_am4: cov(t.moment_sigma_am2),
+        nss_peak_nt_per_m: t.nss_peak_nt_per_m,
+        misfit_rel: f64::NAN,
+        middle_eigenvalue_ratio: f64::NAN,
+        anchor: nav.geodetic[0].is_finite().then(|| {
+            let [lat_rad, lon_rad, height_m] = nav.geodetic;
+            (nav.position_ned_m, Geodetic { lat_rad, lon_rad, height_m })
+        }),
     }
+}
+
+/// What the world-frame fit assumes about its data's noise.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct WorldFitConfig {
+    /// The navigation's attitude noise, 1σ per angle, deg: it turns the
+    /// Earth's field (tens of thousands of nT) by as much in NED, across the
+    /// field only.
+    pub attitude_sigma_deg: f64,
+    /// The noise of the array-centre field, 1σ per component, nT.
+    pub field_sigma_nt: f64,
+    /// The sensors' positions in the array's axes, m (the instrument's).
+    pub sensor_offsets_m: [Vector3<f64>; N_SENSORS],
+}
+
+impl WorldFitConfig {
+    /// For the array of `inst`, with the default noises.
+    pub fn for_instrument(inst: &magpipe_schemas::instrument::Instrument) -> Self {
+        Self {
+            attitude_sigma_deg: 0.05,
+            field_sigma_nt: 0.5,
+            sensor_offsets_m: std::array::from_fn(|k| Vector3::from(inst.sensors[k].position_m)),
+        }
+    }
+}
+
+/// Passes located in the world frame, kept with their frames until the
+/// stream ends: then each is located again without the fields of the
+/// targets found beside it (eq. 22a).
+pub struct WorldLocator {
+    passes: Passes<GeoFrame>,
+    fit: WorldFitConfig,
+    located: Vec<(Vec<(GeoFrame, f64)>, WorldSolution)>,
+}
+
+impl WorldLocator {
+    pub fn new(cfg: LocateConfig, fit: WorldFitConfig) -> Self {
+        Self { passes: Passes::new(cfg), fit, located: Vec::new() }
+    }
+
+    pub fn counts(&self) -> magpipe_locate::LocateCounts {
+        self.passes.counts
+    }
+
+    /// Each located pass's solution, in the order the passes ended.
+    pub fn solutions(&self) -> Vec<WorldSolution> {
+        self.located.iter().map(|(_, s)| s.clone()).collect()
+    }
+
+    /// Takes a frame; locates a pass when one has just ended.
+    pub fn push(&mut self, f: &GeoFrame) {
+        for pass in self.passes.push(f) {
+            self.locate(pass);
+        }
+    }
+
+    /// Ends the stream: locates an open pass.
+    pub fn finish(&mut self) {
+        for pass in self.passes.finish() {
+            self.locate(pass);
+        }
+    }
+
+    fn locate(&mut self, pass: Vec<(GeoFrame, f64)>) {
+        let cfg = self.passes.config();
+        match locate_world(&pass, cfg.core_fraction, cfg.smooth_frames, &self.fit) {
+            Some(s) => self.located.push((pass, s)),
+            None => self.passes.not_located(&pass),
+        }
+    }
+
+    /// The targets (eq. 22): the passes merged; then each pass located
+    /// again with the fields of the point targets it does not belong to
+    /// taken out of its frames — a source's field beside a pass is what
+    /// biases it most where targets lie a few metres apart — and merged
+    /// again (eq. 22a).
+    pub fn targets(&self, cfg: &MergeConfig) -> Vec<MergedTarget> {
+        let first = merge(&self.solutions(), cfg);
+        let points: Vec<&MergedTarget> = first.iter().filter(|t| t.is_point(cfg)).collect();
+        let lcfg = self.passes.config();
+        let again: Vec<WorldSolution> = self
+            .located
+            .iter()
+            .map(|(pass, s)| {
+                let others: Vec<&&MergedTarget> = points.iter().filter(|t| !t.passes.contains(&s.seq)).collect();
+                if others.is_empty() {
+                    return s.clone();
+                }
+                let cleaned: Vec<(GeoFrame, f64)> = pass
+                    .iter()
+                    .map(|(f, v)| {
+                        let mut f = *f;
+                        for t in &others {
+                            self.fit.remove(&mut f, &t.position_ned_m, &t.moment_ned_am2);
+                        }
+                        (f, *v)
+                    })
+                    .collect();
+                locate_world(&cleaned, lcfg.core_fraction, lcfg.smooth_frames, &self.fit).unwrap_or_else(|| s.clone())
+            })
+            .collect();
+        merge(&again, cfg)
+    }
+}
+
+impl WorldFitConfig {
+    /// `f` without the field of a dipole at `source_ned_m` of moment
+    /// `moment_ned_am2`: at each sensor, at the centre, in the tensor.
+    fn remove(&self, f: &mut GeoFrame, source_ned_m: &Vector3<f64>, moment_ned_am2: &Vector3<f64>) {
+        let r = crate::array_axes(f);
+        let centre = Vector3::from(f.position_ned_m);
+        let mean = self.sensor_offsets_m.iter().sum::<Vector3<f64>>() / N_SENSORS as f64;
+        let mut sum = Vector3::zeros();
+        for (k, o) in self.sensor_offsets_m.iter().enumerate() {
+            let b = dipole::field_nt(&(centre + r * (o - mean) - source_ned_m), moment_ned_am2);
+            f.b_ned_nt[k] = (Vector3::from(f.b_ned_nt[k]) - b).into();
+            sum += b;
+        }
+        f.centre_ned_nt = (Vector3::from(f.centre_ned_nt) - sum / N_SENSORS as f64).into();
+        let g = dipole::jacobian_position(&(centre - source_ned_m), moment_ned_am2);
+        let g5 = [g[(0, 0)], g[(0, 1)], g[(0, 2)], g[(1, 1)], g[(1, 2)]];
+        f.gradient_ned_nt_per_m = std::array::from_fn(|i| f.gradient_ned_nt_per_m[i] - g5[i]);
+    }
+}
+
+/// Above this misfit a pass's σ take in the model's failure (eq. 24a):
+/// the dipoles of the twin's grid leave 0–0.14 (the noise of the estimate
+/// itself reaches 0.09).
+const MISFIT_WIDENS: f64 = 0.15;
+
+/// The dipole fit uses the pass's frames above this fraction of its peak
+/// strength: more of its flanks than Euler's core, which the fit, having no
+/// noise in its design, can use.
+const FIT_FRACTION: f64 = 0.2;
+
+/// One pass as one Euler deconvolution in the world frame (eq. 23): with
+/// the array at the known `x_j`, `G_j (x_j − x_s) = −3 (B_j − B_bg(s_j))`
+/// for a dipole at `x_s` in a background that changes linearly along the
+/// pass, `B_bg(s) = B₀ + s β` (the main field, when the frames carry it,
+/// taken out first; the field of sources beside the pass is what changes),
+/// linear in the nine unknowns: `G_j x_s + 3 B₀ + 3 s_j β = G_j x_j + 3 B_j`.
+///
+/// Each frame's three equations are weighted by the inverse of their noise
+/// (eq. 23a): along the field by the field's own noise, across it also by
+/// the attitude's — so with a noisy INS the fit leans on the field's
+/// magnitude, which no attitude turns. The tensor's own noise sits in the
+/// design matrix and pulls the solution towards the track (shallower): it
+/// is the first guess of the dipole fit to the pass's own frames
+/// ([`crate::dipole_fit`], eq. 24), whose solution is the pass's.
+fn locate_world(
+    all: &[(GeoFrame, f64)],
+    core_fraction: f64,
+    smooth: usize,
+    fit: &WorldFitConfig,
+) -> Option<WorldSolution> {
+    let top = (0..all.len()).max_by(|&a, &b| all[a].1.total_cmp(&all[b].1))?;
+    let floor = core_fraction * all[top].1;
+    let h = smooth / 2;
+    let field = |f: &GeoFrame| -> [f64; 3] {
+        let main = Vector3::from(f.main_field_ned_nt);
+        let b = Vector3::from(f.centre_ned_nt);
+        if main.iter().all(|v| v.is_finite()) { (b - main).into() } else { b.into() }
+    };
+    let g = centred_means(&all.iter().map(|(f, _)| f.gradient_ned_nt_per_m).collect::<Vec<_>>(), h);
+    let b = centred_means(&all.iter().map(|(f, _)| field(f)).collect::<Vec<_>>(), h);
+    let total = centred_means(&all.iter().map(|(f, _)| f.centre_ned_nt).collect::<Vec<_>>(), h);
+    let x = centred_means(&all.iter().map(|(f, _)| f.position_ned_m).collect::<Vec<_>>(), h);
+    let core: Vec<usize> = (0..all.len()).filter(|&j| all[j].1 >= floor).collect();
+    let n = core.len();
+    if n < 5 {
+        return None;
+    }
+    // Averaged over the window the noises shrink by √smooth alike: only
+    // their ratio weights the equations.
+    let weight = |j: usize| {
+        let bt = Vector3::from(total[j]);
+        let uu = (bt / bt.norm()) * (bt / bt.norm()).transpose();
+        let across_nt = fit.field_sigma_nt.hypot(fit.attitude_sigma_deg.to_radians() * bt.norm());
+        uu / fit.field_sigma_nt + (Matrix3::identity() - uu) / across_nt
+    };
+    let (xp, first, last) = (Vector3::from(x[top]), Vector3::from(x[core[0]]), Vector3::from(x[core[n - 1]]));
+    let along = (last - first).try_normalize(1e-9).unwrap_or_else(Vector3::x);
+    let mut a = DMatrix::zeros(3 * n, 9);
+    let mut z = DVector::zeros(3 * n);
+    let mut rows = Vec::with_capacity(n);
+    for (k, &j) in core.iter().enumerate() {
+        let (w, gj, xj, bj) = (weight(j), tensor(&g[j]), Vector3::from(x[j]), Vector3::from(b[j]));
+        let s_m = (xj - xp).dot(&along);
+        let (wg, y) = (w * gj, w * (gj * xj + 3.0 * bj));
+        for i in 0..3 {
+            for c in 0..3 {
+                a[(3 * k + i, c)] = wg[(i, c)];
+                a[(3 * k + i, 3 + c)] = 3.0 * w[(i, c)];
+                a[(3 * k + i, 6 + c)] = 3.0 * w[(i, c)] * s_m;
+            }
+            z[3 * k + i] = y[i];
+        }
+        rows.push((w, gj, xj, bj, s_m));
+    }
+    let normal = a.tr_mul(&a);
+    let rhs = a.tr_mul(&z);
+    let cov_unit = normal.try_inverse()?;
+    let u = &cov_unit * rhs;
+    if u.iter().any(|v| !v.is_finite()) {
+        return None;
+    }
+    let residual = &a * &u - &z;
+    let rss = residual.norm_squared();
+    // The residuals' correlation from frame to frame: the averaging window
+    // makes some, the field the model leaves out makes more, smooth along
+    // the pass. With lag-one correlation ρ, n frames hold n(1 − ρ)/(1 + ρ)
+    // independent ones (an AR(1) series), which sets the σ.
+    let lag: f64 = (0..3 * (n - 1)).map(|k| residual[k] * residual[k + 3]).sum();
+    let rho = (lag / rss.max(f64::MIN_POSITIVE)).clamp(0.0, 0.999);
+    let independent = (n as f64 * (1.0 - rho) / (1.0 + rho)).max(1.0);
+    let source = Vector3::new(u[0], u[1], u[2]);
+    let background = |s_m: f64| Vector3::new(u[3], u[4], u[5]) + Vector3::new(u[6], u[7], u[8]) * s_m;
+    let anomaly: f64 = rows.iter().map(|(w, _, _, bj, s_m)| (w * 3.0 * (bj - background(*s_m))).norm_squared()).sum();
+    // How two-dimensional the source is: a line's field does not change
+    // along it, so its tensor's middle eigenvalue is zero; a compact
+    // source's is not (eq. 24). The median over the pass's core.
+    let mut ratios: Vec<f64> = rows
+        .iter()
+        .map(|(_, gj, ..)| {
+            let mut l: Vec<f64> = gj.symmetric_eigen().eigenvalues.iter().copied().collect();
+            l.sort_by(|a, b| a.total_cmp(b));
+            l[1].abs() / l[0].abs().max(l[2].abs())
+        })
+        .collect();
+    ratios.sort_by(|a, b| a.total_cmp(b));
+    let s2 = rss / ((3 * n) as f64 - 9.0).max(1.0) * (n as f64 / independent);
+    let cov = SMatrix::<f64, 6, 6>::from_fn(|i, j| cov_unit[(i, j)] * s2);
+    // The moment at the strongest frame (eq. 3), its σ by propagating the
+    // source position and background through it.
+    let moment_of = |p: &[f64; 6]| {
+        let r = xp - Vector3::new(p[0], p[1], p[2]);
+        dipole::moment_from_field(&r, &(Vector3::from(b[top]) - Vector3::new(p[3], p[4], p[5])))
+    };
+    let p0: [f64; 6] = std::array::from_fn(|i| u[i]);
+    let mut jac = SMatrix::<f64, 3, 6>::zeros();
+    for col in 0..6 {
+        let step = if col < 3 { 1e-4 } else { 1e-3 };
+        let shifted = |sign: f64| {
+            let mut p = p0;
+            p[col] += sign * step;
+            moment_of(&p)
+        };
+        jac.set_column(col, &((shifted(1.0) - shifted(-1.0)) / (2.0 * step)));
+    }
+    let peak = &all[top].0;
+    let [lat, lon, height_m] = peak.geodetic;
+    let tail: Vec<GeoFrame> = all.iter().filter(|(_, v)| *v >= FIT_FRACTION * all[top].1).map(|(f, _)| *f).collect();
+    let euler_moment = moment_of(&p0);
+    let refined = crate::dipole_fit::fit(&tail, &fit.sensor_offsets_m, source, euler_moment, background(0.0));
+    let (source, moment, mut cov6, misfit_rel) = match &refined {
+        Some(f) => (f.source_ned_m, f.moment_ned_am2, f.cov, f.misfit_rel),
+        None => {
+            let mc = jac * cov * jac.transpose();
+            let mut c = SMatrix::<f64, 6, 6>::zeros();
+            c.fixed_view_mut::<3, 3>(0, 0).copy_from(&cov.fixed_view::<3, 3>(0, 0));
+            c.fixed_view_mut::<3, 3>(3, 3).copy_from(&mc);
+            (source, euler_moment, c, (rss / anomaly.max(f64::MIN_POSITIVE)).sqrt())
+        }
+    };
+    // A source among the sensors is no source the array can see as a
+    // point (the fit has put a tiny dipole on the noise): not located.
+    let array_m = fit.sensor_offsets_m.iter().map(|o| o.norm()).fold(0.0, f64::max);
+    let closest_m =
+        all.iter().map(|(f, _)| (Vector3::from(f.position_ned_m) - source).norm()).fold(f64::INFINITY, f64::min);
+    if closest_m < 2.0 * array_m {
+        return None;
+    }
+    // A field the dipole does not explain leaves its position uncertain by
+    // as much as the unexplained share of the distance (eq. 24a).
+    if misfit_rel > MISFIT_WIDENS {
+        let widen = (misfit_rel * (source - xp).norm()).powi(2);
+        for i in 0..3 {
+            cov6[(i, i)] += widen;
+        }
+    }
+    Some(WorldSolution {
+        anchor: lat.is_finite().then(|| (Vector3::from(peak.position_ned_m), Geodetic::from_deg(lat, lon, height_m))),
+        seq: peak.seq,
+        t_s: peak.t_s,
+        position_ned_m: source,
+        position_cov_m2: cov6.fixed_view::<3, 3>(0, 0).into_owned(),
+        moment_ned_am2: moment,
+        moment_cov_am4: cov6.fixed_view::<3, 3>(3, 3).into_owned(),
+        nss_peak_nt_per_m: all[top].1,
+        misfit_rel,
+        middle_eigenvalue_ratio: ratios[ratios.len() / 2],
+    })
 }
 
 /// Several passes' solutions of one source.
@@ -45,28 +364,45 @@ pub struct MergedTarget {
     /// Of the combination, m², widened by `chi2_per_dof` when above 1.
     pub position_cov_m2: Matrix3<f64>,
     pub moment_ned_am2: Vector3<f64>,
+    pub moment_cov_am4: Matrix3<f64>,
     /// `seq` of each pass's solution, in time order.
     pub passes: Vec<u64>,
+    /// Time of the first pass's peak, s.
+    pub t_s: f64,
     /// `χ²` of the passes' positions about the combined one over its
     /// degrees of freedom (3 per pass beyond the first): near 1 when they
     /// agree as their σ say; large for a source a dipole does not describe.
     pub chi2_per_dof: f64,
+    pub nss_peak_nt_per_m: f64,
+    /// The best pass's (eq. 24).
+    pub misfit_rel: f64,
+    /// The largest over the passes (eq. 24).
+    pub middle_eigenvalue_ratio: f64,
+    /// The first pass's ([`WorldSolution::anchor`]).
+    pub anchor: Option<(Vector3<f64>, Geodetic)>,
 }
 
-/// How far apart (in m) two solutions may lie and still be one source,
-/// beyond their σ: a pass's own solution is biased by the field it did not
-/// see, more than its σ, within a fraction of the distance.
+/// How solutions are merged and judged.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct MergeConfig {
     /// Mahalanobis distance, in σ of the difference.
     pub gate_sigma: f64,
-    /// Added to the difference's σ per axis: the passes' model error, m.
+    /// Added to the difference's σ per axis: the passes' model error, m
+    /// (a pass's own solution is biased by the field it did not see, more
+    /// than its σ, within a fraction of the distance).
     pub floor_m: f64,
+    /// Above this `misfit_rel` the field is not a dipole's…
+    pub misfit_limit: f64,
+    /// …nor below this `middle_eigenvalue_ratio` (a line).
+    pub line_limit: f64,
 }
 
 impl Default for MergeConfig {
+    /// Measured on the twin's grid (tests/grid_survey.rs): the dipoles'
+    /// passes leave misfits of 0–0.14 and have ratios 0.27–0.48; the buried
+    /// line current's 0.30–0.40 and 0.02–0.05.
     fn default() -> Self {
-        Self { gate_sigma: 4.0, floor_m: 0.5 }
+        Self { gate_sigma: 4.0, floor_m: 0.5, misfit_limit: 0.2, line_limit: 0.15 }
     }
 }
 
@@ -98,16 +434,21 @@ pub fn merge(solutions: &[WorldSolution], cfg: &MergeConfig) -> Vec<MergedTarget
     groups.iter().map(|g| combine(g)).collect()
 }
 
-fn combine(passes: &[&WorldSolution]) -> MergedTarget {
-    let (mut info, mut info_x, mut moment) = (Matrix3::zeros(), Vector3::zeros(), Vector3::zeros());
-    for p in passes {
-        let i = p.position_cov_m2.try_inverse().unwrap_or_else(Matrix3::zeros);
+/// The inverse-covariance mean of `values` and its covariance.
+fn weighted(values: impl Iterator<Item = (Vector3<f64>, Matrix3<f64>)>) -> (Vector3<f64>, Matrix3<f64>) {
+    let (mut info, mut info_x) = (Matrix3::zeros(), Vector3::zeros());
+    for (v, c) in values {
+        let i = c.try_inverse().unwrap_or_else(Matrix3::zeros);
         info += i;
-        info_x += i * p.position_ned_m;
-        moment += p.moment_ned_am2 / passes.len() as f64;
+        info_x += i * v;
     }
     let cov = info.try_inverse().unwrap_or_else(|| Matrix3::identity() * f64::INFINITY);
-    let x = cov * info_x;
+    (cov * info_x, cov)
+}
+
+fn combine(passes: &[&WorldSolution]) -> MergedTarget {
+    let (x, cov) = weighted(passes.iter().map(|p| (p.position_ned_m, p.position_cov_m2)));
+    let (moment, moment_cov) = weighted(passes.iter().map(|p| (p.moment_ned_am2, p.moment_cov_am4)));
     let chi2: f64 = passes
         .iter()
         .filter_map(|p| {
@@ -120,47 +461,102 @@ fn combine(passes: &[&WorldSolution]) -> MergedTarget {
     // Passes that scatter more than their σ say (each locator solution is
     // biased by the field its line did not see) widen the combination by
     // the excess, as the whole-turn fit does.
-    let cov = if chi2_per_dof > 1.0 { cov * chi2_per_dof } else { cov };
+    let widen = if chi2_per_dof > 1.0 { chi2_per_dof } else { 1.0 };
     let mut seqs: Vec<(f64, u64)> = passes.iter().map(|p| (p.t_s, p.seq)).collect();
     seqs.sort_by(|a, b| a.0.total_cmp(&b.0));
     MergedTarget {
         position_ned_m: x,
-        position_cov_m2: cov,
+        position_cov_m2: cov * widen,
         moment_ned_am2: moment,
+        moment_cov_am4: moment_cov * widen,
+        t_s: seqs[0].0,
         passes: seqs.into_iter().map(|s| s.1).collect(),
         chi2_per_dof,
+        nss_peak_nt_per_m: passes.iter().map(|p| p.nss_peak_nt_per_m).fold(f64::NAN, f64::max),
+        misfit_rel: passes.iter().map(|p| p.misfit_rel).fold(f64::NAN, f64::min),
+        middle_eigenvalue_ratio: passes.iter().map(|p| p.middle_eigenvalue_ratio).fold(f64::NAN, f64::max),
+        anchor: passes.iter().find_map(|p| p.anchor),
     }
 }
 
-/// The targets as a GeoJSON `FeatureCollection` (RFC 7946: WGS84
-/// longitude, latitude, height), for a GIS: each a `Point` with its NED
-/// position and σ from the local origin, moment, passes and `χ²/dof` as
-/// properties.
-pub fn geojson(targets: &[MergedTarget], frame: &LocalFrame) -> serde_json::Value {
-    let features: Vec<serde_json::Value> = targets
-        .iter()
+impl MergedTarget {
+    /// A dipole, not a line or an unexplained field (eq. 24).
+    pub fn is_point(&self, cfg: &MergeConfig) -> bool {
+        !(self.misfit_rel > cfg.misfit_limit || self.middle_eigenvalue_ratio < cfg.line_limit)
+    }
+}
+
+/// The merged targets as rows, in the order of their first pass, placed on
+/// WGS84 from their anchors.
+pub fn target_frames(targets: &[MergedTarget], cfg: &MergeConfig) -> Vec<GeoTargetFrame> {
+    let mut order: Vec<&MergedTarget> = targets.iter().collect();
+    order.sort_by(|a, b| a.t_s.total_cmp(&b.t_s));
+    order
+        .into_iter()
         .enumerate()
         .map(|(i, t)| {
-            let g = frame.geodetic_of(&t.position_ned_m);
-            let sigma = t.position_cov_m2.diagonal().map(f64::sqrt);
+            let geodetic = t.anchor.map_or([f64::NAN; 3], |(ned, g)| g.offset_by(&(t.position_ned_m - ned)).to_deg());
+            let mut quality = 0;
+            if !t.is_point(cfg) {
+                quality |= target_quality::NOT_A_DIPOLE;
+            }
+            if t.chi2_per_dof > 10.0 {
+                quality |= target_quality::PASSES_DISAGREE;
+            }
+            GeoTargetFrame {
+                seq: i as u64,
+                t_s: t.t_s,
+                position_ned_m: t.position_ned_m.into(),
+                position_sigma_m: t.position_cov_m2.diagonal().map(|v| v.max(0.0).sqrt()).into(),
+                geodetic,
+                moment_ned_am2: t.moment_ned_am2.into(),
+                moment_sigma_am2: t.moment_cov_am4.diagonal().map(|v| v.max(0.0).sqrt()).into(),
+                nss_peak_nt_per_m: t.nss_peak_nt_per_m,
+                chi2_per_dof: t.chi2_per_dof,
+                misfit_rel: t.misfit_rel,
+                middle_eigenvalue_ratio: t.middle_eigenvalue_ratio,
+                passes: t.passes.len() as u32,
+                quality,
+            }
+        })
+        .collect()
+}
+
+/// The targets as a GeoJSON `FeatureCollection` (RFC 7946: WGS84
+/// longitude, latitude, height; a target without a geodetic position has a
+/// null geometry), for a GIS: each with its NED position and σ from the
+/// local origin, moment, passes, `χ²/dof`, misfit and quality as properties.
+pub fn geojson(targets: &[GeoTargetFrame]) -> serde_json::Value {
+    let num = |v: f64| if v.is_finite() { serde_json::json!(v) } else { serde_json::Value::Null };
+    let features: Vec<serde_json::Value> = targets
+        .iter()
+        .map(|t| {
+            let [lat, lon, h] = t.geodetic;
+            let geometry = if lat.is_finite() && lon.is_finite() {
+                serde_json::json!({ "type": "Point", "coordinates": [lon, lat, h] })
+            } else {
+                serde_json::Value::Null
+            };
+            let m = Vector3::from(t.moment_ned_am2);
             serde_json::json!({
                 "type": "Feature",
-                "geometry": {
-                    "type": "Point",
-                    "coordinates": [g.lon_rad.to_degrees(), g.lat_rad.to_degrees(), g.height_m],
-                },
+                "geometry": geometry,
                 "properties": {
-                    "target": i + 1,
-                    "north_m": t.position_ned_m.x,
-                    "east_m": t.position_ned_m.y,
-                    "down_m": t.position_ned_m.z,
-                    "sigma_north_m": sigma.x,
-                    "sigma_east_m": sigma.y,
-                    "sigma_down_m": sigma.z,
-                    "moment_am2": t.moment_ned_am2.norm(),
-                    "moment_ned_am2": [t.moment_ned_am2.x, t.moment_ned_am2.y, t.moment_ned_am2.z],
-                    "passes_seq": t.passes,
-                    "chi2_per_dof": if t.chi2_per_dof.is_finite() { serde_json::json!(t.chi2_per_dof) } else { serde_json::Value::Null },
+                    "target": t.seq,
+                    "north_m": t.position_ned_m[0],
+                    "east_m": t.position_ned_m[1],
+                    "down_m": t.position_ned_m[2],
+                    "sigma_north_m": t.position_sigma_m[0],
+                    "sigma_east_m": t.position_sigma_m[1],
+                    "sigma_down_m": t.position_sigma_m[2],
+                    "moment_am2": m.norm(),
+                    "moment_ned_am2": t.moment_ned_am2,
+                    "passes": t.passes,
+                    "chi2_per_dof": num(t.chi2_per_dof),
+                    "misfit_rel": num(t.misfit_rel),
+                    "middle_eigenvalue_ratio": num(t.middle_eigenvalue_ratio),
+                    "dipole": t.quality & target_quality::NOT_A_DIPOLE == 0,
+                    "quality": t.quality,
                 },
             })
         })
@@ -171,6 +567,7 @@ pub fn geojson(targets: &[MergedTarget], frame: &LocalFrame) -> serde_json::Valu
 #[cfg(test)]
 mod tests {
     use super::*;
+    use magpipe_physics::dipole;
 
     fn solution(seq: u64, at: [f64; 3], sigma_m: f64) -> WorldSolution {
         WorldSolution {
@@ -179,7 +576,63 @@ mod tests {
             position_ned_m: Vector3::from(at),
             position_cov_m2: Matrix3::identity() * sigma_m * sigma_m,
             moment_ned_am2: Vector3::new(1.0, 0.0, 0.0),
+            moment_cov_am4: Matrix3::identity() * 0.01,
+            nss_peak_nt_per_m: 10.0,
+            misfit_rel: 0.02,
+            anchor: None,
+            middle_eigenvalue_ratio: 0.4,
         }
+    }
+
+    const CROSS_M: [[f64; 3]; 4] = [[0.25, 0.0, 0.0], [0.0, 0.25, 0.0], [-0.25, 0.0, 0.0], [0.0, -0.25, 0.0]];
+
+    /// A straight pass at 2 m/s over a dipole 2.5 m below, heading north,
+    /// exact fields at four sensors and the analytic tensor at the centre
+    /// on the main field, the track wandering sideways.
+    fn exact_pass(m: Vector3<f64>, source: Vector3<f64>) -> Vec<GeoFrame> {
+        let main = Vector3::new(17_000.0, 2_300.0, 48_000.0);
+        (0..1500u64)
+            .map(|i| {
+                let t = i as f64 * 0.01;
+                let x = Vector3::new(-15.0 + 2.0 * t, 0.3 * (0.5 * t).sin(), 0.0);
+                let r = x - source;
+                let g = dipole::jacobian_position(&r, &m);
+                let b: [[f64; 3]; 4] =
+                    CROSS_M.map(|o| (main + dipole::field_nt(&(x + Vector3::from(o) - source), &m)).into());
+                GeoFrame {
+                    seq: i,
+                    t_s: t,
+                    position_ned_m: x.into(),
+                    quaternion: [1.0, 0.0, 0.0, 0.0],
+                    b_ned_nt: b,
+                    centre_ned_nt: (b.iter().map(|v| Vector3::from(*v)).sum::<Vector3<f64>>() / 4.0).into(),
+                    gradient_ned_nt_per_m: [g[(0, 0)], g[(0, 1)], g[(0, 2)], g[(1, 1)], g[(1, 2)]],
+                    flags: 0,
+                    ..GeoFrame::default()
+                }
+            })
+            .collect()
+    }
+
+    #[test]
+    fn a_pass_over_a_dipole_is_located_where_it_is_with_its_moment_and_a_small_misfit() {
+        let (m, source) = (Vector3::new(2.0, 1.0, 4.0), Vector3::new(0.5, 0.8, 2.5));
+        let fit = WorldFitConfig {
+            attitude_sigma_deg: 0.05,
+            field_sigma_nt: 0.5,
+            sensor_offsets_m: CROSS_M.map(Vector3::from),
+        };
+        let mut loc = WorldLocator::new(LocateConfig::default(), fit);
+        exact_pass(m, source).iter().for_each(|f| loc.push(f));
+        loc.finish();
+        let solutions = loc.solutions();
+        assert_eq!(solutions.len(), 1, "{:?}", loc.counts());
+        let s = &solutions[0];
+        // Exact data: the fit to the sensors is exact too.
+        assert!((s.position_ned_m - source).norm() < 1e-4, "{}", s.position_ned_m);
+        assert!((s.moment_ned_am2 - m).norm() < 1e-4 * m.norm(), "{}", s.moment_ned_am2);
+        assert!(s.misfit_rel < 1e-3, "{}", s.misfit_rel);
+        assert!((0.2..0.6).contains(&s.middle_eigenvalue_ratio), "{}", s.middle_eigenvalue_ratio);
     }
 
     #[test]
@@ -204,15 +657,22 @@ mod tests {
         // On a map: 3 m east of a point at 55.75° N, 150 m up, is 3/((N + h) cos φ) of longitude.
         use crate::geodesy::{Geodetic, LocalFrame};
         let frame = LocalFrame::new(Geodetic::from_deg(55.75, 37.62, 150.0));
-        let mut east = m[0].clone();
+        let mut near = m[0].clone();
+        near.anchor = Some((Vector3::new(0.0, 1.0, 0.0), frame.geodetic_of(&Vector3::new(0.0, 1.0, 0.0))));
+        near.position_ned_m = Vector3::zeros();
+        let mut east = near.clone();
         east.position_ned_m = Vector3::new(0.0, 3.0, 0.0);
-        let g = geojson(&[m[0].clone(), east], &frame);
+        east.t_s = 100.0;
+        let rows = target_frames(&[near, east], &MergeConfig::default());
+        let g = geojson(&rows);
         let c = &g["features"][1]["geometry"]["coordinates"];
         let e2 = 0.006_694_379_990_14_f64;
         let n_m = 6_378_137.0 / (1.0 - e2 * 55.75f64.to_radians().sin().powi(2)).sqrt();
         let dlon_deg = (3.0 / ((n_m + 150.0) * 55.75f64.to_radians().cos())).to_degrees();
         assert!((c[0].as_f64().unwrap() - 37.62 - dlon_deg).abs() < 1e-9, "{c}");
         assert!((c[1].as_f64().unwrap() - 55.75).abs() < 1e-6 && (c[2].as_f64().unwrap() - 150.0).abs() < 1e-3);
-        assert_eq!(g["features"][0]["properties"]["passes_seq"], serde_json::json!([1, 2, 4]));
+        assert_eq!(g["features"][0]["properties"]["passes"], 3);
+        assert_eq!(g["features"][0]["properties"]["dipole"], true);
+        assert!(geojson(&target_frames(&m, &MergeConfig::default()))["features"][0]["geometry"].is_null());
     }
 }

@@ -120,7 +120,7 @@ fn the_tensor_in_north_east_down_is_the_same_in_either_heading_and_is_the_lab_gr
     // `correct` writes the base sensor's calibrated axes: their rotation
     // into the platform's is the boresight (here from the twin's truth).
     let base = inst.base_index();
-    let mounting = Mounting { boresight: twin.sensors[base].r_platform_cal, lever_m: Vector3::zeros() };
+    let mounting = Mounting::new(twin.sensors[base].r_platform_cal, Vector3::zeros());
     // Mean tensor per line, in NED and as `correct` gives it (platform).
     let mut lines: Vec<(f64, Matrix3<f64>, Matrix3<f64>, usize)> = Vec::new();
     for (f, t) in raw.iter().zip(&truth) {
@@ -130,11 +130,11 @@ fn the_tensor_in_north_east_down_is_the_same_in_either_heading_and_is_the_lab_gr
         let heading = t.attitude_deg[0];
         match lines.last_mut() {
             Some(l) if ((l.0 - heading + 540.0) % 360.0 - 180.0).abs() < 5.0 => {
-                l.1 += g.gradient_ned_nt_per_m;
+                l.1 += tensor(&g.gradient_ned_nt_per_m);
                 l.2 += tensor(&c.gradient_nt_per_m);
                 l.3 += 1;
             }
-            _ => lines.push((heading, g.gradient_ned_nt_per_m, tensor(&c.gradient_nt_per_m), 1)),
+            _ => lines.push((heading, tensor(&g.gradient_ned_nt_per_m), tensor(&c.gradient_nt_per_m), 1)),
         }
     }
     assert_eq!(lines.len(), 5, "five lines");
@@ -207,13 +207,11 @@ fn the_passes_over_one_dipole_merge_into_one_target_at_its_true_position() {
     let correction = Correction::new(&twin.truth_calibration(), inst, Level::Full).unwrap();
     let nav = ins_from_truth(&truth);
     let track = NavTrack::new(&nav, None).unwrap();
-    let mounting = Mounting { boresight: twin.sensors[inst.base_index()].r_platform_cal, lever_m: Vector3::zeros() };
+    let mounting = Mounting::new(twin.sensors[inst.base_index()].r_platform_cal, Vector3::zeros());
     let mut locator = Locator::new(LocateConfig::default());
     let mut found = Vec::new();
     for f in &raw {
-        if let Some(t) = locator.push(&correction.apply(f)) {
-            found.push(t);
-        }
+        found.extend(locator.push(&correction.apply(f)));
     }
     found.extend(locator.finish());
     let solutions: Vec<_> = found.iter().filter_map(|t| Some(to_world(t, &track.at(t.t_s).ok()?, &mounting))).collect();

@@ -23,7 +23,7 @@ pub mod stage;
 
 use magpipe_physics::dipole;
 use magpipe_physics::tensor_invariants::nss_of_components;
-use magpipe_schemas::frame::{CorrectedFrame, TargetFrame, flags};
+use magpipe_schemas::frame::{CorrectedFrame, GeoFrame, TargetFrame, flags};
 use nalgebra::{DMatrix, DVector, Matrix3, Vector3};
 
 #[derive(Debug, Clone, PartialEq)]
@@ -70,10 +70,49 @@ pub struct LocateCounts {
     pub passes_not_located: u64,
 }
 
-pub struct Locator {
+/// A frame the pass detector can read: its `seq` and its tensor.
+pub trait PassFrame: Copy {
+    fn seq(&self) -> u64;
+    /// The five independent tensor components (`xx, xy, xz, yy, yz` in
+    /// the frame's own axes), `None` when the frame has no valid tensor.
+    fn tensor(&self) -> Option<[f64; 5]>;
+}
+
+impl PassFrame for CorrectedFrame {
+    fn seq(&self) -> u64 {
+        self.seq
+    }
+    fn tensor(&self) -> Option<[f64; 5]> {
+        (self.flags & flags::TENSOR_INVALID == 0 && self.gradient_nt_per_m.iter().all(|v| v.is_finite()))
+            .then_some(self.gradient_nt_per_m)
+    }
+}
+
+/// World-frame frames: the tensor in north-east-down, usable where the
+/// navigation placed the frame.
+impl PassFrame for GeoFrame {
+    fn seq(&self) -> u64 {
+        self.seq
+    }
+    fn tensor(&self) -> Option<[f64; 5]> {
+        let usable = self.flags & (flags::TENSOR_INVALID | flags::NAV_MISSING) == 0
+            && self
+                .gradient_ned_nt_per_m
+                .iter()
+                .chain(&self.position_ned_m)
+                .chain(&self.centre_ned_nt)
+                .all(|v| v.is_finite());
+        usable.then_some(self.gradient_ned_nt_per_m)
+    }
+}
+
+/// Cuts a stream into passes: runs of frames whose smoothed normalised
+/// source strength exceeds the threshold (with hysteresis). The strength is
+/// rotation invariant, so the frames' axes do not matter.
+pub struct Passes<T> {
     cfg: LocateConfig,
     /// The pass's frames with their smoothed strength.
-    pass: Vec<(CorrectedFrame, f64)>,
+    pass: Vec<(T, f64)>,
     /// The last `smooth_frames` tensors.
     recent: std::collections::VecDeque<[f64; 5]>,
     /// Consecutive frames below half the threshold inside a pass.
@@ -81,11 +120,7 @@ pub struct Locator {
     pub counts: LocateCounts,
 }
 
-fn matrix(f: &CorrectedFrame) -> Matrix3<f64> {
-    Matrix3::from_row_slice(&f.gradient_matrix().concat())
-}
-
-impl Locator {
+impl<T: PassFrame> Passes<T> {
     pub fn new(cfg: LocateConfig) -> Self {
         Self {
             cfg,
@@ -96,24 +131,29 @@ impl Locator {
         }
     }
 
-    /// Takes a frame; returns a target when a pass has just ended.
-    pub fn push(&mut self, f: &CorrectedFrame) -> Option<TargetFrame> {
+    pub fn config(&self) -> &LocateConfig {
+        &self.cfg
+    }
+
+    /// Takes a frame; returns the passes (their frames with their smoothed
+    /// strength) that have just ended and are long enough to locate.
+    pub fn push(&mut self, f: &T) -> Vec<Vec<(T, f64)>> {
         self.counts.frames += 1;
-        if f.flags & flags::TENSOR_INVALID != 0 || !f.gradient_nt_per_m.iter().all(|v| v.is_finite()) {
+        let Some(g) = f.tensor() else {
             self.counts.invalid += 1;
-            return None;
-        }
-        let nss = self.smoothed(&f.gradient_nt_per_m);
+            return Vec::new();
+        };
+        let nss = self.smoothed(&g);
         let above = nss >= self.cfg.threshold_nt_per_m;
         if self.pass.is_empty() && !above {
-            return None;
+            return Vec::new();
         }
         self.pass.push((*f, nss));
         self.quiet = if nss < 0.5 * self.cfg.threshold_nt_per_m { self.quiet + 1 } else { 0 };
         if self.quiet >= self.cfg.quiet_frames || self.pass.len() >= self.cfg.max_pass_frames {
             return self.close();
         }
-        None
+        Vec::new()
     }
 
     /// The strength of the mean of the last `smooth_frames` tensors, summed
@@ -134,27 +174,120 @@ impl Locator {
         nss_of_components(&sum.map(|v| v / n))
     }
 
-    /// Ends the stream: locates an open pass.
-    pub fn finish(&mut self) -> Option<TargetFrame> {
+    /// Ends the stream: the open pass, if any.
+    pub fn finish(&mut self) -> Vec<Vec<(T, f64)>> {
         self.close()
     }
 
-    fn close(&mut self) -> Option<TargetFrame> {
+    /// A pass that could not be located (too short, its fit singular or
+    /// not a source outside the array), counted (the stage's summary says
+    /// how many) and named in the debug log.
+    pub fn not_located(&mut self, pass: &[(T, f64)]) {
+        self.counts.passes_not_located += 1;
+        tracing::debug!(seq = pass[0].0.seq(), frames = pass.len(), "a target pass could not be located");
+    }
+
+    /// The run of frames just ended, cut at its valleys into one pass per
+    /// source it went by.
+    fn close(&mut self) -> Vec<Vec<(T, f64)>> {
         if self.pass.is_empty() {
-            return None;
+            return Vec::new();
         }
-        let pass = std::mem::take(&mut self.pass);
+        let run = std::mem::take(&mut self.pass);
         self.quiet = 0;
-        self.counts.passes += 1;
-        let found = (pass.len() >= self.cfg.min_pass_frames)
-            .then(|| locate_pass(&pass, self.cfg.core_fraction, self.cfg.smooth_frames))
-            .flatten();
+        let mut out = Vec::new();
+        for pass in split_at_valleys(run, self.cfg.threshold_nt_per_m) {
+            self.counts.passes += 1;
+            if pass.len() < self.cfg.min_pass_frames {
+                self.not_located(&pass);
+            } else {
+                out.push(pass);
+            }
+        }
+        out
+    }
+}
+
+/// A valley deeper than this fraction of the lower of the two peaks
+/// around it separates two sources (two dipoles a few metres apart along a
+/// line): each is located on its own.
+const VALLEY_FRACTION: f64 = 0.5;
+
+/// `run` cut at every valley where the strength falls below
+/// [`VALLEY_FRACTION`] of the lower peak beside it, both peaks above
+/// `threshold` (a ripple of the noise in a pass's tail splits nothing).
+fn split_at_valleys<T>(run: Vec<(T, f64)>, threshold: f64) -> Vec<Vec<(T, f64)>> {
+    let n = run.len();
+    let s: Vec<f64> = run.iter().map(|(_, v)| *v).collect();
+    let mut left = vec![f64::NEG_INFINITY; n];
+    let mut right = vec![f64::NEG_INFINITY; n];
+    for k in 1..n {
+        left[k] = left[k - 1].max(s[k - 1]);
+        right[n - 1 - k] = right[n - k].max(s[n - k]);
+    }
+    // The deepest valley relative to its lower peak.
+    let cut = (1..n.saturating_sub(1))
+        .filter(|&k| left[k].min(right[k]) >= threshold)
+        .map(|k| (k, s[k] / left[k].min(right[k])))
+        .filter(|&(_, depth)| depth < VALLEY_FRACTION)
+        .min_by(|a, b| a.1.total_cmp(&b.1));
+    let Some((k, _)) = cut else { return vec![run] };
+    let mut run = run;
+    let tail = run.split_off(k);
+    let mut out = split_at_valleys(run, threshold);
+    out.extend(split_at_valleys(tail, threshold));
+    out
+}
+
+/// The means of `rows` over a window of `2·half + 1` centred on each (cut
+/// at the ends): the tensor is also the Euler fit's design matrix, so its
+/// noise must be small.
+pub fn centred_means<const N: usize>(rows: &[[f64; N]], half: usize) -> Vec<[f64; N]> {
+    (0..rows.len())
+        .map(|j| {
+            let (lo, hi) = (j.saturating_sub(half), (j + half + 1).min(rows.len()));
+            let n = (hi - lo) as f64;
+            std::array::from_fn(|i| rows[lo..hi].iter().map(|r| r[i]).sum::<f64>() / n)
+        })
+        .collect()
+}
+
+/// Targets in the platform frame, one per pass.
+pub struct Locator(Passes<CorrectedFrame>);
+
+impl Locator {
+    pub fn new(cfg: LocateConfig) -> Self {
+        Self(Passes::new(cfg))
+    }
+
+    pub fn counts(&self) -> LocateCounts {
+        self.0.counts
+    }
+
+    /// Takes a frame; returns the targets of the passes that have just ended.
+    pub fn push(&mut self, f: &CorrectedFrame) -> Vec<TargetFrame> {
+        let passes = self.0.push(f);
+        passes.into_iter().filter_map(|p| self.locate(p)).collect()
+    }
+
+    /// Ends the stream: locates an open pass.
+    pub fn finish(&mut self) -> Vec<TargetFrame> {
+        let passes = self.0.finish();
+        passes.into_iter().filter_map(|p| self.locate(p)).collect()
+    }
+
+    fn locate(&mut self, pass: Vec<(CorrectedFrame, f64)>) -> Option<TargetFrame> {
+        let cfg = self.0.config();
+        let found = locate_pass(&pass, cfg.core_fraction, cfg.smooth_frames);
         if found.is_none() {
-            self.counts.passes_not_located += 1;
-            tracing::warn!(seq = pass[0].0.seq, frames = pass.len(), "a target pass could not be located");
+            self.0.not_located(&pass);
         }
         found
     }
+}
+
+fn matrix(f: &CorrectedFrame) -> Matrix3<f64> {
+    Matrix3::from_row_slice(&f.gradient_matrix().concat())
 }
 
 /// The Euler deconvolution of one pass (see the module documentation).
@@ -164,17 +297,10 @@ fn locate_pass(all: &[(CorrectedFrame, f64)], core_fraction: f64, smooth: usize)
     // Tensor and field averaged over a centred window along the track: the
     // tensor is also the fit's design matrix, so its noise must be small.
     let h = smooth / 2;
-    let averaged: Vec<CorrectedFrame> = (0..all.len())
-        .map(|j| {
-            let (lo, hi) = (j.saturating_sub(h), (j + h + 1).min(all.len()));
-            let n = (hi - lo) as f64;
-            let mut f = all[j].0;
-            f.gradient_nt_per_m =
-                std::array::from_fn(|i| all[lo..hi].iter().map(|(g, _)| g.gradient_nt_per_m[i]).sum::<f64>() / n);
-            f.centre_nt = std::array::from_fn(|i| all[lo..hi].iter().map(|(g, _)| g.centre_nt[i]).sum::<f64>() / n);
-            f
-        })
-        .collect();
+    let g = centred_means(&all.iter().map(|(f, _)| f.gradient_nt_per_m).collect::<Vec<_>>(), h);
+    let b = centred_means(&all.iter().map(|(f, _)| f.centre_nt).collect::<Vec<_>>(), h);
+    let averaged: Vec<CorrectedFrame> =
+        (0..all.len()).map(|j| CorrectedFrame { gradient_nt_per_m: g[j], centre_nt: b[j], ..all[j].0 }).collect();
     let pass: Vec<CorrectedFrame> =
         averaged.iter().zip(all).filter(|(_, (_, s))| *s >= floor).map(|(f, _)| *f).collect();
     let peak = pass.iter().position(|f| f.seq == all[top].0.seq)?;
@@ -274,9 +400,9 @@ mod tests {
         let m = Vector3::new(2.0, 1.0, 4.0);
         let mut loc = Locator::new(LocateConfig::default());
         let frames = pass(Vector3::new(17_000.0, 2_300.0, 48_000.0), target, m);
-        let mut found: Vec<TargetFrame> = frames.iter().filter_map(|f| loc.push(f)).collect();
+        let mut found: Vec<TargetFrame> = frames.iter().flat_map(|f| loc.push(f)).collect();
         found.extend(loc.finish());
-        assert_eq!(found.len(), 1, "{:?}", loc.counts);
+        assert_eq!(found.len(), 1, "{:?}", loc.counts());
         let t = &found[0];
         // At the peak the platform is above the target (x = 0 at t = 10 s).
         let x_peak = -10.0 + t.t_s;
@@ -293,10 +419,11 @@ mod tests {
         let mut loc = Locator::new(LocateConfig { min_pass_frames: 5000, ..Default::default() });
         let mut bad = frames[0];
         bad.flags |= flags::TENSOR_INVALID;
-        assert!(loc.push(&bad).is_none());
-        let mut found: Vec<_> = frames.iter().filter_map(|f| loc.push(f)).collect();
+        assert!(loc.push(&bad).is_empty());
+        let mut found: Vec<_> = frames.iter().flat_map(|f| loc.push(f)).collect();
         found.extend(loc.finish());
         assert!(found.is_empty());
-        assert_eq!((loc.counts.invalid, loc.counts.passes, loc.counts.passes_not_located), (1, 1, 1));
+        let c = loc.counts();
+        assert_eq!((c.invalid, c.passes, c.passes_not_located), (1, 1, 1));
     }
 }

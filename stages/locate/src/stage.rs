@@ -42,12 +42,12 @@ impl Filter for LocateFilter {
     type In = CorrectedFrame;
     type Out = TargetFrame;
     fn process(&mut self, input: &[CorrectedFrame], out: &mut Vec<TargetFrame>) -> Result<(), StageError> {
-        out.extend(input.iter().filter_map(|f| self.0.push(f)));
+        out.extend(input.iter().flat_map(|f| self.0.push(f)));
         Ok(())
     }
     fn finish(&mut self, out: &mut Vec<TargetFrame>) -> Result<(), StageError> {
         out.extend(self.0.finish());
-        let c = self.0.counts;
+        let c = self.0.counts();
         tracing::info!(passes = c.passes, not_located = c.passes_not_located, invalid = c.invalid, "locate");
         Ok(())
     }

@@ -26,6 +26,7 @@
 
 pub mod coil;
 pub mod dipole;
+pub mod geodesy;
 pub mod geomagnetic;
 pub mod least_squares;
 pub mod pose;

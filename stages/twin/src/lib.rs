@@ -22,6 +22,7 @@
 //!    range and sets the flag.
 
 pub mod earth;
+pub mod navigation;
 pub mod scenario;
 #[cfg(feature = "io")]
 pub mod session;

@@ -215,8 +215,59 @@ pub struct SurveySpec {
     /// Random attitude wobble, 1σ per angle, deg.
     #[serde(default)]
     pub attitude_noise_deg: f64,
+    /// The platform turns from each line's end onto the next line in a half
+    /// circle (radius half the spacing), recorded like the lines; without,
+    /// it jumps from line to line.
+    #[serde(default)]
+    pub turns: bool,
+    /// Sway of the platform: roll and pitch amplitudes, deg…
+    #[serde(default)]
+    pub sway_deg: [f64; 2],
+    /// …and their periods, s.
+    #[serde(default = "default_sway_period")]
+    pub sway_period_s: [f64; 2],
     #[serde(default, rename = "target")]
     pub targets: Vec<TargetSpec>,
+    /// Buried straight currents (a pipe's cathodic protection, a cable):
+    /// sources a dipole does not describe.
+    #[serde(default, rename = "line_current")]
+    pub line_currents: Vec<LineCurrentSpec>,
+    /// The navigation the platform records (GNSS/INS), for the `nav` output.
+    #[serde(default)]
+    pub navigation: Option<NavigationSim>,
+}
+
+fn default_sway_period() -> [f64; 2] {
+    [4.0, 6.0]
+}
+
+/// A horizontal straight current.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct LineCurrentSpec {
+    /// A point of the line, lab frame, m.
+    pub point_ned_m: [f64; 3],
+    /// Its direction, from north towards east, deg.
+    pub azimuth_deg: f64,
+    pub current_a: f64,
+}
+
+/// A simulated GNSS/INS: the platform's true pose at its own rate, with
+/// white noise, on WGS84 around the survey's origin (the lab frame's zero).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct NavigationSim {
+    pub rate_hz: f64,
+    /// 1σ per axis, m.
+    #[serde(default)]
+    pub position_noise_m: f64,
+    /// 1σ per angle, deg.
+    #[serde(default)]
+    pub attitude_noise_deg: f64,
+    /// Latitude, longitude (deg) and ellipsoidal height (m) of the lab
+    /// frame's zero; default: the `[earth]` site at height 0.
+    #[serde(default)]
+    pub origin_deg: Option<[f64; 3]>,
 }
 
 /// A buried magnetic dipole.
@@ -262,6 +313,15 @@ impl Scenario {
     pub fn load(path: &Path) -> Result<LoadedScenario, TwinError> {
         let text =
             std::fs::read_to_string(path).map_err(|source| TwinError::Io { path: path.to_path_buf(), source })?;
+        // A scenario may start from another (`base = "FILE.toml"`), as an
+        // instrument file may; the whole is what the twin runs.
+        let own: toml::Table = toml::from_str(&text)
+            .map_err(|source| TwinError::Toml { path: path.to_path_buf(), source: Box::new(source) })?;
+        let text = if own.contains_key("base") {
+            toml::to_string(&magpipe_schemas::instrument::with_base(path, &text)?).unwrap_or(text)
+        } else {
+            text
+        };
         let scenario: Scenario = toml::from_str(&text)
             .map_err(|source| TwinError::Toml { path: path.to_path_buf(), source: Box::new(source) })?;
         let instrument_path = path.parent().unwrap_or(Path::new(".")).join(&scenario.instrument);
@@ -349,10 +409,30 @@ impl Scenario {
                 _ => {}
             }
         }
-        if let Some(s) = &self.survey
-            && (s.lines == 0 || s.speed_m_s <= 0.0 || s.line_length_m <= 0.0)
-        {
-            return bad("survey", "needs lines ≥ 1, speed_m_s > 0 and line_length_m > 0".into());
+        if let Some(s) = &self.survey {
+            if s.lines == 0 || s.speed_m_s <= 0.0 || s.line_length_m <= 0.0 {
+                return bad("survey", "needs lines ≥ 1, speed_m_s > 0 and line_length_m > 0".into());
+            }
+            if s.turns && s.line_spacing_m <= 0.0 {
+                return bad("survey.turns", "turns need line_spacing_m > 0 (the half circle's diameter)".into());
+            }
+            if s.sway_period_s.iter().any(|p| p.is_nan() || *p <= 0.0) {
+                return bad("survey.sway_period_s", "periods must be positive".into());
+            }
+            if let Some(n) = &s.navigation {
+                if !(n.rate_hz > 0.0 && n.rate_hz <= self.rate_hz) {
+                    return bad(
+                        "survey.navigation.rate_hz",
+                        format!("must be positive and at most the sample rate {} Hz", self.rate_hz),
+                    );
+                }
+                if n.origin_deg.is_none() && (self.earth.latitude_deg.is_none() || self.earth.longitude_deg.is_none()) {
+                    return bad(
+                        "survey.navigation.origin_deg",
+                        "needed when [earth] gives no latitude_deg and longitude_deg".into(),
+                    );
+                }
+            }
         }
         if self.precal.is_none() && self.bench.is_none() && self.survey.is_none() {
             return bad("scenario", "has no [precal], [bench] or [survey]: nothing to simulate".into());

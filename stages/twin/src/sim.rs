@@ -1,7 +1,7 @@
 //! Frame generation: the schedule of a session and the signal chain of each
 //! frame (see the crate documentation).
 
-use magpipe_physics::coil::CurrentLoop;
+use magpipe_physics::coil::{CurrentLoop, line_current_field_nt};
 use magpipe_physics::{
     dipole, rotation,
     sensor_model::{Conversion, TriangularCorrection},
@@ -60,9 +60,19 @@ pub struct TrueBench {
 
 #[derive(Debug, Clone, Copy)]
 enum BlockKind {
-    Precal { attitude: usize },
-    Bench { stop: usize },
-    Survey { line: usize },
+    Precal {
+        attitude: usize,
+    },
+    Bench {
+        stop: usize,
+    },
+    Survey {
+        line: usize,
+    },
+    /// The half circle from line `line`'s end onto the next line.
+    Turn {
+        line: usize,
+    },
 }
 
 #[derive(Debug, Clone, Copy)]
@@ -78,6 +88,14 @@ pub struct Line {
     pub heading_rad: f64,
 }
 
+/// A buried straight current: a point of it, its unit direction (lab), A.
+#[derive(Debug, Clone, PartialEq)]
+pub struct LineCurrent {
+    pub point_ned_m: Vector3<f64>,
+    pub direction: Vector3<f64>,
+    pub current_a: f64,
+}
+
 /// A simulated session, ready to generate frames.
 #[derive(Debug, Clone)]
 pub struct Twin {
@@ -90,6 +108,7 @@ pub struct Twin {
     pub lines: Vec<Line>,
     /// Survey targets: position (lab, m) and moment (lab, A·m²).
     pub targets: Vec<(Vector3<f64>, Vector3<f64>)>,
+    pub line_currents: Vec<LineCurrent>,
     blocks: Vec<Block>,
 }
 
@@ -174,6 +193,7 @@ impl Twin {
             bench: None,
             lines: Vec::new(),
             targets: Vec::new(),
+            line_currents: Vec::new(),
             blocks: Vec::new(),
             loaded: loaded.clone(),
         };
@@ -201,6 +221,18 @@ impl Twin {
                         Vector3::from(t.position_ned_m),
                         Vector3::from(direction_ned(t.declination_deg, t.inclination_deg)) * t.moment_am2,
                     )
+                })
+                .collect();
+            twin.line_currents = s
+                .line_currents
+                .iter()
+                .map(|c| {
+                    let a = c.azimuth_deg.to_radians();
+                    LineCurrent {
+                        point_ned_m: Vector3::from(c.point_ned_m),
+                        direction: Vector3::new(a.cos(), a.sin(), 0.0),
+                        current_a: c.current_a,
+                    }
                 })
                 .collect();
         }
@@ -270,12 +302,13 @@ impl Twin {
             );
         }
         if let Some(s) = &sc.survey {
-            blocks.extend(
-                (0..self.lines.len()).map(|line| Block {
-                    kind: BlockKind::Survey { line },
-                    frames: frames(s.line_length_m / s.speed_m_s),
-                }),
-            );
+            for line in 0..self.lines.len() {
+                blocks.push(Block { kind: BlockKind::Survey { line }, frames: frames(s.line_length_m / s.speed_m_s) });
+                if s.turns && line + 1 < self.lines.len() {
+                    let half_circle_m = std::f64::consts::PI * s.line_spacing_m / 2.0;
+                    blocks.push(Block { kind: BlockKind::Turn { line }, frames: frames(half_circle_m / s.speed_m_s) });
+                }
+            }
         }
         blocks
     }
@@ -349,19 +382,41 @@ impl Twin {
                         tf.moment_true_am2 = m_true;
                         (Phase::Bench, s.r_lab_platform, -(s.r_lab_platform * centre), s.unit_field.map(|u| u * m_true))
                     }
-                    BlockKind::Survey { line } => {
+                    BlockKind::Survey { line } | BlockKind::Turn { line } => {
                         let s = sc.survey.as_ref().expect("survey blocks exist only with a survey");
                         let l = &self.lines[line];
-                        let pos = l.start_ned_m
-                            + Vector3::new(l.heading_rad.cos(), l.heading_rad.sin(), 0.0) * (s.speed_m_s * t_block);
+                        let along = |h: f64| Vector3::new(h.cos(), h.sin(), 0.0);
+                        let travelled_m = s.speed_m_s * t_block;
+                        let (pos, heading) = match block.kind {
+                            BlockKind::Turn { .. } => {
+                                // From the line's end onto the next line's start:
+                                // a half circle, to the right after an even line.
+                                let end = l.start_ned_m + along(l.heading_rad) * s.line_length_m;
+                                let (r, turn) = (s.line_spacing_m / 2.0, if line % 2 == 0 { 1.0 } else { -1.0 });
+                                let h = l.heading_rad + turn * travelled_m / r;
+                                let (h0, h1) = (l.heading_rad, h);
+                                (end + Vector3::new(h1.sin() - h0.sin(), h0.cos() - h1.cos(), 0.0) * (turn * r), h)
+                            }
+                            _ => (l.start_ned_m + along(l.heading_rad) * travelled_m, l.heading_rad),
+                        };
                         let wob = |rng: &mut ChaCha8Rng| {
                             s.attitude_noise_deg.to_radians() * rng.sample::<f64, _>(StandardNormal)
                         };
                         let (dh, dp, dr) = (wob(&mut noise), wob(&mut noise), wob(&mut noise));
-                        let r = rotation::from_heading_pitch_roll(l.heading_rad + dh, dp, dr);
+                        let sway = |k: usize| {
+                            s.sway_deg[k].to_radians() * (2.0 * std::f64::consts::PI * t_s / s.sway_period_s[k]).sin()
+                        };
+                        let r = rotation::from_heading_pitch_roll(heading + dh, sway(1) + dp, sway(0) + dr);
                         let src = std::array::from_fn(|i| {
                             let x = pos + r * points[i];
-                            self.targets.iter().map(|(p, m)| dipole::field_nt(&(x - p), m)).sum()
+                            let dipoles: Vector3<f64> =
+                                self.targets.iter().map(|(p, m)| dipole::field_nt(&(x - p), m)).sum();
+                            let currents: Vector3<f64> = self
+                                .line_currents
+                                .iter()
+                                .map(|c| line_current_field_nt(&x, &c.point_ned_m, &c.direction, c.current_a))
+                                .sum();
+                            dipoles + currents
                         });
                         (Phase::Survey, r, pos, src)
                     }

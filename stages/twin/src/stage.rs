@@ -4,15 +4,18 @@ use std::path::PathBuf;
 
 use magpipe_pipeline::kind::{Kind, ParamContext, ParamProblem, Params, Ports, StageContext};
 use magpipe_pipeline::stage::{Source, StageError, StageStats};
-use magpipe_schemas::{FrameType, RawFrame, TruthFrame};
+use magpipe_pipeline::transport::FrameSender;
+use magpipe_pipeline::transport::shm::ShmSender;
+use magpipe_schemas::{FrameType, NavFrame, RawFrame, TruthFrame};
 use serde::Deserialize;
 
+use crate::navigation::NavigationSimulator;
 use crate::{Scenario, Twin};
 
 pub static KIND: Kind<SimulateParams> = Kind::new(
     "simulate",
-    "the digital twin as a live source; params: scenario = \"FILE.toml\", optional seed, optional phases = [\"precal\", \"bench\", \"survey\"] (a subset)",
-    Ports::source(&[FrameType::Raw]),
+    "the digital twin as a live source of raw frames and, as a second output, the survey's navigation (the scenario's [survey.navigation]); params: scenario = \"FILE.toml\", optional seed, optional phases = [\"precal\", \"bench\", \"survey\"] (a subset)",
+    Ports::source(&[FrameType::Raw, FrameType::Nav]),
     run,
 );
 
@@ -61,24 +64,60 @@ fn run(ctx: &StageContext<'_>, p: SimulateParams) -> Result<StageStats, StageErr
         }
     }
     let twin = Twin::new(loaded).map_err(|e| ctx.failed(e))?;
-    ctx.run_source(&mut SimSource::start(twin))
+    let mut nav = ctx.output_at::<NavFrame>(1)?;
+    let navigation = match &nav {
+        Some(_) => Some(NavigationSimulator::new(&twin).ok_or_else(|| {
+            ctx.failed("has a navigation output, but the scenario's [survey] has no [survey.navigation] (or the survey phase is not simulated)")
+        })?),
+        None => None,
+    };
+    if let Some(o) = nav.as_mut() {
+        o.connect(ctx.opts.consumers.get(1).copied().unwrap_or(1), ctx.opts.connect_timeout)?;
+    }
+    let mut source = SimSource::start(twin, navigation, nav);
+    let mut stats = ctx.run_source_outputs(&mut source, 0..1)?;
+    // Ended with the raw frames' last batch (the consumers of both may wait
+    // on each other's end); here too when the run stopped early.
+    source.end_nav()?;
+    if let Some(o) = source.nav.as_mut() {
+        o.await_consumers()?;
+        stats.sent[1] = source.nav_sent;
+    }
+    Ok(stats)
 }
 
 /// The twin as a pull source: it generates in a thread, a bounded channel
-/// keeps memory flat however long the session.
+/// keeps memory flat however long the session. The navigation rows of each
+/// chunk go out on their own stream before its raw frames.
 struct SimSource {
-    rx: crossbeam_channel::Receiver<Vec<RawFrame>>,
+    rx: crossbeam_channel::Receiver<(Vec<RawFrame>, Vec<NavFrame>)>,
     total: u64,
+    nav: Option<ShmSender<NavFrame>>,
+    nav_sent: u64,
+    nav_ended: bool,
 }
 
 impl SimSource {
-    fn start(twin: Twin) -> Self {
+    fn start(twin: Twin, mut navigation: Option<NavigationSimulator>, nav: Option<ShmSender<NavFrame>>) -> Self {
         let total = twin.frame_count();
         let (tx, rx) = crossbeam_channel::bounded(4);
         std::thread::spawn(move || {
-            let _ = twin.generate(4096, |raw: &[RawFrame], _: &[TruthFrame]| tx.send(raw.to_vec()));
+            let _ = twin.generate(4096, |raw: &[RawFrame], truth: &[TruthFrame]| {
+                let rows = navigation.as_mut().map(|n| n.rows(truth)).unwrap_or_default();
+                tx.send((raw.to_vec(), rows))
+            });
         });
-        Self { rx, total }
+        Self { rx, total, nav, nav_sent: 0, nav_ended: false }
+    }
+
+    fn end_nav(&mut self) -> Result<(), StageError> {
+        if let Some(o) = self.nav.as_mut()
+            && !self.nav_ended
+        {
+            o.end()?;
+            self.nav_ended = true;
+        }
+        Ok(())
     }
 }
 
@@ -86,11 +125,20 @@ impl Source for SimSource {
     type Out = RawFrame;
     fn next_batch(&mut self, out: &mut Vec<RawFrame>) -> Result<bool, StageError> {
         match self.rx.recv() {
-            Ok(batch) => {
+            Ok((batch, rows)) => {
+                if let Some(o) = self.nav.as_mut()
+                    && !rows.is_empty()
+                {
+                    o.send(&rows)?;
+                    self.nav_sent += rows.len() as u64;
+                }
                 out.extend_from_slice(&batch);
                 Ok(true)
             }
-            Err(_) => Ok(false),
+            Err(_) => {
+                self.end_nav()?;
+                Ok(false)
+            }
         }
     }
 

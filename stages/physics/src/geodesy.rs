@@ -26,10 +26,11 @@ impl Geodetic {
     pub fn to_ecef(&self) -> Vector3<f64> {
         let e2 = F * (2.0 - F);
         let (sl, cl) = self.lat_rad.sin_cos();
+        let (so, co) = self.lon_rad.sin_cos();
         let n = A_M / (1.0 - e2 * sl * sl).sqrt();
         Vector3::new(
-            (n + self.height_m) * cl * self.lon_rad.cos(),
-            (n + self.height_m) * cl * self.lon_rad.sin(),
+            (n + self.height_m) * cl * co,
+            (n + self.height_m) * cl * so,
             (n * (1.0 - e2) + self.height_m) * sl,
         )
     }
@@ -49,6 +50,34 @@ impl Geodetic {
             lat_rad = x.z.atan2(p * (1.0 - e2 * n / (n + height_m)));
         }
         Self { lat_rad, lon_rad, height_m }
+    }
+
+    /// The point `ned_m` from here for an offset of metres (a lever arm, a
+    /// target from the array): through the radii of curvature here, whose
+    /// error grows as `|ned_m|²/R`, a micrometre at 10 m.
+    pub fn offset_by(&self, ned_m: &Vector3<f64>) -> Self {
+        let [per_north, per_east] = self.rad_per_m();
+        Self {
+            lat_rad: self.lat_rad + ned_m.x * per_north,
+            lon_rad: self.lon_rad + ned_m.y * per_east,
+            height_m: self.height_m - ned_m.z,
+        }
+    }
+
+    /// Radians of latitude per metre north and of longitude per metre
+    /// east here (the meridian and prime-vertical radii of curvature).
+    pub fn rad_per_m(&self) -> [f64; 2] {
+        let e2 = F * (2.0 - F);
+        let (sin, cos) = self.lat_rad.sin_cos();
+        let w = 1.0 - e2 * sin * sin;
+        let root = w.sqrt();
+        let (meridian_m, prime_m) = (A_M * (1.0 - e2) / (w * root), A_M / root);
+        [1.0 / (meridian_m + self.height_m), 1.0 / ((prime_m + self.height_m) * cos)]
+    }
+
+    /// Latitude, longitude in degrees, height in m.
+    pub fn to_deg(&self) -> [f64; 3] {
+        [self.lat_rad.to_degrees(), self.lon_rad.to_degrees(), self.height_m]
     }
 
     /// Rotation from ECEF axes to north-east-down axes here.
@@ -113,5 +142,11 @@ mod tests {
         assert!((up - Vector3::new(0.0, 0.0, -10.0)).norm() < 1e-6, "{up}");
         let p = Vector3::new(1234.5, -987.6, 12.3);
         assert!((f.ned_of(&f.geodetic_of(&p)) - p).norm() < 1e-4);
+        // A 10 m offset, in north-east-down there, through the radii lands
+        // within a few micrometres of the exact point.
+        let a = f.geodetic_of(&p);
+        let d = Vector3::new(6.0, -7.0, 3.0);
+        let got = LocalFrame::new(a).ned_of(&a.offset_by(&d));
+        assert!((got - d).norm() < 2e-5, "{}", (got - d).norm());
     }
 }

@@ -1,0 +1,264 @@
+//! The world-frame kinds: `navigation` (a navigation file as a source),
+//! `georeference` (corrected frames joined with the navigation, out in NED)
+//! and `targets` (passes located in the world frame and merged, with a
+//! GeoJSON file beside the stream).
+
+use std::cell::RefCell;
+use std::path::PathBuf;
+
+use magpipe_locate::LocateConfig;
+use magpipe_physics::geodesy::{Geodetic, LocalFrame};
+use magpipe_pipeline::kind::{Kind, ParamContext, ParamProblem, Params, Ports, StageContext};
+use magpipe_pipeline::stage::{AnyInlet, Filter, Inlet, Source, StageError, StageStats, run_inputs};
+use magpipe_pipeline::transport::FrameSender;
+use magpipe_pipeline::transport::shm::Resume;
+use magpipe_schemas::instrument::Instrument;
+use magpipe_schemas::io::{Absent, read_frames_with};
+use magpipe_schemas::{CorrectedFrame, FrameType, GeoFrame, GeoTargetFrame, NavFrame, target_quality};
+use serde::Deserialize;
+
+use crate::targets::{MergeConfig, WorldFitConfig, WorldLocator, geojson, target_frames};
+use crate::{Georeferencer, Join, MainField, Mounting, NavTrack};
+
+pub static NAVIGATION: Kind<NavigationParams> = Kind::new(
+    "navigation",
+    "a navigation file (GNSS/INS: CSV or Parquet with the nav_frame columns it has) as a source; params: file = \"FILE.csv|FILE.parquet\"",
+    Ports::source(&[FrameType::Nav]),
+    run_navigation,
+);
+
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct NavigationParams {
+    pub file: PathBuf,
+}
+
+impl Params for NavigationParams {
+    fn check(&self, ctx: &ParamContext<'_>) -> Result<(), ParamProblem> {
+        ctx.existing("file", &self.file).map(drop)
+    }
+}
+
+fn run_navigation(ctx: &StageContext<'_>, p: NavigationParams) -> Result<StageStats, StageError> {
+    let path = ctx.path(&p.file);
+    let (rows, _) = read_frames_with::<NavFrame>(&path, Absent::Default).map_err(|e| ctx.failed(e))?;
+    // Refused here, naming the file's row, rather than by the join later.
+    NavTrack::new(&rows, None).map_err(|e| ctx.failed(format_args!("{}: {e}", path.display())))?;
+    ctx.run_source(&mut Rows(Some(rows)))
+}
+
+struct Rows(Option<Vec<NavFrame>>);
+
+impl Source for Rows {
+    type Out = NavFrame;
+    fn next_batch(&mut self, out: &mut Vec<NavFrame>) -> Result<bool, StageError> {
+        out.extend(self.0.take().unwrap_or_default());
+        Ok(false)
+    }
+}
+
+pub static GEOREFERENCE: Kind<GeoreferenceParams> = Kind::new(
+    "georeference",
+    "corrected frames in the world frame (docs/method.md §9): joined with the navigation by time, vectors and tensor in north-east-down, the array centre from the survey origin and on WGS84, the World Magnetic Model's main field and the total-field anomaly; inputs: corrected, navigation; params: instrument = \"FILE.toml\" (its [navigation] lever arm and boresight), optional origin_deg = [lat, lon, height_m] (default: the first navigation row), optional date = \"YYYY-MM-DD\" (the main field)",
+    Ports::filter(&[FrameType::Corrected, FrameType::Nav], &[FrameType::Geo]),
+    run_georeference,
+);
+
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct GeoreferenceParams {
+    pub instrument: PathBuf,
+    /// The local frame's origin: latitude, longitude (deg), height (m).
+    pub origin_deg: Option<[f64; 3]>,
+    /// The survey's date, for the main field.
+    pub date: Option<String>,
+}
+
+impl Params for GeoreferenceParams {
+    fn check(&self, ctx: &ParamContext<'_>) -> Result<(), ParamProblem> {
+        let path = ctx.existing("instrument", &self.instrument)?;
+        Instrument::load(&path).map_err(|e| ParamProblem::new("instrument", e.to_string()))?;
+        if let Some([lat, lon, h]) = self.origin_deg {
+            ctx.within("origin_deg", lat, -90.0, 90.0, "deg of latitude")?;
+            ctx.within("origin_deg", lon, -180.0, 360.0, "deg of longitude")?;
+            ctx.within("origin_deg", h, -11_000.0, 100_000.0, "m of height")?;
+        }
+        if let Some(date) = &self.date {
+            let frame = LocalFrame::new(self.origin().unwrap_or(Geodetic::from_deg(0.0, 0.0, 0.0)));
+            MainField::new(&frame, date).map_err(|e| ParamProblem::new("date", e))?;
+        }
+        Ok(())
+    }
+}
+
+impl GeoreferenceParams {
+    fn origin(&self) -> Option<Geodetic> {
+        self.origin_deg.map(|[lat, lon, h]| Geodetic::from_deg(lat, lon, h))
+    }
+}
+
+fn run_georeference(ctx: &StageContext<'_>, p: GeoreferenceParams) -> Result<StageStats, StageError> {
+    let inst = Instrument::load(&ctx.path(&p.instrument)).map_err(|e| ctx.failed(e))?;
+    let origin = p.origin();
+    let main_field = match (&p.date, origin) {
+        (Some(date), Some(o)) => Some(MainField::new(&LocalFrame::new(o), date).map_err(|e| ctx.failed(e))?),
+        _ => None,
+    };
+    let geo = Georeferencer { mounting: Mounting::from_spec(&inst.navigation), main_field };
+    let mut out = ctx.output_at::<GeoFrame>(0)?.ok_or_else(|| ctx.failed("needs an output for the geo frames"))?;
+    out.connect(ctx.opts.consumers.first().copied().unwrap_or(1), ctx.opts.connect_timeout)?;
+    // The join depends on the navigation from its start: a restart reads
+    // both inputs back; the consumers skip what they already have.
+    let whole = Resume::FromStreamStart;
+    let mut frames_rx = ctx.input_at::<CorrectedFrame>(0, whole)?;
+    let mut nav_rx = ctx.input_at::<NavFrame>(1, whole)?;
+    let state = RefCell::new(JoinState { join: Join::new(geo, NavTrack::empty(origin)), date: p.date, out, sent: 0 });
+    let failed = |e: &dyn std::fmt::Display| ctx.failed(e);
+    let mut stats = {
+        let mut frames =
+            Inlet::new(ctx.input_name(0), &mut frames_rx, |b: &[CorrectedFrame]| state.borrow_mut().frames(b));
+        let mut nav = Inlet::new(ctx.input_name(1), &mut nav_rx, |b: &[NavFrame]| {
+            state.borrow_mut().nav(b).map_err(|e| failed(&e))
+        });
+        let mut inputs: [&mut dyn AnyInlet; 2] = [&mut frames, &mut nav];
+        run_inputs(&ctx.opts, &mut inputs)?
+    };
+    let mut s = state.into_inner();
+    if !stats.interrupted {
+        let mut rest = Vec::new();
+        let counts = s.join.finish(&mut rest).map_err(|e| failed(&e))?;
+        s.send(&rest)?;
+        if counts.before + counts.after > 0 {
+            tracing::warn!(
+                stage = %ctx.name(),
+                before = counts.before,
+                after = counts.after,
+                "frames outside the navigation's time span went out without a position (flag NAV_MISSING)"
+            );
+        }
+        stats.counters = vec![("nav_missing_before", counts.before), ("nav_missing_after", counts.after)];
+    }
+    s.out.end()?;
+    s.out.await_consumers()?;
+    stats.frames_out = s.sent;
+    stats.sent = vec![s.sent];
+    Ok(stats)
+}
+
+struct JoinState {
+    join: Join,
+    /// The main field's date, until the first row places the origin.
+    date: Option<String>,
+    out: magpipe_pipeline::transport::shm::ShmSender<GeoFrame>,
+    sent: u64,
+}
+
+impl JoinState {
+    fn frames(&mut self, b: &[CorrectedFrame]) -> Result<(), StageError> {
+        let mut made = Vec::with_capacity(b.len());
+        self.join.push_frames(b, &mut made);
+        self.send(&made)
+    }
+
+    fn nav(&mut self, b: &[NavFrame]) -> Result<(), String> {
+        let mut made = Vec::new();
+        self.join.push_nav(b, &mut made).map_err(|e| e.to_string())?;
+        if let (Some(date), Some(frame)) = (&self.date, self.join.track().frame()) {
+            let mf = MainField::new(frame, date)?;
+            self.join.set_main_field(mf);
+            self.date = None;
+        }
+        self.send(&made).map_err(|e| e.to_string())
+    }
+
+    fn send(&mut self, frames: &[GeoFrame]) -> Result<(), StageError> {
+        if !frames.is_empty() {
+            self.out.send(frames)?;
+            self.sent += frames.len() as u64;
+        }
+        Ok(())
+    }
+}
+
+pub static TARGETS: Kind<TargetsParams> = Kind::new(
+    "targets",
+    "dipole targets in the world frame (docs/method.md §9): each pass located where the navigation put the array, the passes of one source merged, each target's misfit to a dipole said; one row per target at the stream's end, and RUN/geojson (default targets.geojson) for a GIS; params: instrument = \"FILE.toml\" (the array's layout), optional threshold_nt_per_m (default 5), optional misfit_limit (default 0.2), optional geojson = \"FILE\"",
+    Ports::filter(&[FrameType::Geo], &[FrameType::GeoTarget]),
+    run_targets,
+);
+
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct TargetsParams {
+    /// The array's layout (its sensors' positions).
+    pub instrument: PathBuf,
+    pub threshold_nt_per_m: Option<f64>,
+    pub misfit_limit: Option<f64>,
+    pub geojson: Option<PathBuf>,
+}
+
+impl Params for TargetsParams {
+    fn check(&self, ctx: &ParamContext<'_>) -> Result<(), ParamProblem> {
+        let path = ctx.existing("instrument", &self.instrument)?;
+        Instrument::load(&path).map_err(|e| ParamProblem::new("instrument", e.to_string()))?;
+        ctx.within_opt("threshold_nt_per_m", self.threshold_nt_per_m, 1e-6, 1e6, "nT/m")?;
+        ctx.within_opt("misfit_limit", self.misfit_limit, 1e-6, 10.0, "(a ratio)")
+    }
+}
+
+fn run_targets(ctx: &StageContext<'_>, p: TargetsParams) -> Result<StageStats, StageError> {
+    let inst = Instrument::load(&ctx.path(&p.instrument)).map_err(|e| ctx.failed(e))?;
+    let mut locate = LocateConfig::default();
+    if let Some(t) = p.threshold_nt_per_m {
+        locate.threshold_nt_per_m = t;
+    }
+    let mut merge = MergeConfig::default();
+    if let Some(m) = p.misfit_limit {
+        merge.misfit_limit = m;
+    }
+    let geojson = ctx.run_dir.join(p.geojson.unwrap_or_else(|| "targets.geojson".into()));
+    let mut filter = TargetsFilter {
+        locator: WorldLocator::new(locate, WorldFitConfig::for_instrument(&inst)),
+        merge,
+        geojson,
+        stage: ctx.name().into(),
+    };
+    // A pass depends on every frame before it: a restart starts over.
+    ctx.run_filter(&mut filter, Resume::FromStreamStart)
+}
+
+struct TargetsFilter {
+    locator: WorldLocator,
+    merge: MergeConfig,
+    geojson: PathBuf,
+    stage: String,
+}
+
+impl Filter for TargetsFilter {
+    type In = GeoFrame;
+    type Out = GeoTargetFrame;
+    fn process(&mut self, input: &[GeoFrame], _: &mut Vec<GeoTargetFrame>) -> Result<(), StageError> {
+        input.iter().for_each(|f| self.locator.push(f));
+        Ok(())
+    }
+    fn finish(&mut self, out: &mut Vec<GeoTargetFrame>) -> Result<(), StageError> {
+        self.locator.finish();
+        let rows = target_frames(&self.locator.targets(&self.merge), &self.merge);
+        let text = serde_json::to_string_pretty(&geojson(&rows)).unwrap_or_default();
+        std::fs::write(&self.geojson, text).map_err(|e| StageError::Failed {
+            stage: self.stage.clone(),
+            message: format!("{}: {e} (is the disk full or the run directory read-only?)", self.geojson.display()),
+        })?;
+        let c = self.locator.counts();
+        let not_dipoles = rows.iter().filter(|r| r.quality & target_quality::NOT_A_DIPOLE != 0).count();
+        tracing::info!(
+            passes = c.passes,
+            not_located = c.passes_not_located,
+            targets = rows.len(),
+            not_dipoles,
+            "targets"
+        );
+        out.extend(rows);
+        Ok(())
+    }
+}
