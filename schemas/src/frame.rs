@@ -369,7 +369,9 @@ pub struct GeoTargetFrame {
     pub seq: u64,
     /// Time of the peak of its first pass.
     pub t_s: f64,
-    /// From the survey's origin, north-east-down, m, and 1σ per axis.
+    /// From the survey's origin, north-east-down, m, and 1σ per axis (for
+    /// a target that is not a dipole, at least the distance it was seen
+    /// from).
     pub position_ned_m: [f64; 3],
     pub position_sigma_m: [f64; 3],
     /// Latitude, longitude (deg), ellipsoidal height (m); NaN without a

@@ -1,5 +1,5 @@
 //! The Earth's main field over a survey from the World Magnetic Model
-//! (docs/method.md §9 eq. 23): the model is evaluated at the survey's
+//! (docs/method.md §9 eq. 23c): the model is evaluated at the survey's
 //! origin and a kilometre around it once, and linear in between. Over a
 //! survey of a few kilometres the model's curvature (its field varies on the
 //! scale of the Earth's radius) leaves well under 0.1 nT, and a frame costs

@@ -243,7 +243,8 @@ impl Filter for TargetsFilter {
     }
     fn finish(&mut self, out: &mut Vec<GeoTargetFrame>) -> Result<(), StageError> {
         self.locator.finish();
-        let rows = target_frames(&self.locator.targets(&self.merge), &self.merge);
+        let (targets, weak) = self.locator.targets(&self.merge);
+        let rows = target_frames(&targets, &self.merge);
         let text = serde_json::to_string_pretty(&geojson(&rows)).unwrap_or_default();
         std::fs::write(&self.geojson, text).map_err(|e| StageError::Failed {
             stage: self.stage.clone(),
@@ -256,6 +257,7 @@ impl Filter for TargetsFilter {
             not_located = c.passes_not_located,
             targets = rows.len(),
             not_dipoles,
+            weak_not_reported = weak,
             "targets"
         );
         out.extend(rows);

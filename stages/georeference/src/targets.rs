@@ -27,13 +27,15 @@ pub struct WorldSolution {
     pub moment_cov_am4: Matrix3<f64>,
     /// Peak normalised source strength of the pass, nT/m.
     pub nss_peak_nt_per_m: f64,
-    /// The fit's residual over the anomaly it explains (eq. 24); NaN when
-    /// not known.
+    /// What the dipole fit leaves of the sensors' differences beyond their
+    /// noise over what it explains (eq. 24); NaN when not known.
     pub misfit_rel: f64,
     /// A point of the pass on WGS84 — the array centre at the peak, from
     /// the local origin and as latitude/longitude — that places the target
     /// on the map; `None` without a geodetic origin.
     pub anchor: Option<(Vector3<f64>, Geodetic)>,
+    /// From the array at the pass's peak to the source, m.
+    pub range_m: f64,
     /// The tensor's middle eigenvalue over its largest (magnitudes),
     /// median over the pass (eq. 24): near 0 for a line source, whose field
     /// does not change along it; 0.3–0.5 for a dipole. NaN when not known.
@@ -57,6 +59,7 @@ pub fn to_world(t: &TargetFrame, nav: &NavSample, mounting: &Mounting) -> WorldS
         moment_cov_am4: cov(t.moment_sigma_am2),
         nss_peak_nt_per_m: t.nss_peak_nt_per_m,
         misfit_rel: f64::NAN,
+        range_m: Vector3::from(t.position_m).norm(),
         middle_eigenvalue_ratio: f64::NAN,
         anchor: nav.geodetic[0].is_finite().then(|| {
             let [lat_rad, lon_rad, height_m] = nav.geodetic;
@@ -65,7 +68,8 @@ pub fn to_world(t: &TargetFrame, nav: &NavSample, mounting: &Mounting) -> WorldS
     }
 }
 
-/// What the world-frame fit assumes about its data's noise.
+/// What Euler's first guess (eq. 23a) assumes about the noise (the dipole
+/// fit measures its own from the frames), and the array's layout.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct WorldFitConfig {
     /// The navigation's attitude noise, 1σ per angle, deg: it turns the
@@ -128,7 +132,7 @@ impl WorldLocator {
 
     fn locate(&mut self, pass: Vec<(GeoFrame, f64)>) {
         let cfg = self.passes.config();
-        match locate_world(&pass, cfg.core_fraction, cfg.smooth_frames, &self.fit) {
+        match locate_world(&pass, cfg, &self.fit) {
             Some(s) => self.located.push((pass, s)),
             None => self.passes.not_located(&pass),
         }
@@ -137,11 +141,15 @@ impl WorldLocator {
     /// The targets (eq. 22): the passes merged; then each pass located
     /// again with the fields of the point targets it does not belong to
     /// taken out of its frames — a source's field beside a pass is what
-    /// biases it most where targets lie a few metres apart — and merged
-    /// again (eq. 22a).
-    pub fn targets(&self, cfg: &MergeConfig) -> Vec<MergedTarget> {
+    /// biases it most where targets lie a few metres apart — kept where it
+    /// fits better, and merged again (eq. 22a). A target whose passes are
+    /// all weak (peaks under twice the threshold) is not reported: a
+    /// detection in the noise, only counted (the second of the pair).
+    pub fn targets(&self, cfg: &MergeConfig) -> (Vec<MergedTarget>, usize) {
+        let strong = WEAK * self.passes.config().threshold_nt_per_m;
+        let reported = |t: &MergedTarget| t.nss_peak_nt_per_m >= strong;
         let first = merge(&self.solutions(), cfg);
-        let points: Vec<&MergedTarget> = first.iter().filter(|t| t.is_point(cfg)).collect();
+        let points: Vec<&MergedTarget> = first.iter().filter(|t| t.is_point(cfg) && reported(t)).collect();
         let lcfg = self.passes.config();
         let again: Vec<WorldSolution> = self
             .located
@@ -161,10 +169,14 @@ impl WorldLocator {
                         (f, *v)
                     })
                     .collect();
-                locate_world(&cleaned, lcfg.core_fraction, lcfg.smooth_frames, &self.fit).unwrap_or_else(|| s.clone())
+                match locate_world(&cleaned, lcfg, &self.fit) {
+                    Some(better) if !(better.misfit_rel > s.misfit_rel) => better,
+                    _ => s.clone(),
+                }
             })
             .collect();
-        merge(&again, cfg)
+        let (kept, weak): (Vec<MergedTarget>, Vec<MergedTarget>) = merge(&again, cfg).into_iter().partition(reported);
+        (kept, weak.len())
     }
 }
 
@@ -212,12 +224,8 @@ const FIT_FRACTION: f64 = 0.2;
 /// design matrix and pulls the solution towards the track (shallower): it
 /// is the first guess of the dipole fit to the pass's own frames
 /// ([`crate::dipole_fit`], eq. 24), whose solution is the pass's.
-fn locate_world(
-    all: &[(GeoFrame, f64)],
-    core_fraction: f64,
-    smooth: usize,
-    fit: &WorldFitConfig,
-) -> Option<WorldSolution> {
+fn locate_world(all: &[(GeoFrame, f64)], cfg: &LocateConfig, fit: &WorldFitConfig) -> Option<WorldSolution> {
+    let (core_fraction, smooth) = (cfg.core_fraction, cfg.smooth_frames);
     let top = (0..all.len()).max_by(|&a, &b| all[a].1.total_cmp(&all[b].1))?;
     let floor = core_fraction * all[top].1;
     let h = smooth / 2;
@@ -335,6 +343,14 @@ fn locate_world(
     if closest_m < 2.0 * array_m {
         return None;
     }
+    // A pass too weak to say what it saw: it barely crossed the threshold
+    // and no dipole explains it (the flank of a source two lines away, in
+    // the noise, where neither the misfit nor the eigenvalues mean much):
+    // not located.
+    let ratio = ratios[ratios.len() / 2];
+    if (misfit_rel > MISFIT_LIMIT || ratio < LINE_LIMIT) && all[top].1 < WEAK * cfg.threshold_nt_per_m {
+        return None;
+    }
     // A field the dipole does not explain leaves its position uncertain by
     // as much as the unexplained share of the distance (eq. 24a).
     if misfit_rel > MISFIT_WIDENS {
@@ -353,7 +369,8 @@ fn locate_world(
         moment_cov_am4: cov6.fixed_view::<3, 3>(3, 3).into_owned(),
         nss_peak_nt_per_m: all[top].1,
         misfit_rel,
-        middle_eigenvalue_ratio: ratios[ratios.len() / 2],
+        range_m: (source - xp).norm(),
+        middle_eigenvalue_ratio: ratio,
     })
 }
 
@@ -378,6 +395,8 @@ pub struct MergedTarget {
     pub misfit_rel: f64,
     /// The largest over the passes (eq. 24).
     pub middle_eigenvalue_ratio: f64,
+    /// The nearest the array came to it, m.
+    pub range_m: f64,
     /// The first pass's ([`WorldSolution::anchor`]).
     pub anchor: Option<(Vector3<f64>, Geodetic)>,
 }
@@ -397,12 +416,23 @@ pub struct MergeConfig {
     pub line_limit: f64,
 }
 
+/// Above this `misfit_rel` a target is not a dipole, nor below this
+/// `middle_eigenvalue_ratio` (a line): on the twin's grid
+/// (tests/grid_survey.rs) the dipoles' passes leave misfits of 0–0.14 and
+/// have ratios 0.27–0.48; the buried line current's 0.30–0.40 and 0.02–0.05.
+pub const MISFIT_LIMIT: f64 = 0.2;
+pub const LINE_LIMIT: f64 = 0.15;
+
+/// A pass whose peak is under this many times the threshold is weak: one
+/// that is not a dipole's is not located, and a target seen by weak passes
+/// only is not reported (the grid's were the flanks of sources two lines
+/// away, at 1.1–1.3 times; its weakest dipole's best pass is at 5, its pipe
+/// crossings at 3.2).
+const WEAK: f64 = 2.0;
+
 impl Default for MergeConfig {
-    /// Measured on the twin's grid (tests/grid_survey.rs): the dipoles'
-    /// passes leave misfits of 0–0.14 and have ratios 0.27–0.48; the buried
-    /// line current's 0.30–0.40 and 0.02–0.05.
     fn default() -> Self {
-        Self { gate_sigma: 4.0, floor_m: 0.5, misfit_limit: 0.2, line_limit: 0.15 }
+        Self { gate_sigma: 4.0, floor_m: 0.5, misfit_limit: MISFIT_LIMIT, line_limit: LINE_LIMIT }
     }
 }
 
@@ -475,6 +505,7 @@ fn combine(passes: &[&WorldSolution]) -> MergedTarget {
         nss_peak_nt_per_m: passes.iter().map(|p| p.nss_peak_nt_per_m).fold(f64::NAN, f64::max),
         misfit_rel: passes.iter().map(|p| p.misfit_rel).fold(f64::NAN, f64::min),
         middle_eigenvalue_ratio: passes.iter().map(|p| p.middle_eigenvalue_ratio).fold(f64::NAN, f64::max),
+        range_m: passes.iter().map(|p| p.range_m).fold(f64::NAN, f64::min),
         anchor: passes.iter().find_map(|p| p.anchor),
     }
 }
@@ -497,8 +528,12 @@ pub fn target_frames(targets: &[MergedTarget], cfg: &MergeConfig) -> Vec<GeoTarg
         .map(|(i, t)| {
             let geodetic = t.anchor.map_or([f64::NAN; 3], |(ned, g)| g.offset_by(&(t.position_ned_m - ned)).to_deg());
             let mut quality = 0;
+            let mut sigma = t.position_cov_m2.diagonal().map(|v| v.max(0.0).sqrt());
             if !t.is_point(cfg) {
                 quality |= target_quality::NOT_A_DIPOLE;
+                // Not a point: where "the source" is, is known to within
+                // the distance it was seen from (eq. 24a).
+                sigma = sigma.map(|s| s.max(t.range_m));
             }
             if t.chi2_per_dof > 10.0 {
                 quality |= target_quality::PASSES_DISAGREE;
@@ -507,7 +542,7 @@ pub fn target_frames(targets: &[MergedTarget], cfg: &MergeConfig) -> Vec<GeoTarg
                 seq: i as u64,
                 t_s: t.t_s,
                 position_ned_m: t.position_ned_m.into(),
-                position_sigma_m: t.position_cov_m2.diagonal().map(|v| v.max(0.0).sqrt()).into(),
+                position_sigma_m: sigma.into(),
                 geodetic,
                 moment_ned_am2: t.moment_ned_am2.into(),
                 moment_sigma_am2: t.moment_cov_am4.diagonal().map(|v| v.max(0.0).sqrt()).into(),
@@ -580,6 +615,7 @@ mod tests {
             nss_peak_nt_per_m: 10.0,
             misfit_rel: 0.02,
             anchor: None,
+            range_m: 2.0,
             middle_eigenvalue_ratio: 0.4,
         }
     }

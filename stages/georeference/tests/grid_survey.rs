@@ -47,13 +47,18 @@ fn survey(seed: u64) -> (Twin, Vec<GeoTargetFrame>) {
     frames.iter().for_each(|f| locator.push(f));
     locator.finish();
     let cfg = MergeConfig::default();
-    (twin, target_frames(&locator.targets(&cfg), &cfg))
+    (twin, target_frames(&locator.targets(&cfg).0, &cfg))
 }
 
 #[test]
 fn every_dipole_is_one_target_where_it_is_and_the_line_current_is_said_not_to_be_a_dipole() {
     let (mut err2, mut sigma, mut n) = (0.0, 0.0, 0.0);
-    for seed in [1, 2, 3] {
+    // Other seeds: SEEDS=4,5,6 cargo test … (measured over seeds 1–11: every
+    // dipole once, every pipe target not a dipole, RMS error / mean σ
+    // 0.88–1.29 per group of seeds).
+    let seeds: Vec<u64> =
+        std::env::var("SEEDS").map_or(vec![1, 2, 3], |v| v.split(',').map(|x| x.parse().expect("a seed")).collect());
+    for seed in seeds {
         let (twin, targets) = survey(seed);
         let dipoles: Vec<Vector3<f64>> = twin.targets.iter().map(|t| t.0).collect();
         let pipe = &twin.line_currents[0];
@@ -97,6 +102,19 @@ fn every_dipole_is_one_target_where_it_is_and_the_line_current_is_said_not_to_be
             sigma += t.position_sigma_m.iter().sum::<f64>();
             n += 3.0;
         }
+        // Every other target is either on the pipe or no more certain than
+        // its distance from every true source says.
+        for t in targets.iter().filter(|t| !dipoles.iter().any(|d| (Vector3::from(t.position_ned_m) - d).norm() < 0.5))
+        {
+            let p = Vector3::from(t.position_ned_m);
+            let nearest = dipoles.iter().map(|d| (d - p).norm()).fold(to_pipe(&p), f64::min);
+            let sigma = t.position_sigma_m.iter().fold(0.0f64, |a, b| a.max(*b));
+            assert!(
+                sigma >= nearest,
+                "seed {seed}: target {} is {nearest:.2} m from any source with σ {sigma:.2}",
+                t.seq
+            );
+        }
         // The pipe: seen by every line, never a point target.
         let on_pipe: Vec<_> = targets.iter().filter(|t| to_pipe(&Vector3::from(t.position_ned_m)) < 3.0).collect();
         assert!(on_pipe.len() >= 2, "seed {seed}: the line current is reported");
@@ -106,7 +124,7 @@ fn every_dipole_is_one_target_where_it_is_and_the_line_current_is_said_not_to_be
             "seed {seed}: a line's tensor is flat along it"
         );
     }
-    // Measured over the 12 dipoles of the three seeds: …
+    // Measured over the 12 dipoles of seeds 1–3: 1.27.
     let ratio = (err2 / n).sqrt() / (sigma / n);
     eprintln!("RMS position error over mean σ: {ratio:.2}");
     assert!((0.6..1.5).contains(&ratio), "RMS error / mean σ {ratio}");
