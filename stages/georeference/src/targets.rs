@@ -170,7 +170,11 @@ impl WorldLocator {
                     })
                     .collect();
                 match locate_world(&cleaned, lcfg, &self.fit) {
-                    Some(better) if !(better.misfit_rel > s.misfit_rel) => better,
+                    Some(better)
+                        if better.misfit_rel.partial_cmp(&s.misfit_rel) != Some(std::cmp::Ordering::Greater) =>
+                    {
+                        better
+                    }
                     _ => s.clone(),
                 }
             })
