@@ -14,7 +14,7 @@ use magpipe_schemas::io::parquet::read_parquet;
 use magpipe_twin::navigation::NavigationSimulator;
 use magpipe_twin::{Scenario, Twin};
 use nalgebra::Vector3;
-use support::{Run, pipeline, repo};
+use support::{Run, check_stream, kill9, pipeline, repo};
 
 /// The grid's survey only, its INS at 10 Hz and without noise.
 fn twin() -> Twin {
@@ -128,4 +128,124 @@ fn a_navigation_file_at_a_tenth_of_the_rate_places_every_frame_and_another_clock
         assert!(log.contains(&range), "{range} in {log}");
     }
     assert!(log.contains("same clock"), "{log}");
+}
+
+/// A long grid survey (13 lines of 1.2 km: 0.8·10⁶ frames) through
+/// simulate → correct → georeference → targets, every stream but raw
+/// recorded; `georeference` and `targets` are killed with SIGKILL at once,
+/// two thirds in.
+#[test]
+fn kill9_of_georeference_and_targets_late_in_a_long_survey_loses_nothing_and_changes_nothing() {
+    let dir = tempfile::tempdir().unwrap();
+    let scenario = dir.path().join("long-grid-scenario.toml");
+    std::fs::write(
+        &scenario,
+        format!(
+            "base = \"{}\"\ninstrument = \"{}\"\n\n[survey]\nline_length_m = 1200.0\n",
+            repo("examples/scenarios/survey-grid.toml").display(),
+            repo("examples/scenarios/survey-grid-instrument.toml").display()
+        ),
+    )
+    .unwrap();
+    let mut l = Scenario::load(&scenario).unwrap();
+    l.scenario.precal = None;
+    l.scenario.bench = None;
+    let twin = Twin::new(l).unwrap();
+    let n = twin.frame_count();
+    let cal = dir.path().join("truth.toml");
+    twin.truth_calibration().save(&cal).unwrap();
+    let instrument = repo("examples/scenarios/survey-grid-instrument.toml");
+    let text = format!(
+        r#"[pipeline]
+name = "long-grid"
+record = ["nav", "corrected", "geo", "targets"]
+
+[[stage]]
+name = "survey"
+kind = "simulate"
+outputs = ["raw", "nav"]
+params = {{ scenario = "{scenario}", phases = ["survey"] }}
+
+[[stage]]
+name = "correct"
+kind = "correct"
+inputs = ["raw"]
+outputs = ["corrected"]
+params = {{ calibration = "{cal}", instrument = "{instrument}" }}
+
+[[stage]]
+name = "georeference"
+kind = "georeference"
+inputs = ["corrected", "nav"]
+outputs = ["geo"]
+params = {{ instrument = "{instrument}", origin_deg = [55.75, 37.62, 150.0], date = "2026-06-01" }}
+
+[[stage]]
+name = "targets"
+kind = "targets"
+inputs = ["geo"]
+outputs = ["targets"]
+params = {{ instrument = "{instrument}" }}
+"#,
+        scenario = scenario.display(),
+        cal = cal.display(),
+        instrument = instrument.display(),
+    );
+    let p = pipeline(dir.path(), "long-grid", &text);
+    let mut run = Run::start(&p, &dir.path().join("run"), &[]);
+    let deadline = std::time::Instant::now() + Duration::from_secs(300);
+    while support::recorded_rows(&run.out.join("geo")) < 2 * n / 3 {
+        assert!(run.child.try_wait().unwrap().is_none(), "the run ended early: {}", run.log());
+        assert!(std::time::Instant::now() < deadline, "no progress: {}", run.log());
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    let pids = [run.pid("--stage", "georeference").unwrap(), run.pid("--stage", "targets").unwrap()];
+    pids.into_iter().for_each(kill9);
+    assert_eq!(run.wait(Duration::from_secs(300)), Some(0), "{}", run.log());
+    let m = run.manifest();
+    for stage in ["georeference", "targets"] {
+        let p = m["processes"].as_array().unwrap().iter().find(|p| p["name"] == stage).unwrap();
+        assert_eq!(p["restarts"].as_u64(), Some(1), "{stage}: {}", run.log());
+    }
+    // Every frame once, bit for bit what the library makes of the same
+    // frames and navigation uninterrupted.
+    let inst = &twin.loaded.instrument;
+    let correction =
+        magpipe_correction::Correction::new(&twin.truth_calibration(), inst, magpipe_correction::Level::Full).unwrap();
+    let mut nav = NavigationSimulator::new(&twin).unwrap();
+    let origin = magpipe_physics::geodesy::Geodetic::from_deg(55.75, 37.62, 150.0);
+    let main_field =
+        magpipe_georeference::MainField::new(&magpipe_physics::geodesy::LocalFrame::new(origin), "2026-06-01").unwrap();
+    let geo = magpipe_georeference::Georeferencer {
+        mounting: magpipe_georeference::Mounting::from_spec(&inst.navigation),
+        main_field: Some(main_field),
+    };
+    let mut join = magpipe_georeference::Join::new(geo, magpipe_georeference::NavTrack::empty(Some(origin)));
+    let mut expected: Vec<GeoFrame> = Vec::new();
+    let done: Result<(), std::convert::Infallible> = twin.generate(4096, |raw, truth| {
+        let rows = nav.rows(truth);
+        join.push_nav(&rows, &mut expected).unwrap();
+        join.push_frames(&raw.iter().map(|f| correction.apply(f)).collect::<Vec<_>>(), &mut expected);
+        Ok(())
+    });
+    let Ok(()) = done;
+    join.finish(&mut expected).unwrap();
+    assert_eq!(expected.len() as u64, n);
+    check_stream(&run.out.join("geo"), n, |seq| expected[seq as usize]).unwrap();
+    // And the targets from them: the four dipoles, once each.
+    let mut targets: Vec<magpipe_schemas::GeoTargetFrame> = Vec::new();
+    for part in magpipe_pipeline::recorder::existing_parts(&run.out.join("targets")) {
+        targets.extend(read_parquet::<magpipe_schemas::GeoTargetFrame>(&part).unwrap().0);
+    }
+    let points = targets.iter().filter(|t| t.quality & magpipe_schemas::target_quality::NOT_A_DIPOLE == 0);
+    assert_eq!(points.count(), twin.targets.len(), "{targets:?}");
+    // Bit for bit those of the uninterrupted frames.
+    use magpipe_georeference::targets::{MergeConfig, WorldFitConfig, WorldLocator, target_frames};
+    let mut locator = WorldLocator::new(magpipe_locate::LocateConfig::default(), WorldFitConfig::for_instrument(inst));
+    expected.iter().for_each(|f| locator.push(f));
+    locator.finish();
+    let cfg = MergeConfig::default();
+    let want = target_frames(&locator.targets(&cfg).0, &cfg);
+    assert_eq!(targets.len(), want.len());
+    assert!(targets.iter().zip(&want).all(|(a, b)| support::same_bits(a, b)), "{targets:?}\n{want:?}");
 }

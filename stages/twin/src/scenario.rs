@@ -314,7 +314,9 @@ impl Scenario {
         let text =
             std::fs::read_to_string(path).map_err(|source| TwinError::Io { path: path.to_path_buf(), source })?;
         // A scenario may start from another (`base = "FILE.toml"`), as an
-        // instrument file may; the whole is what the twin runs.
+        // instrument file may; the whole is what the twin runs. Its
+        // `instrument` is found from this file's folder, so a scenario in
+        // another folder names it again.
         let own: toml::Table = toml::from_str(&text)
             .map_err(|source| TwinError::Toml { path: path.to_path_buf(), source: Box::new(source) })?;
         let text = if own.contains_key("base") {
