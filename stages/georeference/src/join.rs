@@ -35,6 +35,9 @@ pub struct Join {
     hint: usize,
     /// The navigation's span over the whole run (the track forgets).
     nav_span_s: (f64, f64),
+    /// The survey's date, for a main field whose origin the first
+    /// navigation row sets.
+    main_field_date: Option<String>,
     pub counts: JoinCounts,
 }
 
@@ -47,6 +50,7 @@ impl Join {
             pending: VecDeque::new(),
             hint: 0,
             nav_span_s: (f64::NAN, f64::NAN),
+            main_field_date: None,
             counts: JoinCounts { mag_span_s: (f64::NAN, f64::NAN), ..Default::default() },
         }
     }
@@ -56,16 +60,23 @@ impl Join {
         &self.track
     }
 
-    /// The main field from now on (its origin known only once the first
-    /// navigation row is).
-    pub fn set_main_field(&mut self, main_field: crate::MainField) {
-        self.geo.main_field = Some(main_field);
+    /// The main field on `date`, around the origin the first navigation
+    /// row sets (when the track was made without one); no frame goes out
+    /// before it is known.
+    pub fn with_main_field_on(mut self, date: &str) -> Self {
+        self.main_field_date = Some(date.into());
+        self
     }
 
     /// Navigation rows, in time order after the ones before.
     pub fn push_nav(&mut self, rows: &[NavFrame], out: &mut Vec<GeoFrame>) -> Result<(), NavError> {
         for r in rows {
             self.track.push(r)?;
+        }
+        if let (Some(date), Some(frame)) = (&self.main_field_date, self.track.frame())
+            && self.geo.main_field.is_none()
+        {
+            self.geo.main_field = Some(crate::MainField::new(frame, date).map_err(NavError::MainField)?);
         }
         if let Some(first) = rows.first() {
             if self.nav_span_s.0.is_nan() {
@@ -206,6 +217,26 @@ mod tests {
         // Heading 90°: platform x is east; the position is linear in time.
         let g = &out[120];
         assert!((g.centre_ned_nt[1] - 1.0).abs() < 1e-12 && (g.position_ned_m[1] - 1.2).abs() < 1e-12);
+    }
+
+    #[test]
+    fn a_main_field_whose_origin_the_first_row_sets_is_on_every_frame() {
+        let mut j = join().with_main_field_on("2026-06-01");
+        let mut out = Vec::new();
+        j.push_frames(&frames(0.0, 100), &mut out);
+        let row = |t_s: f64, seq| NavFrame {
+            seq,
+            t_s,
+            geodetic: [55.75, 37.62 + 1e-5 * t_s, 150.0],
+            attitude_deg: [0.0; 3],
+            ..Default::default()
+        };
+        j.push_nav(&[row(0.0, 0), row(1.0, 1)], &mut out).unwrap();
+        j.finish(&mut out).unwrap();
+        assert_eq!(out.len(), 100);
+        // Moscow in 2026: about 52 000 nT.
+        assert!(out.iter().all(|g| (50_000.0..55_000.0).contains(&Vector3::from(g.main_field_ned_nt).norm())));
+        assert!(out.iter().all(|g| g.anomaly_total_nt.is_finite()));
     }
 
     #[test]

@@ -27,6 +27,8 @@ pub enum NavError {
         "the magnetic frames ({mag_start_s:.3}–{mag_end_s:.3} s) and the navigation ({nav_start_s:.3}–{nav_end_s:.3} s) do not overlap: are both on the same clock (the same time origin and unit)?"
     )]
     NoOverlap { mag_start_s: f64, mag_end_s: f64, nav_start_s: f64, nav_end_s: f64 },
+    #[error("the main field: {0}")]
+    MainField(String),
     #[error("t_s {t_s} s is outside the navigation ({nav_start_s:.3}–{nav_end_s:.3} s)")]
     Outside { t_s: f64, nav_start_s: f64, nav_end_s: f64 },
 }

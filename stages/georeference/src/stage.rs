@@ -112,7 +112,11 @@ fn run_georeference(ctx: &StageContext<'_>, p: GeoreferenceParams) -> Result<Sta
     let whole = Resume::FromStreamStart;
     let mut frames_rx = ctx.input_at::<CorrectedFrame>(0, whole)?;
     let mut nav_rx = ctx.input_at::<NavFrame>(1, whole)?;
-    let state = RefCell::new(JoinState { join: Join::new(geo, NavTrack::empty(origin)), date: p.date, out, sent: 0 });
+    let mut join = Join::new(geo, NavTrack::empty(origin));
+    if let (Some(date), None) = (&p.date, origin) {
+        join = join.with_main_field_on(date);
+    }
+    let state = RefCell::new(JoinState { join, out, sent: 0 });
     let failed = |e: &dyn std::fmt::Display| ctx.failed(e);
     let mut stats = {
         let mut frames =
@@ -147,8 +151,6 @@ fn run_georeference(ctx: &StageContext<'_>, p: GeoreferenceParams) -> Result<Sta
 
 struct JoinState {
     join: Join,
-    /// The main field's date, until the first row places the origin.
-    date: Option<String>,
     out: magpipe_pipeline::transport::shm::ShmSender<GeoFrame>,
     sent: u64,
 }
@@ -163,11 +165,6 @@ impl JoinState {
     fn nav(&mut self, b: &[NavFrame]) -> Result<(), String> {
         let mut made = Vec::new();
         self.join.push_nav(b, &mut made).map_err(|e| e.to_string())?;
-        if let (Some(date), Some(frame)) = (&self.date, self.join.track().frame()) {
-            let mf = MainField::new(frame, date)?;
-            self.join.set_main_field(mf);
-            self.date = None;
-        }
         self.send(&made).map_err(|e| e.to_string())
     }
 
