@@ -8,6 +8,7 @@ pub static KINDS: Registry = Registry::new(&[
     &magpipe_pipeline::kinds::test_signal::KIND,
     &magpipe_acquisition::replay::KIND,
     &magpipe_acquisition::acquire::KIND,
+    &magpipe_acquisition::acquire::NAV,
     &magpipe_pipeline::kinds::passthrough::KIND,
     &magpipe_correction::stage::KIND,
     &magpipe_locate::stage::KIND,

@@ -249,3 +249,64 @@ params = {{ instrument = "{instrument}" }}
     assert_eq!(targets.len(), want.len());
     assert!(targets.iter().zip(&want).all(|(a, b)| support::same_bits(a, b)), "{targets:?}\n{want:?}");
 }
+
+/// A live GNSS/INS over TCP (`acquire-nav`): every row it sends recorded
+/// once, a row it skipped counted as lost at the source (the run exits 3),
+/// a broken line counted and named.
+#[test]
+fn a_live_ins_over_tcp_is_recorded_row_for_row_with_its_own_gaps_counted() {
+    use std::io::Write;
+    let dir = tempfile::tempdir().unwrap();
+    let twin = twin();
+    let mut sim = NavigationSimulator::new(&twin).unwrap();
+    let (_, truth) = twin.generate_all();
+    let rows = sim.rows(&truth);
+    let port = std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port();
+    let p = pipeline(
+        dir.path(),
+        "ins",
+        &format!(
+            "[pipeline]\nname = \"ins\"\nrecord = [\"nav\"]\n\n[[stage]]\nname = \"ins\"\nkind = \"acquire-nav\"\noutputs = [\"nav\"]\nparams = {{ listen = \"127.0.0.1:{port}\" }}\n"
+        ),
+    );
+    let mut run = Run::start(&p, &dir.path().join("run"), &[]);
+    let deadline = std::time::Instant::now() + Duration::from_secs(20);
+    let mut sock = loop {
+        match std::net::TcpStream::connect(("127.0.0.1", port)) {
+            Ok(s) => break s,
+            Err(_) if std::time::Instant::now() < deadline => std::thread::sleep(Duration::from_millis(20)),
+            Err(e) => panic!("acquire-nav never listened: {e}"),
+        }
+    };
+    writeln!(sock, "{}", magpipe_schemas::io::csv::header_line::<magpipe_schemas::NavFrame>()).unwrap();
+    let mut sent = Vec::new();
+    for (i, r) in rows.iter().enumerate() {
+        if i == 500 {
+            writeln!(sock, "7,not-a-time,broken").unwrap();
+        }
+        if i == 900 {
+            continue; // the INS skipped a row: its counter jumps
+        }
+        writeln!(sock, "{}", magpipe_schemas::io::csv::frame_line(r)).unwrap();
+        sent.push(*r);
+    }
+    drop(sock);
+    // A row lost before magpipe: the run says so and does not exit 0.
+    assert_eq!(run.wait(Duration::from_secs(60)), Some(3), "{}", run.log());
+    assert!(run.log().contains("`ins`: the instrument's own counter skipped 1 frames"), "{}", run.log());
+    let mut got: Vec<magpipe_schemas::NavFrame> = Vec::new();
+    for part in magpipe_pipeline::recorder::existing_parts(&run.out.join("nav")) {
+        got.extend(read_parquet::<magpipe_schemas::NavFrame>(&part).unwrap().0);
+    }
+    assert_eq!(got.len(), sent.len());
+    for (i, (g, s)) in got.iter().zip(&sent).enumerate() {
+        assert_eq!(g.seq, i as u64, "the stream counts the rows it received");
+        assert!(g.t_s == s.t_s && g.geodetic == s.geodetic && g.attitude_deg == s.attitude_deg, "row {i}");
+    }
+    let log = run.log();
+    assert!(log.contains("malformed line skipped") && log.contains("7,not-a-time,broken"), "{log}");
+    let m = run.manifest();
+    let s = m["stages"].as_array().unwrap().iter().find(|s| s["name"] == "ins").unwrap();
+    assert_eq!(s["report"]["counters"]["malformed_lines"].as_u64(), Some(1), "{s}");
+    assert_eq!(s["report"]["counters"][magpipe_pipeline::manifest::LOST_AT_SOURCE].as_u64(), Some(1), "{s}");
+}

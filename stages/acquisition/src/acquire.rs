@@ -1,19 +1,92 @@
 //! The `acquire` kind: a live instrument sending CSV lines in the
-//! raw-frame column order, over TCP, UDP or a serial device.
+//! raw-frame column order, over TCP, UDP or a serial device; and
+//! `acquire-nav`, the same for a live GNSS/INS sending navigation rows.
 
 use std::path::PathBuf;
 
 use magpipe_pipeline::kind::{Kind, ParamContext, ParamProblem, Params, Ports, StageContext};
 use magpipe_pipeline::stage::{Source, StageError, StageStats};
-use magpipe_schemas::{FrameType, RawFrame};
+use magpipe_schemas::{FrameType, NavFrame, RawFrame, Record};
 use serde::Deserialize;
 
 pub static KIND: Kind<AcquireParams> = Kind::new(
     "acquire",
     "a live instrument sending CSV lines in the raw-frame column order; params: one of listen = \"HOST:PORT\" (TCP server, one connection), connect = \"HOST:PORT\" (TCP client), udp = \"HOST:PORT\" (datagrams of whole lines; a datagram END ends the stream), device = \"/dev/ttyUSB0\" (a serial device or any file, configured beforehand with stty); optional max_line_bytes (default 65536), idle_timeout_s (UDP: the stream ends after this long with nothing, default 10 s)",
     Ports::source(&[FrameType::Raw]),
-    run,
+    run::<RawFrame>,
 );
+
+pub static NAV: Kind<AcquireParams> = Kind::new(
+    "acquire-nav",
+    "a live GNSS/INS sending CSV lines in the nav_frame column order (seq is its own counter, checked as acquire checks an instrument's); params as acquire's",
+    Ports::source(&[FrameType::Nav]),
+    run::<NavFrame>,
+);
+
+/// What a live source reads, one CSV line a frame.
+pub trait Acquired: Record + magpipe_pipeline::frames::Frame {
+    /// Why a parsed line is no frame (a time that is not finite, …).
+    fn unusable(&self) -> Option<&'static str>;
+    /// Values that are not finite become missing (NaN, flagged where the
+    /// frame has flags); returns how many there were.
+    fn clean(&mut self) -> u64;
+    fn set_seq(&mut self, seq: u64);
+}
+
+impl Acquired for RawFrame {
+    fn unusable(&self) -> Option<&'static str> {
+        (!(self.t_s.is_finite() && self.moment_am2.is_finite())).then_some("t_s or moment_am2 not finite")
+    }
+    fn clean(&mut self) -> u64 {
+        let mut n = 0;
+        for k in 0..magpipe_schemas::frame::N_SENSORS {
+            if self.b_nt[k].iter().any(|v| v.is_infinite()) {
+                n += 1;
+                self.b_nt[k] = [f64::NAN; 3];
+                self.flags |= magpipe_schemas::frame::flags::dropout(k);
+            }
+        }
+        if self.scalar_nt.is_infinite() {
+            n += 1;
+            self.scalar_nt = f64::NAN;
+            self.flags |= magpipe_schemas::frame::flags::SCALAR_DROPOUT;
+        }
+        if self.azimuth_deg.is_infinite() {
+            n += 1;
+            self.azimuth_deg = f64::NAN;
+        }
+        n
+    }
+    fn set_seq(&mut self, seq: u64) {
+        self.seq = seq;
+    }
+}
+
+impl Acquired for NavFrame {
+    fn unusable(&self) -> Option<&'static str> {
+        (!self.t_s.is_finite()).then_some("t_s not finite")
+    }
+    fn clean(&mut self) -> u64 {
+        let mut n = 0;
+        for v in self
+            .geodetic
+            .iter_mut()
+            .chain(&mut self.enu_m)
+            .chain(&mut self.attitude_deg)
+            .chain(&mut self.quaternion)
+            .chain(&mut self.velocity_ned_m_s)
+        {
+            if v.is_infinite() {
+                n += 1;
+                *v = f64::NAN;
+            }
+        }
+        n
+    }
+    fn set_seq(&mut self, seq: u64) {
+        self.seq = seq;
+    }
+}
 
 #[derive(Debug, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -42,14 +115,14 @@ impl Params for AcquireParams {
     }
 }
 
-fn run(ctx: &StageContext<'_>, mut p: AcquireParams) -> Result<StageStats, StageError> {
+fn run<T: Acquired>(ctx: &StageContext<'_>, mut p: AcquireParams) -> Result<StageStats, StageError> {
     p.device = p.device.map(|d| ctx.path(&d));
     if magpipe_pipeline::status::restart_number() > 0 {
         // Its frames since the crash are gone, and a new count would reuse
         // the numbers of frames already delivered.
         return Err(ctx.failed("a live source cannot continue its stream after a crash; start a new run"));
     }
-    let mut src = AcquireSource::open(&p).map_err(|e| ctx.failed(e))?;
+    let mut src = AcquireSource::<T>::open(&p).map_err(|e| ctx.failed(e))?;
     ctx.run_source(&mut src)
 }
 
@@ -64,7 +137,7 @@ const MAX_LINE_BYTES: usize = 64 * 1024;
 /// the instrument's own counter is checked: what it skipped is counted as
 /// frames lost before magpipe, a counter that starts again is counted as a
 /// reset.
-struct AcquireSource {
+struct AcquireSource<T> {
     input: std::io::BufReader<Box<dyn std::io::Read + Send>>,
     what: String,
     /// Bytes of the line being read, across read timeouts.
@@ -81,6 +154,7 @@ struct AcquireSource {
     last_data: std::time::Instant,
     /// Lines logged one by one before the rest are only counted.
     logged: u64,
+    frame: std::marker::PhantomData<T>,
 }
 
 #[derive(Debug, Default, Clone, Copy)]
@@ -96,7 +170,7 @@ struct AcquireCounts {
 /// Problem lines logged one by one; the rest are counted in the report.
 const LINES_LOGGED: u64 = 20;
 
-impl AcquireSource {
+impl<T: Acquired> AcquireSource<T> {
     /// Opens the instrument's connection; the error says what failed where.
     fn open(p: &AcquireParams) -> Result<Self, String> {
         let ctx = |what: String| move |e: std::io::Error| format!("{what}: {e}");
@@ -161,6 +235,7 @@ impl AcquireSource {
             idle_timeout,
             last_data: std::time::Instant::now(),
             logged: 0,
+            frame: std::marker::PhantomData,
         })
     }
 
@@ -209,8 +284,8 @@ impl AcquireSource {
     }
 
     /// A parsed frame with the stream's `seq`; the instrument's counter checked.
-    fn accept(&mut self, mut f: RawFrame) -> RawFrame {
-        let counter = f.seq;
+    fn accept(&mut self, mut f: T) -> T {
+        let counter = magpipe_pipeline::transport::HasSeq::seq(&f);
         match self.instrument_last {
             Some(last) if counter <= last => {
                 self.counts.instrument_resets += 1;
@@ -224,23 +299,8 @@ impl AcquireSource {
         }
         self.instrument_last = Some(counter);
         // A value that is not finite is a missing sample, flagged.
-        for k in 0..magpipe_schemas::frame::N_SENSORS {
-            if f.b_nt[k].iter().any(|v| v.is_infinite()) {
-                self.counts.nonfinite_values += 1;
-                f.b_nt[k] = [f64::NAN; 3];
-                f.flags |= magpipe_schemas::frame::flags::dropout(k);
-            }
-        }
-        if f.scalar_nt.is_infinite() {
-            self.counts.nonfinite_values += 1;
-            f.scalar_nt = f64::NAN;
-            f.flags |= magpipe_schemas::frame::flags::SCALAR_DROPOUT;
-        }
-        if f.azimuth_deg.is_infinite() {
-            self.counts.nonfinite_values += 1;
-            f.azimuth_deg = f64::NAN;
-        }
-        f.seq = self.next_seq;
+        self.counts.nonfinite_values += f.clean();
+        f.set_seq(self.next_seq);
         self.next_seq += 1;
         f
     }
@@ -273,10 +333,10 @@ fn grow_receive_buffer(socket: &std::net::UdpSocket) {
     }
 }
 
-impl Source for AcquireSource {
-    type Out = RawFrame;
-    fn next_batch(&mut self, out: &mut Vec<RawFrame>) -> Result<bool, StageError> {
-        let header = magpipe_schemas::io::csv::header_line::<RawFrame>();
+impl<T: Acquired> Source for AcquireSource<T> {
+    type Out = T;
+    fn next_batch(&mut self, out: &mut Vec<T>) -> Result<bool, StageError> {
+        let header = magpipe_schemas::io::csv::header_line::<T>();
         loop {
             if magpipe_pipeline::shutdown::requested() {
                 return Ok(false);
@@ -320,16 +380,18 @@ impl Source for AcquireSource {
                 Ok(text) => {
                     let text = text.trim();
                     if !text.is_empty() && text != header {
-                        match magpipe_schemas::io::csv::parse_line::<RawFrame>(text) {
-                            Ok(f) if f.t_s.is_finite() && f.moment_am2.is_finite() => {
-                                let f = self.accept(f);
-                                out.push(f);
-                            }
-                            Ok(_) => {
-                                self.counts.malformed += 1;
-                                let text = text.to_string();
-                                self.log_line("malformed line skipped (t_s or moment_am2 not finite)", &text);
-                            }
+                        match magpipe_schemas::io::csv::parse_line::<T>(text) {
+                            Ok(f) => match f.unusable() {
+                                None => {
+                                    let f = self.accept(f);
+                                    out.push(f);
+                                }
+                                Some(why) => {
+                                    self.counts.malformed += 1;
+                                    let text = format!("{text} ({why})");
+                                    self.log_line("malformed line skipped", &text);
+                                }
+                            },
                             Err(why) => {
                                 self.counts.malformed += 1;
                                 let text = format!("{text} ({why})");

@@ -1,4 +1,4 @@
-//! Where raw frames come from: a live instrument ([`acquire`]) or a
+//! Where frames come from: a live instrument or GNSS/INS ([`acquire`]) or a
 //! recording ([`replay`]). Both are stage kinds of the engine.
 
 pub mod acquire;
