@@ -133,7 +133,18 @@ impl WorldLocator {
     fn locate(&mut self, pass: Vec<(GeoFrame, f64)>) {
         let cfg = self.passes.config();
         match locate_world(&pass, cfg, &self.fit) {
-            Some(s) => self.located.push((pass, s)),
+            Some(s) => {
+                // Kept for the second round: the frames either fit uses
+                // (above FIT_FRACTION of the peak, and the half window of
+                // the means beyond them), not the pass's quiet tails.
+                let peak = pass.iter().map(|(_, v)| *v).fold(0.0, f64::max);
+                let used = |(_, v): &&(GeoFrame, f64)| *v >= FIT_FRACTION * peak;
+                let first = pass.iter().position(|p| used(&p)).unwrap_or(0);
+                let last = pass.iter().rposition(|p| used(&p)).unwrap_or(pass.len() - 1);
+                let h = cfg.smooth_frames / 2;
+                let kept = pass[first.saturating_sub(h)..(last + h + 1).min(pass.len())].to_vec();
+                self.located.push((kept, s));
+            }
             None => self.passes.not_located(&pass),
         }
     }
