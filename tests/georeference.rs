@@ -42,10 +42,34 @@ fn write_nav(twin: &Twin, path: &Path, offset_s: f64) {
     std::fs::write(path, csv).unwrap();
 }
 
+/// The `correct` and `georeference` stages of a survey pipeline: the grid's
+/// instrument, calibration `cal`, `extra` georeference params.
+fn correct_and_georeference(cal: &Path, extra: &str) -> String {
+    let instrument = repo("examples/scenarios/survey-grid-instrument.toml");
+    format!(
+        r#"
+[[stage]]
+name = "correct"
+kind = "correct"
+inputs = ["raw"]
+outputs = ["corrected"]
+params = {{ calibration = "{cal}", instrument = "{instrument}" }}
+
+[[stage]]
+name = "georeference"
+kind = "georeference"
+inputs = ["corrected", "nav"]
+outputs = ["geo"]
+params = {{ instrument = "{instrument}", origin_deg = [55.75, 37.62, 150.0]{extra} }}
+"#,
+        cal = cal.display(),
+        instrument = instrument.display(),
+    )
+}
+
 fn survey_pipeline(dir: &Path, twin: &Twin, nav: &Path) -> std::path::PathBuf {
     let cal = dir.join("truth.toml");
     twin.truth_calibration().save(&cal).unwrap();
-    let instrument = repo("examples/scenarios/survey-grid-instrument.toml");
     let text = format!(
         r#"[pipeline]
 name = "survey-nav-file"
@@ -62,25 +86,10 @@ name = "ins"
 kind = "navigation"
 outputs = ["nav"]
 params = {{ file = "{nav}" }}
-
-[[stage]]
-name = "correct"
-kind = "correct"
-inputs = ["raw"]
-outputs = ["corrected"]
-params = {{ calibration = "{cal}", instrument = "{instrument}" }}
-
-[[stage]]
-name = "georeference"
-kind = "georeference"
-inputs = ["corrected", "nav"]
-outputs = ["geo"]
-params = {{ instrument = "{instrument}", origin_deg = [55.75, 37.62, 150.0] }}
-"#,
+{stages}"#,
         scenario = repo("examples/scenarios/survey-grid.toml").display(),
         nav = nav.display(),
-        cal = cal.display(),
-        instrument = instrument.display(),
+        stages = correct_and_georeference(&cal, ""),
     );
     pipeline(dir, "survey-nav-file", &text)
 }
@@ -165,21 +174,7 @@ name = "survey"
 kind = "simulate"
 outputs = ["raw", "nav"]
 params = {{ scenario = "{scenario}", phases = ["survey"] }}
-
-[[stage]]
-name = "correct"
-kind = "correct"
-inputs = ["raw"]
-outputs = ["corrected"]
-params = {{ calibration = "{cal}", instrument = "{instrument}" }}
-
-[[stage]]
-name = "georeference"
-kind = "georeference"
-inputs = ["corrected", "nav"]
-outputs = ["geo"]
-params = {{ instrument = "{instrument}", origin_deg = [55.75, 37.62, 150.0], date = "2026-06-01" }}
-
+{stages}
 [[stage]]
 name = "targets"
 kind = "targets"
@@ -188,7 +183,7 @@ outputs = ["targets"]
 params = {{ instrument = "{instrument}" }}
 "#,
         scenario = scenario.display(),
-        cal = cal.display(),
+        stages = correct_and_georeference(&cal, ", date = \"2026-06-01\""),
         instrument = instrument.display(),
     );
     let p = pipeline(dir.path(), "long-grid", &text);

@@ -42,6 +42,13 @@ pub trait Source {
     fn total_frames(&self) -> Option<u64> {
         None
     }
+    /// The stream is about to end (its last batch sent, or the run
+    /// stopping): a source that serves other outputs itself ends them here,
+    /// before the runner waits for its outputs' consumers — which may be
+    /// waiting for those other streams' ends.
+    fn ending(&mut self) -> Result<(), StageError> {
+        Ok(())
+    }
 }
 
 /// Turns input frames into output frames.
@@ -301,6 +308,7 @@ where
     if let Some(p) = progress.as_mut() {
         p.finish(stats.frames_out);
     }
+    source.ending()?;
     end_all(outputs)?;
     stats.counters = source.counters();
     stats.backpressure_waits = outputs.iter().map(|o| o.backpressure_waits()).sum();

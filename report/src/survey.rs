@@ -64,17 +64,11 @@ pub fn section(page: &mut Page, run: &Path) -> Result<(), ReportError> {
             v.iter().sum::<f64>() / v.len().max(1) as f64
         };
         let (mx, my, mz) = (mean(0), mean(1), mean(2));
-        let names = ["xx", "xy", "xz", "yy", "yz"];
         page.note(
             "No navigation in this run: the track is shown along time, in the platform frame (x forward, y right, z down).",
         );
         page.figures(vec![
-            plot::xy(
-                &Axes { title: "Normalised source strength along the track", x: "t, s", y: "NSS, nT/m" },
-                &[Series::line("NSS", PALETTE[3], series(&|c| c.nss_nt_per_m))],
-                Range::Data,
-                Range::Data,
-            )?,
+            nss_figure(series(&|c| c.nss_nt_per_m))?,
             plot::xy(
                 &Axes { title: "Field at the array centre, minus its mean", x: "t, s", y: "nT" },
                 &[
@@ -85,16 +79,7 @@ pub fn section(page: &mut Page, run: &Path) -> Result<(), ReportError> {
                 Range::Data,
                 Range::Data,
             )?,
-            plot::xy(
-                &Axes { title: "Gradient tensor", x: "t, s", y: "nT/m" },
-                &names
-                    .iter()
-                    .enumerate()
-                    .map(|(i, n)| Series::line(format!("G{n}"), PALETTE[i], series(&|c| c.gradient_nt_per_m[i])))
-                    .collect::<Vec<_>>(),
-                Range::Data,
-                Range::Data,
-            )?,
+            tensor_figure("Gradient tensor", &["xx", "xy", "xz", "yy", "yz"], |i| series(&|c| c.gradient_nt_per_m[i]))?,
         ]);
     }
     if targets.is_empty() {
@@ -136,6 +121,27 @@ pub fn section(page: &mut Page, run: &Path) -> Result<(), ReportError> {
     Ok(())
 }
 
+/// The normalised source strength along time.
+fn nss_figure(points: Vec<(f64, f64)>) -> Result<String, ReportError> {
+    plot::xy(
+        &Axes { title: "Normalised source strength along the track", x: "t, s", y: "NSS, nT/m" },
+        &[Series::line("NSS", PALETTE[3], points)],
+        Range::Data,
+        Range::Data,
+    )
+}
+
+/// The tensor's five components along time, `points(i)` of component `names[i]`.
+fn tensor_figure(
+    title: &str,
+    names: &[&str; 5],
+    points: impl Fn(usize) -> Vec<(f64, f64)>,
+) -> Result<String, ReportError> {
+    let series: Vec<Series> =
+        names.iter().enumerate().map(|(i, n)| Series::line(format!("G{n}"), PALETTE[i], points(i))).collect();
+    plot::xy(&Axes { title, x: "t, s", y: "nT/m" }, &series, Range::Data, Range::Data)
+}
+
 /// The survey on the map: the track, the field and tensor along it in
 /// north-east-down, the targets where they are.
 fn world_section(page: &mut Page, geo: &[GeoFrame], targets: &[GeoTargetFrame]) -> Result<(), ReportError> {
@@ -163,31 +169,18 @@ fn world_section(page: &mut Page, geo: &[GeoFrame], targets: &[GeoTargetFrame]) 
         PALETTE[3],
         targets.iter().filter(|t| !is_point(t)).map(|t| (t.position_ned_m[1], t.position_ned_m[0])).collect(),
     ));
-    let names = ["nn", "ne", "nd", "ee", "ed"];
     page.figures(vec![
         plot::xy(&Axes { title: "Track and targets", x: "east, m", y: "north, m" }, &map, Range::Data, Range::Data)?,
-        plot::xy(
-            &Axes { title: "Normalised source strength along the track", x: "t, s", y: "NSS, nT/m" },
-            &[Series::line("NSS", PALETTE[3], series(&|g| g.nss_nt_per_m))],
-            Range::Data,
-            Range::Data,
-        )?,
+        nss_figure(series(&|g| g.nss_nt_per_m))?,
         plot::xy(
             &Axes { title: "Total-field anomaly |B| − |B main| (World Magnetic Model)", x: "t, s", y: "nT" },
             &[Series::line("anomaly", PALETTE[1], series(&|g| g.anomaly_total_nt))],
             Range::Data,
             Range::Data,
         )?,
-        plot::xy(
-            &Axes { title: "Gradient tensor, north-east-down", x: "t, s", y: "nT/m" },
-            &names
-                .iter()
-                .enumerate()
-                .map(|(i, n)| Series::line(format!("G{n}"), PALETTE[i], series(&|g| g.gradient_ned_nt_per_m[i])))
-                .collect::<Vec<_>>(),
-            Range::Data,
-            Range::Data,
-        )?,
+        tensor_figure("Gradient tensor, north-east-down", &["nn", "ne", "nd", "ee", "ed"], |i| {
+            series(&|g| g.gradient_ned_nt_per_m[i])
+        })?,
     ]);
     if targets.is_empty() {
         page.paragraph("No target was located.");

@@ -76,9 +76,6 @@ fn run(ctx: &StageContext<'_>, p: SimulateParams) -> Result<StageStats, StageErr
     }
     let mut source = SimSource::start(twin, navigation, nav);
     let mut stats = ctx.run_source_outputs(&mut source, 0..1)?;
-    // Ended with the raw frames' last batch (the consumers of both may wait
-    // on each other's end); here too when the run stopped early.
-    source.end_nav()?;
     if let Some(o) = source.nav.as_mut() {
         o.await_consumers()?;
         stats.sent[1] = source.nav_sent;
@@ -94,7 +91,6 @@ struct SimSource {
     total: u64,
     nav: Option<ShmSender<NavFrame>>,
     nav_sent: u64,
-    nav_ended: bool,
 }
 
 impl SimSource {
@@ -107,17 +103,7 @@ impl SimSource {
                 tx.send((raw.to_vec(), rows))
             });
         });
-        Self { rx, total, nav, nav_sent: 0, nav_ended: false }
-    }
-
-    fn end_nav(&mut self) -> Result<(), StageError> {
-        if let Some(o) = self.nav.as_mut()
-            && !self.nav_ended
-        {
-            o.end()?;
-            self.nav_ended = true;
-        }
-        Ok(())
+        Self { rx, total, nav, nav_sent: 0 }
     }
 }
 
@@ -135,14 +121,20 @@ impl Source for SimSource {
                 out.extend_from_slice(&batch);
                 Ok(true)
             }
-            Err(_) => {
-                self.end_nav()?;
-                Ok(false)
-            }
+            Err(_) => Ok(false),
         }
     }
 
     fn total_frames(&self) -> Option<u64> {
         Some(self.total)
+    }
+
+    /// The navigation ends with the raw frames (`georeference` reads both,
+    /// and `correct`, whose end the runner awaits, waits for it).
+    fn ending(&mut self) -> Result<(), StageError> {
+        match self.nav.as_mut() {
+            Some(o) => Ok(o.end()?),
+            None => Ok(()),
+        }
     }
 }
