@@ -18,4 +18,8 @@ pub static KINDS: Registry = Registry::new(&[
     &magpipe_precal::stage::KIND,
     &magpipe_base_locator::stage::KIND,
     &magpipe_relative_pose::stage::KIND,
+    #[cfg(feature = "zenoh")]
+    &magpipe_zenoh::PUBLISH,
+    #[cfg(feature = "zenoh")]
+    &magpipe_zenoh::SUBSCRIBE,
 ]);

@@ -90,6 +90,22 @@ enum Command {
         /// Overwrite a finished run in the run directory.
         #[arg(long)]
         replace: bool,
+        /// Of a pipeline on several hosts ([hosts]), start this host's part:
+        /// its stages, and a Zenoh bridge for every stream that crosses to
+        /// or from another host (built with `--features zenoh`).
+        ///
+        /// Example: magpipe run examples/pipelines/two-hosts.toml --host ground --out out/ground
+        #[arg(long)]
+        host: Option<String>,
+    },
+    /// A Zenoh router, until stopped: what the hosts of a pipeline whose
+    /// [network] names a `router` connect to.
+    ///
+    /// Example: magpipe zenoh-router tcp/0.0.0.0:7447
+    #[cfg(feature = "zenoh")]
+    ZenohRouter {
+        /// The endpoint it listens on.
+        endpoint: String,
     },
     /// Finalise a run directory whose launcher died: write its manifest from
     /// what the stages left (marked interrupted) and remove unfinished parts.
@@ -112,6 +128,8 @@ enum Command {
         run_id: String,
         #[arg(long)]
         run_dir: PathBuf,
+        #[arg(long)]
+        host: Option<String>,
     },
     /// Write a run's report: one HTML page with its figures inline, no network needed.
     ///
@@ -226,10 +244,14 @@ enum Command {
     },
 }
 
+/// The log filter without `RUST_LOG`: magpipe's own information, and only
+/// the errors of Zenoh (whose bridge says what needs action itself).
+const DEFAULT_LOG: &str = "info,zenoh=error";
+
 fn main() -> std::process::ExitCode {
     use std::io::IsTerminal;
     tracing_subscriber::fmt()
-        .with_env_filter(tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()))
+        .with_env_filter(tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| DEFAULT_LOG.into()))
         .with_writer(std::io::stderr)
         // Colour codes only for a person at a terminal, not into files and pipes.
         .with_ansi(std::io::stderr().is_terminal())
@@ -285,21 +307,23 @@ fn run_command(command: Command) -> Result<()> {
             list_kinds();
             Ok(())
         }
-        Command::Run { pipeline, out, replace } => run(&pipeline, out, replace),
+        Command::Run { pipeline, out, replace, host } => run(&pipeline, out, replace, host),
+        #[cfg(feature = "zenoh")]
+        Command::ZenohRouter { endpoint } => Ok(magpipe_zenoh::run_router(&endpoint)?),
         Command::Recover { run } => recover(&run),
         Command::Report { run, out } => {
             let w = magpipe_report::write(&run, out.as_deref())?;
             println!("report {}", w.path.display());
             Ok(())
         }
-        Command::Stage { pipeline, stage, record, run_id, run_dir } => {
+        Command::Stage { pipeline, stage, record, run_id, run_dir, host } => {
             use magpipe_pipeline::process::{ProcessError, Role, stage_main};
             let role = match (&stage, &record) {
                 (Some(s), _) => Role::Stage(s),
                 (None, Some(r)) => Role::Record(r),
                 (None, None) => bail!("give --stage NAME or --record STREAM"),
             };
-            match stage_main(&kinds::KINDS, &pipeline, role, &run_id, &run_dir) {
+            match stage_main(&kinds::KINDS, &pipeline, host.as_deref(), role, &run_id, &run_dir) {
                 Err(e @ ProcessError::Stage(magpipe_pipeline::stage::StageError::Panicked { .. })) => {
                     magpipe_pipeline::process::print_error(&e.to_string());
                     std::process::exit(magpipe_pipeline::launcher::EXIT_PANICKED);
@@ -394,14 +418,14 @@ const EXIT_INCOMPLETE: i32 = 3;
 /// Exit status of an interrupted run (128 + SIGINT, as shells report it).
 const EXIT_INTERRUPTED: i32 = 130;
 
-fn run(pipeline: &Path, out: Option<PathBuf>, replace: bool) -> Result<()> {
+fn run(pipeline: &Path, out: Option<PathBuf>, replace: bool, host: Option<String>) -> Result<()> {
     use magpipe_pipeline::config::Pipeline;
     use magpipe_pipeline::launcher::{Launch, new_run_id};
     use magpipe_pipeline::manifest::RunEnd;
-    let p = Pipeline::load(pipeline, &kinds::KINDS)?;
+    let p = Pipeline::load(pipeline, &kinds::KINDS)?.on_host(host.as_deref(), &kinds::KINDS, true)?;
     let run_id = new_run_id();
     let run_dir = out.unwrap_or_else(|| PathBuf::from("out").join(&run_id));
-    let launch = Launch { exe: std::env::current_exe()?, run_id, run_dir, replace };
+    let launch = Launch { exe: std::env::current_exe()?, run_id, run_dir, replace, host };
     let _span = tracing::info_span!("run", pipeline = %p.file.pipeline.name, run_id = %launch.run_id).entered();
     let sources: Vec<String> =
         p.file.stages.iter().filter(|s| s.inputs.is_empty()).map(|s| s.name.get_ref().clone()).collect();

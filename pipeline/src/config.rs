@@ -41,6 +41,52 @@ pub struct PipelineFile {
     pub pipeline: PipelineHeader,
     #[serde(rename = "stage", default)]
     pub stages: Vec<StageSpec>,
+    /// The hosts a pipeline runs on, when it runs on more than one: each
+    /// stage names its `host`, and `magpipe run --host NAME` starts that
+    /// host's part, with a bridge for every stream another host reads.
+    #[serde(default)]
+    pub hosts: BTreeMap<String, HostSpec>,
+    #[serde(default)]
+    pub network: NetworkSpec,
+}
+
+/// One host of a pipeline that runs on several.
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct HostSpec {
+    /// Peer mode: the Zenoh endpoint where this host publishes
+    /// (`tcp/ADDRESS:PORT`, an address the other hosts reach); the n-th
+    /// stream it publishes, in name order, listens on `PORT + n`.
+    #[serde(default)]
+    pub listen: Option<Spanned<String>>,
+}
+
+/// How the hosts reach each other.
+#[derive(Debug, Clone, Default, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct NetworkSpec {
+    /// A Zenoh router every bridge connects to as a client
+    /// (`tcp/ADDRESS:PORT`); without it the hosts connect as peers, each
+    /// subscriber straight to its stream's publisher (`listen`).
+    #[serde(default)]
+    pub router: Option<Spanned<String>>,
+    /// The first part of every stream's key (default `magpipe/PIPELINE`):
+    /// two runs of one pipeline on one network need different prefixes.
+    #[serde(default)]
+    pub key_prefix: Option<String>,
+    /// Frames a bridge publisher keeps until every subscriber host has
+    /// them (default 262 144).
+    #[serde(default)]
+    pub replay_frames: Option<u64>,
+    /// When they are all unconfirmed: `wait` (default; the input waits, as
+    /// on one host) or `drop-oldest` (the publishing host never waits on
+    /// the link; a subscriber further behind fails naming its gap).
+    #[serde(default)]
+    pub when_full: Option<String>,
+    /// How long a bridge publisher waits for its subscribers: to catch up
+    /// when its buffer is full, and to confirm the end (default 600 s).
+    #[serde(default)]
+    pub linger_s: Option<f64>,
 }
 
 #[derive(Debug, Clone, Deserialize)]
@@ -94,7 +140,7 @@ pub struct StageSpec {
     /// The program of a `custom` stage.
     #[serde(default)]
     pub command: Option<PathBuf>,
-    /// Stream types of a `custom` stage (default `raw_frame`).
+    /// Stream types of a `custom` stage or a bridge (default `raw_frame`).
     #[serde(default)]
     pub input_type: Option<Spanned<FrameType>>,
     #[serde(default)]
@@ -111,6 +157,9 @@ pub struct StageSpec {
     /// What the launcher does when the stage's process fails.
     #[serde(default)]
     pub restart: RestartPolicy,
+    /// The host it runs on, one of `[hosts]` (a pipeline on several hosts).
+    #[serde(default)]
+    pub host: Option<Spanned<String>>,
 }
 
 impl StageSpec {
@@ -204,6 +253,11 @@ impl Pipeline {
             line: e.span().map(&line_of).unwrap_or(1),
             message: e.message().to_string(),
         })?;
+        Self::check(path, text, file, kinds, params)
+    }
+
+    fn check(path: &Path, text: &str, file: PipelineFile, kinds: &Registry, params: bool) -> Result<Self, ConfigError> {
+        let line_of = |span: std::ops::Range<usize>| text[..span.start.min(text.len())].matches('\n').count() + 1;
         let bad = |span: std::ops::Range<usize>, message: String| ConfigError::Invalid {
             path: path.to_path_buf(),
             line: line_of(span),
@@ -233,7 +287,10 @@ impl Pipeline {
                             format!("stage `{name}`: unknown kind `{k}`; known kinds: {}", kinds.names()),
                         )
                     })?;
-                    if let Some(t) = s.input_type.as_ref().or(s.output_type.as_ref()) {
+                    let spec = kind.ports();
+                    if let Some(t) = s.input_type.as_ref().or(s.output_type.as_ref())
+                        && !spec.any_type
+                    {
                         return Err(bad(
                             t.span(),
                             format!(
@@ -241,7 +298,6 @@ impl Pipeline {
                             ),
                         ));
                     }
-                    let spec = kind.ports();
                     if s.outputs.len() < spec.min_outputs || s.outputs.len() > spec.outputs.len() {
                         return Err(bad(
                             s.name.span(),
@@ -268,7 +324,11 @@ impl Pipeline {
                     if params {
                         kind.check_params(&ParamSource { path, text, stage: s })?;
                     }
-                    spec.outputs[..s.outputs.len()].to_vec()
+                    if spec.any_type {
+                        vec![s.output_frame_type(); s.outputs.len()]
+                    } else {
+                        spec.outputs[..s.outputs.len()].to_vec()
+                    }
                 }
             };
             for (o, t) in s.outputs.iter().zip(out_types) {
@@ -289,7 +349,11 @@ impl Pipeline {
         for s in &file.stages {
             let want: Vec<FrameType> = match s.kind.get_ref().as_str() {
                 "custom" => vec![s.input_frame_type(); s.inputs.len()],
-                k => kinds.get(k).map(|x| x.ports().inputs.to_vec()).unwrap_or_default(),
+                k => match kinds.get(k).map(|x| x.ports()) {
+                    Some(p) if p.any_type => vec![s.input_frame_type(); s.inputs.len()],
+                    Some(p) => p.inputs.to_vec(),
+                    None => Vec::new(),
+                },
             };
             for (n, inp) in s.inputs.iter().enumerate() {
                 let want = want.get(n).copied();
@@ -358,6 +422,7 @@ impl Pipeline {
                 ),
             ));
         }
+        check_hosts(&file, &bad)?;
         let p = Self { path: path.to_path_buf(), file, streams };
         if let Some(i) = p.find_cycle() {
             let s = &p.file.stages[i];
@@ -367,6 +432,109 @@ impl Pipeline {
             ));
         }
         Ok(p)
+    }
+
+    /// The part of a pipeline on several hosts that runs on `host`: its
+    /// stages, a `zenoh-publish` bridge (`zenoh-out:STREAM`) for every
+    /// stream of theirs that another host reads, a `zenoh-subscribe`
+    /// bridge (`zenoh-in:STREAM`) for every stream they read from another
+    /// host, and the recorded streams that are here. A pipeline on one
+    /// host is returned as it is (`host` must then be `None`). `params`:
+    /// check every stage's params again (the launcher; a stage process
+    /// does not, as [`Pipeline::load_for_stage`]).
+    pub fn on_host(self, host: Option<&str>, kinds: &Registry, params: bool) -> Result<Self, ConfigError> {
+        let invalid = |message: String| ConfigError::Invalid { path: self.path.clone(), line: 1, message };
+        let hosts = &self.file.hosts;
+        let Some(here) = host else {
+            if hosts.is_empty() {
+                return Ok(self);
+            }
+            let names: Vec<&str> = hosts.keys().map(String::as_str).collect();
+            return Err(invalid(format!("the pipeline runs on the hosts {}: give --host NAME", names.join(", "))));
+        };
+        if !hosts.contains_key(here) {
+            let names: Vec<&str> = hosts.keys().map(String::as_str).collect();
+            return Err(invalid(if names.is_empty() {
+                format!("--host {here}: the pipeline names no [hosts]; it runs on one host")
+            } else {
+                format!("--host {here}: no such host; the pipeline's hosts are {}", names.join(", "))
+            }));
+        }
+        if kinds.get("zenoh-publish").is_none() {
+            return Err(invalid(format!(
+                "--host {here}: this magpipe was built without the bridges between hosts; build it with `--features zenoh`"
+            )));
+        }
+        let host_of = |s: &StageSpec| s.host.as_ref().map_or("", |h| h.get_ref().as_str()).to_string();
+        let mut file = self.file.clone();
+        file.stages.retain(|s| host_of(s) == here);
+        let prefix =
+            self.file.network.key_prefix.clone().unwrap_or_else(|| format!("magpipe/{}", self.file.pipeline.name));
+        let replay = self.file.network.replay_frames.unwrap_or(DEFAULT_BRIDGE_REPLAY_FRAMES);
+        let router = self.file.network.router.as_ref().map(|r| r.get_ref().clone());
+        // Streams each host publishes to others, in name order (their ports).
+        let mut published: BTreeMap<String, Vec<String>> = BTreeMap::new();
+        let mut bridges = Vec::new();
+        for (stream, (i, ty)) in &self.streams {
+            let from = host_of(&self.file.stages[*i]);
+            let mut readers: Vec<String> = self
+                .file
+                .stages
+                .iter()
+                .filter(|s| s.inputs.iter().any(|x| x.get_ref() == stream))
+                .map(host_of)
+                .filter(|h| *h != from)
+                .collect();
+            readers.sort();
+            readers.dedup();
+            if readers.is_empty() {
+                continue;
+            }
+            let list = published.entry(from.clone()).or_default();
+            list.push(stream.clone());
+            let endpoint = match &router {
+                Some(r) => r.clone(),
+                None => {
+                    let listen = hosts[&from].listen.as_ref().ok_or_else(|| {
+                        invalid(format!(
+                            "stream `{stream}` goes from host `{from}` to {}: give [hosts.{from}] listen = \"tcp/ADDRESS:PORT\" or [network] router",
+                            readers.join(", ")
+                        ))
+                    })?;
+                    offset_port(listen.get_ref(), list.len() - 1).map_err(&invalid)?
+                }
+            };
+            let mode = if router.is_some() { "client" } else { "peer" };
+            let key = format!("{prefix}/{stream}");
+            let mut params = toml::Table::new();
+            params.insert("key".into(), key.into());
+            params.insert("mode".into(), mode.into());
+            params.insert("endpoint".into(), endpoint.into());
+            if from == here {
+                params.insert("subscribers".into(), readers.clone().into());
+                params.insert("replay_frames".into(), (replay as i64).into());
+                if let Some(w) = &self.file.network.when_full {
+                    params.insert("when_full".into(), w.clone().into());
+                }
+                if let Some(l) = self.file.network.linger_s {
+                    params.insert("linger_s".into(), l.into());
+                }
+                bridges.push(bridge_stage(format!("zenoh-out:{stream}"), "zenoh-publish", params, *ty, stream, true));
+            } else if readers.iter().any(|r| r == here) {
+                params.insert("host".into(), here.into());
+                bridges.push(bridge_stage(format!("zenoh-in:{stream}"), "zenoh-subscribe", params, *ty, stream, false));
+            }
+        }
+        file.stages.extend(bridges);
+        let present: Vec<String> = file.stages.iter().flat_map(|s| s.outputs.iter().map(|o| o.get_ref().clone())).collect();
+        file.pipeline.record.retain(|r| present.contains(r.get_ref()));
+        file.pipeline.lossy.retain(|r| present.contains(r.get_ref()));
+        file.hosts.clear();
+        for s in &mut file.stages {
+            s.host = None;
+        }
+        let text = std::fs::read_to_string(&self.path).unwrap_or_default();
+        Self::check(&self.path, &text, file, kinds, params)
     }
 
     /// The pipeline as a `custom` stage's program sees it: the launcher has
@@ -419,6 +587,79 @@ impl Pipeline {
     pub fn consumers(&self, stream: &str) -> usize {
         self.file.consumers(stream)
     }
+}
+
+/// Default of `[network] replay_frames`.
+pub const DEFAULT_BRIDGE_REPLAY_FRAMES: u64 = 1 << 18;
+
+/// `tcp/ADDRESS:PORT` with `n` added to its port.
+fn offset_port(endpoint: &str, n: usize) -> Result<String, String> {
+    let bad = || format!("`{endpoint}` is not a Zenoh endpoint `PROTOCOL/ADDRESS:PORT`");
+    let (head, port) = endpoint.rsplit_once(':').ok_or_else(bad)?;
+    let port: u16 = port.parse().map_err(|_| bad())?;
+    let port = port.checked_add(n as u16).ok_or_else(bad)?;
+    Ok(format!("{head}:{port}"))
+}
+
+/// A bridge's entry, made by [`Pipeline::on_host`].
+fn bridge_stage(
+    name: String,
+    kind: &str,
+    params: toml::Table,
+    ty: FrameType,
+    stream: &str,
+    publish: bool,
+) -> StageSpec {
+    let at = |v: String| Spanned::new(0..0, v);
+    let typed = || Some(Spanned::new(0..0, ty));
+    StageSpec {
+        name: at(name),
+        kind: at(kind.into()),
+        command: None,
+        input_type: if publish { typed() } else { None },
+        output_type: if publish { None } else { typed() },
+        inputs: if publish { vec![at(stream.into())] } else { Vec::new() },
+        outputs: if publish { Vec::new() } else { vec![at(stream.into())] },
+        params: Spanned::new(0..0, params),
+        on_panic: PanicPolicy::Stop,
+        // A bridge holds what the other host has not confirmed: a restart
+        // would not have it (docs/engine.md, "Across hosts").
+        restart: RestartPolicy::Never,
+        host: None,
+    }
+}
+
+/// Hosts are all declared or none: every stage of a pipeline with `[hosts]`
+/// names one of them.
+fn check_hosts(
+    file: &PipelineFile,
+    bad: &dyn Fn(std::ops::Range<usize>, String) -> ConfigError,
+) -> Result<(), ConfigError> {
+    let names: Vec<&str> = file.hosts.keys().map(String::as_str).collect();
+    for s in &file.stages {
+        match (&s.host, names.is_empty()) {
+            (Some(h), true) => {
+                return Err(bad(
+                    h.span(),
+                    format!("stage `{}`: host `{}` but the pipeline has no [hosts]", s.name.get_ref(), h.get_ref()),
+                ));
+            }
+            (Some(h), false) if !names.contains(&h.get_ref().as_str()) => {
+                return Err(bad(
+                    h.span(),
+                    format!("stage `{}`: no host `{}`; [hosts] are {}", s.name.get_ref(), h.get_ref(), names.join(", ")),
+                ));
+            }
+            (None, false) => {
+                return Err(bad(
+                    s.name.span(),
+                    format!("stage `{}`: give its `host`, one of {}", s.name.get_ref(), names.join(", ")),
+                ));
+            }
+            _ => {}
+        }
+    }
+    Ok(())
 }
 
 /// The name of the process that records `stream`.

@@ -28,20 +28,32 @@ pub struct Ports {
     /// Frame type of each output, in order.
     pub outputs: &'static [FrameType],
     pub min_outputs: usize,
+    /// The stage carries whatever frame type its entry names in
+    /// `input_type` / `output_type` (a bridge to another host); the types
+    /// above then only count the streams.
+    pub any_type: bool,
 }
 
 impl Ports {
     /// A source of `out` frames, one or more outputs.
     pub const fn source(out: &'static [FrameType]) -> Self {
-        Self { inputs: &[], outputs: out, min_outputs: 1 }
+        Self { inputs: &[], outputs: out, min_outputs: 1, any_type: false }
     }
     /// Inputs of `inputs` frames, one or more outputs of `out` frames.
     pub const fn filter(inputs: &'static [FrameType], out: &'static [FrameType]) -> Self {
-        Self { inputs, outputs: out, min_outputs: 1 }
+        Self { inputs, outputs: out, min_outputs: 1, any_type: false }
     }
     /// Inputs of `inputs` frames, no outputs.
     pub const fn sink(inputs: &'static [FrameType]) -> Self {
-        Self { inputs, outputs: &[], min_outputs: 0 }
+        Self { inputs, outputs: &[], min_outputs: 0, any_type: false }
+    }
+    /// One output of the type the entry's `output_type` names.
+    pub const fn any_source() -> Self {
+        Self { inputs: &[], outputs: &[FrameType::Raw], min_outputs: 1, any_type: true }
+    }
+    /// One input of the type the entry's `input_type` names.
+    pub const fn any_sink() -> Self {
+        Self { inputs: &[FrameType::Raw], outputs: &[], min_outputs: 0, any_type: true }
     }
 }
 

@@ -46,6 +46,8 @@ pub struct Launch {
     pub run_dir: PathBuf,
     /// Overwrite a finished run in `run_dir`.
     pub replace: bool,
+    /// The host whose part of the pipeline this is ([`Pipeline::on_host`]).
+    pub host: Option<String>,
 }
 
 /// What a run did.
@@ -268,6 +270,10 @@ pub fn run(pipeline: &Pipeline, launch: &Launch) -> Result<RunReport, LaunchErro
         "--run-dir".into(),
         launch.run_dir.clone().into(),
     ];
+    let mut common = common;
+    if let Some(h) = &launch.host {
+        common.extend(["--host".into(), h.into()]);
+    }
     let mut procs: Vec<Proc> = Vec::new();
     let producer_of =
         |stream: &str| pipeline.streams.get(stream).map(|(i, _)| pipeline.file.stages[*i].name.get_ref().clone());

@@ -46,6 +46,7 @@ impl Role<'_> {
 pub fn stage_main(
     kinds: &Registry,
     pipeline: &Path,
+    host: Option<&str>,
     role: Role<'_>,
     run_id: &str,
     run_dir: &Path,
@@ -55,7 +56,7 @@ pub fn stage_main(
     // The producers stay until this report is written: a process killed
     // after it has its report is done, and the launcher says so for it.
     shm::hold_end_acks();
-    let result = run(kinds, pipeline, role, run_id, run_dir);
+    let result = run(kinds, pipeline, host, role, run_id, run_dir);
     let status = match &result {
         Ok(r) => StageStatus::from_stats(&name, &r.stats, r.has_input, r.input_lossy),
         Err(e) => StageStatus::failed(&name, e),
@@ -99,8 +100,15 @@ struct Ran {
     input_lossy: bool,
 }
 
-fn run(kinds: &Registry, pipeline: &Path, role: Role<'_>, run_id: &str, run_dir: &Path) -> Result<Ran, ProcessError> {
-    let p = Pipeline::load_for_stage(pipeline, kinds)?;
+fn run(
+    kinds: &Registry,
+    pipeline: &Path,
+    host: Option<&str>,
+    role: Role<'_>,
+    run_id: &str,
+    run_dir: &Path,
+) -> Result<Ran, ProcessError> {
+    let p = Pipeline::load_for_stage(pipeline, kinds)?.on_host(host, kinds, false)?;
     let shm = ShmStreams::for_stage(p.file.shm_options(run_id))?;
     let name = match role {
         Role::Record(stream) => {

@@ -29,6 +29,7 @@ pub static KIND: Kind<BaseLocatorParams> = Kind::new(
         inputs: &[FrameType::Precalibrated],
         outputs: &[FrameType::BenchStop, FrameType::BaseSolution],
         min_outputs: 2,
+        any_type: false,
     },
     run,
 );

@@ -25,6 +25,7 @@ pub static KIND: Kind<PrecalParams> = Kind::new(
         inputs: &[FrameType::Raw],
         outputs: &[FrameType::Precalibrated, FrameType::PrecalSolution],
         min_outputs: 2,
+        any_type: false,
     },
     run,
 );

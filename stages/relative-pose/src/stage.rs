@@ -33,6 +33,7 @@ pub static KIND: Kind<RelativePoseParams> = Kind::new(
         inputs: &[FrameType::Precalibrated, FrameType::PrecalSolution, FrameType::BenchStop, FrameType::BaseSolution],
         outputs: &[FrameType::PoseSolution],
         min_outputs: 0,
+        any_type: false,
     },
     run,
 );
