@@ -131,6 +131,26 @@ enum Command {
         #[arg(long)]
         host: Option<String>,
     },
+    /// Reprocess an archive of recorded runs with a calibration: every raw
+    /// part (RUN/raw/part-NNNNN.parquet, at any depth) corrected on all cores
+    /// into OUT/RUN/corrected/, beside OUT/reprocess.json, which names the
+    /// calibration. Resumable: a part already done with the same calibration
+    /// (by content hash) is skipped.
+    ///
+    /// Example: magpipe reprocess out/season --calibration cal.toml --instrument inst.toml --out out/season-v2
+    Reprocess {
+        /// A run directory, or a directory of them.
+        archive: PathBuf,
+        #[arg(long)]
+        calibration: PathBuf,
+        #[arg(long)]
+        instrument: PathBuf,
+        #[arg(long)]
+        out: PathBuf,
+        /// Parts processed at once (default: one per core).
+        #[arg(long)]
+        jobs: Option<usize>,
+    },
     /// Write a run's report: one HTML page with its figures inline, no network needed.
     ///
     /// The calibration (verdict, |C| − T before and after per sensor, the sweep's coverage,
@@ -311,6 +331,9 @@ fn run_command(command: Command) -> Result<()> {
         #[cfg(feature = "zenoh")]
         Command::ZenohRouter { endpoint } => Ok(magpipe_zenoh::run_router(&endpoint)?),
         Command::Recover { run } => recover(&run),
+        Command::Reprocess { archive, calibration, instrument, out, jobs } => {
+            reprocess(&archive, &calibration, &instrument, &out, jobs)
+        }
         Command::Report { run, out } => {
             let w = magpipe_report::write(&run, out.as_deref())?;
             println!("report {}", w.path.display());
@@ -368,6 +391,32 @@ fn simulate(scenario: &Path, out: &Path, seed: Option<u64>, csv: bool) -> Result
 
 /// A bar of `total` frames on stderr, drawn only when stderr is a terminal
 /// (a pipe or a file gets nothing) and cleared when done.
+fn reprocess(archive: &Path, calibration: &Path, instrument: &Path, out: &Path, jobs: Option<usize>) -> Result<()> {
+    let jobs = jobs.unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()));
+    let bar = indicatif::ProgressBar::new(0).with_message("reprocessing");
+    if let Ok(style) = indicatif::ProgressStyle::with_template("{msg} [{bar:40}] {pos}/{len} parts, {eta} left") {
+        bar.set_style(style.progress_chars("=> "));
+    }
+    let s = magpipe_correction::reprocess::reprocess(archive, calibration, instrument, out, jobs, &|done, total| {
+        bar.set_length(total as u64);
+        bar.set_position(done as u64);
+    })?;
+    bar.finish_and_clear();
+    println!(
+        "reprocessed {} parts ({} already done) of {}: {} frames in {:.2} s ({:.0} frames/s, {} jobs) with calibration {}; manifest {}",
+        s.parts.len(),
+        s.skipped(),
+        archive.display(),
+        s.frames,
+        s.seconds,
+        s.frames as f64 / s.seconds.max(1e-9),
+        s.jobs,
+        s.calibration_id,
+        out.join("reprocess.json").display()
+    );
+    Ok(())
+}
+
 fn progress_bar(total: u64, what: &'static str) -> indicatif::ProgressBar {
     let bar = indicatif::ProgressBar::new(total).with_message(what);
     if let Ok(style) =
@@ -927,9 +976,14 @@ fn calibrate(
 fn list_kinds() {
     for k in kinds::KINDS.kinds() {
         let ports = k.ports();
-        let inputs: Vec<&str> = ports.inputs.iter().map(|t| t.schema_name()).collect();
+        let any = |n: usize, key: &str| vec![format!("any (`{key}`)"); n];
+        let names = |ts: &[magpipe_schemas::FrameType]| ts.iter().map(|t| t.schema_name().to_string()).collect();
+        let (inputs, outputs): (Vec<String>, Vec<String>) = if ports.any_type {
+            (any(ports.inputs.len(), "input_type"), any(ports.outputs.len(), "output_type"))
+        } else {
+            (names(ports.inputs), names(ports.outputs))
+        };
         let input = if inputs.is_empty() { "(a source)".to_string() } else { inputs.join(", ") };
-        let outputs: Vec<&str> = ports.outputs.iter().map(|t| t.schema_name()).collect();
         let outputs = if outputs.is_empty() { "(a sink)".to_string() } else { outputs.join(", ") };
         println!("{}\n  in: {input}\n  out: {outputs}\n  params: {}", k.name(), k.param_keys().join(", "));
         println!("  {}\n", k.description());

@@ -30,7 +30,13 @@ fn run_ok(cmd: &mut Command) -> String {
 #[test]
 fn every_command_has_help_with_an_example() {
     let top = run_ok(magpipe().arg("--help"));
-    for sub in ["simulate", "inspect", "convert", "precal", "calibrate", "compare", "run", "recover", "kinds"] {
+    let mut commands =
+        vec!["simulate", "inspect", "convert", "precal", "calibrate", "compare", "run", "recover", "kinds"];
+    commands.push("reprocess");
+    if cfg!(feature = "zenoh") {
+        commands.push("zenoh-router");
+    }
+    for sub in commands {
         assert!(top.contains(sub), "{top}");
         let help = run_ok(magpipe().args([sub, "--help"]));
         assert!(help.contains("Example: magpipe"), "{sub}: {help}");
@@ -65,6 +71,15 @@ fn kinds_lists_every_kind_with_its_frame_types_and_params() {
         assert!(entry.contains(frames) && format!("{entry}\n").contains(params), "{kind}: {entry}");
     }
     assert!(out.contains("\ncustom\n"), "{out}");
+    if cfg!(feature = "zenoh") {
+        for (kind, frames) in [
+            ("zenoh-publish", "in: any (`input_type`)\n  out: (a sink)"),
+            ("zenoh-subscribe", "in: (a source)\n  out: any (`output_type`)"),
+        ] {
+            let entry = out.split("\n\n").find(|e| e.starts_with(&format!("{kind}\n")));
+            assert!(entry.is_some_and(|e| e.contains(frames)), "{kind}: {out}");
+        }
+    }
 }
 
 fn simulate(dir: &Path) -> String {

@@ -15,14 +15,26 @@ use magpipe_schemas::{CorrectedFrame, RawFrame, Record};
 use magpipe_twin::{Scenario, Twin};
 use support::{Run, check_test_signal, exe, pipeline, repo};
 
-/// `magpipe zenoh-router` on `port`, until killed.
-fn router(port: u16) -> Child {
-    Command::new(exe())
-        .args(["zenoh-router", &format!("tcp/127.0.0.1:{port}")])
-        .stdout(Stdio::null())
-        .stderr(Stdio::null())
-        .spawn()
-        .unwrap()
+/// `magpipe zenoh-router` on a port, killed (SIGKILL) when dropped.
+struct Router(Child);
+
+impl Router {
+    fn start(port: u16) -> Self {
+        let child = Command::new(exe())
+            .args(["zenoh-router", &format!("tcp/127.0.0.1:{port}")])
+            .stdout(Stdio::null())
+            .stderr(Stdio::null())
+            .spawn()
+            .unwrap();
+        Self(child)
+    }
+}
+
+impl Drop for Router {
+    fn drop(&mut self) {
+        let _ = self.0.kill();
+        let _ = self.0.wait();
+    }
 }
 
 /// The instrument makes the test signal (`frames` at `rate_hz`) and records
@@ -81,17 +93,15 @@ fn two_hosts_lose_and_duplicate_nothing_when_their_router_is_stopped_and_restart
     // 100 kHz for 6 s; the publisher keeps 65 536 frames, less than the
     // 2 s the router is away, so the instrument waits for the ground.
     let p = pipeline(dir.path(), "hosts", &chain(port, frames, 100_000.0, "replay_frames = 65536"));
-    let mut r = router(port);
+    let router = Router::start(port);
     let mut ground = Run::start(&p, &dir.path().join("ground"), &["--host", "ground"]);
     let mut instrument = Run::start(&p, &dir.path().join("instrument"), &["--host", "instrument"]);
     wait_rows(&mut ground, "raw", 100_000);
-    r.kill().unwrap();
-    r.wait().unwrap();
+    drop(router);
     std::thread::sleep(Duration::from_secs(2));
-    let mut r = router(port);
+    let _router = Router::start(port);
     assert_eq!(instrument.wait(Duration::from_secs(180)), Some(0), "{}", instrument.log());
     assert_eq!(ground.wait(Duration::from_secs(60)), Some(0), "{}", ground.log());
-    r.kill().unwrap();
     assert_eq!(check_test_signal(&instrument.out.join("raw"), frames), Ok(frames));
     assert_eq!(check_test_signal(&ground.out.join("raw"), frames), Ok(frames));
     assert_eq!(check_test_signal(&ground.out.join("p1"), frames), Ok(frames));
@@ -114,14 +124,13 @@ fn a_subscriber_away_longer_than_the_publisher_keeps_fails_naming_the_frames_and
     let frames = 400_000;
     let network = "replay_frames = 16384\nwhen_full = \"drop-oldest\"\nlinger_s = 3";
     let p = pipeline(dir.path(), "hosts", &chain(port, frames, 100_000.0, network));
-    let mut r = router(port);
+    let router = Router::start(port);
     let mut ground = Run::start(&p, &dir.path().join("ground"), &["--host", "ground"]);
     let mut instrument = Run::start(&p, &dir.path().join("instrument"), &["--host", "instrument"]);
     wait_rows(&mut ground, "raw", 50_000);
-    r.kill().unwrap();
-    r.wait().unwrap();
+    drop(router);
     std::thread::sleep(Duration::from_secs(2));
-    let mut r = router(port);
+    let _router = Router::start(port);
     // The ground station cannot have frames the instrument no longer holds.
     assert_eq!(ground.wait(Duration::from_secs(120)), Some(1), "{}", ground.log());
     let log = ground.log();
@@ -130,7 +139,6 @@ fn a_subscriber_away_longer_than_the_publisher_keeps_fails_naming_the_frames_and
     // bridge says the ground station did not confirm.
     assert_eq!(instrument.wait(Duration::from_secs(120)), Some(1), "{}", instrument.log());
     assert!(instrument.log().contains("not confirmed"), "{}", instrument.log());
-    r.kill().unwrap();
     assert_eq!(check_test_signal(&instrument.out.join("raw"), frames), Ok(frames));
 }
 

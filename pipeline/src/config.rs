@@ -526,7 +526,8 @@ impl Pipeline {
             }
         }
         file.stages.extend(bridges);
-        let present: Vec<String> = file.stages.iter().flat_map(|s| s.outputs.iter().map(|o| o.get_ref().clone())).collect();
+        let present: Vec<String> =
+            file.stages.iter().flat_map(|s| s.outputs.iter().map(|o| o.get_ref().clone())).collect();
         file.pipeline.record.retain(|r| present.contains(r.get_ref()));
         file.pipeline.lossy.retain(|r| present.contains(r.get_ref()));
         file.hosts.clear();
@@ -647,7 +648,12 @@ fn check_hosts(
             (Some(h), false) if !names.contains(&h.get_ref().as_str()) => {
                 return Err(bad(
                     h.span(),
-                    format!("stage `{}`: no host `{}`; [hosts] are {}", s.name.get_ref(), h.get_ref(), names.join(", ")),
+                    format!(
+                        "stage `{}`: no host `{}`; [hosts] are {}",
+                        s.name.get_ref(),
+                        h.get_ref(),
+                        names.join(", ")
+                    ),
                 ));
             }
             (None, false) => {
@@ -865,5 +871,102 @@ outputs = ["b"]
     fn a_lossy_stream_cannot_be_recorded() {
         let (_, m) = err(&GOOD.replace("record = [\"raw\", \"b\"]", "record = [\"raw\", \"b\"]\nlossy = [\"b\"]"));
         assert!(m.contains("the stream `b` is lossy"), "{m}");
+    }
+
+    /// Any params: the bridges' are the bridge crate's to check.
+    #[derive(Deserialize)]
+    struct AnyParams {}
+    impl Params for AnyParams {}
+    static ZPUB: Kind<AnyParams> = Kind::new("zenoh-publish", "bridge out", Ports::any_sink(), never);
+    static ZSUB: Kind<AnyParams> = Kind::new("zenoh-subscribe", "bridge in", Ports::any_source(), never);
+    static HOSTED: Registry = Registry::new(&[&SIM, &PASS, &ZPUB, &ZSUB]);
+
+    const TWO_HOSTS: &str = r#"
+[pipeline]
+name = "t"
+record = ["raw", "a", "b"]
+
+[hosts.air]
+listen = "tcp/10.0.0.2:7447"
+[hosts.ground]
+listen = "tcp/10.0.0.3:7447"
+
+[[stage]]
+name = "source"
+host = "air"
+kind = "simulate"
+outputs = ["raw", "truth"]
+params = { scenario = "s.toml" }
+
+[[stage]]
+name = "a"
+host = "ground"
+kind = "passthrough"
+inputs = ["raw"]
+outputs = ["a"]
+
+[[stage]]
+name = "b"
+host = "air"
+kind = "passthrough"
+inputs = ["a"]
+outputs = ["b"]
+"#;
+
+    #[test]
+    fn each_host_gets_its_stages_a_bridge_per_crossing_stream_and_the_recordings_it_has() {
+        let whole = Pipeline::parse(Path::new("p.toml"), TWO_HOSTS, &HOSTED).unwrap();
+        let air = whole.clone().on_host(Some("air"), &HOSTED, false).unwrap();
+        let names: Vec<&str> = air.file.stages.iter().map(|s| s.name.get_ref().as_str()).collect();
+        // `raw` goes to the ground, `a` comes back: one bridge each way.
+        assert_eq!(names, ["source", "b", "zenoh-in:a", "zenoh-out:raw"]);
+        let out = air.stage("zenoh-out:raw").unwrap();
+        assert_eq!(out.inputs[0].get_ref(), "raw");
+        assert_eq!(out.input_frame_type(), FrameType::Raw);
+        let params = out.params.get_ref();
+        assert_eq!(params["key"].as_str(), Some("magpipe/t/raw"));
+        assert_eq!(params["mode"].as_str(), Some("peer"));
+        // The air host's streams in name order: `raw` is its only one, on the first port.
+        assert_eq!(params["endpoint"].as_str(), Some("tcp/10.0.0.2:7447"));
+        assert_eq!(params["subscribers"].as_array().map(Vec::len), Some(1));
+        let recorded: Vec<&str> = air.file.pipeline.record.iter().map(|r| r.get_ref().as_str()).collect();
+        assert_eq!(recorded, ["raw", "a", "b"], "`a` is recorded on both hosts: it is on both");
+        let ground = whole.clone().on_host(Some("ground"), &HOSTED, false).unwrap();
+        let names: Vec<&str> = ground.file.stages.iter().map(|s| s.name.get_ref().as_str()).collect();
+        assert_eq!(names, ["a", "zenoh-out:a", "zenoh-in:raw"]);
+        let recorded: Vec<&str> = ground.file.pipeline.record.iter().map(|r| r.get_ref().as_str()).collect();
+        assert_eq!(recorded, ["raw", "a"]);
+        assert_eq!(
+            ground.stage("zenoh-out:a").unwrap().params.get_ref()["endpoint"].as_str(),
+            Some("tcp/10.0.0.3:7447")
+        );
+        // Without its `listen`, the ground cannot publish `a`, unless through a router.
+        let unlisted = TWO_HOSTS.replace("listen = \"tcp/10.0.0.3:7447\"\n", "");
+        let p = Pipeline::parse(Path::new("p.toml"), &unlisted, &HOSTED).unwrap();
+        let m = p.on_host(Some("ground"), &HOSTED, false).unwrap_err().to_string();
+        assert!(m.contains("stream `a` goes from host `ground` to air: give [hosts.ground] listen"), "{m}");
+        let routed = unlisted
+            .replace("[[stage]]\nname = \"source\"", "[network]\nrouter = \"tcp/r:1\"\n\n[[stage]]\nname = \"source\"");
+        let p = Pipeline::parse(Path::new("p.toml"), &routed, &HOSTED).unwrap().on_host(Some("ground"), &HOSTED, false);
+        let bridge = p.unwrap().stage("zenoh-out:a").unwrap().params.get_ref().clone();
+        assert_eq!((bridge["mode"].as_str(), bridge["endpoint"].as_str()), (Some("client"), Some("tcp/r:1")));
+    }
+
+    #[test]
+    fn a_host_is_named_by_every_stage_and_given_to_run() {
+        let whole = Pipeline::parse(Path::new("p.toml"), TWO_HOSTS, &HOSTED).unwrap();
+        let m = whole.clone().on_host(None, &HOSTED, false).unwrap_err().to_string();
+        assert!(m.contains("give --host NAME") && m.contains("air, ground"), "{m}");
+        let m = whole.clone().on_host(Some("sea"), &HOSTED, false).unwrap_err().to_string();
+        assert!(m.contains("no such host"), "{m}");
+        let m = whole.on_host(Some("air"), &KINDS, false).unwrap_err().to_string();
+        assert!(m.contains("--features zenoh"), "{m}");
+        let (line, m) = err(&TWO_HOSTS.replace("host = \"ground\"\n", ""));
+        assert!(m.contains("stage `a`: give its `host`, one of air, ground"), "{m}");
+        assert_eq!(line, 19, "the line of the stage's name");
+        let (_, m) = err(&TWO_HOSTS.replace("host = \"ground\"", "host = \"sea\""));
+        assert!(m.contains("no host `sea`"), "{m}");
+        let (_, m) = err(&GOOD.replace("name = \"a\"", "name = \"a\"\nhost = \"x\""));
+        assert!(m.contains("has no [hosts]"), "{m}");
     }
 }

@@ -74,7 +74,7 @@ struct Run<'a, 'b> {
 impl FrameVisitor for Run<'_, '_> {
     type Output = Result<StageStats, StageError>;
     fn visit<T: Frame>(self) -> Self::Output {
-        let mut sink = Publisher::<T>::open(self.ctx, &self.p)?;
+        let mut sink = Publisher::<T>::open(self.ctx.name(), self.ctx.input_name(0), &self.p)?;
         // Without state across frames: after a restart it continues from
         // what its producer holds (the subscriber then names any gap).
         self.ctx.run_sink(&mut sink, Resume::for_filter())
@@ -91,7 +91,8 @@ struct Ring<T> {
 /// Per subscriber host: the frame it needs next, and whether it has the end.
 type Acks = BTreeMap<String, (u64, bool)>;
 
-struct Publisher<T: Frame> {
+/// The publishing end of a stream, as a [`Sink`].
+pub struct Publisher<T: Frame> {
     stage: String,
     stream: String,
     session: zenoh::Session,
@@ -115,9 +116,11 @@ const REPLAY_CHUNK: usize = 4096;
 const REPLAY_PER_QUERY: u64 = 1 << 16;
 
 impl<T: Frame> Publisher<T> {
-    fn open(ctx: &StageContext<'_>, p: &PublishParams) -> Result<Self, StageError> {
-        let failed = |e: String| ctx.failed(e);
-        let stream = ctx.input_name(0).to_string();
+    /// Opens the session and declares the stream's keys: `stage` names
+    /// the stage in errors, `stream` the stream it publishes.
+    pub fn open(stage: &str, stream: &str, p: &PublishParams) -> Result<Self, StageError> {
+        let failed = |message: String| StageError::Failed { stage: stage.into(), message };
+        let stream = stream.to_string();
         let session = open_session(p.mode, &p.endpoint, true).map_err(|e| failed(e.to_string()))?;
         let data = session
             .declare_publisher(data_key(&p.key))
@@ -170,9 +173,9 @@ impl<T: Frame> Publisher<T> {
                 }
             })
         };
-        tracing::debug!(stage = %ctx.name(), stream = %stream, key = %p.key, endpoint = %p.endpoint, "publishing over zenoh");
+        tracing::debug!(stage, stream = %stream, key = %p.key, endpoint = %p.endpoint, "publishing over zenoh");
         Ok(Self {
-            stage: ctx.name().to_string(),
+            stage: stage.to_string(),
             stream,
             session,
             data,

@@ -51,12 +51,13 @@ struct Run<'a, 'b> {
 impl FrameVisitor for Run<'_, '_> {
     type Output = Result<StageStats, StageError>;
     fn visit<T: Frame>(self) -> Self::Output {
-        let mut source = Subscriber::<T>::open(self.ctx, &self.p)?;
+        let mut source = Subscriber::<T>::open(self.ctx.name(), &self.p)?;
         self.ctx.run_source(&mut source)
     }
 }
 
-struct Subscriber<T: Frame> {
+/// The subscribing end of a stream, as a [`Source`].
+pub struct Subscriber<T: Frame> {
     stage: String,
     key: String,
     session: zenoh::Session,
@@ -80,12 +81,17 @@ struct Subscriber<T: Frame> {
     acker: Option<(Arc<AtomicBool>, std::thread::JoinHandle<()>)>,
 }
 
+/// How often the subscriber says how far it is: the publisher frees its
+/// buffer by it, so this paces a stream that fills the buffer.
+const ACK_EVERY: Duration = Duration::from_millis(20);
+
 /// How long a replay query waits for its answers.
 const QUERY_TIMEOUT: Duration = Duration::from_secs(5);
 
 impl<T: Frame> Subscriber<T> {
-    fn open(ctx: &StageContext<'_>, p: &SubscribeParams) -> Result<Self, StageError> {
-        let failed = |e: String| ctx.failed(e);
+    /// Opens the session and subscribes; `stage` names the stage in errors.
+    pub fn open(stage: &str, p: &SubscribeParams) -> Result<Self, StageError> {
+        let failed = |message: String| StageError::Failed { stage: stage.into(), message };
         let session = open_session(p.mode, &p.endpoint, false).map_err(|e| failed(e.to_string()))?;
         let data = session
             .declare_subscriber(data_key(&p.key))
@@ -104,13 +110,13 @@ impl<T: Frame> Subscriber<T> {
                     let mut m = next.load(Ordering::Relaxed).to_le_bytes().to_vec();
                     m.push(u8::from(done.load(Ordering::Relaxed)));
                     let _ = session.put(&key, m).wait();
-                    std::thread::sleep(HEARTBEAT / 2);
+                    std::thread::sleep(ACK_EVERY);
                 }
             })
         };
-        tracing::debug!(stage = %ctx.name(), key = %p.key, endpoint = %p.endpoint, "subscribed over zenoh");
+        tracing::debug!(stage, key = %p.key, endpoint = %p.endpoint, "subscribed over zenoh");
         Ok(Self {
-            stage: ctx.name().to_string(),
+            stage: stage.to_string(),
             key: p.key.clone(),
             session,
             data,
@@ -261,7 +267,11 @@ impl<T: Frame> Source for Subscriber<T> {
     }
 
     fn counters(&self) -> Vec<(&'static str, u64)> {
-        vec![("bridge_recovered_frames", self.replayed), ("bridge_gaps", self.gaps), ("bridge_duplicates", self.duplicates)]
+        vec![
+            ("bridge_recovered_frames", self.replayed),
+            ("bridge_gaps", self.gaps),
+            ("bridge_duplicates", self.duplicates),
+        ]
     }
 }
 

@@ -363,6 +363,13 @@ pub fn schema_name(path: &Path) -> Result<String, SchemaError> {
     Ok(builder.schema().metadata().get("magpipe.schema").cloned().unwrap_or_else(|| "unknown".into()))
 }
 
+/// The provenance in a Parquet file's footer, without reading its rows.
+pub fn file_meta(path: &Path) -> Result<FileMeta, SchemaError> {
+    let file = File::open(path).map_err(|source| SchemaError::Io { path: path.to_path_buf(), source })?;
+    let builder = ParquetRecordBatchReaderBuilder::try_new(file).map_err(pq_err(path))?;
+    Ok(FileMeta::from_schema_metadata(builder.schema().metadata()))
+}
+
 /// What a Parquet file of any frame type holds, without decoding its rows
 /// into frames (`magpipe inspect`).
 #[derive(Debug, Clone)]

@@ -1,0 +1,150 @@
+//! `magpipe reprocess`: an archive of recorded survey runs corrected part by
+//! part on all cores gives, bit for bit, what the live `correct` stage
+//! recorded; killed with SIGKILL and run again it redoes only what it had
+//! not finished and ends with the uninterrupted output; another
+//! calibration redoes every part.
+
+mod support;
+
+use std::path::{Path, PathBuf};
+use std::process::Command;
+use std::time::{Duration, Instant};
+
+use magpipe_schemas::CorrectedFrame;
+use magpipe_schemas::io::parquet::read_parquet;
+use magpipe_twin::{Scenario, Twin};
+use support::{Run, exe, kill9, pipeline, repo, same_bits};
+
+/// Two recorded survey runs (raw and live-corrected, parts of 2048 rows)
+/// under `archive`, with the twin's calibration; returns its path.
+fn archive(dir: &Path) -> (PathBuf, PathBuf, PathBuf) {
+    let scenario = repo("examples/scenarios/survey-grid.toml");
+    let instrument = repo("examples/scenarios/survey-grid-instrument.toml");
+    let mut l = Scenario::load(&scenario).unwrap();
+    l.scenario.precal = None;
+    l.scenario.bench = None;
+    let cal = dir.join("truth.toml");
+    Twin::new(l).unwrap().truth_calibration().save(&cal).unwrap();
+    let archive = dir.join("season");
+    for (run, seed) in [("day1/line-a", 1), ("day2", 2)] {
+        let text = format!(
+            r#"[pipeline]
+name = "survey"
+record = ["raw", "corrected"]
+part_rows = 2048
+
+[[stage]]
+name = "survey"
+kind = "simulate"
+outputs = ["raw"]
+params = {{ scenario = "{scenario}", phases = ["survey"], seed = {seed} }}
+
+[[stage]]
+name = "correct"
+kind = "correct"
+inputs = ["raw"]
+outputs = ["corrected"]
+params = {{ calibration = "{cal}", instrument = "{instrument}" }}
+"#,
+            scenario = scenario.display(),
+            cal = cal.display(),
+            instrument = instrument.display(),
+        );
+        let p = pipeline(dir, &format!("survey{seed}"), &text);
+        std::fs::create_dir_all(archive.join(run).parent().unwrap()).unwrap();
+        let mut r = Run::start(&p, &archive.join(run), &[]);
+        assert_eq!(r.wait(Duration::from_secs(300)), Some(0), "{}", r.log());
+    }
+    (archive, cal, instrument)
+}
+
+fn reprocess(archive: &Path, cal: &Path, instrument: &Path, out: &Path, jobs: &str) -> Command {
+    let mut c = Command::new(exe());
+    c.arg("reprocess").arg(archive).arg("--calibration").arg(cal).arg("--instrument").arg(instrument);
+    c.arg("--out").arg(out).args(["--jobs", jobs]);
+    c
+}
+
+fn frames(dir: &Path) -> Vec<CorrectedFrame> {
+    magpipe_pipeline::recorder::existing_parts(dir).iter().flat_map(|p| read_parquet(p).unwrap().0).collect()
+}
+
+fn manifest(out: &Path) -> serde_json::Value {
+    serde_json::from_str(&std::fs::read_to_string(out.join("reprocess.json")).unwrap()).unwrap()
+}
+
+fn skipped(m: &serde_json::Value) -> usize {
+    m["parts"].as_array().unwrap().iter().filter(|p| p["skipped"] == true).count()
+}
+
+#[test]
+fn an_archive_reprocessed_in_parallel_equals_the_live_correction_and_resumes_after_a_kill() {
+    let dir = tempfile::tempdir().unwrap();
+    let (archive, cal, instrument) = archive(dir.path());
+    let runs = ["day1/line-a", "day2"];
+
+    // Uninterrupted, on two cores: what the live stage recorded, bit for bit.
+    let whole = dir.path().join("whole");
+    let ok = reprocess(&archive, &cal, &instrument, &whole, "2").output().unwrap();
+    assert!(ok.status.success(), "{}", String::from_utf8_lossy(&ok.stderr));
+    let m = manifest(&whole);
+    let parts = m["parts"].as_array().unwrap().len();
+    assert!(parts >= 30, "{parts} parts");
+    assert_eq!(skipped(&m), 0);
+    assert_eq!(m["calibration_sha256"], magpipe_schemas::provenance::sha256_file(&cal).unwrap());
+    for run in runs {
+        let live = frames(&archive.join(run).join("corrected"));
+        let again = frames(&whole.join(run).join("corrected"));
+        assert!(!live.is_empty() && live.len() == again.len(), "{run}: {} against {}", again.len(), live.len());
+        assert!(live.iter().zip(&again).all(|(a, b)| same_bits(a, b)), "{run}: differs from the live correction");
+    }
+
+    // Killed with SIGKILL after a few parts, on one core; then run again.
+    let resumed = dir.path().join("resumed");
+    let mut child = reprocess(&archive, &cal, &instrument, &resumed, "1").spawn().unwrap();
+    let deadline = Instant::now() + Duration::from_secs(60);
+    let written = || {
+        runs.iter().map(|r| magpipe_pipeline::recorder::existing_parts(&resumed.join(r).join("corrected")).len()).sum()
+    };
+    while written() < 4 {
+        assert!(child.try_wait().unwrap().is_none(), "it finished before it could be killed");
+        assert!(Instant::now() < deadline);
+        std::thread::sleep(Duration::from_millis(2));
+    }
+    kill9(child.id() as i32);
+    child.wait().unwrap();
+    let before: usize = written();
+    assert!(before < parts, "killed after {before} of {parts} parts");
+    assert!(!resumed.join("reprocess.json").exists());
+    let ok = reprocess(&archive, &cal, &instrument, &resumed, "2").output().unwrap();
+    assert!(ok.status.success(), "{}", String::from_utf8_lossy(&ok.stderr));
+    let m = manifest(&resumed);
+    assert_eq!(skipped(&m), before, "the parts written before the kill are skipped, the rest done");
+    for run in runs {
+        let a = frames(&whole.join(run).join("corrected"));
+        let b = frames(&resumed.join(run).join("corrected"));
+        assert!(a.len() == b.len() && a.iter().zip(&b).all(|(x, y)| same_bits(x, y)), "{run}: resumed differs");
+        // No half-written part is left.
+        let left = std::fs::read_dir(resumed.join(run).join("corrected")).unwrap().flatten();
+        assert!(left.into_iter().all(|e| !e.file_name().to_string_lossy().ends_with(".partial")));
+    }
+
+    // Another calibration: nothing is skipped.
+    let other = dir.path().join("other.toml");
+    let text = std::fs::read_to_string(&cal).unwrap();
+    std::fs::write(&other, format!("{text}\n# reissued\n")).unwrap();
+    let ok = reprocess(&archive, &other, &instrument, &resumed, "2").output().unwrap();
+    assert!(ok.status.success(), "{}", String::from_utf8_lossy(&ok.stderr));
+    assert_eq!(skipped(&manifest(&resumed)), 0);
+}
+
+#[test]
+fn an_archive_without_raw_parts_is_refused_naming_it() {
+    let dir = tempfile::tempdir().unwrap();
+    std::fs::create_dir_all(dir.path().join("day1/corrected")).unwrap();
+    let any = dir.path().join("cal.toml");
+    let out = reprocess(dir.path(), &any, &any, &dir.path().join("o"), "1").output().unwrap();
+    assert_eq!(out.status.code(), Some(1));
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains(&dir.path().display().to_string()) && err.contains("no recorded raw parts"), "{err}");
+}
