@@ -37,9 +37,11 @@ impl Drop for Router {
     }
 }
 
-/// The instrument makes the test signal (`frames` at `rate_hz`) and records
-/// it; the ground station passes it through a stage and records both.
-fn chain(port: u16, frames: u64, rate_hz: f64, network: &str) -> String {
+/// The instrument makes the test signal (`frames` at `rate_hz`, or as fast
+/// as it goes) and records it; the ground station passes it through a
+/// stage and records both.
+fn chain(port: u16, frames: u64, rate_hz: Option<f64>, network: &str) -> String {
+    let rate = rate_hz.map(|r| format!(", rate_hz = {r}")).unwrap_or_default();
     format!(
         r#"[pipeline]
 name = "hosts-{port}"
@@ -57,7 +59,7 @@ name = "source"
 host = "instrument"
 kind = "test-signal"
 outputs = ["raw"]
-params = {{ frames = {frames}, rate_hz = {rate_hz} }}
+params = {{ frames = {frames}{rate} }}
 
 [[stage]]
 name = "p1"
@@ -85,21 +87,36 @@ fn wait_rows(run: &mut Run, stream: &str, rows: u64) {
     }
 }
 
-#[test]
-fn two_hosts_lose_and_duplicate_nothing_when_their_router_is_stopped_and_restarted_mid_run() {
-    let dir = tempfile::tempdir().unwrap();
-    let port = 17461;
-    let frames = 600_000;
-    // 100 kHz for 6 s; the publisher keeps 65 536 frames, less than the
-    // 2 s the router is away, so the instrument waits for the ground.
-    let p = pipeline(dir.path(), "hosts", &chain(port, frames, 100_000.0, "replay_frames = 65536"));
+/// Both hosts of `p` started through a router on `port`, the router killed
+/// once the ground has recorded `rows` rows and restarted 2 s later:
+/// `(ground, instrument, router)`.
+fn cut_router_midway(p: &Path, port: u16, rows: u64) -> (Run, Run, Router) {
+    let dir = p.parent().unwrap();
     let router = Router::start(port);
-    let mut ground = Run::start(&p, &dir.path().join("ground"), &["--host", "ground"]);
-    let mut instrument = Run::start(&p, &dir.path().join("instrument"), &["--host", "instrument"]);
-    wait_rows(&mut ground, "raw", 100_000);
+    let mut ground = Run::start(p, &dir.join("ground"), &["--host", "ground"]);
+    let instrument = Run::start(p, &dir.join("instrument"), &["--host", "instrument"]);
+    wait_rows(&mut ground, "raw", rows);
     drop(router);
     std::thread::sleep(Duration::from_secs(2));
-    let _router = Router::start(port);
+    (ground, instrument, Router::start(port))
+}
+
+#[test]
+fn two_hosts_lose_and_duplicate_nothing_when_their_router_is_stopped_and_restarted_mid_run() {
+    // 100 kHz for 6 s; the publisher keeps 65 536 frames, less than the
+    // 2 s the router is away, so the instrument waits for the ground.
+    lose_nothing_over_a_router_cut(17461, 600_000, Some(100_000.0));
+}
+
+#[test]
+fn the_same_at_full_speed() {
+    lose_nothing_over_a_router_cut(17466, 1_500_000, None);
+}
+
+fn lose_nothing_over_a_router_cut(port: u16, frames: u64, rate_hz: Option<f64>) {
+    let dir = tempfile::tempdir().unwrap();
+    let p = pipeline(dir.path(), "hosts", &chain(port, frames, rate_hz, "replay_frames = 65536"));
+    let (mut ground, mut instrument, _router) = cut_router_midway(&p, port, 100_000);
     assert_eq!(instrument.wait(Duration::from_secs(180)), Some(0), "{}", instrument.log());
     assert_eq!(ground.wait(Duration::from_secs(60)), Some(0), "{}", ground.log());
     assert_eq!(check_test_signal(&instrument.out.join("raw"), frames), Ok(frames));
@@ -123,14 +140,8 @@ fn a_subscriber_away_longer_than_the_publisher_keeps_fails_naming_the_frames_and
     let port = 17471;
     let frames = 400_000;
     let network = "replay_frames = 16384\nwhen_full = \"drop-oldest\"\nlinger_s = 3";
-    let p = pipeline(dir.path(), "hosts", &chain(port, frames, 100_000.0, network));
-    let router = Router::start(port);
-    let mut ground = Run::start(&p, &dir.path().join("ground"), &["--host", "ground"]);
-    let mut instrument = Run::start(&p, &dir.path().join("instrument"), &["--host", "instrument"]);
-    wait_rows(&mut ground, "raw", 50_000);
-    drop(router);
-    std::thread::sleep(Duration::from_secs(2));
-    let _router = Router::start(port);
+    let p = pipeline(dir.path(), "hosts", &chain(port, frames, Some(100_000.0), network));
+    let (mut ground, mut instrument, _router) = cut_router_midway(&p, port, 50_000);
     // The ground station cannot have frames the instrument no longer holds.
     assert_eq!(ground.wait(Duration::from_secs(120)), Some(1), "{}", ground.log());
     let log = ground.log();

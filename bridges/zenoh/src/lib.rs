@@ -68,12 +68,9 @@ pub enum BridgeError {
 /// long as it takes: the other host may start later or come back.
 pub fn open_session(mode: Mode, endpoint: &str, listen: bool) -> Result<zenoh::Session, BridgeError> {
     use zenoh::Wait;
-    let config = |message: String| BridgeError::Config { endpoint: endpoint.into(), message };
     let mut c = zenoh::Config::default();
     let json = |v: &str| format!("{v:?}");
-    let set = |c: &mut zenoh::Config, key: &str, value: &str| {
-        c.insert_json5(key, value).map_err(|e| config(format!("{key} = {value}: {e}")))
-    };
+    let set = |c: &mut zenoh::Config, key: &str, value: &str| set_key(c, endpoint, key, value);
     set(&mut c, "mode", &json(if mode == Mode::Client { "client" } else { "peer" }))?;
     // Only the endpoints named: no multicast discovery of other runs.
     set(&mut c, "scouting/multicast/enabled", "false")?;
@@ -94,16 +91,19 @@ pub fn open_session(mode: Mode, endpoint: &str, listen: bool) -> Result<zenoh::S
     zenoh::open(c).wait().map_err(|e| BridgeError::Open { what, endpoint: endpoint.into(), message: e.to_string() })
 }
 
+/// One key of a session's configuration for `endpoint`.
+fn set_key(c: &mut zenoh::Config, endpoint: &str, key: &str, value: &str) -> Result<(), BridgeError> {
+    c.insert_json5(key, value)
+        .map_err(|e| BridgeError::Config { endpoint: endpoint.into(), message: format!("{key} = {value}: {e}") })
+}
+
 /// A Zenoh router on `endpoint` until the process is stopped
 /// (`magpipe zenoh-router`): for hosts that do not reach each other
 /// directly, and for tests that cut the link by stopping it.
 pub fn run_router(endpoint: &str) -> Result<(), BridgeError> {
     use zenoh::Wait;
-    let config = |message: String| BridgeError::Config { endpoint: endpoint.into(), message };
     let mut c = zenoh::Config::default();
-    let set = |c: &mut zenoh::Config, key: &str, value: &str| {
-        c.insert_json5(key, value).map_err(|e| config(format!("{key} = {value}: {e}")))
-    };
+    let set = |c: &mut zenoh::Config, key: &str, value: &str| set_key(c, endpoint, key, value);
     set(&mut c, "mode", "\"router\"")?;
     set(&mut c, "scouting/multicast/enabled", "false")?;
     set(&mut c, "listen/endpoints", &format!("[{endpoint:?}]"))?;

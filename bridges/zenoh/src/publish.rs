@@ -106,6 +106,8 @@ pub struct Publisher<T: Frame> {
     _replay: zenoh::query::Queryable<()>,
     _ack: zenoh::pubsub::Subscriber<()>,
     subscribers: Vec<String>,
+    /// Frames the ring holds at most.
+    capacity: usize,
     when_full: WhenFull,
     linger: Duration,
 }
@@ -188,6 +190,7 @@ impl<T: Frame> Publisher<T> {
             _replay: replay,
             _ack: ack,
             subscribers: p.subscribers.clone(),
+            capacity,
             when_full: p.when_full,
             linger: Duration::from_secs_f64(p.linger_s.unwrap_or(600.0)),
         })
@@ -318,7 +321,7 @@ impl<T: Frame> Sink for Publisher<T> {
         if frames.is_empty() {
             return Ok(());
         }
-        let piece = REPLAY_CHUNK.min(self.ring.lock().map(|r| r.capacity / 4).unwrap_or(1)).max(1);
+        let piece = REPLAY_CHUNK.min(self.capacity / 4).max(1);
         for chunk in frames.chunks(piece) {
             self.keep(chunk)?;
             let at = self.head.load(Ordering::Relaxed);

@@ -169,6 +169,7 @@ impl<T: Frame> Subscriber<T> {
         }
         self.last_query = Some(Instant::now());
         let from = self.next.load(Ordering::Relaxed);
+        tracing::debug!(stage = %self.stage, from, "asking for a replay");
         let replies = self
             .session
             .get(replay_key(&self.key))
@@ -180,7 +181,6 @@ impl<T: Frame> Subscriber<T> {
             .wait()
             .map_err(|e| self.failed(format!("asking {} for frames from {from}: {e}", replay_key(&self.key))))?;
         let before = out.len();
-        tracing::debug!(stage = %self.stage, from, "asking for a replay");
         while let Ok(reply) = replies.recv() {
             match reply.result() {
                 Ok(sample) => {
