@@ -87,17 +87,19 @@ fn wait_rows(run: &mut Run, stream: &str, rows: u64) {
     }
 }
 
-/// Both hosts of `p` started through a router on `port`, the router killed
-/// once the ground has recorded `rows` rows and restarted 2 s later:
-/// `(ground, instrument, router)`.
-fn cut_router_midway(p: &Path, port: u16, rows: u64) -> (Run, Run, Router) {
+/// Both hosts of `p` started through a router on `port`, the ground first
+/// (its subscriber is there before the instrument's first frame), the router
+/// killed once the ground has recorded `rows` rows and restarted `away`
+/// later: `(ground, instrument, router)`.
+fn cut_router_midway(p: &Path, port: u16, rows: u64, away: Duration) -> (Run, Run, Router) {
     let dir = p.parent().unwrap();
     let router = Router::start(port);
     let mut ground = Run::start(p, &dir.join("ground"), &["--host", "ground"]);
+    std::thread::sleep(Duration::from_millis(300));
     let instrument = Run::start(p, &dir.join("instrument"), &["--host", "instrument"]);
     wait_rows(&mut ground, "raw", rows);
     drop(router);
-    std::thread::sleep(Duration::from_secs(2));
+    std::thread::sleep(away);
     (ground, instrument, Router::start(port))
 }
 
@@ -116,7 +118,7 @@ fn the_same_at_full_speed() {
 fn lose_nothing_over_a_router_cut(port: u16, frames: u64, rate_hz: Option<f64>) {
     let dir = tempfile::tempdir().unwrap();
     let p = pipeline(dir.path(), "hosts", &chain(port, frames, rate_hz, "replay_frames = 65536"));
-    let (mut ground, mut instrument, _router) = cut_router_midway(&p, port, 100_000);
+    let (mut ground, mut instrument, _router) = cut_router_midway(&p, port, 100_000, Duration::from_secs(2));
     assert_eq!(instrument.wait(Duration::from_secs(180)), Some(0), "{}", instrument.log());
     assert_eq!(ground.wait(Duration::from_secs(60)), Some(0), "{}", ground.log());
     assert_eq!(check_test_signal(&instrument.out.join("raw"), frames), Ok(frames));
@@ -138,14 +140,24 @@ fn lose_nothing_over_a_router_cut(port: u16, frames: u64, rate_hz: Option<f64>) 
 fn a_subscriber_away_longer_than_the_publisher_keeps_fails_naming_the_frames_and_the_instrument_keeps_all() {
     let dir = tempfile::tempdir().unwrap();
     let port = 17471;
-    let frames = 400_000;
-    let network = "replay_frames = 16384\nwhen_full = \"drop-oldest\"\nlinger_s = 3";
+    let frames = 800_000;
+    // 1.3 s of frames kept: a slow start of the ground station (seen: 0.17 s
+    // on a busy machine) loses nothing, the router's 4 s away does.
+    let network = "replay_frames = 131072\nwhen_full = \"drop-oldest\"\nlinger_s = 3";
     let p = pipeline(dir.path(), "hosts", &chain(port, frames, Some(100_000.0), network));
-    let (mut ground, mut instrument, _router) = cut_router_midway(&p, port, 50_000);
+    let (mut ground, mut instrument, _router) = cut_router_midway(&p, port, 50_000, Duration::from_secs(4));
     // The ground station cannot have frames the instrument no longer holds.
     assert_eq!(ground.wait(Duration::from_secs(120)), Some(1), "{}", ground.log());
     let log = ground.log();
     assert!(log.contains("are lost") && log.contains("replay_frames"), "{log}");
+    // What is lost is what the cut took, not the start.
+    let from: u64 = log
+        .split("frames from ")
+        .nth(1)
+        .and_then(|t| t.split(' ').next())
+        .and_then(|n| n.parse().ok())
+        .unwrap_or_else(|| panic!("no `frames from N`: {log}"));
+    assert!(from >= 50_000, "lost from {from}, before the cut:\n{log}");
     // The instrument did not wait on the link: its recording is whole; its
     // bridge says the ground station did not confirm.
     assert_eq!(instrument.wait(Duration::from_secs(120)), Some(1), "{}", instrument.log());
