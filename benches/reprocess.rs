@@ -8,16 +8,19 @@
 //! * the replay pipeline (`replay` → `correct` → recorder, one run after
 //!   the other, each stage its own process),
 //!
-//! beside the Parquet read bound: the same parts only read and decoded, on
-//! two cores. Frames per second, median of 3 (the pipeline once).
+//! beside the Parquet read bound (the same parts only read and decoded, on
+//! two cores) and the write bound (their corrected frames, made
+//! beforehand, only encoded and written, on two cores). Frames per second,
+//! median of 3 (the pipeline once).
 
 use std::path::{Path, PathBuf};
 use std::process::Command;
 use std::sync::atomic::{AtomicUsize, Ordering};
 use std::time::Instant;
 
+use magpipe_schemas::instrument::Instrument;
 use magpipe_schemas::io::parquet::{read_parquet, write_parquet};
-use magpipe_schemas::{FileMeta, RawFrame};
+use magpipe_schemas::{CorrectedFrame, FileMeta, RawFrame};
 use magpipe_twin::{Scenario, Twin};
 
 const RUNS: u64 = 8;
@@ -76,12 +79,49 @@ fn main() {
         });
         rate(t.elapsed().as_secs_f64())
     });
+    let correction = magpipe_correction::Correction::new(
+        &magpipe_schemas::calibration::Calibration::load(&cal).expect("calibration"),
+        &Instrument::load(&instrument).expect("instrument"),
+        magpipe_correction::Level::Full,
+    )
+    .expect("correction");
+    let corrected: Vec<Vec<CorrectedFrame>> = parts
+        .iter()
+        .map(|p| {
+            let mut out = Vec::new();
+            correction.apply_all(&read_parquet::<RawFrame>(p).expect("read").0, &mut out);
+            out
+        })
+        .collect();
+    let written = tmp.path().join("written");
+    std::fs::create_dir_all(&written).expect("dir");
+    let write = median(&|r| {
+        let next = AtomicUsize::new(0);
+        let meta = FileMeta::new("bench".to_string()).with("stream", "corrected");
+        let t = Instant::now();
+        std::thread::scope(|s| {
+            for _ in 0..2 {
+                s.spawn(|| {
+                    while let Some(i) = Some(next.fetch_add(1, Ordering::Relaxed)).filter(|&i| i < corrected.len()) {
+                        let path = written.join(format!("{r}-{i}.parquet"));
+                        write_parquet(&path, &corrected[i], &meta).expect("write");
+                    }
+                });
+            }
+        });
+        rate(t.elapsed().as_secs_f64())
+    });
+    drop(corrected);
+    let busy = std::cell::Cell::new(magpipe_reprocess::BusyS::default());
     let reprocess = |jobs: usize| {
         median(&|r| {
             let out = tmp.path().join(format!("out-{jobs}-{r}"));
-            let s = magpipe_correction::reprocess::reprocess(&archive, &cal, &instrument, &out, jobs, &|_, _| {})
-                .expect("reprocess");
+            let s =
+                magpipe_reprocess::reprocess(&archive, &cal, &instrument, &out, jobs, &|_, _| {}).expect("reprocess");
             assert_eq!(s.frames, frames);
+            if jobs == 2 {
+                busy.set(s.busy_s);
+            }
             rate(s.seconds)
         })
     };
@@ -109,14 +149,29 @@ fn main() {
     }
     let pipeline = rate(t.elapsed().as_secs_f64());
     let m = |x: f64| x / 1e6;
+    // Reading then writing each part, nothing else: what reprocessing
+    // could reach at best.
+    let io = 1.0 / (1.0 / read + 1.0 / write);
     println!("Parquet read bound, 2 cores:   {:>6.2} M frames/s", m(read));
+    println!("Parquet write bound, 2 cores:  {:>6.2} M frames/s", m(write));
+    println!("read + write bound, 2 cores:   {:>6.2} M frames/s", m(io));
     println!("reprocess, 1 core:             {:>6.2} M frames/s", m(one));
     println!("reprocess, 2 cores:            {:>6.2} M frames/s", m(two));
     println!("replay pipeline, run by run:   {:>6.2} M frames/s", m(pipeline));
     println!(
-        "2 cores / 1 core {:.2}×; read bound / reprocess on 2 cores {:.2}×; reprocess on 2 cores / pipeline {:.2}×",
+        "2 cores / 1 core {:.2}×; read bound / reprocess on 2 cores {:.2}×; read + write bound / reprocess {:.2}×; reprocess on 2 cores / pipeline {:.2}×",
         two / one,
         read / two,
+        io / two,
         two / pipeline
+    );
+    let busy = busy.get();
+    let per_part = |s: f64| s * 1e3 / parts.len() as f64;
+    println!(
+        "reprocess on 2 cores, per part (ms of one worker): hash {:.2}, read {:.2}, correct {:.2}, write {:.2}",
+        per_part(busy.hash),
+        per_part(busy.read),
+        per_part(busy.correct),
+        per_part(busy.write)
     );
 }

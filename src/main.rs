@@ -133,9 +133,12 @@ enum Command {
     },
     /// Reprocess an archive of recorded runs with a calibration: every raw
     /// part (RUN/raw/part-NNNNN.parquet, at any depth) corrected on all cores
-    /// into OUT/RUN/corrected/, beside OUT/reprocess.json, which names the
-    /// calibration. Resumable: a part already done with the same calibration
-    /// (by content hash) is skipped.
+    /// into OUT/RUN/corrected/ and, where the run recorded its navigation
+    /// (RUN/nav/), placed on the map into OUT/RUN/geo/ with the origin and
+    /// date of the run's own georeference stage; beside OUT/reprocess.json,
+    /// which names the calibration. Resumable: a part already done with the
+    /// same calibration, instrument and navigation (by content hash) is
+    /// skipped.
     ///
     /// Example: magpipe reprocess out/season --calibration cal.toml --instrument inst.toml --out out/season-v2
     Reprocess {
@@ -389,23 +392,23 @@ fn simulate(scenario: &Path, out: &Path, seed: Option<u64>, csv: bool) -> Result
     Ok(())
 }
 
-/// A bar of `total` frames on stderr, drawn only when stderr is a terminal
-/// (a pipe or a file gets nothing) and cleared when done.
+/// `magpipe reprocess`, with a bar of parts on a terminal.
 fn reprocess(archive: &Path, calibration: &Path, instrument: &Path, out: &Path, jobs: Option<usize>) -> Result<()> {
     let jobs = jobs.unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()));
     let bar = indicatif::ProgressBar::new(0).with_message("reprocessing");
     if let Ok(style) = indicatif::ProgressStyle::with_template("{msg} [{bar:40}] {pos}/{len} parts, {eta} left") {
         bar.set_style(style.progress_chars("=> "));
     }
-    let s = magpipe_correction::reprocess::reprocess(archive, calibration, instrument, out, jobs, &|done, total| {
+    let s = magpipe_reprocess::reprocess(archive, calibration, instrument, out, jobs, &|done, total| {
         bar.set_length(total as u64);
         bar.set_position(done as u64);
     })?;
     bar.finish_and_clear();
     println!(
-        "reprocessed {} parts ({} already done) of {}: {} frames in {:.2} s ({:.0} frames/s, {} jobs) with calibration {}; manifest {}",
+        "reprocessed {} parts ({} already done, {} placed on the map) of {}: {} frames in {:.2} s ({:.0} frames/s, {} jobs) with calibration {}; manifest {}",
         s.parts.len(),
         s.skipped(),
+        s.georeferenced(),
         archive.display(),
         s.frames,
         s.seconds,
@@ -417,6 +420,8 @@ fn reprocess(archive: &Path, calibration: &Path, instrument: &Path, out: &Path, 
     Ok(())
 }
 
+/// A bar of `total` frames on stderr, drawn only when stderr is a terminal
+/// (a pipe or a file gets nothing) and cleared when done.
 fn progress_bar(total: u64, what: &'static str) -> indicatif::ProgressBar {
     let bar = indicatif::ProgressBar::new(total).with_message(what);
     if let Ok(style) =

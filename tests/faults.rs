@@ -578,15 +578,12 @@ fn a_line_that_is_not_utf8_is_counted_as_malformed_and_the_run_goes_on() {
     assert_eq!(counter(&m, "instrument", "malformed_lines"), 1);
 }
 
-#[test]
-fn an_endless_line_is_skipped_in_bounded_memory() {
-    let tmp = tempfile::tempdir().unwrap();
+/// `lines` served to an `acquire` run in `dir`: the finished run and the
+/// acquire process's peak resident memory, bytes.
+fn acquire_peak_rss(dir: &Path, lines: Vec<Vec<u8>>) -> (Run, u64) {
     let port = free_port();
-    let p = acquire_pipeline(tmp.path(), &format!("listen = \"127.0.0.1:{port}\""));
-    let mut run = Run::start(&p, &tmp.path().join("run"), &[]);
-    let junk = vec![b'7'; 64 << 20];
-    let mut lines: Vec<Vec<u8>> = vec![junk, b"\n".to_vec()];
-    lines.extend((0..1000).map(signal_line));
+    let p = acquire_pipeline(dir, &format!("listen = \"127.0.0.1:{port}\""));
+    let mut run = Run::start(&p, &dir.join("run"), &[]);
     let writer = serve_lines(port, lines, 0.0);
     let mut peak = 0;
     while !writer.is_finished() {
@@ -597,9 +594,25 @@ fn an_endless_line_is_skipped_in_bounded_memory() {
     }
     writer.join().unwrap();
     assert_eq!(run.wait(LONG), Some(0), "{}", run.log());
-    eprintln!("acquire peak RSS {:.1} MB", peak as f64 / 1e6);
-    // Measured 10 MB; buffering the line would take 67 MB more.
-    assert!(peak > 0 && peak < 16_000_000, "acquire peak RSS {:.1} MB", peak as f64 / 1e6);
+    (run, peak)
+}
+
+#[test]
+fn an_endless_line_is_skipped_in_bounded_memory() {
+    // The same stage reading only good lines: what the binary itself takes
+    // (its size depends on the features it was built with).
+    let plain = tempfile::tempdir().unwrap();
+    let (_, base) = acquire_peak_rss(plain.path(), (0..1000).map(signal_line).collect());
+    let tmp = tempfile::tempdir().unwrap();
+    let junk = vec![b'7'; 64 << 20];
+    let mut lines: Vec<Vec<u8>> = vec![junk, b"\n".to_vec()];
+    lines.extend((0..1000).map(signal_line));
+    let (run, peak) = acquire_peak_rss(tmp.path(), lines);
+    let mb = |b: u64| b as f64 / 1e6;
+    eprintln!("acquire peak RSS {:.1} MB, {:.1} MB with good lines only", mb(peak), mb(base));
+    // Measured: no more than with good lines (10–16 MB either); buffering
+    // the line would take 67 MB more.
+    assert!(base > 0 && peak < base + 4_000_000, "acquire peak RSS {:.1} MB against {:.1} MB", mb(peak), mb(base));
     check_test_signal(&run.out.join("raw"), 1000).unwrap();
     assert_eq!(counter(&run.manifest(), "instrument", "overlong_lines"), 1);
     assert!(run.log().len() < 100_000, "the log holds no copy of the line");

@@ -2,7 +2,8 @@
 //! part on all cores gives, bit for bit, what the live `correct` stage
 //! recorded; killed with SIGKILL and run again it redoes only what it had
 //! not finished and ends with the uninterrupted output; another
-//! calibration redoes every part.
+//! calibration redoes every part; a run that recorded its navigation is
+//! also placed on the map, bit for bit as its live `georeference` stage did.
 
 mod support;
 
@@ -10,8 +11,9 @@ use std::path::{Path, PathBuf};
 use std::process::Command;
 use std::time::{Duration, Instant};
 
-use magpipe_schemas::CorrectedFrame;
+use magpipe_schemas::frame::flags;
 use magpipe_schemas::io::parquet::read_parquet;
+use magpipe_schemas::{CorrectedFrame, GeoFrame, Record};
 use magpipe_twin::{Scenario, Twin};
 use support::{Run, exe, kill9, pipeline, repo, same_bits};
 
@@ -65,7 +67,7 @@ fn reprocess(archive: &Path, cal: &Path, instrument: &Path, out: &Path, jobs: &s
     c
 }
 
-fn frames(dir: &Path) -> Vec<CorrectedFrame> {
+fn frames<R: Record>(dir: &Path) -> Vec<R> {
     magpipe_pipeline::recorder::existing_parts(dir).iter().flat_map(|p| read_parquet(p).unwrap().0).collect()
 }
 
@@ -93,8 +95,8 @@ fn an_archive_reprocessed_in_parallel_equals_the_live_correction_and_resumes_aft
     assert_eq!(skipped(&m), 0);
     assert_eq!(m["calibration_sha256"], magpipe_schemas::provenance::sha256_file(&cal).unwrap());
     for run in runs {
-        let live = frames(&archive.join(run).join("corrected"));
-        let again = frames(&whole.join(run).join("corrected"));
+        let live: Vec<CorrectedFrame> = frames(&archive.join(run).join("corrected"));
+        let again: Vec<CorrectedFrame> = frames(&whole.join(run).join("corrected"));
         assert!(!live.is_empty() && live.len() == again.len(), "{run}: {} against {}", again.len(), live.len());
         assert!(live.iter().zip(&again).all(|(a, b)| same_bits(a, b)), "{run}: differs from the live correction");
     }
@@ -121,8 +123,8 @@ fn an_archive_reprocessed_in_parallel_equals_the_live_correction_and_resumes_aft
     let m = manifest(&resumed);
     assert_eq!(skipped(&m), before, "the parts written before the kill are skipped, the rest done");
     for run in runs {
-        let a = frames(&whole.join(run).join("corrected"));
-        let b = frames(&resumed.join(run).join("corrected"));
+        let a: Vec<CorrectedFrame> = frames(&whole.join(run).join("corrected"));
+        let b: Vec<CorrectedFrame> = frames(&resumed.join(run).join("corrected"));
         assert!(a.len() == b.len() && a.iter().zip(&b).all(|(x, y)| same_bits(x, y)), "{run}: resumed differs");
         // No half-written part is left.
         let left = std::fs::read_dir(resumed.join(run).join("corrected")).unwrap().flatten();
@@ -136,6 +138,92 @@ fn an_archive_reprocessed_in_parallel_equals_the_live_correction_and_resumes_aft
     let ok = reprocess(&archive, &other, &instrument, &resumed, "2").output().unwrap();
     assert!(ok.status.success(), "{}", String::from_utf8_lossy(&ok.stderr));
     assert_eq!(skipped(&manifest(&resumed)), 0);
+    // Runs without navigation get no geo stream.
+    assert!(!whole.join(runs[0]).join("geo").exists());
+}
+
+#[test]
+fn a_run_with_its_navigation_is_placed_on_the_map_as_the_live_georeference_stage_did() {
+    let dir = tempfile::tempdir().unwrap();
+    let scenario = repo("examples/scenarios/survey-grid.toml");
+    let instrument = repo("examples/scenarios/survey-grid-instrument.toml");
+    let mut l = Scenario::load(&scenario).unwrap();
+    l.scenario.precal = None;
+    l.scenario.bench = None;
+    let cal = dir.path().join("truth.toml");
+    Twin::new(l).unwrap().truth_calibration().save(&cal).unwrap();
+    let text = format!(
+        r#"[pipeline]
+name = "survey"
+record = ["raw", "nav", "corrected", "geo"]
+part_rows = 2048
+
+[[stage]]
+name = "survey"
+kind = "simulate"
+outputs = ["raw", "nav"]
+params = {{ scenario = "{scenario}", phases = ["survey"] }}
+
+[[stage]]
+name = "correct"
+kind = "correct"
+inputs = ["raw"]
+outputs = ["corrected"]
+params = {{ calibration = "{cal}", instrument = "{instrument}" }}
+
+[[stage]]
+name = "georeference"
+kind = "georeference"
+inputs = ["corrected", "nav"]
+outputs = ["geo"]
+params = {{ instrument = "{instrument}", origin_deg = [55.75, 37.62, 150.0], date = "2026-06-01" }}
+"#,
+        scenario = scenario.display(),
+        cal = cal.display(),
+        instrument = instrument.display(),
+    );
+    let p = pipeline(dir.path(), "survey", &text);
+    let archive = dir.path().join("season");
+    std::fs::create_dir_all(&archive).unwrap();
+    let mut r = Run::start(&p, &archive.join("day1"), &[]);
+    assert_eq!(r.wait(Duration::from_secs(300)), Some(0), "{}", r.log());
+
+    let out = dir.path().join("out");
+    let ok = reprocess(&archive, &cal, &instrument, &out, "2").output().unwrap();
+    assert!(ok.status.success(), "{}", String::from_utf8_lossy(&ok.stderr));
+    let live: Vec<GeoFrame> = frames(&archive.join("day1/geo"));
+    let again: Vec<GeoFrame> = frames(&out.join("day1/geo"));
+    assert!(!live.is_empty() && live.len() == again.len(), "{} against {}", again.len(), live.len());
+    assert!(live.iter().zip(&again).all(|(a, b)| same_bits(a, b)), "differs from the live georeference");
+    // Its positions are real ones: the main field and the anomaly are there.
+    let placed = live.iter().filter(|g| g.flags & flags::NAV_MISSING == 0).count();
+    assert!(placed > live.len() / 2 && live.iter().any(|g| g.anomaly_total_nt.is_finite()), "{placed} placed");
+    let m = manifest(&out);
+    let nav = &m["runs"][0]["navigation"];
+    assert_eq!(nav["origin_deg"], serde_json::json!([55.75, 37.62, 150.0]), "{m}");
+    assert_eq!(nav["date"], "2026-06-01", "{m}");
+    let without: u64 = m["parts"].as_array().unwrap().iter().map(|p| p["without_position"].as_u64().unwrap()).sum();
+    assert_eq!(without as usize, live.len() - placed, "{m}");
+
+    // Again: every part skipped, its count kept.
+    let ok = reprocess(&archive, &cal, &instrument, &out, "2").output().unwrap();
+    assert!(ok.status.success(), "{}", String::from_utf8_lossy(&ok.stderr));
+    let m2 = manifest(&out);
+    assert_eq!(skipped(&m2), m2["parts"].as_array().unwrap().len());
+    let without2: u64 = m2["parts"].as_array().unwrap().iter().map(|p| p["without_position"].as_u64().unwrap()).sum();
+    assert_eq!(without2, without);
+    // Another navigation (its origin moved in the run's pipeline): every
+    // geo part redone, placed elsewhere.
+    let copy = archive.join("day1/.magpipe/pipeline.toml");
+    let moved = std::fs::read_to_string(&copy).unwrap().replace("55.75, 37.62", "55.76, 37.62");
+    std::fs::write(&copy, moved).unwrap();
+    let ok = reprocess(&archive, &cal, &instrument, &out, "2").output().unwrap();
+    assert!(ok.status.success(), "{}", String::from_utf8_lossy(&ok.stderr));
+    assert_eq!(skipped(&manifest(&out)), 0);
+    let moved: Vec<GeoFrame> = frames(&out.join("day1/geo"));
+    let k = live.iter().position(|g| g.flags & flags::NAV_MISSING == 0).unwrap();
+    let dn = live[k].position_ned_m[0] - moved[k].position_ned_m[0];
+    assert!((dn - 1113.4).abs() < 2.0, "0.01° of latitude further north moves the survey {dn} m south of it");
 }
 
 #[test]

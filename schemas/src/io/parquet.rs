@@ -18,7 +18,7 @@ use arrow_schema::{DataType, SchemaRef};
 use parquet::arrow::ArrowWriter;
 use parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder;
 use parquet::basic::{Compression, Encoding, ZstdLevel};
-use parquet::file::properties::WriterProperties;
+use parquet::file::properties::{EnabledStatistics, WriterProperties};
 use parquet::schema::types::ColumnPath;
 
 use super::arrow_schema;
@@ -45,7 +45,15 @@ fn writer_properties<R: Record>(row_group_rows: usize) -> Result<WriterPropertie
     for c in R::columns() {
         if c.kind == ColumnKind::F64 {
             let p = ColumnPath::from(c.name.as_str());
-            b = b.set_column_dictionary_enabled(p.clone(), false).set_column_encoding(p, Encoding::BYTE_STREAM_SPLIT);
+            b = b
+                .set_column_dictionary_enabled(p.clone(), false)
+                .set_column_encoding(p.clone(), Encoding::BYTE_STREAM_SPLIT);
+            // Min and max per row group, not per page: a query selects by
+            // time and seq (page statistics kept), rarely by a value, and
+            // page statistics of every float were a tenth of the writing.
+            if c.name != "t_s" {
+                b = b.set_column_statistics_enabled(p, EnabledStatistics::Chunk);
+            }
         }
     }
     Ok(b.build())
@@ -58,7 +66,11 @@ pub fn to_record_batch<R: Record>(frames: &[R], schema: &SchemaRef) -> Result<Re
         .enumerate()
         .map(|(c, col)| -> ArrayRef {
             match col.kind {
-                ColumnKind::F64 => Arc::new(Float64Array::from_iter_values(frames.iter().map(|f| f.get(c).f64()))),
+                ColumnKind::F64 => {
+                    let mut values = Vec::with_capacity(frames.len());
+                    R::f64_column(frames, c, &mut values);
+                    Arc::new(Float64Array::from(values))
+                }
                 ColumnKind::U64 => Arc::new(UInt64Array::from_iter_values(frames.iter().map(|f| match f.get(c) {
                     Value::U64(v) => v,
                     other => other.f64() as u64,
@@ -280,23 +292,24 @@ fn fill_column<R: Record>(
         expected: col.kind.expected(),
     };
     match col.kind {
-        ColumnKind::F64 => {
-            let get: Box<dyn Fn(usize) -> f64> = match array.data_type() {
-                DataType::Float64 => {
-                    let a = array.as_any().downcast_ref::<Float64Array>().ok_or_else(wrong_type)?;
-                    Box::new(move |k| a.value(k))
+        ColumnKind::F64 => match array.data_type() {
+            // A null is a value not measured: NaN, as the frames say it.
+            DataType::Float64 => {
+                let a = array.as_any().downcast_ref::<Float64Array>().ok_or_else(wrong_type)?;
+                if a.null_count() == 0 {
+                    R::set_f64_column(rows, c, a.values());
+                } else {
+                    let v: Vec<f64> = a.iter().map(|x| x.unwrap_or(f64::NAN)).collect();
+                    R::set_f64_column(rows, c, &v);
                 }
-                DataType::Float32 => {
-                    let a = array.as_any().downcast_ref::<Float32Array>().ok_or_else(wrong_type)?;
-                    Box::new(move |k| f64::from(a.value(k)))
-                }
-                _ => return Err(wrong_type()),
-            };
-            for (k, r) in rows.iter_mut().enumerate() {
-                let v = if array.is_null(k) { f64::NAN } else { get(k) };
-                r.set(c, Value::F64(v));
             }
-        }
+            DataType::Float32 => {
+                let a = array.as_any().downcast_ref::<Float32Array>().ok_or_else(wrong_type)?;
+                let v: Vec<f64> = a.iter().map(|x| x.map_or(f64::NAN, f64::from)).collect();
+                R::set_f64_column(rows, c, &v);
+            }
+            _ => return Err(wrong_type()),
+        },
         ColumnKind::U64 | ColumnKind::U32 => {
             let get: Box<dyn Fn(usize) -> i128> = match array.data_type() {
                 DataType::UInt64 => {

@@ -11,7 +11,6 @@
 //! flagged `TENSOR_INVALID` — never silently wrong.
 
 #[cfg(feature = "stage")]
-pub mod reprocess;
 #[cfg(feature = "stage")]
 pub mod stage;
 pub mod tensor;

@@ -107,13 +107,7 @@ impl Join {
         let (start, end) = self.track.span_s();
         for f in frames {
             if self.pending.is_empty() && f.t_s >= start && f.t_s <= end {
-                out.push(match self.track.at_near(f.t_s, &mut self.hint) {
-                    Ok(nav) => {
-                        self.counts.joined += 1;
-                        self.geo.frame(f, &nav)
-                    }
-                    Err(_) => Georeferencer::without_navigation(f),
-                });
+                out.push(self.placed(f));
             } else {
                 self.pending.push_back(*f);
             }
@@ -137,6 +131,18 @@ impl Join {
         Ok(c)
     }
 
+    /// A frame within the track's span, counted as joined when it has a
+    /// place on it (a NaN time has none).
+    fn placed(&mut self, f: &CorrectedFrame) -> GeoFrame {
+        match self.geo.on_track(&self.track, f, &mut self.hint) {
+            Some(g) => {
+                self.counts.joined += 1;
+                g
+            }
+            None => Georeferencer::without_navigation(f),
+        }
+    }
+
     fn release(&mut self, out: &mut Vec<GeoFrame>) {
         let (start, end) = self.track.span_s();
         while let Some(f) = self.pending.front() {
@@ -151,14 +157,8 @@ impl Join {
                 self.counts.before += 1;
                 Georeferencer::without_navigation(f)
             } else {
-                match self.track.at_near(f.t_s, &mut self.hint) {
-                    Ok(nav) => {
-                        self.counts.joined += 1;
-                        self.geo.frame(f, &nav)
-                    }
-                    // NaN time: no place on the track.
-                    Err(_) => Georeferencer::without_navigation(f),
-                }
+                let f = *f;
+                self.placed(&f)
             };
             out.push(g);
             self.pending.pop_front();

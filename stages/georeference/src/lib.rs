@@ -107,6 +107,12 @@ impl Georeferencer {
         }
     }
 
+    /// `f` where `track` has the platform at its time (`hint` as in
+    /// [`NavTrack::at_near`]); `None` outside the track or at a NaN time.
+    pub fn on_track(&self, track: &NavTrack, f: &CorrectedFrame, hint: &mut usize) -> Option<GeoFrame> {
+        track.at_near(f.t_s, hint).ok().map(|nav| self.frame(f, &nav))
+    }
+
     /// A frame the navigation does not cover: its own values, the world
     /// ones NaN, flagged.
     pub fn without_navigation(f: &CorrectedFrame) -> GeoFrame {
