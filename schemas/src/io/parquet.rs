@@ -2,8 +2,9 @@
 //!
 //! Float columns are written with `BYTE_STREAM_SPLIT` and zstd level 1, no
 //! dictionary (measured: the smallest files, 1.4× smaller than plain, at
-//! millions of rows/s); row groups are bounded by row count so memory
-//! stays bounded however long the stream.
+//! millions of rows/s), their minimum and maximum per row group (`t_s`
+//! per page too); row groups are bounded by row count so memory stays
+//! bounded however long the stream.
 
 use std::fs::File;
 use std::marker::PhantomData;
