@@ -51,7 +51,7 @@ fn writer_properties<R: Record>(row_group_rows: usize) -> Result<WriterPropertie
                 .set_column_encoding(p.clone(), Encoding::BYTE_STREAM_SPLIT);
             // Min and max per row group, not per page: a query selects by
             // time and seq (page statistics kept), rarely by a value, and
-            // page statistics of every float were a tenth of the writing.
+            // page statistics of every float were 5 % of the writing.
             if c.name != "t_s" {
                 b = b.set_column_statistics_enabled(p, EnabledStatistics::Chunk);
             }
