@@ -126,9 +126,16 @@ fn lose_nothing_over_a_router_cut(port: u16, frames: u64, rate_hz: Option<f64>) 
     assert_eq!(check_test_signal(&ground.out.join("p1"), frames), Ok(frames));
     let m = ground.manifest();
     assert_eq!(m["status"], "complete", "{m}");
-    // The cut did lose frames in flight, which came again by the replay.
+    // Paced, the instrument goes on publishing into the cut until its
+    // buffer is full: those frames are lost in flight and come again by
+    // the replay. At full speed the buffer is full before the cut and the
+    // publisher may be waiting for acknowledgements with nothing in
+    // flight when the link goes (seen on a loaded machine: nothing to
+    // recover), so there only the frames themselves are checked.
     let recovered = counter(&m, "zenoh-in:raw", "bridge_recovered_frames");
-    assert!(recovered > 0 && counter(&m, "zenoh-in:raw", "bridge_gaps") > 0, "{m}");
+    if rate_hz.is_some() {
+        assert!(recovered > 0 && counter(&m, "zenoh-in:raw", "bridge_gaps") > 0, "{m}");
+    }
     eprintln!(
         "recovered {recovered} frames in {} gaps, {} duplicates skipped",
         counter(&m, "zenoh-in:raw", "bridge_gaps"),
