@@ -14,7 +14,7 @@ use magpipe_schemas::io::parquet::read_parquet;
 use magpipe_twin::navigation::NavigationSimulator;
 use magpipe_twin::{Scenario, Twin};
 use nalgebra::Vector3;
-use support::{Run, check_stream, kill9, pipeline, repo};
+use support::{Run, check_stream, correct_and_georeference, kill9, pipeline, repo};
 
 /// The grid's survey only, its INS at 10 Hz and without noise.
 fn twin() -> Twin {
@@ -40,31 +40,6 @@ fn write_nav(twin: &Twin, path: &Path, offset_s: f64) {
         csv += &format!("{},{lat:.12},{lon:.12},{h:.6},{roll:.9},{pitch:.9},{heading:.9}\n", r.t_s + offset_s);
     }
     std::fs::write(path, csv).unwrap();
-}
-
-/// The `correct` and `georeference` stages of a survey pipeline: the grid's
-/// instrument, calibration `cal`, `extra` georeference params.
-fn correct_and_georeference(cal: &Path, extra: &str) -> String {
-    let instrument = repo("examples/scenarios/survey-grid-instrument.toml");
-    format!(
-        r#"
-[[stage]]
-name = "correct"
-kind = "correct"
-inputs = ["raw"]
-outputs = ["corrected"]
-params = {{ calibration = "{cal}", instrument = "{instrument}" }}
-
-[[stage]]
-name = "georeference"
-kind = "georeference"
-inputs = ["corrected", "nav"]
-outputs = ["geo"]
-params = {{ instrument = "{instrument}", origin_deg = [55.75, 37.62, 150.0]{extra} }}
-"#,
-        cal = cal.display(),
-        instrument = instrument.display(),
-    )
 }
 
 fn survey_pipeline(dir: &Path, twin: &Twin, nav: &Path) -> std::path::PathBuf {

@@ -15,47 +15,60 @@ use magpipe_schemas::frame::flags;
 use magpipe_schemas::io::parquet::read_parquet;
 use magpipe_schemas::{CorrectedFrame, GeoFrame, Record};
 use magpipe_twin::{Scenario, Twin};
-use support::{Run, exe, kill9, pipeline, repo, same_bits};
+use support::{Run, correct_and_georeference, correct_stage, exe, kill9, pipeline, repo, same_bits};
 
-/// Two recorded survey runs (raw and live-corrected, parts of 2048 rows)
-/// under `archive`, with the twin's calibration; returns its path.
-fn archive(dir: &Path) -> (PathBuf, PathBuf, PathBuf) {
-    let scenario = repo("examples/scenarios/survey-grid.toml");
-    let instrument = repo("examples/scenarios/survey-grid-instrument.toml");
-    let mut l = Scenario::load(&scenario).unwrap();
+/// The twin's calibration of the grid survey, saved in `dir`; and the
+/// grid's instrument.
+fn truth(dir: &Path) -> (PathBuf, PathBuf) {
+    let mut l = Scenario::load(&repo("examples/scenarios/survey-grid.toml")).unwrap();
     l.scenario.precal = None;
     l.scenario.bench = None;
     let cal = dir.join("truth.toml");
     Twin::new(l).unwrap().truth_calibration().save(&cal).unwrap();
-    let archive = dir.join("season");
-    for (run, seed) in [("day1/line-a", 1), ("day2", 2)] {
-        let text = format!(
-            r#"[pipeline]
+    (cal, repo("examples/scenarios/survey-grid-instrument.toml"))
+}
+
+/// The grid survey (seed `seed`) run live into `run_dir`, parts of 2048
+/// rows: raw and corrected with `cal` recorded, and with `georeference`
+/// also the navigation and the geo stream (origin 55.75° N 37.62° E, the
+/// main field of 2026-06-01).
+fn record_survey(dir: &Path, run_dir: &Path, cal: &Path, seed: u64, georeference: bool) {
+    let (record, outputs, stages) = if georeference {
+        (
+            r#""raw", "nav", "corrected", "geo""#,
+            r#""raw", "nav""#,
+            correct_and_georeference(cal, r#", date = "2026-06-01""#),
+        )
+    } else {
+        (r#""raw", "corrected""#, r#""raw""#, correct_stage(cal))
+    };
+    let text = format!(
+        r#"[pipeline]
 name = "survey"
-record = ["raw", "corrected"]
+record = [{record}]
 part_rows = 2048
 
 [[stage]]
 name = "survey"
 kind = "simulate"
-outputs = ["raw"]
+outputs = [{outputs}]
 params = {{ scenario = "{scenario}", phases = ["survey"], seed = {seed} }}
+{stages}"#,
+        scenario = repo("examples/scenarios/survey-grid.toml").display(),
+    );
+    let p = pipeline(dir, &format!("survey{seed}"), &text);
+    std::fs::create_dir_all(run_dir.parent().unwrap()).unwrap();
+    let mut r = Run::start(&p, run_dir, &[]);
+    assert_eq!(r.wait(Duration::from_secs(300)), Some(0), "{}", r.log());
+}
 
-[[stage]]
-name = "correct"
-kind = "correct"
-inputs = ["raw"]
-outputs = ["corrected"]
-params = {{ calibration = "{cal}", instrument = "{instrument}" }}
-"#,
-            scenario = scenario.display(),
-            cal = cal.display(),
-            instrument = instrument.display(),
-        );
-        let p = pipeline(dir, &format!("survey{seed}"), &text);
-        std::fs::create_dir_all(archive.join(run).parent().unwrap()).unwrap();
-        let mut r = Run::start(&p, &archive.join(run), &[]);
-        assert_eq!(r.wait(Duration::from_secs(300)), Some(0), "{}", r.log());
+/// Two recorded survey runs (raw and live-corrected) under `archive`, with
+/// the twin's calibration: `(archive, calibration, instrument)`.
+fn archive(dir: &Path) -> (PathBuf, PathBuf, PathBuf) {
+    let (cal, instrument) = truth(dir);
+    let archive = dir.join("season");
+    for (run, seed) in [("day1/line-a", 1), ("day2", 2)] {
+        record_survey(dir, &archive.join(run), &cal, seed, false);
     }
     (archive, cal, instrument)
 }
@@ -145,48 +158,9 @@ fn an_archive_reprocessed_in_parallel_equals_the_live_correction_and_resumes_aft
 #[test]
 fn a_run_with_its_navigation_is_placed_on_the_map_as_the_live_georeference_stage_did() {
     let dir = tempfile::tempdir().unwrap();
-    let scenario = repo("examples/scenarios/survey-grid.toml");
-    let instrument = repo("examples/scenarios/survey-grid-instrument.toml");
-    let mut l = Scenario::load(&scenario).unwrap();
-    l.scenario.precal = None;
-    l.scenario.bench = None;
-    let cal = dir.path().join("truth.toml");
-    Twin::new(l).unwrap().truth_calibration().save(&cal).unwrap();
-    let text = format!(
-        r#"[pipeline]
-name = "survey"
-record = ["raw", "nav", "corrected", "geo"]
-part_rows = 2048
-
-[[stage]]
-name = "survey"
-kind = "simulate"
-outputs = ["raw", "nav"]
-params = {{ scenario = "{scenario}", phases = ["survey"] }}
-
-[[stage]]
-name = "correct"
-kind = "correct"
-inputs = ["raw"]
-outputs = ["corrected"]
-params = {{ calibration = "{cal}", instrument = "{instrument}" }}
-
-[[stage]]
-name = "georeference"
-kind = "georeference"
-inputs = ["corrected", "nav"]
-outputs = ["geo"]
-params = {{ instrument = "{instrument}", origin_deg = [55.75, 37.62, 150.0], date = "2026-06-01" }}
-"#,
-        scenario = scenario.display(),
-        cal = cal.display(),
-        instrument = instrument.display(),
-    );
-    let p = pipeline(dir.path(), "survey", &text);
+    let (cal, instrument) = truth(dir.path());
     let archive = dir.path().join("season");
-    std::fs::create_dir_all(&archive).unwrap();
-    let mut r = Run::start(&p, &archive.join("day1"), &[]);
-    assert_eq!(r.wait(Duration::from_secs(300)), Some(0), "{}", r.log());
+    record_survey(dir.path(), &archive.join("day1"), &cal, 1, true);
 
     let out = dir.path().join("out");
     let ok = reprocess(&archive, &cal, &instrument, &out, "2").output().unwrap();

@@ -61,8 +61,8 @@ impl RunNavigation {
             rows.extend(read_parquet::<NavFrame>(p)?.0);
             hashes.push(sha256_file(p)?);
         }
+        let origin = params.as_ref().and_then(GeoreferenceParams::origin);
         let (origin_deg, date) = params.map(|p| (p.origin_deg, p.date)).unwrap_or_default();
-        let origin = origin_deg.map(|[lat, lon, h]| magpipe_georeference::geodesy::Geodetic::from_deg(lat, lon, h));
         let nav_err = |message: String| ReprocessError::Archive { path: run_dir.join("nav"), message };
         let track = NavTrack::new(&rows, origin).map_err(|e| nav_err(e.to_string()))?;
         // As the live stage: a main field needs a place on WGS84, which a

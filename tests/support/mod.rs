@@ -290,3 +290,37 @@ pub fn survey_pipeline(dir: &Path, calibration: &Path) -> PathBuf {
     std::fs::write(&path, text).unwrap();
     path
 }
+
+/// The `correct` stage of a survey pipeline: the grid's instrument,
+/// calibration `cal`, raw in, corrected out.
+pub fn correct_stage(cal: &Path) -> String {
+    format!(
+        r#"
+[[stage]]
+name = "correct"
+kind = "correct"
+inputs = ["raw"]
+outputs = ["corrected"]
+params = {{ calibration = "{cal}", instrument = "{instrument}" }}
+"#,
+        cal = cal.display(),
+        instrument = repo("examples/scenarios/survey-grid-instrument.toml").display(),
+    )
+}
+
+/// [`correct_stage`] and a `georeference` stage after it (corrected and
+/// nav in, geo out) around the grid's origin, with `extra` params.
+pub fn correct_and_georeference(cal: &Path, extra: &str) -> String {
+    format!(
+        r#"{correct}
+[[stage]]
+name = "georeference"
+kind = "georeference"
+inputs = ["corrected", "nav"]
+outputs = ["geo"]
+params = {{ instrument = "{instrument}", origin_deg = [55.75, 37.62, 150.0]{extra} }}
+"#,
+        correct = correct_stage(cal),
+        instrument = repo("examples/scenarios/survey-grid-instrument.toml").display(),
+    )
+}

@@ -92,7 +92,8 @@ impl Params for GeoreferenceParams {
 }
 
 impl GeoreferenceParams {
-    fn origin(&self) -> Option<Geodetic> {
+    /// The local frame's origin, when given.
+    pub fn origin(&self) -> Option<Geodetic> {
         self.origin_deg.map(|[lat, lon, h]| Geodetic::from_deg(lat, lon, h))
     }
 }
