@@ -51,6 +51,10 @@ pub(crate) fn ack_key(key: &str, host: &str) -> String {
     format!("{key}/ack/{host}")
 }
 
+/// How a publisher's refusal of a replay begins, telling it from Zenoh's
+/// own errors (a query that timed out), after which the subscriber asks again.
+pub(crate) const REFUSED: &str = "refused: ";
+
 /// How often a publisher says how far it is, so that a subscriber sees a
 /// silent gap at the end, and how often a subscriber acknowledges.
 pub(crate) const HEARTBEAT: Duration = Duration::from_millis(200);

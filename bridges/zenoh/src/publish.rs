@@ -13,7 +13,7 @@ use serde::Deserialize;
 use zenoh::Wait;
 
 use crate::wire::{Codec, Kind as Msg};
-use crate::{HEARTBEAT, Mode, ack_key, data_key, open_session, replay_key};
+use crate::{HEARTBEAT, Mode, REFUSED, ack_key, data_key, open_session, replay_key};
 
 pub static PUBLISH: Kind<PublishParams> = Kind::new(
     "zenoh-publish",
@@ -270,7 +270,9 @@ impl<T: Frame> Publisher<T> {
 fn answer_replay<T: Frame>(q: &zenoh::query::Query, ring: &Mutex<Ring<T>>, codec: &Codec<T>) {
     let from = q.payload().map(|p| p.to_bytes()).and_then(|b| b.get(..8).map(|b| b.try_into().unwrap_or([0; 8])));
     let Some(from) = from.map(u64::from_le_bytes) else {
-        let _ = q.reply_err("a replay query's payload is the first frame wanted (8 bytes, little-endian)").wait();
+        let _ = q
+            .reply_err(format!("{REFUSED}a replay query's payload is the first frame wanted (8 bytes, little-endian)"))
+            .wait();
         return;
     };
     let messages: Result<Vec<Vec<u8>>, String> = match ring.lock() {
@@ -309,7 +311,7 @@ fn answer_replay<T: Frame>(q: &zenoh::query::Query, ring: &Mutex<Ring<T>>, codec
             }
         }
         Err(e) => {
-            let _ = q.reply_err(e).wait();
+            let _ = q.reply_err(format!("{REFUSED}{e}")).wait();
         }
     }
 }

@@ -1,5 +1,6 @@
 //! `zenoh-subscribe`: a stream from another host, frame for frame.
 
+use std::collections::VecDeque;
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::time::{Duration, Instant};
@@ -11,7 +12,7 @@ use serde::Deserialize;
 use zenoh::Wait;
 
 use crate::wire::{Codec, Kind as Msg};
-use crate::{HEARTBEAT, Mode, ack_key, data_key, open_session, replay_key};
+use crate::{HEARTBEAT, Mode, REFUSED, ack_key, data_key, open_session, replay_key};
 
 pub static SUBSCRIBE: Kind<SubscribeParams> = Kind::new(
     "zenoh-subscribe",
@@ -62,6 +63,10 @@ pub struct Subscriber<T: Frame> {
     key: String,
     session: zenoh::Session,
     data: zenoh::pubsub::Subscriber<zenoh::handlers::FifoChannelHandler<zenoh::sample::Sample>>,
+    /// Data messages taken off `data` while a replay is answered: the
+    /// replies come through the thread that fills `data`, which blocks
+    /// when `data` is full, so it is kept drained.
+    set_aside: VecDeque<zenoh::sample::Sample>,
     codec: Codec<T>,
     /// The frame needed next (counted from the publisher's first).
     next: Arc<AtomicU64>,
@@ -120,6 +125,7 @@ impl<T: Frame> Subscriber<T> {
             key: p.key.clone(),
             session,
             data,
+            set_aside: VecDeque::new(),
             codec: Codec::new(),
             next,
             done,
@@ -181,7 +187,14 @@ impl<T: Frame> Subscriber<T> {
             .wait()
             .map_err(|e| self.failed(format!("asking {} for frames from {from}: {e}", replay_key(&self.key))))?;
         let before = out.len();
-        while let Ok(reply) = replies.recv() {
+        loop {
+            self.drain_data()?;
+            let reply = match replies.recv_timeout(Duration::from_millis(2)) {
+                Ok(Some(reply)) => reply,
+                Ok(None) => continue,
+                // Every reply is in: the query is over.
+                Err(_) => break,
+            };
             match reply.result() {
                 Ok(sample) => {
                     let msg = sample.payload().to_bytes();
@@ -191,10 +204,17 @@ impl<T: Frame> Subscriber<T> {
                 }
                 Err(e) => {
                     let why = e.payload().try_to_string().map(|s| s.to_string()).unwrap_or_default();
-                    return Err(self.failed(format!(
-                        "stream from {}: frames from {from} are lost: {why}. Record the stream on the publishing host and reprocess from there, or raise [network] replay_frames",
-                        self.key
-                    )));
+                    if let Some(why) = why.strip_prefix(REFUSED) {
+                        return Err(self.failed(format!(
+                            "stream from {}: frames from {from} are lost: {why}. Record the stream on the publishing host and reprocess from there, or raise [network] replay_frames",
+                            self.key
+                        )));
+                    }
+                    // Not the publisher's answer (a query that timed out
+                    // with the link): what came is kept, the rest asked
+                    // for again after the next heartbeat.
+                    tracing::info!(stage = %self.stage, from, "a replay query went unanswered ({why}); asking again");
+                    break;
                 }
             }
         }
@@ -209,6 +229,22 @@ impl<T: Frame> Subscriber<T> {
             self.behind_since = None;
         }
         Ok(())
+    }
+
+    /// Moves what `data` holds to `set_aside`.
+    fn drain_data(&mut self) -> Result<(), StageError> {
+        while let Some(sample) = self.data.try_recv().map_err(|e| self.failed(format!("receiving: {e}")))? {
+            self.set_aside.push_back(sample);
+        }
+        Ok(())
+    }
+
+    /// The next data message: one set aside first.
+    fn receive(&mut self, timeout: Duration) -> Result<Option<zenoh::sample::Sample>, StageError> {
+        match self.set_aside.pop_front() {
+            Some(sample) => Ok(Some(sample)),
+            None => self.data.recv_timeout(timeout).map_err(|e| self.failed(format!("receiving: {e}"))),
+        }
     }
 }
 
@@ -228,7 +264,7 @@ impl<T: Frame> Source for Subscriber<T> {
                     break;
                 }
             }
-            let sample = self.data.recv_timeout(HEARTBEAT / 4).map_err(|e| self.failed(format!("receiving: {e}")))?;
+            let sample = self.receive(HEARTBEAT / 4)?;
             let Some(sample) = sample else {
                 if self.last_data.elapsed() > Duration::from_secs(30) && self.warned.elapsed() > Duration::from_secs(30)
                 {
@@ -284,5 +320,57 @@ impl<T: Frame> Drop for Subscriber<T> {
             let _ = h.join();
         }
         let _ = self.session.close().wait();
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::publish::{PublishParams, Publisher, WhenFull};
+    use magpipe_pipeline::stage::Sink;
+    use magpipe_schemas::RawFrame;
+
+    fn frames(seqs: std::ops::Range<u64>) -> Vec<RawFrame> {
+        seqs.map(|seq| RawFrame { seq, t_s: seq as f64 * 1e-5, ..Default::default() }).collect()
+    }
+
+    /// A subscriber that comes late asks for the frames it missed while the
+    /// publisher goes on in batches of one frame: the replies arrive behind
+    /// hundreds of live messages. It once stopped reading those while it
+    /// waited, Zenoh's receiving thread blocked on their full queue, and the
+    /// replay timed out (`frames from 0 are lost: Timeout`, on CI).
+    #[test]
+    fn a_replay_behind_a_flood_of_live_messages_is_answered_and_nothing_is_lost() {
+        let port = std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port();
+        let endpoint = format!("tcp/127.0.0.1:{port}");
+        let p = PublishParams {
+            key: format!("test/flood/{port}"),
+            mode: Mode::Peer,
+            endpoint: endpoint.clone(),
+            subscribers: vec!["ground".into()],
+            replay_frames: Some(1 << 17),
+            when_full: WhenFull::Wait,
+            linger_s: Some(60.0),
+        };
+        let (early, late) = (65_536, 20_000);
+        let mut publisher = Publisher::<RawFrame>::open("uplink", "raw", &p).unwrap();
+        publisher.write(&frames(0..early)).unwrap();
+        let s = SubscribeParams { key: p.key.clone(), mode: Mode::Peer, endpoint, host: "ground".into() };
+        let mut subscriber = Subscriber::<RawFrame>::open("downlink", &s).unwrap();
+        let flood = std::thread::spawn(move || {
+            for seq in early..early + late {
+                publisher.write(&frames(seq..seq + 1)).unwrap();
+            }
+            publisher.finish().unwrap();
+        });
+        let (mut got, mut batch) = (Vec::new(), Vec::new());
+        let started = Instant::now();
+        while subscriber.next_batch(&mut batch).unwrap() {
+            got.extend(batch.drain(..).map(|f| f.seq));
+            assert!(started.elapsed() < Duration::from_secs(60), "{} frames after 60 s", got.len());
+        }
+        flood.join().unwrap();
+        assert_eq!(got, (0..early + late).collect::<Vec<_>>());
+        assert!(subscriber.replayed >= early, "recovered only {}: the test did not replay", subscriber.replayed);
     }
 }
