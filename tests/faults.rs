@@ -157,6 +157,21 @@ fn kill9_of_two_stages_at_once_at_full_speed_loses_nothing() {
     kill_at_full_speed(3_000_000, &[("--stage", "p1"), ("--stage", "p3")], "p3", 600_000, &["p1"]);
 }
 
+/// A filter and the recorder of its output killed together: the recorder
+/// restarts at its last whole part, so the filter's restart must make
+/// again what that part lacked from its input's replay alone (the input
+/// kept only what was in flight: 458 752..=473 855 lost, `tests/chaos.rs`).
+#[test]
+fn kill9_of_a_filter_and_the_recorder_of_its_output_at_once_loses_nothing() {
+    kill_at_full_speed(3_000_000, &[("--stage", "p3"), ("--record", "p3")], "p3", 600_000, &[]);
+}
+
+/// The same one hop further up: two filters in a row and the recorder.
+#[test]
+fn kill9_of_two_filters_in_a_row_and_the_recorder_at_once_loses_nothing() {
+    kill_at_full_speed(3_000_000, &[("--stage", "p2"), ("--stage", "p3"), ("--record", "p3")], "p3", 1_200_000, &[]);
+}
+
 /// test-signal of `n` frames → `correct` (passport level, `instrument`),
 /// the corrected stream recorded.
 fn passport_survey(dir: &Path, n: u64, instrument: &Path) -> std::path::PathBuf {

@@ -713,6 +713,35 @@ impl PipelineFile {
         names
     }
 
+    /// How many frames behind its newest a (re)started consumer of `stream`
+    /// may need (`in_flight`: what one consumer holds and has not passed
+    /// on): a recorder, its open part and what it had in flight; a stage,
+    /// what it had in flight and, restarted at the same moment as consumers
+    /// of its own with only its input's replay to make their frames again,
+    /// what they need of its outputs (counted one frame out for one in).
+    /// Found by `tests/chaos.rs`: a filter and the recorder of its output
+    /// killed at once lost the recorder's open part while the filter's
+    /// input kept only what was in flight.
+    pub fn frames_behind(&self, stream: &str, in_flight: u64) -> u64 {
+        self.behind(stream, in_flight, self.stages.len())
+    }
+
+    fn behind(&self, stream: &str, in_flight: u64, hops_left: usize) -> u64 {
+        if self.is_lossy(stream) {
+            return 0;
+        }
+        let mut need = if self.is_recorded(stream) { *self.pipeline.part_rows.get_ref() + in_flight } else { 0 };
+        // Cycles are refused when the file is checked; the count only bounds one that was not.
+        if hops_left == 0 {
+            return need;
+        }
+        for s in self.stages.iter().filter(|s| s.inputs.iter().any(|i| i.get_ref() == stream)) {
+            let outputs = s.outputs.iter().map(|o| self.behind(o.get_ref(), in_flight, hops_left - 1)).max();
+            need = need.max(in_flight + outputs.unwrap_or(0));
+        }
+        need
+    }
+
     pub fn is_recorded(&self, stream: &str) -> bool {
         self.pipeline.record.iter().any(|r| r.get_ref() == stream)
     }
@@ -849,6 +878,55 @@ outputs = ["b"]
 
         let (line, m) = err(&GOOD.replace("name = \"b\"", "nme = \"b\""));
         assert!(line >= 17 && m.contains("nme"), "{line}: {m}");
+    }
+
+    #[test]
+    fn a_stream_keeps_what_restarts_downstream_may_need() {
+        // raw → p1 → p2 → p3, raw and p3 recorded; p3 → view lossy.
+        let text = r#"
+[pipeline]
+name = "t"
+record = ["raw", "p3"]
+lossy = ["view"]
+part_rows = 1000
+
+[[stage]]
+name = "source"
+kind = "sim"
+outputs = ["raw"]
+
+[[stage]]
+name = "p1"
+kind = "filter"
+inputs = ["raw"]
+outputs = ["p1"]
+
+[[stage]]
+name = "p2"
+kind = "filter"
+inputs = ["p1"]
+outputs = ["p2"]
+
+[[stage]]
+name = "p3"
+kind = "filter"
+inputs = ["p2"]
+outputs = ["p3"]
+
+[[stage]]
+name = "v"
+kind = "filter"
+inputs = ["p3"]
+outputs = ["view"]
+"#;
+        let f: PipelineFile = toml::from_str(text).unwrap();
+        let hop = 10;
+        // p3: its recorder's open part and queue, or `v`'s queue.
+        assert_eq!(f.frames_behind("p3", hop), 1000 + hop);
+        assert_eq!(f.frames_behind("p2", hop), 1000 + 2 * hop);
+        assert_eq!(f.frames_behind("p1", hop), 1000 + 3 * hop);
+        assert_eq!(f.frames_behind("raw", hop), 1000 + 4 * hop);
+        assert_eq!(f.frames_behind("view", hop), 0);
     }
 
     #[test]

@@ -336,10 +336,11 @@ impl<'a> StageContext<'a> {
         }
         let keep = if file.is_lossy(stream) {
             Keep::Lossy
-        } else if file.is_recorded(stream) {
-            Keep::Recorded
         } else {
-            Keep::InFlight
+            let opts = self.shm.options();
+            let behind = file.frames_behind(stream, opts.in_flight_frames() as u64) as usize;
+            let recorded = if file.is_recorded(stream) { opts.replay_frames } else { 0 };
+            Keep::Frames(behind.max(recorded).max(opts.in_flight_frames()))
         };
         Ok(Some(self.shm.fan_out::<T>(stream, &consumers, keep)?))
     }

@@ -349,6 +349,7 @@ impl ShmStreams {
             Keep::Lossy => 0,
             Keep::InFlight => self.opts.in_flight_frames(),
             Keep::Recorded => self.opts.replay_frames,
+            Keep::Frames(n) => n,
         };
         ShmSender {
             links,
@@ -471,6 +472,9 @@ pub enum Keep {
     /// follows the recording for a stage that reads it back. A recorded
     /// stream.
     Recorded,
+    /// This many: what a stream's consumers may need after restarts
+    /// ([`crate::config::PipelineFile::frames_behind`]).
+    Frames(usize),
 }
 
 /// Which frames a (re)started consumer needs; what comes before is skipped.
