@@ -130,9 +130,11 @@ pub unsafe trait Record: Copy + Default + Send + Sync + 'static {
     fn get(&self, col: usize) -> Value;
     /// Set column `col`; `value` has the column's kind.
     fn set(&mut self, col: usize, value: Value);
-    /// Sets column `col`, of kind F64, of `frames[i]` to `values[i]`: what
-    /// [`Record::set`] does frame by frame, the column found once (a reader
-    /// moves whole columns; a lookup per cell was half its time).
+    /// Column `col`, of kind F64, of every frame appended to `out`: what
+    /// [`Record::get`] gives frame by frame, the column found once (readers
+    /// and writers move whole columns; a lookup per cell was half their time).
+    fn f64_column(frames: &[Self], col: usize, out: &mut Vec<f64>);
+    /// Sets column `col`, of kind F64, of `frames[i]` to `values[i]`.
     fn set_f64_column(frames: &mut [Self], col: usize, values: &[f64]);
     fn seq(&self) -> u64;
 }
@@ -191,6 +193,13 @@ macro_rules! record {
             }
 
             #[allow(unused_assignments)]
+            fn f64_column(frames: &[Self], col: usize, out: &mut Vec<f64>) {
+                let mut c = col;
+                $( $crate::record!(@column frames, c, out, $field [$($n),*] $kind); )*
+                panic!("{} has {} columns, not column {col}", $schema, col - c)
+            }
+
+            #[allow(unused_assignments)]
             fn set_f64_column(frames: &mut [Self], col: usize, values: &[f64]) {
                 let mut c = col;
                 $( $crate::record!(@set_column frames, c, values, $field [$($n),*] $kind); )*
@@ -201,6 +210,22 @@ macro_rules! record {
                 self.seq
             }
         }
+    };
+    (@column $fr:ident, $c:ident, $out:ident, $f:ident [] F64) => {
+        if $c == 0 { $out.extend($fr.iter().map(|x| x.$f)); return; }
+        $c -= 1;
+    };
+    (@column $fr:ident, $c:ident, $out:ident, $f:ident [$n:expr] F64) => {
+        if $c < $n { let i = $c; $out.extend($fr.iter().map(|x| x.$f[i])); return; }
+        $c -= $n;
+    };
+    (@column $fr:ident, $c:ident, $out:ident, $f:ident [$n:expr, $m:expr] F64) => {
+        if $c < $n * $m { let (i, j) = ($c / $m, $c % $m); $out.extend($fr.iter().map(|x| x.$f[i][j])); return; }
+        $c -= $n * $m;
+    };
+    (@column $fr:ident, $c:ident, $out:ident, $f:ident [$($n:expr),*] $kind:ident) => {
+        if $c < 1 $(* $n)* { panic!("field {} holds {} values, not F64", stringify!($f), stringify!($kind)) }
+        $c -= 1 $(* $n)*;
     };
     (@set_column $fr:ident, $c:ident, $v:ident, $f:ident [] F64) => {
         if $c == 0 { for (x, v) in $fr.iter_mut().zip($v) { x.$f = *v; } return; }
@@ -689,10 +714,13 @@ mod tests {
             for (i, c) in R::columns().iter().enumerate() {
                 assert_eq!(r.get(i), value(i, c.kind), "{} {} was overwritten", R::SCHEMA_NAME, c.name);
             }
-            // The column setter agrees with `get`, frame by frame, and sets
-            // only its own column.
+            // The column accessors agree with `get` and `set`, frame by
+            // frame, and set only their own column.
             let mut frames = vec![r; 3];
             for (i, c) in R::columns().iter().enumerate().filter(|(_, c)| c.kind == ColumnKind::F64) {
+                let mut col = Vec::new();
+                R::f64_column(&frames, i, &mut col);
+                assert_eq!(col, vec![i as f64 + 0.25; 3], "{} {}", R::SCHEMA_NAME, c.name);
                 R::set_f64_column(&mut frames, i, &[-1.0, -2.0, -3.0]);
                 for (k, f) in frames.iter().enumerate() {
                     assert_eq!(f.get(i), Value::F64(-1.0 - k as f64), "{} {}", R::SCHEMA_NAME, c.name);
@@ -703,9 +731,7 @@ mod tests {
                 assert_eq!(frames[2].get(i), expected, "{} {} set by another column", R::SCHEMA_NAME, c.name);
             }
             if let Some(i) = R::columns().iter().position(|c| c.kind != ColumnKind::F64) {
-                let mut one = [R::default()];
-                let set = std::panic::AssertUnwindSafe(move || R::set_f64_column(&mut one, i, &[0.0]));
-                assert!(std::panic::catch_unwind(set).is_err());
+                assert!(std::panic::catch_unwind(|| R::f64_column(&[R::default()], i, &mut Vec::new())).is_err());
             }
             // No field is left out: the columns' widths and the reserved
             // padding make up the whole frame.

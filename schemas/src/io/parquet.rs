@@ -2,8 +2,9 @@
 //!
 //! Float columns are written with `BYTE_STREAM_SPLIT` and zstd level 1, no
 //! dictionary (measured: the smallest files, 1.4× smaller than plain, at
-//! millions of rows/s); row groups are bounded by row count so memory
-//! stays bounded however long the stream.
+//! millions of rows/s), their minimum and maximum per row group (`t_s`
+//! per page too); row groups are bounded by row count so memory stays
+//! bounded however long the stream.
 
 use std::fs::File;
 use std::marker::PhantomData;
@@ -18,7 +19,7 @@ use arrow_schema::{DataType, SchemaRef};
 use parquet::arrow::ArrowWriter;
 use parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder;
 use parquet::basic::{Compression, Encoding, ZstdLevel};
-use parquet::file::properties::WriterProperties;
+use parquet::file::properties::{EnabledStatistics, WriterProperties};
 use parquet::schema::types::ColumnPath;
 
 use super::arrow_schema;
@@ -45,7 +46,15 @@ fn writer_properties<R: Record>(row_group_rows: usize) -> Result<WriterPropertie
     for c in R::columns() {
         if c.kind == ColumnKind::F64 {
             let p = ColumnPath::from(c.name.as_str());
-            b = b.set_column_dictionary_enabled(p.clone(), false).set_column_encoding(p, Encoding::BYTE_STREAM_SPLIT);
+            b = b
+                .set_column_dictionary_enabled(p.clone(), false)
+                .set_column_encoding(p.clone(), Encoding::BYTE_STREAM_SPLIT);
+            // Min and max per row group, not per page: a query selects by
+            // time and seq (page statistics kept), rarely by a value, and
+            // page statistics of every float were 5 % of the writing.
+            if c.name != "t_s" {
+                b = b.set_column_statistics_enabled(p, EnabledStatistics::Chunk);
+            }
         }
     }
     Ok(b.build())
@@ -58,7 +67,11 @@ pub fn to_record_batch<R: Record>(frames: &[R], schema: &SchemaRef) -> Result<Re
         .enumerate()
         .map(|(c, col)| -> ArrayRef {
             match col.kind {
-                ColumnKind::F64 => Arc::new(Float64Array::from_iter_values(frames.iter().map(|f| f.get(c).f64()))),
+                ColumnKind::F64 => {
+                    let mut values = Vec::with_capacity(frames.len());
+                    R::f64_column(frames, c, &mut values);
+                    Arc::new(Float64Array::from(values))
+                }
                 ColumnKind::U64 => Arc::new(UInt64Array::from_iter_values(frames.iter().map(|f| match f.get(c) {
                     Value::U64(v) => v,
                     other => other.f64() as u64,
