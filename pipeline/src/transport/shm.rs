@@ -465,8 +465,8 @@ pub enum Keep {
     Lossy,
     /// What a consumer can hold that it has not passed on
     /// ([`ShmOptions::in_flight_frames`]): all that the restart of a stage
-    /// without state across batches needs, since its own consumers resume
-    /// where they stopped. A stream that is not recorded.
+    /// without state across batches needs while its own consumers live on
+    /// (if they die with it, [`Keep::Frames`]).
     InFlight,
     /// [`ShmOptions::replay_frames`]: also a recorder's open part, and what
     /// follows the recording for a stage that reads it back. A recorded
