@@ -732,6 +732,9 @@ mod tests {
             }
             if let Some(i) = R::columns().iter().position(|c| c.kind != ColumnKind::F64) {
                 assert!(std::panic::catch_unwind(|| R::f64_column(&[R::default()], i, &mut Vec::new())).is_err());
+                let mut one = [R::default()];
+                let set = std::panic::AssertUnwindSafe(move || R::set_f64_column(&mut one, i, &[0.0]));
+                assert!(std::panic::catch_unwind(set).is_err());
             }
             // No field is left out: the columns' widths and the reserved
             // padding make up the whole frame.
