@@ -340,7 +340,7 @@ impl<'a> StageContext<'a> {
             let opts = self.shm.options();
             let behind = file.frames_behind(stream, opts.in_flight_frames() as u64) as usize;
             let recorded = if file.is_recorded(stream) { opts.replay_frames } else { 0 };
-            Keep::Frames(behind.max(recorded).max(opts.in_flight_frames()))
+            Keep::Frames(behind.max(recorded))
         };
         Ok(Some(self.shm.fan_out::<T>(stream, &consumers, keep)?))
     }
