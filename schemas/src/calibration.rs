@@ -157,6 +157,35 @@ pub struct Calibration {
     pub bench: Option<BenchCalibration>,
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub closing_check: Option<ClosingCheck>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub site_gradient: Option<SiteGradientResult>,
+}
+
+/// The lab's gradient, measured in the pre-calibration sweep and taken out
+/// of the pre-calibration and the sweep's rotations (docs/method.md §6,
+/// eqs. 17b–17c).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct SiteGradientResult {
+    /// How fast the field's magnitude changes along the field, nT/m.
+    pub along_field_nt_per_m: Param,
+    /// How fast it changes across the field, nT/m.
+    pub across_field_nt_per_m: Param,
+    /// The gradient tensor, nT/m, in a lab frame whose z is the field's
+    /// direction (x set by one of the sweep's attitudes).
+    pub tensor_field_frame_nt_per_m: [[f64; 3]; 3],
+    /// Of the fit to the sweep's windows of still attitude (1 for noise alone).
+    pub chi2_per_dof: f64,
+    pub windows: u32,
+    /// How much the gradient lowers the fit's χ², and how much it must to
+    /// be taken out (ten times the parameters it brings: one angle per
+    /// window lets it fit noise where there is no gradient).
+    pub chi2_improvement: f64,
+    pub chi2_improvement_needed: f64,
+    /// Taken out of the calibration (`chi2_improvement` above the need);
+    /// when not, `across_field_nt_per_m` is mostly what the free angles
+    /// made of the noise.
+    pub applied: bool,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize, Default)]
@@ -324,6 +353,7 @@ impl Calibration {
             sensors: Vec::new(),
             bench: None,
             closing_check: None,
+            site_gradient: None,
         }
     }
 

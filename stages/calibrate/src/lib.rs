@@ -175,7 +175,11 @@ impl Calibrator {
         let location = locate_base(inst, &stops, &loc_cfg)?;
         let pose_cfg =
             PoseConfig { estimability_threshold: self.opts.estimability_threshold, ..PoseConfig::for_instrument(inst) };
-        let poses = magpipe_relative_pose::estimate_precalibrated(
+        let reference_m = match self.opts.reference {
+            ReferenceChoice::Scalar => Some(nalgebra::Vector3::from(inst.scalar.position_m)),
+            ReferenceChoice::Fixed(_) | ReferenceChoice::Wmm(_) => None,
+        };
+        let estimate = magpipe_relative_pose::estimate_precalibrated(
             inst,
             &precal,
             &stops,
@@ -183,17 +187,11 @@ impl Calibrator {
             &self.sweep,
             &pose_cfg,
             self.opts.pose_variant,
+            reference_m,
         )?;
-        let (calibration, closing) = magpipe_relative_pose::calibration::assemble(
-            inst,
-            &precal,
-            &location,
-            &stops,
-            &poses,
-            &self.sweep,
-            &pose_cfg,
-            provenance,
-        );
+        let (calibration, closing) =
+            magpipe_relative_pose::calibration::assemble(inst, &estimate, &location, &stops, &pose_cfg, provenance);
+        let (precal, poses) = (estimate.precal, estimate.poses);
         Ok(Report { calibration, precal, location, poses, closing, bench_counts, frames: self.frames, stops })
     }
 }
@@ -278,6 +276,24 @@ pub fn summary(r: &Report) -> String {
         pdec.to_degrees(),
         pinc.to_degrees()
     );
+    if let Some(g) = &r.calibration.site_gradient {
+        let (a, c) = (&g.along_field_nt_per_m, &g.across_field_nt_per_m);
+        let _ = writeln!(
+            s,
+            "site gradient in the sweep (docs/method.md eq. 17b): magnitude along the field {:+.3} ± {:.3} nT/m, across it {:.3} ± {:.3} nT/m, χ²/dof {:.2} over {} windows; {}",
+            a.value,
+            a.sigma.unwrap_or(f64::NAN),
+            c.value,
+            c.sigma.unwrap_or(f64::NAN),
+            g.chi2_per_dof,
+            g.windows,
+            if g.applied {
+                "taken out of the pre-calibration and the rotations (eq. 17c)"
+            } else {
+                "not told from none, nothing taken out"
+            }
+        );
+    }
     let _ = writeln!(s, "relative pose (docs/method.md §6), applied variant per sensor:");
     for p in &r.poses {
         let f = p.selected();

@@ -257,9 +257,68 @@ impl Moments {
     }
 }
 
+/// One still attitude of the sweep for [`reference_shift`]: the mean raw
+/// reading, its frames, the reference magnitude and how far it moves, nT.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ShiftedWindow {
+    pub z_nt: Vector3<f64>,
+    pub frames: f64,
+    pub reference_nt: f64,
+    pub shift_nt: f64,
+}
+
+/// docs/method.md eq. (17c): the first-order change of the solution `x`
+/// when each window's reference magnitude moves by `shift_nt`,
+/// `ΔX = (Σ n JᵀJ)⁻¹ Σ n Jᵀ 2 T δT` with `J = ∂|C|²/∂X` at the window's
+/// mean reading (the Gauss–Newton step of the same cost); `None` when the
+/// windows do not determine it.
+pub fn reference_shift(x: &TriangularCorrection, windows: &[ShiftedWindow]) -> Option<TriangularCorrection> {
+    let s0 = windows.iter().map(|w| w.reference_nt.abs()).sum::<f64>() / windows.len().max(1) as f64;
+    if s0.is_nan() || s0 <= 0.0 {
+        return None;
+    }
+    let unit = Vector9::from_fn(|j, _| if j < 3 { s0 } else { 1.0 });
+    let xs = Vector9::from_fn(|j, _| x.x[j] / unit[j]);
+    let d = phi_jacobian(&xs);
+    let (mut normal, mut rhs) = (Matrix9::zeros(), Vector9::zeros());
+    for w in windows {
+        let j = d.transpose() * monomials(&(w.z_nt / s0));
+        normal += j * j.transpose() * w.frames;
+        rhs += j * (2.0 * w.reference_nt / s0 * w.shift_nt / s0 * w.frames);
+    }
+    let step = normal.cholesky()?.solve(&rhs);
+    Some(TriangularCorrection { x: std::array::from_fn(|j| x.x[j] + step[j] * unit[j]) })
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_reference_shift_moves_the_solution_as_a_refit_does() {
+        // Noise-free readings of a known sensor, in many attitudes; the
+        // reference then moves by a pattern that depends on the attitude
+        // (as a site gradient's does): the first-order shift must equal
+        // the exact re-solution on the shifted reference.
+        let truth = Vector9::from([0.02, -0.01, 0.03, 0.01, -0.02, 0.015, 0.004, -0.003, 0.002]);
+        let (t, xo) = split(&truth);
+        let ti = t.try_inverse().unwrap();
+        let mut windows = Vec::new();
+        let mut shifted = Moments::new(1.0);
+        for k in 0..300 {
+            let (a, b) = (k as f64 * 0.61, (k as f64 * 0.37).cos().acos());
+            let c = Vector3::new(a.cos() * b.sin(), a.sin() * b.sin(), b.cos());
+            let z = ti * (c + xo);
+            let dt = 2e-5 * c.z + 1e-5 * c.x * c.y;
+            shifted.push(&z, 1.0 + dt);
+            windows.push(ShiftedWindow { z_nt: z, frames: 1.0, reference_nt: 1.0, shift_nt: dt });
+        }
+        let exact = shifted.solve(&truth, 1e-12, 50).unwrap().x;
+        let first_order = reference_shift(&TriangularCorrection { x: truth.into() }, &windows).unwrap();
+        let moved = Vector9::from(first_order.x) - truth;
+        assert!(moved.norm() > 1e-6, "the shift moves the solution: {moved}");
+        assert!((Vector9::from(first_order.x) - exact).norm() < 1e-3 * moved.norm(), "{first_order:?} vs {exact}");
+    }
 
     #[test]
     fn cost_from_the_sums_equals_the_direct_sum() {

@@ -15,23 +15,20 @@ use nalgebra::{Matrix3, Vector3};
 
 use crate::bench_fit::PoseConfig;
 use crate::closing::{CalibratedSensor, Closing, closing_check, held_out, sweep_agreement};
-use crate::sweep::SweepAccumulator;
-use crate::{SensorPoses, sweep_pose_result, to_pose_result};
+use crate::{PoseEstimate, SensorPoses, sweep_pose_result, to_pose_result};
 
-/// The calibration of `inst` from its sensors' pre-calibrations, the bench
-/// geometry and the poses (`stops` reduced from pre-calibrated frames), and
-/// the closing check with the poses applied.
-#[allow(clippy::too_many_arguments)]
+/// The calibration of `inst` from stage 3's estimate (its pre-calibrations
+/// and poses), the bench geometry (`stops` reduced from pre-calibrated
+/// frames), and the closing check with the poses applied.
 pub fn assemble(
     inst: &Instrument,
-    precal: &[SensorPrecal],
+    estimate: &PoseEstimate,
     location: &BaseLocation,
     stops: &[StopData],
-    poses: &[SensorPoses],
-    sweep: &SweepAccumulator,
     pose_cfg: &PoseConfig,
     provenance: Provenance,
 ) -> (Calibration, Option<Closing>) {
+    let (precal, poses) = (&estimate.precal, &estimate.poses);
     let identity = TriangularCorrection::identity();
     let cal_stops: Vec<_> = (0..inst.sensors.len()).map(|k| location.sensor_stops(stops, k, &identity)).collect();
     let sensors: Vec<CalibratedSensor> = (0..inst.sensors.len())
@@ -46,7 +43,8 @@ pub fn assemble(
     let mut closing = closing_check(&location.joint, &sensors, inst.bench.moment_sigma_rel);
     if let Some(c) = &mut closing {
         let applied: Vec<_> = poses.iter().map(|p| (p.index, p.id.clone(), p.selected().reading_matrix())).collect();
-        sweep_agreement(&mut c.check, sweep, &applied, inst.noise.fluxgate_nt);
+        let (sums, corrections) = &estimate.sweep;
+        sweep_agreement(&mut c.check, (sums, corrections), inst.base_index(), &applied, inst.noise.fluxgate_nt);
         c.check.held_out = held_out(&location.joint, &sensors, inst.base_index());
         c.check.passed &= c.check.held_out.as_ref().is_none_or(|h| h.passed);
         let level = if c.check.passed { "passed" } else { "FAILED" };
@@ -78,6 +76,7 @@ pub fn assemble(
         });
     }
     calibration.bench = Some(location.to_calibration());
+    calibration.site_gradient = estimate.site_gradient.as_ref().map(|(g, applied)| g.to_calibration(*applied));
     calibration.closing_check = closing.as_ref().map(|c| c.check.clone());
     (calibration, closing)
 }

@@ -9,6 +9,7 @@
 use magpipe_base_locator::joint::JointFit;
 use magpipe_base_locator::reduction::CalibratedStop;
 use magpipe_physics::least_squares::{self, Options, ParamSpec};
+use magpipe_physics::sensor_model::TriangularCorrection;
 use magpipe_schemas::calibration::{ClosingCheck, HeldOutCheck};
 use nalgebra::{DMatrix, DVector, Matrix3, Vector3};
 
@@ -230,16 +231,21 @@ pub fn held_out(joint: &JointFit, sensors: &[CalibratedSensor], base: usize) -> 
 /// best rotation leaves noise and field non-uniformity, which are no fault
 /// of the pose. Fails the check when the excess of the worst sensor is above
 /// [`TOLERANCE_SIGMAS`] × the fluxgate noise.
+/// `corrections` are applied to the sums first (identities for sums of
+/// pre-calibrated frames).
 pub fn sweep_agreement(
     check: &mut ClosingCheck,
-    sweep: &crate::sweep::SweepAccumulator,
+    (sweep, corrections): (&crate::sweep::SweepAccumulator, &[TriangularCorrection]),
+    base: usize,
     sensors: &[(usize, String, Matrix3<f64>)],
     fluxgate_noise_nt: f64,
 ) {
+    let identity = TriangularCorrection::identity();
+    let correction = |k: usize| corrections.get(k).unwrap_or(&identity);
     let worst = sensors
         .iter()
         .filter_map(|(k, id, m)| {
-            let (rms, best) = sweep.agreement_rms_nt(*k, m)?;
+            let (rms, best) = sweep.agreement_rms_nt_given(*k, m, correction(*k), correction(base))?;
             Some((id, (rms * rms - best * best).max(0.0).sqrt()))
         })
         .max_by(|a, b| a.1.total_cmp(&b.1));

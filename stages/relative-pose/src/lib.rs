@@ -11,6 +11,7 @@
 pub mod bench_fit;
 pub mod calibration;
 pub mod closing;
+pub mod site_gradient;
 #[cfg(feature = "stage")]
 pub mod stage;
 pub mod sweep;
@@ -165,8 +166,28 @@ fn misfit_cause(applied: &PoseFit, better: &PoseFit) -> String {
     format!("variant {} lacks parameters these data need", applied.variant.name())
 }
 
+/// What stage 3 makes of the calibration chain's inputs.
+#[derive(Debug, Clone)]
+pub struct PoseEstimate {
+    pub poses: Vec<SensorPoses>,
+    /// Each sensor's pre-calibration as the calibration applies it: the
+    /// sweep's, with its reference moved to the sensor when the site
+    /// gradient was measured (eq. 17c).
+    pub precal: Vec<magpipe_precal::SensorPrecal>,
+    /// The sweep's sums and the pre-calibrations to apply to them (raw sums
+    /// and `precal`, the gradient's part taken out; or the pre-calibrated
+    /// sums as they came and identities).
+    pub sweep: (SweepAccumulator, Vec<TriangularCorrection>),
+    /// The gradient measured, and whether it was taken out.
+    pub site_gradient: Option<(site_gradient::SiteGradient, bool)>,
+}
+
 /// [`estimate`] from each sensor's pre-calibration and the sweep's sums of
-/// pre-calibrated frames (the calibration chain's inputs).
+/// pre-calibrated frames (the calibration chain's inputs), with the site
+/// gradient measured in the sweep and taken out of both (docs/method.md
+/// eqs. 17b–17c). `reference_m` is where the pre-calibration's reference
+/// magnitude was read (the scalar sensor), `None` for a constant one.
+#[allow(clippy::too_many_arguments)]
 pub fn estimate_precalibrated(
     instrument: &Instrument,
     precal: &[magpipe_precal::SensorPrecal],
@@ -175,11 +196,48 @@ pub fn estimate_precalibrated(
     sweep: &SweepAccumulator,
     cfg: &PoseConfig,
     selected: Option<Variant>,
-) -> Result<Vec<SensorPoses>, PoseError> {
+    reference_m: Option<Vector3<f64>>,
+) -> Result<PoseEstimate, PoseError> {
     let corrections: Vec<_> = precal.iter().map(|p| p.correction).collect();
-    let with_cov: Vec<_> = precal.iter().map(|p| (p.correction, p.covariance)).collect();
     let raw_sweep = sweep.uncalibrated(&corrections);
-    estimate(instrument, stops, loc, &with_cov, raw_sweep.as_ref(), cfg, selected)
+    let positions: Vec<Vector3<f64>> = instrument.sensors.iter().map(|s| Vector3::from(s.position_m)).collect();
+    let site = raw_sweep
+        .as_ref()
+        .and_then(|raw| site_gradient::correct(raw, &corrections, instrument.base_index(), &positions, reference_m));
+    let mut precal = precal.to_vec();
+    // The rotations carry the pre-calibrations' own σ, not the gradient's
+    // part of it (`site_gradient::correct` says why).
+    let mut propagated = Vec::new();
+    let raw_sums = match (&site, raw_sweep) {
+        (Some(site), _) if site.applied => {
+            for (p, (moved, added)) in precal.iter_mut().zip(site.precal.iter().zip(&site.precal_covariance)) {
+                propagated.push((*moved, p.covariance));
+                p.correction = *moved;
+                p.covariance += added;
+                p.sigma = std::array::from_fn(|j| p.covariance[(j, j)].max(0.0).sqrt());
+            }
+            Some(site.sweep.clone())
+        }
+        (_, raw) => raw,
+    };
+    if let Some(s) = site.as_ref().filter(|s| s.applied) {
+        tracing::info!(
+            along_field_nt_per_m = s.fit.along_field_nt_per_m.0,
+            across_field_nt_per_m = s.fit.across_field_nt_per_m.0,
+            chi2_per_dof = s.fit.chi2_per_dof,
+            windows = s.fit.windows,
+            "site gradient measured in the sweep, taken out of the pre-calibration and the rotations"
+        );
+    }
+    if propagated.is_empty() {
+        propagated = precal.iter().map(|p| (p.correction, p.covariance)).collect();
+    }
+    let poses = estimate(instrument, stops, loc, &propagated, raw_sums.as_ref(), cfg, selected)?;
+    let sweep = match raw_sums {
+        Some(raw) => (raw, precal.iter().map(|p| p.correction).collect()),
+        None => (sweep.clone(), vec![TriangularCorrection::identity(); precal.len()]),
+    };
+    Ok(PoseEstimate { poses, precal, sweep, site_gradient: site.map(|s| (s.fit, s.applied)) })
 }
 
 /// What the dropped parameters restrict, in words.

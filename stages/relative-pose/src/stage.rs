@@ -14,7 +14,8 @@ use magpipe_pipeline::kind::{Kind, ParamContext, ParamProblem, Params, Ports, St
 use magpipe_pipeline::stage::{AnyInlet, Inlet, StageError, StageStats, run_inputs};
 use magpipe_pipeline::transport::FrameSender;
 use magpipe_pipeline::transport::shm::Resume;
-use magpipe_precal::SensorPrecal;
+use magpipe_precal::stage::ReferenceParam;
+use magpipe_precal::{Reference, SensorPrecal};
 use magpipe_schemas::calibration::Provenance;
 use magpipe_schemas::instrument::Instrument;
 use magpipe_schemas::solution::{BaseRow, PoseRow, PrecalRow, StopRow};
@@ -28,7 +29,7 @@ use crate::sweep::SweepAccumulator;
 
 pub static KIND: Kind<RelativePoseParams> = Kind::new(
     "relative-pose",
-    "fits every sensor's pose relative to the base sensor (docs/method.md §6), runs the closing check and writes the calibration file; inputs: the pre-calibrated frames, the pre-calibration's solution, the stops, the base location; output: the poses (one row per sensor and variant); params: instrument = \"FILE.toml\", out = \"calibration.toml\" (in the run directory), optional variant = \"6+sweep\" | \"12\" | \"9\" | \"6\" | \"3\"",
+    "fits every sensor's pose relative to the base sensor (docs/method.md §6), with the site gradient measured in the sweep and taken out (eqs. 17b-17c), runs the closing check and writes the calibration file; inputs: the pre-calibrated frames, the pre-calibration's solution, the stops, the base location; output: the poses (one row per sensor and variant); params: instrument = \"FILE.toml\", out = \"calibration.toml\" (in the run directory), optional variant = \"6+sweep\" | \"12\" | \"9\" | \"6\" | \"3\", optional reference = \"scalar\" (default) or a magnitude in nT, as the precal stage was given",
     Ports {
         inputs: &[FrameType::Precalibrated, FrameType::PrecalSolution, FrameType::BenchStop, FrameType::BaseSolution],
         outputs: &[FrameType::PoseSolution],
@@ -47,6 +48,10 @@ pub struct RelativePoseParams {
     pub out: PathBuf,
     /// The pose variant to apply (docs/method.md §6).
     pub variant: Option<String>,
+    /// The pre-calibration's reference, as the `precal` stage was given it
+    /// (`"scalar"`, the default, or a magnitude in nT): where it was read
+    /// decides how the site gradient moves it (docs/method.md eq. 17c).
+    pub reference: Option<ReferenceParam>,
 }
 
 impl RelativePoseParams {
@@ -69,13 +74,18 @@ impl Params for RelativePoseParams {
     fn check(&self, ctx: &ParamContext<'_>) -> Result<(), ParamProblem> {
         let path = ctx.existing("instrument", &self.instrument)?;
         Instrument::load(&path).map_err(|e| ParamProblem::new("instrument", e.to_string()))?;
-        self.variant().map(drop)
+        self.variant().map(drop)?;
+        ReferenceParam::reference(self.reference.as_ref()).map(drop)
     }
 }
 
 fn run(ctx: &StageContext<'_>, p: RelativePoseParams) -> Result<StageStats, StageError> {
     let inst = Instrument::load(&ctx.path(&p.instrument)).map_err(|e| ctx.failed(e))?;
     let variant = p.variant().map_err(|e| ctx.failed(e.message))?;
+    let reference_m = match ReferenceParam::reference(p.reference.as_ref()).map_err(|e| ctx.failed(e.message))? {
+        Reference::Scalar => Some(nalgebra::Vector3::from(inst.scalar.position_m)),
+        Reference::Fixed { .. } => None,
+    };
     let mut pose_out = ctx.output_at::<PoseRow>(0)?;
     if let Some(o) = pose_out.as_mut() {
         o.connect(ctx.opts.consumers.first().copied().unwrap_or(1), ctx.opts.connect_timeout)?;
@@ -130,15 +140,16 @@ fn run(ctx: &StageContext<'_>, p: RelativePoseParams) -> Result<StageStats, Stag
         )
         .map_err(|e| failed(&e))?;
         let pose_cfg = PoseConfig::for_instrument(&inst);
-        let poses = estimate_precalibrated(&inst, &precal, &stops, &location, &sweep, &pose_cfg, variant)
-            .map_err(|e| failed(&format_args!("relative pose (docs/method.md §6): {e}")))?;
+        let estimate =
+            estimate_precalibrated(&inst, &precal, &stops, &location, &sweep, &pose_cfg, variant, reference_m)
+                .map_err(|e| failed(&format_args!("relative pose (docs/method.md §6): {e}")))?;
         let provenance = Provenance {
             software_version: magpipe_schemas::columns::SOFTWARE_VERSION.into(),
             created_utc: magpipe_schemas::provenance::utc_now_rfc3339(),
             source: format!("magpipe run {} (stage {})", ctx.pipeline.path.display(), ctx.name()),
             inputs_sha256: Default::default(),
         };
-        let (mut calibration, _) = assemble(&inst, &precal, &location, &stops, &poses, &sweep, &pose_cfg, provenance);
+        let (mut calibration, _) = assemble(&inst, &estimate, &location, &stops, &pose_cfg, provenance);
         let out = ctx.run_dir.join(&p.out);
         calibration.save(&out).map_err(|e| failed(&e))?;
         // The instrument it calibrates, as read (a `base` resolved), so the
@@ -146,7 +157,7 @@ fn run(ctx: &StageContext<'_>, p: RelativePoseParams) -> Result<StageStats, Stag
         let inst_out = out.with_file_name("instrument.toml");
         std::fs::write(&inst_out, inst.to_toml()).map_err(|e| failed(&format_args!("{}: {e}", inst_out.display())))?;
         tracing::info!(id = %calibration.id, out = %out.display(), "calibration written");
-        rows = pose_rows(&inst, &poses, &pose_cfg);
+        rows = pose_rows(&inst, &estimate.poses, &pose_cfg);
     }
     if let Some(o) = pose_out.as_mut() {
         o.send(&rows)?;

@@ -10,6 +10,8 @@
 
 use magpipe_physics::rotation;
 use magpipe_physics::sensor_model::TriangularCorrection;
+
+use crate::site_gradient::{SweepWindows, Window};
 use magpipe_schemas::frame::{N_SENSORS, Phase, SensorFrame};
 use nalgebra::{Matrix3, Rotation3, Vector3};
 
@@ -25,11 +27,17 @@ struct PairSums {
     yi_yi: Matrix3<f64>,
 }
 
-/// Sums of every sensor paired with the base over the sweep.
+/// Sums of every sensor paired with the base over the sweep, and its
+/// windows of still attitude (for the site gradient, eq. 17b).
 #[derive(Debug, Clone)]
 pub struct SweepAccumulator {
     base: usize,
     pairs: Vec<PairSums>,
+    windows: SweepWindows,
+    /// Per window (as [`SweepAccumulator::windows`] gives them), the field
+    /// at each sensor minus the base's from the site gradient, nT: the
+    /// rotation is then fitted to `C_i = Q (C_b + g_i)`.
+    gradient_nt: Option<Vec<[Vector3<f64>; N_SENSORS]>>,
 }
 
 /// The sweep's estimate for one sensor.
@@ -47,11 +55,25 @@ pub struct SweepRotation {
 
 impl SweepAccumulator {
     pub fn new(base: usize) -> Self {
-        Self { base, pairs: vec![PairSums::default(); N_SENSORS] }
+        Self { base, pairs: vec![PairSums::default(); N_SENSORS], windows: SweepWindows::new(base), gradient_nt: None }
+    }
+
+    /// The sweep's windows of still attitude, in the axes of the sums (the
+    /// readings pushed, or the raw ones after [`SweepAccumulator::uncalibrated`]).
+    pub fn windows(&self) -> Vec<Window> {
+        self.windows.clone().finish()
+    }
+
+    /// The same sums with the site gradient's part of each window's
+    /// differences (`gradient_nt[w][k]`, platform frame, nT) taken out of
+    /// the rotation fit.
+    pub fn with_gradient(&self, gradient_nt: Vec<[Vector3<f64>; N_SENSORS]>) -> Self {
+        Self { gradient_nt: Some(gradient_nt), ..self.clone() }
     }
 
     /// Takes a frame; only pre-calibration frames with both sensors usable count.
     pub fn push<F: SensorFrame>(&mut self, f: &F) {
+        self.windows.push(f);
         if f.phase() != Some(Phase::Precal) || !f.sensor_ok(self.base) {
             return;
         }
@@ -96,6 +118,10 @@ impl SweepAccumulator {
             p.yb_yb = ab * p.yb_yb * ab.transpose();
             p.yi_yi = ai * p.yi_yi * ai.transpose();
         }
+        let raw: Vec<(Matrix3<f64>, Vector3<f64>)> = (0..N_SENSORS)
+            .map(|k| inverse(k).map_or((Matrix3::identity(), Vector3::zeros()), |a| (a, corrections[k].offset_nt())))
+            .collect();
+        out.windows.map_means(|k, c| raw[k].0 * (c + raw[k].1));
         Some(out)
     }
 
@@ -141,8 +167,21 @@ impl SweepAccumulator {
     /// samples.
     pub fn agreement_rms_nt(&self, k: usize, m: &Matrix3<f64>) -> Option<(f64, f64)> {
         let id = TriangularCorrection::identity();
-        let best = self.solve_given(k, &id, &id)?;
-        let (ii, bb, a, n) = self.second_moments(k, &id, &id);
+        self.agreement_rms_nt_given(k, m, &id, &id)
+    }
+
+    /// [`SweepAccumulator::agreement_rms_nt`] for sums of raw readings with
+    /// both pre-calibrations applied (and the site gradient's part, when the
+    /// sums have it, taken out).
+    pub fn agreement_rms_nt_given(
+        &self,
+        k: usize,
+        m: &Matrix3<f64>,
+        ci: &TriangularCorrection,
+        cb: &TriangularCorrection,
+    ) -> Option<(f64, f64)> {
+        let best = self.solve_given(k, ci, cb)?;
+        let (ii, bb, a, n) = self.second_moments(k, ci, cb);
         let sse = (ii.trace() - 2.0 * (m * a.transpose()).trace() + (m * bb * m.transpose()).trace()).max(0.0);
         Some(((sse / (3.0 * n)).sqrt(), best.residual_rms_nt))
     }
@@ -170,13 +209,28 @@ impl SweepAccumulator {
                      cy: &Vector3<f64>| {
             tx * yxy * ty.transpose() + sx * cy.transpose() + cx * sy.transpose() + cx * cy.transpose() * p.n
         };
-        let a = cross(&ti, &tb, &p.yi_yb, &si, &sb, &c_i, &c_b);
-        let bb = cross(&tb, &tb, &p.yb_yb, &sb, &sb, &c_b, &c_b);
+        let mut a = cross(&ti, &tb, &p.yi_yb, &si, &sb, &c_i, &c_b);
+        let mut bb = cross(&tb, &tb, &p.yb_yb, &sb, &sb, &c_b, &c_b);
         let ii = cross(&ti, &ti, &p.yi_yi, &si, &si, &c_i, &c_i);
+        if let Some(g) = &self.gradient_nt {
+            // The base's vector moved to sensor i's place: Σ C_i (C_b + g)ᵀ
+            // and Σ (C_b + g)(C_b + g)ᵀ, the gradient's part per window.
+            for (w, gw) in self.windows().iter().zip(g) {
+                let (wi, wb, n) = (ci.apply(&w.mean_nt[k]), cb.apply(&w.mean_nt[self.base]), w.frames as f64);
+                let gk = gw[k];
+                a += wi * gk.transpose() * n;
+                bb += (wb * gk.transpose() + gk * wb.transpose() + gk * gk.transpose()) * n;
+            }
+        }
         (ii, bb, a, p.n)
     }
 
-    fn solve_given(&self, k: usize, ci: &TriangularCorrection, cb: &TriangularCorrection) -> Option<SweepRotation> {
+    pub(crate) fn solve_given(
+        &self,
+        k: usize,
+        ci: &TriangularCorrection,
+        cb: &TriangularCorrection,
+    ) -> Option<SweepRotation> {
         let p = &self.pairs[k];
         if p.n < 3.0 || k == self.base {
             return None;

@@ -72,7 +72,7 @@ fn a_pose_off_by_a_milliradian_fails_the_sweep_check_and_the_true_one_passes() {
                 (k, inst.sensors[k].id.clone(), m)
             })
             .collect();
-        sweep_agreement(&mut c, &sweep, &sensors, inst.noise.fluxgate_nt);
+        sweep_agreement(&mut c, (&sweep, &[]), inst.base_index(), &sensors, inst.noise.fluxgate_nt);
         c
     };
     let good = check(None);
