@@ -23,6 +23,7 @@ pub fn section(page: &mut Page, run: &Path) -> Result<bool, ReportError> {
     let cal = Calibration::load(&path)?;
     let passed = verdict(page, &cal);
     precal(page, run, &cal)?;
+    site_gradient(page, &cal);
     bench(page, run, &cal)?;
     pose(page, &cal);
     if let Some(c) = &cal.closing_check {
@@ -251,6 +252,32 @@ fn passport_table(page: &mut Page, passport: &Passport, params: &ParamGroup) {
         }
     }
     page.table(&["Table 2", "passport", "after pre-calibration"], &rows);
+}
+
+/// The lab's gradient the sweep showed (docs/method.md eq. 17b), and
+/// whether it was taken out.
+fn site_gradient(page: &mut Page, cal: &Calibration) {
+    let Some(g) = &cal.site_gradient else { return };
+    page.heading(2, "Site gradient in the sweep (docs/method.md eqs. 17b–17c)");
+    let row = |name: &str, p: &Param| {
+        let sigma = p.sigma.map_or("—".to_string(), |s| format!("{s:.3}"));
+        vec![text(name), text(format!("{:+.3}", p.value)), text(sigma), text("nT/m")]
+    };
+    page.table(
+        &["the field's magnitude changes", "value", "σ", "unit"],
+        &[row("along the field", &g.along_field_nt_per_m), row("across the field", &g.across_field_nt_per_m)],
+    );
+    page.paragraph(&if g.applied {
+        format!(
+            "Fitted to {} windows of still attitude at χ²/dof {:.2}; it lowers χ² by {:.0}, more than the {:.0} a free angle per window gets from noise alone, so it was taken out of the pre-calibrations (each reference moved from the scalar sensor to the sensor) and of the sweep's rotations.",
+            g.windows, g.chi2_per_dof, g.chi2_improvement, g.chi2_improvement_needed
+        )
+    } else {
+        format!(
+            "Fitted to {} windows at χ²/dof {:.2}; it lowers χ² by {:.0}, not more than the {:.0} a free angle per window gets from noise alone: not told from a uniform field, nothing taken out (the value across the field is then mostly that noise).",
+            g.windows, g.chi2_per_dof, g.chi2_improvement, g.chi2_improvement_needed
+        )
+    });
 }
 
 fn bench(page: &mut Page, run: &Path, cal: &Calibration) -> Result<(), ReportError> {

@@ -150,9 +150,12 @@ impl SweepWindows {
             let mut var = 0.0;
             for a in 0..3 {
                 let mut x: Vec<f64> = frames.iter().map(|f| f[k][a]).collect();
-                let (median, spread) = median_and_sigma(&mut x);
-                let kept: Vec<f64> =
-                    x.into_iter().filter(|v| (v - median).abs() <= SPIKE_SIGMA * spread.max(1e-9)).collect();
+                let (median, robust) = median_and_sigma(&mut x);
+                // Half the plain σ as a floor: a quantised sensor that hardly
+                // moves has a MAD of 0, and no sample of it is a spike.
+                let plain = (x.iter().map(|v| (v - median).powi(2)).sum::<f64>() / x.len() as f64).sqrt();
+                let limit = SPIKE_SIGMA * robust.max(plain / 2.0);
+                let kept: Vec<f64> = x.into_iter().filter(|v| (v - median).abs() <= limit).collect();
                 let n = kept.len() as f64;
                 let m = kept.iter().sum::<f64>() / n;
                 mean_nt[k][a] = m;
@@ -193,7 +196,7 @@ pub struct SiteGradient {
     /// `(index, d_k, E_k)`, the calibration's offset (nT) and reading-matrix
     /// error relative to the base sensor.
     pub errors: Vec<(usize, Vector3<f64>, Matrix3<f64>)>,
-    /// RMS whitened residual of the fit (1 for noise alone).
+    /// χ²/dof of the fit's whitened residuals (1 for noise alone).
     pub chi2_per_dof: f64,
     pub windows: usize,
     /// `G`'s five independent entries (`xx, xy, xz, yy, yz`) and their covariance.
@@ -543,8 +546,8 @@ pub struct SiteCorrection {
 /// How much a gradient must lower the fit's χ² to be taken out, for
 /// `windows` fitted: each window's free angle lets a gradient fit some of
 /// the noise even where there is none (on the uniform `paper-bench`,
-/// Δχ² 292 over 75 windows), so the bar is ten times the parameters the
-/// gradient brings (`paper-bench-harsh`'s 2 nT/m: 17 062 over 60).
+/// Δχ² 294 over 75 windows), so the bar is ten times the parameters the
+/// gradient brings (`paper-bench-harsh`'s 2 nT/m: 17 066 over 60).
 pub fn significant_improvement(windows: usize) -> f64 {
     10.0 * (windows + G_PARAMS) as f64
 }
@@ -628,9 +631,8 @@ pub fn correct(
     let (differences, moved) = build(&fit.params)?;
     // σ of G carried into the pre-calibrations by central differences along
     // each entry. Not into the rotations: G's error and theirs come from the
-    // same windows, and on `paper-bench-harsh` the rotations' errors stay at
-    // their Cramér–Rao bound without it (RMS/CRB 0.89–1.14) while adding it
-    // overstated their σ 1.4×.
+    // same windows, and on `paper-bench-harsh` (100 runs) their RMS/σ is
+    // 0.79–1.14 without it, 0.67–0.92 with it.
     let mut precal_jac = vec![nalgebra::SMatrix::<f64, 9, G_PARAMS>::zeros(); n];
     for p in 0..G_PARAMS {
         let (mut up, mut down) = (fit.params, fit.params);
