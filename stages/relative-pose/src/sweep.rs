@@ -10,10 +10,10 @@
 
 use magpipe_physics::rotation;
 use magpipe_physics::sensor_model::TriangularCorrection;
-
-use crate::site_gradient::{SweepWindows, Window};
 use magpipe_schemas::frame::{N_SENSORS, Phase, SensorFrame};
 use nalgebra::{Matrix3, Rotation3, Vector3};
+
+use crate::site_gradient::{SweepWindows, Window};
 
 #[derive(Debug, Clone, Default)]
 struct PairSums {
