@@ -149,7 +149,7 @@ fn on_a_harsh_lab_the_calibrated_array_sees_the_site_gradient_as_the_true_calibr
     // What remains is the calibration's own error in the tensor: measured
     // 0.13 nT/m with the site gradient taken out (docs/method.md eq. 17b–c;
     // 0.52 before it was); 0.05 on the clean bench.
-    assert!(diff < 0.16, "the estimate's tensor differs from the true calibration's by {diff} nT/m");
+    assert!(diff < 0.15, "the estimate's tensor differs from the true calibration's by {diff} nT/m");
 }
 
 /// Windows of the calibration session's sweep through `c`, platform frame.
@@ -193,7 +193,7 @@ fn the_sweep_measures_the_site_gradient_and_the_calibration_takes_it_out() {
     assert!(site.applied && site.windows >= 55, "{site:?}");
     // Measured −0.637 ± 0.074 against −0.660, 0.986 ± 0.031 against 0.992.
     assert!((along.value - along_true).abs() < 3.0 * sa && sa < 0.09, "along {along:?} against {along_true}");
-    assert!((across.value - across_true).abs() < 3.0 * sc && sc < 0.04, "across {across:?} against {across_true}");
+    assert!((across.value - across_true).abs() < 3.0 * sc && sc < 0.037, "across {across:?} against {across_true}");
     assert!((0.7..1.2).contains(&site.chi2_per_dof), "χ²/dof {}", site.chi2_per_dof);
     // Per window of the sweep, each sensor's vector relative to the base
     // through the calibration against the true calibration's.
@@ -221,5 +221,5 @@ fn the_sweep_measures_the_site_gradient_and_the_calibration_takes_it_out() {
     );
     // Measured 0.064 nT (0.22 before the gradient was taken out) and 0.024.
     assert!(error_rms < 0.077, "relative error {error_rms} nT");
-    assert!(found_rms < 0.03, "errors found in the true calibration: {found_rms} nT");
+    assert!(found_rms < 0.029, "errors found in the true calibration: {found_rms} nT");
 }
