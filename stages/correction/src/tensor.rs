@@ -8,17 +8,12 @@
 //! them) have the residual's norm. A frame costs one 12×12 product.
 
 use magpipe_schemas::frame::N_SENSORS;
-use nalgebra::{DMatrix, Matrix3, SMatrix, Vector3};
+use nalgebra::{DMatrix, SMatrix, Vector3};
 
 /// Unknowns: `B₀` (3) and `G_xx, G_xy, G_xz, G_yy, G_yz`.
 const UNKNOWNS: usize = 8;
 /// Measured components.
 const COMPONENTS: usize = 3 * N_SENSORS;
-
-/// `G` from its five independent components.
-pub fn tensor(g: &[f64; 5]) -> Matrix3<f64> {
-    Matrix3::new(g[0], g[1], g[2], g[1], g[3], g[4], g[2], g[4], -g[0] - g[3])
-}
 
 /// The least-squares map of one subset of sensors.
 #[derive(Debug, Clone)]
@@ -157,6 +152,7 @@ fn projector(offsets: &[Vector3<f64>; N_SENSORS], mask: usize) -> Option<Project
 mod tests {
     use super::*;
     use magpipe_physics::dipole;
+    use magpipe_physics::tensor_invariants::tensor;
 
     fn cross() -> [Vector3<f64>; N_SENSORS] {
         [

@@ -45,10 +45,7 @@ impl Mounting {
 }
 
 /// The symmetric, traceless tensor of the five components `correct` writes.
-pub fn tensor(g: &[f64; 5]) -> Matrix3<f64> {
-    let [xx, xy, xz, yy, yz] = *g;
-    Matrix3::new(xx, xy, xz, xy, yy, yz, xz, yz, -xx - yy)
-}
+pub use magpipe_physics::tensor_invariants::tensor;
 
 fn components(g: &Matrix3<f64>) -> [f64; 5] {
     [g[(0, 0)], g[(0, 1)], g[(0, 2)], g[(1, 1)], g[(1, 2)]]

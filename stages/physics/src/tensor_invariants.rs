@@ -3,6 +3,14 @@
 
 use nalgebra::Matrix3;
 
+/// The symmetric, traceless tensor of its five independent components
+/// `xx, xy, xz, yy, yz` (`zz = −xx − yy`), the order every stream and fit
+/// of magpipe uses.
+pub fn tensor(g: &[f64; 5]) -> Matrix3<f64> {
+    let [xx, xy, xz, yy, yz] = *g;
+    Matrix3::new(xx, xy, xz, xy, yy, yz, xz, yz, -xx - yy)
+}
+
 /// Eigenvalues of a symmetric 3×3 matrix, descending (closed form).
 pub fn eigenvalues_symmetric(m: &Matrix3<f64>) -> [f64; 3] {
     let p1 = m[(0, 1)].powi(2) + m[(0, 2)].powi(2) + m[(1, 2)].powi(2);
@@ -80,10 +88,6 @@ mod tests {
     use super::*;
     use crate::dipole;
     use nalgebra::Vector3;
-
-    fn tensor(g: &[f64; 5]) -> Matrix3<f64> {
-        Matrix3::new(g[0], g[1], g[2], g[1], g[3], g[4], g[2], g[4], -g[0] - g[3])
-    }
 
     #[test]
     fn the_middle_root_is_exact_across_the_range() {

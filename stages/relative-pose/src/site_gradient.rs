@@ -29,6 +29,7 @@
 
 use magpipe_physics::least_squares::{self, Options, ParamSpec};
 use magpipe_physics::sensor_model::TriangularCorrection;
+use magpipe_physics::tensor_invariants::tensor;
 use magpipe_precal::moments::{Matrix9, ShiftedWindow, Vector9, reference_shift};
 use magpipe_schemas::frame::{N_SENSORS, Phase, SensorFrame};
 use nalgebra::{DVector, Matrix3, Rotation3, Vector3};
@@ -248,8 +249,9 @@ const MAX_ALTERNATIONS: usize = 50;
 /// Angles of the coarse grid each window's angle starts from.
 const ANGLE_GRID: usize = 36;
 
-fn tensor(g: &[f64]) -> Matrix3<f64> {
-    Matrix3::new(g[0], g[1], g[2], g[1], g[3], g[4], g[2], g[4], -g[0] - g[3])
+/// `G` of the state's first entries.
+fn tensor_of(x: &[f64]) -> Matrix3<f64> {
+    tensor(&std::array::from_fn(|i| x[i]))
 }
 
 struct Problem {
@@ -296,7 +298,7 @@ impl Problem {
     fn window_residual(&self, x: &[f64], w: usize, i: usize) -> Vector3<f64> {
         let win = &self.windows[w];
         let r = self.attitude(w, x[G_PARAMS + w]);
-        let g = r.matrix().transpose() * tensor(&x[..G_PARAMS]) * r.matrix();
+        let g = r.matrix().transpose() * tensor_of(x) * r.matrix();
         let o = G_PARAMS + self.windows.len() + SENSOR_PARAMS * i;
         let d = Vector3::new(x[o], x[o + 1], x[o + 2]);
         let e = Matrix3::from_row_slice(&x[o + 3..o + SENSOR_PARAMS]);
@@ -482,7 +484,7 @@ pub fn fit(windows: &[Window], base: usize, positions_m: &[Vector3<f64>]) -> Opt
     x.extend_from_slice(&fx[G_PARAMS + chosen.len()..]);
     all.best_angles(&mut x, usize::MAX);
     let attitudes = (0..windows.len()).map(|w| all.attitude(w, x[G_PARAMS + w])).collect();
-    let g = tensor(&fitted.x.as_slice()[..G_PARAMS]);
+    let g = tensor_of(fitted.x.as_slice());
     let z = Vector3::z();
     let cov_g = fitted.covariance.view((0, 0), (G_PARAMS, G_PARAMS)).into_owned();
     let sigma_of = |f: &dyn Fn(&Matrix3<f64>) -> f64| {
@@ -492,7 +494,7 @@ pub fn fit(windows: &[Window], base: usize, positions_m: &[Vector3<f64>]) -> Opt
             let mut down = up.clone();
             up[p] += 1e-4;
             down[p] -= 1e-4;
-            jac[p] = (f(&tensor(&up)) - f(&tensor(&down))) / 2e-4;
+            jac[p] = (f(&tensor_of(&up)) - f(&tensor_of(&down))) / 2e-4;
         }
         (jac.transpose() * &cov_g * &jac)[(0, 0)].max(0.0).sqrt()
     };
