@@ -34,10 +34,9 @@ pub struct SweepAccumulator {
     base: usize,
     pairs: Vec<PairSums>,
     windows: SweepWindows,
-    /// Per window (as [`SweepAccumulator::windows`] gives them), the field
-    /// at each sensor minus the base's from the site gradient, nT: the
-    /// rotation is then fitted to `C_i = Q (C_b + g_i)`.
-    gradient_nt: Option<Vec<[Vector3<f64>; N_SENSORS]>>,
+    /// Each window with the field at each sensor minus the base's from the
+    /// site gradient, nT: the rotation is then fitted to `C_i = Q (C_b + g_i)`.
+    gradient_nt: Option<Vec<(Window, [Vector3<f64>; N_SENSORS])>>,
 }
 
 /// The sweep's estimate for one sensor.
@@ -65,10 +64,12 @@ impl SweepAccumulator {
     }
 
     /// The same sums with the site gradient's part of each window's
-    /// differences (`gradient_nt[w][k]`, platform frame, nT) taken out of
-    /// the rotation fit.
+    /// differences (`gradient_nt[w][k]` for window `w` of
+    /// [`SweepAccumulator::windows`], platform frame, nT) taken out of the
+    /// rotation fit.
     pub fn with_gradient(&self, gradient_nt: Vec<[Vector3<f64>; N_SENSORS]>) -> Self {
-        Self { gradient_nt: Some(gradient_nt), ..self.clone() }
+        let paired = self.windows().into_iter().zip(gradient_nt).collect();
+        Self { gradient_nt: Some(paired), ..self.clone() }
     }
 
     /// Takes a frame; only pre-calibration frames with both sensors usable count.
@@ -215,7 +216,7 @@ impl SweepAccumulator {
         if let Some(g) = &self.gradient_nt {
             // The base's vector moved to sensor i's place: Σ C_i (C_b + g)ᵀ
             // and Σ (C_b + g)(C_b + g)ᵀ, the gradient's part per window.
-            for (w, gw) in self.windows().iter().zip(g) {
+            for (w, gw) in g {
                 let (wi, wb, n) = (ci.apply(&w.mean_nt[k]), cb.apply(&w.mean_nt[self.base]), w.frames as f64);
                 let gk = gw[k];
                 a += wi * gk.transpose() * n;
