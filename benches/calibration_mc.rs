@@ -3,7 +3,8 @@
 //! `MAGPIPE_MC_RUNS` sets the number of runs (default 100), each with its
 //! own seed (new attitudes, noise, setting errors, moment bias);
 //! `MAGPIPE_MC_SCENARIO` another scenario of `examples/scenarios`
-//! (`paper-bench-harsh`).
+//! (`paper-bench-harsh`); `MAGPIPE_MC_FIRST_SEED` the first seed (default 1:
+//! a bias seen on seeds 1–100 that is chance moves on 101–200).
 //!
 //! For every parameter it prints the true value (first run), the mean and
 //! RMS error over the runs, the mean reported σ, and the Cramér–Rao bound of
@@ -20,6 +21,7 @@ use std::time::Instant;
 
 use magpipe_calibrate::compare::compare;
 use magpipe_calibrate::{CalibrateOptions, Calibrator};
+use magpipe_physics::sensor_model::TriangularCorrection;
 use magpipe_relative_pose::bench_fit::{PoseConfig, SensorProblem, SensorStop};
 use magpipe_schemas::calibration::{BENCH_PARAMS, POSE_PARAMS, PRECAL_PARAMS, Provenance};
 use magpipe_schemas::frame::Phase;
@@ -46,7 +48,8 @@ fn main() {
     let mut direction_err2 = 0.0;
     let mut position_err2 = 0.0;
     let started = Instant::now();
-    for seed in 1..=runs {
+    let first: u64 = std::env::var("MAGPIPE_MC_FIRST_SEED").ok().and_then(|v| v.parse().ok()).unwrap_or(1);
+    for seed in first..first + runs {
         let mut loaded = Scenario::load(&path).expect("the scenario loads");
         loaded.scenario.seed = seed;
         loaded.scenario.survey = None;
@@ -98,7 +101,7 @@ fn main() {
             // bench state, with the bench state's bound carried in.
             for p in &report.poses {
                 let k = p.index;
-                let cal = report.location.sensor_stops(&report.stops, k, &report.precal[k].correction);
+                let cal = report.location.sensor_stops(&report.stops, k, &TriangularCorrection::identity());
                 let tp = &truth.sensor(&p.id).and_then(|s| s.pose.as_ref()).expect("pose truth").params;
                 let x_true = DVector::from_iterator(12, POSE_PARAMS.iter().map(|n| tp[*n].value));
                 let problem = SensorProblem {

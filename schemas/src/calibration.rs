@@ -67,9 +67,13 @@ pub const POSE_PARAMS: [&str; 12] = [
 /// tilt: heading, roll (`x`) and pitch (`y`) of the base sensor's calibrated
 /// axes in the turntable frame. Axis tilt: of the rotation axis from the lab
 /// vertical, about north and east (magnetic data cannot see gravity: an
-/// estimate holds it at 0). Earth: the field at the bench, bench frame, with
-/// a linear drift over the turn from the first stop's mean time.
-pub const BENCH_PARAMS: [&str; 20] = [
+/// estimate holds it at 0). Earth: the field on the rotation axis, bench
+/// frame, with a linear drift over the turn from the first stop's mean time.
+/// Gradient: the site's uniform gradient of the Earth field, bench frame,
+/// symmetric and traceless (`dd = −nn − ee`), nT/m (docs/method.md eq. 13a).
+/// Moment drift: the source's relative change per second from the first
+/// stop's mean time, which its current reading does not show (eq. 13b).
+pub const BENCH_PARAMS: [&str; 26] = [
     "dipole_n_m",
     "dipole_e_m",
     "dipole_d_m",
@@ -90,6 +94,12 @@ pub const BENCH_PARAMS: [&str; 20] = [
     "earth_drift_n_nt_per_s",
     "earth_drift_e_nt_per_s",
     "earth_drift_d_nt_per_s",
+    "gradient_nn_nt_per_m",
+    "gradient_ne_nt_per_m",
+    "gradient_nd_nt_per_m",
+    "gradient_ee_nt_per_m",
+    "gradient_ed_nt_per_m",
+    "moment_drift_rel_per_s",
 ];
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]

@@ -9,8 +9,9 @@
 //! `R_lab_platform(ψ) = R_lab_tt(ψ) · R_tt_base`, with `R_tt_base` from the
 //! azimuth zero (heading) and the base tilts (pitch, roll).
 
+use magpipe_physics::tensor_invariants::tensor;
 use magpipe_physics::{coil, rotation};
-use nalgebra::{DVector, Rotation3, Vector3};
+use nalgebra::{DVector, Matrix3, Rotation3, Vector3};
 
 /// Index of each global parameter in the state vector of the whole-turn
 /// fit, in `magpipe_schemas::calibration::BENCH_PARAMS` order, except that
@@ -31,8 +32,11 @@ pub mod index {
     pub const AXIS_TILT_E: usize = 13;
     pub const EARTH: usize = 14;
     pub const EARTH_DRIFT: usize = 17;
+    /// The site gradient's five components `nn, ne, nd, ee, ed`.
+    pub const GRADIENT: usize = 20;
+    pub const MOMENT_DRIFT: usize = 25;
     /// Per-stop setting errors follow.
-    pub const GLOBAL: usize = 20;
+    pub const GLOBAL: usize = 26;
 }
 
 /// Horizontal lever directions: `u` along the nominal lever, `v` ⟂ to it.
@@ -104,11 +108,16 @@ pub struct Geometry {
     /// Base sensor from the rotation centre, turntable frame, m.
     pub lever_m: Vector3<f64>,
     pub dipole_m: Vector3<f64>,
-    /// Moment per unit measured moment, lab frame: `dir · M / M_nominal`.
+    /// Moment per unit measured moment at the first stop, lab frame:
+    /// `dir · M / M_nominal`.
     pub moment_per_reading: Vector3<f64>,
+    /// Its relative change per second, which the reading does not show.
+    pub moment_drift_rel_per_s: f64,
     pub earth_nt: Vector3<f64>,
     /// nT/s.
     pub earth_drift: Vector3<f64>,
+    /// The site gradient, bench frame, nT/m.
+    pub gradient_nt_per_m: Matrix3<f64>,
     /// Base sensor's nominal position, platform frame, m.
     pub base_position_m: Vector3<f64>,
     /// The source coil's radius, m (0: a point dipole).
@@ -124,8 +133,10 @@ impl Geometry {
             lever_m: basis.lever(x[LEVER_RADIAL], x[LEVER_TANGENTIAL], x[LEVER_Z]),
             dipole_m: Vector3::new(x[DIPOLE], x[DIPOLE + 1], x[DIPOLE + 2]),
             moment_per_reading: direction(x[DECLINATION], x[INCLINATION]) * (x[MOMENT] / nominal.moment_am2),
+            moment_drift_rel_per_s: x[MOMENT_DRIFT],
             earth_nt: Vector3::new(x[EARTH], x[EARTH + 1], x[EARTH + 2]),
             earth_drift: Vector3::new(x[EARTH_DRIFT], x[EARTH_DRIFT + 1], x[EARTH_DRIFT + 2]),
+            gradient_nt_per_m: tensor(&std::array::from_fn(|i| x[GRADIENT + i])),
             base_position_m: nominal.base_position_m,
             coil_radius_m: nominal.coil_radius_m,
         }
@@ -143,13 +154,15 @@ impl Geometry {
         base + self.r_lab_platform(psi_rad) * (p_m - self.base_position_m)
     }
 
-    /// Source field per unit measured moment at platform point `p_m`, in the
-    /// platform frame, nT per A·m²: a point dipole (eq. 2), or the coil's
-    /// circular loop (eq. 2a; a 10 cm coil at 2.5 m is 1.2e-3 off a dipole,
-    /// which biases the dipole's distance by millimetres).
-    pub fn source_field(&self, psi_rad: f64, p_m: &Vector3<f64>) -> Vector3<f64> {
+    /// Source field per unit measured moment at platform point `p_m`, `dt_s`
+    /// after the first stop, in the platform frame, nT per A·m²: a point
+    /// dipole (eq. 2), or the coil's circular loop (eq. 2a; a 10 cm coil at
+    /// 2.5 m is 1.2e-3 off a dipole, which biases the dipole's distance by
+    /// millimetres), with the moment's drift (eq. 13b).
+    pub fn source_field(&self, psi_rad: f64, dt_s: f64, p_m: &Vector3<f64>) -> Vector3<f64> {
         let r = self.r_lab_platform(psi_rad);
-        r.inverse() * self.source_at(&(self.lab_position(psi_rad, p_m) - self.dipole_m), &self.moment_per_reading)
+        let m = self.moment_per_reading * (1.0 + self.moment_drift_rel_per_s * dt_s);
+        r.inverse() * self.source_at(&(self.lab_position(psi_rad, p_m) - self.dipole_m), &m)
     }
 
     /// The source's field at `r_m` from its centre (lab axes) for moment `m_am2`.
@@ -157,11 +170,11 @@ impl Geometry {
         coil::circular_loop_field_nt(r_m, m_am2, self.coil_radius_m)
     }
 
-    /// The Earth field `dt_s` after the reference time, platform frame.
-    ///
-    /// A site gradient is not modelled: across the base sensor's circle its
-    /// isotropic part looks like a tilt of the base sensor.
+    /// The Earth field at the base sensor `dt_s` after the reference time,
+    /// platform frame (docs/method.md eq. 13a): the field on the axis, its
+    /// drift, and the site gradient across the base sensor's circle.
     pub fn earth_field(&self, psi_rad: f64, dt_s: f64) -> Vector3<f64> {
-        self.r_lab_platform(psi_rad).inverse() * (self.earth_nt + self.earth_drift * dt_s)
+        let at_base = self.gradient_nt_per_m * self.lab_position(psi_rad, &self.base_position_m);
+        self.r_lab_platform(psi_rad).inverse() * (self.earth_nt + self.earth_drift * dt_s + at_base)
     }
 }

@@ -1,8 +1,8 @@
 //! The whole-turn fit (docs/method.md §5, **Project**): one state for the whole
 //! turn — dipole position, base-sensor lever arm, dipole direction and
 //! moment, azimuth zero, the base sensor's tilt, the rotation axis' tilt,
-//! the Earth field with its drift, and each stop's setting
-//! error — fitted to the base
+//! the Earth field with its drift and the site gradient (docs/method.md
+//! eq. 13a), and each stop's setting error — fitted to the base
 //! sensor's source field (slopes) and Earth field (intercepts) at every stop,
 //! with Gaussian priors from the instrument file.
 //!
@@ -24,6 +24,15 @@
 //!
 //! A common offset of all setting errors is the same motion as turning
 //! dipole and Earth field; their zero-mean prior decides it.
+//!
+//! **Gradient and tilt.** Across the base sensor's circle the gradient's
+//! isotropic horizontal part `(G_nn + G_ee)/2` adds a field that turns with
+//! the table, along the lever — in the intercepts the same as a tilt of the
+//! base sensor (which turns the vertical Earth field into that direction),
+//! the vertical harmonic taken up by `G_nd`, `G_ed`. The turn cannot tell
+//! them apart; the sweep's magnitude gradient along the field can
+//! ([`JointConfig::gradient_along_field`]), and only with it is the
+//! gradient in the state.
 
 use magpipe_physics::least_squares::{self, Fit, LsqError, Options, ParamSpec, whitener};
 use magpipe_schemas::calibration::{BENCH_PARAMS, Param, ParamGroup, ParamStatus};
@@ -48,6 +57,12 @@ pub struct Priors {
     /// Earth field prior mean (lab frame) and σ; `None`: the first stop's
     /// intercept turned by the nominal azimuth, σ 10⁵ nT (free).
     pub earth_ned_nt: Option<(Vector3<f64>, f64)>,
+    /// Each component of the site gradient, about zero, nT/m. Wide: the
+    /// turn measures the gradient itself (eq. 13a).
+    pub gradient_nt_per_m: f64,
+    /// The moment's drift, about zero, per second (eq. 13b). Wide: the
+    /// turn's last stop repeats its first.
+    pub moment_drift_rel_per_s: f64,
 }
 
 impl Priors {
@@ -75,6 +90,8 @@ impl Default for Priors {
             axis_tilt_rad: 1f64.to_radians(),
             azimuth_setting_rad: 0.05f64.to_radians(),
             earth_ned_nt: None,
+            gradient_nt_per_m: 20.0,
+            moment_drift_rel_per_s: 1e-5,
         }
     }
 }
@@ -83,20 +100,32 @@ impl Default for Priors {
 pub struct JointConfig {
     pub priors: Priors,
     /// Added to each intercept component's variance: what the Earth model
-    /// (uniform, drifting linearly) does not describe — a site gradient
-    /// across the base sensor's circle, a non-linear drift — nT.
+    /// (a uniform gradient, drifting linearly) does not describe — the
+    /// field's curvature across the base sensor's circle, a non-linear
+    /// drift — nT.
     pub earth_model_sigma_nt: f64,
+    /// The site gradient of the field's magnitude along the field,
+    /// `b̂ᵀ G b̂`, measured elsewhere (the sweep, docs/method.md eq. 17b),
+    /// and its σ, nT/m. With it the gradient is in the state (eq. 13a);
+    /// without, it is held at zero: the turn alone cannot tell its isotropic
+    /// part from the base sensor's tilt, and a free gradient would cost the
+    /// tilt nine tenths of its precision.
+    pub gradient_along_field: Option<(f64, f64)>,
 }
 
 impl JointConfig {
     pub fn from_instrument(inst: &magpipe_schemas::instrument::Instrument) -> Self {
-        Self { priors: Priors::from_instrument(inst), earth_model_sigma_nt: inst.bench.field_model_sigma_nt }
+        Self {
+            priors: Priors::from_instrument(inst),
+            earth_model_sigma_nt: inst.bench.field_model_sigma_nt,
+            gradient_along_field: None,
+        }
     }
 }
 
 impl Default for JointConfig {
     fn default() -> Self {
-        Self { priors: Priors::default(), earth_model_sigma_nt: 0.5 }
+        Self { priors: Priors::default(), earth_model_sigma_nt: 0.5, gradient_along_field: None }
     }
 }
 
@@ -123,7 +152,8 @@ pub struct JointFit {
     pub(crate) cfg: JointConfig,
 }
 
-fn specs(nominal: &Nominal, stops: &[StopInput], priors: &Priors) -> (Vec<ParamSpec>, LeverBasis) {
+fn specs(nominal: &Nominal, stops: &[StopInput], cfg: &JointConfig) -> (Vec<ParamSpec>, LeverBasis) {
+    let priors = &cfg.priors;
     use index::*;
     let lever = nominal.lever_m();
     let basis = LeverBasis::new(&lever);
@@ -154,12 +184,23 @@ fn specs(nominal: &Nominal, stops: &[StopInput], priors: &Priors) -> (Vec<ParamS
         ParamSpec::new(BENCH_PARAMS[16], earth.0.z, earth.1, 1e-3),
     ];
     // A drift of up to about 0.1 nT/s.
-    for name in &BENCH_PARAMS[EARTH_DRIFT..GLOBAL] {
+    for name in &BENCH_PARAMS[EARTH_DRIFT..GRADIENT] {
         p.push(ParamSpec::new(*name, 0.0, 0.1, 1e-6));
     }
+    for name in &BENCH_PARAMS[GRADIENT..MOMENT_DRIFT] {
+        p.push(ParamSpec::new(*name, 0.0, priors.gradient_nt_per_m, 1e-4));
+    }
+    p.push(ParamSpec::new(BENCH_PARAMS[MOMENT_DRIFT], 0.0, priors.moment_drift_rel_per_s, 1e-10));
     let hold = if on_axis { AZIMUTH_ZERO } else { LEVER_TANGENTIAL };
     for i in [hold, LEVER_Z, AXIS_TILT_N, AXIS_TILT_E] {
         p[i] = p[i].clone().fixed();
+    }
+    // Held at zero without the sweep's measurement, and for a base sensor
+    // on the axis, whose readings it does not change.
+    if on_axis || cfg.gradient_along_field.is_none() {
+        for s in &mut p[GRADIENT..MOMENT_DRIFT] {
+            *s = s.clone().fixed();
+        }
     }
     for (k, _) in stops.iter().enumerate() {
         p.push(ParamSpec::new(format!("azimuth_error_{k}_rad"), 0.0, priors.azimuth_setting_rad, 1e-7));
@@ -167,21 +208,27 @@ fn specs(nominal: &Nominal, stops: &[StopInput], priors: &Priors) -> (Vec<ParamS
     (p, basis)
 }
 
-/// Whitened residuals (slopes, then intercepts, stop by stop) of state `x`.
+/// Whitened residuals of state `x`: slopes, then intercepts, stop by stop;
+/// then the gradient along the field against its measurement, when given.
 fn residuals(
     x: &DVector<f64>,
     stops: &[StopInput],
     whiten: &[(Matrix3<f64>, Matrix3<f64>)],
     basis: &LeverBasis,
     nominal: &Nominal,
+    along_field: Option<(f64, f64)>,
 ) -> DVector<f64> {
     let g = Geometry::from_state(x, basis, nominal);
     let base_p = nominal.base_position_m;
     let t_ref_s = stops[0].t_mean_s;
-    let mut r = DVector::zeros(6 * stops.len());
+    let mut r = DVector::zeros(6 * stops.len() + usize::from(along_field.is_some()));
+    if let Some((measured, sigma)) = along_field {
+        let b = g.earth_nt.normalize();
+        r[6 * stops.len()] = ((b.transpose() * g.gradient_nt_per_m * b)[0] - measured) / sigma;
+    }
     for (k, s) in stops.iter().enumerate() {
         let psi = s.azimuth_deg.to_radians() + x[index::GLOBAL + k];
-        let slope = whiten[k].0 * (g.source_field(psi, &base_p) - s.base.slope);
+        let slope = whiten[k].0 * (g.source_field(psi, s.t_mean_s - t_ref_s, &base_p) - s.base.slope);
         let earth = whiten[k].1 * (g.earth_field(psi, s.t_mean_s - t_ref_s) - s.base.intercept);
         r.rows_mut(6 * k, 3).copy_from(&slope);
         r.rows_mut(6 * k + 3, 3).copy_from(&earth);
@@ -199,9 +246,9 @@ fn whiteners(stops: &[StopInput], cfg: &JointConfig) -> Vec<(Matrix3<f64>, Matri
 
 /// Fits the whole turn to the base sensor's stops.
 pub fn fit(nominal: &Nominal, stops: &[StopInput], cfg: &JointConfig) -> Result<JointFit, LsqError> {
-    let (params, basis) = specs(nominal, stops, &cfg.priors);
+    let (params, basis) = specs(nominal, stops, cfg);
     let whiten = whiteners(stops, cfg);
-    let model = |x: &DVector<f64>| residuals(x, stops, &whiten, &basis, nominal);
+    let model = |x: &DVector<f64>| residuals(x, stops, &whiten, &basis, nominal, cfg.gradient_along_field);
     let fit = least_squares::fit(&model, &params, Options { inflate_with_misfit: true, ..Options::default() })?;
     Ok(JointFit {
         fit,
@@ -218,6 +265,11 @@ pub fn fit(nominal: &Nominal, stops: &[StopInput], cfg: &JointConfig) -> Result<
 impl JointFit {
     pub fn geometry(&self) -> Geometry {
         Geometry::from_state(&self.fit.x, &self.basis, &self.nominal)
+    }
+
+    /// Time of stop `k` from the first, s.
+    pub fn dt_s(&self, k: usize) -> f64 {
+        self.stops[k].t_mean_s - self.t_ref_s
     }
 
     /// The true turntable angle of stop `k` (encoder plus fitted setting error), rad.
@@ -270,9 +322,11 @@ impl JointFit {
     /// noise the stops carry. Entries of fixed parameters are zero.
     pub fn cramer_rao(&self, x_true: &DVector<f64>) -> Option<DMatrix<f64>> {
         let whiten = whiteners(&self.stops, &self.cfg);
-        let model = |x: &DVector<f64>| residuals(x, &self.stops, &whiten, &self.basis, &self.nominal);
+        let along = self.cfg.gradient_along_field;
+        let model = |x: &DVector<f64>| residuals(x, &self.stops, &whiten, &self.basis, &self.nominal, along);
         let steps: Vec<f64> = self.params.iter().map(|p| if p.free { p.step } else { 0.0 }).collect();
-        let j = least_squares::numeric_jacobian(&model, x_true, &steps, 6 * self.stops.len());
+        let rows = 6 * self.stops.len() + usize::from(along.is_some());
+        let j = least_squares::numeric_jacobian(&model, x_true, &steps, rows);
         let free: Vec<usize> = (0..self.params.len()).filter(|&i| self.params[i].free).collect();
         let j = j.select_columns(&free);
         let mut info = j.tr_mul(&j);
@@ -313,6 +367,10 @@ impl JointFit {
         Some(x)
     }
 
+    pub fn config(&self) -> &JointConfig {
+        &self.cfg
+    }
+
     /// The stops the fit used, in its order.
     pub fn stops(&self) -> &[StopInput] {
         &self.stops
@@ -337,7 +395,7 @@ impl JointFit {
         let model = |x: &DVector<f64>| {
             let psi = stop.azimuth_deg.to_radians() + x[0];
             let mut r = DVector::zeros(6);
-            r.rows_mut(0, 3).copy_from(&(ws * (g.source_field(psi, &base_p) - stop.base.slope)));
+            r.rows_mut(0, 3).copy_from(&(ws * (g.source_field(psi, dt_s, &base_p) - stop.base.slope)));
             r.rows_mut(3, 3).copy_from(&(wi * (g.earth_field(psi, dt_s) - stop.base.intercept)));
             r
         };

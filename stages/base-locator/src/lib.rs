@@ -145,6 +145,24 @@ pub fn locate(
 }
 
 impl BaseLocation {
+    /// The whole turn fitted again to `stops` (the same stops, reduced
+    /// from frames pre-calibrated anew) under `cfg`: the site gradient in
+    /// the state once the sweep has measured it (docs/method.md eq. 13a).
+    /// The per-azimuth rows stay the first fit's.
+    pub fn refit(&self, stops: &[StopData], base: usize, cfg: &JointConfig) -> Result<BaseLocation, LocatorError> {
+        let identity = TriangularCorrection::identity();
+        let inputs: Vec<StopInput> = self
+            .sensor_stops(stops, base, &identity)
+            .into_iter()
+            .map(|(j, base)| {
+                let s = &stops[self.stop_indices[j]];
+                StopInput { azimuth_deg: s.azimuth_deg, t_mean_s: s.t_mean_s, base }
+            })
+            .collect();
+        let joint = joint::fit(&self.joint.nominal, &inputs, cfg)?;
+        Ok(BaseLocation { joint, ..self.clone() })
+    }
+
     /// Sensor `k`'s calibrated stops among those the whole turn used, each
     /// with its whole-turn stop index.
     pub fn sensor_stops(

@@ -73,6 +73,17 @@ pub struct CalibratedStop {
 }
 
 impl SensorStop {
+    /// The same regression with `c` applied to the readings it was made of.
+    pub fn through(&self, c: &TriangularCorrection) -> SensorStop {
+        let t = c.matrix();
+        SensorStop {
+            slope: t * self.slope,
+            intercept: t * self.intercept - c.offset_nt(),
+            residual_cov: t * self.residual_cov * t.transpose(),
+            ..self.clone()
+        }
+    }
+
     pub fn calibrated(&self, c: &TriangularCorrection) -> CalibratedStop {
         let t = c.matrix();
         let cov = t * self.residual_cov * t.transpose();

@@ -155,3 +155,75 @@ fn the_per_azimuth_filter_never_returns_worse_than_its_start() {
     assert!(f.residual_nt <= f0.residual_nt, "{} > {}", f.residual_nt, f0.residual_nt);
     assert!(f.diverged || f.residual_nt < 10.0, "{f:?}");
 }
+
+/// paper-bench-harsh's lab has a 2 nT/m site gradient: across the base
+/// sensor's 0.25 m lever its isotropic part reads as a tilt of the base
+/// sensor (docs/method.md eq. 13a). Held at zero, the gradient tilts the
+/// base by 10 µrad, 13 standard errors over 12 sessions; fitted, with its
+/// magnitude along the field as the sweep measures it (to 0.074 nT/m), no
+/// bias is left, and the σ are honest. The base sensor's true
+/// pre-calibration isolates the turn from the sweep's.
+#[test]
+fn the_site_gradient_fitted_in_the_turn_leaves_the_base_tilt_unbiased() {
+    let seeds = 12;
+    let names = ["base_tilt_x_rad", "azimuth_zero_rad", "dipole_declination_rad", "moment_drift_rel_per_s"];
+    // Per mode (gradient held, fitted) and name: Σ error, Σ error², Σ σ.
+    let mut acc = [[[0.0f64; 3]; 4]; 2];
+    for seed in 1..=seeds {
+        let mut loaded = scenario("paper-bench-harsh.toml");
+        loaded.scenario.seed = seed;
+        let r = simulate(loaded);
+        let inst = &r.twin.loaded.instrument;
+        let b = inst.base_index();
+        let truth = &r.truth.bench.as_ref().unwrap().joint;
+        let g = magpipe_physics::tensor_invariants::tensor(&std::array::from_fn(|i| {
+            truth[[
+                "gradient_nn_nt_per_m",
+                "gradient_ne_nt_per_m",
+                "gradient_nd_nt_per_m",
+                "gradient_ee_nt_per_m",
+                "gradient_ed_nt_per_m",
+            ][i]]
+                .value
+        }));
+        let e = nalgebra::Vector3::new(truth["earth_n_nt"].value, truth["earth_e_nt"].value, truth["earth_d_nt"].value)
+            .normalize();
+        let along = (e.transpose() * g * e)[0];
+        let nominal = Nominal::from_instrument(inst);
+        for (mode, measured) in [None, Some((along, 0.074))].into_iter().enumerate() {
+            let mut cfg = LocatorConfig {
+                joint: magpipe_base_locator::joint::JointConfig::from_instrument(inst),
+                ..Default::default()
+            };
+            cfg.joint.gradient_along_field = measured;
+            let est = locate(&r.stops, b, &inst.base_sensor, &r.twin.sensors[b].precal, &nominal, &cfg)
+                .expect("locates")
+                .joint
+                .to_group();
+            for (a, n) in acc[mode].iter_mut().zip(names) {
+                let err = est[n].value - truth[n].value;
+                a[0] += err;
+                a[1] += err * err;
+                a[2] += est[n].sigma.expect("estimated");
+            }
+        }
+    }
+    let n = seeds as f64;
+    let stats = |a: &[f64; 3]| {
+        let sigma = a[2] / n;
+        (a[0] / n / (sigma / n.sqrt()), (a[1] / n).sqrt() / sigma)
+    };
+    for (mode, label) in ["held at zero", "fitted"].iter().enumerate() {
+        for (a, name) in acc[mode].iter().zip(names) {
+            let (z, ratio) = stats(a);
+            eprintln!("gradient {label}: {name} bias/SE {z:+.2} RMS/σ {ratio:.2}");
+        }
+    }
+    let (held_z, _) = stats(&acc[0][0]);
+    assert!(held_z.abs() > 11.0, "held at zero the gradient tilts the base (13.8 SE measured): {held_z}");
+    for (a, name) in acc[1].iter().zip(names) {
+        let (z, ratio) = stats(a);
+        assert!(z.abs() < 3.0, "{name}: bias/SE {z}");
+        assert!((0.6..1.4).contains(&ratio), "{name}: RMS/σ {ratio}");
+    }
+}

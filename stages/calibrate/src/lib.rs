@@ -75,8 +75,9 @@ pub struct Report {
     pub closing: Option<Closing>,
     pub bench_counts: ReductionCounts,
     pub frames: u64,
-    /// The reduced bench stops and each sensor's pre-calibration, for
-    /// further analysis (`cargo bench --bench calibration_mc` uses them).
+    /// The reduced bench stops in the axes of `precal` (pre-calibrated
+    /// already), for further analysis (`cargo bench --bench calibration_mc`
+    /// uses them).
     pub stops: Vec<magpipe_base_locator::reduction::StopData>,
 }
 
@@ -190,8 +191,8 @@ impl Calibrator {
             reference_m,
         )?;
         let (calibration, closing) =
-            magpipe_relative_pose::calibration::assemble(inst, &estimate, &location, &stops, &pose_cfg, provenance);
-        let (precal, poses) = (estimate.precal, estimate.poses);
+            magpipe_relative_pose::calibration::assemble(inst, &estimate, &pose_cfg, provenance);
+        let magpipe_relative_pose::PoseEstimate { precal, poses, location, stops, .. } = estimate;
         Ok(Report { calibration, precal, location, poses, closing, bench_counts, frames: self.frames, stops })
     }
 }

@@ -127,6 +127,14 @@ impl TriangularCorrection {
         self.matrix() * z_nt - self.offset_nt()
     }
 
+    /// What turns a field corrected by `from` into the same reading
+    /// corrected by `to`: `C_to = T_to T_from⁻¹ (C_from + X_from) − X_to`
+    /// (upper triangular like both); `None` when `from` is singular.
+    pub fn between(from: &Self, to: &Self) -> Option<Self> {
+        let m = to.matrix() * from.matrix().try_inverse()?;
+        Some(Self::from_matrix(&m, &(to.offset_nt() - m * from.offset_nt())))
+    }
+
     /// The raw reading that corrects to `c_nt`: `Z = T⁻¹ (C + X_o)`.
     pub fn invert(&self, c_nt: &Vector3<f64>) -> Option<Vector3<f64>> {
         self.matrix().try_inverse().map(|ti| ti * (c_nt + self.offset_nt()))
@@ -136,6 +144,19 @@ impl TriangularCorrection {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn between_two_corrections_is_the_second_after_undoing_the_first() {
+        let from = TriangularCorrection { x: [1200.0, -800.0, 300.0, 0.012, -0.03, 0.02, 0.004, -0.002, 0.007] };
+        let to = TriangularCorrection { x: [1199.3, -801.1, 300.4, 0.01205, -0.0299, 0.02003, 0.0041, -0.0021, 0.007] };
+        let m = TriangularCorrection::between(&from, &to).expect("regular");
+        for z in [Vector3::new(17_000.0, 2_300.0, 48_000.0), Vector3::new(-30_000.0, 41_000.0, -5_000.0)] {
+            let err = (m.apply(&from.apply(&z)) - to.apply(&z)).norm();
+            assert!(err < 1e-8, "{err} nT");
+        }
+        let same = TriangularCorrection::between(&to, &to).expect("regular");
+        assert!(same.x.iter().all(|v| v.abs() < 1e-12), "{:?}", same.x);
+    }
 
     /// Sensor 1 of docs/method.md §7 (offsets in gauss → nT).
     fn paper_s1() -> (Conversion, Conversion) {

@@ -21,7 +21,8 @@
 //!
 //! The uncertainty of the bench geometry (stage 2) is carried into each
 //! pose's covariance as a *consider* term: `P += G P_bench Gᵀ`,
-//! `G = −(JᵀJ + P₀⁻¹)⁻¹ Jᵀ J_bench`.
+//! `G = −(JᵀJ + P₀⁻¹)⁻¹ Jᵀ J_bench`, and the fit's own part is scaled only
+//! by the misfit that term does not explain (docs/method.md eq. 16b).
 
 use magpipe_base_locator::geometry::Geometry;
 use magpipe_base_locator::joint::JointFit;
@@ -139,8 +140,12 @@ pub struct SensorStop<'a> {
 pub struct PoseFit {
     pub variant: Variant,
     pub fit: Fit,
-    /// `fit.covariance` plus the bench geometry's consider term.
+    /// `fit.covariance` (scaled by `unexplained_misfit`, not by the fit's
+    /// own χ²/dof) plus the bench geometry's consider term.
     pub covariance: DMatrix<f64>,
+    /// χ² over the χ² the noise and the bench's uncertainty lead one to
+    /// expect, at least 1: what the pose model leaves unexplained.
+    pub unexplained_misfit: f64,
     pub specs: Vec<ParamSpec>,
     /// Dropped by the decomposition, in order.
     pub dropped: Vec<Dropped>,
@@ -182,6 +187,13 @@ fn pose_of(x: &DVector<f64>) -> RelativePose {
     }
 }
 
+/// [`SensorProblem::information`].
+struct Information {
+    own: DMatrix<f64>,
+    extra: DMatrix<f64>,
+    expected_chi2: f64,
+}
+
 /// The problem of one sensor; fits any variant.
 pub struct SensorProblem<'a> {
     pub joint: &'a JointFit,
@@ -215,7 +227,7 @@ impl SensorProblem<'_> {
         let mut r = DVector::zeros(n);
         for (k, s) in self.stops.iter().enumerate() {
             let psi = self.joint.psi_rad(bench, s.joint_stop);
-            let pred = m * g.source_field(psi, &p);
+            let pred = m * g.source_field(psi, self.joint.dt_s(s.joint_stop), &p);
             r.rows_mut(3 * k, 3).copy_from(&(whitener(&s.stop.slope_cov) * (pred - s.stop.slope)));
         }
         if with_sweep && let Some(sw) = self.sweep {
@@ -285,7 +297,7 @@ impl SensorProblem<'_> {
             dropped.push(Dropped { index: i, eta, above_tolerance: None });
         };
         // σ as reported: the bench geometry's uncertainty included.
-        let covariance = self.consider(variant, &fit, &specs);
+        let (covariance, _) = self.consider(variant, &fit, &specs);
         let mut beyond: Vec<(usize, f64, f64)> = (0..12)
             .filter(|&i| specs[i].free)
             .map(|i| (i, covariance[(i, i)].max(0.0).sqrt(), self.cfg.tolerance_of(i)))
@@ -305,19 +317,35 @@ impl SensorProblem<'_> {
     }
 
     fn finish(&self, variant: Variant, fit: Fit, specs: Vec<ParamSpec>, dropped: Vec<Dropped>) -> PoseFit {
-        let covariance = self.consider(variant, &fit, &specs);
-        PoseFit { variant, fit, covariance, specs, dropped, nominal_position_m: self.nominal_position_m }
+        let (covariance, unexplained_misfit) = self.consider(variant, &fit, &specs);
+        PoseFit {
+            variant,
+            fit,
+            covariance,
+            unexplained_misfit,
+            specs,
+            dropped,
+            nominal_position_m: self.nominal_position_m,
+        }
     }
 
-    /// `P + G P_bench Gᵀ`.
-    fn consider(&self, variant: Variant, fit: &Fit, specs: &[ParamSpec]) -> DMatrix<f64> {
-        let (_, extra) = self.information(variant, specs, &fit.x, &self.joint.fit.x, self.joint.covariance());
-        fit.covariance.clone() + extra
+    /// `P + G P_bench Gᵀ`, `P` scaled by the misfit the bench's own
+    /// uncertainty does not explain (docs/method.md eq. 16b), and that scale.
+    ///
+    /// The residuals are whitened by the slopes' noise alone, but the bench
+    /// state they are predicted from is uncertain too: scaling `P` by χ²/dof
+    /// would count the bench's uncertainty twice, here and in the consider
+    /// term.
+    fn consider(&self, variant: Variant, fit: &Fit, specs: &[ParamSpec]) -> (DMatrix<f64>, f64) {
+        let info = self.information(variant, specs, &fit.x, &self.joint.fit.x, self.joint.covariance());
+        let unexplained = (fit.chi2 / info.expected_chi2).max(1.0);
+        (fit.covariance.clone() * (unexplained / fit.misfit_scale) + info.extra, unexplained)
     }
 
-    /// At pose `x` and bench state `bench`: the pose covariance from this
-    /// sensor's data and priors alone, `(JᵀJ + P₀⁻¹)⁻¹`, and the consider
-    /// term `G P_bench Gᵀ`, both over all 12 parameters.
+    /// At pose `x` and bench state `bench` (covariance `bench_cov`): the
+    /// pose covariance from this sensor's data and priors alone,
+    /// `(JᵀJ + P₀⁻¹)⁻¹`, the consider term `G P_bench Gᵀ`, both over all 12
+    /// parameters, and the χ² to expect.
     fn information(
         &self,
         variant: Variant,
@@ -325,7 +353,7 @@ impl SensorProblem<'_> {
         x: &DVector<f64>,
         bench: &DVector<f64>,
         bench_cov: &DMatrix<f64>,
-    ) -> (DMatrix<f64>, DMatrix<f64>) {
+    ) -> Information {
         let free: Vec<usize> = (0..12).filter(|&i| specs[i].free).collect();
         let rows = self.residuals(x, bench, variant).len();
         let steps: Vec<f64> = specs.iter().map(|s| if s.free { s.step } else { 0.0 }).collect();
@@ -337,8 +365,9 @@ impl SensorProblem<'_> {
             info[(a, a)] += 1.0 / specs[i].prior_sigma.powi(2);
         }
         let (mut own, mut extra) = (DMatrix::zeros(12, 12), DMatrix::zeros(12, 12));
+        let mut expected_chi2 = rows.saturating_sub(free.len()).max(1) as f64;
         if let Some(inv) = info.try_inverse() {
-            let g = -(&inv * jp.transpose() * jb);
+            let g = -(&inv * jp.transpose() * &jb);
             let e = &g * bench_cov * g.transpose();
             for (a, &i) in free.iter().enumerate() {
                 for (b, &k) in free.iter().enumerate() {
@@ -346,8 +375,12 @@ impl SensorProblem<'_> {
                     extra[(i, k)] = e[(a, b)];
                 }
             }
+            // Eq. (16b): E[χ²] = tr((I − H)(I + J_b P_bench J_bᵀ)).
+            let residual_maker = DMatrix::identity(rows, rows) - &jp * inv * jp.transpose();
+            let bench_part = &jb * bench_cov * jb.transpose();
+            expected_chi2 = (residual_maker.trace() + (residual_maker * bench_part).trace()).max(1.0);
         }
-        (own, extra)
+        Information { own, extra, expected_chi2 }
     }
 
     /// The Cramér–Rao bound of `fit`'s free parameters at the true pose and
@@ -359,7 +392,7 @@ impl SensorProblem<'_> {
         bench_true: &DVector<f64>,
         bench_crb: &DMatrix<f64>,
     ) -> DMatrix<f64> {
-        let (own, extra) = self.information(fit.variant, &fit.specs, x_true, bench_true, bench_crb);
-        own + extra
+        let info = self.information(fit.variant, &fit.specs, x_true, bench_true, bench_crb);
+        info.own + info.extra
     }
 }

@@ -1,8 +1,6 @@
 //! The calibration file from the three stages' results, with the closing
 //! check (docs/method.md §6), and the `pose` stream's rows.
 
-use magpipe_base_locator::BaseLocation;
-use magpipe_base_locator::reduction::StopData;
 use magpipe_physics::sensor_model::TriangularCorrection;
 use magpipe_precal::SensorPrecal;
 use magpipe_schemas::Name;
@@ -18,17 +16,16 @@ use crate::closing::{CalibratedSensor, Closing, closing_check, held_out, sweep_a
 use crate::{PoseEstimate, SensorPoses, sweep_pose_result, to_pose_result};
 
 /// The calibration of `inst` from stage 3's estimate (its pre-calibrations
-/// and poses), the bench geometry (`stops` reduced from pre-calibrated
-/// frames), and the closing check with the poses applied.
+/// and poses, the bench geometry and stops they rest on), and the closing
+/// check with the poses applied.
 pub fn assemble(
     inst: &Instrument,
     estimate: &PoseEstimate,
-    location: &BaseLocation,
-    stops: &[StopData],
     pose_cfg: &PoseConfig,
     provenance: Provenance,
 ) -> (Calibration, Option<Closing>) {
     let (precal, poses) = (&estimate.precal, &estimate.poses);
+    let (location, stops) = (&estimate.location, &estimate.stops);
     let identity = TriangularCorrection::identity();
     let cal_stops: Vec<_> = (0..inst.sensors.len()).map(|k| location.sensor_stops(stops, k, &identity)).collect();
     let sensors: Vec<CalibratedSensor> = (0..inst.sensors.len())

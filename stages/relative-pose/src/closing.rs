@@ -157,11 +157,12 @@ pub fn held_out(joint: &JointFit, sensors: &[CalibratedSensor], base: usize) -> 
         if here.len() < 2 {
             continue;
         }
+        let dt_s = stop.t_mean_s - fit.t_ref_s;
         let predict = |x: &DVector<f64>, psi: f64| {
             let g = magpipe_base_locator::geometry::Geometry::from_state(x, &fit.basis, &fit.nominal);
             let mut out = DVector::zeros(3 * here.len());
             for (a, (_, s, _)) in here.iter().enumerate() {
-                out.rows_mut(3 * a, 3).copy_from(&(s.reading * g.source_field(psi, &s.position_m) * m_nom));
+                out.rows_mut(3 * a, 3).copy_from(&(s.reading * g.source_field(psi, dt_s, &s.position_m) * m_nom));
             }
             out
         };

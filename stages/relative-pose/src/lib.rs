@@ -17,6 +17,7 @@ pub mod stage;
 pub mod sweep;
 
 use magpipe_base_locator::BaseLocation;
+use magpipe_base_locator::joint::JointConfig;
 use magpipe_base_locator::reduction::StopData;
 use magpipe_physics::least_squares::LsqError;
 use magpipe_physics::pose::CROSS_ANGLE_INDEX;
@@ -36,6 +37,8 @@ pub enum PoseError {
     Fit { sensor: String, variant: &'static str, source: LsqError },
     #[error("variant `{0}` needs the pre-calibration sweep of the whole array, and the session has none")]
     NoSweep(&'static str),
+    #[error("the bench turn with the site gradient the sweep measured: {0}")]
+    Bench(#[from] magpipe_base_locator::LocatorError),
 }
 
 /// Every variant fitted for one sensor.
@@ -112,34 +115,35 @@ pub fn estimate(
     Ok(out)
 }
 
-/// Residuals well above the noise in the variant applied (the others are
+/// Residuals well above what the noise and the bench's uncertainty explain
+/// in the variant applied (the others are
 /// for comparison: a variant without displacement misfits by design) are
 /// worth a warning, naming a variant that fits where one does.
 fn warn_on_misfit(sensor: &str, applied: &PoseFit, fits: &[PoseFit]) {
-    let chi2 = applied.fit.misfit_scale;
+    let chi2 = applied.unexplained_misfit;
     if chi2 <= 3.0 {
         return;
     }
     let better = fits
         .iter()
-        .filter(|f| f.fit.misfit_scale < chi2 / 3.0)
-        .min_by(|a, b| a.fit.misfit_scale.total_cmp(&b.fit.misfit_scale));
+        .filter(|f| f.unexplained_misfit < chi2 / 3.0)
+        .min_by(|a, b| a.unexplained_misfit.total_cmp(&b.unexplained_misfit));
     match better {
         Some(b) => tracing::warn!(
             sensor,
             variant = applied.variant.name(),
-            chi2_per_dof = chi2,
-            "the applied pose variant leaves residuals well above the noise: {}; variant {} fits them (χ²/dof {:.2}, --variant {}); σ scaled up",
+            chi2_over_expected = chi2,
+            "the applied pose variant leaves residuals well above the noise and the bench's uncertainty: {}; variant {} fits them (χ² {:.2}× what is expected, --variant {}); σ scaled up",
             misfit_cause(applied, b),
             b.variant.name(),
-            b.fit.misfit_scale,
+            b.unexplained_misfit,
             b.variant.name()
         ),
         None => tracing::warn!(
             sensor,
             variant = applied.variant.name(),
-            chi2_per_dof = chi2,
-            "the applied pose variant leaves residuals well above the noise and no variant fits better: a field the source model lacks (a site gradient across the array, or a coil whose radius bench.coil_radius_m does not state); σ scaled up"
+            chi2_over_expected = chi2,
+            "the applied pose variant leaves residuals well above the noise and the bench's uncertainty, and no variant fits better: a field the source model lacks (a site gradient across the array, or a coil whose radius bench.coil_radius_m does not state); σ scaled up"
         ),
     }
 }
@@ -180,6 +184,10 @@ pub struct PoseEstimate {
     pub sweep: (SweepAccumulator, Vec<TriangularCorrection>),
     /// The gradient measured, and whether it was taken out.
     pub site_gradient: Option<(site_gradient::SiteGradient, bool)>,
+    /// The bench stops in the axes of `precal`, and the whole turn fitted
+    /// to them (with the gradient when it was taken out, eq. 13a).
+    pub stops: Vec<StopData>,
+    pub location: BaseLocation,
 }
 
 /// [`estimate`] from each sensor's pre-calibration and the sweep's sums of
@@ -232,12 +240,38 @@ pub fn estimate_precalibrated(
     if propagated.is_empty() {
         propagated = precal.iter().map(|p| (p.correction, p.covariance)).collect();
     }
-    let poses = estimate(instrument, stops, loc, &propagated, raw_sums.as_ref(), cfg, selected)?;
+    // The bench stops were reduced from frames of the first pre-calibration:
+    // moved to the one applied, and the whole turn fitted again with the
+    // gradient, its magnitude along the field tied to the sweep's.
+    let (stops, location) = match site.as_ref().filter(|s| s.applied) {
+        Some(s) => {
+            let moves: Vec<_> =
+                corrections.iter().zip(&s.precal).map(|(from, to)| TriangularCorrection::between(from, to)).collect();
+            let moved: Vec<StopData> = stops
+                .iter()
+                .map(|st| StopData {
+                    sensors: st
+                        .sensors
+                        .iter()
+                        .zip(&moves)
+                        .map(|(o, m)| o.as_ref().map(|ss| m.as_ref().map_or_else(|| ss.clone(), |m| ss.through(m))))
+                        .collect(),
+                    ..st.clone()
+                })
+                .collect();
+            let cfg =
+                JointConfig { gradient_along_field: Some(s.fit.along_field_nt_per_m), ..loc.joint.config().clone() };
+            let location = loc.refit(&moved, instrument.base_index(), &cfg)?;
+            (moved, location)
+        }
+        None => (stops.to_vec(), loc.clone()),
+    };
+    let poses = estimate(instrument, &stops, &location, &propagated, raw_sums.as_ref(), cfg, selected)?;
     let sweep = match raw_sums {
         Some(raw) => (raw, precal.iter().map(|p| p.correction).collect()),
         None => (sweep.clone(), vec![TriangularCorrection::identity(); precal.len()]),
     };
-    Ok(PoseEstimate { poses, precal, sweep, site_gradient: site.map(|s| (s.fit, s.applied)) })
+    Ok(PoseEstimate { poses, precal, sweep, site_gradient: site.map(|s| (s.fit, s.applied)), stops, location })
 }
 
 /// What the dropped parameters restrict, in words.

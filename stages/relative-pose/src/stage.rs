@@ -149,7 +149,7 @@ fn run(ctx: &StageContext<'_>, p: RelativePoseParams) -> Result<StageStats, Stag
             source: format!("magpipe run {} (stage {})", ctx.pipeline.path.display(), ctx.name()),
             inputs_sha256: Default::default(),
         };
-        let (mut calibration, _) = assemble(&inst, &estimate, &location, &stops, &pose_cfg, provenance);
+        let (mut calibration, _) = assemble(&inst, &estimate, &pose_cfg, provenance);
         let out = ctx.run_dir.join(&p.out);
         calibration.save(&out).map_err(|e| failed(&e))?;
         // The instrument it calibrates, as read (a `base` resolved), so the

@@ -313,6 +313,33 @@ impl Twin {
         blocks
     }
 
+    /// Mean time of the first bench stop's frames, s (the reference time of
+    /// the whole-turn fit's Earth drift); 0 without a bench.
+    pub fn first_stop_mean_time_s(&self) -> f64 {
+        self.first_stop().map_or(0.0, |(start, frames)| (start as f64 + (frames as f64 - 1.0) / 2.0) / self.rate_hz())
+    }
+
+    /// When the first bench stop begins, s (0 without a bench).
+    pub fn first_stop_start_s(&self) -> f64 {
+        self.first_stop().map_or(0.0, |(start, _)| start as f64 / self.rate_hz())
+    }
+
+    /// The first bench stop's first frame and its number of frames.
+    fn first_stop(&self) -> Option<(u64, u64)> {
+        let mut start = 0;
+        for b in &self.blocks {
+            if let BlockKind::Bench { .. } = b.kind {
+                return Some((start, b.frames));
+            }
+            start += b.frames;
+        }
+        None
+    }
+
+    fn rate_hz(&self) -> f64 {
+        self.loaded.scenario.rate_hz
+    }
+
     /// Total number of frames the session holds.
     pub fn frame_count(&self) -> u64 {
         self.blocks.iter().map(|b| b.frames).sum()
@@ -348,6 +375,8 @@ impl Twin {
         let mut truth = Vec::with_capacity(chunk);
         let mut seq = 0u64;
         let centre = Vector3::from(inst.bench.rotation_centre_m);
+        // The coil's moment drifts from when it is first switched on.
+        let t_bench_s = self.first_stop_start_s();
         let points: Vec<Vector3<f64>> =
             self.sensors.iter().map(|s| s.position_m).chain([self.scalar_position_m]).collect();
         for block in &self.blocks {
@@ -371,7 +400,9 @@ impl Twin {
                         let b = self.bench.as_ref().expect("bench blocks exist only with a bench");
                         let s = &b.stops[stop];
                         let pattern = moment_pattern(&b.run, t_block);
-                        let m_true = b.moment_am2 * pattern * (1.0 + b.run.moment_drift_rel_per_hour * t_s / 3600.0);
+                        let m_true = b.moment_am2
+                            * pattern
+                            * (1.0 + b.run.moment_drift_rel_per_hour * (t_s - t_bench_s) / 3600.0);
                         let m_meas = b.moment_am2
                             * pattern
                             * (1.0 + b.moment_bias_rel)

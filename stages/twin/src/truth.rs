@@ -112,7 +112,13 @@ impl Twin {
             let lever = base.position_m - centre;
             let d = to_bench * bench.moment_direction;
             let dipole = to_bench * bench.dipole_ned_m;
-            let earth = to_bench * self.earth.b0_ned_nt;
+            // The fit's Earth field: on the axis (the lab origin of the
+            // bench's frames) at its drift's reference time.
+            let t_ref_s = self.first_stop_mean_time_s();
+            let earth = to_bench * self.earth.field_nt(t_ref_s, &Vector3::zeros());
+            let drift_per_s = bench.run.moment_drift_rel_per_hour / 3600.0;
+            let drift_factor = 1.0 + drift_per_s * (t_ref_s - self.first_stop_start_s());
+            let g = to_bench * self.earth.gradient_nt_per_m * to_bench.inverse();
             let (heading, pitch, roll) = rotation::heading_pitch_roll(&base.r_platform_cal);
             let tilt = rotation::rotation_vector(&bench.r_tilt);
             let values = [
@@ -125,8 +131,9 @@ impl Twin {
                 d.y.atan2(d.x),
                 d.z.clamp(-1.0, 1.0).asin(),
                 // The slope of the field on the measured moment is what the
-                // data show: the true moment per nominal reading.
-                bench.moment_am2 / (1.0 + bench.moment_bias_rel),
+                // data show: the true moment per nominal reading, at the
+                // first stop.
+                bench.moment_am2 * drift_factor / (1.0 + bench.moment_bias_rel),
                 heading,
                 roll,
                 pitch,
@@ -136,9 +143,22 @@ impl Twin {
                 earth.y,
                 earth.z,
             ];
-            // The drift terms have no single true value (a diurnal sine),
-            // and the twin's site gradient is not a parameter of the fit.
-            let joint = BENCH_PARAMS.iter().zip(values).map(|(n, v)| (n.to_string(), Param::truth(v))).collect();
+            // The Earth drift has no single true value (a diurnal sine).
+            let more = [
+                ("gradient_nn_nt_per_m", g[(0, 0)]),
+                ("gradient_ne_nt_per_m", g[(0, 1)]),
+                ("gradient_nd_nt_per_m", g[(0, 2)]),
+                ("gradient_ee_nt_per_m", g[(1, 1)]),
+                ("gradient_ed_nt_per_m", g[(1, 2)]),
+                ("moment_drift_rel_per_s", drift_per_s / drift_factor),
+            ];
+            let joint = BENCH_PARAMS
+                .iter()
+                .copied()
+                .zip(values)
+                .chain(more)
+                .map(|(n, v)| (n.to_string(), Param::truth(v)))
+                .collect();
             let azimuths = bench
                 .stops
                 .iter()
