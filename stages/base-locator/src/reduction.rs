@@ -110,6 +110,20 @@ pub struct StopData {
     pub sensors: Vec<Option<SensorStop>>,
 }
 
+impl StopData {
+    /// The same stop with each sensor's correction applied to its readings
+    /// (`None`: left as it is).
+    pub fn through(&self, corrections: &[Option<TriangularCorrection>]) -> StopData {
+        let sensors = self
+            .sensors
+            .iter()
+            .zip(corrections)
+            .map(|(stop, c)| stop.as_ref().map(|st| c.as_ref().map_or_else(|| st.clone(), |c| st.through(c))))
+            .collect();
+        StopData { sensors, ..self.clone() }
+    }
+}
+
 #[derive(Debug, Clone, PartialEq)]
 pub struct ReductionConfig {
     /// A new stop begins when the encoder moves by more than this, deg.

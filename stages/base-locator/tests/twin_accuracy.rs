@@ -177,14 +177,7 @@ fn the_site_gradient_fitted_in_the_turn_leaves_the_base_tilt_unbiased() {
         let b = inst.base_index();
         let truth = &r.truth.bench.as_ref().unwrap().joint;
         let g = magpipe_physics::tensor_invariants::tensor(&std::array::from_fn(|i| {
-            truth[[
-                "gradient_nn_nt_per_m",
-                "gradient_ne_nt_per_m",
-                "gradient_nd_nt_per_m",
-                "gradient_ee_nt_per_m",
-                "gradient_ed_nt_per_m",
-            ][i]]
-                .value
+            truth[BENCH_PARAMS[magpipe_base_locator::geometry::index::GRADIENT + i]].value
         }));
         let e = nalgebra::Vector3::new(truth["earth_n_nt"].value, truth["earth_e_nt"].value, truth["earth_d_nt"].value)
             .normalize();

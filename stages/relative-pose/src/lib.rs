@@ -247,18 +247,7 @@ pub fn estimate_precalibrated(
         Some(s) => {
             let moves: Vec<_> =
                 corrections.iter().zip(&s.precal).map(|(from, to)| TriangularCorrection::between(from, to)).collect();
-            let moved: Vec<StopData> = stops
-                .iter()
-                .map(|st| StopData {
-                    sensors: st
-                        .sensors
-                        .iter()
-                        .zip(&moves)
-                        .map(|(o, m)| o.as_ref().map(|ss| m.as_ref().map_or_else(|| ss.clone(), |m| ss.through(m))))
-                        .collect(),
-                    ..st.clone()
-                })
-                .collect();
+            let moved: Vec<StopData> = stops.iter().map(|st| st.through(&moves)).collect();
             let cfg =
                 JointConfig { gradient_along_field: Some(s.fit.along_field_nt_per_m), ..loc.joint.config().clone() };
             let location = loc.refit(&moved, instrument.base_index(), &cfg)?;
