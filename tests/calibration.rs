@@ -334,3 +334,41 @@ fn held_out_stops_are_predicted_within_the_noise_and_a_pose_off_by_a_milliradian
     let mean = truth_chi2.iter().sum::<f64>() / truth_chi2.len() as f64;
     assert!((0.8..1.2).contains(&mean), "mean χ²/dof of the true calibrations {mean:.3}: {truth_chi2:?}");
 }
+
+/// The site gradient differs between sensors by `G Δp`: at harsh's 2 nT/m
+/// a sensor 2 cm from its nominal place sees 0.04 nT that its nominal
+/// position does not explain, which went into its pre-calibration and its
+/// rotation about y (100 harsh runs: −4.5 and −5.8 standard errors). The
+/// calibration takes the gradient out again at the positions its first
+/// pass found. Here the lab's gradient is five times harsh's: with the
+/// nominal positions, over these four sessions, `s1`'s non-orthogonality
+/// came out 6.5 standard errors off; at the positions found no rotation or
+/// pre-calibration parameter is more than 2.7 off (measured).
+#[test]
+fn the_site_gradient_is_taken_out_where_the_sensors_are_not_where_they_are_said_to_be() {
+    let seeds = [1, 2, 3, 4];
+    let mut z_sums: std::collections::BTreeMap<String, f64> = Default::default();
+    for seed in seeds {
+        let mut l = harsh();
+        l.scenario.seed = seed;
+        let g = l.scenario.earth.gradient_nt_per_m.as_mut().expect("harsh has a gradient");
+        g.iter_mut().flatten().for_each(|v| *v *= 5.0);
+        let (twin, r) = calibrate(l, CalibrateOptions::default());
+        let r = r.expect("calibrates");
+        assert!(
+            r.calibration.site_gradient.as_ref().is_some_and(|s| s.applied),
+            "seed {seed}: the gradient is taken out"
+        );
+        for row in compare(&r.calibration, &twin.truth_calibration()) {
+            if row.group.ends_with(".precal") || row.name.starts_with("rotation") {
+                *z_sums.entry(format!("{} {}", row.group, row.name)).or_default() += row.z();
+            }
+        }
+    }
+    let n = seeds.len() as f64;
+    let worst = z_sums.iter().map(|(name, z)| (name, z / n * n.sqrt())).max_by(|a, b| a.1.abs().total_cmp(&b.1.abs()));
+    let (name, z) = worst.expect("parameters compared");
+    eprintln!("largest bias: {name} {z:+.2} standard errors");
+    assert!(z_sums.len() >= 45, "{} parameters", z_sums.len());
+    assert!(z.abs() < 3.0, "{name}: mean error {z:.2} standard errors");
+}

@@ -29,18 +29,23 @@ fn frames(loaded: LoadedScenario) -> (Twin, Vec<RawFrame>) {
     (twin, raw)
 }
 
+/// The mean tensor through `c` over one attitude's frames.
+fn attitude_mean(c: &Correction, block: &[RawFrame]) -> [f64; 5] {
+    let mut mean = [0.0; 5];
+    for f in block {
+        let g = c.apply(f).gradient_nt_per_m;
+        for i in 0..5 {
+            mean[i] += g[i] / block.len() as f64;
+        }
+    }
+    mean
+}
+
 /// RMS over attitudes and the five components of the per-attitude mean tensor.
 fn false_gradient(c: &Correction, sweep: &[RawFrame], per_attitude: usize) -> f64 {
     let (mut sum2, mut n) = (0.0, 0);
     for block in sweep.chunks(per_attitude) {
-        let mut mean = [0.0; 5];
-        for f in block {
-            let g = c.apply(f).gradient_nt_per_m;
-            for i in 0..5 {
-                mean[i] += g[i] / block.len() as f64;
-            }
-        }
-        sum2 += mean.iter().map(|v| v * v).sum::<f64>();
+        sum2 += attitude_mean(c, block).iter().map(|v| v * v).sum::<f64>();
         n += 5;
     }
     (sum2 / n as f64).sqrt()
@@ -150,6 +155,30 @@ fn on_a_harsh_lab_the_calibrated_array_sees_the_site_gradient_as_the_true_calibr
     // 0.13 nT/m with the site gradient taken out (docs/method.md eq. 17b–c;
     // 0.52 before it was); 0.05 on the clean bench.
     assert!(diff < 0.15, "the estimate's tensor differs from the true calibration's by {diff} nT/m");
+    // Frame by frame the sensors' noise is there too: the calibration's
+    // gradient error against the true calibration's on the same frames.
+    let (e_true, e_full) =
+        (per_frame_error(&truth, &truth, &sweep, per_attitude), per_frame_error(&full, &truth, &sweep, per_attitude));
+    eprintln!("harsh: per-frame gradient error true calibration {e_true:.4} nT/m, estimate {e_full:.4}");
+    // Measured 1.0012 (the acceptance asks ≤ 1.2): the calibration's 0.13
+    // nT/m beside the noise's 2.65.
+    assert!(e_full / e_true < 1.005, "per frame {:.4}× the true calibration's error", e_full / e_true);
+}
+
+/// Per frame, RMS over frames and components of `c`'s tensor minus the
+/// lab's at that attitude — the true calibration's attitude mean, where its
+/// noise is averaged away — nT/m: what a survey sees frame by frame.
+fn per_frame_error(c: &Correction, truth: &Correction, sweep: &[RawFrame], per_attitude: usize) -> f64 {
+    let (mut sum2, mut n) = (0.0, 0);
+    for block in sweep.chunks(per_attitude) {
+        let lab = attitude_mean(truth, block);
+        for f in block {
+            let g = c.apply(f).gradient_nt_per_m;
+            sum2 += (0..5).map(|i| (g[i] - lab[i]).powi(2)).sum::<f64>();
+            n += 5;
+        }
+    }
+    (sum2 / n as f64).sqrt()
 }
 
 /// Windows of the calibration session's sweep through `c`, platform frame.

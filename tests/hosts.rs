@@ -105,20 +105,24 @@ fn cut_router_midway(p: &Path, port: u16, rows: u64, away: Duration) -> (Run, Ru
 
 #[test]
 fn two_hosts_lose_and_duplicate_nothing_when_their_router_is_stopped_and_restarted_mid_run() {
-    // 100 kHz for 6 s; the publisher keeps 65 536 frames, less than the
-    // 2 s the router is away, so the instrument waits for the ground.
-    lose_nothing_over_a_router_cut(17461, 600_000, Some(100_000.0));
+    // 20 kHz for 12 s, cut after 3 s for 4 s: the publisher keeps 65 536
+    // frames, fewer than the 80 000 of the cut, so it publishes into the cut
+    // and then waits for the ground. Slow enough that the ground keeps up
+    // beside the full-speed test and a loaded machine (at 100 kHz it fell
+    // behind there, the publisher's buffer was full before the cut and
+    // nothing was in flight to recover).
+    lose_nothing_over_a_router_cut(17461, 240_000, Some(20_000.0), 60_000, Duration::from_secs(4));
 }
 
 #[test]
 fn the_same_at_full_speed() {
-    lose_nothing_over_a_router_cut(17466, 1_500_000, None);
+    lose_nothing_over_a_router_cut(17466, 1_500_000, None, 100_000, Duration::from_secs(2));
 }
 
-fn lose_nothing_over_a_router_cut(port: u16, frames: u64, rate_hz: Option<f64>) {
+fn lose_nothing_over_a_router_cut(port: u16, frames: u64, rate_hz: Option<f64>, cut_at_rows: u64, away: Duration) {
     let dir = tempfile::tempdir().unwrap();
     let p = pipeline(dir.path(), "hosts", &chain(port, frames, rate_hz, "replay_frames = 65536"));
-    let (mut ground, mut instrument, _router) = cut_router_midway(&p, port, 100_000, Duration::from_secs(2));
+    let (mut ground, mut instrument, _router) = cut_router_midway(&p, port, cut_at_rows, away);
     assert_eq!(instrument.wait(Duration::from_secs(180)), Some(0), "{}", instrument.log());
     assert_eq!(ground.wait(Duration::from_secs(60)), Some(0), "{}", ground.log());
     assert_eq!(check_test_signal(&instrument.out.join("raw"), frames), Ok(frames));

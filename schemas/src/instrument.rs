@@ -31,7 +31,7 @@
 //! moment_sigma_rel = 2e-4              # coil-current accuracy (default 1e-3)
 //! azimuth_sigma_deg = 0.01             # setting accuracy per stop (default 0.05)
 //! dipole_position_sigma_m = 0.05       # accuracy of dipole_position_m (default)
-//! field_model_sigma_nt = 0.5           # Earth field non-uniformity over a turn (default)
+//! field_model_sigma_nt = 0.5           # Earth field non-uniformity over a turn, at most (default)
 //! coil_radius_m = 0.1                  # source coil's radius (default 0: a point dipole)
 //!
 //! [tolerance]                     # a pose parameter known worse is not applied (defaults)
@@ -172,9 +172,10 @@ pub struct BenchSpec {
     /// Accuracy of the nominal dipole position, m, 1σ per axis.
     #[serde(default = "default_dipole_position_sigma_m")]
     pub dipole_position_sigma_m: f64,
-    /// How far the Earth field at the bench departs from a uniform field with
-    /// a linear drift over one turn (site gradient across the base sensor's
-    /// circle, irregular variation), nT, 1σ per component.
+    /// How far at most the Earth field at the bench departs from a uniform
+    /// gradient with a linear drift over one turn (irregular variation from
+    /// stop to stop), nT, 1σ per component: the turn's intercepts show how
+    /// much of it there is (docs/method.md eq. 13c).
     #[serde(default = "default_field_model_sigma_nt")]
     pub field_model_sigma_nt: f64,
     /// Radius of the source coil, m: the base locator fits a circular loop

@@ -225,6 +225,8 @@ pub struct BaseRow {
     /// `param`: value; `covariance`: the entry; `residual`: the residual;
     /// `fit`: χ².
     pub value: f64,
+    /// `param`: its σ; `fit`: the field model's σ the intercepts were
+    /// weighted with, nT.
     pub sigma: f64,
     pub estimability: f64,
     pub prior: f64,

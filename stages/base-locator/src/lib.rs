@@ -46,8 +46,8 @@ pub struct LocatorConfig {
 }
 
 impl LocatorConfig {
-    /// The priors and Earth-model σ of `inst`'s bench, the latter overridden
-    /// by `field_model_sigma_nt`.
+    /// The priors and Earth-model σ (at most: eq. 13c) of `inst`'s bench,
+    /// the latter overridden by `field_model_sigma_nt`.
     pub fn for_instrument(inst: &magpipe_schemas::instrument::Instrument, field_model_sigma_nt: Option<f64>) -> Self {
         let mut joint = JointConfig::from_instrument(inst);
         if let Some(s) = field_model_sigma_nt {
@@ -161,6 +161,40 @@ impl BaseLocation {
             .collect();
         let joint = joint::fit(&self.joint.nominal, &inputs, cfg)?;
         Ok(BaseLocation { joint, ..self.clone() })
+    }
+
+    /// The whole turn's covariance with what the base sensor's
+    /// pre-calibration does to it (eq. 13d): `stops` are in the axes of
+    /// `precal`, whose parameters have covariance `covariance`. A common
+    /// error of every stop's intercept, the vertical offset's above all,
+    /// goes into the Earth field; the intercepts' scatter cannot show it.
+    pub fn consider_precal(
+        &mut self,
+        stops: &[StopData],
+        base: usize,
+        precal: &TriangularCorrection,
+        covariance: &nalgebra::SMatrix<f64, 9, 9>,
+    ) {
+        let inputs = |through: &TriangularCorrection| -> Vec<StopInput> {
+            self.sensor_stops(stops, base, through)
+                .into_iter()
+                .map(|(j, base)| {
+                    let s = &stops[self.stop_indices[j]];
+                    StopInput { azimuth_deg: s.azimuth_deg, t_mean_s: s.t_mean_s, base }
+                })
+                .collect()
+        };
+        let mut perturbed = Vec::with_capacity(9);
+        for j in 0..9 {
+            let step = 1e-3 * covariance[(j, j)].max(0.0).sqrt();
+            let mut to = *precal;
+            to.x[j] += step;
+            match TriangularCorrection::between(precal, &to) {
+                Some(m) if step > 0.0 => perturbed.push((inputs(&m), step)),
+                _ => perturbed.push((Vec::new(), 0.0)),
+            }
+        }
+        self.joint.consider(&perturbed, covariance);
     }
 
     /// Sensor `k`'s calibrated stops among those the whole turn used, each

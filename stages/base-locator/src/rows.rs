@@ -163,6 +163,7 @@ impl BaseLocation {
         push(BaseRow {
             kind: Name::truncated(base_kind::FIT),
             value: f.chi2,
+            sigma: self.joint.field_model_sigma_nt,
             dof: f.dof,
             misfit_scale: f.misfit_scale,
             t_ref_s: self.joint.t_ref_s,
@@ -271,6 +272,7 @@ impl BaseLocation {
             t_ref_s: fit_row.t_ref_s,
             stops: inputs,
             cfg: cfg.clone(),
+            field_model_sigma_nt: fit_row.sigma,
         };
         Ok(BaseLocation {
             per_azimuth,

@@ -8,7 +8,7 @@ use magpipe_base_locator::reduction::{BenchReducer, ReductionConfig, StopData};
 use magpipe_base_locator::{BaseLocation, LocatorConfig, locate};
 use magpipe_physics::sensor_model::TriangularCorrection;
 use magpipe_precal::{PrecalConfig, Precalibrator, Reference};
-use magpipe_schemas::calibration::{BENCH_PARAMS, Calibration};
+use magpipe_schemas::calibration::{BENCH_PARAMS, Calibration, ParamGroup};
 use magpipe_twin::{LoadedScenario, Scenario, Twin};
 
 fn scenario(name: &str) -> LoadedScenario {
@@ -50,6 +50,12 @@ fn simulate(loaded: LoadedScenario) -> Run {
     Run { truth: twin.truth_calibration(), twin, stops, precal }
 }
 
+fn harsh_session(seed: u64) -> Run {
+    let mut loaded = scenario("paper-bench-harsh.toml");
+    loaded.scenario.seed = seed;
+    simulate(loaded)
+}
+
 fn run_locator(r: &Run) -> BaseLocation {
     locate_with(r, &r.twin.loaded.instrument)
 }
@@ -59,6 +65,31 @@ fn locate_with(r: &Run, inst: &magpipe_schemas::instrument::Instrument) -> BaseL
     let cfg =
         LocatorConfig { joint: magpipe_base_locator::joint::JointConfig::from_instrument(inst), ..Default::default() };
     locate(&r.stops, b, &inst.base_sensor, &r.precal[b], &Nominal::from_instrument(inst), &cfg).expect("locates")
+}
+
+/// The twin's site gradient along its Earth field, `b̂ᵀ G b̂`, nT/m: what
+/// the sweep measures (eq. 17b).
+fn gradient_along_field(truth: &ParamGroup) -> f64 {
+    let g = magpipe_physics::tensor_invariants::tensor(&std::array::from_fn(|i| {
+        truth[BENCH_PARAMS[magpipe_base_locator::geometry::index::GRADIENT + i]].value
+    }));
+    let e = nalgebra::Vector3::new(truth["earth_n_nt"].value, truth["earth_e_nt"].value, truth["earth_d_nt"].value)
+        .normalize();
+    (e.transpose() * g * e)[0]
+}
+
+/// Adds `name`'s error, its square and its σ to `acc`.
+fn accumulate(acc: &mut [f64; 3], est: &ParamGroup, truth: &ParamGroup, name: &str) {
+    let err = est[name].value - truth[name].value;
+    acc[0] += err;
+    acc[1] += err * err;
+    acc[2] += est[name].sigma.expect("estimated");
+}
+
+/// Mean error in standard errors and RMS/σ over `n` sessions.
+fn bias_and_ratio(acc: &[f64; 3], n: f64) -> (f64, f64) {
+    let sigma = acc[2] / n;
+    (acc[0] / n / (sigma / n.sqrt()), (acc[1] / n).sqrt() / sigma)
 }
 
 #[test]
@@ -114,9 +145,7 @@ fn a_coil_fitted_as_the_coil_leaves_the_dipole_distance_unbiased() {
     let seeds = 12;
     let (mut coil_err, mut point_err, mut sigma) = (0.0, 0.0, 0.0);
     for seed in 1..=seeds {
-        let mut loaded = scenario("paper-bench-harsh.toml");
-        loaded.scenario.seed = seed;
-        let r = simulate(loaded);
+        let r = harsh_session(seed);
         let inst = &r.twin.loaded.instrument;
         assert_eq!(inst.bench.coil_radius_m, 0.1, "harsh-lab-instrument.toml states the coil");
         let truth = r.truth.bench.as_ref().unwrap().joint["dipole_n_m"].value;
@@ -170,18 +199,11 @@ fn the_site_gradient_fitted_in_the_turn_leaves_the_base_tilt_unbiased() {
     // Per mode (gradient held, fitted) and name: Σ error, Σ error², Σ σ.
     let mut acc = [[[0.0f64; 3]; 4]; 2];
     for seed in 1..=seeds {
-        let mut loaded = scenario("paper-bench-harsh.toml");
-        loaded.scenario.seed = seed;
-        let r = simulate(loaded);
+        let r = harsh_session(seed);
         let inst = &r.twin.loaded.instrument;
         let b = inst.base_index();
         let truth = &r.truth.bench.as_ref().unwrap().joint;
-        let g = magpipe_physics::tensor_invariants::tensor(&std::array::from_fn(|i| {
-            truth[BENCH_PARAMS[magpipe_base_locator::geometry::index::GRADIENT + i]].value
-        }));
-        let e = nalgebra::Vector3::new(truth["earth_n_nt"].value, truth["earth_e_nt"].value, truth["earth_d_nt"].value)
-            .normalize();
-        let along = (e.transpose() * g * e)[0];
+        let along = gradient_along_field(truth);
         let nominal = Nominal::from_instrument(inst);
         for (mode, measured) in [None, Some((along, 0.074))].into_iter().enumerate() {
             let mut cfg = LocatorConfig {
@@ -194,18 +216,11 @@ fn the_site_gradient_fitted_in_the_turn_leaves_the_base_tilt_unbiased() {
                 .joint
                 .to_group();
             for (a, n) in acc[mode].iter_mut().zip(names) {
-                let err = est[n].value - truth[n].value;
-                a[0] += err;
-                a[1] += err * err;
-                a[2] += est[n].sigma.expect("estimated");
+                accumulate(a, &est, truth, n);
             }
         }
     }
-    let n = seeds as f64;
-    let stats = |a: &[f64; 3]| {
-        let sigma = a[2] / n;
-        (a[0] / n / (sigma / n.sqrt()), (a[1] / n).sqrt() / sigma)
-    };
+    let stats = |a: &[f64; 3]| bias_and_ratio(a, seeds as f64);
     for (mode, label) in ["held at zero", "fitted"].iter().enumerate() {
         for (a, name) in acc[mode].iter().zip(names) {
             let (z, ratio) = stats(a);
@@ -219,4 +234,70 @@ fn the_site_gradient_fitted_in_the_turn_leaves_the_base_tilt_unbiased() {
         assert!(z.abs() < 3.0, "{name}: bias/SE {z}");
         assert!((0.6..1.4).contains(&ratio), "{name}: RMS/σ {ratio}");
     }
+}
+
+/// The intercepts are weighted with the field model's σ they show (eq.
+/// 13c), up to what the instrument file vouches for. The twin's lab field
+/// is exactly the model's (uniform gradient, linear drift): weighted with
+/// the stated 0.2 nT, the Earth field's vertical component came out with σ
+/// 3.7× its scatter (100 harsh runs, RMS/σ 0.27). Here the stated bound is
+/// 1 nT, and the same sessions are fitted as they are and with a lab field
+/// that wanders from stop to stop by 0.5 nT (added to the base sensor's
+/// intercepts): the σ found is the one put in, and the Earth field's and
+/// the tilt's σ are honest both ways.
+#[test]
+fn the_field_model_sigma_is_what_the_intercepts_show() {
+    use rand::SeedableRng;
+    use rand_distr::{Distribution, Normal};
+    let seeds = 12;
+    let names = ["earth_d_nt", "base_tilt_x_rad", "base_tilt_y_rad"];
+    let wander_nt = [0.0, 0.5];
+    // Per wander and name: Σ error, Σ error², Σ σ; and Σ of the σ found.
+    let mut acc = [[[0.0f64; 3]; 3]; 2];
+    let mut found = [0.0f64; 2];
+    for seed in 1..=seeds {
+        let r = harsh_session(seed);
+        let inst = &r.twin.loaded.instrument;
+        let b = inst.base_index();
+        let truth = &r.truth.bench.as_ref().unwrap().joint;
+        let mut cfg = LocatorConfig {
+            joint: magpipe_base_locator::joint::JointConfig::from_instrument(inst),
+            ..Default::default()
+        };
+        cfg.joint.gradient_along_field = Some((gradient_along_field(truth), 0.074));
+        cfg.joint.earth_model_sigma_nt = 1.0;
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+        for (w, &sigma_nt) in wander_nt.iter().enumerate() {
+            let mut stops = r.stops.clone();
+            let normal = Normal::new(0.0, 1.0).expect("unit normal");
+            for st in stops.iter_mut() {
+                if let Some(Some(s)) = st.sensors.get_mut(b) {
+                    s.intercept += nalgebra::Vector3::from_fn(|_, _| sigma_nt * normal.sample(&mut rng));
+                }
+            }
+            let loc =
+                locate(&stops, b, &inst.base_sensor, &r.twin.sensors[b].precal, &Nominal::from_instrument(inst), &cfg)
+                    .expect("locates");
+            found[w] += loc.joint.field_model_sigma_nt;
+            let est = loc.joint.to_group();
+            for (a, n) in acc[w].iter_mut().zip(names) {
+                accumulate(a, &est, truth, n);
+            }
+        }
+    }
+    let n = seeds as f64;
+    for (w, &sigma_nt) in wander_nt.iter().enumerate() {
+        let mean_found = found[w] / n;
+        eprintln!("lab field wandering {sigma_nt} nT: the intercepts show {mean_found:.3} nT");
+        for (a, name) in acc[w].iter().zip(names) {
+            let (z, ratio) = bias_and_ratio(a, n);
+            eprintln!("  {name}: bias/SE {z:+.2} RMS/σ {ratio:.2}");
+            assert!(z.abs() < 3.0, "wander {sigma_nt} nT, {name}: bias/SE {z}");
+            // Measured 0.90–1.03.
+            assert!((0.75..1.25).contains(&ratio), "wander {sigma_nt} nT, {name}: RMS/σ {ratio}");
+        }
+    }
+    // Measured 0.026 and 0.533 nT.
+    assert!(found[0] / n < 0.06, "an exact field model shows little: {} nT", found[0] / n);
+    assert!((0.43..0.64).contains(&(found[1] / n)), "0.5 nT put in: {} nT found", found[1] / n);
 }

@@ -180,16 +180,16 @@ impl Calibrator {
             ReferenceChoice::Scalar => Some(nalgebra::Vector3::from(inst.scalar.position_m)),
             ReferenceChoice::Fixed(_) | ReferenceChoice::Wmm(_) => None,
         };
-        let estimate = magpipe_relative_pose::estimate_precalibrated(
-            inst,
-            &precal,
-            &stops,
-            &location,
-            &self.sweep,
-            &pose_cfg,
-            self.opts.pose_variant,
+        let estimate = magpipe_relative_pose::estimate_precalibrated(&magpipe_relative_pose::ChainInputs {
+            instrument: inst,
+            precal: &precal,
+            stops: &stops,
+            location: &location,
+            sweep: &self.sweep,
+            cfg: &pose_cfg,
+            selected: self.opts.pose_variant,
             reference_m,
-        )?;
+        })?;
         let (calibration, closing) =
             magpipe_relative_pose::calibration::assemble(inst, &estimate, &pose_cfg, provenance);
         let magpipe_relative_pose::PoseEstimate { precal, poses, location, stops, .. } = estimate;

@@ -63,7 +63,9 @@ impl SensorPoses {
 /// calibrated axes); `precal` is each sensor's pre-calibration and its
 /// covariance, which the sweep (sums of raw readings) needs; `selected`
 /// picks the variant to apply, by default `6+sweep` when the session has a
-/// sweep of the whole array and `12` otherwise.
+/// sweep of the whole array and `12` otherwise. Warns of nothing: a misfit
+/// is worth a warning on the poses the calibration applies
+/// ([`warn_on_misfits`]), not on a pass it does again.
 pub fn estimate(
     instrument: &Instrument,
     stops: &[StopData],
@@ -109,7 +111,6 @@ pub fn estimate(
             fits.push(f);
         }
         let selected = fits.iter().position(|f| f.variant == want).unwrap_or(0);
-        warn_on_misfit(&spec.id, &fits[selected], &fits);
         out.push(SensorPoses { id: spec.id.clone(), index: k, fits, sweep: sw, selected });
     }
     Ok(out)
@@ -119,6 +120,14 @@ pub fn estimate(
 /// in the variant applied (the others are
 /// for comparison: a variant without displacement misfits by design) are
 /// worth a warning, naming a variant that fits where one does.
+/// Warns of each applied variant whose residuals the noise and the bench
+/// do not explain.
+pub fn warn_on_misfits(poses: &[SensorPoses]) {
+    for p in poses {
+        warn_on_misfit(&p.id, p.selected(), &p.fits);
+    }
+}
+
 fn warn_on_misfit(sensor: &str, applied: &PoseFit, fits: &[PoseFit]) {
     let chi2 = applied.unexplained_misfit;
     if chi2 <= 3.0 {
@@ -190,28 +199,66 @@ pub struct PoseEstimate {
     pub location: BaseLocation,
 }
 
-/// [`estimate`] from each sensor's pre-calibration and the sweep's sums of
-/// pre-calibrated frames (the calibration chain's inputs), with the site
-/// gradient measured in the sweep and taken out of both (docs/method.md
-/// eqs. 17b–17c). `reference_m` is where the pre-calibration's reference
-/// magnitude was read (the scalar sensor), `None` for a constant one.
-#[allow(clippy::too_many_arguments)]
-pub fn estimate_precalibrated(
-    instrument: &Instrument,
-    precal: &[magpipe_precal::SensorPrecal],
-    stops: &[StopData],
-    loc: &BaseLocation,
-    sweep: &SweepAccumulator,
-    cfg: &PoseConfig,
-    selected: Option<Variant>,
-    reference_m: Option<Vector3<f64>>,
-) -> Result<PoseEstimate, PoseError> {
+/// What the calibration chain brings to stage 3.
+#[derive(Debug, Clone, Copy)]
+pub struct ChainInputs<'a> {
+    pub instrument: &'a Instrument,
+    /// Each sensor's pre-calibration.
+    pub precal: &'a [magpipe_precal::SensorPrecal],
+    /// The bench stops, reduced from pre-calibrated frames.
+    pub stops: &'a [StopData],
+    pub location: &'a BaseLocation,
+    /// The sweep's sums of pre-calibrated frames.
+    pub sweep: &'a SweepAccumulator,
+    pub cfg: &'a PoseConfig,
+    /// The variant to apply; `None`: the default ([`estimate`]).
+    pub selected: Option<Variant>,
+    /// Where the pre-calibration's reference magnitude was read (the scalar
+    /// sensor), `None` for a constant one.
+    pub reference_m: Option<Vector3<f64>>,
+}
+
+/// [`estimate`] from the calibration chain's inputs, with the site gradient
+/// measured in the sweep and taken out of both (docs/method.md eqs.
+/// 17b–17c).
+pub fn estimate_precalibrated(inputs: &ChainInputs<'_>) -> Result<PoseEstimate, PoseError> {
+    let nominal: Vec<Vector3<f64>> = inputs.instrument.sensors.iter().map(|s| Vector3::from(s.position_m)).collect();
+    let first = gradient_pass(inputs, &nominal)?;
+    if !first.site_gradient.as_ref().is_some_and(|(_, applied)| *applied) {
+        warn_on_misfits(&first.poses);
+        return Ok(first);
+    }
+    // The gradient's difference between sensors goes with where they are:
+    // at 2 nT/m a sensor 2 cm from its nominal place sees 0.04 nT that the
+    // nominal positions put into its pre-calibration and rotation (100
+    // harsh runs: rotations about y biased 4–6 SE). Once more with the
+    // positions the first pass found.
+    let mut positions = nominal;
+    for p in &first.poses {
+        positions[p.index] += p.selected().pose().displacement_m;
+    }
+    let second = gradient_pass(inputs, &positions)?;
+    if let Some((s, true)) = &second.site_gradient {
+        tracing::info!(
+            along_field_nt_per_m = s.along_field_nt_per_m.0,
+            across_field_nt_per_m = s.across_field_nt_per_m.0,
+            chi2_per_dof = s.chi2_per_dof,
+            windows = s.windows,
+            "site gradient measured in the sweep, taken out of the pre-calibration and the rotations"
+        );
+    }
+    warn_on_misfits(&second.poses);
+    Ok(second)
+}
+
+/// [`estimate_precalibrated`] with the sensors at `positions_m`.
+fn gradient_pass(inputs: &ChainInputs<'_>, positions_m: &[Vector3<f64>]) -> Result<PoseEstimate, PoseError> {
+    let ChainInputs { instrument, precal, stops, location: loc, sweep, cfg, selected, reference_m } = *inputs;
     let corrections: Vec<_> = precal.iter().map(|p| p.correction).collect();
     let raw_sweep = sweep.uncalibrated(&corrections);
-    let positions: Vec<Vector3<f64>> = instrument.sensors.iter().map(|s| Vector3::from(s.position_m)).collect();
     let site = raw_sweep
         .as_ref()
-        .and_then(|raw| site_gradient::correct(raw, &corrections, instrument.base_index(), &positions, reference_m));
+        .and_then(|raw| site_gradient::correct(raw, &corrections, instrument.base_index(), positions_m, reference_m));
     let mut precal = precal.to_vec();
     // The rotations carry the pre-calibrations' own σ, not the gradient's
     // part of it (`site_gradient::correct` says why).
@@ -228,15 +275,6 @@ pub fn estimate_precalibrated(
         }
         (_, raw) => raw,
     };
-    if let Some(s) = site.as_ref().filter(|s| s.applied) {
-        tracing::info!(
-            along_field_nt_per_m = s.fit.along_field_nt_per_m.0,
-            across_field_nt_per_m = s.fit.across_field_nt_per_m.0,
-            chi2_per_dof = s.fit.chi2_per_dof,
-            windows = s.fit.windows,
-            "site gradient measured in the sweep, taken out of the pre-calibration and the rotations"
-        );
-    }
     if propagated.is_empty() {
         propagated = precal.iter().map(|p| (p.correction, p.covariance)).collect();
     }
@@ -256,6 +294,12 @@ pub fn estimate_precalibrated(
         None => (stops.to_vec(), loc.clone()),
     };
     let poses = estimate(instrument, &stops, &location, &propagated, raw_sums.as_ref(), cfg, selected)?;
+    // The bench's σ as the calibration states them carry the base sensor's
+    // pre-calibration; the poses took it on their own (eq. 16b), so only
+    // after them.
+    let mut location = location;
+    let base = &precal[instrument.base_index()];
+    location.consider_precal(&stops, instrument.base_index(), &base.correction, &base.covariance);
     let sweep = match raw_sums {
         Some(raw) => (raw, precal.iter().map(|p| p.correction).collect()),
         None => (sweep.clone(), vec![TriangularCorrection::identity(); precal.len()]),

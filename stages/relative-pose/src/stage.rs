@@ -24,8 +24,8 @@ use serde::Deserialize;
 
 use crate::bench_fit::{PoseConfig, Variant};
 use crate::calibration::{assemble, pose_rows};
-use crate::estimate_precalibrated;
 use crate::sweep::SweepAccumulator;
+use crate::{ChainInputs, estimate_precalibrated};
 
 pub static KIND: Kind<RelativePoseParams> = Kind::new(
     "relative-pose",
@@ -140,9 +140,17 @@ fn run(ctx: &StageContext<'_>, p: RelativePoseParams) -> Result<StageStats, Stag
         )
         .map_err(|e| failed(&e))?;
         let pose_cfg = PoseConfig::for_instrument(&inst);
-        let estimate =
-            estimate_precalibrated(&inst, &precal, &stops, &location, &sweep, &pose_cfg, variant, reference_m)
-                .map_err(|e| failed(&format_args!("relative pose (docs/method.md §6): {e}")))?;
+        let estimate = estimate_precalibrated(&ChainInputs {
+            instrument: &inst,
+            precal: &precal,
+            stops: &stops,
+            location: &location,
+            sweep: &sweep,
+            cfg: &pose_cfg,
+            selected: variant,
+            reference_m,
+        })
+        .map_err(|e| failed(&format_args!("relative pose (docs/method.md §6): {e}")))?;
         let provenance = Provenance {
             software_version: magpipe_schemas::columns::SOFTWARE_VERSION.into(),
             created_utc: magpipe_schemas::provenance::utc_now_rfc3339(),
