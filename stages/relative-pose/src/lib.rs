@@ -116,10 +116,6 @@ pub fn estimate(
     Ok(out)
 }
 
-/// Residuals well above what the noise and the bench's uncertainty explain
-/// in the variant applied (the others are
-/// for comparison: a variant without displacement misfits by design) are
-/// worth a warning, naming a variant that fits where one does.
 /// Warns of each applied variant whose residuals the noise and the bench
 /// do not explain.
 pub fn warn_on_misfits(poses: &[SensorPoses]) {
@@ -128,6 +124,10 @@ pub fn warn_on_misfits(poses: &[SensorPoses]) {
     }
 }
 
+/// Residuals well above what the noise and the bench's uncertainty explain
+/// in the variant applied (the others are
+/// for comparison: a variant without displacement misfits by design) are
+/// worth a warning, naming a variant that fits where one does.
 fn warn_on_misfit(sensor: &str, applied: &PoseFit, fits: &[PoseFit]) {
     let chi2 = applied.unexplained_misfit;
     if chi2 <= 3.0 {
