@@ -272,7 +272,8 @@ impl BaseLocation {
             t_ref_s: fit_row.t_ref_s,
             stops: inputs,
             cfg: cfg.clone(),
-            field_model_sigma_nt: fit_row.sigma,
+            // Written before the field model's σ was estimated: the stated one.
+            field_model_sigma_nt: if fit_row.sigma.is_finite() { fit_row.sigma } else { cfg.earth_model_sigma_nt },
         };
         Ok(BaseLocation {
             per_azimuth,
