@@ -295,8 +295,8 @@ fn gradient_pass(inputs: &ChainInputs<'_>, positions_m: &[Vector3<f64>]) -> Resu
     };
     let poses = estimate(instrument, &stops, &location, &propagated, raw_sums.as_ref(), cfg, selected)?;
     // The bench's σ as the calibration states them carry the base sensor's
-    // pre-calibration; the poses took it on their own (eq. 16b), so only
-    // after them.
+    // pre-calibration (eq. 13d); only after the poses, whose sweep carries
+    // the pre-calibrations already.
     let mut location = location;
     let base = &precal[instrument.base_index()];
     location.consider_precal(&stops, instrument.base_index(), &base.correction, &base.covariance);
