@@ -402,6 +402,12 @@ impl JointFit {
         (least_squares::numeric_jacobian(&model, x, &steps, rows).select_columns(&free), free)
     }
 
+    /// `(JᵀJ + P₀⁻¹)⁻¹` over the `free` parameters: the covariance before
+    /// the Birge ratio.
+    fn unscaled_covariance(&self, free: &[usize]) -> DMatrix<f64> {
+        self.fit.covariance.select_rows(free).select_columns(free) / self.fit.misfit_scale
+    }
+
     /// The field model's σ the intercepts show (eq. 13c): the `s` at which
     /// their χ², `Σ eₖᵀ (Cₖ + s² I)⁻¹ eₖ` with this fit's residuals `eₖ`,
     /// equals their share of the redundancy, `Σ (1 − hᵢᵢ)` over the
@@ -412,8 +418,7 @@ impl JointFit {
     fn field_model_sigma_shown(&self) -> f64 {
         let stated = self.field_model_sigma_nt;
         let (j, free) = self.whitened_jacobian(&self.fit.x);
-        let p = self.fit.covariance.select_rows(&free).select_columns(&free) / self.fit.misfit_scale;
-        let jp = &j * p;
+        let jp = &j * self.unscaled_covariance(&free);
         let g = self.geometry();
         let mut redundancy = 0.0;
         let mut intercepts = Vec::with_capacity(self.stops.len());
@@ -468,8 +473,7 @@ impl JointFit {
             }
         }
         let (j, free) = self.whitened_jacobian(&self.fit.x);
-        let p = self.fit.covariance.select_rows(&free).select_columns(&free) / self.fit.misfit_scale;
-        let a = -(p * j.transpose() * d);
+        let a = -(self.unscaled_covariance(&free) * j.transpose() * d);
         let c = DMatrix::from_fn(9, 9, |r, k| c[(r, k)]);
         let added = &a * c * a.transpose();
         for (x, &i) in free.iter().enumerate() {

@@ -150,17 +150,21 @@ impl BaseLocation {
     /// the state once the sweep has measured it (docs/method.md eq. 13a).
     /// The per-azimuth rows stay the first fit's.
     pub fn refit(&self, stops: &[StopData], base: usize, cfg: &JointConfig) -> Result<BaseLocation, LocatorError> {
-        let identity = TriangularCorrection::identity();
-        let inputs: Vec<StopInput> = self
-            .sensor_stops(stops, base, &identity)
+        let inputs = self.stop_inputs(stops, base, &TriangularCorrection::identity());
+        let joint = joint::fit(&self.joint.nominal, &inputs, cfg)?;
+        Ok(BaseLocation { joint, ..self.clone() })
+    }
+
+    /// The whole turn's inputs from the base sensor's stops among `stops`
+    /// with `through` applied.
+    fn stop_inputs(&self, stops: &[StopData], base: usize, through: &TriangularCorrection) -> Vec<StopInput> {
+        self.sensor_stops(stops, base, through)
             .into_iter()
             .map(|(j, base)| {
                 let s = &stops[self.stop_indices[j]];
                 StopInput { azimuth_deg: s.azimuth_deg, t_mean_s: s.t_mean_s, base }
             })
-            .collect();
-        let joint = joint::fit(&self.joint.nominal, &inputs, cfg)?;
-        Ok(BaseLocation { joint, ..self.clone() })
+            .collect()
     }
 
     /// The whole turn's covariance with what the base sensor's
@@ -175,22 +179,13 @@ impl BaseLocation {
         precal: &TriangularCorrection,
         covariance: &nalgebra::SMatrix<f64, 9, 9>,
     ) {
-        let inputs = |through: &TriangularCorrection| -> Vec<StopInput> {
-            self.sensor_stops(stops, base, through)
-                .into_iter()
-                .map(|(j, base)| {
-                    let s = &stops[self.stop_indices[j]];
-                    StopInput { azimuth_deg: s.azimuth_deg, t_mean_s: s.t_mean_s, base }
-                })
-                .collect()
-        };
         let mut perturbed = Vec::with_capacity(9);
         for j in 0..9 {
             let step = 1e-3 * covariance[(j, j)].max(0.0).sqrt();
             let mut to = *precal;
             to.x[j] += step;
             match TriangularCorrection::between(precal, &to) {
-                Some(m) if step > 0.0 => perturbed.push((inputs(&m), step)),
+                Some(m) if step > 0.0 => perturbed.push((self.stop_inputs(stops, base, &m), step)),
                 _ => perturbed.push((Vec::new(), 0.0)),
             }
         }

@@ -85,14 +85,13 @@ impl SensorStop {
     }
 
     pub fn calibrated(&self, c: &TriangularCorrection) -> CalibratedStop {
-        let t = c.matrix();
-        let cov = t * self.residual_cov * t.transpose();
+        let s = self.through(c);
         let n = self.frames as f64;
         CalibratedStop {
-            slope: t * self.slope,
-            slope_cov: cov / self.sxx,
-            intercept: t * self.intercept - c.offset_nt(),
-            intercept_cov: cov * (1.0 / n + self.mean_moment_am2.powi(2) / self.sxx),
+            slope: s.slope,
+            slope_cov: s.residual_cov / self.sxx,
+            intercept: s.intercept,
+            intercept_cov: s.residual_cov * (1.0 / n + self.mean_moment_am2.powi(2) / self.sxx),
         }
     }
 }

@@ -225,8 +225,7 @@ pub fn estimate_precalibrated(inputs: &ChainInputs<'_>) -> Result<PoseEstimate, 
     let nominal: Vec<Vector3<f64>> = inputs.instrument.sensors.iter().map(|s| Vector3::from(s.position_m)).collect();
     let first = gradient_pass(inputs, &nominal)?;
     if !first.site_gradient.as_ref().is_some_and(|(_, applied)| *applied) {
-        warn_on_misfits(&first.poses);
-        return Ok(first);
+        return Ok(finish(inputs, first));
     }
     // The gradient's difference between sensors goes with where they are:
     // at 2 nT/m a sensor 2 cm from its nominal place sees 0.04 nT that the
@@ -247,8 +246,18 @@ pub fn estimate_precalibrated(inputs: &ChainInputs<'_>) -> Result<PoseEstimate, 
             "site gradient measured in the sweep, taken out of the pre-calibration and the rotations"
         );
     }
-    warn_on_misfits(&second.poses);
-    Ok(second)
+    Ok(finish(inputs, second))
+}
+
+/// The pass applied: its warnings, and the bench's σ as the calibration
+/// states them with the base sensor's pre-calibration (eq. 13d) — only
+/// after the poses, whose sweep carries the pre-calibrations already.
+fn finish(inputs: &ChainInputs<'_>, mut estimate: PoseEstimate) -> PoseEstimate {
+    warn_on_misfits(&estimate.poses);
+    let b = inputs.instrument.base_index();
+    let base = &estimate.precal[b];
+    estimate.location.consider_precal(&estimate.stops, b, &base.correction, &base.covariance);
+    estimate
 }
 
 /// [`estimate_precalibrated`] with the sensors at `positions_m`.
@@ -294,12 +303,6 @@ fn gradient_pass(inputs: &ChainInputs<'_>, positions_m: &[Vector3<f64>]) -> Resu
         None => (stops.to_vec(), loc.clone()),
     };
     let poses = estimate(instrument, &stops, &location, &propagated, raw_sums.as_ref(), cfg, selected)?;
-    // The bench's σ as the calibration states them carry the base sensor's
-    // pre-calibration (eq. 13d); only after the poses, whose sweep carries
-    // the pre-calibrations already.
-    let mut location = location;
-    let base = &precal[instrument.base_index()];
-    location.consider_precal(&stops, instrument.base_index(), &base.correction, &base.covariance);
     let sweep = match raw_sums {
         Some(raw) => (raw, precal.iter().map(|p| p.correction).collect()),
         None => (sweep.clone(), vec![TriangularCorrection::identity(); precal.len()]),
