@@ -6,6 +6,7 @@ use std::time::Instant;
 
 use anyhow::{Context, Result, bail};
 use clap::{Parser, Subcommand};
+use magpipe_acquisition::log_defaulted;
 use magpipe_calibrate::{CalibrateOptions, Calibrator, ReferenceChoice};
 use magpipe_physics::geomagnetic::Site;
 use magpipe_pipeline::SeqTracker;
@@ -19,7 +20,7 @@ use magpipe_schemas::{FileMeta, RawFrame};
 use magpipe_twin::session::{WriteOptions, write_session};
 use magpipe_twin::{Scenario, Twin};
 
-mod kinds;
+use magpipe::kinds;
 
 /// Streaming calibration and live correction for tensor magnetogradiometers.
 ///
@@ -108,7 +109,9 @@ enum Command {
         endpoint: String,
     },
     /// Finalise a run directory whose launcher died: write its manifest from
-    /// what the stages left (marked interrupted) and remove unfinished parts.
+    /// what the stages left (marked interrupted), after turning what a power
+    /// cut left of each recorded stream's open part (its journal) into a
+    /// readable part and removing unfinished Parquet files.
     ///
     /// Example: magpipe recover out/bench
     Recover {
@@ -146,8 +149,10 @@ enum Command {
         archive: PathBuf,
         #[arg(long)]
         calibration: PathBuf,
+        /// The instrument file (default: the one the runs carry in
+        /// RUN/inputs/, when they all carry the same).
         #[arg(long)]
-        instrument: PathBuf,
+        instrument: Option<PathBuf>,
         #[arg(long)]
         out: PathBuf,
         /// Parts processed at once (default: one per core).
@@ -335,6 +340,10 @@ fn run_command(command: Command) -> Result<()> {
         Command::ZenohRouter { endpoint } => Ok(magpipe_zenoh::run_router(&endpoint)?),
         Command::Recover { run } => recover(&run),
         Command::Reprocess { archive, calibration, instrument, out, jobs } => {
+            let instrument = match instrument {
+                Some(i) => i,
+                None => carried_instrument(&archive)?,
+            };
             reprocess(&archive, &calibration, &instrument, &out, jobs)
         }
         Command::Report { run, out } => {
@@ -418,6 +427,26 @@ fn reprocess(archive: &Path, calibration: &Path, instrument: &Path, out: &Path, 
         out.join("reprocess.json").display()
     );
     Ok(())
+}
+
+/// The instrument file the runs under `archive` carry, when they all carry
+/// the same one.
+fn carried_instrument(archive: &Path) -> Result<PathBuf> {
+    let copies = magpipe_pipeline::manifest::carried(archive, "instrument");
+    let Some(first) = copies.first() else {
+        bail!("{}: its runs carry no instrument file (RUN/inputs/): give --instrument", archive.display());
+    };
+    let hash = magpipe_schemas::provenance::sha256_file(first)?;
+    for other in &copies[1..] {
+        if magpipe_schemas::provenance::sha256_file(other)? != hash {
+            bail!(
+                "{} and {} differ: the runs carry different instrument files; give --instrument",
+                first.display(),
+                other.display()
+            );
+        }
+    }
+    Ok(first.clone())
 }
 
 /// A bar of `total` frames on stderr, drawn only when stderr is a terminal
@@ -611,6 +640,9 @@ fn recover(run_dir: &Path) -> Result<()> {
         return Ok(());
     }
     let v = magpipe_pipeline::manifest::recover(run_dir).map_err(anyhow::Error::msg)?;
+    for kept in &v.salvaged {
+        println!("{kept}");
+    }
     println!("{}: manifest written ({}): {}", run_dir.display(), v.status, v.path.display());
     for problem in &v.problems {
         eprintln!("problem: {problem}");
@@ -809,14 +841,6 @@ fn parse_mapping(map: &[String], scale: &[String]) -> Result<Mapping> {
         })
         .collect::<Result<_>>()?;
     Ok(Mapping { rename, scale })
-}
-
-/// States each column a file lacked and what its rows got.
-fn log_defaulted(path: &Path, defaulted: &[magpipe_schemas::io::Defaulted]) {
-    if !defaulted.is_empty() {
-        let list: Vec<String> = defaulted.iter().map(ToString::to_string).collect();
-        tracing::info!("{}: columns not in the file, defaulted: {}", path.display(), list.join(", "));
-    }
 }
 
 #[allow(clippy::too_many_arguments)]

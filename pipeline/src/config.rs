@@ -109,6 +109,10 @@ pub struct PipelineHeader {
     /// becomes readable too (0.1 s to one day).
     #[serde(default = "default_part_seconds")]
     pub part_seconds: Spanned<f64>,
+    /// At most this many seconds of a recorded stream are lost in a power
+    /// cut: the open part's journal is synced this often (0.01 s to 60 s).
+    #[serde(default = "default_sync_seconds")]
+    pub sync_seconds: Spanned<f64>,
     /// Frames every recorded stream keeps for a restarted consumer (memory:
     /// this many frames per stream: 144 B each for raw frames, 208 B for
     /// corrected frames); a stream that is not recorded keeps what is in
@@ -123,6 +127,10 @@ fn default_part_rows() -> Spanned<u64> {
 
 fn default_part_seconds() -> Spanned<f64> {
     Spanned::new(0..0, 60.0)
+}
+
+fn default_sync_seconds() -> Spanned<f64> {
+    Spanned::new(0..0, 1.0)
 }
 
 fn default_replay_frames() -> Spanned<u64> {
@@ -192,8 +200,8 @@ fn no_params() -> Spanned<toml::Table> {
     Spanned::new(0..0, toml::Table::new())
 }
 
-/// `restart = "never"`, or `restart = { on_failure = N }` (at most N
-/// restarts); the default is 3 restarts.
+/// `restart = "never"`, or `restart = { on_failure = { max_restarts = N } }`
+/// (at most N restarts); the default is 3 restarts.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum RestartPolicy {
@@ -401,6 +409,10 @@ impl Pipeline {
         let secs = *h.part_seconds.get_ref();
         if !(0.1..=86_400.0).contains(&secs) {
             return Err(bad(h.part_seconds.span(), format!("part_seconds = {secs} must be 0.1..=86400 s")));
+        }
+        let sync = *h.sync_seconds.get_ref();
+        if !(0.01..=60.0).contains(&sync) {
+            return Err(bad(h.sync_seconds.span(), format!("sync_seconds = {sync} must be 0.01..=60 s")));
         }
         for (what, list) in [("record", &h.record), ("lossy", &h.lossy)] {
             if let Some(r) = list.iter().find(|r| !streams.contains_key(r.get_ref())) {
@@ -719,7 +731,7 @@ impl PipelineFile {
     /// what it had in flight and, restarted at the same moment as consumers
     /// of its own with only its input's replay to make their frames again,
     /// what they need of its outputs (counted one frame out for one in).
-    /// Found by `tests/chaos.rs`: a filter and the recorder of its output
+    /// Found by `tests/integration/chaos.rs`: a filter and the recorder of its output
     /// killed at once lost the recorder's open part while the filter's
     /// input kept only what was in flight.
     pub fn frames_behind(&self, stream: &str, in_flight: u64) -> u64 {

@@ -258,6 +258,8 @@ pub fn run(pipeline: &Pipeline, launch: &Launch) -> Result<RunReport, LaunchErro
         })?,
     };
     info.write(&launch.run_dir).map_err(io)?;
+    crate::manifest::carry_inputs(&pipeline.path, &pipeline.file, &launch.run_dir)
+        .map_err(|e| LaunchError::Io { dir: launch.run_dir.clone(), message: format!("copying the inputs: {e}") })?;
     sweep_stale_shm();
     let (shm, held) = hold_services(pipeline, &launch.run_id)?;
     let began = Instant::now();

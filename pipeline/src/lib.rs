@@ -11,6 +11,7 @@ pub mod custom;
 pub mod frames;
 pub mod input;
 mod introspect;
+pub mod journal;
 pub mod kind;
 pub mod kinds;
 pub mod launcher;

@@ -83,6 +83,98 @@ pub fn hash_inputs(
     Ok(out)
 }
 
+/// The params whose files a run keeps a copy of, so that what it recorded
+/// can be reprocessed and reported with nothing from outside it; and the
+/// `navigation` kind's `file`. Recorded data a stage replays is not copied.
+const CARRIED: [&str; 3] = ["instrument", "calibration", "scenario"];
+
+/// Where a run keeps its copies: `RUN/inputs/STAGE.PARAM.EXT`.
+pub fn inputs_dir(run_dir: &Path) -> PathBuf {
+    run_dir.join("inputs")
+}
+
+/// Copies into [`inputs_dir`] each file a stage of `file` reads that
+/// [`CARRIED`] names, as it was when the run started. A TOML file is
+/// written resolved (its `base` files merged in), and a scenario's
+/// instrument is carried beside it and named by it, so every copy reads on
+/// its own.
+pub fn carry_inputs(pipeline: &Path, file: &PipelineFile, run_dir: &Path) -> Result<(), CarryError> {
+    let base = pipeline.parent().unwrap_or(Path::new("."));
+    let dir = inputs_dir(run_dir);
+    for s in &file.stages {
+        let stage = s.name.get_ref();
+        for (key, value) in s.params.get_ref() {
+            let carried = CARRIED.contains(&key.as_str()) || (s.kind.get_ref() == "navigation" && key == "file");
+            let Some(path) = value.as_str().map(|v| base.join(v)).filter(|p| carried && p.is_file()) else {
+                continue;
+            };
+            std::fs::create_dir_all(&dir).map_err(|e| CarryError::io(&dir, e))?;
+            if path.extension().is_none_or(|e| e != "toml") {
+                let to = dir.join(format!("{stage}.{key}.{}", path.extension().unwrap_or_default().to_string_lossy()));
+                std::fs::copy(&path, &to).map_err(|e| CarryError::io(&to, e))?;
+                continue;
+            }
+            let mut table = resolved(&path)?;
+            if key == "scenario"
+                && let Some(toml::Value::String(inst)) = table.get("instrument")
+            {
+                let inst_path = path.parent().unwrap_or(Path::new(".")).join(inst);
+                let name = format!("{stage}.instrument.toml");
+                write_toml(&dir.join(&name), &resolved(&inst_path)?)?;
+                table.insert("instrument".into(), toml::Value::String(name));
+            }
+            write_toml(&dir.join(format!("{stage}.{key}.toml")), &table)?;
+        }
+    }
+    Ok(())
+}
+
+fn resolved(path: &Path) -> Result<toml::Table, CarryError> {
+    let text = std::fs::read_to_string(path).map_err(|e| CarryError::io(path, e))?;
+    magpipe_schemas::instrument::with_base(path, &text).map_err(|e| CarryError::Read(e.to_string()))
+}
+
+fn write_toml(to: &Path, table: &toml::Table) -> Result<(), CarryError> {
+    let text = toml::to_string_pretty(table).map_err(|e| CarryError::Read(format!("{}: {e}", to.display())))?;
+    std::fs::write(to, text).map_err(|e| CarryError::io(to, e))
+}
+
+/// Why a run could not keep a copy of an input.
+#[derive(Debug, thiserror::Error)]
+pub enum CarryError {
+    #[error("{path}: {source}")]
+    Io { path: PathBuf, source: std::io::Error },
+    #[error("{0}")]
+    Read(String),
+}
+
+impl CarryError {
+    fn io(path: &Path, source: std::io::Error) -> Self {
+        Self::Io { path: path.to_path_buf(), source }
+    }
+}
+
+/// The copies of `param` files (`instrument`, …) that the runs under
+/// `archive` carry, at any depth, in order.
+pub fn carried(archive: &Path, param: &str) -> Vec<PathBuf> {
+    let mut found = Vec::new();
+    let mut dirs = vec![archive.to_path_buf()];
+    while let Some(d) = dirs.pop() {
+        for e in std::fs::read_dir(&d).into_iter().flatten().flatten() {
+            let p = e.path();
+            if p.is_dir() {
+                dirs.push(p);
+            } else if d.file_name().is_some_and(|n| n == "inputs")
+                && p.file_stem().and_then(|s| s.to_str()).is_some_and(|s| s.ends_with(&format!(".{param}")))
+            {
+                found.push(p);
+            }
+        }
+    }
+    found.sort();
+    found
+}
+
 /// The source counter of frames the instrument sent that never arrived.
 pub const LOST_AT_SOURCE: &str = "instrument_missing";
 
@@ -114,6 +206,8 @@ pub struct Verdict {
     /// `complete`, `incomplete`, `failed` or `interrupted`.
     pub status: &'static str,
     pub problems: Vec<String>,
+    /// What `magpipe recover` kept of open parts from their journals.
+    pub salvaged: Vec<String>,
 }
 
 impl Verdict {
@@ -323,7 +417,7 @@ pub fn write(
     let tmp = path.with_extension("json.partial");
     std::fs::write(&tmp, serde_json::to_string_pretty(&manifest).map_err(std::io::Error::other)?)?;
     std::fs::rename(&tmp, &path)?;
-    Ok(Verdict { path, status, problems })
+    Ok(Verdict { path, status, problems, salvaged: Vec::new() })
 }
 
 /// Finalises a run directory whose launcher died: the manifest from what
@@ -346,6 +440,31 @@ pub fn recover(run_dir: &Path) -> Result<Verdict, String> {
             p.exit = if s.error.is_some() { "failed".into() } else { crate::launcher::EXIT_OK.into() };
         }
     }
-    write(run_dir, &file, &info, &processes, &RunEnd::LauncherLost, None)
-        .map_err(|e| format!("{}: {e}", run_dir.display()))
+    // What a power cut left of the open parts, before the streams are read.
+    let mut salvaged = Vec::new();
+    for stream in &file.pipeline.record {
+        let dir = run_dir.join(stream.get_ref());
+        if !dir.is_dir() {
+            continue;
+        }
+        let s = crate::recorder::salvage(&dir).map_err(|e| format!("stream `{}`: {e}", stream.get_ref()))?;
+        for (part, rows) in &s.parts {
+            salvaged.push(format!(
+                "stream `{}`: {rows} frames of its open part kept in {}",
+                stream.get_ref(),
+                part.display()
+            ));
+        }
+        if s.torn_bytes > 0 {
+            salvaged.push(format!(
+                "stream `{}`: {} bytes after the last whole batch of its journal dropped (not yet synced when the run stopped)",
+                stream.get_ref(),
+                s.torn_bytes
+            ));
+        }
+    }
+    let mut v = write(run_dir, &file, &info, &processes, &RunEnd::LauncherLost, None)
+        .map_err(|e| format!("{}: {e}", run_dir.display()))?;
+    v.salvaged = salvaged;
+    Ok(v)
 }

@@ -153,6 +153,7 @@ impl FrameVisitor for Recorder<'_> {
             .with("pipeline", &p.file.pipeline.name)
             .with("run_id", run_id);
         let part_time = std::time::Duration::from_secs_f64(*p.file.pipeline.part_seconds.get_ref());
+        let sync_every = std::time::Duration::from_secs_f64(*p.file.pipeline.sync_seconds.get_ref());
         let resuming = crate::status::restart_number() > 0;
         let mut rec = PartRecorder::<R>::new(
             &name,
@@ -160,6 +161,7 @@ impl FrameVisitor for Recorder<'_> {
             meta,
             *p.file.pipeline.part_rows.get_ref(),
             part_time,
+            sync_every,
             resuming,
         )?;
         let lossy = p.file.is_lossy(stream);

@@ -10,22 +10,43 @@
 //! exactly what follows its last complete part ([`PartRecorder::resume`]).
 //! A write that fails (a full disk) removes the open part, so every file left
 //! is complete, and the error names the file.
+//!
+//! A power cut takes more: every process at once, and whatever the kernel
+//! had not yet written. So a closed part is synced before its rename and
+//! the rename before the part's journal is removed, and the open part's
+//! frames go to its journal too ([`crate::journal`]), synced every
+//! `sync_seconds`; [`salvage`] (`magpipe recover`) turns what a power cut
+//! left of a journal into its part.
 
 use std::marker::PhantomData;
 use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
 
 use magpipe_schemas::io::parquet::ParquetWriter;
 use magpipe_schemas::{FileMeta, Record};
 
+use crate::frames::{Frame, FrameVisitor, with_frame_type};
+use crate::journal::{Journal, JournalError};
 use crate::stage::{Sink, StageError};
+
+/// The open part: its Parquet writer and its journal.
+struct OpenPart<R: Record> {
+    writer: ParquetWriter<R>,
+    partial: PathBuf,
+    journal: PathBuf,
+    opened: Instant,
+}
 
 pub struct PartRecorder<R: Record> {
     stage: String,
     dir: PathBuf,
     meta: FileMeta,
     part_rows: u64,
-    part_time: std::time::Duration,
-    open: Option<(ParquetWriter<R>, PathBuf, std::time::Instant)>,
+    part_time: Duration,
+    open: Option<OpenPart<R>>,
+    syncer: Syncer,
     next_part: u32,
     pub rows: u64,
     pub parts: Vec<PathBuf>,
@@ -49,7 +70,8 @@ impl<R: Record> PartRecorder<R> {
         dir: &Path,
         meta: FileMeta,
         part_rows: u64,
-        part_time: std::time::Duration,
+        part_time: Duration,
+        sync_every: Duration,
         resuming: bool,
     ) -> Result<Self, StageError> {
         std::fs::create_dir_all(dir).map_err(|e| failed(stage, format!("{}: {e}", dir.display())))?;
@@ -89,6 +111,7 @@ impl<R: Record> PartRecorder<R> {
             part_rows: part_rows.max(1),
             part_time,
             open: None,
+            syncer: Syncer::start(sync_every),
             next_part: existing.len() as u32,
             rows: 0,
             parts: Vec::new(),
@@ -114,22 +137,44 @@ impl<R: Record> PartRecorder<R> {
     }
 
     fn close_part(&mut self) -> Result<(), StageError> {
-        if let Some((w, partial, _)) = self.open.take() {
-            if let Err(e) = w.finish() {
-                return Err(self.abandon(&partial, e));
+        if let Some(OpenPart { writer, partial, journal, .. }) = self.open.take() {
+            self.syncer.follow(None);
+            if let Err(e) = writer.finish() {
+                return Err(self.abandon(&partial, &journal, e));
             }
             let done = partial.with_extension("");
-            if let Err(e) = std::fs::rename(&partial, &done) {
-                return Err(self.abandon(&partial, e));
+            if let Err(e) = std::fs::rename(&partial, &done).and_then(|()| sync_dir(&self.dir)) {
+                return Err(self.abandon(&partial, &journal, format!("{}: {e}", done.display())));
             }
+            // Only now that the part is on the disk under its name.
+            std::fs::remove_file(&journal).map_err(|e| failed(&self.stage, format!("{}: {e}", journal.display())))?;
             self.parts.push(done);
         }
         Ok(())
     }
 
-    /// A part that cannot be completed is removed, so every file left is
-    /// readable; the error names it.
-    fn abandon(&mut self, partial: &Path, e: impl std::fmt::Display) -> StageError {
+    fn open_part(&mut self) -> Result<(), StageError> {
+        let partial = self.dir.join(format!("part-{:05}.parquet.partial", self.next_part));
+        let journal = partial.with_extension("").with_extension("journal");
+        self.next_part += 1;
+        let journal_file = Journal::create::<R>(&journal, &self.meta).map_err(|e| failed(&self.stage, e))?;
+        // The journal's name, too, must outlive a power cut.
+        sync_dir(&self.dir).map_err(|e| failed(&self.stage, format!("{}: {e}", self.dir.display())))?;
+        let writer = ParquetWriter::<R>::create(&partial, &self.meta);
+        let open = match writer {
+            Ok(writer) => OpenPart { writer, partial, journal, opened: Instant::now() },
+            Err(e) => return Err(self.abandon(&partial, &journal, e)),
+        };
+        self.syncer.follow(Some(journal_file));
+        self.open = Some(open);
+        Ok(())
+    }
+
+    /// A part that cannot be completed is removed with its journal, so
+    /// every file left is readable; the error names it.
+    fn abandon(&mut self, partial: &Path, journal: &Path, e: impl std::fmt::Display) -> StageError {
+        self.syncer.follow(None);
+        let _ = std::fs::remove_file(journal);
         let removed = if std::fs::remove_file(partial).is_ok() { " the unfinished part was removed;" } else { "" };
         failed(
             &self.stage,
@@ -152,26 +197,22 @@ impl<R: Record> Sink for PartRecorder<R> {
         }
         while !frames.is_empty() {
             if self.open.is_none() {
-                let path = self.dir.join(format!("part-{:05}.parquet.partial", self.next_part));
-                self.next_part += 1;
-                let w = match ParquetWriter::<R>::create(&path, &self.meta) {
-                    Ok(w) => w,
-                    Err(e) => return Err(self.abandon(&path, e)),
-                };
-                self.open = Some((w, path, std::time::Instant::now()));
+                self.open_part()?;
             }
-            let Some((w, partial, opened)) = self.open.as_mut() else { unreachable!("a part was just opened") };
-            let room = (self.part_rows - w.rows()) as usize;
+            let Some(open) = self.open.as_mut() else { unreachable!("a part was just opened") };
+            let room = (self.part_rows - open.writer.rows()) as usize;
             let (now, later) = frames.split_at(room.min(frames.len()));
-            if let Err(e) = w.write(now) {
-                let partial = partial.clone();
+            let journaled = self.syncer.append(now);
+            if let Err(e) = open.writer.write(now).map_err(|e| e.to_string()).and(journaled) {
+                let (partial, journal) = (open.partial.clone(), open.journal.clone());
                 self.open = None;
-                return Err(self.abandon(&partial, e));
+                return Err(self.abandon(&partial, &journal, e));
             }
             self.rows += now.len() as u64;
             // A sparse stream (targets) is made durable at once: its rows
             // are few, and a restarted producer could not make them again.
-            if w.rows() >= self.part_rows || opened.elapsed() >= self.part_time || !R::CONTIGUOUS_SEQ {
+            let (rows, opened) = (open.writer.rows(), open.opened);
+            if rows >= self.part_rows || opened.elapsed() >= self.part_time || !R::CONTIGUOUS_SEQ {
                 self.close_part()?;
             }
             frames = later;
@@ -200,17 +241,185 @@ pub fn existing_parts(dir: &Path) -> Vec<PathBuf> {
     parts
 }
 
-/// Removes parts a killed recorder left open (they have no footer).
+/// Removes parts a killed recorder left open (they have no footer) and
+/// their journals: its producer replays what they held.
 pub fn clean_partials(dir: &Path) -> std::io::Result<usize> {
     let mut n = 0;
     for e in std::fs::read_dir(dir)?.flatten() {
-        if e.path().extension().is_some_and(|x| x == "partial") {
+        if e.path().extension().is_some_and(|x| x == "partial" || x == "journal") {
             tracing::warn!(file = %e.path().display(), "removing a part left open by a killed recorder");
             std::fs::remove_file(e.path())?;
             n += 1;
         }
     }
     Ok(n)
+}
+
+/// Makes a rename or removal in `dir` survive a power cut.
+fn sync_dir(dir: &Path) -> std::io::Result<()> {
+    std::fs::File::open(dir)?.sync_all()
+}
+
+/// Syncs the open part's journal every `sync_seconds` from a thread of its
+/// own, so the bound holds however rarely frames arrive; a failed sync
+/// fails the next write.
+struct Syncer {
+    state: Arc<Mutex<SyncState>>,
+    stop: Arc<AtomicBool>,
+}
+
+#[derive(Default)]
+struct SyncState {
+    journal: Option<Journal>,
+    dirty: bool,
+    error: Option<String>,
+}
+
+impl Syncer {
+    fn start(every: Duration) -> Self {
+        let state = Arc::new(Mutex::new(SyncState::default()));
+        let stop = Arc::new(AtomicBool::new(false));
+        let (s, halt) = (state.clone(), stop.clone());
+        let every = every.max(Duration::from_millis(1));
+        std::thread::spawn(move || {
+            while !halt.load(Ordering::Relaxed) {
+                std::thread::sleep(every);
+                let mut st = s.lock().unwrap_or_else(|e| e.into_inner());
+                if st.dirty
+                    && let Some(j) = st.journal.as_mut()
+                {
+                    let synced = j.sync();
+                    st.dirty = false;
+                    if let Err(e) = synced {
+                        st.error = Some(e.to_string());
+                    }
+                }
+            }
+        });
+        Self { state, stop }
+    }
+
+    fn lock(&self) -> std::sync::MutexGuard<'_, SyncState> {
+        self.state.lock().unwrap_or_else(|e| e.into_inner())
+    }
+
+    /// The journal to sync from now on (`None`: the part was closed).
+    fn follow(&self, journal: Option<Journal>) {
+        let mut st = self.lock();
+        st.journal = journal;
+        st.dirty = false;
+    }
+
+    /// Appends `frames` to the open part's journal.
+    fn append<R: Record>(&self, frames: &[R]) -> Result<(), String> {
+        let mut st = self.lock();
+        if let Some(e) = st.error.take() {
+            return Err(e);
+        }
+        let Some(j) = st.journal.as_mut() else { return Ok(()) };
+        j.append(frames).map_err(|e| e.to_string())?;
+        st.dirty = true;
+        Ok(())
+    }
+}
+
+impl Drop for Syncer {
+    fn drop(&mut self) {
+        self.stop.store(true, Ordering::Relaxed);
+    }
+}
+
+/// What [`salvage`] made of a stream directory.
+#[derive(Debug, Default, Clone, PartialEq)]
+pub struct Salvaged {
+    /// Parts written from journals, and their rows.
+    pub parts: Vec<(PathBuf, u64)>,
+    /// Bytes at journals' ends that were no whole batch (a power cut's torn
+    /// tail): frames the recorder had not yet synced.
+    pub torn_bytes: u64,
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum SalvageError {
+    #[error("{path}: {source}")]
+    Io { path: PathBuf, source: std::io::Error },
+    #[error(transparent)]
+    Journal(#[from] JournalError),
+    #[error("{path}: {message}")]
+    Write { path: PathBuf, message: String },
+}
+
+/// Turns the journals a power cut left in the stream directory `dir` into
+/// the parts they stood for (every whole batch, synced), and removes the
+/// unfinished Parquet files: afterwards every file there is readable. A
+/// journal whose part was already closed is removed.
+pub fn salvage(dir: &Path) -> Result<Salvaged, SalvageError> {
+    let mut journals: Vec<PathBuf> = std::fs::read_dir(dir)
+        .map_err(io(dir))?
+        .flatten()
+        .map(|e| e.path())
+        .filter(|p| p.extension().is_some_and(|x| x == "journal"))
+        .collect();
+    journals.sort();
+    let mut out = Salvaged::default();
+    for journal in journals {
+        let part = journal.with_extension("parquet");
+        if !part.exists() {
+            let schema = match crate::journal::header(&journal) {
+                Ok(h) => h.schema,
+                // Created but never written: it held no frame.
+                Err(JournalError::Format { .. }) => {
+                    std::fs::remove_file(&journal).map_err(io(&journal))?;
+                    continue;
+                }
+                Err(e) => return Err(e.into()),
+            };
+            let Some(t) = magpipe_schemas::FrameType::from_schema_name(&schema) else {
+                return Err(SalvageError::Write { path: journal, message: format!("unknown frame type `{schema}`") });
+            };
+            let (rows, torn) = with_frame_type(t, Rebuild { journal: &journal, part: &part })?;
+            out.torn_bytes += torn;
+            if rows > 0 {
+                out.parts.push((part, rows));
+            }
+        }
+        std::fs::remove_file(&journal).map_err(io(&journal))?;
+    }
+    for e in std::fs::read_dir(dir).map_err(io(dir))?.flatten() {
+        if e.path().extension().is_some_and(|x| x == "partial" || x == "salvage") {
+            std::fs::remove_file(e.path()).map_err(io(&e.path()))?;
+        }
+    }
+    sync_dir(dir).map_err(io(dir))?;
+    Ok(out)
+}
+
+fn io(path: &Path) -> impl Fn(std::io::Error) -> SalvageError + '_ {
+    move |source| SalvageError::Io { path: path.to_path_buf(), source }
+}
+
+/// Writes the part a journal stood for: `(rows, torn bytes)`.
+struct Rebuild<'a> {
+    journal: &'a Path,
+    part: &'a Path,
+}
+
+impl FrameVisitor for Rebuild<'_> {
+    type Output = Result<(u64, u64), SalvageError>;
+    fn visit<T: Frame>(self) -> Self::Output {
+        let read = crate::journal::read::<T>(self.journal)?;
+        if read.frames.is_empty() {
+            return Ok((0, read.torn_bytes));
+        }
+        let partial = self.part.with_extension("parquet.salvage");
+        let write =
+            |e: magpipe_schemas::SchemaError| SalvageError::Write { path: partial.clone(), message: e.to_string() };
+        let meta = read.header.meta().with("salvaged_from", "journal");
+        magpipe_schemas::io::parquet::write_parquet(&partial, &read.frames, &meta).map_err(write)?;
+        std::fs::rename(&partial, self.part)
+            .map_err(|source| SalvageError::Io { path: self.part.to_path_buf(), source })?;
+        Ok((read.frames.len() as u64, read.torn_bytes))
+    }
 }
 
 #[cfg(test)]
@@ -227,7 +436,8 @@ mod tests {
             dir.path(),
             FileMeta::new("x"),
             1000,
-            std::time::Duration::from_secs(60),
+            Duration::from_secs(60),
+            Duration::from_secs(1),
             false,
         )
         .unwrap();

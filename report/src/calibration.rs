@@ -73,7 +73,12 @@ fn precal(page: &mut Page, run: &Path, cal: &Calibration) -> Result<(), ReportEr
     if raw.is_empty() || pre.is_empty() {
         page.note("The run recorded no sweep frames in `raw` and `precalibrated`: figures of |C| − T left out.");
     }
-    let inst = Instrument::load(&run.join("instrument.toml")).ok().filter(|i| i.id == cal.instrument_id);
+    // A simulated session's copy, or those a pipeline run carries in
+    // RUN/inputs/STAGE.instrument.toml (magpipe_pipeline::manifest::carry_inputs).
+    let carried = std::fs::read_dir(run.join("inputs")).into_iter().flatten().flatten().map(|e| e.path());
+    let copies = std::iter::once(run.join("instrument.toml"))
+        .chain(carried.filter(|p| p.to_string_lossy().ends_with(".instrument.toml")));
+    let inst = copies.filter_map(|p| Instrument::load(&p).ok()).find(|i| i.id == cal.instrument_id);
     let mut before_series = Vec::new();
     for (i, s) in cal.sensors.iter().enumerate() {
         let Some(p) = &s.precal else { continue };
@@ -149,7 +154,9 @@ fn precal(page: &mut Page, run: &Path, cal: &Calibration) -> Result<(), ReportEr
         }
     }
     if inst.is_none() {
-        page.note("No instrument.toml in the run directory: the passport comparison (Table 2) is left out.");
+        page.note(
+            "No instrument.toml in the run directory or its inputs/: the passport comparison (Table 2) is left out.",
+        );
     }
     if !before_series.is_empty() {
         page.heading(3, "All sensors before pre-calibration");

@@ -5,7 +5,7 @@
 //! bounded `crossbeam-channel` between threads. Both are lossless by default
 //! (a slow consumer makes the producer wait), end a stream with an explicit
 //! end-of-stream message, and are exercised by one conformance test suite
-//! (`tests/transport_conformance.rs`).
+//! (`pipeline/tests/engine/transport_conformance.rs`).
 
 pub mod channel;
 pub mod ring;

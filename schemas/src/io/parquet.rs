@@ -138,10 +138,12 @@ impl<R: Record> ParquetWriter<R> {
         self.rows
     }
 
-    /// Writes the footer; returns the number of rows.
+    /// Writes the footer and syncs the file to the disk (a file that a
+    /// power cut could still take is not finished); returns the number of rows.
     pub fn finish(self) -> Result<u64, SchemaError> {
         let path = self.path;
-        self.writer.close().map_err(write_err(&path))?;
+        let file = self.writer.into_inner().map_err(write_err(&path))?;
+        file.sync_all().map_err(|source| SchemaError::Io { path: path.clone(), source })?;
         Ok(self.rows)
     }
 }

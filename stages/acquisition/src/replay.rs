@@ -5,6 +5,8 @@ use std::path::{Path, PathBuf};
 
 use magpipe_pipeline::kind::{Kind, ParamContext, ParamProblem, Params, Ports, StageContext};
 use magpipe_pipeline::stage::{Source, StageError, StageStats};
+use magpipe_schemas::io::Absent;
+use magpipe_schemas::io::parquet::ParquetFrames;
 use magpipe_schemas::{FrameType, RawFrame, SchemaError};
 use serde::Deserialize;
 
@@ -89,10 +91,16 @@ impl ReplaySource {
             match f.extension().and_then(|e| e.to_str()) {
                 // CSV has no footer to count from: a CSV replay is read whole.
                 Some("csv") => {
-                    buf = magpipe_schemas::io::csv::read_csv::<RawFrame>(f)?;
+                    let defaulted;
+                    (buf, defaulted) = magpipe_schemas::io::csv::read_csv_with::<RawFrame>(f, Absent::Default)?;
+                    crate::log_defaulted(f, &defaulted);
                     total += buf.len() as u64;
                 }
-                _ => total += magpipe_schemas::io::parquet::ParquetFrames::<RawFrame>::open(f)?.total_rows,
+                _ => {
+                    let r = ParquetFrames::<RawFrame>::open_with(f, Absent::Default)?;
+                    crate::log_defaulted(f, r.defaulted());
+                    total += r.total_rows;
+                }
             }
         }
         let files = if buf.is_empty() { files } else { Default::default() };
@@ -113,7 +121,7 @@ impl ReplaySource {
                 self.reader = None;
             }
             let Some(next) = self.files.pop_front() else { return Ok(false) };
-            self.reader = Some(magpipe_schemas::io::parquet::ParquetFrames::open(&next).map_err(failed)?);
+            self.reader = Some(ParquetFrames::open_with(&next, Absent::Default).map_err(failed)?);
         }
     }
 }

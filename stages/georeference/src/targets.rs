@@ -433,7 +433,7 @@ pub struct MergeConfig {
 
 /// Above this `misfit_rel` a target is not a dipole, nor below this
 /// `middle_eigenvalue_ratio` (a line): on the twin's grid
-/// (tests/grid_survey.rs) the dipoles' passes leave misfits of 0–0.14 and
+/// (stages/georeference/tests/georeference/grid_survey.rs) the dipoles' passes leave misfits of 0–0.14 and
 /// have ratios 0.27–0.48; the buried line current's 0.30–0.40 and 0.02–0.05.
 pub const MISFIT_LIMIT: f64 = 0.2;
 pub const LINE_LIMIT: f64 = 0.15;

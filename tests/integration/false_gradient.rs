@@ -5,7 +5,7 @@
 //! true calibration gives that noise-only figure); the systematic false
 //! gradient that remains is the calibration's error.
 //!
-//! `cargo test --release --test false_gradient -- --nocapture` prints the
+//! `cargo test --release --test integration false_gradient:: -- --nocapture` prints the
 //! table: full calibration, pre-calibration only, passport values.
 
 use std::path::Path;
@@ -17,6 +17,10 @@ use magpipe_schemas::calibration::{Calibration, Provenance};
 use magpipe_schemas::{Phase, RawFrame};
 use magpipe_twin::{LoadedScenario, Scenario, Twin};
 use nalgebra::Vector3;
+
+/// The full calibration's RMS false gradient, published in the README
+/// (tests/integration/docs.rs checks the text).
+const FALSE_GRADIENT_NT_PER_M: f64 = 0.098;
 
 fn paper_bench() -> LoadedScenario {
     Scenario::load(&Path::new(env!("CARGO_MANIFEST_DIR")).join("examples/scenarios/paper-bench.toml"))
@@ -97,7 +101,8 @@ fn calibrated_array_shows_no_false_gradient_in_a_uniform_field() {
     eprintln!("  full calibration minus the true one {diff:>10.4} nT/m");
     let (noise, full, precal, passport) = (figures[0].1, figures[1].1, figures[2].1, figures[3].1);
     assert!(noise < 0.1, "noise-only {noise}");
-    assert!(full <= 0.5, "full calibration {full}");
+    let (lo, hi) = (FALSE_GRADIENT_NT_PER_M / 1.2, FALSE_GRADIENT_NT_PER_M * 1.2);
+    assert!((lo..hi).contains(&full), "full calibration {full}");
     assert!(precal > 10.0 * full && passport > precal, "{figures:?}");
     // Measured 0.050 nT/m.
     assert!(diff < 0.06, "the estimate's tensor differs from the true calibration's by {diff} nT/m");

@@ -4,16 +4,15 @@
 //! the link cut and restored mid-run included; a subscriber further behind
 //! than the publisher keeps fails naming the frames.
 
-mod support;
-
+use crate::support;
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 
+use crate::support::{Run, check_test_signal, exe, pipeline, repo};
 use magpipe_schemas::io::parquet::read_parquet;
 use magpipe_schemas::{CorrectedFrame, RawFrame, Record};
 use magpipe_twin::{Scenario, Twin};
-use support::{Run, check_test_signal, exe, pipeline, repo};
 
 /// `magpipe zenoh-router` on a port, killed (SIGKILL) when dropped.
 struct Router(Child);

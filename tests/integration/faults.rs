@@ -3,13 +3,11 @@
 //! live input. One test per case of issue 9's table; each checks every
 //! recorded frame, or that the run fails naming what was lost.
 
-mod support;
-
 use std::io::Write;
 use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
 
-use support::*;
+use crate::support::*;
 
 const LONG: Duration = Duration::from_secs(120);
 
@@ -160,7 +158,7 @@ fn kill9_of_two_stages_at_once_at_full_speed_loses_nothing() {
 /// A filter and the recorder of its output killed together: the recorder
 /// restarts at its last whole part, so the filter's restart must make
 /// again what that part lacked from its input's replay alone (the input
-/// kept only what was in flight: 458 752..=473 855 lost, `tests/chaos.rs`).
+/// kept only what was in flight: 458 752..=473 855 lost, `tests/integration/chaos.rs`).
 #[test]
 fn kill9_of_a_filter_and_the_recorder_of_its_output_at_once_loses_nothing() {
     kill_at_full_speed(3_000_000, &[("--stage", "p3"), ("--record", "p3")], "p3", 600_000, &[]);
@@ -770,7 +768,9 @@ fn a_truncated_or_foreign_parquet_to_replay_fails_once_without_restarts() {
     let truth: Vec<magpipe_schemas::TruthFrame> =
         (0..10).map(|seq| magpipe_schemas::TruthFrame { seq, ..Default::default() }).collect();
     magpipe_schemas::io::parquet::write_parquet(&foreign, &truth, &magpipe_schemas::FileMeta::new("t")).unwrap();
-    for (file, says) in [(&truncated, "not a readable Parquet file"), (&foreign, "missing column")] {
+    for (file, says) in
+        [(&truncated, "not a readable Parquet file"), (&foreign, "none of the field columns of a raw_frame file")]
+    {
         let text = format!(
             "[pipeline]\nname = \"r\"\nrecord = [\"raw\"]\n\n[[stage]]\nname = \"source\"\nkind = \"replay\"\noutputs = [\"raw\"]\nparams = {{ file = \"{}\" }}\n",
             file.display()

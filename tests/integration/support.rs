@@ -1,7 +1,6 @@
-//! Helpers shared by the fault and chaos tests: pipelines written on the
+//! Helpers shared by the integration tests: pipelines written on the
 //! fly, runs started in the background, processes found and killed, and
 //! recorded streams checked frame by frame against the test signal.
-#![allow(dead_code)]
 
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
@@ -265,17 +264,18 @@ pub fn check_test_signal(dir: &Path, n: u64) -> Result<u64, String> {
     check_stream::<RawFrame>(dir, n, magpipe_pipeline::kinds::test_signal::frame)
 }
 
-/// The binary of example stage `name` (`tests/stages/`), built now so a
-/// stale one from an older engine is never run.
+/// The binary of example stage `name` (`tests/stages/`). `cargo test` builds
+/// a package's examples with its tests, with the same features and profile,
+/// so the binary beside the test is the one of this build; a second `cargo
+/// build` here would build the engine again with other features (it took 3 min 46 s of CI).
 pub fn example_stage(name: &str) -> PathBuf {
-    static BUILD: std::sync::Mutex<()> = std::sync::Mutex::new(());
-    let _one_at_a_time = BUILD.lock().unwrap_or_else(|e| e.into_inner());
     let exe = std::env::current_exe().unwrap();
     let path = exe.parent().and_then(Path::parent).unwrap().join("examples").join(name);
-    let cargo = std::env::var("CARGO").unwrap_or_else(|_| "cargo".into());
-    let ok = Command::new(cargo).args(["build", "--example", name]).current_dir(repo(".")).status().unwrap();
-    assert!(ok.success(), "cannot build the {name} example");
-    assert!(path.is_file(), "{} not built", path.display());
+    assert!(
+        path.is_file(),
+        "{} not built: run the tests with `cargo test` (it builds the examples), or `cargo build --examples` first",
+        path.display()
+    );
     path
 }
 

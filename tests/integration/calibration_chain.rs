@@ -4,16 +4,14 @@
 //! recorded and consistent with the raw recording, a user's stage between
 //! two calibration stages, and the DuckDB queries of docs/outputs.md.
 
-mod support;
-
 use std::path::Path;
 use std::time::Duration;
 
+use crate::support::*;
 use magpipe_pipeline::recorder::existing_parts;
 use magpipe_schemas::io::parquet::read_parquet;
 use magpipe_schemas::{PrecalRow, PrecalibratedFrame, RawFrame, Record, StopRow};
 use nalgebra::Vector3;
-use support::*;
 
 const LONG: Duration = Duration::from_secs(180);
 

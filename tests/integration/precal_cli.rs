@@ -179,7 +179,7 @@ fn the_precal_kind_calibrates_the_one_sensor_a_live_stream_has() {
         c.extend(parquet::read_parquet::<PrecalibratedFrame>(&p).expect("frames").0);
     }
     assert_eq!(c.len(), frames.len());
-    // The exact fit's spread on this sweep is 0.4603 % (stages/precal/tests/real_sweep.rs).
+    // The exact fit's spread on this sweep is 0.4603 % (stages/precal/tests/precal/real_sweep.rs).
     let n: Vec<f64> = c.iter().map(|f| Vector3::from(f.c_nt[0]).norm()).collect();
     let mean = n.iter().sum::<f64>() / n.len() as f64;
     let spread = (n.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / n.len() as f64).sqrt() / mean;

@@ -3,18 +3,17 @@
 //! a tenth of the magnetic rate; and the same file on another clock, which
 //! the run refuses naming both time ranges.
 
-mod support;
-
+use crate::support;
 use std::path::Path;
 use std::time::Duration;
 
+use crate::support::{Run, check_stream, correct_and_georeference, kill9, pipeline, repo};
 use magpipe_schemas::GeoFrame;
 use magpipe_schemas::frame::flags;
 use magpipe_schemas::io::parquet::read_parquet;
 use magpipe_twin::navigation::NavigationSimulator;
 use magpipe_twin::{Scenario, Twin};
 use nalgebra::Vector3;
-use support::{Run, check_stream, correct_and_georeference, kill9, pipeline, repo};
 
 /// The grid's survey only, its INS at 10 Hz and without noise.
 fn twin() -> Twin {

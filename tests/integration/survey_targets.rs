@@ -26,6 +26,10 @@ fn frames(loaded: LoadedScenario) -> (Twin, Vec<RawFrame>, Vec<TruthFrame>) {
     (twin, raw, truth)
 }
 
+/// The position error of this survey with the full calibration, published
+/// in the README (tests/integration/docs.rs checks the text).
+const POSITION_ERROR_M: f64 = 0.079;
+
 #[test]
 fn survey_targets_are_located_and_calibration_matters() {
     let mut cal_session = paper_bench();
@@ -72,8 +76,9 @@ fn survey_targets_are_located_and_calibration_matters() {
     }
     let (full, precal, passport) = (results[0], results[1], results[2]);
     assert!(full.0 >= 3, "the calibrated array sees the target on several lines: {full:?}");
-    assert!(full.1 < 0.2 && full.2 < 0.25 * tm.norm(), "full calibration: {full:?}");
-    assert!(full.1 < 4.0 * full.3, "the reported σ must cover the error: {full:?}");
+    assert!(full.1 < 1.2 * POSITION_ERROR_M && full.2 < 0.25 * tm.norm(), "full calibration: {full:?}");
+    // One survey: its error within a factor of two of its σ, either way.
+    assert!((0.5..2.0).contains(&(full.1 / full.3)), "the reported σ against the error: {full:?}");
     // Without the pose the false gradient (thousands of nT/m) swamps the target.
     assert!(precal.1 > 10.0 && passport.1 > 10.0, "{results:?}");
 }

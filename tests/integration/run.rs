@@ -1,28 +1,17 @@
 //! `magpipe run` end to end: stages as processes over shared memory.
 
-mod support;
-
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
 
+use crate::support::example_stage;
+use crate::support::repo;
 use magpipe_pipeline::recorder::existing_parts;
 use magpipe_schemas::io::parquet::read_parquet;
 use magpipe_schemas::{RawFrame, TruthFrame};
 use magpipe_twin::{Scenario, Twin};
-use support::example_stage;
-
-fn repo(p: &str) -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join(p)
-}
 
 fn magpipe_run(pipeline: &Path, out: &Path) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_magpipe"))
-        .arg("run")
-        .arg(pipeline)
-        .arg("--out")
-        .arg(out)
-        .output()
-        .expect("magpipe starts")
+    Command::new(crate::support::exe()).arg("run").arg(pipeline).arg("--out").arg(out).output().expect("magpipe starts")
 }
 
 fn recorded(dir: &Path) -> Vec<RawFrame> {
@@ -148,7 +137,7 @@ fn sigint_stops_the_run_cleanly_with_every_recording_readable() {
     let (pipeline, _) = replaying_pipeline(tmp.path(), "file = \"{file}\", rate = \"recorded\"", "");
     let out = tmp.path().join("paced");
     let mut child =
-        Command::new(env!("CARGO_BIN_EXE_magpipe")).arg("run").arg(&pipeline).arg("--out").arg(&out).spawn().unwrap();
+        Command::new(crate::support::exe()).arg("run").arg(&pipeline).arg("--out").arg(&out).spawn().unwrap();
     std::thread::sleep(std::time::Duration::from_millis(2500));
     // SAFETY: kill(2) on our own child.
     unsafe { libc::kill(child.id() as libc::pid_t, libc::SIGINT) };
@@ -195,7 +184,7 @@ fn kill_and_check(flag: &str, victim: &str) {
     let (pipeline, _) =
         replaying_pipeline(tmp.path(), "file = \"{file}\", rate = \"recorded\", speed = 100.0", "part_rows = 5000");
     let out = tmp.path().join("paced");
-    let mut run = Command::new(env!("CARGO_BIN_EXE_magpipe"))
+    let mut run = Command::new(crate::support::exe())
         .arg("run")
         .arg(&pipeline)
         .arg("--out")
@@ -351,8 +340,7 @@ fn when_the_launcher_is_killed_its_stages_drain_and_the_recordings_are_complete(
     let tmp = tempfile::tempdir().unwrap();
     let (pipeline, _) = replaying_pipeline(tmp.path(), "file = \"{file}\", rate = \"recorded\", speed = 100.0", "");
     let out = tmp.path().join("orphaned");
-    let mut run =
-        Command::new(env!("CARGO_BIN_EXE_magpipe")).arg("run").arg(&pipeline).arg("--out").arg(&out).spawn().unwrap();
+    let mut run = Command::new(crate::support::exe()).arg("run").arg(&pipeline).arg("--out").arg(&out).spawn().unwrap();
     std::thread::sleep(std::time::Duration::from_millis(1500));
     run.kill().unwrap(); // SIGKILL: no chance to stop anything itself
     run.wait().unwrap();
@@ -368,4 +356,44 @@ fn when_the_launcher_is_killed_its_stages_drain_and_the_recordings_are_complete(
     assert!(!raw.is_empty() && raw.len() < 66_000, "{}", raw.len());
     assert_eq!(p3.len(), raw.len());
     assert!(p3.iter().enumerate().all(|(i, f)| f.seq == i as u64));
+}
+
+/// A CSV from another tool without the `flags` column: `replay` takes the
+/// columns `magpipe precal` and `convert` take, defaulted the same way.
+#[test]
+fn replay_takes_a_csv_without_the_optional_columns() {
+    use magpipe_schemas::Record;
+    use magpipe_schemas::columns::{Value, phase_name};
+    let tmp = tempfile::tempdir().unwrap();
+    let columns: Vec<usize> =
+        (0..RawFrame::columns().len()).filter(|&c| RawFrame::columns()[c].name != "flags").collect();
+    let mut text = columns.iter().map(|&c| RawFrame::columns()[c].name.as_str()).collect::<Vec<_>>().join(",");
+    for seq in 0..500 {
+        let f = magpipe_pipeline::kinds::test_signal::frame(seq);
+        let cells: Vec<String> = columns
+            .iter()
+            .map(|&c| match f.get(c) {
+                Value::F64(x) if x.is_nan() => String::new(),
+                Value::F64(x) => format!("{x:?}"),
+                Value::U64(v) => v.to_string(),
+                Value::U32(v) => v.to_string(),
+                Value::Phase(p) => phase_name(p).to_string(),
+                Value::Name(n) => n.to_string(),
+            })
+            .collect();
+        text += &format!("\n{}", cells.join(","));
+    }
+    let csv = tmp.path().join("other-tool.csv");
+    std::fs::write(&csv, text + "\n").unwrap();
+    let p = crate::support::pipeline(
+        tmp.path(),
+        "replay-csv",
+        &format!(
+            "[pipeline]\nname = \"replay-csv\"\nrecord = [\"raw\"]\n\n[[stage]]\nname = \"replay\"\nkind = \"replay\"\noutputs = [\"raw\"]\nparams = {{ file = \"{}\" }}\n",
+            csv.display()
+        ),
+    );
+    let out = magpipe_run(&p, &tmp.path().join("run"));
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    crate::support::check_test_signal(&tmp.path().join("run/raw"), 500).unwrap();
 }

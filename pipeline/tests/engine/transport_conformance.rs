@@ -388,7 +388,7 @@ fn shm_continues_after_what_was_read_back_and_refuses_a_recording_that_starts_la
 /// connects again and sends its `START` and ring a second time. Neither
 /// replay may deliver a frame the consumer already has (once a second
 /// `START` reset the resume point: 7063 frames delivered twice in
-/// `tests/faults.rs`).
+/// `tests/integration/faults.rs`).
 #[test]
 fn shm_a_second_replay_to_a_busy_restarted_consumer_delivers_nothing_twice() {
     use magpipe_pipeline::transport::shm::Resume;

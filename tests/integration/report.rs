@@ -3,15 +3,14 @@
 //! page without console errors, and a screenshot of every figure shows data
 //! drawn in it, not only axes. The numbers on the page are the files'.
 
-mod support;
-
+use crate::support;
 use std::path::{Path, PathBuf};
 use std::process::Command;
 
+use crate::support::{exe, repo};
 use magpipe_schemas::GeoTargetFrame;
 use magpipe_schemas::calibration::Calibration;
 use magpipe_schemas::io::parquet::read_parquet;
-use support::{exe, repo};
 
 fn run_ok(cmd: &mut Command) -> (String, String) {
     let out = cmd.output().expect("magpipe runs");

@@ -4,17 +4,15 @@
 //! with 0 and hold every frame exactly once, or end non-zero with a
 //! manifest naming what was lost; never 0 with a gap.
 //!
-//! `cargo test --test chaos` runs at least 50 kills (CI). The soak runs
-//! for `MAGPIPE_CHAOS_SOAK_S` seconds (default 600) and prints kills per
-//! hour and frames checked:
-//! `MAGPIPE_CHAOS_SOAK_S=3600 cargo test --release --test chaos -- --ignored --nocapture`.
-
-mod support;
+//! `cargo test --test integration chaos` runs at least 50 kills (CI). The
+//! soak runs for `MAGPIPE_CHAOS_SOAK_S` seconds (default 600) and prints
+//! kills per hour and frames checked:
+//! `MAGPIPE_CHAOS_SOAK_S=3600 cargo test --release --test integration chaos_soak -- --ignored --nocapture`.
 
 use std::path::Path;
 use std::time::{Duration, Instant};
 
-use support::*;
+use crate::support::*;
 
 /// A small deterministic generator (xorshift64*), seeded per run.
 struct Rng(u64);
@@ -107,6 +105,7 @@ struct World {
     tmp: tempfile::TempDir,
     survey: SurveyTruth,
     session: std::path::PathBuf,
+    session_raw: Vec<magpipe_schemas::RawFrame>,
     reference_calibration: toml::Table,
 }
 
@@ -115,7 +114,8 @@ impl World {
         let tmp = tempfile::tempdir().unwrap();
         let session = simulate_session(tmp.path());
         let reference_calibration = library_calibration(&session, &instrument());
-        Self { survey: SurveyTruth::new(), session, reference_calibration, tmp }
+        let session_raw = magpipe_schemas::io::parquet::read_parquet(&session.join("raw.parquet")).unwrap().0;
+        Self { survey: SurveyTruth::new(), session, session_raw, reference_calibration, tmp }
     }
 }
 
@@ -206,7 +206,8 @@ fn chaos_run(world: &World, case: Case, rng: &mut Rng, tally: &mut Tally) {
                 world.reference_calibration,
                 "after {kills} kills"
             );
-            66_000
+            let n = world.session_raw.len() as u64;
+            check_stream(&run.out.join("raw"), n, |s| world.session_raw[s as usize]).unwrap()
         }
     };
     tally.frames_checked += checked;

@@ -1,15 +1,14 @@
 //! The `magpipe` binary end to end: help texts, simulate → files that other
 //! tools read, convert, inspect.
 
-mod support;
-
+use crate::support;
 use std::path::Path;
 use std::process::Command;
 
+use crate::support::{repo, survey_pipeline};
 use magpipe_schemas::calibration::{Calibration, CalibrationKind};
 use magpipe_schemas::io::{csv, parquet};
 use magpipe_schemas::{RawFrame, TruthFrame};
-use support::{repo, survey_pipeline};
 
 fn magpipe() -> Command {
     Command::new(support::exe())
@@ -30,14 +29,36 @@ fn run_ok(cmd: &mut Command) -> String {
 #[test]
 fn every_command_has_help_with_an_example() {
     let top = run_ok(magpipe().arg("--help"));
-    let mut commands =
-        vec!["simulate", "inspect", "convert", "precal", "calibrate", "compare", "run", "recover", "kinds"];
-    commands.push("reprocess");
+    // Every command the help lists, so a new one cannot be left out here.
+    let listed: Vec<&str> = top
+        .split("Commands:\n")
+        .nth(1)
+        .unwrap_or_else(|| panic!("no command list: {top}"))
+        .lines()
+        .take_while(|l| !l.trim().is_empty())
+        .filter_map(|l| l.split_whitespace().next())
+        .filter(|c| *c != "help")
+        .collect();
+    let mut known = vec![
+        "simulate",
+        "inspect",
+        "convert",
+        "precal",
+        "calibrate",
+        "compare",
+        "run",
+        "recover",
+        "kinds",
+        "reprocess",
+        "report",
+    ];
     if cfg!(feature = "zenoh") {
-        commands.push("zenoh-router");
+        known.push("zenoh-router");
     }
-    for sub in commands {
-        assert!(top.contains(sub), "{top}");
+    for sub in &known {
+        assert!(listed.contains(sub), "{sub} is not in the help's list: {top}");
+    }
+    for sub in listed {
         let help = run_ok(magpipe().args([sub, "--help"]));
         assert!(help.contains("Example: magpipe"), "{sub}: {help}");
     }
@@ -46,6 +67,12 @@ fn every_command_has_help_with_an_example() {
 #[test]
 fn kinds_lists_every_kind_with_its_frame_types_and_params() {
     let out = run_ok(magpipe().arg("kinds"));
+    // Every kind of the registry the binary runs, none left out.
+    for kind in magpipe::kinds::KINDS.kinds() {
+        let entry = out.split("\n\n").find(|e| e.starts_with(&format!("{}\n", kind.name())));
+        let params = format!("params: {}\n", kind.param_keys().join(", "));
+        assert!(entry.is_some_and(|e| format!("{e}\n").contains(&params)), "{}: {out}", kind.name());
+    }
     for (kind, frames, params) in [
         ("simulate", "in: (a source)\n  out: raw_frame", "params: scenario, seed, phases"),
         ("test-signal", "out: raw_frame", "params: frames, rate_hz"),
@@ -63,7 +90,7 @@ fn kinds_lists_every_kind_with_its_frame_types_and_params() {
         (
             "relative-pose",
             "in: precalibrated_frame, precal_solution, bench_stop, base_solution\n  out: pose_solution",
-            "params: instrument, out, variant",
+            "params: instrument, out, variant, reference",
         ),
     ] {
         let entry =

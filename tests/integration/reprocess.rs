@@ -5,17 +5,15 @@
 //! calibration redoes every part; a run that recorded its navigation is
 //! also placed on the map, bit for bit as its live `georeference` stage did.
 
-mod support;
-
 use std::path::{Path, PathBuf};
 use std::process::Command;
 use std::time::{Duration, Instant};
 
+use crate::support::{Run, correct_and_georeference, correct_stage, exe, kill9, pipeline, repo, same_bits};
 use magpipe_schemas::frame::flags;
 use magpipe_schemas::io::parquet::read_parquet;
 use magpipe_schemas::{CorrectedFrame, GeoFrame, Record};
 use magpipe_twin::{Scenario, Twin};
-use support::{Run, correct_and_georeference, correct_stage, exe, kill9, pipeline, repo, same_bits};
 
 /// The twin's calibration of the grid survey, saved in `dir`; and the
 /// grid's instrument.
@@ -73,9 +71,13 @@ fn archive(dir: &Path) -> (PathBuf, PathBuf, PathBuf) {
     (archive, cal, instrument)
 }
 
-fn reprocess(archive: &Path, cal: &Path, instrument: &Path, out: &Path, jobs: &str) -> Command {
+/// `magpipe reprocess`; without `instrument`, the one the runs carry.
+fn reprocess(archive: &Path, cal: &Path, instrument: Option<&Path>, out: &Path, jobs: &str) -> Command {
     let mut c = Command::new(exe());
-    c.arg("reprocess").arg(archive).arg("--calibration").arg(cal).arg("--instrument").arg(instrument);
+    c.arg("reprocess").arg(archive).arg("--calibration").arg(cal);
+    if let Some(i) = instrument {
+        c.arg("--instrument").arg(i);
+    }
     c.arg("--out").arg(out).args(["--jobs", jobs]);
     c
 }
@@ -100,7 +102,7 @@ fn an_archive_reprocessed_in_parallel_equals_the_live_correction_and_resumes_aft
 
     // Uninterrupted, on two cores: what the live stage recorded, bit for bit.
     let whole = dir.path().join("whole");
-    let ok = reprocess(&archive, &cal, &instrument, &whole, "2").output().unwrap();
+    let ok = reprocess(&archive, &cal, Some(&instrument), &whole, "2").output().unwrap();
     assert!(ok.status.success(), "{}", String::from_utf8_lossy(&ok.stderr));
     let m = manifest(&whole);
     let parts = m["parts"].as_array().unwrap().len();
@@ -116,7 +118,7 @@ fn an_archive_reprocessed_in_parallel_equals_the_live_correction_and_resumes_aft
 
     // Killed with SIGKILL after a few parts, on one core; then run again.
     let resumed = dir.path().join("resumed");
-    let mut child = reprocess(&archive, &cal, &instrument, &resumed, "1").spawn().unwrap();
+    let mut child = reprocess(&archive, &cal, Some(&instrument), &resumed, "1").spawn().unwrap();
     let deadline = Instant::now() + Duration::from_secs(60);
     let written = || {
         runs.iter().map(|r| magpipe_pipeline::recorder::existing_parts(&resumed.join(r).join("corrected")).len()).sum()
@@ -131,7 +133,7 @@ fn an_archive_reprocessed_in_parallel_equals_the_live_correction_and_resumes_aft
     let before: usize = written();
     assert!(before < parts, "killed after {before} of {parts} parts");
     assert!(!resumed.join("reprocess.json").exists());
-    let ok = reprocess(&archive, &cal, &instrument, &resumed, "2").output().unwrap();
+    let ok = reprocess(&archive, &cal, Some(&instrument), &resumed, "2").output().unwrap();
     assert!(ok.status.success(), "{}", String::from_utf8_lossy(&ok.stderr));
     let m = manifest(&resumed);
     assert_eq!(skipped(&m), before, "the parts written before the kill are skipped, the rest done");
@@ -144,13 +146,28 @@ fn an_archive_reprocessed_in_parallel_equals_the_live_correction_and_resumes_aft
         assert!(left.into_iter().all(|e| !e.file_name().to_string_lossy().ends_with(".partial")));
     }
 
-    // Another calibration: nothing is skipped.
+    // Another calibration: nothing is skipped. No instrument given: the
+    // one each run carries (RUN/inputs/), copied when it was recorded.
     let other = dir.path().join("other.toml");
     let text = std::fs::read_to_string(&cal).unwrap();
     std::fs::write(&other, format!("{text}\n# reissued\n")).unwrap();
-    let ok = reprocess(&archive, &other, &instrument, &resumed, "2").output().unwrap();
+    let inst = magpipe_schemas::instrument::Instrument::load(&instrument).unwrap();
+    for run in runs {
+        for stage in ["correct", "survey"] {
+            // Resolved (its base merged in): it reads alone.
+            let copy = archive.join(run).join(format!("inputs/{stage}.instrument.toml"));
+            let carried = magpipe_schemas::instrument::Instrument::load(&copy).unwrap();
+            assert_eq!(carried, inst, "{}", copy.display());
+        }
+    }
+    let ok = reprocess(&archive, &other, None, &resumed, "2").output().unwrap();
     assert!(ok.status.success(), "{}", String::from_utf8_lossy(&ok.stderr));
     assert_eq!(skipped(&manifest(&resumed)), 0);
+    for run in runs {
+        let a: Vec<CorrectedFrame> = frames(&whole.join(run).join("corrected"));
+        let b: Vec<CorrectedFrame> = frames(&resumed.join(run).join("corrected"));
+        assert!(a.len() == b.len() && a.iter().zip(&b).all(|(x, y)| same_bits(x, y)), "{run}: carried instrument");
+    }
     // Runs without navigation get no geo stream.
     assert!(!whole.join(runs[0]).join("geo").exists());
 }
@@ -163,7 +180,7 @@ fn a_run_with_its_navigation_is_placed_on_the_map_as_the_live_georeference_stage
     record_survey(dir.path(), &archive.join("day1"), &cal, 1, true);
 
     let out = dir.path().join("out");
-    let ok = reprocess(&archive, &cal, &instrument, &out, "2").output().unwrap();
+    let ok = reprocess(&archive, &cal, Some(&instrument), &out, "2").output().unwrap();
     assert!(ok.status.success(), "{}", String::from_utf8_lossy(&ok.stderr));
     let live: Vec<GeoFrame> = frames(&archive.join("day1/geo"));
     let again: Vec<GeoFrame> = frames(&out.join("day1/geo"));
@@ -180,7 +197,7 @@ fn a_run_with_its_navigation_is_placed_on_the_map_as_the_live_georeference_stage
     assert_eq!(without as usize, live.len() - placed, "{m}");
 
     // Again: every part skipped, its count kept.
-    let ok = reprocess(&archive, &cal, &instrument, &out, "2").output().unwrap();
+    let ok = reprocess(&archive, &cal, Some(&instrument), &out, "2").output().unwrap();
     assert!(ok.status.success(), "{}", String::from_utf8_lossy(&ok.stderr));
     let m2 = manifest(&out);
     assert_eq!(skipped(&m2), m2["parts"].as_array().unwrap().len());
@@ -191,7 +208,7 @@ fn a_run_with_its_navigation_is_placed_on_the_map_as_the_live_georeference_stage
     let copy = archive.join("day1/.magpipe/pipeline.toml");
     let moved = std::fs::read_to_string(&copy).unwrap().replace("55.75, 37.62", "55.76, 37.62");
     std::fs::write(&copy, moved).unwrap();
-    let ok = reprocess(&archive, &cal, &instrument, &out, "2").output().unwrap();
+    let ok = reprocess(&archive, &cal, Some(&instrument), &out, "2").output().unwrap();
     assert!(ok.status.success(), "{}", String::from_utf8_lossy(&ok.stderr));
     assert_eq!(skipped(&manifest(&out)), 0);
     let moved: Vec<GeoFrame> = frames(&out.join("day1/geo"));
@@ -205,7 +222,7 @@ fn an_archive_without_raw_parts_is_refused_naming_it() {
     let dir = tempfile::tempdir().unwrap();
     std::fs::create_dir_all(dir.path().join("day1/corrected")).unwrap();
     let any = dir.path().join("cal.toml");
-    let out = reprocess(dir.path(), &any, &any, &dir.path().join("o"), "1").output().unwrap();
+    let out = reprocess(dir.path(), &any, Some(&any), &dir.path().join("o"), "1").output().unwrap();
     assert_eq!(out.status.code(), Some(1));
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(err.contains(&dir.path().display().to_string()) && err.contains("no recorded raw parts"), "{err}");

@@ -7,18 +7,15 @@ use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 
+use crate::support::repo;
 use magpipe_pipeline::recorder::existing_parts;
 use magpipe_schemas::RawFrame;
 use magpipe_schemas::io::{csv, parquet};
 
-fn repo(p: &str) -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join(p)
-}
-
 /// Simulates the default session into `tmp/session`, with a CSV copy.
 fn simulated_session(tmp: &Path) -> PathBuf {
     let session = tmp.join("session");
-    let sim = Command::new(env!("CARGO_BIN_EXE_magpipe"))
+    let sim = Command::new(crate::support::exe())
         .arg("simulate")
         .arg(repo("examples/scenarios/paper-bench.toml"))
         .arg("--out")
@@ -38,7 +35,7 @@ fn start_live_run(tmp: &Path, params: &str) -> Child {
         "[pipeline]\nname = \"live\"\nrecord = [\"raw\"]\n\n[[stage]]\nname = \"instrument\"\nkind = \"acquire\"\noutputs = [\"raw\"]\nparams = {{ {params} }}\n"
     );
     std::fs::write(&pipeline, text).unwrap();
-    Command::new(env!("CARGO_BIN_EXE_magpipe"))
+    Command::new(crate::support::exe())
         .arg("run")
         .arg(&pipeline)
         .arg("--out")

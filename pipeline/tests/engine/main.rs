@@ -1,0 +1,4 @@
+//! The engine's integration tests, as modules of one test binary.
+
+mod stages;
+mod transport_conformance;

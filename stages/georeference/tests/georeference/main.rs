@@ -1,0 +1,4 @@
+//! Georeferencing and the survey's targets against the twin, as modules of one test binary.
+
+mod grid_survey;
+mod world_frame;
