@@ -361,7 +361,7 @@ fn run_command(command: Command) -> Result<()> {
             match stage_main(&kinds::KINDS, &pipeline, host.as_deref(), role, &run_id, &run_dir) {
                 Err(e @ ProcessError::Stage(magpipe_pipeline::stage::StageError::Panicked { .. })) => {
                     magpipe_pipeline::process::print_error(&e.to_string());
-                    std::process::exit(magpipe_pipeline::launcher::EXIT_PANICKED);
+                    std::process::exit(magpipe_pipeline::env::EXIT_PANICKED);
                 }
                 r => Ok(r?),
             }
@@ -470,7 +470,7 @@ struct ProgressWatch {
 
 impl ProgressWatch {
     fn start(run_dir: PathBuf, sources: Vec<String>) -> Self {
-        use magpipe_pipeline::status::Progress;
+        use magpipe_pipeline::progress::Progress;
         let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
         let flag = stop.clone();
         let thread = std::thread::spawn(move || {

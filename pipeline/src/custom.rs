@@ -80,7 +80,7 @@ where
         Ok(s) => s,
         Err(e @ crate::stage::StageError::Panicked { .. }) => {
             crate::process::print_error(&e.to_string());
-            std::process::exit(crate::launcher::EXIT_PANICKED);
+            std::process::exit(crate::env::EXIT_PANICKED);
         }
         Err(e) => return Err(e.into()),
     };

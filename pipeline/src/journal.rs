@@ -98,6 +98,12 @@ impl Journal {
         self.file.write_all(&self.buf).map_err(|source| JournalError::Io { path: self.path.clone(), source })
     }
 
+    /// A second handle on the journal's file, to sync it from another
+    /// thread while this one appends.
+    pub fn sync_handle(&self) -> Result<File, JournalError> {
+        self.file.try_clone().map_err(|source| JournalError::Io { path: self.path.clone(), source })
+    }
+
     /// Makes everything appended so far survive a power cut.
     pub fn sync(&mut self) -> Result<(), JournalError> {
         self.file.sync_data().map_err(|source| JournalError::Io { path: self.path.clone(), source })

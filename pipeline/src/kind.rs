@@ -6,7 +6,6 @@
 //! the stage's streams. The built-in kinds live beside their algorithms
 //! (`stages/<kind>/src/stage.rs`); the binary lists them in one registry.
 
-use std::fmt::Display;
 use std::marker::PhantomData;
 use std::path::{Path, PathBuf};
 
@@ -225,7 +224,7 @@ impl<P: Params> StageKind for Kind<P> {
     fn run(&self, ctx: &StageContext<'_>) -> Result<StageStats, StageError> {
         let params = toml::Value::Table(ctx.spec.params.get_ref().clone())
             .try_into::<P>()
-            .map_err(|e| ctx.failed(format_args!("params: {}", e.message())))?;
+            .map_err(|e| ctx.failed(format!("params: {}", e.message())))?;
         (self.run)(ctx, params)
     }
 }
@@ -303,7 +302,7 @@ impl<'a> StageContext<'a> {
         opts.consumers = spec.outputs.iter().map(|o| pipeline.consumers(o.get_ref())).collect();
         opts.input_lossy = spec.inputs.iter().any(|i| pipeline.file.is_lossy(i.get_ref()));
         if spec.inputs.is_empty() {
-            opts.progress_file = Some(crate::status::Progress::path(run_dir, name));
+            opts.progress_file = Some(crate::progress::Progress::path(run_dir, name));
         }
         Self { pipeline, spec, shm, opts, run_id, run_dir }
     }
@@ -318,8 +317,10 @@ impl<'a> StageContext<'a> {
     }
 
     /// This stage failed: `message` says why and what to do.
-    pub fn failed(&self, message: impl Display) -> StageError {
-        StageError::Failed { stage: self.name().to_string(), message: message.to_string() }
+    /// This stage failed because of `source` (an error, kept as the
+    /// failure's source, or a sentence).
+    pub fn failed(&self, source: impl Into<crate::stage::Cause>) -> StageError {
+        StageError::failed(self.name(), source)
     }
 
     /// The producer of output number `i`, if the pipeline gives the stage
@@ -330,7 +331,7 @@ impl<'a> StageContext<'a> {
         self.expect_type::<T>(stream)?;
         let file = &self.pipeline.file;
         let mut consumers = file.consumer_names(stream);
-        if crate::status::restart_number() > 0 {
+        if crate::env::restart_number() > 0 {
             // A consumer that finished has every frame: it will not answer again.
             consumers.retain(|c| !crate::status::finished(self.run_dir, c));
         }
@@ -361,11 +362,10 @@ impl<'a> StageContext<'a> {
     /// recording, if it is recorded: the producer's replay holds only its
     /// last frames.
     pub fn input_at<T: Frame>(&self, i: usize, resume: Resume) -> Result<Input<T>, StageError> {
-        let stream =
-            self.spec.inputs.get(i).ok_or_else(|| self.failed(format_args!("has no input {}", i + 1)))?.get_ref();
+        let stream = self.spec.inputs.get(i).ok_or_else(|| self.failed(format!("has no input {}", i + 1)))?.get_ref();
         self.expect_type::<T>(stream)?;
         let rx = self.shm.receiver_resuming::<T>(&link_name(stream, self.name()), resume, self.opts.input_lossy)?;
-        let restarted = crate::status::restart_number() > 0;
+        let restarted = crate::env::restart_number() > 0;
         Ok(if restarted && resume == Resume::FromStreamStart && self.pipeline.file.is_recorded(stream) {
             Input::read_back(rx, stream, self.run_dir.join(stream))
         } else {
@@ -376,11 +376,11 @@ impl<'a> StageContext<'a> {
     fn expect_type<T: Frame>(&self, stream: &str) -> Result<(), StageError> {
         match self.pipeline.streams.get(stream) {
             Some((_, t)) if t.schema_name() == T::SCHEMA_NAME => Ok(()),
-            Some((_, t)) => Err(self.failed(format_args!(
+            Some((_, t)) => Err(self.failed(format!(
                 "stream `{stream}` carries {t} frames, this program handles {}: set input_type/output_type to match",
                 T::SCHEMA_NAME
             ))),
-            None => Err(self.failed(format_args!("no stream `{stream}` in the pipeline"))),
+            None => Err(self.failed(format!("no stream `{stream}` in the pipeline"))),
         }
     }
 

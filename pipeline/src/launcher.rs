@@ -21,6 +21,7 @@ use std::process::{Child, Command, ExitStatus};
 use std::time::{Duration, Instant};
 
 use crate::config::{Pipeline, RestartPolicy};
+use crate::env::{EXIT_OK, RESTART_ENV};
 use crate::manifest::{ProcessEnd, RunEnd, RunInfo, Verdict};
 use crate::rundir::{Contents, RunDirError};
 use crate::transport::shm::{HeldServices, ShmStreams, link_name};
@@ -166,16 +167,6 @@ struct Proc {
     /// Final exit status, once it will not be restarted.
     exit: Option<String>,
 }
-
-/// How a process that ended well is reported (the manifest's `exit`).
-pub const EXIT_OK: &str = "exit status 0";
-
-/// Exit status of a stage that panicked on a frame (policy `stop`): it is
-/// not restarted, since it would panic on the same frame again.
-pub const EXIT_PANICKED: i32 = 70;
-
-/// Set for a restarted stage process: it cleans up after its dead predecessor.
-pub const RESTART_ENV: &str = "MAGPIPE_RESTARTED";
 
 fn start(name: &str, program: &Path, args: &[std::ffi::OsString], restart: u32) -> Result<Child, LaunchError> {
     let mut cmd = Command::new(program);

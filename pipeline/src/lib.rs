@@ -8,6 +8,7 @@
 
 pub mod config;
 pub mod custom;
+pub mod env;
 pub mod frames;
 pub mod input;
 mod introspect;
@@ -17,6 +18,7 @@ pub mod kinds;
 pub mod launcher;
 pub mod manifest;
 pub mod process;
+pub mod progress;
 pub mod recorder;
 pub mod rundir;
 pub mod seq;
@@ -24,6 +26,7 @@ pub mod shutdown;
 pub mod stage;
 pub mod status;
 pub mod transport;
+pub mod validate;
 
 pub use seq::{SeqEvent, SeqReport, SeqTracker};
 

@@ -14,9 +14,10 @@ use magpipe_schemas::provenance::{sha256_file, sha256_hex};
 use serde::{Deserialize, Serialize};
 
 use crate::config::PipelineFile;
+use crate::env::status_dir;
 use crate::recorder::existing_parts;
 use crate::seq::{SeqEvent, SeqTracker};
-use crate::status::{SeqCounts, StageStatus, status_dir};
+use crate::status::{SeqCounts, StageStatus};
 
 /// What was started, written to `RUN/.magpipe/run.json` before any stage.
 #[derive(Debug, Clone, Serialize, Deserialize)]
@@ -295,7 +296,7 @@ pub fn write(
                 }
             }
         }
-        if p.exit != crate::launcher::EXIT_OK && status.as_ref().is_none_or(|s| s.error.is_none()) {
+        if p.exit != crate::env::EXIT_OK && status.as_ref().is_none_or(|s| s.error.is_none()) {
             problems.push(format!("`{}` ended with {}", p.name, p.exit));
         }
         stages.push(serde_json::json!({
@@ -437,7 +438,7 @@ pub fn recover(run_dir: &Path) -> Result<Verdict, String> {
     for p in &mut processes {
         if let Some(s) = StageStatus::latest(run_dir, &p.name) {
             p.restarts = s.restart;
-            p.exit = if s.error.is_some() { "failed".into() } else { crate::launcher::EXIT_OK.into() };
+            p.exit = if s.error.is_some() { "failed".into() } else { crate::env::EXIT_OK.into() };
         }
     }
     // What a power cut left of the open parts, before the streams are read.

@@ -154,7 +154,7 @@ impl FrameVisitor for Recorder<'_> {
             .with("run_id", run_id);
         let part_time = std::time::Duration::from_secs_f64(*p.file.pipeline.part_seconds.get_ref());
         let sync_every = std::time::Duration::from_secs_f64(*p.file.pipeline.sync_seconds.get_ref());
-        let resuming = crate::status::restart_number() > 0;
+        let resuming = crate::env::restart_number() > 0;
         let mut rec = PartRecorder::<R>::new(
             &name,
             &run_dir.join(stream),

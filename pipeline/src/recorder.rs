@@ -36,6 +36,7 @@ struct OpenPart<R: Record> {
     writer: ParquetWriter<R>,
     partial: PathBuf,
     journal: PathBuf,
+    journal_file: Journal,
     opened: Instant,
 }
 
@@ -58,7 +59,7 @@ pub struct PartRecorder<R: Record> {
 }
 
 fn failed(stage: &str, e: impl std::fmt::Display) -> StageError {
-    StageError::Failed { stage: stage.into(), message: e.to_string() }
+    StageError::failed(stage, e.to_string())
 }
 
 impl<R: Record> PartRecorder<R> {
@@ -158,14 +159,15 @@ impl<R: Record> PartRecorder<R> {
         let journal = partial.with_extension("").with_extension("journal");
         self.next_part += 1;
         let journal_file = Journal::create::<R>(&journal, &self.meta).map_err(|e| failed(&self.stage, e))?;
+        let sync_handle = journal_file.sync_handle().map_err(|e| failed(&self.stage, e))?;
         // The journal's name, too, must outlive a power cut.
         sync_dir(&self.dir).map_err(|e| failed(&self.stage, format!("{}: {e}", self.dir.display())))?;
         let writer = ParquetWriter::<R>::create(&partial, &self.meta);
         let open = match writer {
-            Ok(writer) => OpenPart { writer, partial, journal, opened: Instant::now() },
+            Ok(writer) => OpenPart { writer, partial, journal, journal_file, opened: Instant::now() },
             Err(e) => return Err(self.abandon(&partial, &journal, e)),
         };
-        self.syncer.follow(Some(journal_file));
+        self.syncer.follow(Some(sync_handle));
         self.open = Some(open);
         Ok(())
     }
@@ -202,7 +204,10 @@ impl<R: Record> Sink for PartRecorder<R> {
             let Some(open) = self.open.as_mut() else { unreachable!("a part was just opened") };
             let room = (self.part_rows - open.writer.rows()) as usize;
             let (now, later) = frames.split_at(room.min(frames.len()));
-            let journaled = self.syncer.append(now);
+            let journaled = self.syncer.failure().map_or_else(
+                || open.journal_file.append(now).map_err(|e| e.to_string()).inspect(|()| self.syncer.mark_dirty()),
+                Err,
+            );
             if let Err(e) = open.writer.write(now).map_err(|e| e.to_string()).and(journaled) {
                 let (partial, journal) = (open.partial.clone(), open.journal.clone());
                 self.open = None;
@@ -261,65 +266,58 @@ fn sync_dir(dir: &Path) -> std::io::Result<()> {
 }
 
 /// Syncs the open part's journal every `sync_seconds` from a thread of its
-/// own, so the bound holds however rarely frames arrive; a failed sync
-/// fails the next write.
+/// own, so the bound holds however rarely frames arrive, and without
+/// holding up the writes (it syncs a handle of its own on the same file);
+/// a failed sync fails the next write.
 struct Syncer {
-    state: Arc<Mutex<SyncState>>,
+    /// The open journal's handle (`None` between parts).
+    handle: Arc<Mutex<Option<std::fs::File>>>,
+    /// The first failure to sync; never held during a sync.
+    error: Arc<Mutex<Option<String>>>,
+    dirty: Arc<AtomicBool>,
     stop: Arc<AtomicBool>,
-}
-
-#[derive(Default)]
-struct SyncState {
-    journal: Option<Journal>,
-    dirty: bool,
-    error: Option<String>,
 }
 
 impl Syncer {
     fn start(every: Duration) -> Self {
-        let state = Arc::new(Mutex::new(SyncState::default()));
-        let stop = Arc::new(AtomicBool::new(false));
-        let (s, halt) = (state.clone(), stop.clone());
+        let me = Self {
+            handle: Arc::new(Mutex::new(None)),
+            error: Arc::new(Mutex::new(None)),
+            dirty: Arc::new(AtomicBool::new(false)),
+            stop: Arc::new(AtomicBool::new(false)),
+        };
+        let (handle, error, dirty, halt) = (me.handle.clone(), me.error.clone(), me.dirty.clone(), me.stop.clone());
         let every = every.max(Duration::from_millis(1));
         std::thread::spawn(move || {
             while !halt.load(Ordering::Relaxed) {
                 std::thread::sleep(every);
-                let mut st = s.lock().unwrap_or_else(|e| e.into_inner());
-                if st.dirty
-                    && let Some(j) = st.journal.as_mut()
-                {
-                    let synced = j.sync();
-                    st.dirty = false;
-                    if let Err(e) = synced {
-                        st.error = Some(e.to_string());
+                // Cleared before the sync: what comes during it is synced next time.
+                if dirty.swap(false, Ordering::AcqRel) {
+                    let synced =
+                        handle.lock().unwrap_or_else(|e| e.into_inner()).as_ref().map(std::fs::File::sync_data);
+                    if let Some(Err(e)) = synced {
+                        let mut err = error.lock().unwrap_or_else(|e| e.into_inner());
+                        err.get_or_insert_with(|| format!("syncing the journal: {e}"));
                     }
                 }
             }
         });
-        Self { state, stop }
-    }
-
-    fn lock(&self) -> std::sync::MutexGuard<'_, SyncState> {
-        self.state.lock().unwrap_or_else(|e| e.into_inner())
+        me
     }
 
     /// The journal to sync from now on (`None`: the part was closed).
-    fn follow(&self, journal: Option<Journal>) {
-        let mut st = self.lock();
-        st.journal = journal;
-        st.dirty = false;
+    fn follow(&self, handle: Option<std::fs::File>) {
+        *self.handle.lock().unwrap_or_else(|e| e.into_inner()) = handle;
+        self.dirty.store(false, Ordering::Release);
     }
 
-    /// Appends `frames` to the open part's journal.
-    fn append<R: Record>(&self, frames: &[R]) -> Result<(), String> {
-        let mut st = self.lock();
-        if let Some(e) = st.error.take() {
-            return Err(e);
-        }
-        let Some(j) = st.journal.as_mut() else { return Ok(()) };
-        j.append(frames).map_err(|e| e.to_string())?;
-        st.dirty = true;
-        Ok(())
+    fn mark_dirty(&self) {
+        self.dirty.store(true, Ordering::Release);
+    }
+
+    /// Why the last sync failed, once.
+    fn failure(&self) -> Option<String> {
+        self.error.lock().unwrap_or_else(|e| e.into_inner()).take()
     }
 }
 

@@ -12,7 +12,7 @@ use std::io::Write;
 use std::os::fd::AsRawFd;
 use std::path::{Path, PathBuf};
 
-use crate::status::status_dir;
+use crate::env::status_dir;
 
 #[derive(Debug, thiserror::Error)]
 pub enum RunDirError {

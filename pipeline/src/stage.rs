@@ -30,7 +30,7 @@ pub trait Source {
     /// frames (a part of the `n`, in order) into `out`, every one of them
     /// (it holds earlier frames).
     fn next_into(&mut self, _out: &mut [Self::Out]) -> Result<(), StageError> {
-        Err(StageError::Failed { stage: String::new(), message: "next_len without next_into".into() })
+        Err(StageError::failed("", "next_len without next_into"))
     }
     /// What the source counted and did not pass on (malformed lines, …),
     /// for the stage's report and the run manifest.
@@ -70,10 +70,10 @@ pub trait Filter {
         let mut made = Vec::with_capacity(input.len());
         self.process(input, &mut made)?;
         if made.len() != out.len() {
-            return Err(StageError::Failed {
-                stage: String::new(),
-                message: format!("a one-to-one filter made {} frames of {}", made.len(), input.len()),
-            });
+            return Err(StageError::failed(
+                "",
+                format!("a one-to-one filter made {} frames of {}", made.len(), input.len()),
+            ));
         }
         out.copy_from_slice(&made);
         Ok(())
@@ -108,14 +108,30 @@ pub enum PanicPolicy {
     Skip,
 }
 
+/// What a stage's failure came from: an error of its own (kept as the
+/// failure's `source`), or a sentence.
+pub type Cause = Box<dyn std::error::Error + Send + Sync + 'static>;
+
 #[derive(Debug, thiserror::Error)]
 pub enum StageError {
     #[error(transparent)]
     Transport(#[from] TransportError),
     #[error("stage `{stage}` panicked on the frame with seq {seq}: {message}")]
     Panicked { stage: String, seq: u64, message: String },
-    #[error("stage `{stage}`: {message}")]
-    Failed { stage: String, message: String },
+    #[error("stage `{stage}`: {source}")]
+    Failed {
+        stage: String,
+        #[source]
+        source: Cause,
+    },
+}
+
+impl StageError {
+    /// Stage `stage` failed because of `source`; an empty `stage` is named
+    /// by the runner (a stage's own code does not know its name).
+    pub fn failed(stage: impl Into<String>, source: impl Into<Cause>) -> Self {
+        Self::Failed { stage: stage.into(), source: source.into() }
+    }
 }
 
 /// Counters of one stage run.
@@ -203,7 +219,7 @@ pub struct RunOptions {
     /// is gone is taken as ended: the stage finishes, marked interrupted.
     pub shutdown_idle: Duration,
     /// Where a source with [`Source::total_frames`] keeps its progress
-    /// ([`crate::status::Progress`]) for the launcher's bar; `None`: nowhere.
+    /// ([`crate::progress::Progress`]) for the launcher's bar; `None`: nowhere.
     pub progress_file: Option<std::path::PathBuf>,
 }
 
@@ -239,7 +255,7 @@ fn send_all<T>(outputs: &mut [&mut dyn FrameSender<T>], frames: &[T]) -> Result<
 /// An error from a stage's own code, which does not know its stage's name.
 fn named(e: StageError, stage: &str) -> StageError {
     match e {
-        StageError::Failed { stage: s, message } if s.is_empty() => StageError::Failed { stage: stage.into(), message },
+        StageError::Failed { stage: s, source } if s.is_empty() => StageError::Failed { stage: stage.into(), source },
         e => e,
     }
 }
@@ -268,7 +284,7 @@ where
         .progress_file
         .as_ref()
         .zip(source.total_frames())
-        .map(|(path, total)| crate::status::ProgressWriter::new(path, total));
+        .map(|(path, total)| crate::progress::ProgressWriter::new(path, total));
     loop {
         if let Some(p) = progress.as_mut() {
             p.update(stats.frames_out);
@@ -599,10 +615,10 @@ impl<T: Copy + HasSeq> AnyInlet for Inlet<'_, T> {
                     SeqEvent::InOrder => {}
                     SeqEvent::Gap { .. } if !T::CONTIGUOUS => {}
                     e => {
-                        failure = Some(StageError::Failed {
-                            stage: opts.name.clone(),
-                            message: format!("input `{stream}`: {e:?}: frames were lost or repeated; the stage stops rather than compute on them"),
-                        });
+                        failure = Some(StageError::failed(
+                            opts.name.clone(),
+                            format!("input `{stream}`: {e:?}: frames were lost or repeated; the stage stops rather than compute on them"),
+                        ));
                         return;
                     }
                 }

@@ -4,17 +4,13 @@
 //! A process writes its report on every way out but a kill; a killed
 //! process's restart writes its own (the file names the restart).
 
-use std::path::{Path, PathBuf};
+use std::path::Path;
 
 use serde::{Deserialize, Serialize};
 
+use crate::env::{restart_number, status_dir};
 use crate::seq::SeqReport;
 use crate::stage::StageStats;
-
-/// Where the stage reports of a run are.
-pub fn status_dir(run_dir: &Path) -> PathBuf {
-    run_dir.join(".magpipe")
-}
 
 /// The input `seq` counts of a stage, as in [`SeqReport`].
 #[derive(Debug, Clone, Default, Serialize, Deserialize, PartialEq, Eq)]
@@ -142,11 +138,6 @@ pub fn finished(run_dir: &Path, name: &str) -> bool {
     StageStatus::latest(run_dir, name).is_some_and(|s| s.completed())
 }
 
-/// Which restart of its stage this process is (0: the first process).
-pub fn restart_number() -> u32 {
-    std::env::var(crate::launcher::RESTART_ENV).ok().and_then(|v| v.parse().ok()).unwrap_or(0)
-}
-
 /// Writes the report of a stage process that ran to `result` and passes the
 /// result on; a report that cannot be written is logged (the manifest will
 /// say the stage left none).
@@ -165,59 +156,4 @@ pub fn report(
         tracing::error!(stage = name, "cannot write the stage report into {}: {e}", status_dir(run_dir).display());
     }
     result
-}
-
-/// A source's progress, `RUN/.magpipe/NAME.progress.json`: frames sent of
-/// the total it knows, rewritten a few times a second (atomically, so the
-/// launcher never reads half a file).
-#[derive(Debug, Clone, Copy, Default, Serialize, Deserialize, PartialEq, Eq)]
-pub struct Progress {
-    pub frames: u64,
-    pub total: u64,
-}
-
-impl Progress {
-    pub fn path(run_dir: &Path, stage: &str) -> PathBuf {
-        status_dir(run_dir).join(format!("{stage}.progress.json"))
-    }
-
-    /// `None` when the stage has written none (yet).
-    pub fn read(run_dir: &Path, stage: &str) -> Option<Self> {
-        serde_json::from_slice(&std::fs::read(Self::path(run_dir, stage)).ok()?).ok()
-    }
-}
-
-/// Writes a [`Progress`] file at most every [`ProgressWriter::EVERY`].
-pub struct ProgressWriter {
-    path: PathBuf,
-    total: u64,
-    last: Option<std::time::Instant>,
-}
-
-impl ProgressWriter {
-    const EVERY: std::time::Duration = std::time::Duration::from_millis(200);
-
-    pub fn new(path: &Path, total: u64) -> Self {
-        Self { path: path.to_path_buf(), total, last: None }
-    }
-
-    pub fn update(&mut self, frames: u64) {
-        if self.last.is_none_or(|t| t.elapsed() >= Self::EVERY) {
-            self.write(frames);
-        }
-    }
-
-    pub fn finish(&mut self, frames: u64) {
-        self.write(frames);
-    }
-
-    /// Best effort: a progress bar is not worth failing a run for.
-    fn write(&mut self, frames: u64) {
-        self.last = Some(std::time::Instant::now());
-        let tmp = self.path.with_extension("partial");
-        let text = serde_json::to_vec(&Progress { frames, total: self.total }).unwrap_or_default();
-        if std::fs::write(&tmp, text).is_ok() {
-            let _ = std::fs::rename(&tmp, &self.path);
-        }
-    }
 }

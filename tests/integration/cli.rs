@@ -277,8 +277,8 @@ fn the_bench_pipeline_calibrates_with_a_process_per_stage_and_records_every_stre
     // The source's progress, which the run's bar is drawn from, ends at
     // what was recorded, of the total it announced.
     let raw = m["streams"]["raw"]["frames"].as_u64().unwrap();
-    let progress = magpipe_pipeline::status::Progress::read(dir.path(), "bench").expect("a progress file");
-    assert_eq!(progress, magpipe_pipeline::status::Progress { frames: raw, total: raw });
+    let progress = magpipe_pipeline::progress::Progress::read(dir.path(), "bench").expect("a progress file");
+    assert_eq!(progress, magpipe_pipeline::progress::Progress { frames: raw, total: raw });
 }
 
 #[test]

@@ -121,7 +121,7 @@ impl<T: Frame> Publisher<T> {
     /// Opens the session and declares the stream's keys: `stage` names
     /// the stage in errors, `stream` the stream it publishes.
     pub fn open(stage: &str, stream: &str, p: &PublishParams) -> Result<Self, StageError> {
-        let failed = |message: String| StageError::Failed { stage: stage.into(), message };
+        let failed = |message: String| StageError::failed(stage, message);
         let stream = stream.to_string();
         let session = open_session(p.mode, &p.endpoint, true).map_err(|e| failed(e.to_string()))?;
         let data = session
@@ -197,7 +197,7 @@ impl<T: Frame> Publisher<T> {
     }
 
     fn failed(&self, message: impl std::fmt::Display) -> StageError {
-        StageError::Failed { stage: self.stage.clone(), message: message.to_string() }
+        StageError::failed(self.stage.clone(), message.to_string())
     }
 
     /// The hosts that have not confirmed frames up to `head` and the end:

@@ -96,7 +96,7 @@ const QUERY_TIMEOUT: Duration = Duration::from_secs(5);
 impl<T: Frame> Subscriber<T> {
     /// Opens the session and subscribes; `stage` names the stage in errors.
     pub fn open(stage: &str, p: &SubscribeParams) -> Result<Self, StageError> {
-        let failed = |message: String| StageError::Failed { stage: stage.into(), message };
+        let failed = |message: String| StageError::failed(stage, message);
         let session = open_session(p.mode, &p.endpoint, false).map_err(|e| failed(e.to_string()))?;
         let data = session
             .declare_subscriber(data_key(&p.key))
@@ -144,7 +144,7 @@ impl<T: Frame> Subscriber<T> {
     }
 
     fn failed(&self, message: impl std::fmt::Display) -> StageError {
-        StageError::Failed { stage: self.stage.clone(), message: message.to_string() }
+        StageError::failed(self.stage.clone(), message.to_string())
     }
 
     /// Takes a data message's frames that come next; `false` when it starts

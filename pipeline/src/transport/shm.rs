@@ -187,7 +187,7 @@ fn stopping_wait(wait: Duration) -> Duration {
 
 /// Whether this process is a restart of a stage that died.
 fn restarted() -> bool {
-    std::env::var_os(crate::launcher::RESTART_ENV).is_some()
+    crate::env::restart_number() > 0
 }
 
 /// Nodes on one link's services: the launcher, its producer and consumer,

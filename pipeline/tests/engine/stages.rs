@@ -177,7 +177,8 @@ fn two_inputs(b_len: usize) -> (Vec<u64>, Vec<u64>, Result<StageStats, StageErro
 fn a_gap_in_one_of_two_inputs_stops_the_stage_naming_it() {
     // b's frames jump by 5 every 5: a gap.
     let (_, b, result) = two_inputs(5);
-    let Err(StageError::Failed { stage, message }) = result else { panic!("{result:?}") };
+    let Err(StageError::Failed { stage, source }) = result else { panic!("{result:?}") };
+    let message = source.to_string();
     assert_eq!(stage, "two");
     assert!(message.contains("input `b`") && message.contains("Gap"), "{message}");
     assert_eq!(b, (0..5).collect::<Vec<_>>(), "nothing after the gap is handed on");
@@ -194,4 +195,21 @@ fn a_stage_with_two_inputs_gets_every_frame_of_each() {
     assert_eq!(b, (0..1000).collect::<Vec<_>>());
     assert_eq!(stats.frames_in, 2000);
     assert!(stats.input_seq.is_clean() && !stats.interrupted);
+}
+
+/// A stage's failure keeps the error it came from as its source, for a
+/// caller that needs more than the sentence (a full disk, a missing file).
+#[test]
+fn a_stage_failure_carries_the_error_it_came_from() {
+    let io = std::io::Error::new(std::io::ErrorKind::StorageFull, "No space left on device");
+    let e = StageError::failed("record:raw", io);
+    assert_eq!(e.to_string(), "stage `record:raw`: No space left on device");
+    let source = std::error::Error::source(&e).expect("the io error is the source");
+    assert_eq!(
+        source.downcast_ref::<std::io::Error>().map(std::io::Error::kind),
+        Some(std::io::ErrorKind::StorageFull)
+    );
+    // A sentence is a failure too, with itself as the source.
+    let s = StageError::failed("p1", "no input 2");
+    assert_eq!(s.to_string(), "stage `p1`: no input 2");
 }

@@ -117,7 +117,7 @@ impl Params for AcquireParams {
 
 fn run<T: Acquired>(ctx: &StageContext<'_>, mut p: AcquireParams) -> Result<StageStats, StageError> {
     p.device = p.device.map(|d| ctx.path(&d));
-    if magpipe_pipeline::status::restart_number() > 0 {
+    if magpipe_pipeline::env::restart_number() > 0 {
         // Its frames since the crash are gone, and a new count would reuse
         // the numbers of frames already delivered.
         return Err(ctx.failed("a live source cannot continue its stream after a crash; start a new run"));
@@ -354,7 +354,7 @@ impl<T: Acquired> Source for AcquireSource<T> {
                     return Ok(true);
                 }
                 Err(e) => {
-                    return Err(StageError::Failed { stage: "acquire".into(), message: format!("{}: {e}", self.what) });
+                    return Err(StageError::failed("acquire", format!("{}: {e}", self.what)));
                 }
             };
             self.last_data = std::time::Instant::now();

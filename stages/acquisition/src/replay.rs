@@ -109,8 +109,7 @@ impl ReplaySource {
 
     /// Refills `buf` from the files; `false` when they are exhausted.
     fn refill(&mut self) -> Result<bool, StageError> {
-        let failed =
-            |e: magpipe_schemas::SchemaError| StageError::Failed { stage: "replay".into(), message: e.to_string() };
+        let failed = |e: magpipe_schemas::SchemaError| StageError::failed("replay", e);
         self.buf.clear();
         self.pos = 0;
         loop {

@@ -83,7 +83,7 @@ struct BaseLocatorSink {
 
 impl BaseLocatorSink {
     fn failed(&self, e: impl std::fmt::Display) -> StageError {
-        StageError::Failed { stage: self.stage.clone(), message: e.to_string() }
+        StageError::failed(self.stage.clone(), e.to_string())
     }
 }
 

@@ -166,9 +166,9 @@ impl CorrectFilter {
                 .collect::<Vec<_>>()
         );
         let tmp = self.log_path.with_extension("json.partial");
-        std::fs::write(&tmp, format!("{json:#}\n")).and_then(|_| std::fs::rename(&tmp, &self.log_path)).map_err(|e| {
-            StageError::Failed { stage: self.stage.clone(), message: format!("{}: {e}", self.log_path.display()) }
-        })
+        std::fs::write(&tmp, format!("{json:#}\n"))
+            .and_then(|_| std::fs::rename(&tmp, &self.log_path))
+            .map_err(|e| StageError::failed(self.stage.clone(), format!("{}: {e}", self.log_path.display())))
     }
 }
 

@@ -43,7 +43,7 @@ fn run_navigation(ctx: &StageContext<'_>, p: NavigationParams) -> Result<StageSt
     let path = ctx.path(&p.file);
     let (rows, _) = read_frames_with::<NavFrame>(&path, Absent::Default).map_err(|e| ctx.failed(e))?;
     // Refused here, naming the file's row, rather than by the join later.
-    NavTrack::new(&rows, None).map_err(|e| ctx.failed(format_args!("{}: {e}", path.display())))?;
+    NavTrack::new(&rows, None).map_err(|e| ctx.failed(format!("{}: {e}", path.display())))?;
     ctx.run_source(&mut Rows(Some(rows)))
 }
 
@@ -118,7 +118,7 @@ fn run_georeference(ctx: &StageContext<'_>, p: GeoreferenceParams) -> Result<Sta
         join = join.with_main_field_on(date);
     }
     let state = RefCell::new(JoinState { join, out, sent: 0 });
-    let failed = |e: &dyn std::fmt::Display| ctx.failed(e);
+    let failed = |e: &dyn std::fmt::Display| ctx.failed(e.to_string());
     let mut stats = {
         let mut frames =
             Inlet::new(ctx.input_name(0), &mut frames_rx, |b: &[CorrectedFrame]| state.borrow_mut().frames(b));
@@ -244,9 +244,11 @@ impl Filter for TargetsFilter {
         let (targets, weak) = self.locator.targets(&self.merge);
         let rows = target_frames(&targets, &self.merge);
         let text = serde_json::to_string_pretty(&geojson(&rows)).unwrap_or_default();
-        std::fs::write(&self.geojson, text).map_err(|e| StageError::Failed {
-            stage: self.stage.clone(),
-            message: format!("{}: {e} (is the disk full or the run directory read-only?)", self.geojson.display()),
+        std::fs::write(&self.geojson, text).map_err(|e| {
+            StageError::failed(
+                self.stage.clone(),
+                format!("{}: {e} (is the disk full or the run directory read-only?)", self.geojson.display()),
+            )
         })?;
         let c = self.locator.counts();
         let not_dipoles = rows.iter().filter(|r| r.quality & target_quality::NOT_A_DIPOLE != 0).count();

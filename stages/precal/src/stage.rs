@@ -140,7 +140,7 @@ struct PrecalFilter {
 
 impl PrecalFilter {
     fn failed(&self, e: impl std::fmt::Display) -> StageError {
-        StageError::Failed { stage: self.stage.clone(), message: e.to_string() }
+        StageError::failed(self.stage.clone(), e.to_string())
     }
 
     /// Sends the solution. Its stream ends with the frames' stream, not

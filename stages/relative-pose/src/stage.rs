@@ -121,7 +121,7 @@ fn run(ctx: &StageContext<'_>, p: RelativePoseParams) -> Result<StageStats, Stag
     if stats.interrupted || precal_rows.is_empty() || base_rows.is_empty() {
         tracing::warn!(stage = %ctx.name(), "an input stopped before its end or came without a result: no calibration is written from part of a session");
     } else {
-        let failed = |e: &dyn std::fmt::Display| ctx.failed(e);
+        let failed = |e: &dyn std::fmt::Display| ctx.failed(e.to_string());
         let precal: Vec<SensorPrecal> = precal_rows
             .iter()
             .map(|r| {
