@@ -165,8 +165,15 @@ pub struct Journaled<R> {
 
 /// The header of the journal at `path`.
 pub fn header(path: &Path) -> Result<Header, JournalError> {
-    let bytes = std::fs::read(path).map_err(|source| JournalError::Io { path: path.to_path_buf(), source })?;
-    parse_header(path, &bytes).map(|(h, _)| h)
+    let io = |source| JournalError::Io { path: path.to_path_buf(), source };
+    // Only the header's bytes, not the batches after it.
+    let mut file = File::open(path).map_err(io)?;
+    let mut head = Vec::new();
+    (&mut file).take((MAGIC.len() + 4) as u64).read_to_end(&mut head).map_err(io)?;
+    if let Some(len) = head.get(MAGIC.len()..).and_then(|b| b.try_into().ok()).map(u32::from_le_bytes) {
+        file.take(u64::from(len)).read_to_end(&mut head).map_err(io)?;
+    }
+    parse_header(path, &head).map(|(h, _)| h)
 }
 
 fn parse_header(path: &Path, bytes: &[u8]) -> Result<(Header, usize), JournalError> {
@@ -266,9 +273,13 @@ mod tests {
         let r = read::<RawFrame>(&path).unwrap();
         assert_eq!(r.frames.len(), 28);
         assert_eq!(r.torn_bytes, ends[4].0 - ends[3].0);
-        // Cut inside the header: refused, saying so; another type: refused.
+        // The header alone reads the same; cut inside the header: refused,
+        // saying so; another type: refused.
+        std::fs::write(&path, &whole).unwrap();
+        assert_eq!(header(&path).unwrap().meta(), meta);
         std::fs::write(&path, &whole[..10]).unwrap();
         assert!(read::<RawFrame>(&path).unwrap_err().to_string().contains("no journal header"));
+        assert!(header(&path).unwrap_err().to_string().contains("no journal header"));
         std::fs::write(&path, &whole).unwrap();
         assert!(read::<PrecalRow>(&path).unwrap_err().to_string().contains("holds raw_frame frames"));
     }

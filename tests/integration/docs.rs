@@ -5,7 +5,7 @@ use std::path::Path;
 
 use crate::support::repo;
 
-const DOCS: [&str; 4] = ["README.md", "docs/method.md", "docs/engine.md", "docs/outputs.md"];
+const DOCS: &[&str] = &["README.md", "docs/method.md", "docs/engine.md", "docs/outputs.md"];
 
 /// A published figure a test asserts near: `template` with `{}` for the
 /// value is written in `doc`; the value is `const NAME: f64 = VALUE;` in
