@@ -209,10 +209,14 @@ enum Command {
     ///
     /// Example: magpipe compare calibration.toml out/bench/truth.toml
     Compare { calibration: PathBuf, truth: PathBuf },
-    /// List the stage kinds a pipeline may name: their frame types in and out, their params.
+    /// List the stage kinds a pipeline may name: their input ports and outputs, their params.
     ///
     /// Example: magpipe kinds
-    Kinds,
+    Kinds {
+        /// As the README's table (Markdown).
+        #[arg(long)]
+        markdown: bool,
+    },
     /// Convert raw frames between CSV and Parquet (by extension), checking the column contract.
     ///
     /// Columns the input lacks get their defaults (`seq` the row number, numbers NaN,
@@ -331,8 +335,8 @@ fn run_command(command: Command) -> Result<()> {
             field_model_sigma_nt,
         ),
         Command::Compare { calibration, truth } => compare(&calibration, &truth),
-        Command::Kinds => {
-            list_kinds();
+        Command::Kinds { markdown } => {
+            print!("{}", if markdown { kinds::markdown_table() } else { kinds::listing() });
             Ok(())
         }
         Command::Run { pipeline, out, replace, host } => run(&pipeline, out, replace, host),
@@ -1000,24 +1004,6 @@ fn calibrate(
     print!("{}", magpipe_calibrate::summary(&report));
     println!("calibration {} written to {}", report.calibration.id, out.display());
     Ok(())
-}
-
-fn list_kinds() {
-    for k in kinds::KINDS.kinds() {
-        let ports = k.ports();
-        let any = |n: usize, key: &str| vec![format!("any (`{key}`)"); n];
-        let names = |ts: &[magpipe_schemas::FrameType]| ts.iter().map(|t| t.schema_name().to_string()).collect();
-        let (inputs, outputs): (Vec<String>, Vec<String>) = if ports.any_type {
-            (any(ports.inputs.len(), "input_type"), any(ports.outputs.len(), "output_type"))
-        } else {
-            (names(ports.inputs), names(ports.outputs))
-        };
-        let input = if inputs.is_empty() { "(a source)".to_string() } else { inputs.join(", ") };
-        let outputs = if outputs.is_empty() { "(a sink)".to_string() } else { outputs.join(", ") };
-        println!("{}\n  in: {input}\n  out: {outputs}\n  params: {}", k.name(), k.param_keys().join(", "));
-        println!("  {}\n", k.description());
-    }
-    println!("custom\n  your program (`command`), frames of `input_type`/`output_type` (default raw_frame)");
 }
 
 fn compare(calibration: &Path, truth_path: &Path) -> Result<()> {

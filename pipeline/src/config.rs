@@ -22,6 +22,13 @@
 //! outputs = ["p1"]
 //! on_panic = "skip"               # or "stop" (default)
 //! restart = "never"               # default { on_failure = { max_restarts = 3 } }
+//!
+//! [[stage]]
+//! name = "pose"
+//! kind = "relative-pose"
+//! # A stage with several inputs names its kind's input ports (in any
+//! # order; `magpipe kinds` lists them); a list gives them in port order.
+//! inputs = { precalibrated = "precalibrated", precal = "precal", stops = "stops", base = "base" }
 //! ```
 //!
 //! Relative paths in `params` and `command` are relative to the pipeline file.
@@ -154,7 +161,7 @@ pub struct StageSpec {
     #[serde(default)]
     pub output_type: Option<Spanned<FrameType>>,
     #[serde(default)]
-    pub inputs: Vec<Spanned<String>>,
+    pub inputs: StageInputs,
     #[serde(default)]
     pub outputs: Vec<Spanned<String>>,
     /// Checked against the kind's parameters when the pipeline is loaded.
@@ -193,6 +200,123 @@ impl StageSpec {
                 crate::introspect::struct_fields::<P>().join(", ")
             )
         })
+    }
+}
+
+/// A stage's input streams, written as a table of the kind's input ports
+/// (`inputs = { frames = "precalibrated", stops = "stops" }`, in any
+/// order) or as a list in the order of its ports (`inputs = ["raw"]`).
+/// Once the pipeline is checked ([`StageInputs::bind`]) the streams are in
+/// the kind's port order, each with its port's name, whichever way the
+/// file wrote them. It derefs to the streams.
+#[derive(Debug, Clone, Default)]
+pub struct StageInputs {
+    streams: Vec<Spanned<String>>,
+    /// The port of each stream: as the table names it, or, for a list, the
+    /// kind's once checked (empty until then).
+    ports: Vec<Spanned<String>>,
+    named: bool,
+}
+
+impl std::ops::Deref for StageInputs {
+    type Target = [Spanned<String>];
+    fn deref(&self) -> &Self::Target {
+        &self.streams
+    }
+}
+
+impl<'a> IntoIterator for &'a StageInputs {
+    type Item = &'a Spanned<String>;
+    type IntoIter = std::slice::Iter<'a, Spanned<String>>;
+    fn into_iter(self) -> Self::IntoIter {
+        self.streams.iter()
+    }
+}
+
+impl<'de> Deserialize<'de> for StageInputs {
+    fn deserialize<D: serde::Deserializer<'de>>(d: D) -> Result<Self, D::Error> {
+        struct Visit;
+        impl<'de> serde::de::Visitor<'de> for Visit {
+            type Value = StageInputs;
+            fn expecting(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+                f.write_str("a list of streams, or a table of input ports and their streams")
+            }
+            fn visit_seq<A: serde::de::SeqAccess<'de>>(self, mut seq: A) -> Result<StageInputs, A::Error> {
+                let mut streams = Vec::new();
+                while let Some(s) = seq.next_element::<Spanned<String>>()? {
+                    streams.push(s);
+                }
+                Ok(StageInputs { streams, ports: Vec::new(), named: false })
+            }
+            fn visit_map<A: serde::de::MapAccess<'de>>(self, mut map: A) -> Result<StageInputs, A::Error> {
+                let (mut streams, mut ports) = (Vec::new(), Vec::new());
+                while let Some((port, stream)) = map.next_entry::<Spanned<String>, Spanned<String>>()? {
+                    ports.push(port);
+                    streams.push(stream);
+                }
+                Ok(StageInputs { streams, ports, named: true })
+            }
+        }
+        d.deserialize_any(Visit)
+    }
+}
+
+/// Why a stage's inputs do not fit its kind's ports, and where.
+#[derive(Debug, Clone, PartialEq)]
+pub struct InputsMismatch {
+    pub span: std::ops::Range<usize>,
+    pub message: String,
+}
+
+impl StageInputs {
+    /// Streams given in this order, for ports to be named when checked.
+    pub fn list(streams: Vec<Spanned<String>>) -> Self {
+        Self { streams, ports: Vec::new(), named: false }
+    }
+
+    /// The names of the ports, in the order of the streams.
+    pub fn port_names(&self) -> Vec<&str> {
+        self.ports.iter().map(|p| p.get_ref().as_str()).collect()
+    }
+
+    /// Where port `port`'s stream is among the streams.
+    pub fn port_index(&self, port: &str) -> Option<usize> {
+        self.ports.iter().position(|p| p.get_ref() == port)
+    }
+
+    /// The streams matched to the kind's input ports `ports` (with their
+    /// frame types, for the messages) and put in their order; `at` is
+    /// where a missing input is reported (the stage's name).
+    pub fn bind(&mut self, ports: &[(&str, &str)], at: std::ops::Range<usize>) -> Result<(), InputsMismatch> {
+        let listing = || ports.iter().map(|(p, t)| format!("{p} ({t})")).collect::<Vec<_>>().join(", ");
+        if !self.named {
+            if self.streams.len() != ports.len() {
+                return Err(InputsMismatch {
+                    span: at,
+                    message: format!("takes {} inputs ({}), {} given", ports.len(), listing(), self.streams.len()),
+                });
+            }
+            self.ports =
+                self.streams.iter().zip(ports).map(|(s, (p, _))| Spanned::new(s.span(), p.to_string())).collect();
+            return Ok(());
+        }
+        if let Some(unknown) = self.ports.iter().find(|p| !ports.iter().any(|(name, _)| name == p.get_ref())) {
+            return Err(InputsMismatch {
+                span: unknown.span(),
+                message: format!("has no input `{}`; its inputs: {}", unknown.get_ref(), listing()),
+            });
+        }
+        let missing: Vec<&str> = ports.iter().map(|(p, _)| *p).filter(|p| self.port_index(p).is_none()).collect();
+        if !missing.is_empty() {
+            return Err(InputsMismatch {
+                span: at,
+                message: format!("needs a stream for input {}; its inputs: {}", missing.join(", "), listing()),
+            });
+        }
+        let order: Vec<usize> = ports.iter().filter_map(|(p, _)| self.port_index(p)).collect();
+        self.streams = order.iter().map(|&i| self.streams[i].clone()).collect();
+        self.ports = order.iter().map(|&i| self.ports[i].clone()).collect();
+        Ok(())
     }
 }
 

@@ -19,11 +19,26 @@ use crate::stage::{Filter, RunOptions, Sink, Source, StageError, StageStats, run
 use crate::transport::FrameSender;
 use crate::transport::shm::{Keep, Resume, ShmSender, ShmStreams, link_name};
 
+/// One input of a kind: the name a pipeline gives it a stream by
+/// (`inputs = { NAME = "stream" }`) and the frames it takes.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Port {
+    pub name: &'static str,
+    pub frame_type: FrameType,
+}
+
+impl Port {
+    pub const fn new(name: &'static str, frame_type: FrameType) -> Self {
+        Self { name, frame_type }
+    }
+}
+
 /// The streams a kind reads and writes.
 #[derive(Debug, Clone, Copy)]
 pub struct Ports {
-    /// Frame type of each input, in order (every one is needed); none for a source.
-    pub inputs: &'static [FrameType],
+    /// Each input (every one is needed), in the order a list of inputs
+    /// gives them; none for a source.
+    pub inputs: &'static [Port],
     /// Frame type of each output, in order.
     pub outputs: &'static [FrameType],
     pub min_outputs: usize,
@@ -38,12 +53,12 @@ impl Ports {
     pub const fn source(out: &'static [FrameType]) -> Self {
         Self { inputs: &[], outputs: out, min_outputs: 1, any_type: false }
     }
-    /// Inputs of `inputs` frames, one or more outputs of `out` frames.
-    pub const fn filter(inputs: &'static [FrameType], out: &'static [FrameType]) -> Self {
+    /// Inputs `inputs`, one or more outputs of `out` frames.
+    pub const fn filter(inputs: &'static [Port], out: &'static [FrameType]) -> Self {
         Self { inputs, outputs: out, min_outputs: 1, any_type: false }
     }
-    /// Inputs of `inputs` frames, no outputs.
-    pub const fn sink(inputs: &'static [FrameType]) -> Self {
+    /// Inputs `inputs`, no outputs.
+    pub const fn sink(inputs: &'static [Port]) -> Self {
         Self { inputs, outputs: &[], min_outputs: 0, any_type: false }
     }
     /// One output of the type the entry's `output_type` names.
@@ -52,7 +67,8 @@ impl Ports {
     }
     /// One input of the type the entry's `input_type` names.
     pub const fn any_sink() -> Self {
-        Self { inputs: &[FrameType::Raw], outputs: &[], min_outputs: 0, any_type: true }
+        const IN: &[Port] = &[Port::new("in", FrameType::Raw)];
+        Self { inputs: IN, outputs: &[], min_outputs: 0, any_type: true }
     }
 }
 
@@ -116,18 +132,80 @@ impl ParamContext<'_> {
 
 /// A kind's parameters: a serde struct with `#[serde(deny_unknown_fields)]`,
 /// plus the checks serde cannot express (ranges, files that must exist).
-pub trait Params: DeserializeOwned {
+/// Its `JsonSchema` carries each field's doc comment: what `magpipe kinds`
+/// and the README's table say of the parameter ([`StageKind::param_docs`]).
+pub trait Params: DeserializeOwned + schemars::JsonSchema {
     fn check(&self, _ctx: &ParamContext<'_>) -> Result<(), ParamProblem> {
         Ok(())
     }
 }
 
 /// A kind without parameters.
-#[derive(Debug, Clone, Copy, Default, serde::Deserialize)]
+#[derive(Debug, Clone, Copy, Default, serde::Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields)]
 pub struct NoParams {}
 
 impl Params for NoParams {}
+
+/// One parameter of a kind, described from its field's doc comment.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ParamDoc {
+    pub key: String,
+    pub required: bool,
+    /// The field's doc comment, in one line.
+    pub doc: String,
+    /// The values it takes, when they are a fixed set (an enum's).
+    pub choices: Vec<String>,
+}
+
+/// The parameters of the struct whose JSON schema is `schema`.
+fn param_docs_of(schema: &schemars::Schema) -> Vec<ParamDoc> {
+    let empty = serde_json::Map::new();
+    let properties = schema.get("properties").and_then(|p| p.as_object()).unwrap_or(&empty);
+    let required: Vec<&str> =
+        schema.get("required").and_then(|r| r.as_array()).into_iter().flatten().filter_map(|r| r.as_str()).collect();
+    let defs = schema.get("$defs").and_then(|d| d.as_object()).unwrap_or(&empty);
+    properties
+        .iter()
+        .map(|(key, p)| {
+            let doc = p.get("description").and_then(|d| d.as_str()).unwrap_or_default();
+            let mut choices = Vec::new();
+            collect_choices(p, defs, &mut choices);
+            ParamDoc {
+                key: key.clone(),
+                required: required.contains(&key.as_str()),
+                doc: doc.split_whitespace().collect::<Vec<_>>().join(" "),
+                choices,
+            }
+        })
+        .collect()
+}
+
+/// The fixed values a schema allows (`enum`, `const`), through references
+/// and alternatives (an `Option` of an enum).
+fn collect_choices(
+    schema: &serde_json::Value,
+    defs: &serde_json::Map<String, serde_json::Value>,
+    out: &mut Vec<String>,
+) {
+    let text = |v: &serde_json::Value| v.as_str().map_or_else(|| v.to_string(), str::to_string);
+    if let Some(values) = schema.get("enum").and_then(|e| e.as_array()) {
+        out.extend(values.iter().filter(|v| !v.is_null()).map(text));
+    }
+    if let Some(c) = schema.get("const").filter(|c| !c.is_null()) {
+        out.push(text(c));
+    }
+    if let Some(def) =
+        schema.get("$ref").and_then(|r| r.as_str()).and_then(|r| r.strip_prefix("#/$defs/")).and_then(|t| defs.get(t))
+    {
+        collect_choices(def, defs, out);
+    }
+    for alt in ["anyOf", "oneOf"] {
+        for s in schema.get(alt).and_then(|a| a.as_array()).into_iter().flatten() {
+            collect_choices(s, defs, out);
+        }
+    }
+}
 
 /// The `params` of one stage in the pipeline file, with where they are.
 pub struct ParamSource<'a> {
@@ -143,6 +221,8 @@ pub trait StageKind: Sync {
     fn ports(&self) -> Ports;
     /// The keys `params` accepts.
     fn param_keys(&self) -> &'static [&'static str];
+    /// Each parameter with what its doc comment says of it.
+    fn param_docs(&self) -> Vec<ParamDoc>;
     /// Checks the stage's `params` before anything starts; the error names
     /// the file, the line and the accepted keys.
     fn check_params(&self, src: &ParamSource<'_>) -> Result<(), crate::config::ConfigError>;
@@ -184,6 +264,13 @@ impl<P: Params> StageKind for Kind<P> {
     }
     fn param_keys(&self) -> &'static [&'static str] {
         crate::introspect::struct_fields::<P>()
+    }
+    fn param_docs(&self) -> Vec<ParamDoc> {
+        let mut docs = param_docs_of(&schemars::schema_for!(P));
+        // The schema's properties come sorted; the struct's order reads better.
+        let order = self.param_keys();
+        docs.sort_by_key(|d| order.iter().position(|k| *k == d.key));
+        docs
     }
 
     fn check_params(&self, src: &ParamSource<'_>) -> Result<(), crate::config::ConfigError> {
@@ -349,6 +436,23 @@ impl<'a> StageContext<'a> {
     /// The name of input number `i`'s stream.
     pub fn input_name(&self, i: usize) -> &str {
         self.spec.inputs.get(i).map_or("", |s| s.get_ref())
+    }
+
+    /// The input the pipeline gives port `port` of the kind
+    /// ([`StageContext::input_at`]), whichever way its entry wrote it.
+    pub fn input_port<T: Frame>(&self, port: &str, resume: Resume) -> Result<Input<T>, StageError> {
+        let i = self.spec.inputs.port_index(port).ok_or_else(|| {
+            self.failed(format!(
+                "has no input `{port}` (its inputs: {}): was the pipeline checked against this kind?",
+                self.spec.inputs.port_names().join(", ")
+            ))
+        })?;
+        self.input_at(i, resume)
+    }
+
+    /// The stream the pipeline gives port `port`, or "" without one.
+    pub fn port_stream(&self, port: &str) -> &str {
+        self.spec.inputs.port_index(port).map_or("", |i| self.input_name(i))
     }
 
     /// This stage's first input ([`StageContext::input_at`]).

@@ -10,7 +10,8 @@ use magpipe_schemas::FrameType;
 use toml::Spanned;
 
 use crate::config::{
-    ConfigError, DEFAULT_BRIDGE_REPLAY_FRAMES, MAX_REPLAY_FRAMES, Pipeline, PipelineFile, RestartPolicy, StageSpec,
+    ConfigError, DEFAULT_BRIDGE_REPLAY_FRAMES, MAX_REPLAY_FRAMES, Pipeline, PipelineFile, RestartPolicy, StageInputs,
+    StageSpec,
 };
 use crate::kind::{ParamSource, Registry};
 use crate::stage::PanicPolicy;
@@ -47,13 +48,30 @@ impl Pipeline {
         Self::check(path, text, file, kinds, params)
     }
 
-    fn check(path: &Path, text: &str, file: PipelineFile, kinds: &Registry, params: bool) -> Result<Self, ConfigError> {
+    fn check(
+        path: &Path,
+        text: &str,
+        mut file: PipelineFile,
+        kinds: &Registry,
+        params: bool,
+    ) -> Result<Self, ConfigError> {
         let line_of = |span: std::ops::Range<usize>| text[..span.start.min(text.len())].matches('\n').count() + 1;
         let bad = |span: std::ops::Range<usize>, message: String| ConfigError::Invalid {
             path: path.to_path_buf(),
             line: line_of(span),
             message,
         };
+        // Each stage's inputs matched to its kind's ports and put in their
+        // order, whether the file names the ports or lists the streams.
+        for s in &mut file.stages {
+            let Some(kind) = kinds.get(s.kind.get_ref()) else { continue };
+            let ports: Vec<(&str, &str)> =
+                kind.ports().inputs.iter().map(|p| (p.name, p.frame_type.schema_name())).collect();
+            let at = s.name.span();
+            s.inputs.bind(&ports, at).map_err(|m| {
+                bad(m.span, format!("stage `{}`: kind `{}` {}", s.name.get_ref(), s.kind.get_ref(), m.message))
+            })?;
+        }
         // Every stream has exactly one producer, of a known type.
         let mut streams: BTreeMap<String, (usize, FrameType)> = BTreeMap::new();
         for (i, s) in file.stages.iter().enumerate() {
@@ -100,18 +118,6 @@ impl Pipeline {
                             ),
                         ));
                     }
-                    if s.inputs.len() != spec.inputs.len() {
-                        let types: Vec<&str> = spec.inputs.iter().map(|t| t.schema_name()).collect();
-                        return Err(bad(
-                            s.name.span(),
-                            format!(
-                                "stage `{name}`: kind `{k}` takes {} inputs ({}), {} given",
-                                spec.inputs.len(),
-                                types.join(", "),
-                                s.inputs.len()
-                            ),
-                        ));
-                    }
                     if params {
                         kind.check_params(&ParamSource { path, text, stage: s })?;
                     }
@@ -142,7 +148,7 @@ impl Pipeline {
                 "custom" => vec![s.input_frame_type(); s.inputs.len()],
                 k => match kinds.get(k).map(|x| x.ports()) {
                     Some(p) if p.any_type => vec![s.input_frame_type(); s.inputs.len()],
-                    Some(p) => p.inputs.to_vec(),
+                    Some(p) => p.inputs.iter().map(|p| p.frame_type).collect(),
                     None => Vec::new(),
                 },
             };
@@ -360,7 +366,7 @@ fn bridge_stage(
         command: None,
         input_type: if publish { typed() } else { None },
         output_type: if publish { None } else { typed() },
-        inputs: if publish { vec![at(stream.into())] } else { Vec::new() },
+        inputs: StageInputs::list(if publish { vec![at(stream.into())] } else { Vec::new() }),
         outputs: if publish { Vec::new() } else { vec![at(stream.into())] },
         params: Spanned::new(0..0, params),
         on_panic: PanicPolicy::Stop,
@@ -417,10 +423,10 @@ mod tests {
 
     use serde::Deserialize;
 
-    use crate::kind::{Kind, NoParams, Params, Ports, StageContext};
+    use crate::kind::{Kind, NoParams, Params, Port, Ports, StageContext};
     use crate::stage::{StageError, StageStats};
 
-    #[derive(Deserialize)]
+    #[derive(Deserialize, schemars::JsonSchema)]
     #[serde(deny_unknown_fields)]
     #[allow(dead_code)]
     struct SimParams {
@@ -435,9 +441,19 @@ mod tests {
 
     static SIM: Kind<SimParams> =
         Kind::new("simulate", "the digital twin", Ports::source(&[FrameType::Raw, FrameType::Truth]), never);
-    static PASS: Kind<NoParams> =
-        Kind::new("passthrough", "copies frames", Ports::filter(&[FrameType::Raw], &[FrameType::Raw]), never);
-    static KINDS: Registry = Registry::new(&[&SIM, &PASS]);
+    static PASS: Kind<NoParams> = Kind::new(
+        "passthrough",
+        "copies frames",
+        Ports::filter(&[Port::new("in", FrameType::Raw)], &[FrameType::Raw]),
+        never,
+    );
+    static JOIN: Kind<NoParams> = Kind::new(
+        "join",
+        "two inputs",
+        Ports::sink(&[Port::new("frames", FrameType::Raw), Port::new("truth", FrameType::Truth)]),
+        never,
+    );
+    static KINDS: Registry = Registry::new(&[&SIM, &PASS, &JOIN]);
 
     const GOOD: &str = r#"
 [pipeline]
@@ -477,6 +493,40 @@ outputs = ["b"]
         assert_eq!(p.consumers("a"), 1);
         assert_eq!(p.consumers("truth"), 0);
         assert_eq!(p.streams["truth"].1, FrameType::Truth);
+    }
+
+    fn with_join(inputs: &str) -> String {
+        format!("{GOOD}\n[[stage]]\nname = \"j\"\nkind = \"join\"\ninputs = {inputs}\n")
+    }
+
+    #[test]
+    fn inputs_named_by_port_in_any_order_or_listed_in_port_order() {
+        for inputs in
+            [r#"{ truth = "truth", frames = "b" }"#, r#"{ frames = "b", truth = "truth" }"#, r#"["b", "truth"]"#]
+        {
+            let p = Pipeline::parse(Path::new("p.toml"), &with_join(inputs), &KINDS).unwrap();
+            let j = p.stage("j").unwrap();
+            let streams: Vec<&str> = j.inputs.iter().map(|s| s.get_ref().as_str()).collect();
+            assert_eq!(streams, ["b", "truth"], "{inputs}");
+            assert_eq!(j.inputs.port_names(), ["frames", "truth"], "{inputs}");
+            assert_eq!(j.inputs.port_index("truth"), Some(1));
+        }
+        // Listed in the wrong order, the types disagree, naming the stream.
+        let (line, m) = err(&with_join(r#"["truth", "b"]"#));
+        assert_eq!(line, 27, "{m}");
+        assert!(m.contains("input `truth` carries truth_frame frames, the stage takes raw_frame"), "{m}");
+        let (line, m) = err(&with_join(r#"{ frames = "b", truht = "truth" }"#));
+        assert_eq!(line, 27, "{m}");
+        assert!(m.contains("has no input `truht`; its inputs: frames (raw_frame), truth (truth_frame)"), "{m}");
+        let (line, m) = err(&with_join(r#"{ frames = "b" }"#));
+        assert_eq!(line, 25, "{m}");
+        assert!(m.contains("needs a stream for input truth"), "{m}");
+        let (_, m) = err(&with_join(r#"["b"]"#));
+        assert!(m.contains("takes 2 inputs (frames (raw_frame), truth (truth_frame)), 1 given"), "{m}");
+        let (_, m) = err(&with_join(r#"{ frames = "b", truth = "nothing" }"#));
+        assert!(m.contains("no stage produces the input stream `nothing`"), "{m}");
+        let (_, m) = err(&with_join("7"));
+        assert!(m.contains("a list of streams, or a table of input ports"), "{m}");
     }
 
     #[test]
@@ -614,7 +664,7 @@ outputs = ["view"]
     }
 
     /// Any params: the bridges' are the bridge crate's to check.
-    #[derive(Deserialize)]
+    #[derive(Deserialize, schemars::JsonSchema)]
     struct AnyParams {}
     impl Params for AnyParams {}
     static ZPUB: Kind<AnyParams> = Kind::new("zenoh-publish", "bridge out", Ports::any_sink(), never);

@@ -65,48 +65,69 @@ fn every_command_has_help_with_an_example() {
 }
 
 #[test]
-fn kinds_lists_every_kind_with_its_frame_types_and_params() {
+fn kinds_lists_every_kind_with_its_ports_and_params() {
     let out = run_ok(magpipe().arg("kinds"));
-    // Every kind of the registry the binary runs, none left out.
+    // Every kind of the registry the binary runs, none left out, each
+    // parameter with its doc comment.
     for kind in magpipe::kinds::KINDS.kinds() {
-        let entry = out.split("\n\n").find(|e| e.starts_with(&format!("{}\n", kind.name())));
-        let params = format!("params: {}\n", kind.param_keys().join(", "));
-        assert!(entry.is_some_and(|e| format!("{e}\n").contains(&params)), "{}: {out}", kind.name());
+        let entry = out
+            .split("\n\n")
+            .find(|e| e.starts_with(&format!("{}\n", kind.name())))
+            .unwrap_or_else(|| panic!("{}: {out}", kind.name()));
+        for p in kind.param_docs() {
+            assert!(
+                entry.contains(&format!("`{}`", p.key)) && entry.contains(&p.doc),
+                "{}: {}: {entry}",
+                kind.name(),
+                p.key
+            );
+        }
     }
-    for (kind, frames, params) in [
-        ("simulate", "in: (a source)\n  out: raw_frame", "params: scenario, seed, phases"),
-        ("test-signal", "out: raw_frame", "params: frames, rate_hz"),
-        ("replay", "out: raw_frame", "params: file, rate, speed"),
-        ("acquire", "out: raw_frame", "params: listen, connect, udp, device, max_line_bytes, idle_timeout_s"),
-        ("passthrough", "in: raw_frame\n  out: raw_frame", "params: \n"),
-        ("correct", "in: raw_frame\n  out: corrected_frame", "params: instrument, calibration, level"),
-        ("locate", "in: corrected_frame\n  out: target_frame", "params: threshold_nt_per_m"),
+    for (kind, ports, params) in [
+        ("simulate", "in: (a source)\n  out: `raw_frame`, `nav_frame`", "params:\n    `scenario`: "),
+        ("test-signal", "out: `raw_frame`", "`frames`: Frames in the stream."),
+        ("replay", "out: `raw_frame`", "`rate` (optional; one of `full`, `recorded`): "),
+        ("acquire", "out: `raw_frame`", "`idle_timeout_s` (optional): "),
+        ("passthrough", "in: `in` (`raw_frame`)\n  out: `raw_frame`", "params: none"),
         (
-            "precal",
-            "in: raw_frame\n  out: precalibrated_frame, precal_solution",
-            "params: instrument, reference, sensors",
+            "correct",
+            "in: `raw` (`raw_frame`)\n  out: `corrected_frame`",
+            "`level` (optional; one of `full`, `precal`, `passport`)",
         ),
-        ("base-locator", "in: precalibrated_frame\n  out: bench_stop, base_solution", "params: instrument"),
+        ("locate", "in: `corrected` (`corrected_frame`)\n  out: `target_frame`", "`threshold_nt_per_m` (optional)"),
+        ("precal", "in: `raw` (`raw_frame`)\n  out: `precalibrated_frame`, `precal_solution`", "`sensors` (optional)"),
+        (
+            "base-locator",
+            "in: `precalibrated` (`precalibrated_frame`)\n  out: `bench_stop`, `base_solution`",
+            "`instrument`: ",
+        ),
         (
             "relative-pose",
-            "in: precalibrated_frame, precal_solution, bench_stop, base_solution\n  out: pose_solution",
-            "params: instrument, out, variant, reference",
+            "in: `precalibrated` (`precalibrated_frame`), `precal` (`precal_solution`), `stops` (`bench_stop`), `base` (`base_solution`)\n  out: `pose_solution` (each optional)",
+            "`out`: ",
+        ),
+        (
+            "georeference",
+            "in: `corrected` (`corrected_frame`), `nav` (`nav_frame`)\n  out: `geo_frame`",
+            "`origin_deg` (optional)",
         ),
     ] {
         let entry =
             out.split("\n\n").find(|e| e.starts_with(&format!("{kind}\n"))).unwrap_or_else(|| panic!("{kind}: {out}"));
-        assert!(entry.contains(frames) && format!("{entry}\n").contains(params), "{kind}: {entry}");
+        assert!(entry.contains(ports) && entry.contains(params), "{kind}: {entry}");
     }
     assert!(out.contains("\ncustom\n"), "{out}");
     if cfg!(feature = "zenoh") {
-        for (kind, frames) in [
-            ("zenoh-publish", "in: any (`input_type`)\n  out: (a sink)"),
-            ("zenoh-subscribe", "in: (a source)\n  out: any (`output_type`)"),
+        for (kind, ports) in [
+            ("zenoh-publish", "in: `in` (any: `input_type`)\n  out: (a sink)"),
+            ("zenoh-subscribe", "in: (a source)\n  out: any: `output_type`"),
         ] {
             let entry = out.split("\n\n").find(|e| e.starts_with(&format!("{kind}\n")));
-            assert!(entry.is_some_and(|e| e.contains(frames)), "{kind}: {out}");
+            assert!(entry.is_some_and(|e| e.contains(ports)), "{kind}: {out}");
         }
     }
+    // The table the README carries comes from the same place.
+    assert_eq!(run_ok(magpipe().args(["kinds", "--markdown"])), magpipe::kinds::markdown_table());
 }
 
 fn simulate(dir: &Path) -> String {

@@ -109,30 +109,34 @@ fn every_test_the_docs_cite_exists() {
     assert!(checked >= 20, "only {checked} citations found");
 }
 
-/// Every kind the binary knows has its row in the README's kinds table,
-/// and the row names every parameter the kind accepts (or says its params
-/// are "as `OTHER`", whose row then names them).
+/// The README's kinds table is the one `magpipe kinds --markdown` makes
+/// from the kinds (their ports, and each parameter's doc comment): a kind,
+/// a port or a parameter changed in the code and not in the README fails.
 #[test]
-fn every_kind_and_each_of_its_params_is_in_the_readmes_kinds_table() {
+fn the_readmes_kinds_table_is_the_one_the_kinds_make() {
     let readme = std::fs::read_to_string(repo("README.md")).unwrap();
-    let params_of = |name: &str| {
-        let start = format!("| `{name}` |");
-        readme.lines().find(|l| l.starts_with(&start)).map(|row| row.rsplit('|').nth(1).unwrap_or_default().to_string())
-    };
-    let mut missing = Vec::new();
-    for kind in magpipe::kinds::KINDS.kinds() {
-        let Some(mut params) = params_of(kind.name()) else {
-            missing.push(format!("no row for kind `{}`", kind.name()));
-            continue;
-        };
-        if let Some(other) = params.trim().strip_prefix("as `").and_then(|r| r.split('`').next()) {
-            params = params_of(other).unwrap_or_default();
-        }
-        for key in kind.param_keys() {
-            if !params.contains(&format!("`{key}`")) {
-                missing.push(format!("kind `{}`: `{key}`", kind.name()));
-            }
+    let start = "<!-- kinds: `magpipe kinds --markdown` writes this table; tests/integration/docs.rs checks it -->\n";
+    let table = readme
+        .split_once(start)
+        .and_then(|(_, rest)| rest.split_once("<!-- end of kinds -->"))
+        .map(|(table, _)| table)
+        .expect("README.md has the kinds table between its markers");
+    let made = magpipe::kinds::markdown_table();
+    if cfg!(feature = "zenoh") {
+        assert_eq!(table, made, "README.md's kinds table: paste `cargo run --all-features -- kinds --markdown`");
+    } else {
+        // Without the bridges this build lists fewer kinds; each of its rows is there.
+        for row in made.lines() {
+            assert!(table.lines().any(|l| l == row), "README.md's kinds table lacks or differs in:\n{row}");
         }
     }
-    assert!(missing.is_empty(), "README.md's kinds table lacks: {}", missing.join("; "));
+    // Every parameter of every kind says what it is.
+    for kind in magpipe::kinds::KINDS.kinds() {
+        let docs = kind.param_docs();
+        let keys: Vec<&str> = docs.iter().map(|d| d.key.as_str()).collect();
+        assert_eq!(keys, kind.param_keys(), "kind `{}`: the schema's keys and the struct's", kind.name());
+        for d in &docs {
+            assert!(d.doc.len() > 10, "kind `{}`: param `{}` has no doc comment", kind.name(), d.key);
+        }
+    }
 }

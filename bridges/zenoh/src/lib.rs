@@ -29,7 +29,7 @@ pub use publish::PUBLISH;
 pub use subscribe::SUBSCRIBE;
 
 /// How a bridge joins the network.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize, Default)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize, Default, schemars::JsonSchema)]
 #[serde(rename_all = "lowercase")]
 pub enum Mode {
     /// Straight to the other host: the publisher listens on `endpoint`,

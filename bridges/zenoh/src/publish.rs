@@ -17,28 +17,39 @@ use crate::{HEARTBEAT, Mode, REFUSED, ack_key, data_key, open_session, replay_ke
 
 pub static PUBLISH: Kind<PublishParams> = Kind::new(
     "zenoh-publish",
-    "publishes its input (input_type) to other hosts over Zenoh, lossless: params key (the stream's key), mode (peer: listen on endpoint; client: through the router at endpoint), endpoint (tcp/ADDRESS:PORT), subscribers (the hosts that must confirm every frame), replay_frames (frames kept until every subscriber has them, default 262144), when_full (wait: hold the input until the subscribers catch up, as a local stream does; drop-oldest: go on and let a subscriber further behind fail naming its gap — for an instrument whose own recording must never wait on a link), linger_s (how long it waits for a subscriber, default 600 s)",
+    "(feature `zenoh`) its input, of the entry's `input_type`, to other hosts over Zenoh, lossless: every frame kept until each subscriber confirms it (docs/engine.md \"Across hosts\")",
     Ports::any_sink(),
     run,
 );
 
-#[derive(Debug, Deserialize)]
+#[derive(Debug, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields)]
 pub struct PublishParams {
+    /// The stream's key on the network.
     pub key: String,
+    /// `peer` (the default: listen on `endpoint`) or `client` (through the
+    /// router at `endpoint`).
     #[serde(default)]
     pub mode: Mode,
+    /// `tcp/ADDRESS:PORT`.
     pub endpoint: String,
+    /// The hosts that must confirm every frame, a list.
     pub subscribers: Vec<String>,
+    /// Frames kept until every subscriber has them (default 262144).
     pub replay_frames: Option<u64>,
+    /// When every kept frame is unconfirmed: `wait` (the default: hold the
+    /// input until the subscribers catch up, as a local stream does) or
+    /// `drop-oldest` (go on; a subscriber further behind fails naming its
+    /// gap: for an instrument whose own recording must never wait on a link).
     #[serde(default)]
     pub when_full: WhenFull,
+    /// How long it waits for a subscriber, s (default 600).
     pub linger_s: Option<f64>,
 }
 
 /// What a publisher does when its replay buffer holds only frames that a
 /// subscriber has not confirmed.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Deserialize, schemars::JsonSchema)]
 #[serde(rename_all = "kebab-case")]
 pub enum WhenFull {
     /// Hold the input (back-pressure), as a local stream does.

@@ -16,18 +16,22 @@ use crate::{HEARTBEAT, Mode, REFUSED, ack_key, data_key, open_session, replay_ke
 
 pub static SUBSCRIBE: Kind<SubscribeParams> = Kind::new(
     "zenoh-subscribe",
-    "the stream another host publishes with zenoh-publish (output_type), every frame once and in order, what a dropped link lost asked for again: params key, mode (peer or client), endpoint (the publisher's, or the router's), host (this host's name, which the publisher waits for)",
+    "(feature `zenoh`) the stream another host publishes, of the entry's `output_type`, every frame once and in order, what a dropped link lost asked for again",
     Ports::any_source(),
     run,
 );
 
-#[derive(Debug, Deserialize)]
+#[derive(Debug, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields)]
 pub struct SubscribeParams {
+    /// The stream's key on the network, as its publisher has it.
     pub key: String,
+    /// `peer` (the default) or `client` (through the router at `endpoint`).
     #[serde(default)]
     pub mode: Mode,
+    /// `tcp/ADDRESS:PORT`: the publisher's, or the router's.
     pub endpoint: String,
+    /// This host's name, which the publisher waits for.
     pub host: String,
 }
 

@@ -2,14 +2,14 @@
 
 use magpipe_schemas::{FrameType, RawFrame};
 
-use crate::kind::{Kind, NoParams, Ports, StageContext};
+use crate::kind::{Kind, NoParams, Port, Ports, StageContext};
 use crate::stage::{PassThrough, StageError, StageStats};
 use crate::transport::shm::Resume;
 
 pub static KIND: Kind<NoParams> = Kind::new(
     "passthrough",
-    "copies every frame from its input to its output",
-    Ports::filter(&[FrameType::Raw], &[FrameType::Raw]),
+    "copies every frame of its input to its output",
+    Ports::filter(&[Port::new("in", FrameType::Raw)], &[FrameType::Raw]),
     run,
 );
 

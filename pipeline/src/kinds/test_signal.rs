@@ -11,12 +11,12 @@ use crate::stage::{Source, StageError, StageStats};
 
 pub static KIND: Kind<TestSignalParams> = Kind::new(
     "test-signal",
-    "synthetic raw frames for load and fault tests, at full speed or paced; frame `seq` holds values that are a known function of `seq`; params: frames = N, optional rate_hz (default: full speed)",
+    "synthetic raw frames whose values are a known function of `seq` (`magpipe_pipeline::kinds::test_signal`), for load and fault tests of your own chains, at full speed or paced",
     Ports::source(&[FrameType::Raw]),
     run,
 );
 
-#[derive(Debug, Deserialize)]
+#[derive(Debug, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields)]
 pub struct TestSignalParams {
     /// Frames in the stream.

@@ -11,14 +11,14 @@ use serde::Deserialize;
 
 pub static KIND: Kind<AcquireParams> = Kind::new(
     "acquire",
-    "a live instrument sending CSV lines in the raw-frame column order; params: one of listen = \"HOST:PORT\" (TCP server, one connection), connect = \"HOST:PORT\" (TCP client), udp = \"HOST:PORT\" (datagrams of whole lines; a datagram END ends the stream), device = \"/dev/ttyUSB0\" (a serial device or any file, configured beforehand with stty); optional max_line_bytes (default 65536), idle_timeout_s (UDP: the stream ends after this long with nothing, default 10 s)",
+    "a live instrument: CSV lines in the raw-frame column order (no header needed) from one of `listen`, `connect`, `udp`, `device`; malformed, non-UTF-8 and overlong lines are counted (the first 20 logged), non-finite values become flagged dropouts; the stream's `seq` counts frames received, the instrument's own counter is checked for skipped frames and resets",
     Ports::source(&[FrameType::Raw]),
     run::<RawFrame>,
 );
 
 pub static NAV: Kind<AcquireParams> = Kind::new(
     "acquire-nav",
-    "a live GNSS/INS sending CSV lines in the nav_frame column order (seq is its own counter, checked as acquire checks an instrument's); params as acquire's",
+    "a live GNSS/INS: CSV lines in the `nav_frame` column order over TCP, UDP or a serial device, checked as `acquire` checks an instrument (its own `seq` counter: skipped rows counted as lost at the source)",
     Ports::source(&[FrameType::Nav]),
     run::<NavFrame>,
 );
@@ -88,16 +88,22 @@ impl Acquired for NavFrame {
     }
 }
 
-#[derive(Debug, Deserialize)]
+#[derive(Debug, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields)]
 pub struct AcquireParams {
+    /// `HOST:PORT` to listen on as a TCP server, for one connection.
     pub listen: Option<String>,
+    /// `HOST:PORT` to connect to as a TCP client.
     pub connect: Option<String>,
+    /// `HOST:PORT` to receive datagrams of whole lines on; a datagram `END`,
+    /// or `idle_timeout_s` without any, ends the stream.
     pub udp: Option<String>,
+    /// A serial device (or any file) to read, set up beforehand with `stty`.
     pub device: Option<PathBuf>,
-    /// Longer lines are counted and skipped, bytes.
+    /// Longer lines are counted and skipped, bytes (default 65536).
     pub max_line_bytes: Option<u64>,
-    /// UDP only: the stream ends when nothing arrives for this long, s.
+    /// UDP only: the stream ends when nothing arrives for this long, s
+    /// (default 10).
     pub idle_timeout_s: Option<f64>,
 }
 

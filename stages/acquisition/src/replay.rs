@@ -12,12 +12,12 @@ use serde::Deserialize;
 
 pub static KIND: Kind<ReplayParams> = Kind::new(
     "replay",
-    "a recorded stream as a source; params: file = \"FILE.parquet|FILE.csv|STREAM-DIR\", rate = \"full\" (default) or \"recorded\", speed = factor on the recorded rate (default 1)",
+    "a recorded stream (Parquet, CSV, or a stream directory of parts) as a source, read a record batch at a time",
     Ports::source(&[FrameType::Raw]),
     run,
 );
 
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Deserialize, schemars::JsonSchema)]
 #[serde(rename_all = "snake_case")]
 pub enum Rate {
     /// As fast as the consumers take the frames.
@@ -27,14 +27,17 @@ pub enum Rate {
     Recorded,
 }
 
-#[derive(Debug, Deserialize)]
+#[derive(Debug, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields)]
 pub struct ReplayParams {
-    /// A Parquet or CSV file, or a recorded stream's directory of parts.
+    /// A Parquet or CSV file, or a recorded stream's directory of parts,
+    /// relative to the pipeline file.
     pub file: PathBuf,
+    /// As fast as the consumers take the frames (`full`, the default), or
+    /// at the recording's own clock (`recorded`).
     #[serde(default)]
     pub rate: Rate,
-    /// Factor on the recorded rate (`rate = "recorded"`).
+    /// Factor on the recorded rate with `rate = "recorded"` (default 1).
     pub speed: Option<f64>,
 }
 

@@ -8,7 +8,7 @@
 use std::path::PathBuf;
 
 use magpipe_physics::sensor_model::TriangularCorrection;
-use magpipe_pipeline::kind::{Kind, ParamContext, ParamProblem, Params, Ports, StageContext};
+use magpipe_pipeline::kind::{Kind, ParamContext, ParamProblem, Params, Port, Ports, StageContext};
 use magpipe_pipeline::stage::{Sink, StageError, StageStats};
 use magpipe_pipeline::transport::FrameSender;
 use magpipe_pipeline::transport::shm::{Resume, ShmSender};
@@ -24,9 +24,9 @@ use crate::{LocatorConfig, locate};
 
 pub static KIND: Kind<BaseLocatorParams> = Kind::new(
     "base-locator",
-    "reduces the bench stops of pre-calibrated frames and locates the base sensor and the dipole direction (docs/method.md §5); outputs: the stops, then the location (Table 3 rows and the whole-turn fit); params: instrument = \"FILE.toml\"",
+    "stage 2 (§5): pre-calibrated frames → `bench_stop` (one row per stop and sensor) and `base_solution` (Table 3 rows, the whole-turn fit with σ), at the end of the stream: the base sensor's position and the dipole's direction",
     Ports {
-        inputs: &[FrameType::Precalibrated],
+        inputs: &[Port::new("precalibrated", FrameType::Precalibrated)],
         outputs: &[FrameType::BenchStop, FrameType::BaseSolution],
         min_outputs: 2,
         any_type: false,
@@ -34,7 +34,7 @@ pub static KIND: Kind<BaseLocatorParams> = Kind::new(
     run,
 );
 
-#[derive(Debug, Deserialize)]
+#[derive(Debug, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields)]
 pub struct BaseLocatorParams {
     /// The instrument file, relative to the pipeline file.

@@ -5,7 +5,7 @@
 
 use std::path::PathBuf;
 
-use magpipe_pipeline::kind::{Kind, ParamContext, ParamProblem, Params, Ports, StageContext};
+use magpipe_pipeline::kind::{Kind, ParamContext, ParamProblem, Params, Port, Ports, StageContext};
 use magpipe_pipeline::stage::{Filter, StageError, StageStats};
 use magpipe_pipeline::transport::shm::Resume;
 use magpipe_schemas::calibration::Calibration;
@@ -17,12 +17,12 @@ use crate::{Correction, Level};
 
 pub static KIND: Kind<CorrectParams> = Kind::new(
     "correct",
-    "applies a calibration file to every raw frame: calibrated vectors in the platform frame, field at the array centre, gradient tensor and its invariants, quality flags; params: instrument = \"FILE.toml\", calibration = \"calibration.toml\" (not for level passport), optional level = \"full\" (default) | \"precal\" | \"passport\"",
-    Ports::filter(&[FrameType::Raw], &[FrameType::Corrected]),
+    "raw frames → corrected frames (`corrected_frame`): calibrated vectors in the platform frame, the field at the array centre, the gradient tensor and its invariants, quality flags; a new version of the calibration file takes effect at the next batch",
+    Ports::filter(&[Port::new("raw", FrameType::Raw)], &[FrameType::Corrected]),
     run,
 );
 
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Deserialize, schemars::JsonSchema)]
 #[serde(rename_all = "snake_case")]
 pub enum LevelName {
     #[default]
@@ -41,7 +41,7 @@ impl From<LevelName> for Level {
     }
 }
 
-#[derive(Debug, Deserialize)]
+#[derive(Debug, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields)]
 pub struct CorrectParams {
     /// The instrument file, relative to the pipeline file.
@@ -49,6 +49,9 @@ pub struct CorrectParams {
     /// The calibration file, watched for new versions; needed unless
     /// `level = "passport"`.
     pub calibration: Option<PathBuf>,
+    /// What is applied: `full` (the default: pre-calibration, pose and
+    /// calibrated positions), `precal` (pre-calibration only, axes taken as
+    /// parallel, nominal positions) or `passport` (the data as delivered).
     #[serde(default)]
     pub level: LevelName,
 }

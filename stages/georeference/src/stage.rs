@@ -8,7 +8,7 @@ use std::path::PathBuf;
 
 use magpipe_locate::LocateConfig;
 use magpipe_physics::geodesy::{Geodetic, LocalFrame};
-use magpipe_pipeline::kind::{Kind, ParamContext, ParamProblem, Params, Ports, StageContext};
+use magpipe_pipeline::kind::{Kind, ParamContext, ParamProblem, Params, Port, Ports, StageContext};
 use magpipe_pipeline::stage::{AnyInlet, Filter, Inlet, Source, StageError, StageStats, run_inputs};
 use magpipe_pipeline::transport::FrameSender;
 use magpipe_pipeline::transport::shm::Resume;
@@ -22,14 +22,15 @@ use crate::{Georeferencer, Join, MainField, Mounting, NavTrack};
 
 pub static NAVIGATION: Kind<NavigationParams> = Kind::new(
     "navigation",
-    "a navigation file (GNSS/INS: CSV or Parquet with the nav_frame columns it has) as a source; params: file = \"FILE.csv|FILE.parquet\"",
+    "a navigation file (CSV or Parquet with the `nav_frame` columns it has) as a source; a row out of time order or without position or attitude is refused naming the file and row",
     Ports::source(&[FrameType::Nav]),
     run_navigation,
 );
 
-#[derive(Debug, Deserialize)]
+#[derive(Debug, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields)]
 pub struct NavigationParams {
+    /// The GNSS/INS file (`.csv` or `.parquet`), relative to the pipeline file.
     pub file: PathBuf,
 }
 
@@ -59,18 +60,22 @@ impl Source for Rows {
 
 pub static GEOREFERENCE: Kind<GeoreferenceParams> = Kind::new(
     "georeference",
-    "corrected frames in the world frame (docs/method.md §9): joined with the navigation by time, vectors and tensor in north-east-down, the array centre from the survey origin and on WGS84, the World Magnetic Model's main field and the total-field anomaly; inputs: corrected, navigation; params: instrument = \"FILE.toml\" (its [navigation] lever arm and boresight), optional origin_deg = [lat, lon, height_m] (default: the first navigation row), optional date = \"YYYY-MM-DD\" (the main field)",
-    Ports::filter(&[FrameType::Corrected, FrameType::Nav], &[FrameType::Geo]),
+    "corrected frames and the navigation → `geo_frame` (docs/method.md §9): joined live by time, vectors and tensor in north-east-down, the array centre from the origin and on WGS84, the main field and the total-field anomaly; frames outside the navigation flagged and counted, clocks that never overlap refused naming both ranges",
+    Ports::filter(&[Port::new("corrected", FrameType::Corrected), Port::new("nav", FrameType::Nav)], &[FrameType::Geo]),
     run_georeference,
 );
 
-#[derive(Debug, Deserialize)]
+#[derive(Debug, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields)]
 pub struct GeoreferenceParams {
+    /// The instrument file (its `[navigation]` lever arm and boresight),
+    /// relative to the pipeline file.
     pub instrument: PathBuf,
-    /// The local frame's origin: latitude, longitude (deg), height (m).
+    /// The local frame's origin, `[lat_deg, lon_deg, height_m]` (default:
+    /// the first navigation row).
     pub origin_deg: Option<[f64; 3]>,
-    /// The survey's date, for the main field.
+    /// The survey's date, `YYYY-MM-DD`, for the World Magnetic Model's main
+    /// field and the total-field anomaly.
     pub date: Option<String>,
 }
 
@@ -111,8 +116,8 @@ fn run_georeference(ctx: &StageContext<'_>, p: GeoreferenceParams) -> Result<Sta
     // The join depends on the navigation from its start: a restart reads
     // both inputs back; the consumers skip what they already have.
     let whole = Resume::FromStreamStart;
-    let mut frames_rx = ctx.input_at::<CorrectedFrame>(0, whole)?;
-    let mut nav_rx = ctx.input_at::<NavFrame>(1, whole)?;
+    let mut frames_rx = ctx.input_port::<CorrectedFrame>("corrected", whole)?;
+    let mut nav_rx = ctx.input_port::<NavFrame>("nav", whole)?;
     let mut join = Join::new(geo, NavTrack::empty(origin));
     if let (Some(date), None) = (&p.date, origin) {
         join = join.with_main_field_on(date);
@@ -120,9 +125,10 @@ fn run_georeference(ctx: &StageContext<'_>, p: GeoreferenceParams) -> Result<Sta
     let state = RefCell::new(JoinState { join, out, sent: 0 });
     let failed = |e: &dyn std::fmt::Display| ctx.failed(e.to_string());
     let mut stats = {
-        let mut frames =
-            Inlet::new(ctx.input_name(0), &mut frames_rx, |b: &[CorrectedFrame]| state.borrow_mut().frames(b));
-        let mut nav = Inlet::new(ctx.input_name(1), &mut nav_rx, |b: &[NavFrame]| {
+        let mut frames = Inlet::new(ctx.port_stream("corrected"), &mut frames_rx, |b: &[CorrectedFrame]| {
+            state.borrow_mut().frames(b)
+        });
+        let mut nav = Inlet::new(ctx.port_stream("nav"), &mut nav_rx, |b: &[NavFrame]| {
             state.borrow_mut().nav(b).map_err(|e| failed(&e))
         });
         let mut inputs: [&mut dyn AnyInlet; 2] = [&mut frames, &mut nav];
@@ -180,18 +186,24 @@ impl JoinState {
 
 pub static TARGETS: Kind<TargetsParams> = Kind::new(
     "targets",
-    "dipole targets in the world frame (docs/method.md §9): each pass located where the navigation put the array, the passes of one source merged, each target's misfit to a dipole said; one row per target at the stream's end, and RUN/geojson (default targets.geojson) for a GIS; params: instrument = \"FILE.toml\" (the array's layout), optional threshold_nt_per_m (default 5), optional misfit_limit (default 0.2), optional geojson = \"FILE\"",
-    Ports::filter(&[FrameType::Geo], &[FrameType::GeoTarget]),
+    "geo frames → one `geo_target` per source at the end of the stream (docs/method.md §9): each pass located where the navigation put the array, the passes of one source merged, each target's misfit to a dipole said; and `RUN/targets.geojson` for a GIS",
+    Ports::filter(&[Port::new("geo", FrameType::Geo)], &[FrameType::GeoTarget]),
     run_targets,
 );
 
-#[derive(Debug, Deserialize)]
+#[derive(Debug, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields)]
 pub struct TargetsParams {
-    /// The array's layout (its sensors' positions).
+    /// The instrument file (the array's layout: its sensors' positions),
+    /// relative to the pipeline file.
     pub instrument: PathBuf,
+    /// Normalised source strength that starts a pass, nT/m (default 5).
     pub threshold_nt_per_m: Option<f64>,
+    /// Above this relative misfit to a dipole (`misfit_rel`) a target is not
+    /// taken for a dipole (default 0.2).
     pub misfit_limit: Option<f64>,
+    /// The GeoJSON file of the targets, in the run directory (default
+    /// `targets.geojson`).
     pub geojson: Option<PathBuf>,
 }
 

@@ -1,6 +1,6 @@
 //! The `locate` kind: a target per pass, emitted when the pass ends.
 
-use magpipe_pipeline::kind::{Kind, ParamContext, ParamProblem, Params, Ports, StageContext};
+use magpipe_pipeline::kind::{Kind, ParamContext, ParamProblem, Params, Port, Ports, StageContext};
 use magpipe_pipeline::stage::{Filter, StageError, StageStats};
 use magpipe_pipeline::transport::shm::Resume;
 use magpipe_schemas::{CorrectedFrame, FrameType, TargetFrame};
@@ -10,15 +10,15 @@ use crate::{LocateConfig, Locator};
 
 pub static KIND: Kind<LocateParams> = Kind::new(
     "locate",
-    "locates dipole targets as the platform passes them (Euler deconvolution of each pass, from the tensor and the centre field); params: optional threshold_nt_per_m (normalised source strength that starts a pass, default 5)",
-    Ports::filter(&[FrameType::Corrected], &[FrameType::Target]),
+    "corrected frames → one `target_frame` per pass over a dipole, in the platform frame (no navigation): Euler deconvolution of each pass, from the tensor and the centre field",
+    Ports::filter(&[Port::new("corrected", FrameType::Corrected)], &[FrameType::Target]),
     run,
 );
 
-#[derive(Debug, Deserialize)]
+#[derive(Debug, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields)]
 pub struct LocateParams {
-    /// Normalised source strength that starts a pass, nT/m.
+    /// Normalised source strength that starts a pass, nT/m (default 5).
     pub threshold_nt_per_m: Option<f64>,
 }
 

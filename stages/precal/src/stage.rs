@@ -6,7 +6,7 @@
 
 use std::path::PathBuf;
 
-use magpipe_pipeline::kind::{Kind, ParamContext, ParamProblem, Params, Ports, StageContext};
+use magpipe_pipeline::kind::{Kind, ParamContext, ParamProblem, Params, Port, Ports, StageContext};
 use magpipe_pipeline::stage::{Filter, StageError, StageStats};
 use magpipe_pipeline::transport::FrameSender;
 use magpipe_pipeline::transport::shm::{Resume, ShmSender};
@@ -20,9 +20,9 @@ use crate::{PrecalConfig, Reference};
 
 pub static KIND: Kind<PrecalParams> = Kind::new(
     "precal",
-    "pre-calibrates every sensor on the sweep (docs/method.md §4); outputs: the pre-calibrated frames, then the solution (one row per sensor); params: instrument = \"FILE.toml\", optional reference = \"scalar\" (default) or a field magnitude in nT, optional sensors = [ids] (default: all)",
+    "stage 1 (§4): raw frames → `precalibrated_frame` (each sensor's vector after its pre-calibration, `|C| − T`; the sweep's frames once its solution exists) and `precal_solution` (one row per sensor)",
     Ports {
-        inputs: &[FrameType::Raw],
+        inputs: &[Port::new("raw", FrameType::Raw)],
         outputs: &[FrameType::Precalibrated, FrameType::PrecalSolution],
         min_outputs: 2,
         any_type: false,
@@ -31,7 +31,7 @@ pub static KIND: Kind<PrecalParams> = Kind::new(
 );
 
 /// `reference = "scalar"` or a field magnitude in nT.
-#[derive(Debug, Clone, Deserialize)]
+#[derive(Debug, Clone, Deserialize, schemars::JsonSchema)]
 #[serde(untagged)]
 pub enum ReferenceParam {
     Named(String),
@@ -61,14 +61,18 @@ impl ReferenceParam {
     }
 }
 
-#[derive(Debug, Deserialize)]
+#[derive(Debug, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields)]
 pub struct PrecalParams {
     /// The instrument file, relative to the pipeline file.
     pub instrument: PathBuf,
+    /// The magnitude each sensor is fitted to (eq. 13): `"scalar"` (the
+    /// default), the scalar magnetometer's readings, or a field magnitude
+    /// in nT.
     pub reference: Option<ReferenceParam>,
-    /// Ids of the instrument's sensors to pre-calibrate (default: all); the
-    /// others stay NaN in the pre-calibrated frames and have no row.
+    /// Ids of the instrument's sensors to pre-calibrate, a list (default:
+    /// all; one sensor of a live stream); the others stay NaN in the
+    /// pre-calibrated frames and have no row.
     pub sensors: Option<Vec<String>>,
 }
 

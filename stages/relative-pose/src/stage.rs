@@ -10,7 +10,7 @@ use std::path::PathBuf;
 use magpipe_base_locator::geometry::Nominal;
 use magpipe_base_locator::rows::stops_from_rows;
 use magpipe_base_locator::{BaseLocation, LocatorConfig};
-use magpipe_pipeline::kind::{Kind, ParamContext, ParamProblem, Params, Ports, StageContext};
+use magpipe_pipeline::kind::{Kind, ParamContext, ParamProblem, Params, Port, Ports, StageContext};
 use magpipe_pipeline::stage::{AnyInlet, Inlet, StageError, StageStats, run_inputs};
 use magpipe_pipeline::transport::FrameSender;
 use magpipe_pipeline::transport::shm::Resume;
@@ -29,9 +29,14 @@ use crate::{ChainInputs, estimate_precalibrated};
 
 pub static KIND: Kind<RelativePoseParams> = Kind::new(
     "relative-pose",
-    "fits every sensor's pose relative to the base sensor (docs/method.md §6), with the site gradient measured in the sweep and taken out (eqs. 17b-17c), runs the closing check and writes the calibration file; inputs: the pre-calibrated frames, the pre-calibration's solution, the stops, the base location; output: the poses (one row per sensor and variant); params: instrument = \"FILE.toml\", out = \"calibration.toml\" (in the run directory), optional variant = \"6+sweep\" | \"12\" | \"9\" | \"6\" | \"3\", optional reference = \"scalar\" (default) or a magnitude in nT, as the precal stage was given",
+    "stage 3 (§6): the pre-calibrated frames, the pre-calibration, the stops and the location → `pose_solution` (one row per sensor and variant): every sensor's pose relative to the base sensor, with the site gradient measured in the sweep and taken out (eqs. 17b-17c), the closing check, and the calibration file",
     Ports {
-        inputs: &[FrameType::Precalibrated, FrameType::PrecalSolution, FrameType::BenchStop, FrameType::BaseSolution],
+        inputs: &[
+            Port::new("precalibrated", FrameType::Precalibrated),
+            Port::new("precal", FrameType::PrecalSolution),
+            Port::new("stops", FrameType::BenchStop),
+            Port::new("base", FrameType::BaseSolution),
+        ],
         outputs: &[FrameType::PoseSolution],
         min_outputs: 0,
         any_type: false,
@@ -39,17 +44,18 @@ pub static KIND: Kind<RelativePoseParams> = Kind::new(
     run,
 );
 
-#[derive(Debug, Deserialize)]
+#[derive(Debug, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields)]
 pub struct RelativePoseParams {
     /// The instrument file, relative to the pipeline file.
     pub instrument: PathBuf,
     /// The calibration file to write, relative to the run directory.
     pub out: PathBuf,
-    /// The pose variant to apply (docs/method.md §6).
+    /// The pose variant to apply: `3`, `6`, `9`, `12` or `6+sweep` (default
+    /// `6+sweep` when the session has a sweep, else `12`; docs/method.md §6).
     pub variant: Option<String>,
-    /// The pre-calibration's reference, as the `precal` stage was given it
-    /// (`"scalar"`, the default, or a magnitude in nT): where it was read
+    /// The pre-calibration's reference, as the `precal` stage was given it:
+    /// `"scalar"` (the default) or a magnitude in nT; where it was read
     /// decides how the site gradient moves it (docs/method.md eq. 17c).
     pub reference: Option<ReferenceParam>,
 }
@@ -91,26 +97,26 @@ fn run(ctx: &StageContext<'_>, p: RelativePoseParams) -> Result<StageStats, Stag
         o.connect(ctx.opts.consumers.first().copied().unwrap_or(1), ctx.opts.connect_timeout)?;
     }
     let whole = Resume::FromStreamStart;
-    let mut frames_rx = ctx.input_at::<PrecalibratedFrame>(0, whole)?;
-    let mut precal_rx = ctx.input_at::<PrecalRow>(1, whole)?;
-    let mut stops_rx = ctx.input_at::<StopRow>(2, whole)?;
-    let mut base_rx = ctx.input_at::<BaseRow>(3, whole)?;
+    let mut frames_rx = ctx.input_port::<PrecalibratedFrame>("precalibrated", whole)?;
+    let mut precal_rx = ctx.input_port::<PrecalRow>("precal", whole)?;
+    let mut stops_rx = ctx.input_port::<StopRow>("stops", whole)?;
+    let mut base_rx = ctx.input_port::<BaseRow>("base", whole)?;
     let mut sweep = SweepAccumulator::new(inst.base_index());
     let (mut precal_rows, mut stop_rows, mut base_rows) = (Vec::new(), Vec::new(), Vec::new());
     let mut stats = {
-        let mut frames = Inlet::new(ctx.input_name(0), &mut frames_rx, |b: &[PrecalibratedFrame]| {
+        let mut frames = Inlet::new(ctx.port_stream("precalibrated"), &mut frames_rx, |b: &[PrecalibratedFrame]| {
             b.iter().for_each(|f| sweep.push(f));
             Ok(())
         });
-        let mut precal = Inlet::new(ctx.input_name(1), &mut precal_rx, |b: &[PrecalRow]| {
+        let mut precal = Inlet::new(ctx.port_stream("precal"), &mut precal_rx, |b: &[PrecalRow]| {
             precal_rows.extend_from_slice(b);
             Ok(())
         });
-        let mut stops = Inlet::new(ctx.input_name(2), &mut stops_rx, |b: &[StopRow]| {
+        let mut stops = Inlet::new(ctx.port_stream("stops"), &mut stops_rx, |b: &[StopRow]| {
             stop_rows.extend_from_slice(b);
             Ok(())
         });
-        let mut base = Inlet::new(ctx.input_name(3), &mut base_rx, |b: &[BaseRow]| {
+        let mut base = Inlet::new(ctx.port_stream("base"), &mut base_rx, |b: &[BaseRow]| {
             base_rows.extend_from_slice(b);
             Ok(())
         });

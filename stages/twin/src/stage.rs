@@ -14,13 +14,13 @@ use crate::{Scenario, Twin};
 
 pub static KIND: Kind<SimulateParams> = Kind::new(
     "simulate",
-    "the digital twin as a live source of raw frames and, as a second output, the survey's navigation (the scenario's [survey.navigation]); params: scenario = \"FILE.toml\", optional seed, optional phases = [\"precal\", \"bench\", \"survey\"] (a subset)",
+    "the digital twin as a live source of raw frames and, as a second output, its GNSS/INS (`nav_frame`, the scenario's `[survey.navigation]`)",
     Ports::source(&[FrameType::Raw, FrameType::Nav]),
     run,
 );
 
 /// The session phases the twin can simulate.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize, schemars::JsonSchema)]
 #[serde(rename_all = "snake_case")]
 pub enum SimPhase {
     Precal,
@@ -28,14 +28,15 @@ pub enum SimPhase {
     Survey,
 }
 
-#[derive(Debug, Deserialize)]
+#[derive(Debug, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields)]
 pub struct SimulateParams {
     /// The scenario file, relative to the pipeline file.
     pub scenario: PathBuf,
     /// Overrides the scenario's seed.
     pub seed: Option<u64>,
-    /// Simulate only these parts of the session (default: all the scenario has).
+    /// Simulate only these parts of the session, a list (default: all the
+    /// scenario has).
     pub phases: Option<Vec<SimPhase>>,
 }
 
