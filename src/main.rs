@@ -682,23 +682,27 @@ fn inspect(path: &Path) -> Result<()> {
                 path.display()
             );
         }
-        if let Ok(text) = std::fs::read_to_string(path.join("manifest.json"))
-            && let Ok(m) = serde_json::from_str::<serde_json::Value>(&text)
-        {
-            println!(
-                "{}: run {} of pipeline `{}`, {} ({} s)",
-                path.display(),
-                m["run_id"].as_str().unwrap_or("?"),
-                m["pipeline"].as_str().unwrap_or("?"),
-                m["status"].as_str().unwrap_or("?"),
-                m["elapsed_s"].as_f64().map_or("?".into(), |s| format!("{s:.2}"))
-            );
-        } else {
-            println!(
+        use magpipe_pipeline::manifest::{Manifest, ManifestError};
+        match Manifest::read(path) {
+            Ok(m) => {
+                println!(
+                    "{}: run {} of pipeline `{}`, {} ({} s)",
+                    path.display(),
+                    m.run_id,
+                    m.pipeline,
+                    m.status,
+                    m.elapsed_s.map_or("?".into(), |s| format!("{s:.2}"))
+                );
+                for p in &m.problems {
+                    println!("  problem: {p}");
+                }
+            }
+            Err(ManifestError::Io { source, .. }) if source.kind() == std::io::ErrorKind::NotFound => println!(
                 "{}: {} recorded streams, no manifest (a run still going, or whose launcher died: magpipe recover)",
                 path.display(),
                 streams.len()
-            );
+            ),
+            Err(e) => bail!(e),
         }
         for (dir, parts) in &streams {
             inspect_stream(dir, parts, false)?;

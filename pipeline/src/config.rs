@@ -339,12 +339,56 @@ impl Default for RestartPolicy {
     }
 }
 
+/// Why a pipeline file cannot run, with the file and line (1-based; 0
+/// where no line applies) and, by variant, what it concerns.
 #[derive(Debug, thiserror::Error)]
 pub enum ConfigError {
     #[error("{path}: {source}")]
     Io { path: PathBuf, source: std::io::Error },
+    /// Not TOML, or not of a pipeline file's shape (serde's words).
     #[error("{path}:{line}: {message}")]
-    Invalid { path: PathBuf, line: usize, message: String },
+    Syntax { path: PathBuf, line: usize, message: String },
+    /// A stage's kind that this binary does not know.
+    #[error("{path}:{line}: stage `{stage}`: unknown kind `{kind}`; known kinds: {known}")]
+    UnknownKind { path: PathBuf, line: usize, stage: String, kind: String, known: String },
+    /// A stage entry that cannot run as written: its name, its `command`,
+    /// its frame types, its inputs and outputs against its kind's ports.
+    #[error("{path}:{line}: stage `{stage}`: {message}")]
+    Stage { path: PathBuf, line: usize, stage: String, message: String },
+    /// A stage's `params` that its kind refuses.
+    #[error("{path}:{line}: stage `{stage}`: params: {message}")]
+    Params { path: PathBuf, line: usize, stage: String, message: String },
+    /// A stream produced twice, read or listed but produced by no stage,
+    /// or read as frames it does not carry.
+    #[error("{path}:{line}: {message}")]
+    Stream { path: PathBuf, line: usize, stream: String, message: String },
+    /// A `[pipeline]` setting outside what a run can keep.
+    #[error("{path}:{line}: {message}")]
+    Setting { path: PathBuf, line: usize, key: &'static str, message: String },
+    /// A stage whose outputs feed back into its inputs.
+    #[error("{path}:{line}: stage `{stage}` is part of a cycle: its output feeds back into its input")]
+    Cycle { path: PathBuf, line: usize, stage: String },
+    /// The hosts of a pipeline on several: a stage's `host`, `--host`, the
+    /// bridges between them.
+    #[error("{path}:{line}: {message}")]
+    Hosts { path: PathBuf, line: usize, message: String },
+}
+
+impl ConfigError {
+    /// The line of the pipeline file it points at (0: none in particular).
+    pub fn line(&self) -> Option<usize> {
+        match self {
+            ConfigError::Io { .. } => None,
+            ConfigError::Syntax { line, .. }
+            | ConfigError::UnknownKind { line, .. }
+            | ConfigError::Stage { line, .. }
+            | ConfigError::Params { line, .. }
+            | ConfigError::Stream { line, .. }
+            | ConfigError::Setting { line, .. }
+            | ConfigError::Cycle { line, .. }
+            | ConfigError::Hosts { line, .. } => Some(*line),
+        }
+    }
 }
 
 /// A checked pipeline.
@@ -363,7 +407,12 @@ impl Pipeline {
     pub fn for_custom_stage(path: &Path, stage: &str) -> Result<Self, ConfigError> {
         let file = PipelineFile::load_unchecked(path)?;
         let (i, spec) = file.stages.iter().enumerate().find(|(_, s)| s.name.get_ref() == stage).ok_or_else(|| {
-            ConfigError::Invalid { path: path.to_path_buf(), line: 0, message: format!("no stage `{stage}`") }
+            ConfigError::Stage {
+                path: path.to_path_buf(),
+                line: 0,
+                stage: stage.to_string(),
+                message: "no such stage in the pipeline".into(),
+            }
         })?;
         let input = spec.input_frame_type();
         let output = spec.output_frame_type();
@@ -431,7 +480,7 @@ impl PipelineFile {
     pub fn load_unchecked(path: &Path) -> Result<Self, ConfigError> {
         let text =
             std::fs::read_to_string(path).map_err(|source| ConfigError::Io { path: path.to_path_buf(), source })?;
-        toml::from_str(&text).map_err(|e| ConfigError::Invalid {
+        toml::from_str(&text).map_err(|e| ConfigError::Syntax {
             path: path.to_path_buf(),
             line: 0,
             message: e.message().to_string(),

@@ -283,10 +283,11 @@ impl<P: Params> StageKind for Kind<P> {
         } else {
             format!("kind `{}` accepts params {}", self.name, keys.join(", "))
         };
-        let invalid = |line: usize, message: String| crate::config::ConfigError::Invalid {
+        let invalid = |line: usize, message: String| crate::config::ConfigError::Params {
             path: src.path.to_path_buf(),
             line,
-            message: format!("stage `{}`: params: {message}; {accepted} ({})", stage.name.get_ref(), self.description),
+            stage: stage.name.get_ref().clone(),
+            message: format!("{message}; {accepted} ({})", self.description),
         };
         // Without a better place: the `params` entry, or the stage's name.
         let entry = if span.is_empty() { stage.name.span().start } else { span.start };

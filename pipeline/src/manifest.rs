@@ -200,12 +200,36 @@ pub enum RunEnd {
     LauncherLost,
 }
 
+/// How a run ended, as its manifest says.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum RunStatus {
+    /// Every process finished and every frame is there once.
+    Complete,
+    /// Every process finished, with problems (frames lost, a stage's error).
+    Incomplete,
+    /// A stage failed for good; the others were stopped.
+    Failed,
+    /// Stopped before its sources ended: a signal, or a launcher that died.
+    Interrupted,
+}
+
+impl std::fmt::Display for RunStatus {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(match self {
+            RunStatus::Complete => "complete",
+            RunStatus::Incomplete => "incomplete",
+            RunStatus::Failed => "failed",
+            RunStatus::Interrupted => "interrupted",
+        })
+    }
+}
+
 /// What the launcher and `magpipe recover` need to know of a manifest.
 #[derive(Debug, Clone)]
 pub struct Verdict {
     pub path: PathBuf,
-    /// `complete`, `incomplete`, `failed` or `interrupted`.
-    pub status: &'static str,
+    pub status: RunStatus,
     pub problems: Vec<String>,
     /// What `magpipe recover` kept of open parts from their journals.
     pub salvaged: Vec<String>,
@@ -213,13 +237,78 @@ pub struct Verdict {
 
 impl Verdict {
     pub fn is_complete(&self) -> bool {
-        self.status == "complete"
+        self.status == RunStatus::Complete
     }
+}
+
+/// `RUN/manifest.json`, as written and as read back (`magpipe inspect`,
+/// the report).
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct Manifest {
+    pub status: RunStatus,
+    /// Everything lost, duplicated or unfinished, each naming its stream or stage.
+    pub problems: Vec<String>,
+    /// The pipeline's `name`.
+    pub pipeline: String,
+    pub pipeline_file: PathBuf,
+    pub software_version: String,
+    pub run_id: String,
+    pub started_utc: String,
+    pub created_utc: String,
+    /// The run's duration, s (none when `magpipe recover` wrote it).
+    pub elapsed_s: Option<f64>,
+    /// Every input file, hashed when the run started (`STAGE.PARAM`).
+    pub inputs_sha256: BTreeMap<String, String>,
+    /// Each recorded stream, read back from its parts.
+    pub streams: BTreeMap<String, StreamEntry>,
+    pub stages: Vec<StageEntry>,
+    /// The calibrations each correcting stage applied, in order, as its
+    /// `STAGE.calibrations.json` lists them.
+    pub calibrations: BTreeMap<String, serde_json::Value>,
+    pub processes: Vec<ProcessEnd>,
+}
+
+/// The error of a manifest that cannot be read.
+#[derive(Debug, thiserror::Error)]
+pub enum ManifestError {
+    #[error("{path}: {source} (a run still going, or whose launcher died: `magpipe recover` writes it)")]
+    Io { path: PathBuf, source: std::io::Error },
+    #[error("{path}: not a magpipe manifest: {source}")]
+    Json { path: PathBuf, source: serde_json::Error },
+}
+
+impl Manifest {
+    pub fn path(run_dir: &Path) -> PathBuf {
+        run_dir.join("manifest.json")
+    }
+
+    pub fn read(run_dir: &Path) -> Result<Self, ManifestError> {
+        let path = Self::path(run_dir);
+        let bytes = std::fs::read(&path).map_err(|source| ManifestError::Io { path: path.clone(), source })?;
+        serde_json::from_slice(&bytes).map_err(|source| ManifestError::Json { path, source })
+    }
+}
+
+/// A recorded stream in the manifest: its check, or why it could not be read.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(untagged)]
+pub enum StreamEntry {
+    Checked(StreamCheck),
+    Unreadable { error: String },
+}
+
+/// A stage in the manifest: how its process ended and its last report.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct StageEntry {
+    pub name: String,
+    pub restarts: u32,
+    pub exit: String,
+    pub report: Option<StageStatus>,
 }
 
 /// `seq` continuity of a recorded stream, from its parts (`seq.frames` is
 /// the number of rows).
-#[derive(Debug, Clone, Default, Serialize)]
+#[derive(Debug, Clone, Default, Serialize, Deserialize)]
 pub struct StreamCheck {
     pub parts: usize,
     #[serde(flatten)]
@@ -299,15 +388,10 @@ pub fn write(
         if p.exit != crate::env::EXIT_OK && status.as_ref().is_none_or(|s| s.error.is_none()) {
             problems.push(format!("`{}` ended with {}", p.name, p.exit));
         }
-        stages.push(serde_json::json!({
-            "name": p.name,
-            "restarts": p.restarts,
-            "exit": p.exit,
-            "report": status,
-        }));
-        if let Some(s) = status {
-            statuses.insert(p.name.clone(), s);
+        if let Some(s) = &status {
+            statuses.insert(p.name.clone(), s.clone());
         }
+        stages.push(StageEntry { name: p.name.clone(), restarts: p.restarts, exit: p.exit.clone(), report: status });
     }
     for s in statuses.values() {
         if let Some(&n) = s.counters.get(LOST_AT_SOURCE)
@@ -333,7 +417,7 @@ pub fn write(
             }
         }
     }
-    let mut streams = serde_json::Map::new();
+    let mut streams = BTreeMap::new();
     for r in &file.pipeline.record {
         let name = r.get_ref();
         match check_stream(&run_dir.join(name), &excused) {
@@ -361,11 +445,11 @@ pub fn write(
                 {
                     problems.push(format!("stream `{name}`: {sent} frames sent, {} recorded", c.seq.frames));
                 }
-                streams.insert(name.clone(), serde_json::to_value(&c).map_err(std::io::Error::other)?);
+                streams.insert(name.clone(), StreamEntry::Checked(c));
             }
             Err(e) => {
                 problems.push(format!("stream `{name}`: {e}"));
-                streams.insert(name.clone(), serde_json::json!({ "error": e.to_string() }));
+                streams.insert(name.clone(), StreamEntry::Unreadable { error: e.to_string() });
             }
         }
     }
@@ -376,20 +460,20 @@ pub fn write(
     let status = match end {
         RunEnd::Failed { stage, status } => {
             problems.insert(0, format!("stage `{stage}` failed ({status}); the other stages were stopped"));
-            "failed"
+            RunStatus::Failed
         }
         RunEnd::Interrupted => {
             problems.insert(0, "the run was interrupted (SIGINT/SIGTERM) before its sources ended".into());
-            "interrupted"
+            RunStatus::Interrupted
         }
         RunEnd::LauncherLost => {
             problems.insert(0, "the launcher died before the run ended; finalised by `magpipe recover`".into());
-            "interrupted"
+            RunStatus::Interrupted
         }
-        RunEnd::Finished if problems.is_empty() => "complete",
-        RunEnd::Finished => "incomplete",
+        RunEnd::Finished if problems.is_empty() => RunStatus::Complete,
+        RunEnd::Finished => RunStatus::Incomplete,
     };
-    let mut calibrations = serde_json::Map::new();
+    let mut calibrations = BTreeMap::new();
     for st in &file.stages {
         let log = run_dir.join(format!("{}.calibrations.json", st.name.get_ref()));
         if let Ok(text) = std::fs::read_to_string(&log)
@@ -398,27 +482,27 @@ pub fn write(
             calibrations.insert(st.name.get_ref().clone(), v);
         }
     }
-    let manifest = serde_json::json!({
-        "status": status,
-        "problems": problems,
-        "pipeline": file.pipeline.name,
-        "pipeline_file": info.pipeline_file.display().to_string(),
-        "software_version": magpipe_schemas::columns::SOFTWARE_VERSION,
-        "run_id": info.run_id,
-        "started_utc": info.started_utc,
-        "created_utc": magpipe_schemas::provenance::utc_now_rfc3339(),
-        "elapsed_s": elapsed_s,
-        "inputs_sha256": info.inputs_sha256,
-        "streams": streams,
-        "stages": stages,
-        "calibrations": calibrations,
-        "processes": processes.iter().map(|p| serde_json::json!({ "name": p.name, "exit": p.exit, "restarts": p.restarts })).collect::<Vec<_>>(),
-    });
-    let path = run_dir.join("manifest.json");
+    let manifest = Manifest {
+        status,
+        problems,
+        pipeline: file.pipeline.name.clone(),
+        pipeline_file: info.pipeline_file.clone(),
+        software_version: magpipe_schemas::columns::SOFTWARE_VERSION.to_string(),
+        run_id: info.run_id.clone(),
+        started_utc: info.started_utc.clone(),
+        created_utc: magpipe_schemas::provenance::utc_now_rfc3339(),
+        elapsed_s,
+        inputs_sha256: info.inputs_sha256.clone(),
+        streams,
+        stages,
+        calibrations,
+        processes: processes.to_vec(),
+    };
+    let path = Manifest::path(run_dir);
     let tmp = path.with_extension("json.partial");
     std::fs::write(&tmp, serde_json::to_string_pretty(&manifest).map_err(std::io::Error::other)?)?;
     std::fs::rename(&tmp, &path)?;
-    Ok(Verdict { path, status, problems, salvaged: Vec::new() })
+    Ok(Verdict { path, status, problems: manifest.problems, salvaged: Vec::new() })
 }
 
 /// Finalises a run directory whose launcher died: the manifest from what

@@ -39,10 +39,10 @@ impl Pipeline {
     }
 
     fn parse_checking(path: &Path, text: &str, kinds: &Registry, params: bool) -> Result<Self, ConfigError> {
-        let line_of = |span: std::ops::Range<usize>| text[..span.start.min(text.len())].matches('\n').count() + 1;
-        let file: PipelineFile = toml::from_str(text).map_err(|e| ConfigError::Invalid {
+        let here = Here { path, text };
+        let file: PipelineFile = toml::from_str(text).map_err(|e| ConfigError::Syntax {
             path: path.to_path_buf(),
-            line: e.span().map(&line_of).unwrap_or(1),
+            line: e.span().map(|s| here.line(s)).unwrap_or(1),
             message: e.message().to_string(),
         })?;
         Self::check(path, text, file, kinds, params)
@@ -55,21 +55,16 @@ impl Pipeline {
         kinds: &Registry,
         params: bool,
     ) -> Result<Self, ConfigError> {
-        let line_of = |span: std::ops::Range<usize>| text[..span.start.min(text.len())].matches('\n').count() + 1;
-        let bad = |span: std::ops::Range<usize>, message: String| ConfigError::Invalid {
-            path: path.to_path_buf(),
-            line: line_of(span),
-            message,
-        };
+        let at = Here { path, text };
         // Each stage's inputs matched to its kind's ports and put in their
         // order, whether the file names the ports or lists the streams.
         for s in &mut file.stages {
             let Some(kind) = kinds.get(s.kind.get_ref()) else { continue };
             let ports: Vec<(&str, &str)> =
                 kind.ports().inputs.iter().map(|p| (p.name, p.frame_type.schema_name())).collect();
-            let at = s.name.span();
-            s.inputs.bind(&ports, at).map_err(|m| {
-                bad(m.span, format!("stage `{}`: kind `{}` {}", s.name.get_ref(), s.kind.get_ref(), m.message))
+            let name = s.name.span();
+            s.inputs.bind(&ports, name).map_err(|m| {
+                at.stage(m.span, s.name.get_ref(), format!("kind `{}` {}", s.kind.get_ref(), m.message))
             })?;
         }
         // Every stream has exactly one producer, of a known type.
@@ -77,41 +72,43 @@ impl Pipeline {
         for (i, s) in file.stages.iter().enumerate() {
             let name = s.name.get_ref();
             if file.stages[..i].iter().any(|o| o.name.get_ref() == name) {
-                return Err(bad(s.name.span(), format!("a second stage named `{name}`")));
+                return Err(at.stage(s.name.span(), name, "a second stage of that name".into()));
             }
             let out_types: Vec<FrameType> = match s.kind.get_ref().as_str() {
                 "custom" => {
                     if s.command.is_none() {
-                        return Err(bad(
+                        return Err(at.stage(
                             s.kind.span(),
-                            format!("stage `{name}`: kind \"custom\" needs `command`, the program to run"),
+                            name,
+                            "kind \"custom\" needs `command`, the program to run".into(),
                         ));
                     }
                     vec![s.output_frame_type(); s.outputs.len()]
                 }
                 k => {
-                    let kind = kinds.get(k).ok_or_else(|| {
-                        bad(
-                            s.kind.span(),
-                            format!("stage `{name}`: unknown kind `{k}`; known kinds: {}", kinds.names()),
-                        )
+                    let kind = kinds.get(k).ok_or_else(|| ConfigError::UnknownKind {
+                        path: path.to_path_buf(),
+                        line: at.line(s.kind.span()),
+                        stage: name.clone(),
+                        kind: k.to_string(),
+                        known: kinds.names(),
                     })?;
                     let spec = kind.ports();
                     if let Some(t) = s.input_type.as_ref().or(s.output_type.as_ref())
                         && !spec.any_type
                     {
-                        return Err(bad(
+                        return Err(at.stage(
                             t.span(),
-                            format!(
-                                "stage `{name}`: input_type/output_type are for kind \"custom\"; kind `{k}` has fixed frame types"
-                            ),
+                            name,
+                            format!("input_type/output_type are for kind \"custom\"; kind `{k}` has fixed frame types"),
                         ));
                     }
                     if s.outputs.len() < spec.min_outputs || s.outputs.len() > spec.outputs.len() {
-                        return Err(bad(
+                        return Err(at.stage(
                             s.name.span(),
+                            name,
                             format!(
-                                "stage `{name}`: kind `{k}` has {}..={} outputs, {} given",
+                                "kind `{k}` has {}..={} outputs, {} given",
                                 spec.min_outputs,
                                 spec.outputs.len(),
                                 s.outputs.len()
@@ -130,8 +127,8 @@ impl Pipeline {
             };
             for (o, t) in s.outputs.iter().zip(out_types) {
                 if let Some((j, _)) = streams.get(o.get_ref()) {
-                    return Err(bad(
-                        o.span(),
+                    return Err(at.stream(
+                        o,
                         format!(
                             "stream `{}` is already produced by stage `{}`",
                             o.get_ref(),
@@ -155,16 +152,16 @@ impl Pipeline {
             for (n, inp) in s.inputs.iter().enumerate() {
                 let want = want.get(n).copied();
                 let (_, ty) = streams.get(inp.get_ref()).ok_or_else(|| {
-                    bad(
-                        inp.span(),
+                    at.stream(
+                        inp,
                         format!("stage `{}`: no stage produces the input stream `{}`", s.name.get_ref(), inp.get_ref()),
                     )
                 })?;
                 if let Some(want) = want
                     && want != *ty
                 {
-                    return Err(bad(
-                        inp.span(),
+                    return Err(at.stream(
+                        inp,
                         format!(
                             "stage `{}`: input `{}` carries {ty} frames, the stage takes {want}",
                             s.name.get_ref(),
@@ -177,7 +174,8 @@ impl Pipeline {
         let h = &file.pipeline;
         let replay = *h.replay_frames.get_ref();
         if !(1024..=MAX_REPLAY_FRAMES).contains(&replay) {
-            return Err(bad(
+            return Err(at.setting(
+                "replay_frames",
                 h.replay_frames.span(),
                 format!(
                     "replay_frames = {replay} must be 1024..={MAX_REPLAY_FRAMES} frames (memory: that many frames per stream)"
@@ -187,7 +185,8 @@ impl Pipeline {
         let in_flight = crate::transport::shm::ShmOptions::new("check").in_flight_frames() as u64;
         let part_rows = *h.part_rows.get_ref();
         if part_rows == 0 || part_rows + in_flight > replay {
-            return Err(bad(
+            return Err(at.setting(
+                "part_rows",
                 h.part_rows.span(),
                 format!(
                     "part_rows = {part_rows} must be 1..={}: a killed recorder loses its open part and what was in flight ({in_flight} frames), and its producer can replay only replay_frames = {replay}",
@@ -197,40 +196,42 @@ impl Pipeline {
         }
         let secs = *h.part_seconds.get_ref();
         if !(0.1..=86_400.0).contains(&secs) {
-            return Err(bad(h.part_seconds.span(), format!("part_seconds = {secs} must be 0.1..=86400 s")));
+            let message = format!("part_seconds = {secs} must be 0.1..=86400 s");
+            return Err(at.setting("part_seconds", h.part_seconds.span(), message));
         }
         let sync = *h.sync_seconds.get_ref();
         if !(0.01..=60.0).contains(&sync) {
-            return Err(bad(h.sync_seconds.span(), format!("sync_seconds = {sync} must be 0.01..=60 s")));
+            let message = format!("sync_seconds = {sync} must be 0.01..=60 s");
+            return Err(at.setting("sync_seconds", h.sync_seconds.span(), message));
         }
         for (what, list) in [("record", &h.record), ("lossy", &h.lossy)] {
             if let Some(r) = list.iter().find(|r| !streams.contains_key(r.get_ref())) {
-                return Err(bad(r.span(), format!("{what}: no stage produces the stream `{}`", r.get_ref())));
+                return Err(at.stream(r, format!("{what}: no stage produces the stream `{}`", r.get_ref())));
             }
-            if let Some((i, r)) =
+            if let Some((_, r)) =
                 list.iter().enumerate().find(|(i, r)| list[..*i].iter().any(|o| o.get_ref() == r.get_ref()))
             {
-                let _ = i;
-                return Err(bad(r.span(), format!("{what}: the stream `{}` is listed twice", r.get_ref())));
+                return Err(at.stream(r, format!("{what}: the stream `{}` is listed twice", r.get_ref())));
             }
         }
         if let Some(r) = h.record.iter().find(|r| h.lossy.iter().any(|l| l.get_ref() == r.get_ref())) {
-            return Err(bad(
-                r.span(),
+            return Err(at.stream(
+                r,
                 format!(
                     "record: the stream `{}` is lossy; its recording would have gaps. Record the stream it is made from",
                     r.get_ref()
                 ),
             ));
         }
-        check_hosts(&file, &bad)?;
+        check_hosts(&file, &at)?;
         let p = Self { path: path.to_path_buf(), file, streams };
         if let Some(i) = p.find_cycle() {
             let s = &p.file.stages[i];
-            return Err(bad(
-                s.name.span(),
-                format!("stage `{}` is part of a cycle: its output feeds back into its input", s.name.get_ref()),
-            ));
+            return Err(ConfigError::Cycle {
+                path: path.to_path_buf(),
+                line: at.line(s.name.span()),
+                stage: s.name.get_ref().clone(),
+            });
         }
         Ok(p)
     }
@@ -244,7 +245,7 @@ impl Pipeline {
     /// check every stage's params again (the launcher; a stage process
     /// does not, as [`Pipeline::load_for_stage`]).
     pub fn on_host(self, host: Option<&str>, kinds: &Registry, params: bool) -> Result<Self, ConfigError> {
-        let invalid = |message: String| ConfigError::Invalid { path: self.path.clone(), line: 1, message };
+        let invalid = |message: String| ConfigError::Hosts { path: self.path.clone(), line: 0, message };
         let hosts = &self.file.hosts;
         let Some(here) = host else {
             if hosts.is_empty() {
@@ -377,12 +378,36 @@ fn bridge_stage(
     }
 }
 
+/// Where in the pipeline file a refusal points.
+struct Here<'a> {
+    path: &'a Path,
+    text: &'a str,
+}
+
+impl Here<'_> {
+    /// The 1-based line of a byte span.
+    fn line(&self, span: std::ops::Range<usize>) -> usize {
+        self.text[..span.start.min(self.text.len())].matches('\n').count() + 1
+    }
+
+    fn stage(&self, span: std::ops::Range<usize>, stage: &str, message: String) -> ConfigError {
+        ConfigError::Stage { path: self.path.to_path_buf(), line: self.line(span), stage: stage.to_string(), message }
+    }
+
+    fn stream(&self, stream: &Spanned<String>, message: String) -> ConfigError {
+        let (path, line) = (self.path.to_path_buf(), self.line(stream.span()));
+        ConfigError::Stream { path, line, stream: stream.get_ref().clone(), message }
+    }
+
+    fn setting(&self, key: &'static str, span: std::ops::Range<usize>, message: String) -> ConfigError {
+        ConfigError::Setting { path: self.path.to_path_buf(), line: self.line(span), key, message }
+    }
+}
+
 /// Hosts are all declared or none: every stage of a pipeline with `[hosts]`
 /// names one of them.
-fn check_hosts(
-    file: &PipelineFile,
-    bad: &dyn Fn(std::ops::Range<usize>, String) -> ConfigError,
-) -> Result<(), ConfigError> {
+fn check_hosts(file: &PipelineFile, at: &Here<'_>) -> Result<(), ConfigError> {
+    let bad = |span, message| ConfigError::Hosts { path: at.path.to_path_buf(), line: at.line(span), message };
     let names: Vec<&str> = file.hosts.keys().map(String::as_str).collect();
     for s in &file.stages {
         match (&s.host, names.is_empty()) {
@@ -481,8 +506,8 @@ outputs = ["b"]
 
     fn err(text: &str) -> (usize, String) {
         match Pipeline::parse(Path::new("p.toml"), text, &KINDS) {
-            Err(ConfigError::Invalid { line, message, .. }) => (line, message),
-            other => panic!("expected an error, got {other:?}"),
+            Err(e) => (e.line().unwrap_or_else(|| panic!("{e}")), e.to_string()),
+            Ok(_) => panic!("expected an error"),
         }
     }
 
@@ -527,6 +552,33 @@ outputs = ["b"]
         assert!(m.contains("no stage produces the input stream `nothing`"), "{m}");
         let (_, m) = err(&with_join("7"));
         assert!(m.contains("a list of streams, or a table of input ports"), "{m}");
+    }
+
+    #[test]
+    fn each_kind_of_refusal_is_its_own_variant_naming_what_it_concerns() {
+        let parse = |text: &str| Pipeline::parse(Path::new("p.toml"), text, &KINDS).unwrap_err();
+        let e =
+            parse(&GOOD.replace("kind = \"passthrough\"\ninputs = [\"a\"]", "kind = \"passthru\"\ninputs = [\"a\"]"));
+        assert!(
+            matches!(&e, ConfigError::UnknownKind { stage, kind, line: 20, .. } if stage == "b" && kind == "passthru"),
+            "{e}"
+        );
+        let e = parse(&GOOD.replace("inputs = [\"raw\"]", "inputs = [\"b\"]"));
+        assert!(matches!(&e, ConfigError::Cycle { stage, .. } if stage == "a"), "{e}");
+        let e = parse(&GOOD.replace("inputs = [\"a\"]", "inputs = [\"truth\"]"));
+        assert!(matches!(&e, ConfigError::Stream { stream, line: 21, .. } if stream == "truth"), "{e}");
+        let e =
+            parse(&GOOD.replace("params = { scenario = \"s.toml\" }", "params = { scenario = \"s.toml\", sed = 4 }"));
+        assert!(matches!(&e, ConfigError::Params { stage, line: 10, .. } if stage == "source"), "{e}");
+        let e = parse(&GOOD.replace("name = \"t\"\n", "name = \"t\"\nsync_seconds = 100\n"));
+        assert!(matches!(&e, ConfigError::Setting { key: "sync_seconds", line: 4, .. }), "{e}");
+        let e = parse(&with_join(r#"{ frames = "b" }"#));
+        assert!(matches!(&e, ConfigError::Stage { stage, .. } if stage == "j"), "{e}");
+        let e = parse(&GOOD.replace("name = \"b\"\n", "name = \"b\"\nhost = \"x\"\n"));
+        assert!(matches!(&e, ConfigError::Hosts { .. }), "{e}");
+        let e = parse("[pipeline]\nname = 3\n");
+        assert!(matches!(&e, ConfigError::Syntax { line: 2, .. }), "{e}");
+        assert!(e.to_string().starts_with("p.toml:2: "), "{e}");
     }
 
     #[test]

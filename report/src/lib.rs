@@ -30,6 +30,8 @@ pub enum ReportError {
     Json { path: PathBuf, source: serde_json::Error },
     #[error(transparent)]
     Schema(#[from] SchemaError),
+    #[error(transparent)]
+    Manifest(#[from] magpipe_pipeline::manifest::ManifestError),
     #[error("drawing a figure: {0}")]
     Plot(String),
 }

@@ -234,16 +234,14 @@ fn world_section(page: &mut Page, geo: &[GeoFrame], targets: &[GeoTargetFrame]) 
 
 /// What the run's manifest says was lost or duplicated (empty: nothing).
 fn problems(run: &Path) -> Result<Vec<String>, ReportError> {
-    let path = run.join("manifest.json");
-    let Ok(text) = std::fs::read_to_string(&path) else {
-        return Ok(vec!["the run has no manifest.json (interrupted? `magpipe recover` finalises it)".into()]);
-    };
-    let v: serde_json::Value =
-        serde_json::from_str(&text).map_err(|e| ReportError::Json { path: path.clone(), source: e })?;
-    Ok(v.get("problems")
-        .and_then(|p| p.as_array())
-        .map(|a| a.iter().map(|p| p.as_str().map_or_else(|| p.to_string(), str::to_string)).collect())
-        .unwrap_or_default())
+    use magpipe_pipeline::manifest::{Manifest, ManifestError};
+    match Manifest::read(run) {
+        Ok(m) => Ok(m.problems),
+        Err(ManifestError::Io { source, .. }) if source.kind() == std::io::ErrorKind::NotFound => {
+            Ok(vec!["the run has no manifest.json (interrupted? `magpipe recover` finalises it)".into()])
+        }
+        Err(e) => Err(ReportError::Manifest(e)),
+    }
 }
 
 /// The calibrations `correct` applied, in order (`correct.calibrations.json`).

@@ -284,8 +284,11 @@ fn the_bench_pipeline_calibrates_with_a_process_per_stage_and_records_every_stre
     let c = Calibration::load(&dir.path().join("calibration.toml")).expect("written by the stage");
     assert!(c.closing_check.as_ref().is_some_and(|k| k.passed));
     assert_eq!(c.sensors.len(), 4);
-    let m: serde_json::Value =
-        serde_json::from_slice(&std::fs::read(dir.path().join("manifest.json")).unwrap()).unwrap();
+    let m = crate::support::manifest(dir.path());
+    // inspect reads the manifest back: the run, its status, no problem.
+    let inspected = run_ok(magpipe().arg("inspect").arg(dir.path()));
+    let head = format!("run {} of pipeline `bench`, complete (", m["run_id"].as_str().unwrap());
+    assert!(inspected.contains(&head) && !inspected.contains("problem:"), "{inspected}");
     let processes: Vec<&str> = m["processes"].as_array().unwrap().iter().filter_map(|p| p["name"].as_str()).collect();
     for stage in ["bench", "precal", "base-locator", "relative-pose"] {
         assert!(processes.contains(&stage), "{stage} ran as its own process: {processes:?}");

@@ -149,10 +149,14 @@ fn sigint_stops_the_run_cleanly_with_every_recording_readable() {
     assert!(!raw.is_empty() && raw.len() < 66_000, "{} frames", raw.len());
     assert_eq!(raw.len(), p3.len(), "what the source sent, every stage delivered");
     assert!(p3.iter().enumerate().all(|(i, f)| f.seq == i as u64));
-    let manifest: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(out.join("manifest.json")).unwrap()).unwrap();
+    let manifest = crate::support::manifest(&out);
     assert_eq!(manifest["status"], "interrupted");
     assert_eq!(manifest["streams"]["p3"]["frames"], p3.len());
+    // inspect reads it back and lists its problems.
+    let inspected = Command::new(crate::support::exe()).arg("inspect").arg(&out).output().unwrap();
+    let text = String::from_utf8_lossy(&inspected.stdout);
+    assert!(text.contains("of pipeline `passthrough`, interrupted ("), "{text}");
+    assert!(text.contains("  problem: the run was interrupted (SIGINT/SIGTERM)"), "{text}");
 }
 
 /// The pid of the process started with `flag NAME` (`--stage p2`,

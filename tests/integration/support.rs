@@ -183,10 +183,17 @@ impl Run {
     }
 }
 
+/// The run's manifest as JSON; every one the tests look at also reads back
+/// as the typed manifest that `inspect` and the report read, saying the same.
 pub fn manifest(run: &Path) -> serde_json::Value {
     let text = std::fs::read_to_string(run.join("manifest.json"))
         .unwrap_or_else(|e| panic!("{}: no manifest: {e}", run.display()));
-    serde_json::from_str(&text).unwrap()
+    let v: serde_json::Value = serde_json::from_str(&text).unwrap();
+    let typed = magpipe_pipeline::manifest::Manifest::read(run).unwrap_or_else(|e| panic!("{e}"));
+    assert_eq!(typed.status.to_string(), v["status"].as_str().unwrap_or_default());
+    assert_eq!(serde_json::to_value(&typed.problems).unwrap(), v["problems"]);
+    assert_eq!(typed.streams.len(), v["streams"].as_object().map_or(0, |s| s.len()));
+    v
 }
 
 pub fn process_pid(pipeline: &Path, flag: &str, name: &str) -> Option<i32> {
