@@ -140,8 +140,8 @@ pub enum TransportError {
     ProducerGone { stream: String },
     #[error("stream `{stream}`: no consumer connected within {waited:?}; is the next stage running?")]
     NoConsumer { stream: String, waited: Duration },
-    #[error("stream `{stream}`: shared memory: {message}")]
-    Shm { stream: String, message: String },
+    #[error("stream `{stream}`: shared memory: {source}")]
+    Shm { stream: String, source: Box<dyn std::error::Error + Send + Sync> },
 }
 
 /// Frames that carry a sequence number: every frame type of the schemas

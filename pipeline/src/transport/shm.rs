@@ -175,8 +175,8 @@ pub struct ShmStreams {
     opts: ShmOptions,
 }
 
-fn shm_err(stream: &str) -> impl Fn(&dyn Debug) -> TransportError + '_ {
-    move |e| TransportError::Shm { stream: stream.into(), message: format!("{e:?}") }
+fn shm_err(stream: &str, source: impl std::error::Error + Send + Sync + 'static) -> TransportError {
+    TransportError::Shm { stream: stream.into(), source: Box::new(source) }
 }
 
 /// Once the run is stopping, a dead consumer is not waited for long: its
@@ -222,7 +222,7 @@ impl ShmStreams {
         set_log_level_from_env_or(LogLevel::Error);
         let mut config = Config::global_config().clone();
         let prefix = format!("mp_{}_", opts.run_id);
-        config.global.prefix = FileName::new(prefix.as_bytes()).map_err(|e| shm_err("node")(&e))?;
+        config.global.prefix = FileName::new(prefix.as_bytes()).map_err(|e| shm_err("node", e))?;
         // Measured here: with 48 stage processes starting at once, a node's
         // creation-time cleanup took a live, still-starting node for dead and
         // removed its ports; its subscriber's queue went with them (16 batches
@@ -230,7 +230,7 @@ impl ShmStreams {
         // stage starts, instead.
         config.global.node.cleanup_dead_nodes_on_creation = false;
         config.global.node.cleanup_dead_nodes_on_destruction = false;
-        let node = NodeBuilder::new().config(&config).create::<ipc::Service>().map_err(|e| shm_err("node")(&e))?;
+        let node = NodeBuilder::new().config(&config).create::<ipc::Service>().map_err(|e| shm_err("node", e))?;
         Ok(Self { node, config, opts })
     }
 
@@ -265,8 +265,7 @@ impl ShmStreams {
         &self,
         stream: &str,
     ) -> Result<(PubSub<T>, EventFactory), TransportError> {
-        let err = shm_err(stream);
-        let name: ServiceName = format!("magpipe/{stream}").as_str().try_into().map_err(|e| err(&e))?;
+        let name: ServiceName = format!("magpipe/{stream}").as_str().try_into().map_err(|e| shm_err(stream, e))?;
         let pubsub = self
             .node
             .service_builder(&name)
@@ -280,7 +279,7 @@ impl ShmStreams {
             .max_subscribers(1)
             .max_nodes(MAX_NODES)
             .open_or_create()
-            .map_err(|e| err(&e))?;
+            .map_err(|e| shm_err(stream, e))?;
         let event = self
             .node
             .service_builder(&name)
@@ -289,14 +288,13 @@ impl ShmStreams {
             .max_listeners(2)
             .max_nodes(MAX_NODES)
             .open_or_create()
-            .map_err(|e| err(&e))?;
+            .map_err(|e| shm_err(stream, e))?;
         Ok((pubsub, event))
     }
 
     /// The reverse event service on which a consumer answers its producer.
     fn ack_service(&self, stream: &str) -> Result<EventFactory, TransportError> {
-        let err = shm_err(stream);
-        let name: ServiceName = format!("magpipe/{stream}/ack").as_str().try_into().map_err(|e| err(&e))?;
+        let name: ServiceName = format!("magpipe/{stream}/ack").as_str().try_into().map_err(|e| shm_err(stream, e))?;
         self.node
             .service_builder(&name)
             .event()
@@ -304,7 +302,7 @@ impl ShmStreams {
             .max_listeners(2)
             .max_nodes(MAX_NODES)
             .open_or_create()
-            .map_err(|e| err(&e))
+            .map_err(|e| shm_err(stream, e))
     }
 
     /// A sender of the single-consumer stream `stream`, keeping
@@ -367,7 +365,6 @@ impl ShmStreams {
         name: &str,
         lossy: bool,
     ) -> Result<Link<T>, TransportError> {
-        let err = shm_err(name);
         let (pubsub, event) = self.services::<T>(name)?;
         let timeout = self.opts.consumer_timeout;
         let waits = std::sync::Arc::new(std::sync::atomic::AtomicU64::new(0));
@@ -391,9 +388,9 @@ impl ShmStreams {
                 })
                 .create()
         }
-        .map_err(|e| err(&e))?;
-        let notifier = event.notifier_builder().create().map_err(|e| err(&e))?;
-        let acks = self.ack_service(name)?.listener_builder().create().map_err(|e| err(&e))?;
+        .map_err(|e| shm_err(name, e))?;
+        let notifier = event.notifier_builder().create().map_err(|e| shm_err(name, e))?;
+        let acks = self.ack_service(name)?.listener_builder().create().map_err(|e| shm_err(name, e))?;
         Ok(Link { publisher, notifier, acks, pubsub, name: name.into(), lossy, waits, replay_requested: false })
     }
 
@@ -401,9 +398,8 @@ impl ShmStreams {
     /// launcher says it for a consumer that had finished and was killed
     /// before it could say so itself.
     pub fn acknowledge_end_of(&self, link: &str) -> Result<(), TransportError> {
-        let err = shm_err(link);
-        let ack = self.ack_service(link)?.notifier_builder().create().map_err(|e| err(&e))?;
-        ack.notify_with_custom_event_id(END_ACK).map_err(|e| err(&e))?;
+        let ack = self.ack_service(link)?.notifier_builder().create().map_err(|e| shm_err(link, e))?;
+        ack.notify_with_custom_event_id(END_ACK).map_err(|e| shm_err(link, e))?;
         Ok(())
     }
 
@@ -423,14 +419,13 @@ impl ShmStreams {
         resume: Resume,
         lossy: bool,
     ) -> Result<ShmReceiver<T>, TransportError> {
-        let err = shm_err(stream);
         let (pubsub, event) = self.services::<T>(stream)?;
-        let subscriber = pubsub.subscriber_builder().create().map_err(|e| err(&e))?;
-        let listener = event.listener_builder().create().map_err(|e| err(&e))?;
-        let ack = self.ack_service(stream)?.notifier_builder().create().map_err(|e| err(&e))?;
+        let subscriber = pubsub.subscriber_builder().create().map_err(|e| shm_err(stream, e))?;
+        let listener = event.listener_builder().create().map_err(|e| shm_err(stream, e))?;
+        let ack = self.ack_service(stream)?.notifier_builder().create().map_err(|e| shm_err(stream, e))?;
         if restarted() {
             // What the predecessor held in its queue is gone: ask for the handshake and the replay.
-            ack.notify_with_custom_event_id(REPLAY).map_err(|e| err(&e))?;
+            ack.notify_with_custom_event_id(REPLAY).map_err(|e| shm_err(stream, e))?;
         }
         Ok(ShmReceiver {
             pubsub,
@@ -541,11 +536,11 @@ impl<T: Debug + ZeroCopySend + Copy + HasSeq + 'static> Link<T> {
             first_seq: frames.first().map(HasSeq::seq).unwrap_or(0),
             frames: frames.len(),
         };
-        let mut sample = self.publisher.loan_slice_uninit(frames.len()).map_err(|e| shm_err(&self.name)(&e))?;
+        let mut sample = self.publisher.loan_slice_uninit(frames.len()).map_err(|e| shm_err(&self.name, e))?;
         *sample.user_header_mut() = BatchHeader::new(kind, first_seq, Seqs::of(frames));
         let sample = sample.write_from_slice(frames);
         let recipients = sample.send().map_err(|_| gone())?;
-        self.notifier.notify().map_err(|e| shm_err(&self.name)(&e))?;
+        self.notifier.notify().map_err(|e| shm_err(&self.name, e))?;
         Ok(recipients)
     }
 
@@ -574,7 +569,7 @@ impl<T: Debug + ZeroCopySend + Copy + HasSeq + 'static> Link<T> {
         match result {
             // A signal (a shutdown request) woke the wait: nothing was said.
             Ok(_) | Err(ListenerWaitError::InterruptSignal) => {}
-            Err(e) => return Err(shm_err(&self.name)(&e)),
+            Err(e) => return Err(shm_err(&self.name, e)),
         }
         self.replay_requested |= r.replay;
         Ok(r)
@@ -593,7 +588,7 @@ impl<T: Debug + ZeroCopySend + Copy + HasSeq + 'static> Link<T> {
             }
             std::thread::sleep(Duration::from_millis(1));
         }
-        self.publisher.update_connections().map_err(|e| shm_err(&self.name)(&e))?;
+        self.publisher.update_connections().map_err(|e| shm_err(&self.name, e))?;
         loop {
             match self.publish(&[], BatchHeader::HELLO, 0) {
                 Ok(_) | Err(TransportError::ConsumerGone { .. }) => {}
@@ -777,7 +772,7 @@ impl<T: Debug + ZeroCopySend + Copy + magpipe_schemas::Record> FrameSender<T> fo
             let range = from..(from + self.max_batch).min(n);
             from = range.end;
             let name = self.links[0].name.clone();
-            let mut sample = self.links[0].publisher.loan_slice_uninit(range.len()).map_err(|e| shm_err(&name)(&e))?;
+            let mut sample = self.links[0].publisher.loan_slice_uninit(range.len()).map_err(|e| shm_err(&name, e))?;
             let slots = sample.payload_mut();
             // SAFETY: the loaned memory holds frames: the data segment is
             // zero-filled when it is made, all-zero bytes are a `T`
@@ -803,7 +798,7 @@ impl<T: Debug + ZeroCopySend + Copy + magpipe_schemas::Record> FrameSender<T> fo
             let lossy = self.links[0].lossy;
             let delivered = match sample.send() {
                 Ok(r) => {
-                    self.links[0].notifier.notify().map_err(|e| shm_err(&name)(&e))?;
+                    self.links[0].notifier.notify().map_err(|e| shm_err(&name, e))?;
                     r > 0 || lossy
                 }
                 Err(_) => false,
@@ -980,7 +975,7 @@ impl<T: Debug + ZeroCopySend + Copy + HasSeq + 'static> ShmReceiver<T> {
     fn drain(&mut self, on_batch: &mut OnBatch<'_, T>) -> Result<usize, TransportError> {
         let mut n = 0;
         loop {
-            let Some(sample) = self.subscriber.receive().map_err(|e| shm_err(&self.stream)(&e))? else {
+            let Some(sample) = self.subscriber.receive().map_err(|e| shm_err(&self.stream, e))? else {
                 break;
             };
             let header = *sample.user_header();
@@ -988,7 +983,7 @@ impl<T: Debug + ZeroCopySend + Copy + HasSeq + 'static> ShmReceiver<T> {
                 // Answered after the end too: a producer restarted while this
                 // consumer still works on other inputs connects it again.
                 BatchHeader::HELLO => {
-                    self.ack.notify_with_custom_event_id(ACK).map_err(|e| shm_err(&self.stream)(&e))?;
+                    self.ack.notify_with_custom_event_id(ACK).map_err(|e| shm_err(&self.stream, e))?;
                 }
                 // After the end: a restarted producer's replay of what was delivered.
                 _ if self.ended => self.replayed += sample.payload().len() as u64,
@@ -1108,7 +1103,7 @@ impl<T: Debug + ZeroCopySend + Copy + HasSeq + 'static> FrameReceiver<T> for Shm
                 match self.listener.timed_wait(|_| {}, timeout) {
                     // A signal (a shutdown request) woke the wait: the stage decides what it means.
                     Ok(_) | Err(ListenerWaitError::InterruptSignal) => {}
-                    Err(e) => return Err(shm_err(&self.stream)(&e)),
+                    Err(e) => return Err(shm_err(&self.stream, e)),
                 }
                 n = self.drain(on_batch)?;
             }
