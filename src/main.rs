@@ -9,7 +9,6 @@ use clap::{Parser, Subcommand};
 use magpipe_acquisition::log_defaulted;
 use magpipe_calibrate::{CalibrateOptions, Calibrator, ReferenceChoice};
 use magpipe_physics::geomagnetic::Site;
-use magpipe_pipeline::SeqTracker;
 use magpipe_relative_pose::bench_fit::Variant;
 use magpipe_schemas::calibration::{Calibration, Provenance};
 use magpipe_schemas::frame::Phase;
@@ -21,6 +20,9 @@ use magpipe_twin::session::{WriteOptions, write_session};
 use magpipe_twin::{Scenario, Twin};
 
 use magpipe::kinds;
+
+mod inspect;
+mod summary;
 
 /// Streaming calibration and live correction for tensor magnetogradiometers.
 ///
@@ -310,7 +312,7 @@ fn main() -> std::process::ExitCode {
 fn run_command(command: Command) -> Result<()> {
     match command {
         Command::Simulate { scenario, out, seed, csv } => simulate(&scenario, &out, seed, csv),
-        Command::Inspect { file } => inspect(&file),
+        Command::Inspect { file } => inspect::inspect(&file),
         Command::Convert { input, output, instrument_id, map, scale } => {
             convert(&input, &output, &instrument_id, &map, &scale)
         }
@@ -532,10 +534,10 @@ fn run(pipeline: &Path, out: Option<PathBuf>, replace: bool, host: Option<String
         let dir = report.run_dir.join(r.get_ref());
         let parts = magpipe_pipeline::recorder::existing_parts(&dir);
         println!("  {:<12} {} parts in {}", r.get_ref(), parts.len(), dir.display());
-        print_targets(&parts);
+        summary::print_targets(&parts);
     }
     if matches!(report.end, RunEnd::Finished) {
-        print_calibration(&report.run_dir.join("calibration.toml"));
+        summary::print_calibration(&report.run_dir.join("calibration.toml"));
         if magpipe_report::has_content(&report.run_dir) {
             match magpipe_report::write(&report.run_dir, None) {
                 Ok(w) => println!("report {}", w.path.display()),
@@ -568,75 +570,6 @@ fn run(pipeline: &Path, out: Option<PathBuf>, replace: bool, host: Option<String
     }
 }
 
-/// The verdict of a calibration the run wrote, in one line.
-fn print_calibration(path: &Path) {
-    let Ok(cal) = magpipe_schemas::calibration::Calibration::load(path) else { return };
-    let Some(c) = &cal.closing_check else {
-        println!("calibration {} (pre-calibration only) in {}", cal.id, path.display());
-        return;
-    };
-    let mut figures =
-        vec![format!("dipole {:.2} mm off (tolerance {:.2})", c.position_error_m * 1e3, c.position_tolerance_m * 1e3)];
-    if let Some(h) = &c.held_out {
-        figures.push(format!("stops predicted at χ²/dof {:.2} (limit {:.2})", h.chi2_per_dof, h.chi2_per_dof_limit));
-    }
-    if let (Some(e), Some(t)) = (c.sweep_excess_nt, c.sweep_tolerance_nt) {
-        figures.push(format!("sweep agreement {e:.3} nT (tolerance {t:.1})"));
-    }
-    let verdict = if c.passed { "PASSED" } else { "FAILED — repeat the calibration" };
-    println!("calibration {}: closing check {verdict}: {}; in {}", cal.id, figures.join(", "), path.display());
-}
-
-/// The targets of a recorded `target_frame` or `geo_target` stream, one
-/// line each (what a surveyor looks for first); nothing for other streams.
-fn print_targets(parts: &[PathBuf]) {
-    use magpipe_schemas::{GeoTargetFrame, Record, TargetFrame, target_quality};
-    fn read<R: Record>(parts: &[PathBuf]) -> Vec<R> {
-        let mut out = Vec::new();
-        for part in parts {
-            match parquet::read_parquet::<R>(part) {
-                Ok((t, _)) => out.extend(t),
-                Err(e) => tracing::warn!("{e}"),
-            }
-        }
-        out
-    }
-    let schema = parts.first().and_then(|p| parquet::schema_name(p).ok());
-    if schema.as_deref() == Some(TargetFrame::SCHEMA_NAME) {
-        for t in read::<TargetFrame>(parts) {
-            let [x, y, z] = t.position_m;
-            let [sx, sy, sz] = t.position_sigma_m;
-            let m = t.moment_am2.iter().map(|v| v * v).sum::<f64>().sqrt();
-            println!(
-                "    target at t {:.2} s: ({x:+.2} ± {sx:.2}, {y:+.2} ± {sy:.2}, {z:+.2} ± {sz:.2}) m from the array centre, |m| {m:.2} A·m², peak NSS {:.1} nT/m",
-                t.t_s, t.nss_peak_nt_per_m
-            );
-        }
-    } else if schema.as_deref() == Some(GeoTargetFrame::SCHEMA_NAME) {
-        // The point targets one by one; the sources that are no dipole
-        // (pipes, cables) in one line: the stream has them all.
-        let targets = read::<GeoTargetFrame>(parts);
-        let (points, others): (Vec<&GeoTargetFrame>, Vec<&GeoTargetFrame>) =
-            targets.iter().partition(|t| t.quality & target_quality::NOT_A_DIPOLE == 0);
-        for t in points {
-            let [n, e, d] = t.position_ned_m;
-            let [sn, se, sd] = t.position_sigma_m;
-            let m = t.moment_ned_am2.iter().map(|v| v * v).sum::<f64>().sqrt();
-            println!(
-                "    target {} (dipole, {} passes): {:.7}° {:.7}°, north {n:+.2} ± {sn:.2}, east {e:+.2} ± {se:.2}, down {d:+.2} ± {sd:.2} m, |m| {m:.2} A·m²",
-                t.seq, t.passes, t.geodetic[0], t.geodetic[1]
-            );
-        }
-        if !others.is_empty() {
-            let seqs: Vec<String> = others.iter().map(|t| t.seq.to_string()).collect();
-            println!(
-                "    targets {} are not dipoles (a line source such as a pipe or cable, or several sources): in the stream with quality bit 0",
-                seqs.join(", ")
-            );
-        }
-    }
-}
-
 fn recover(run_dir: &Path) -> Result<()> {
     let _lock = magpipe_pipeline::rundir::lock(run_dir)?;
     if run_dir.join("manifest.json").is_file() {
@@ -650,156 +583,6 @@ fn recover(run_dir: &Path) -> Result<()> {
     println!("{}: manifest written ({}): {}", run_dir.display(), v.status, v.path.display());
     for problem in &v.problems {
         eprintln!("problem: {problem}");
-    }
-    Ok(())
-}
-
-/// Describes a frame file (CSV or Parquet, any frame type), a recorded
-/// stream's folder, or a whole run directory.
-fn inspect(path: &Path) -> Result<()> {
-    if !path.exists() {
-        bail!("{}: no such file or directory", path.display());
-    }
-    if path.is_dir() {
-        let parts = magpipe_pipeline::recorder::existing_parts(path);
-        if !parts.is_empty() {
-            return inspect_stream(path, &parts, true);
-        }
-        let mut streams: Vec<(PathBuf, Vec<PathBuf>)> = std::fs::read_dir(path)
-            .with_context(|| format!("{}: cannot list it", path.display()))?
-            .filter_map(|e| e.ok().map(|e| e.path()))
-            .filter(|p| p.is_dir())
-            .map(|p| {
-                let parts = magpipe_pipeline::recorder::existing_parts(&p);
-                (p, parts)
-            })
-            .filter(|(_, parts)| !parts.is_empty())
-            .collect();
-        streams.sort();
-        if streams.is_empty() {
-            bail!(
-                "{}: neither a run directory (folders of part-*.parquet) nor a stream folder (part-*.parquet)",
-                path.display()
-            );
-        }
-        use magpipe_pipeline::manifest::{Manifest, ManifestError};
-        match Manifest::read(path) {
-            Ok(m) => {
-                println!(
-                    "{}: run {} of pipeline `{}`, {} ({} s)",
-                    path.display(),
-                    m.run_id,
-                    m.pipeline,
-                    m.status,
-                    m.elapsed_s.map_or("?".into(), |s| format!("{s:.2}"))
-                );
-                for p in &m.problems {
-                    println!("  problem: {p}");
-                }
-            }
-            Err(ManifestError::Io { source, .. }) if source.kind() == std::io::ErrorKind::NotFound => println!(
-                "{}: {} recorded streams, no manifest (a run still going, or whose launcher died: magpipe recover)",
-                path.display(),
-                streams.len()
-            ),
-            Err(e) => bail!(e),
-        }
-        for (dir, parts) in &streams {
-            inspect_stream(dir, parts, false)?;
-        }
-        return Ok(());
-    }
-    let is_raw = match path.extension().and_then(|e| e.to_str()) {
-        Some("parquet") | Some("pq") => {
-            parquet::schema_name(path)? == <RawFrame as magpipe_schemas::Record>::SCHEMA_NAME
-        }
-        _ => true,
-    };
-    if is_raw {
-        return inspect_raw(path);
-    }
-    inspect_stream(path, &[path.to_path_buf()], true)
-}
-
-/// One stream from its parts: type, rows, `seq` continuity as its contract
-/// defines it, time span; with `fields`, every column and its unit.
-fn inspect_stream(name: &Path, parts: &[PathBuf], fields: bool) -> Result<()> {
-    let mut rows = 0u64;
-    let mut seq = SeqTracker::new();
-    let mut span: Option<(f64, f64)> = None;
-    let mut first = None;
-    for part in parts {
-        let d = parquet::describe(part)?;
-        rows += d.rows;
-        for s in d.seqs.iter().flatten() {
-            seq.observe(*s);
-        }
-        if let Some((a, b)) = d.t_span_s {
-            span = Some(span.map_or((a, b), |(lo, hi)| (lo.min(a), hi.max(b))));
-        }
-        first.get_or_insert(d);
-    }
-    let Some(d) = first else { return Ok(()) };
-    let contiguous = magpipe_schemas::FrameType::from_schema_name(&d.schema).map(|t| t.contiguous_seq());
-    let r = seq.report();
-    let seq_text = match (contiguous, r.first, r.last) {
-        (Some(false), Some(a), Some(b)) => {
-            format!(
-                "seq {a}..={b}, sparse by its contract; {} duplicates, {} out of order",
-                r.duplicates, r.out_of_order
-            )
-        }
-        (_, Some(_), Some(_)) => r.to_string(),
-        _ => "no seq".into(),
-    };
-    println!("{}: {} ({} parts), {rows} rows; {seq_text}", name.display(), d.schema, parts.len());
-    if let Some((a, b)) = span {
-        println!("  t_s {a} .. {b}");
-    }
-    let known = |id: &str| !id.is_empty() && id != "unknown" && id != "none";
-    if known(&d.meta.instrument_id) || known(&d.meta.calibration_id) {
-        println!("  instrument {}  calibration {}", d.meta.instrument_id, d.meta.calibration_id);
-    }
-    if fields {
-        for (field, ty, unit) in &d.fields {
-            println!("  {field:<28} {ty:<8} {unit}");
-        }
-    }
-    Ok(())
-}
-
-/// A raw-frame file: phases, flags, `seq` continuity, time span.
-fn inspect_raw(file: &Path) -> Result<()> {
-    let (frames, defaulted) = read_frames_with::<RawFrame>(file, Absent::Default)?;
-    log_defaulted(file, &defaulted);
-    let meta = match file.extension().and_then(|e| e.to_str()) {
-        Some("parquet") => parquet::ParquetFrames::<RawFrame>::open_with(file, Absent::Default)?.meta,
-        _ => FileMeta::default(),
-    };
-    println!("{}: {} raw frames", file.display(), frames.len());
-    if !meta.instrument_id.is_empty() {
-        println!("  instrument {}  calibration {}", meta.instrument_id, meta.calibration_id);
-        for (k, v) in &meta.extra {
-            println!("  {k} = {v}");
-        }
-    }
-    let mut per_phase = [0u64; 4];
-    let mut seq = SeqTracker::new();
-    let mut flagged = 0u64;
-    for f in &frames {
-        per_phase[f.phase().unwrap_or(Phase::Idle) as usize] += 1;
-        seq.observe(f.seq);
-        flagged += u64::from(f.flags != 0);
-    }
-    for p in Phase::ALL {
-        if per_phase[p as usize] > 0 {
-            println!("  {:<7} {}", p.as_str(), per_phase[p as usize]);
-        }
-    }
-    println!("  flagged frames: {flagged}");
-    println!("  seq: {}", seq.report());
-    if let (Some(a), Some(b)) = (frames.first(), frames.last()) {
-        println!("  t_s {} .. {}", a.t_s, b.t_s);
     }
     Ok(())
 }
