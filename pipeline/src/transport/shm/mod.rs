@@ -48,7 +48,7 @@ mod protocol;
 mod receiver;
 mod sender;
 
-pub use protocol::{BatchHeader, Keep, NO_SEQ, Resume, link_name};
+pub use protocol::{BatchHeader, Delivery, Keep, Missing, NO_SEQ, Resume, link_name};
 pub use receiver::{ShmReceiver, hold_end_acks, release_end_acks};
 pub use sender::ShmSender;
 
@@ -393,16 +393,7 @@ impl ShmStreams {
             end_acked: false,
             spin: self.opts.spin,
             latencies_us: Vec::new(),
-            resume,
-            lossy,
-            started: false,
-            need: None,
-            next: None,
-            replayed: 0,
-            read_back_from: match resume {
-                Resume::After { first, .. } => Some(first),
-                _ => None,
-            },
+            delivery: Delivery::new(resume, lossy),
         })
     }
 }

@@ -11,9 +11,9 @@ use iceoryx2::port::notifier::Notifier;
 use iceoryx2::port::subscriber::Subscriber;
 use iceoryx2::prelude::*;
 
-use super::protocol::{ACK, BatchHeader, END_ACK, NO_SEQ, Resume, wall_ns};
+use super::protocol::{ACK, BatchHeader, Delivery, END_ACK, Missing, Resume, wall_ns};
 use super::{PubSub, remove_dead_nodes, shm_err};
-use crate::transport::{FrameReceiver, HasSeq, OnBatch, Received, Seqs, TransportError};
+use crate::transport::{FrameReceiver, HasSeq, OnBatch, Received, TransportError};
 
 pub struct ShmReceiver<T: Debug + ZeroCopySend + 'static> {
     pub(super) pubsub: PubSub<T>,
@@ -27,21 +27,8 @@ pub struct ShmReceiver<T: Debug + ZeroCopySend + 'static> {
     pub(super) spin: Duration,
     /// Send-to-delivery time of batches since the last `take_latencies_us`.
     pub(super) latencies_us: Vec<f64>,
-    pub(super) resume: Resume,
-    pub(super) lossy: bool,
-    /// A `START` has been read: data is delivered from here on.
-    pub(super) started: bool,
-    /// After a `START`: the `seq` the next delivered frame must have
-    /// (earlier ones are skipped; a later one means frames are lost).
-    pub(super) need: Option<u64>,
-    /// `seq` after the last delivered frame.
-    pub(super) next: Option<u64>,
-    /// Frames skipped because they were already delivered.
-    pub(super) replayed: u64,
-    /// [`Resume::After`]: where the recording read back began; the stream
-    /// must not hold an earlier frame (checked on the first `START` that
-    /// says where the stream began, or else on the first frame).
-    pub(super) read_back_from: Option<u64>,
+    /// What of the batches that arrive is delivered: once each.
+    pub(super) delivery: Delivery,
 }
 
 /// How long a receiver that finds nothing gives its core away and looks
@@ -54,64 +41,13 @@ const LINGER: Duration = Duration::from_micros(20);
 const MAX_LATENCY_SAMPLES: usize = 1 << 16;
 
 impl<T: Debug + ZeroCopySend + Copy + HasSeq + 'static> ShmReceiver<T> {
-    fn on_start(&mut self, stream_first: u64) -> Result<(), TransportError> {
-        let from_resume = match self.resume {
-            Resume::FromStreamStart => (stream_first != NO_SEQ).then_some(stream_first),
-            Resume::From(seq) => Some(seq),
-            Resume::FromReplay => None,
-            Resume::After { next, .. } => Some(next),
-        };
-        // A later `START` (the producer restarted, or its replay timed out
-        // while this consumer was busy and it connected again): continue
-        // where delivery stopped — or, when the replays so far held only
-        // frames this consumer already had, where the resume point says.
-        self.need = if self.started { self.next.or(from_resume) } else { from_resume };
-        self.started = true;
-        if stream_first != NO_SEQ {
-            self.check_read_back(stream_first)?;
-        }
-        Ok(())
-    }
-
-    /// What was read back must be the stream's beginning, not a later start.
-    fn check_read_back(&mut self, stream_first: u64) -> Result<(), TransportError> {
-        match self.read_back_from.take() {
-            Some(first) if stream_first < first => {
-                Err(TransportError::Lost { stream: self.stream.clone(), first_seq: stream_first, last_seq: first - 1 })
-            }
-            _ => Ok(()),
-        }
-    }
-
     /// Changes where this receiver resumes; only before it has read its first `START`.
     pub fn set_resume(&mut self, resume: Resume) {
-        debug_assert!(!self.started, "the resume point is set before the first START");
-        self.resume = resume;
-        self.read_back_from = match resume {
-            Resume::After { first, .. } => Some(first),
-            _ => None,
-        };
+        self.delivery.set_resume(resume);
     }
 
-    /// The part of `batch` to deliver, or the frames that cannot be.
-    fn fresh<'a>(&mut self, batch: &'a [T]) -> Result<&'a [T], TransportError> {
-        let Some(need) = self.need else { return Ok(batch) };
-        // Frames of one stream increase, so what was already delivered is a prefix.
-        let skip = batch.iter().position(|f| f.seq() >= need).unwrap_or(batch.len());
-        self.replayed += skip as u64;
-        let rest = &batch[skip..];
-        if let Some(first) = rest.first() {
-            // A sparse stream (targets) skips numbers by design.
-            if first.seq() > need && !self.lossy && T::CONTIGUOUS {
-                return Err(TransportError::Lost {
-                    stream: self.stream.clone(),
-                    first_seq: need,
-                    last_seq: first.seq() - 1,
-                });
-            }
-            self.need = None;
-        }
-        Ok(rest)
+    fn lost(&self, m: Missing) -> TransportError {
+        TransportError::Lost { stream: self.stream.clone(), first_seq: m.first_seq, last_seq: m.last_seq }
     }
 
     fn drain(&mut self, on_batch: &mut OnBatch<'_, T>) -> Result<usize, TransportError> {
@@ -128,27 +64,17 @@ impl<T: Debug + ZeroCopySend + Copy + HasSeq + 'static> ShmReceiver<T> {
                     self.ack.notify_with_custom_event_id(ACK).map_err(|e| shm_err(&self.stream, e))?;
                 }
                 // After the end: a restarted producer's replay of what was delivered.
-                _ if self.ended => self.replayed += sample.payload().len() as u64,
+                _ if self.ended => self.delivery.after_end(sample.payload().len()),
                 // Acknowledged when this receiver is dropped, once the stage
                 // has done all it does with the stream (see `Drop`).
-                BatchHeader::END if self.started => self.ended = true,
-                BatchHeader::START => self.on_start(header.first_seq)?,
-                // Before a START: the replay that follows it holds these.
-                _ if !self.started => {}
+                BatchHeader::END if self.delivery.started() => self.ended = true,
+                BatchHeader::START => self.delivery.on_start(header.first_seq).map_err(|m| self.lost(m))?,
                 BatchHeader::DATA => {
-                    let (frames, seqs) = (sample.payload(), header.seqs());
-                    if !frames.is_empty() {
-                        self.check_read_back(header.first_seq)?;
-                    }
-                    let batch = self.fresh(frames)?;
-                    if let Some(last) = batch.last() {
+                    let seqs = header.seqs();
+                    let batch =
+                        self.delivery.on_data(sample.payload(), header.first_seq, seqs).map_err(|m| self.lost(m))?;
+                    if !batch.is_empty() {
                         n += batch.len();
-                        // Vouched for, the end is known without reading the last frame.
-                        let end = match seqs {
-                            Seqs::Consecutive => header.first_seq.saturating_add(frames.len() as u64),
-                            Seqs::Unchecked => last.seq().saturating_add(1),
-                        };
-                        self.next = Some(end);
                         on_batch(batch, seqs);
                         if self.latencies_us.len() < MAX_LATENCY_SAMPLES {
                             self.latencies_us.push(wall_ns().saturating_sub(header.sent_ns) as f64 / 1e3);
@@ -209,7 +135,7 @@ impl<T: Debug + ZeroCopySend + Copy + HasSeq + 'static> FrameReceiver<T> for Shm
     }
 
     fn replayed(&self) -> u64 {
-        self.replayed
+        self.delivery.replayed()
     }
 
     fn acknowledge_end(&mut self) {
