@@ -4,10 +4,12 @@
 //! iceoryx2 shared memory between processes; [`channel`] hands batches over a
 //! bounded `crossbeam-channel` between threads. Both are lossless by default
 //! (a slow consumer makes the producer wait), end a stream with an explicit
-//! end-of-stream message, and are exercised by one conformance test suite
-//! (`pipeline/tests/engine/transport_conformance.rs`).
+//! end-of-stream message, replay to a restarted consumer under one
+//! exactly-once rule ([`exactly_once`]), and are exercised by one
+//! conformance test suite (`pipeline/tests/engine/transport_conformance.rs`).
 
 pub mod channel;
+pub mod exactly_once;
 pub mod ring;
 pub mod shm;
 

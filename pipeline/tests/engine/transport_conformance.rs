@@ -8,6 +8,7 @@ use std::time::{Duration, Instant};
 
 use magpipe_pipeline::seq::SeqTracker;
 use magpipe_pipeline::stage::{RunOptions, Sink, StageError, run_sink};
+use magpipe_pipeline::transport::exactly_once::Resume;
 use magpipe_pipeline::transport::shm::{ShmOptions, ShmStreams};
 use magpipe_pipeline::transport::{FrameReceiver, FrameSender, OnBatch, Received, Seqs, TransportError, channel};
 use magpipe_schemas::RawFrame;
@@ -18,8 +19,19 @@ type Rx = Box<dyn FrameReceiver<RawFrame>>;
 /// Makes the two ends of one stream; each is called in the thread that uses it.
 trait Carrier: Sync {
     fn sender(&self) -> Tx;
-    fn receiver(&self) -> Rx;
+    fn receiver(&self) -> Rx {
+        self.receiver_resuming(Resume::FromStreamStart)
+    }
+    /// A consumer that needs what `resume` says: the first, or the restart
+    /// of one that dropped its receiver (a stage that died).
+    fn receiver_resuming(&self, resume: Resume) -> Rx;
 }
+
+/// Restarts: the sender keeps 4096 frames and waits `restart_wait` for a
+/// consumer's restart; a consumer stops reading for 100 ms before its
+/// producer looks for one; two batches in flight.
+const REPLAY_FRAMES: usize = 4096;
+const REPLAY_CONSUMER_TIMEOUT: Duration = Duration::from_millis(100);
 
 struct Shm(ShmOptions);
 
@@ -31,6 +43,12 @@ impl Shm {
         let id = format!("{:x}pt{}", std::process::id(), RUN.fetch_add(1, Ordering::Relaxed));
         // No replay: a consumer that stops reading is an error these tests can see.
         Self(ShmOptions { consumer_timeout, replay_frames: 0, ..ShmOptions::new(&id) })
+    }
+
+    /// One whose sender replays to a restarted consumer.
+    fn replaying(restart_wait: Duration) -> Self {
+        let Shm(opts) = Self::new(REPLAY_CONSUMER_TIMEOUT);
+        Self(ShmOptions { replay_frames: REPLAY_FRAMES, buffer_batches: 2, restart_wait, ..opts })
     }
 }
 
@@ -73,21 +91,31 @@ impl Carrier for Shm {
         let end = node.sender::<RawFrame>("data").unwrap();
         Box::new(Owned { _node: node, end })
     }
-    fn receiver(&self) -> Rx {
+    fn receiver_resuming(&self, resume: Resume) -> Rx {
         let node = ShmStreams::new(self.0.clone()).unwrap();
-        let end = node.receiver::<RawFrame>("data").unwrap();
+        let end = node.receiver_resuming::<RawFrame>("data", resume, false).unwrap();
         Box::new(Owned { _node: node, end })
     }
 }
 
 type Ends = (Option<channel::ChannelSender<RawFrame>>, Option<channel::ChannelReceiver<RawFrame>>);
 
-struct Chan(Mutex<Ends>);
+/// The two ends, taken once each, and where restarted consumers attach.
+struct Chan(Mutex<Ends>, channel::Restarts<RawFrame>);
 
 impl Chan {
     fn new(consumer_timeout: Duration) -> Self {
         let (tx, rx) = channel::stream("data", 16, consumer_timeout);
-        Self(Mutex::new((Some(tx), Some(rx))))
+        let restarts = tx.restarts();
+        Self(Mutex::new((Some(tx), Some(rx))), restarts)
+    }
+
+    /// One whose sender replays to a restarted consumer.
+    fn replaying(restart_wait: Duration) -> Self {
+        let (tx, rx) = channel::stream("data", 2, REPLAY_CONSUMER_TIMEOUT);
+        let tx = tx.replaying(REPLAY_FRAMES, restart_wait);
+        let restarts = tx.restarts();
+        Self(Mutex::new((Some(tx), Some(rx))), restarts)
     }
 }
 
@@ -95,8 +123,14 @@ impl Carrier for Chan {
     fn sender(&self) -> Tx {
         Box::new(self.0.lock().unwrap().0.take().unwrap())
     }
-    fn receiver(&self) -> Rx {
-        Box::new(self.0.lock().unwrap().1.take().unwrap())
+    fn receiver_resuming(&self, resume: Resume) -> Rx {
+        match self.0.lock().unwrap().1.take() {
+            Some(mut first) => {
+                first.set_resume(resume);
+                Box::new(first)
+            }
+            None => Box::new(self.1.receiver(resume)),
+        }
     }
 }
 
@@ -337,24 +371,19 @@ fn shm_lossy_link_never_makes_the_producer_wait() {
 /// A consumer that read frames `first..next` from the stream's recording
 /// (a restarted stage, `magpipe_pipeline::input`) continues at `next`, and
 /// only if the recording began where the stream began.
-#[test]
-fn shm_continues_after_what_was_read_back_and_refuses_a_recording_that_starts_late() {
-    use magpipe_pipeline::transport::shm::Resume;
-    static RUN: AtomicU64 = AtomicU64::new(0);
+fn check_continues_after_what_was_read_back(carrier: &dyn Fn() -> Box<dyn Carrier>) {
     for (first, next) in [(0, 500), (100, 500)] {
-        let id = format!("{:x}pb{}", std::process::id(), RUN.fetch_add(1, Ordering::Relaxed));
-        let opts = ShmOptions { replay_frames: 4096, restart_wait: Duration::from_secs(1), ..ShmOptions::new(&id) };
+        let c = carrier();
+        let c = c.as_ref();
         std::thread::scope(|s| {
             let producer = s.spawn(|| {
-                let node = ShmStreams::new(opts.clone()).unwrap();
-                let mut tx = node.sender::<RawFrame>("s")?;
+                let mut tx = c.sender();
                 tx.connect(1, Duration::from_secs(10))?;
                 tx.send(&frames(0..1000))?;
                 tx.end()?;
                 tx.await_consumers()
             });
-            let node = ShmStreams::new(opts.clone()).unwrap();
-            let mut rx = node.receiver_resuming::<RawFrame>("s", Resume::After { first, next }, false).unwrap();
+            let mut rx = c.receiver_resuming(Resume::After { first, next });
             let mut got = Vec::new();
             let deadline = Instant::now() + Duration::from_secs(20);
             let end = loop {
@@ -383,29 +412,27 @@ fn shm_continues_after_what_was_read_back_and_refuses_a_recording_that_starts_la
     }
 }
 
-/// A restarted consumer that read frames `0..next` back and is busy when its
-/// producer replays (a slow read-back): the replay times out, the producer
-/// connects again and sends its `START` and ring a second time. Neither
-/// replay may deliver a frame the consumer already has (once a second
-/// `START` reset the resume point: 7063 frames delivered twice in
-/// `tests/integration/faults.rs`).
 #[test]
-fn shm_a_second_replay_to_a_busy_restarted_consumer_delivers_nothing_twice() {
-    use magpipe_pipeline::transport::shm::Resume;
-    let id = format!("{:x}pr", std::process::id());
-    let opts = ShmOptions {
-        replay_frames: 4096,
-        buffer_batches: 2,
-        consumer_timeout: Duration::from_millis(100),
-        restart_wait: Duration::from_secs(10),
-        ..ShmOptions::new(&id)
-    };
+fn shm_continues_after_what_was_read_back_and_refuses_a_recording_that_starts_late() {
+    check_continues_after_what_was_read_back(&|| Box::new(Shm::replaying(Duration::from_secs(1))));
+}
+
+#[test]
+fn channel_continues_after_what_was_read_back_and_refuses_a_recording_that_starts_late() {
+    check_continues_after_what_was_read_back(&|| Box::new(Chan::replaying(Duration::from_secs(1))));
+}
+
+/// A consumer dies after taking 1000 frames; its restart has them from the
+/// recording and is busy when its producer replays (a slow read-back), so
+/// that the replay may time out and come again (over shared memory the
+/// producer connects it a second time, with its `START` and ring). No frame
+/// may be delivered twice (once a second `START` reset the resume point:
+/// 7063 frames delivered twice in `tests/integration/faults.rs`), none lost.
+fn check_a_busy_restarted_consumer_gets_each_frame_once(c: &dyn Carrier) {
     std::thread::scope(|s| {
         let (killed_tx, killed_rx) = std::sync::mpsc::channel::<()>();
-        let opts_tx = opts.clone();
         let producer = s.spawn(move || {
-            let node = ShmStreams::new(opts_tx).unwrap();
-            let mut tx = node.sender::<RawFrame>("s")?;
+            let mut tx = c.sender();
             tx.connect(1, Duration::from_secs(10))?;
             tx.send(&frames(0..1000))?;
             killed_rx.recv().unwrap();
@@ -414,9 +441,8 @@ fn shm_a_second_replay_to_a_busy_restarted_consumer_delivers_nothing_twice() {
             tx.await_consumers()
         });
         // The first consumer takes all 1000 frames, then dies.
-        let node = ShmStreams::new(opts.clone()).unwrap();
         {
-            let mut rx = node.receiver::<RawFrame>("s").unwrap();
+            let mut rx = c.receiver();
             let mut n = 0;
             while n < 1000 {
                 rx.receive(Duration::from_millis(50), &mut |b, _| n += b.len()).unwrap();
@@ -425,10 +451,7 @@ fn shm_a_second_replay_to_a_busy_restarted_consumer_delivers_nothing_twice() {
         killed_tx.send(()).unwrap();
         // The producer finds it gone and waits for its restart.
         std::thread::sleep(Duration::from_millis(500));
-        // Its restart has 0..1000 from the recording and answers the
-        // producer's first probe, then is busy long enough for the replay to
-        // time out.
-        let mut rx = node.receiver_resuming::<RawFrame>("s", Resume::After { first: 0, next: 1000 }, false).unwrap();
+        let mut rx = c.receiver_resuming(Resume::After { first: 0, next: 1000 });
         let mut got = Vec::new();
         let deadline = Instant::now() + Duration::from_secs(5);
         while Instant::now() < deadline && got.is_empty() {
@@ -448,4 +471,14 @@ fn shm_a_second_replay_to_a_busy_restarted_consumer_delivers_nothing_twice() {
         assert_eq!(got, (1000..1500).collect::<Vec<_>>(), "from `next` on, each once");
         producer.join().unwrap().unwrap();
     });
+}
+
+#[test]
+fn shm_a_busy_restarted_consumer_gets_each_frame_once() {
+    check_a_busy_restarted_consumer_gets_each_frame_once(&Shm::replaying(Duration::from_secs(10)));
+}
+
+#[test]
+fn channel_a_busy_restarted_consumer_gets_each_frame_once() {
+    check_a_busy_restarted_consumer_gets_each_frame_once(&Chan::replaying(Duration::from_secs(10)));
 }

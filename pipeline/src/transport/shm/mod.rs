@@ -48,7 +48,8 @@ mod protocol;
 mod receiver;
 mod sender;
 
-pub use protocol::{BatchHeader, Delivery, Keep, Missing, NO_SEQ, Resume, link_name};
+pub use super::exactly_once::{Delivery, Keep, Missing, NO_SEQ, Resume};
+pub use protocol::{BatchHeader, link_name};
 pub use receiver::{ShmReceiver, hold_end_acks, release_end_acks};
 pub use sender::ShmSender;
 
@@ -141,7 +142,7 @@ pub(super) fn stopping_wait(wait: Duration) -> Duration {
 }
 
 /// Whether this process is a restart of a stage that died.
-pub(super) fn restarted() -> bool {
+fn restarted() -> bool {
     crate::env::restart_number() > 0
 }
 

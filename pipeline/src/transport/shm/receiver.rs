@@ -11,8 +11,9 @@ use iceoryx2::port::notifier::Notifier;
 use iceoryx2::port::subscriber::Subscriber;
 use iceoryx2::prelude::*;
 
-use super::protocol::{ACK, BatchHeader, Delivery, END_ACK, Missing, Resume, wall_ns};
+use super::protocol::{ACK, BatchHeader, END_ACK, wall_ns};
 use super::{PubSub, remove_dead_nodes, shm_err};
+use crate::transport::exactly_once::{Delivery, Missing, Resume};
 use crate::transport::{FrameReceiver, HasSeq, OnBatch, Received, TransportError};
 
 pub struct ShmReceiver<T: Debug + ZeroCopySend + 'static> {

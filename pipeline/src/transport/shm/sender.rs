@@ -10,8 +10,9 @@ use iceoryx2::port::publisher::Publisher;
 use iceoryx2::port::update_connections::UpdateConnections;
 use iceoryx2::prelude::*;
 
-use super::protocol::{ACK, BatchHeader, END_ACK, NO_SEQ, REPLAY};
+use super::protocol::{ACK, BatchHeader, END_ACK, REPLAY};
 use super::{PubSub, remove_dead_nodes, shm_err, stopping_wait};
+use crate::transport::exactly_once::NO_SEQ;
 use crate::transport::ring::ReplayRing;
 use crate::transport::{FrameSender, HasSeq, Seqs, TransportError, send_through_batch};
 
