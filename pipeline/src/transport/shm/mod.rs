@@ -236,23 +236,19 @@ impl ShmStreams {
             .max_nodes(MAX_NODES)
             .open_or_create()
             .map_err(|e| shm_err(stream, e))?;
-        let event = self
-            .node
-            .service_builder(&name)
-            .event()
-            .max_notifiers(2)
-            .max_listeners(2)
-            .max_nodes(MAX_NODES)
-            .open_or_create()
-            .map_err(|e| shm_err(stream, e))?;
-        Ok((pubsub, event))
+        Ok((pubsub, self.event_service(&name, stream)?))
     }
 
     /// The reverse event service on which a consumer answers its producer.
     fn ack_service(&self, stream: &str) -> Result<EventFactory, TransportError> {
         let name: ServiceName = format!("magpipe/{stream}/ack").as_str().try_into().map_err(|e| shm_err(stream, e))?;
+        self.event_service(&name, stream)
+    }
+
+    /// An event service between one producer and one consumer of `stream`.
+    fn event_service(&self, name: &ServiceName, stream: &str) -> Result<EventFactory, TransportError> {
         self.node
-            .service_builder(&name)
+            .service_builder(name)
             .event()
             .max_notifiers(2)
             .max_listeners(2)
