@@ -63,7 +63,8 @@ fn outputs(kind: &dyn StageKind) -> String {
     let least = match ports.min_outputs {
         n if n >= ports.outputs.len() => String::new(),
         0 => " (each optional)".to_string(),
-        n => format!(" (the first {n} needed)"),
+        1 => " (the first needed, the rest optional)".to_string(),
+        n => format!(" (the first {n} needed, the rest optional)"),
     };
     format!("{}{least}", names.join(", "))
 }
@@ -107,7 +108,9 @@ pub fn markdown_table() -> String {
     let cell = |s: String| s.replace('|', "\\|");
     let mut out = String::from("| kind | what it does | inputs → outputs | params |\n|---|---|---|---|\n");
     for k in KINDS.kinds() {
-        let params: Vec<String> = k.param_docs().iter().map(param).collect();
+        // One cell: the parameters' sentences without their full stops, between semicolons.
+        let params: Vec<String> = k.param_docs().iter().map(|p| param(p).trim_end_matches('.').to_string()).collect();
+        let params = if params.is_empty() { vec!["none".to_string()] } else { params };
         out += &format!(
             "| `{}` | {} | {} → {} | {} |\n",
             k.name(),
