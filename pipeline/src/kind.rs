@@ -233,8 +233,9 @@ pub trait StageKind: Sync {
 /// A stage kind with parameters `P`.
 pub struct Kind<P> {
     pub name: &'static str,
-    /// One line for `magpipe kinds` and error messages: what it does and
-    /// what its parameters mean, with units.
+    /// What it does, in one line, for `magpipe kinds`, the README's table
+    /// and error messages; its parameters are described by their doc
+    /// comments ([`StageKind::param_docs`]).
     pub description: &'static str,
     pub ports: Ports,
     pub run: fn(&StageContext<'_>, P) -> Result<StageStats, StageError>,
