@@ -5,11 +5,13 @@
 //! keeps its last frames; a consumer that drops its receiver (a stage
 //! thread that failed) is replaced through [`Restarts::receiver`], and the
 //! sender starts the new link with a `START` and what it keeps, from which
-//! the new receiver delivers only what it does not have.
+//! the new receiver delivers only what it does not have. The end of the
+//! stream is acknowledged by the consumer once it is done with it: until
+//! then a replaying sender stays, to serve a consumer that went before.
 
 use std::time::{Duration, Instant};
 
-use crossbeam_channel::{Receiver, RecvTimeoutError, SendTimeoutError, Sender, bounded, unbounded};
+use crossbeam_channel::{Receiver, RecvTimeoutError, SendTimeoutError, Sender, bounded, select, unbounded};
 
 use super::exactly_once::{Delivery, NO_SEQ, Resume};
 use super::ring::ReplayRing;
@@ -26,15 +28,20 @@ enum Message<T> {
 /// Frames per batch of a replay.
 const REPLAY_BATCH: usize = 256;
 
+/// One link to a consumer: its frames, and its acknowledgement of the end.
+type Link<T> = (Sender<Message<T>>, Receiver<()>);
+
 /// Where a restarted consumer's link reaches the sender.
-type Links<T> = Sender<Sender<Message<T>>>;
+type Links<T> = Sender<Link<T>>;
 
 pub struct ChannelSender<T> {
     tx: Sender<Message<T>>,
+    /// The consumer's acknowledgement of the end.
+    end_ack: Receiver<()>,
     /// The link has had its `START`.
     started: bool,
     /// New links from restarted consumers, newest last.
-    links: Receiver<Sender<Message<T>>>,
+    links: Receiver<Link<T>>,
     links_tx: Links<T>,
     capacity: usize,
     stream: String,
@@ -48,6 +55,8 @@ pub struct ChannelSender<T> {
 
 pub struct ChannelReceiver<T> {
     rx: Receiver<Message<T>>,
+    end_ack: Sender<()>,
+    end_acked: bool,
     stream: String,
     ended: bool,
     delivery: Delivery,
@@ -77,10 +86,12 @@ pub fn stream<T: Copy + Send>(
 ) -> (ChannelSender<T>, ChannelReceiver<T>) {
     let capacity = capacity.max(1);
     let (tx, rx) = bounded(capacity);
+    let (ack_tx, end_ack) = bounded(1);
     let (links_tx, links) = unbounded();
     (
         ChannelSender {
             tx,
+            end_ack,
             started: false,
             links,
             links_tx,
@@ -92,7 +103,7 @@ pub fn stream<T: Copy + Send>(
             stream_first: None,
             waits: 0,
         },
-        ChannelReceiver::new(rx, name, Resume::FromStreamStart),
+        ChannelReceiver::new(rx, ack_tx, name, Resume::FromStreamStart),
     )
 }
 
@@ -120,8 +131,9 @@ impl<T: Copy + Send + HasSeq> ChannelSender<T> {
 
     /// Starts the link `tx`: `START` and all that is kept, the oldest
     /// first, waiting on a slow consumer until `deadline`.
-    fn start(&mut self, tx: Sender<Message<T>>, deadline: Instant) -> Result<(), SendTimeoutError<Message<T>>> {
+    fn start(&mut self, (tx, end_ack): Link<T>, deadline: Instant) -> Result<(), SendTimeoutError<Message<T>>> {
         self.tx = tx;
+        self.end_ack = end_ack;
         self.started = false;
         self.put_until(Message::Start(self.stream_first.unwrap_or(NO_SEQ)), deadline)?;
         self.started = true;
@@ -158,13 +170,13 @@ impl<T: Copy + Send + HasSeq> ChannelSender<T> {
     }
 
     /// Starts `tx`; a consumer that is gone again meanwhile is waited for.
-    fn restart_on(&mut self, mut tx: Sender<Message<T>>) -> Result<(), TransportError> {
+    fn restart_on(&mut self, mut link: Link<T>) -> Result<(), TransportError> {
         let deadline = Instant::now() + self.restart_wait;
         loop {
-            match self.start(tx, deadline) {
+            match self.start(link, deadline) {
                 Ok(()) => return Ok(()),
                 Err(SendTimeoutError::Disconnected(_)) => {
-                    tx = self.next_link(deadline).ok_or_else(|| self.gone(&[]))?;
+                    link = self.next_link(deadline).ok_or_else(|| self.gone(&[]))?;
                 }
                 Err(SendTimeoutError::Timeout(_)) => return Err(self.gone(&[])),
             }
@@ -172,7 +184,7 @@ impl<T: Copy + Send + HasSeq> ChannelSender<T> {
     }
 
     /// A restarted consumer's link, waited for until `deadline`.
-    fn next_link(&self, deadline: Instant) -> Option<Sender<Message<T>>> {
+    fn next_link(&self, deadline: Instant) -> Option<Link<T>> {
         let first = self.links.recv_timeout(deadline.saturating_duration_since(Instant::now())).ok()?;
         Some(self.links.try_iter().last().unwrap_or(first))
     }
@@ -220,12 +232,14 @@ impl<T: Copy + Send + HasSeq> ChannelSender<T> {
 
 impl<T> Restarts<T> {
     /// The receiver of a restarted consumer that needs what `resume` says;
-    /// its link starts at the sender's next send (or end).
+    /// its link starts at the sender's next send, end, or wait for the end's
+    /// acknowledgement.
     pub fn receiver(&self, resume: Resume) -> ChannelReceiver<T> {
         let (tx, rx) = bounded(self.capacity);
+        let (ack_tx, ack_rx) = bounded(1);
         // A sender that is gone has ended or failed: the receiver then says so.
-        let _ = self.links.send(tx);
-        ChannelReceiver::new(rx, &self.stream, resume)
+        let _ = self.links.send((tx, ack_rx));
+        ChannelReceiver::new(rx, ack_tx, &self.stream, resume)
     }
 }
 
@@ -255,11 +269,49 @@ impl<T: Copy + Send + HasSeq> FrameSender<T> for ChannelSender<T> {
         self.serve_restarts()?;
         self.deliver(Message::End, false, &[])
     }
+
+    /// A replaying sender stays until its consumer acknowledges the end; a
+    /// consumer that went before it had read the end is waited for, and its
+    /// restart gets the replay and the end. Without replay there is no
+    /// restart to serve.
+    fn await_consumers(&mut self) -> Result<(), TransportError> {
+        if self.ring.capacity() == 0 {
+            return Ok(());
+        }
+        loop {
+            let deadline = Instant::now() + self.restart_wait;
+            let link = select! {
+                recv(self.end_ack) -> ack => match ack {
+                    Ok(()) => return Ok(()),
+                    // Gone without acknowledging: its restart will ask again.
+                    Err(_) => self.next_link(deadline),
+                },
+                recv(self.links) -> link => link.ok(),
+                default(self.restart_wait) => None,
+            };
+            let link = link.ok_or_else(|| self.gone(&[]))?;
+            self.restart_on(link)?;
+            self.deliver(Message::End, false, &[])?;
+        }
+    }
 }
 
 impl<T> ChannelReceiver<T> {
-    fn new(rx: Receiver<Message<T>>, stream: &str, resume: Resume) -> Self {
-        Self { rx, stream: stream.into(), ended: false, delivery: Delivery::new(resume, false) }
+    fn new(rx: Receiver<Message<T>>, end_ack: Sender<()>, stream: &str, resume: Resume) -> Self {
+        Self {
+            rx,
+            end_ack,
+            end_acked: false,
+            stream: stream.into(),
+            ended: false,
+            delivery: Delivery::new(resume, false),
+        }
+    }
+
+    fn ack_end(&mut self) {
+        if self.ended && !self.end_acked {
+            self.end_acked = self.end_ack.try_send(()).is_ok();
+        }
     }
 
     /// Changes where this receiver resumes; only before its first receive.
@@ -315,5 +367,16 @@ impl<T: Copy + Send + HasSeq> FrameReceiver<T> for ChannelReceiver<T> {
 
     fn replayed(&self) -> u64 {
         self.delivery.replayed()
+    }
+
+    fn acknowledge_end(&mut self) {
+        self.ack_end();
+    }
+}
+
+/// Dropped once it has read the end, the consumer is done with the stream.
+impl<T> Drop for ChannelReceiver<T> {
+    fn drop(&mut self) {
+        self.ack_end();
     }
 }

@@ -482,3 +482,56 @@ fn shm_a_busy_restarted_consumer_gets_each_frame_once() {
 fn channel_a_busy_restarted_consumer_gets_each_frame_once() {
     check_a_busy_restarted_consumer_gets_each_frame_once(&Chan::replaying(Duration::from_secs(10)));
 }
+
+/// A consumer that goes with the end of the stream sent to it but not yet
+/// read (a stage that died finishing): the producer stays until the end is
+/// acknowledged, and the consumer's restart gets it, with nothing again.
+/// Over shared memory a restart asks for this itself, as a restarted
+/// process (`MAGPIPE_RESTARTED`, which a test thread cannot set for itself
+/// alone): `tests/integration/faults.rs`,
+/// `kill9_of_stages_that_finished_but_have_not_said_so_loses_nothing_and_ends_0`.
+fn check_the_end_is_served_again_to_a_consumer_that_went_before_reading_it(c: &dyn Carrier) {
+    std::thread::scope(|s| {
+        let (read_tx, read_rx) = std::sync::mpsc::channel::<()>();
+        let (ended_tx, ended_rx) = std::sync::mpsc::channel::<()>();
+        let producer = s.spawn(move || {
+            let mut tx = c.sender();
+            tx.connect(1, Duration::from_secs(10))?;
+            tx.send(&frames(0..100))?;
+            read_rx.recv().unwrap();
+            tx.end()?;
+            ended_tx.send(()).unwrap();
+            tx.await_consumers()
+        });
+        {
+            let mut rx = c.receiver();
+            let mut n = 0;
+            while n < 100 {
+                rx.receive(Duration::from_millis(50), &mut |b, _| n += b.len()).unwrap();
+            }
+            read_tx.send(()).unwrap();
+            // The end is on its way to this consumer, which goes without reading it.
+            ended_rx.recv().unwrap();
+        }
+        std::thread::sleep(Duration::from_millis(300));
+        assert!(!producer.is_finished(), "the producer waits for the end to be acknowledged");
+        let mut rx = c.receiver_resuming(Resume::After { first: 0, next: 100 });
+        let mut got = Vec::new();
+        let deadline = Instant::now() + Duration::from_secs(20);
+        loop {
+            assert!(Instant::now() < deadline, "the restart never got the end");
+            let r = rx.receive(Duration::from_millis(50), &mut |b, _| got.extend(b.iter().map(|f| f.seq))).unwrap();
+            if r == Received::End {
+                break;
+            }
+        }
+        assert!(got.is_empty(), "nothing again: {got:?}");
+        rx.acknowledge_end();
+        producer.join().unwrap().unwrap();
+    });
+}
+
+#[test]
+fn channel_the_end_is_served_again_to_a_consumer_that_went_before_reading_it() {
+    check_the_end_is_served_again_to_a_consumer_that_went_before_reading_it(&Chan::replaying(Duration::from_secs(10)));
+}
