@@ -139,7 +139,8 @@ fn inspect_raw(file: &Path) -> Result<()> {
             println!("  {k} = {v}");
         }
     }
-    let mut per_phase = [0u64; 4];
+    // Counted by phase (its discriminant), not by sensor.
+    let mut per_phase = [0u64; Phase::ALL.len()];
     let mut seq = SeqTracker::new();
     let mut flagged = 0u64;
     for f in &frames {
