@@ -110,6 +110,26 @@ enum Command {
         /// The endpoint it listens on.
         endpoint: String,
     },
+    /// Map a recorded survey: the anomaly, its normalised source strength and the five
+    /// tensor components as GeoTIFFs in the survey's UTM zone, from the anomaly *and* the
+    /// measured tensor (equivalent sources, their depth and damping chosen by
+    /// cross-validation; docs/method.md §10).
+    ///
+    /// Reads RUN/geo (the georeference stage's stream, with its `date` so the anomaly is
+    /// there) and writes RUN/maps/QUANTITY.tif, nodata farther than a line spacing from
+    /// the track.
+    ///
+    /// Example: magpipe grid out/survey --cell 0.5
+    Grid {
+        /// The run directory (with a recorded `geo` stream).
+        run: PathBuf,
+        /// The cell, m (default: a quarter of the line spacing).
+        #[arg(long)]
+        cell: Option<f64>,
+        /// Where the GeoTIFFs go (default: RUN/maps).
+        #[arg(long)]
+        out: Option<PathBuf>,
+    },
     /// Finalise a run directory whose launcher died: write its manifest from
     /// what the stages left (marked interrupted), after turning what a power
     /// cut left of each recorded stream's open part (its journal) into a
@@ -345,6 +365,7 @@ fn run_command(command: Command) -> Result<()> {
         #[cfg(feature = "zenoh")]
         Command::ZenohRouter { endpoint } => Ok(magpipe_zenoh::run_router(&endpoint)?),
         Command::Recover { run } => recover(&run),
+        Command::Grid { run, cell, out } => grid(&run, cell, out),
         Command::Reprocess { archive, calibration, instrument, out, jobs } => {
             let instrument = match instrument {
                 Some(i) => i,
@@ -568,6 +589,47 @@ fn run(pipeline: &Path, out: Option<PathBuf>, replace: bool, host: Option<String
         }
         RunEnd::Finished => Ok(()),
     }
+}
+
+fn grid(run_dir: &Path, cell_m: Option<f64>, out: Option<PathBuf>) -> Result<()> {
+    if let Some(c) = cell_m.filter(|c| !(c.is_finite() && *c > 0.0)) {
+        bail!("--cell {c}: give the cell in metres, above 0");
+    }
+    let stream = run_dir.join("geo");
+    let parts = magpipe_pipeline::recorder::existing_parts(&stream);
+    if parts.is_empty() {
+        bail!("{}: no recorded geo stream (record `geo` in the survey pipeline's [pipeline] record)", stream.display());
+    }
+    let (mut samples, mut total) = (Vec::new(), 0);
+    for part in &parts {
+        let (frames, _) = magpipe_schemas::io::parquet::read_parquet::<magpipe_schemas::GeoFrame>(part)
+            .with_context(|| format!("reading {}", part.display()))?;
+        total += frames.len();
+        samples.extend(frames.iter().filter_map(magpipe_grid::Sample::from_geo));
+    }
+    if samples.len() < 100 {
+        return Err(magpipe_grid::GridError::TooFew { usable: samples.len(), total }.into());
+    }
+    let maps = magpipe_grid::grid(&samples, &magpipe_grid::GridOptions { cell_m })?;
+    let dir = out.unwrap_or_else(|| run_dir.join("maps"));
+    let written = maps.write(&dir)?;
+    let r = &maps.report;
+    println!(
+        "{} lines {:.2} m apart, {} of {total} frames; sources {:.2} m below the survey, damping {:e} (cross-validated);          {}×{} cells of {} m, EPSG:{}",
+        r.lines,
+        r.line_spacing_m,
+        r.samples,
+        r.source_depth_m,
+        r.damping,
+        maps.placement.columns,
+        maps.placement.rows,
+        maps.placement.cell_m,
+        maps.placement.zone.epsg()
+    );
+    for p in written {
+        println!("{}", p.display());
+    }
+    Ok(())
 }
 
 fn recover(run_dir: &Path) -> Result<()> {

@@ -51,6 +51,7 @@ fn every_command_has_help_with_an_example() {
         "kinds",
         "reprocess",
         "report",
+        "grid",
     ];
     if cfg!(feature = "zenoh") {
         known.push("zenoh-router");

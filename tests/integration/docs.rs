@@ -42,6 +42,18 @@ const FIGURES: &[Figure] = &[
         test_file: "stages/georeference/tests/georeference/grid_survey.rs",
         constant: "RMS_ERROR_OVER_SIGMA",
     },
+    Figure {
+        doc: "docs/method.md",
+        template: "3.6 nT off here): {} nT RMS on 2 m lines",
+        test_file: "stages/grid/tests/maps_against_truth.rs",
+        constant: "MAP_2M_NT",
+    },
+    Figure {
+        doc: "docs/method.md",
+        template: "on the same area flown at 4 m, {} nT",
+        test_file: "stages/grid/tests/maps_against_truth.rs",
+        constant: "MAP_4M_NT",
+    },
 ];
 
 /// `const NAME: f64 = VALUE;` in `file`, as written.
