@@ -19,6 +19,7 @@ pub static KINDS: Registry = Registry::new(&[
     &magpipe_correction::stage::KIND,
     &magpipe_georeference::stage::GEOREFERENCE,
     &magpipe_georeference::stage::TARGETS,
+    &magpipe_grid::stage::KIND,
     &magpipe_locate::stage::KIND,
     #[cfg(feature = "zenoh")]
     &magpipe_zenoh::PUBLISH,

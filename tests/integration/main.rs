@@ -16,6 +16,7 @@ mod georeference;
 // Two `magpipe run --host` processes on loopback, the link cut mid-run.
 #[cfg(feature = "zenoh")]
 mod hosts;
+mod maps;
 mod params;
 mod power_cut;
 mod precal_cli;

@@ -9,6 +9,8 @@
 pub mod equivalent_sources;
 pub mod geotiff;
 pub mod lines;
+#[cfg(feature = "stage")]
+pub mod stage;
 pub mod utm;
 
 use std::path::{Path, PathBuf};
@@ -173,13 +175,15 @@ pub fn grid(samples: &[Sample], opts: &GridOptions) -> Result<Maps, GridError> {
     let near = Near::new(&points, spacing);
     let cells = placement.rows * placement.columns;
     let mut values: [Vec<f64>; 7] = std::array::from_fn(|_| vec![f64::NAN; cells]);
+    let to_grid = to_local.try_inverse().unwrap_or_else(Matrix3::zeros);
     for tile in &tiles {
         let used: Vec<Point> = tile.with_margin.iter().map(|&i| points[i]).collect();
         let layer = Design::new(&used, tile.sources(spacing, down + depth), b_hat, 1)
             .fit(None, damping)
             .ok_or(GridError::Singular { points: used.len() })?;
-        for row in 0..placement.rows {
-            for column in 0..placement.columns {
+        let (rows, columns) = tile.cells(&to_grid, &placement);
+        for row in rows {
+            for column in columns.clone() {
                 let [e, n] = placement.centre_m(row, column);
                 let local = to_local * Vector3::new(e, n, 1.0);
                 if !tile.core_contains(&local.xy()) || !near.within(&local.xy(), spacing) {
@@ -208,7 +212,7 @@ pub fn grid(samples: &[Sample], opts: &GridOptions) -> Result<Maps, GridError> {
         damping,
         map_down_m: down,
     };
-    tracing::info!(?report, "gridded");
+    tracing::debug!(?report, "gridded");
     Ok(Maps { placement, values, report, lines: lines.line })
 }
 
@@ -303,6 +307,26 @@ struct Tile {
 impl Tile {
     fn core_contains(&self, p: &Vector2<f64>) -> bool {
         p.x >= self.north[0] && p.x < self.north[1] && p.y >= self.east[0] && p.y < self.east[1]
+    }
+
+    /// The raster's rows and columns that can hold the core's nodes (its
+    /// corners taken to the grid, a cell either side).
+    fn cells(&self, to_grid: &Matrix3<f64>, at: &Placement) -> (std::ops::Range<usize>, std::ops::Range<usize>) {
+        let (mut r, mut c) = ([f64::INFINITY, f64::NEG_INFINITY], [f64::INFINITY, f64::NEG_INFINITY]);
+        for n in self.north {
+            for e in self.east {
+                let g = to_grid * Vector3::new(n, e, 1.0);
+                let (column, row) = ((g.x - at.west_m) / at.cell_m, (at.north_m - g.y) / at.cell_m);
+                r = [r[0].min(row), r[1].max(row)];
+                c = [c[0].min(column), c[1].max(column)];
+            }
+        }
+        let span = |v: [f64; 2], n: usize| {
+            let lo = (v[0].floor() - 1.0).clamp(0.0, n as f64) as usize;
+            let hi = (v[1].ceil() + 1.0).clamp(0.0, n as f64) as usize;
+            lo..hi
+        };
+        (span(r, at.rows), span(c, at.columns))
     }
 
     /// Sources on a square lattice half a line spacing apart over the core
