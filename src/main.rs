@@ -130,6 +130,22 @@ enum Command {
         #[arg(long)]
         out: Option<PathBuf>,
     },
+    /// Export a recorded survey's line data for Oasis montaj, Intrepid, QGIS and the like:
+    /// ASEG-GDF2 (.dat + .dfn), Geosoft XYZ or CSV, one record per geo frame — line (0 in a
+    /// turn), fiducial, time, UTM easting/northing, lat/lon, height, anomaly, NSS, the
+    /// tensor in NED, flags — with the units in the definitions.
+    ///
+    /// Example: magpipe export out/survey --format gdf2 --out out/survey/export
+    Export {
+        /// The run directory (with a recorded `geo` stream).
+        run: PathBuf,
+        /// `gdf2`, `xyz` or `csv`.
+        #[arg(long)]
+        format: magpipe_grid::export::Format,
+        /// Where the files go (default: RUN/export); named geo.*.
+        #[arg(long)]
+        out: Option<PathBuf>,
+    },
     /// Finalise a run directory whose launcher died: write its manifest from
     /// what the stages left (marked interrupted), after turning what a power
     /// cut left of each recorded stream's open part (its journal) into a
@@ -366,6 +382,14 @@ fn run_command(command: Command) -> Result<()> {
         Command::ZenohRouter { endpoint } => Ok(magpipe_zenoh::run_router(&endpoint)?),
         Command::Recover { run } => recover(&run),
         Command::Grid { run, cell, out } => grid(&run, cell, out),
+        Command::Export { run, format, out } => {
+            let frames = geo_stream(&run)?;
+            let dir = out.unwrap_or_else(|| run.join("export"));
+            for p in magpipe_grid::export::export(&frames, format, &dir, "geo")? {
+                println!("{}", p.display());
+            }
+            Ok(())
+        }
         Command::Reprocess { archive, calibration, instrument, out, jobs } => {
             let instrument = match instrument {
                 Some(i) => i,
@@ -591,22 +615,29 @@ fn run(pipeline: &Path, out: Option<PathBuf>, replace: bool, host: Option<String
     }
 }
 
-fn grid(run_dir: &Path, cell_m: Option<f64>, out: Option<PathBuf>) -> Result<()> {
-    if let Some(c) = cell_m.filter(|c| !(c.is_finite() && *c > 0.0)) {
-        bail!("--cell {c}: give the cell in metres, above 0");
-    }
+/// A run's recorded `geo` stream, every part in order.
+fn geo_stream(run_dir: &Path) -> Result<Vec<magpipe_schemas::GeoFrame>> {
     let stream = run_dir.join("geo");
     let parts = magpipe_pipeline::recorder::existing_parts(&stream);
     if parts.is_empty() {
         bail!("{}: no recorded geo stream (record `geo` in the survey pipeline's [pipeline] record)", stream.display());
     }
-    let (mut samples, mut total) = (Vec::new(), 0);
+    let mut frames = Vec::new();
     for part in &parts {
-        let (frames, _) = magpipe_schemas::io::parquet::read_parquet::<magpipe_schemas::GeoFrame>(part)
+        let (f, _) = magpipe_schemas::io::parquet::read_parquet::<magpipe_schemas::GeoFrame>(part)
             .with_context(|| format!("reading {}", part.display()))?;
-        total += frames.len();
-        samples.extend(frames.iter().filter_map(magpipe_grid::Sample::from_geo));
+        frames.extend(f);
     }
+    Ok(frames)
+}
+
+fn grid(run_dir: &Path, cell_m: Option<f64>, out: Option<PathBuf>) -> Result<()> {
+    if let Some(c) = cell_m.filter(|c| !(c.is_finite() && *c > 0.0)) {
+        bail!("--cell {c}: give the cell in metres, above 0");
+    }
+    let frames = geo_stream(run_dir)?;
+    let total = frames.len();
+    let samples: Vec<_> = frames.iter().filter_map(magpipe_grid::Sample::from_geo).collect();
     if samples.len() < 100 {
         return Err(magpipe_grid::GridError::TooFew { usable: samples.len(), total }.into());
     }

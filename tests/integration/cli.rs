@@ -52,6 +52,7 @@ fn every_command_has_help_with_an_example() {
         "reprocess",
         "report",
         "grid",
+        "export",
     ];
     if cfg!(feature = "zenoh") {
         known.push("zenoh-router");

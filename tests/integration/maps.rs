@@ -2,7 +2,8 @@
 //! thirds into a long survey: the run ends 0, the stage restarted once, and
 //! its maps are byte for byte those `magpipe grid` makes from the recorded
 //! `geo` stream afterwards (the sink, its restart reading the stream back,
-//! and the command are one computation).
+//! and the command are one computation); `magpipe export` writes a record
+//! per frame of it.
 
 use std::time::Duration;
 
@@ -68,6 +69,18 @@ inputs = ["geo"]
     assert!(out.status.success(), "magpipe grid: {text}");
     let out = text;
     assert!(out.contains("13 lines 2.00 m apart"), "{out}");
+    // The line data of the same recording, every frame a record.
+    let export = dir.path().join("export");
+    let out = std::process::Command::new(support::exe())
+        .args(["export"])
+        .arg(&run.out)
+        .args(["--format", "csv", "--out"])
+        .arg(&export)
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "magpipe export: {}", String::from_utf8_lossy(&out.stderr));
+    let csv = std::fs::read_to_string(export.join("geo.csv")).unwrap();
+    assert_eq!(csv.lines().count() as u64, n + 1, "a header and a record per frame");
     for (name, _) in magpipe_grid::QUANTITIES {
         let file = format!("{name}.tif");
         let live = std::fs::read(run.out.join("maps").join(&file)).unwrap();

@@ -219,6 +219,19 @@ const CASES: &[Case] = &[
         missing: Some(("misfit_limit = 0.3", "instrument")),
         no_file: Some(("instrument = \"nope.toml\"", "instrument")),
     },
+    Case {
+        kind: "grid",
+        upstream: GEO,
+        inputs: "[\"geo\"]",
+        outputs: "[]",
+        entry: "",
+        runs_alone: true,
+        good: "cell_m = 0.5",
+        keys: "cell_m, out",
+        wrong_type: Some(("cell_m = \"half\"", "invalid type")),
+        missing: None,
+        no_file: None,
+    },
 ];
 
 /// The bridges between hosts, built with feature `zenoh`.
@@ -365,7 +378,8 @@ fn every_built_in_kind_refuses_bad_params_before_anything_starts_with_the_line_n
         // and then fail in a stage (the calibration's first, `precal`, fails
         // before the later ones have anything to fail on).
         let (t, _) = text(case, case.good, &files);
-        let fail_in_a_stage = ["acquire", "acquire-nav", "precal", "base-locator", "relative-pose"];
+        // Nor are they a survey to map (`grid`: no anomaly without a date).
+        let fail_in_a_stage = ["acquire", "acquire-nav", "precal", "base-locator", "relative-pose", "grid"];
         if case.runs_alone {
             match launch(tmp.path(), &format!("{}-good", case.kind), &t) {
                 Ok(()) => assert!(!fail_in_a_stage.contains(&case.kind), "{}: ran without its input", case.kind),
@@ -397,7 +411,7 @@ fn every_built_in_kind_refuses_bad_params_before_anything_starts_with_the_line_n
         }
     }
     let bridges = if cfg!(feature = "zenoh") { 2 + 2 + 2 } else { 0 };
-    assert_eq!(checks, 14 + 13 + 12 + 11 + bridges, "every case ran");
+    assert_eq!(checks, 15 + 14 + 12 + 11 + bridges, "every case ran");
 }
 
 #[test]

@@ -7,6 +7,7 @@
 //! survey's UTM zone ([`geotiff`], [`utm`]).
 
 pub mod equivalent_sources;
+pub mod export;
 pub mod geotiff;
 pub mod lines;
 #[cfg(feature = "stage")]

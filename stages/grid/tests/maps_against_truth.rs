@@ -38,6 +38,13 @@ fn repo(path: &str) -> std::path::PathBuf {
 /// apart over the same width), corrected with the true calibration and
 /// georeferenced in process.
 fn survey(spacing_m: f64) -> (Twin, Vec<Sample>, LocalFrame) {
+    let (twin, geo, frame) = geo_stream(spacing_m);
+    let samples = geo.iter().filter_map(Sample::from_geo).collect();
+    (twin, samples, frame)
+}
+
+/// The survey's geo frames (see [`survey`]).
+fn geo_stream(spacing_m: f64) -> (Twin, Vec<magpipe_schemas::GeoFrame>, LocalFrame) {
     let mut l = Scenario::load(&repo("examples/scenarios/survey-grid.toml")).unwrap();
     l.scenario.precal = None;
     l.scenario.bench = None;
@@ -58,12 +65,8 @@ fn survey(spacing_m: f64) -> (Twin, Vec<Sample>, LocalFrame) {
         main_field: Some(MainField::new(&frame, "2026-06-01").unwrap()),
     };
     let mut hint = 0;
-    let samples = raw
-        .iter()
-        .filter_map(|f| geo.on_track(&track, &correction.apply(f), &mut hint))
-        .filter_map(|g| Sample::from_geo(&g))
-        .collect();
-    (twin, samples, frame)
+    let frames = raw.iter().filter_map(|f| geo.on_track(&track, &correction.apply(f), &mut hint)).collect();
+    (twin, frames, frame)
 }
 
 /// The sources' field at `r` (NED from the survey's origin, m), nT:
@@ -270,4 +273,66 @@ with rasterio.open(os.path.join(d, 'anomaly_total_nt.tif')) as f:
     let text = String::from_utf8_lossy(&out.stdout).to_string() + &String::from_utf8_lossy(&out.stderr);
     eprintln!("{text}");
     assert!(out.status.success(), "rasterio: {text}");
+}
+
+/// The line data as the independent readers read it: the GDF2 package in
+/// `aseg_gdf2` (every record, its channels' units from the `.dfn`, values to
+/// the written precision), the CSV in pandas; the lines are the survey's
+/// 13, in the order flown, with the turns as line 0 and left out of XYZ.
+#[test]
+fn the_line_data_reads_back_in_aseg_gdf2_and_pandas_record_for_record() {
+    use magpipe_grid::export::{Format, export};
+    let (_twin, geo, _frame) = geo_stream(2.0);
+    let dir = tempfile::tempdir().unwrap();
+    for f in [Format::Gdf2, Format::Xyz, Format::Csv] {
+        export(&geo, f, dir.path(), "geo").unwrap();
+    }
+    let lines = magpipe_grid::export::lines_of(&geo);
+    let mut truth = String::from("seq,line,anomaly,gnn,lat\n");
+    for (g, l) in geo.iter().zip(&lines) {
+        truth += &format!(
+            "{},{l},{:.6},{:.6},{:.10}\n",
+            g.seq, g.anomaly_total_nt, g.gradient_ned_nt_per_m[0], g.geodetic[0]
+        );
+    }
+    std::fs::write(dir.path().join("truth.csv"), truth).unwrap();
+    let script = r#"
+import sys, os, warnings
+warnings.simplefilter('ignore')
+import numpy as np, pandas as pd
+import aseg_gdf2
+d = sys.argv[1]
+t = pd.read_csv(os.path.join(d, 'truth.csv'))
+g = aseg_gdf2.read(os.path.join(d, 'geo.dfn'))
+df = g.df()
+assert len(df) == len(t), (len(df), len(t))
+assert list(df.columns[:3]) == ['LINE', 'FIDUCIAL', 'TIME'], list(df.columns)
+units = {f['name']: f['unit'] for f in g.record_types['']['fields']}
+assert units['ANOMALY'] == 'nT' and units['GNN'] == 'nT/m' and units['EASTING'] == 'm', units
+assert (df.FIDUCIAL.values == t.seq.values).all()
+assert (df.LINE.values == t.line.values).all()
+assert np.abs(df.ANOMALY.values - t.anomaly.values).max() <= 0.0005 + 1e-9
+assert np.abs(df.GNN.values - t.gnn.values).max() <= 0.0005 + 1e-9
+assert np.abs(df.LATITUDE.values - t.lat.values).max() <= 5e-10 + 1e-12
+lines = sorted(set(df.LINE) - {0})
+assert lines == list(range(1, 14)), lines
+assert (np.diff(df.LINE[df.LINE > 0].values) >= 0).all(), 'lines in the order flown'
+c = pd.read_csv(os.path.join(d, 'geo.csv'))
+assert len(c) == len(t) and (c.fiducial.values == t.seq.values).all()
+assert np.abs(c.anomaly_total_nt.values - t.anomaly.values).max() <= 0.0005 + 1e-9
+xyz = open(os.path.join(d, 'geo.xyz')).read().splitlines()
+heads = [l for l in xyz if l.startswith('Line ')]
+records = [l for l in xyz if l and not l.startswith(('/', 'Line '))]
+assert heads == [f'Line {k}' for k in range(1, 14)], heads
+assert len(records) == int((t.line > 0).sum()), (len(records), int((t.line > 0).sum()))
+print(f'{len(df)} records, {len(lines)} lines, {int((t.line == 0).sum())} in turns')
+"#;
+    let out = std::process::Command::new("python3")
+        .args(["-c", script])
+        .arg(dir.path())
+        .output()
+        .expect("python3 (with aseg-gdf2 and pandas: pip install aseg-gdf2 pandas)");
+    let text = String::from_utf8_lossy(&out.stdout).to_string() + &String::from_utf8_lossy(&out.stderr);
+    eprintln!("{text}");
+    assert!(out.status.success(), "aseg_gdf2: {text}");
 }
