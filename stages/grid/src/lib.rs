@@ -145,7 +145,7 @@ const TILE_SPACINGS: f64 = 8.0;
 const MARGIN_SPACINGS: f64 = 2.0;
 /// Depths below the survey tried, in line spacings, and dampings.
 const DEPTHS_SPACINGS: [f64; 5] = [0.5, 0.75, 1.0, 1.5, 2.0];
-const DAMPINGS: [f64; 4] = [1e-5, 1e-4, 1e-3, 1e-2];
+const DAMPINGS: &[f64] = &[1e-5, 1e-4, 1e-3, 1e-2];
 /// Tiles the choice is cross-validated on (those with the most points).
 const VALIDATION_TILES: usize = 2;
 
@@ -398,7 +398,7 @@ fn choose(
     order.sort_by_key(|t| std::cmp::Reverse(t.with_margin.len()));
     let mut best: Option<(f64, f64, f64)> = None;
     for depth in DEPTHS_SPACINGS.map(|d| d * spacing) {
-        let mut sums = [0.0; DAMPINGS.len()];
+        let mut sums = vec![0.0; DAMPINGS.len()];
         for tile in order.iter().take(VALIDATION_TILES) {
             let used: Vec<Point> = tile.with_margin.iter().map(|&i| points[i]).collect();
             let design = Design::new(&used, tile.sources(spacing, down + depth), b_hat, FOLDS);
