@@ -624,10 +624,19 @@ fn geo_stream(run_dir: &Path) -> Result<Vec<magpipe_schemas::GeoFrame>> {
     }
     let mut frames = Vec::new();
     for part in &parts {
-        let (f, _) = magpipe_schemas::io::parquet::read_parquet::<magpipe_schemas::GeoFrame>(part)
-            .with_context(|| format!("reading {}", part.display()))?;
+        // A recording made before the lines were numbered has no `line`:
+        // numbered here, as the georeference stage numbers them.
+        let (f, defaulted) = magpipe_schemas::io::read_frames_with::<magpipe_schemas::GeoFrame>(
+            part,
+            magpipe_schemas::io::Absent::Default,
+        )
+        .with_context(|| format!("reading {}", part.display()))?;
+        if let Some(d) = defaulted.iter().find(|d| d.column != "line") {
+            bail!("{}: no column `{}`: not a geo stream magpipe recorded", part.display(), d.column);
+        }
         frames.extend(f);
     }
+    magpipe_grid::lines::number(&mut frames);
     Ok(frames)
 }
 
@@ -642,11 +651,12 @@ fn grid(run_dir: &Path, cell_m: Option<f64>, out: Option<PathBuf>) -> Result<()>
         return Err(magpipe_grid::GridError::TooFew { usable: samples.len(), total }.into());
     }
     let maps = magpipe_grid::grid(&samples, &magpipe_grid::GridOptions { cell_m })?;
+    let in_run = out.is_none();
     let dir = out.unwrap_or_else(|| run_dir.join("maps"));
     let written = maps.write(&dir)?;
     let r = &maps.report;
     println!(
-        "{} lines {:.2} m apart, {} of {total} frames; sources {:.2} m below the survey, damping {:e} (cross-validated);          {}×{} cells of {} m, EPSG:{}",
+        "{} lines {:.2} m apart, {} of {total} frames; sources {:.2} m below the survey, damping {:e} (cross-validated); {}×{} cells of {} m, EPSG:{}",
         r.lines,
         r.line_spacing_m,
         r.samples,
@@ -659,6 +669,11 @@ fn grid(run_dir: &Path, cell_m: Option<f64>, out: Option<PathBuf>) -> Result<()>
     );
     for p in written {
         println!("{}", p.display());
+    }
+    // The run's page shows its maps: drawn again with the new ones.
+    if in_run && run_dir.join("report.html").is_file() {
+        let w = magpipe_report::write(run_dir, None)?;
+        println!("report {}", w.path.display());
     }
     Ok(())
 }

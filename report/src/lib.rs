@@ -13,6 +13,7 @@ use magpipe_schemas::io::parquet::read_parquet;
 
 mod calibration;
 pub mod html;
+pub mod map;
 pub mod plot;
 mod survey;
 
@@ -32,6 +33,8 @@ pub enum ReportError {
     Schema(#[from] SchemaError),
     #[error(transparent)]
     Manifest(#[from] magpipe_pipeline::manifest::ManifestError),
+    #[error(transparent)]
+    Map(magpipe_grid::GridError),
     #[error("drawing a figure: {0}")]
     Plot(String),
 }

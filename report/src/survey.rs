@@ -9,6 +9,7 @@ use magpipe_schemas::io::parquet::schema_name;
 use magpipe_schemas::{CorrectedFrame, GeoFrame, GeoTargetFrame, Record, TargetFrame, target_quality};
 
 use crate::html::{Page, text};
+use crate::map::{self, MapAxes, Overlay, Raster};
 use crate::plot::{self, Axes, PALETTE, Range, Series};
 use crate::{ReportError, read_stream};
 
@@ -54,7 +55,7 @@ pub fn section(page: &mut Page, run: &Path) -> Result<(), ReportError> {
     }
     if run.join("geo").is_dir() {
         let geo: Vec<GeoFrame> = read_stream(&run.join("geo"))?;
-        return world_section(page, &geo, &world_targets);
+        return world_section(page, run, &geo, &world_targets);
     }
     if !corrected.is_empty() {
         let frames = plot::thin(&corrected, MAX_POINTS);
@@ -144,7 +145,7 @@ fn tensor_figure(
 
 /// The survey on the map: the track, the field and tensor along it in
 /// north-east-down, the targets where they are.
-fn world_section(page: &mut Page, geo: &[GeoFrame], targets: &[GeoTargetFrame]) -> Result<(), ReportError> {
+fn world_section(page: &mut Page, run: &Path, geo: &[GeoFrame], targets: &[GeoTargetFrame]) -> Result<(), ReportError> {
     let placed: Vec<GeoFrame> = geo.iter().filter(|g| g.flags & flags::NAV_MISSING == 0).copied().collect::<Vec<_>>();
     let frames = plot::thin(&placed, MAX_POINTS);
     let series = |f: &dyn Fn(&GeoFrame) -> f64| frames.iter().map(|g| (g.t_s, f(g))).collect::<Vec<_>>();
@@ -154,6 +155,7 @@ fn world_section(page: &mut Page, geo: &[GeoFrame], targets: &[GeoTargetFrame]) 
         if missing > 0 { format!(" {missing} frames had no navigation and are not drawn.") } else { String::new() }
     ));
     let is_point = |t: &&GeoTargetFrame| t.quality & target_quality::NOT_A_DIPOLE == 0;
+    maps(page, run, &frames, targets)?;
     let mut map = vec![Series::line(
         "track",
         PALETTE[2],
@@ -230,6 +232,99 @@ fn world_section(page: &mut Page, geo: &[GeoFrame], targets: &[GeoTargetFrame]) 
         &rows,
     );
     Ok(())
+}
+
+/// The maps of `RUN/maps/` (the `grid` kind's or `magpipe grid`'s), the
+/// anomaly and the NSS, with the track and the targets on them.
+fn maps(page: &mut Page, run: &Path, track: &[GeoFrame], targets: &[GeoTargetFrame]) -> Result<(), ReportError> {
+    let wanted =
+        [("anomaly_total_nt", "Total-field anomaly", "nT"), ("nss_nt_per_m", "Normalised source strength", "nT/m")];
+    let mut figures = Vec::new();
+    for (name, title, unit) in wanted {
+        let path = run.join("maps").join(format!("{name}.tif"));
+        if !path.is_file() {
+            continue;
+        }
+        let r = magpipe_grid::geotiff::read(&path).map_err(ReportError::Map)?;
+        let zone = r.placement.zone;
+        let on_map = |lat: f64, lon: f64| {
+            let [e, n] = zone.project(lat, lon);
+            (e, n)
+        };
+        let placed: Vec<(f64, f64)> = track
+            .iter()
+            .filter(|g| g.geodetic[0].is_finite() && g.geodetic[1].is_finite())
+            .map(|g| on_map(g.geodetic[0], g.geodetic[1]))
+            .collect();
+        let located = targets.iter().filter(|t| t.geodetic[0].is_finite() && t.geodetic[1].is_finite());
+        let overlay = Overlay {
+            track: stretches(&placed),
+            dipoles: located
+                .clone()
+                .filter(|t| t.quality & target_quality::NOT_A_DIPOLE == 0)
+                .map(|t| {
+                    let (e, n) = on_map(t.geodetic[0], t.geodetic[1]);
+                    (e, n, t.seq.to_string())
+                })
+                .collect(),
+            others: located
+                .filter(|t| t.quality & target_quality::NOT_A_DIPOLE != 0)
+                .map(|t| on_map(t.geodetic[0], t.geodetic[1]))
+                .collect(),
+        };
+        let p = r.placement;
+        let centre = track.get(track.len() / 2).map_or([f64::NAN; 3], |g| g.geodetic);
+        let convergence_deg = utm_convergence_deg(zone.number, centre[0], centre[1]);
+        let zone_name = format!("UTM {}{}", zone.number, if zone.north { "N" } else { "S" });
+        let title = format!("{title}, {unit}");
+        let (x, y) = (format!("easting, m ({zone_name})"), format!("northing, m (EPSG {})", zone.epsg()));
+        let raster = Raster {
+            west_m: p.west_m,
+            north_m: p.north_m,
+            cell_m: p.cell_m,
+            columns: p.columns,
+            rows: p.rows,
+            values: &r.values,
+        };
+        figures.push(map::map(&MapAxes { title: &title, unit, x: &x, y: &y, convergence_deg }, &raster, &overlay)?);
+    }
+    if figures.is_empty() {
+        return Ok(());
+    }
+    page.heading(3, "Maps");
+    page.note(
+        "Gridded from the anomaly and the measured tensor (docs/method.md §10); colours equalised over the map's values, lit from the north-west. \
+         Track in grey, point targets as numbered circles, other sources as triangles; the arrow points to true north. \
+         The GeoTIFFs are in maps/.",
+    );
+    page.figures(figures);
+    Ok(())
+}
+
+/// A track broken where it jumps (a gap in the navigation or the thinning).
+fn stretches(points: &[(f64, f64)]) -> Vec<Vec<(f64, f64)>> {
+    let step = |a: &(f64, f64), b: &(f64, f64)| ((a.0 - b.0).powi(2) + (a.1 - b.1).powi(2)).sqrt();
+    let mut steps: Vec<f64> = points.windows(2).map(|w| step(&w[0], &w[1])).collect();
+    steps.sort_by(f64::total_cmp);
+    let jump = steps.get(steps.len() / 2).map_or(f64::INFINITY, |m| 10.0 * m.max(1e-3));
+    let mut out: Vec<Vec<(f64, f64)>> = Vec::new();
+    for (i, p) in points.iter().enumerate() {
+        if i == 0 || step(&points[i - 1], p) > jump {
+            out.push(Vec::new());
+        }
+        if let Some(s) = out.last_mut() {
+            s.push(*p);
+        }
+    }
+    out
+}
+
+/// True north from grid north at a point, deg clockwise (the meridian
+/// convergence, spherical approximation: well within a drawn arrow).
+fn utm_convergence_deg(zone: u8, lat_deg: f64, lon_deg: f64) -> f64 {
+    let central = f64::from(zone) * 6.0 - 183.0;
+    let g = ((lon_deg - central).to_radians().tan() * lat_deg.to_radians().sin()).atan().to_degrees();
+    if g.is_finite() { -g } else { 0.0 }
 }
 
 /// What the run's manifest says was lost or duplicated (empty: nothing).

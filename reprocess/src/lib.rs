@@ -7,7 +7,8 @@
 //! corrects and writes its part alone. The output mirrors the archive
 //! (`DIR/RUN/corrected/part-NNNNN.parquet`, same name, same rows, same
 //! `seq`s) and, for a run that recorded its navigation, the same frames on
-//! the map (`DIR/RUN/geo/part-NNNNN.parquet`, [`navigation`]). Each file is
+//! the map (`DIR/RUN/geo/part-NNNNN.parquet`, [`navigation`]), its survey
+//! lines numbered over the run's parts in order once all are placed. Each file is
 //! written as `.partial` and renamed, so a killed run leaves only whole
 //! parts. Each output's footer holds the SHA-256 of the part it came from,
 //! of the calibration, of the instrument and (geo) of the navigation; a
@@ -24,7 +25,7 @@ use std::sync::{Arc, Mutex};
 use std::time::Instant;
 
 use magpipe_correction::{Correction, CorrectionError, Level};
-use magpipe_georeference::Georeferencer;
+use magpipe_georeference::{Georeferencer, LineConfig, LineTracker};
 use magpipe_schemas::calibration::Calibration;
 use magpipe_schemas::instrument::Instrument;
 use magpipe_schemas::io::parquet::{file_meta, read_parquet, write_parquet};
@@ -218,7 +219,8 @@ pub fn reprocess(
     progress: &(dyn Fn(usize, usize) + Sync),
 ) -> Result<Summary, ReprocessError> {
     let started = Instant::now();
-    let parts = discover(archive, out)?;
+    let discovered = discover(archive, out)?;
+    let parts = &discovered;
     let cal = Calibration::load(calibration)?;
     let inst = Instrument::load(instrument)?;
     let calibration_sha256 = sha256_file(calibration)?;
@@ -230,7 +232,7 @@ pub fn reprocess(
         instrument_sha256: &instrument_sha256,
     };
     let mut runs: BTreeMap<PathBuf, Mutex<RunSlot>> = BTreeMap::new();
-    for p in &parts {
+    for p in parts {
         let slot = runs.entry(p.run.clone()).or_insert_with(|| {
             Mutex::new(RunSlot { dir: archive.join(&p.run), loaded: None, summary: None, parts: 0, remaining: 0 })
         });
@@ -281,6 +283,20 @@ pub fn reprocess(
         return Err(e);
     }
     let parts: Vec<PartDone> = done.into_inner().unwrap_or_else(|e| e.into_inner()).into_iter().flatten().collect();
+    // A survey line runs across parts: each run's are numbered in order
+    // once all of them are on the map.
+    let t = Instant::now();
+    for run in runs.keys() {
+        let geo: Vec<PathBuf> = discovered
+            .iter()
+            .zip(&parts)
+            .filter(|(p, _)| &p.run == run)
+            .filter_map(|(_, d)| d.geo_output.clone())
+            .collect();
+        number_lines(&geo)?;
+    }
+    let mut busy = busy.into_inner().unwrap_or_else(|e| e.into_inner());
+    busy.georeference += t.elapsed().as_secs_f64();
     let runs = runs
         .into_iter()
         .map(|(run, slot)| {
@@ -298,7 +314,7 @@ pub fn reprocess(
         jobs,
         frames: parts.iter().map(|p| p.rows).sum(),
         seconds: started.elapsed().as_secs_f64(),
-        busy_s: busy.into_inner().unwrap_or_else(|e| e.into_inner()),
+        busy_s: busy,
         runs,
         parts,
     };
@@ -404,6 +420,38 @@ fn one_part(
     let rows = write_whole(&part.output, &corrected, &meta("corrected", &keys[..3]))?;
     busy.write += t.elapsed().as_secs_f64();
     Ok(finished(rows, without_position, false))
+}
+
+/// Numbers the survey lines of one run's geo parts (in order) as the live
+/// georeference stage numbers its stream (docs/method.md §9, *Lines*); a
+/// part whose lines are already these is left as it is.
+fn number_lines(geo_parts: &[PathBuf]) -> Result<(), ReprocessError> {
+    let mut tracker = LineTracker::new(LineConfig::default());
+    let mut waiting = Waiting::new();
+    let mut labelled = Vec::new();
+    for path in geo_parts {
+        let (frames, meta) = read_parquet::<GeoFrame>(path)?;
+        tracker.push(&frames, &mut labelled);
+        waiting.push_back((path.clone(), meta, frames));
+        write_numbered(&mut waiting, &mut labelled)?;
+    }
+    tracker.finish(&mut labelled);
+    write_numbered(&mut waiting, &mut labelled)
+}
+
+/// Geo parts read and not yet written back: path, footer, frames as read.
+type Waiting = std::collections::VecDeque<(PathBuf, FileMeta, Vec<GeoFrame>)>;
+
+/// Writes back each waiting part whose frames are all `labelled`.
+fn write_numbered(waiting: &mut Waiting, labelled: &mut Vec<GeoFrame>) -> Result<(), ReprocessError> {
+    while waiting.front().is_some_and(|(_, _, frames)| labelled.len() >= frames.len()) {
+        let Some((path, meta, frames)) = waiting.pop_front() else { break };
+        let numbered: Vec<GeoFrame> = labelled.drain(..frames.len()).collect();
+        if numbered.iter().zip(&frames).any(|(a, b)| a.line != b.line) {
+            write_whole(&path, &numbered, &meta)?;
+        }
+    }
+    Ok(())
 }
 
 /// `frames` to `path`, through `path.partial`: whole or not at all.

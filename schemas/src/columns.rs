@@ -511,6 +511,12 @@ record! {
             "total-field anomaly |B_centre| - |B_main|",
         ),
         flags: U32 => ("flags", "1", "none", flags::DESCRIPTION),
+        line: U32 => (
+            "line",
+            "1",
+            "none",
+            "survey line, 1, 2, ... in the order flown; 0 in a turn or without navigation",
+        ),
         phase: Phase => ("phase", "1", "none", PHASE_DESCRIPTION),
     }
 }
@@ -769,7 +775,7 @@ mod tests {
         assert_eq!(check::<BaseRow>(), 31);
         assert_eq!(check::<PoseRow>(), 71);
         assert_eq!(check::<crate::frame::NavFrame>(), 18);
-        assert_eq!(check::<GeoFrame>(), 39);
+        assert_eq!(check::<GeoFrame>(), 40);
         assert_eq!(check::<GeoTargetFrame>(), 23);
     }
 }

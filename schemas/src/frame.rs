@@ -334,8 +334,11 @@ pub struct GeoFrame {
     pub anomaly_total_nt: f64,
     /// The corrected frame's flags plus [`flags::NAV_MISSING`].
     pub flags: u32,
+    /// The survey line, 1, 2, … in the order flown; 0 in a turn or without
+    /// navigation (docs/method.md §9, *Lines*: the track split at its turns).
+    pub line: u32,
     pub phase: u8,
-    pub _reserved: [u8; 3],
+    pub _reserved: [u8; 7],
 }
 
 impl Default for GeoFrame {
@@ -354,7 +357,8 @@ impl Default for GeoFrame {
             anomaly_total_nt: f64::NAN,
             flags: 0,
             phase: Phase::Idle as u8,
-            _reserved: [0; 3],
+            line: 0,
+            _reserved: [0; 7],
         }
     }
 }

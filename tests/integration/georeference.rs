@@ -100,6 +100,25 @@ fn a_navigation_file_at_a_tenth_of_the_rate_places_every_frame_and_another_clock
         .fold(0.0, f64::max);
     eprintln!("largest position error {:.2} mm", worst * 1e3);
     assert!(worst < 0.008, "{worst} m");
+    // The lines, against the twin's: its 13, numbered in the order flown;
+    // a baseline (2 m) in from each line's ends every frame has its own,
+    // half a turn's radius beyond them none.
+    let survey = twin.loaded.scenario.survey.as_ref().unwrap();
+    let (spacing, length) = (survey.line_spacing_m, survey.line_length_m);
+    let [n0, e0, _] = truth[0].position_ned_m;
+    let wrong = geo
+        .iter()
+        .zip(&truth)
+        .filter(|(g, t)| {
+            let [n, e, _] = t.position_ned_m;
+            let k = ((e - e0) / spacing).round();
+            let on_line = (e - e0 - k * spacing).abs() < 0.25 && n > n0 + 2.0 && n < n0 + length - 2.0;
+            let in_turn = n < n0 - spacing / 4.0 || n > n0 + length + spacing / 4.0;
+            (on_line && g.line != k as u32 + 1) || (in_turn && g.line != 0)
+        })
+        .count();
+    assert_eq!(wrong, 0, "frames on the wrong line");
+    assert_eq!(geo.iter().map(|g| g.line).max(), Some(survey.lines as u32));
     // The same navigation an hour and a bit late: no frame overlaps it.
     write_nav(&twin, &nav, 5000.0);
     let mut late = Run::start(&p, &dir.path().join("late"), &[]);
@@ -199,6 +218,12 @@ params = {{ instrument = "{instrument}" }}
     });
     let Ok(()) = done;
     join.finish(&mut expected).unwrap();
+    // Numbered as the stage numbers them (the same lines whatever the batches).
+    let mut lines = magpipe_georeference::LineTracker::new(magpipe_georeference::LineConfig::default());
+    let mut numbered = Vec::with_capacity(expected.len());
+    lines.push(&expected, &mut numbered);
+    lines.finish(&mut numbered);
+    let expected = numbered;
     assert_eq!(expected.len() as u64, n);
     check_stream(&run.out.join("geo"), n, |seq| expected[seq as usize]).unwrap();
     // And the targets from them: the four dipoles, once each.

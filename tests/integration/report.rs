@@ -12,6 +12,9 @@ use magpipe_schemas::GeoTargetFrame;
 use magpipe_schemas::calibration::Calibration;
 use magpipe_schemas::io::parquet::read_parquet;
 
+/// Data pixels in a screenshot of a survey map (the smaller of the two).
+const MAP_PIXELS: usize = 105_000;
+
 fn run_ok(cmd: &mut Command) -> (String, String) {
     let out = cmd.output().expect("magpipe runs");
     let (stdout, stderr) =
@@ -177,18 +180,24 @@ fn the_main_command_ends_with_a_short_summary_and_two_reports_that_a_browser_dra
     let profile = dir.path().join("chromium-profile");
     let shots = dir.path().join("shots");
     std::fs::create_dir_all(&shots).unwrap();
-    for (name, run, page, expected) in [("bench", &bench, &bench_page, 20), ("survey", &survey, &survey_page, 5)] {
+    // The survey's maps come first, the time series below them.
+    let maps = survey_page.find("<h3>Maps</h3>").expect("the survey page has its maps");
+    assert!(maps < survey_page.find("Normalised source strength along the track").unwrap());
+    for (name, run, page, expected) in [("bench", &bench, &bench_page, 20), ("survey", &survey, &survey_page, 7)] {
         let (_, log) = screenshot(&run.join("report.html"), (1280, 2000), &profile);
         let console: Vec<&str> = log.lines().filter(|l| l.contains("CONSOLE")).collect();
         assert!(console.is_empty(), "{name}: the page logged {console:?}");
         let figs = figures(page, &shots, name);
         assert_eq!(figs.len(), expected, "{name}'s figures");
-        for f in figs {
-            let (png, _) = screenshot(&f, (560, 320), &profile);
+        for (i, f) in figs.iter().enumerate() {
+            let map = name == "survey" && i < 2;
+            let (png, _) = screenshot(f, if map { (640, 640) } else { (560, 320) }, &profile);
             let drawn = coloured_pixels(png);
             eprintln!("{}: {drawn} data pixels", f.display());
-            // Measured: 296 (13 stops) to 55 000 per figure.
-            assert!(drawn > 200, "{}: only {drawn} data pixels", f.display());
+            // Measured: 296 (13 stops) to 55 000 per figure; a map is
+            // colour wherever the survey was (measured: MAP_PIXELS).
+            let least = if map { MAP_PIXELS * 4 / 5 } else { 200 };
+            assert!(drawn > least, "{}: only {drawn} data pixels", f.display());
         }
     }
     // The check can fail: a figure with three empty series (axes, grid and

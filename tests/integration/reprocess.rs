@@ -186,6 +186,9 @@ fn a_run_with_its_navigation_is_placed_on_the_map_as_the_live_georeference_stage
     let again: Vec<GeoFrame> = frames(&out.join("day1/geo"));
     assert!(!live.is_empty() && live.len() == again.len(), "{} against {}", again.len(), live.len());
     assert!(live.iter().zip(&again).all(|(a, b)| same_bits(a, b)), "differs from the live georeference");
+    // Its lines too, numbered across the parts.
+    let lines: std::collections::BTreeSet<u32> = live.iter().map(|g| g.line).filter(|&l| l > 0).collect();
+    assert!(lines.len() >= 2, "lines {lines:?}");
     // Its positions are real ones: the main field and the anomaly are there.
     let placed = live.iter().filter(|g| g.flags & flags::NAV_MISSING == 0).count();
     assert!(placed > live.len() / 2 && live.iter().any(|g| g.anomaly_total_nt.is_finite()), "{placed} placed");

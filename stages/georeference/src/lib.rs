@@ -7,6 +7,7 @@
 pub use magpipe_physics::geodesy;
 pub mod dipole_fit;
 pub mod join;
+pub mod lines;
 pub mod main_field;
 pub mod nav;
 #[cfg(feature = "stage")]
@@ -21,6 +22,7 @@ use magpipe_schemas::{CorrectedFrame, GeoFrame};
 use nalgebra::{Matrix3, Rotation3, UnitQuaternion, Vector3};
 
 pub use join::{Join, JoinCounts};
+pub use lines::{LineConfig, LineTracker};
 pub use main_field::MainField;
 pub use nav::{NavError, NavSample, NavTrack};
 
@@ -99,8 +101,9 @@ impl Georeferencer {
             main_field_ned_nt: main,
             anomaly_total_nt: anomaly,
             flags: f.flags,
+            line: 0,
             phase: f.phase,
-            _reserved: [0; 3],
+            _reserved: [0; 7],
         }
     }
 

@@ -18,7 +18,7 @@ use magpipe_schemas::{CorrectedFrame, FrameType, GeoFrame, GeoTargetFrame, NavFr
 use serde::Deserialize;
 
 use crate::targets::{MergeConfig, WorldFitConfig, WorldLocator, geojson, target_frames};
-use crate::{Georeferencer, Join, MainField, Mounting, NavTrack};
+use crate::{Georeferencer, Join, LineConfig, LineTracker, MainField, Mounting, NavTrack};
 
 pub static NAVIGATION: Kind<NavigationParams> = Kind::new(
     "navigation",
@@ -60,7 +60,7 @@ impl Source for Rows {
 
 pub static GEOREFERENCE: Kind<GeoreferenceParams> = Kind::new(
     "georeference",
-    "corrected frames and the navigation → `geo_frame` (docs/method.md §9): joined live by time, vectors and tensor in north-east-down, the array centre from the origin and on WGS84, the main field and the total-field anomaly; frames outside the navigation flagged and counted, clocks that never overlap refused naming both ranges",
+    "corrected frames and the navigation → `geo_frame` (docs/method.md §9): joined live by time, vectors and tensor in north-east-down, the array centre from the origin and on WGS84, the main field and the total-field anomaly, each frame on its survey line (the track split at its turns as it is flown); frames outside the navigation flagged and counted, clocks that never overlap refused naming both ranges",
     Ports::filter(&[Port::new("corrected", FrameType::Corrected), Port::new("nav", FrameType::Nav)], &[FrameType::Geo]),
     run_georeference,
 );
@@ -122,7 +122,8 @@ fn run_georeference(ctx: &StageContext<'_>, p: GeoreferenceParams) -> Result<Sta
     if let (Some(date), None) = (&p.date, origin) {
         join = join.with_main_field_on(date);
     }
-    let state = RefCell::new(JoinState { join, out, sent: 0 });
+    let lines = LineTracker::new(LineConfig::default());
+    let state = RefCell::new(JoinState { join, lines, out, sent: 0 });
     let failed = |e: &dyn std::fmt::Display| ctx.failed(e.to_string());
     let mut stats = {
         let mut frames = Inlet::new(ctx.port_stream("corrected"), &mut frames_rx, |b: &[CorrectedFrame]| {
@@ -149,6 +150,12 @@ fn run_georeference(ctx: &StageContext<'_>, p: GeoreferenceParams) -> Result<Sta
         }
         stats.counters = vec![("nav_missing_before", counts.before), ("nav_missing_after", counts.after)];
     }
+    // Interrupted too: what the tracker holds goes out, judged on the
+    // track so far (the join's frames waiting for the navigation do not).
+    let mut last = Vec::new();
+    s.lines.finish(&mut last);
+    s.send_labelled(&last)?;
+    stats.counters.push(("lines", u64::from(s.lines.lines())));
     s.out.end()?;
     s.out.await_consumers()?;
     stats.frames_out = s.sent;
@@ -158,6 +165,7 @@ fn run_georeference(ctx: &StageContext<'_>, p: GeoreferenceParams) -> Result<Sta
 
 struct JoinState {
     join: Join,
+    lines: LineTracker,
     out: magpipe_pipeline::transport::shm::ShmSender<GeoFrame>,
     sent: u64,
 }
@@ -175,7 +183,14 @@ impl JoinState {
         self.send(&made).map_err(|e| e.to_string())
     }
 
+    /// Joined frames, out once their line is known.
     fn send(&mut self, frames: &[GeoFrame]) -> Result<(), StageError> {
+        let mut labelled = Vec::with_capacity(frames.len());
+        self.lines.push(frames, &mut labelled);
+        self.send_labelled(&labelled)
+    }
+
+    fn send_labelled(&mut self, frames: &[GeoFrame]) -> Result<(), StageError> {
         if !frames.is_empty() {
             self.out.send(frames)?;
             self.sent += frames.len() as u64;

@@ -1,14 +1,13 @@
 //! The geo stream as line data for the tools geophysicists hand it to:
 //! ASEG-GDF2 (`.dat` + `.dfn`: Oasis montaj, Intrepid, Geoscience
 //! Australia's tools), Geosoft XYZ and CSV, one record per frame with its
-//! line ([`crate::lines`]; 0 in the turns), its UTM position and the units
+//! line (the stream's `line`; 0 in the turns), its UTM position and the units
 //! in the definitions.
 
 use std::io::Write;
 use std::path::{Path, PathBuf};
 
 use magpipe_schemas::GeoFrame;
-use nalgebra::Vector2;
 
 use crate::GridError;
 use crate::utm::Zone;
@@ -228,34 +227,17 @@ impl Channel {
     }
 }
 
-/// Each frame's line: the track of the frames with a position split into
-/// lines, 0 for the turns and the frames without navigation.
-pub fn lines_of(frames: &[GeoFrame]) -> Vec<u32> {
-    let placed: Vec<usize> =
-        (0..frames.len()).filter(|&i| frames[i].position_ned_m.iter().all(|v| v.is_finite())).collect();
-    let track: Vec<Vector2<f64>> =
-        placed.iter().map(|&i| Vector2::new(frames[i].position_ned_m[0], frames[i].position_ned_m[1])).collect();
-    let mut out = vec![0; frames.len()];
-    if let Some(lines) = crate::lines::split(&track, 2.0) {
-        for (k, &i) in placed.iter().enumerate() {
-            out[i] = lines.line[k];
-        }
-    }
-    out
-}
-
 /// Writes `frames` (the geo stream, in order) as `format` into `dir`,
 /// named `stem.*`; returns the files written.
 pub fn export(frames: &[GeoFrame], format: Format, dir: &Path, stem: &str) -> Result<Vec<PathBuf>, GridError> {
     std::fs::create_dir_all(dir).map_err(|e| GridError::Io { path: dir.to_path_buf(), source: e })?;
-    let lines = lines_of(frames);
     let zone = frames
         .iter()
         .find(|g| g.geodetic[0].is_finite() && g.geodetic[1].is_finite())
         .map(|g| Zone::of(g.geodetic[0], g.geodetic[1]));
-    let rows = frames.iter().zip(&lines).map(|(g, &line)| Row {
+    let rows = frames.iter().map(|g| Row {
         g,
-        line,
+        line: g.line,
         utm: match zone {
             Some(z) if g.geodetic[0].is_finite() => z.project(g.geodetic[0], g.geodetic[1]),
             _ => [f64::NAN; 2],

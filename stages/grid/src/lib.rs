@@ -30,11 +30,15 @@ pub enum GridError {
     Io { path: PathBuf, source: std::io::Error },
     #[error("{path}: writing the GeoTIFF: {why}")]
     Write { path: PathBuf, why: String },
+    #[error("{path}: reading the map: {why} (maps are read as `magpipe grid` writes them)")]
+    Read { path: PathBuf, why: String },
     #[error(
         "{usable} of {total} geo frames can be mapped (each needs its navigation, a valid tensor and an anomaly — the georeference stage's `date` and a geodetic origin); at least 100 are needed"
     )]
     TooFew { usable: usize, total: usize },
-    #[error("no survey lines in the track: nowhere does it run straight for a tenth of its longest straight stretch")]
+    #[error(
+        "no survey lines in the geo stream: no frame has a line number (the georeference stage numbers the straight stretches of at least 10 m)"
+    )]
     NoLines,
     #[error("the equivalent-source fit is singular at every depth and damping tried ({points} points)")]
     Singular { points: usize },
@@ -49,6 +53,8 @@ pub struct Sample {
     pub anomaly_nt: f64,
     pub gradient_ned_nt_per_m: [f64; 5],
     pub main_field_ned_nt: Vector3<f64>,
+    /// Its survey line (0 in a turn).
+    pub line: u32,
 }
 
 impl Sample {
@@ -63,6 +69,7 @@ impl Sample {
             anomaly_nt: g.anomaly_total_nt,
             gradient_ned_nt_per_m: g.gradient_ned_nt_per_m,
             main_field_ned_nt: g.main_field_ned_nt.into(),
+            line: g.line,
         };
         let finite = s.position_ned_m.iter().chain(s.gradient_ned_nt_per_m.iter()).all(|v| v.is_finite())
             && [s.lat_deg, s.lon_deg, s.anomaly_nt].iter().all(|v| v.is_finite())
@@ -116,8 +123,6 @@ pub struct Maps {
     /// In the order of [`QUANTITIES`].
     pub values: [Vec<f64>; 7],
     pub report: GridReport,
-    /// Every sample's line (0 in a turn), in the order given.
-    pub lines: Vec<u32>,
 }
 
 impl Maps {
@@ -149,10 +154,14 @@ const DAMPINGS: &[f64] = &[1e-5, 1e-4, 1e-3, 1e-2];
 /// Tiles the choice is cross-validated on (those with the most points).
 const VALIDATION_TILES: usize = 2;
 
+/// A grid node's cell and the layer's anomaly and tensor there.
+type Node = (usize, [f64; 6]);
+
 /// Grids `samples` (in the order flown).
 pub fn grid(samples: &[Sample], opts: &GridOptions) -> Result<Maps, GridError> {
     let horizontal: Vec<Vector2<f64>> = samples.iter().map(|s| s.position_ned_m.xy()).collect();
-    let lines = lines::split(&horizontal, 2.0).ok_or(GridError::NoLines)?;
+    let numbers: Vec<u32> = samples.iter().map(|s| s.line).collect();
+    let lines = lines::of(&horizontal, &numbers).ok_or(GridError::NoLines)?;
     let spacing = lines.spacing_m;
     if !spacing.is_finite() {
         return Err(GridError::NoLines);
@@ -177,33 +186,49 @@ pub fn grid(samples: &[Sample], opts: &GridOptions) -> Result<Maps, GridError> {
     let cells = placement.rows * placement.columns;
     let mut values: [Vec<f64>; 7] = std::array::from_fn(|_| vec![f64::NAN; cells]);
     let to_grid = to_local.try_inverse().unwrap_or_else(Matrix3::zeros);
-    for tile in &tiles {
-        let used: Vec<Point> = tile.with_margin.iter().map(|&i| points[i]).collect();
-        let layer = Design::new(&used, tile.sources(spacing, down + depth), b_hat, 1)
-            .fit(None, damping)
-            .ok_or(GridError::Singular { points: used.len() })?;
-        let (rows, columns) = tile.cells(&to_grid, &placement);
-        for row in rows {
-            for column in columns.clone() {
-                let [e, n] = placement.centre_m(row, column);
-                let local = to_local * Vector3::new(e, n, 1.0);
-                if !tile.core_contains(&local.xy()) || !near.within(&local.xy(), spacing) {
-                    continue;
+    // Tiles are fitted apart (each its own sources and normal equations):
+    // one thread a core, each taking the next tile.
+    let next = std::sync::atomic::AtomicUsize::new(0);
+    let fit_tiles = || -> Result<Vec<Node>, GridError> {
+        let mut nodes = Vec::new();
+        loop {
+            let Some(tile) = tiles.get(next.fetch_add(1, std::sync::atomic::Ordering::Relaxed)) else {
+                return Ok(nodes);
+            };
+            let used: Vec<Point> = tile.with_margin.iter().map(|&i| points[i]).collect();
+            let layer = Design::new(&used, tile.sources(spacing, down + depth), b_hat, 1)
+                .fit(None, damping)
+                .ok_or(GridError::Singular { points: used.len() })?;
+            let (rows, columns) = tile.cells(&to_grid, &placement);
+            for row in rows {
+                for column in columns.clone() {
+                    let [e, n] = placement.centre_m(row, column);
+                    let local = to_local * Vector3::new(e, n, 1.0);
+                    if tile.core_contains(&local.xy()) && near.within(&local.xy(), spacing) {
+                        nodes.push((row * placement.columns + column, layer.at(&Vector3::new(local.x, local.y, down))));
+                    }
                 }
-                let v = layer.at(&Vector3::new(local.x, local.y, down));
-                let g = [v[1], v[2], v[3], v[4], v[5]];
-                let k = row * placement.columns + column;
-                values[0][k] = v[0];
-                values[1][k] = nss_of_components(&g);
-                for c in 0..5 {
-                    values[2 + c][k] = g[c];
-                }
+            }
+        }
+    };
+    let threads = std::thread::available_parallelism().map_or(1, |n| n.get()).min(tiles.len().max(1));
+    let fitted: Vec<Result<Vec<Node>, GridError>> = std::thread::scope(|scope| {
+        let workers: Vec<_> = (0..threads).map(|_| scope.spawn(fit_tiles)).collect();
+        workers.into_iter().map(|w| w.join().unwrap_or_else(|p| std::panic::resume_unwind(p))).collect()
+    });
+    for nodes in fitted {
+        for (k, v) in nodes? {
+            let g = [v[1], v[2], v[3], v[4], v[5]];
+            values[0][k] = v[0];
+            values[1][k] = nss_of_components(&g);
+            for c in 0..5 {
+                values[2 + c][k] = g[c];
             }
         }
     }
     let report = GridReport {
         samples: samples.len(),
-        lines: lines.line.iter().copied().max().unwrap_or(0) as usize,
+        lines: lines.line.iter().filter(|&&l| l > 0).collect::<std::collections::BTreeSet<_>>().len(),
         line_spacing_m: spacing,
         points: points.len(),
         tiles: tiles.len(),
@@ -214,7 +239,7 @@ pub fn grid(samples: &[Sample], opts: &GridOptions) -> Result<Maps, GridError> {
         map_down_m: down,
     };
     tracing::debug!(?report, "gridded");
-    Ok(Maps { placement, values, report, lines: lines.line })
+    Ok(Maps { placement, values, report })
 }
 
 /// The data's white-noise σ per channel (eq. 28's weights), from second differences along

@@ -1,102 +1,84 @@
-//! The track split into survey lines at its turns (docs/method.md §10):
-//! a sample is on a line where the track, over a baseline either side,
-//! runs within [`MAX_OFF_COURSE_DEG`] of the survey's line direction; a run
-//! of such samples flown one way is a line. Turns are line 0.
+//! The survey's lines as the maps use them (docs/method.md §10): the geo
+//! stream's `line` numbers (the georeference stage splits the track at its
+//! turns, §9), the lines' common direction and their spacing. A line
+//! flown across the others (a tie line) is left out of the along-line
+//! averaging.
 
+use magpipe_georeference::{LineConfig, LineTracker};
+use magpipe_schemas::GeoFrame;
 use nalgebra::Vector2;
 
-/// How far the course may swing from the line direction on a line (sway
-/// and steering; a turn crosses it within a few metres).
-pub const MAX_OFF_COURSE_DEG: f64 = 20.0;
+/// How far a line's direction may be from the survey's to be one of its
+/// lines (a tie line is near 90° off).
+pub const MAX_OFF_DIRECTION_DEG: f64 = 20.0;
 
 /// The lines of a track.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Lines {
-    /// Per sample: its line, 1, 2, … in the order flown; 0 in a turn.
+    /// Per sample: its line; 0 in a turn or on a tie line.
     pub line: Vec<u32>,
-    /// The lines' direction (north, east), a unit vector; its sign is the first line's.
+    /// The lines' direction (north, east), a unit vector, the first line's way.
     pub direction: Vector2<f64>,
     /// The median distance between neighbouring lines, m.
     pub spacing_m: f64,
 }
 
-/// Splits the track `positions_m` (north, east, in the order flown) into
-/// lines; `baseline_m` is the stretch of track either side that gives a
-/// sample's course (about one line spacing).
-pub fn split(positions_m: &[Vector2<f64>], baseline_m: f64) -> Option<Lines> {
-    let n = positions_m.len();
-    if n < 3 {
+/// Numbers the lines of `frames` (the geo stream, in order) as the
+/// georeference stage does, where the stream carries none (one recorded
+/// before lines were numbered, or made outside the stage). Returns whether
+/// it did.
+pub fn number(frames: &mut [GeoFrame]) -> bool {
+    if frames.iter().any(|f| f.line != 0) {
+        return false;
+    }
+    let mut tracker = LineTracker::new(LineConfig::default());
+    let mut out = Vec::with_capacity(frames.len());
+    tracker.push(frames, &mut out);
+    tracker.finish(&mut out);
+    for (f, labelled) in frames.iter_mut().zip(out) {
+        f.line = labelled.line;
+    }
+    true
+}
+
+/// The lines of samples at `positions_m` (north, east) numbered `numbers`.
+pub fn of(positions_m: &[Vector2<f64>], numbers: &[u32]) -> Option<Lines> {
+    let count = numbers.iter().copied().max().unwrap_or(0) as usize;
+    if count == 0 {
         return None;
     }
-    // Distance along the track, for a baseline in metres whatever the speed.
-    let mut along = vec![0.0; n];
-    for i in 1..n {
-        along[i] = along[i - 1] + (positions_m[i] - positions_m[i - 1]).norm();
-    }
-    let mut course = vec![Vector2::zeros(); n];
-    let (mut lo, mut hi) = (0, 0);
-    for i in 0..n {
-        while along[i] - along[lo] > baseline_m {
-            lo += 1;
+    // Each line's chord, first sample to last.
+    let mut ends: Vec<Option<(Vector2<f64>, Vector2<f64>)>> = vec![None; count + 1];
+    for (p, &l) in positions_m.iter().zip(numbers) {
+        if l > 0 {
+            let e = &mut ends[l as usize];
+            *e = Some(e.map_or((*p, *p), |(a, _)| (a, *p)));
         }
-        while hi + 1 < n && along[hi] - along[i] < baseline_m {
-            hi += 1;
-        }
-        let d = positions_m[hi] - positions_m[lo];
-        course[i] = if d.norm() > 0.0 { d / d.norm() } else { Vector2::zeros() };
     }
-    // The line direction: the mean of the doubled course angles (a line
-    // flown back is the same line direction), weighted by the distance.
+    // The direction: the mean of the doubled chord angles (a line flown
+    // back is the same direction), weighted by length.
     let (mut c, mut s) = (0.0, 0.0);
-    for i in 1..n {
-        let a = course[i].y.atan2(course[i].x);
-        let w = along[i] - along[i - 1];
-        c += w * (2.0 * a).cos();
-        s += w * (2.0 * a).sin();
+    for (a, b) in ends.iter().flatten() {
+        let d = b - a;
+        let angle = d.y.atan2(d.x);
+        c += d.norm() * (2.0 * angle).cos();
+        s += d.norm() * (2.0 * angle).sin();
     }
     let mean = 0.5 * s.atan2(c);
     let mut direction = Vector2::new(mean.cos(), mean.sin());
-    let cos_max = MAX_OFF_COURSE_DEG.to_radians().cos();
-    let mut line = vec![0u32; n];
-    let (mut current, mut next, mut sign) = (0u32, 1u32, 0.0);
-    for i in 0..n {
-        let c = course[i].dot(&direction);
-        if c.abs() >= cos_max {
-            if current == 0 || c.signum() != sign {
-                current = next;
-                next += 1;
-                sign = c.signum();
-            }
-            line[i] = current;
-        } else {
-            current = 0;
-        }
-    }
-    // Lines shorter than a tenth of the longest are pieces of turns.
-    let count = next as usize;
-    let mut length = vec![0.0; count];
-    for i in 1..n {
-        if line[i] != 0 && line[i] == line[i - 1] {
-            length[line[i] as usize] += along[i] - along[i - 1];
-        }
-    }
-    let longest = length.iter().copied().fold(0.0, f64::max);
-    let mut renumber = vec![0u32; count];
-    let mut k = 0;
-    for l in 1..count {
-        if length[l] >= 0.1 * longest {
-            k += 1;
-            renumber[l] = k;
-        }
-    }
-    line.iter_mut().for_each(|l| *l = renumber[*l as usize]);
-    if k == 0 {
-        return None;
-    }
-    if line.iter().position(|&l| l == 1).is_some_and(|i| course[i].dot(&direction) < 0.0) {
+    let cos_max = MAX_OFF_DIRECTION_DEG.to_radians().cos();
+    let along: Vec<bool> = ends
+        .iter()
+        .map(|e| e.is_some_and(|(a, b)| (b - a).norm() > 0.0 && ((b - a).normalize().dot(&direction)).abs() >= cos_max))
+        .collect();
+    let line: Vec<u32> = numbers.iter().map(|&l| if along[l as usize] { l } else { 0 }).collect();
+    let first = (1..=count).find(|&l| along[l])?;
+    if let Some((a, b)) = ends[first]
+        && (b - a).dot(&direction) < 0.0
+    {
         direction = -direction;
     }
-    let spacing_m = spacing(positions_m, &line, k as usize, &direction);
+    let spacing_m = spacing(positions_m, &line, count, &direction);
     Some(Lines { line, direction, spacing_m })
 }
 
@@ -124,54 +106,54 @@ fn spacing(positions_m: &[Vector2<f64>], line: &[u32], lines: usize, direction: 
 mod tests {
     use super::*;
 
-    /// A lawnmower track: `lines` lines north and back, `spacing` apart,
-    /// joined by half circles, sampled every 2 cm.
-    fn lawnmower(lines: usize, length: f64, spacing: f64) -> (Vec<Vector2<f64>>, Vec<u32>) {
-        let mut p = Vec::new();
-        let mut truth = Vec::new();
-        let step = 0.02;
-        for l in 0..lines {
-            let e = l as f64 * spacing;
-            let (from, to) = if l % 2 == 0 { (0.0, length) } else { (length, 0.0) };
-            let k = (length / step) as usize;
-            for i in 0..=k {
-                p.push(Vector2::new(from + (to - from) * i as f64 / k as f64, e));
-                truth.push(l as u32 + 1);
-            }
-            if l + 1 < lines {
-                let r = spacing / 2.0;
-                let m = (std::f64::consts::PI * r / step) as usize;
-                for i in 1..m {
-                    let a = std::f64::consts::PI * i as f64 / m as f64;
-                    let n = if l % 2 == 0 { length + r * a.sin() } else { -r * a.sin() };
-                    p.push(Vector2::new(n, e + r - r * a.cos()));
-                    truth.push(0);
-                }
+    #[test]
+    fn lines_give_their_direction_and_spacing_and_a_tie_line_is_left_out() {
+        // Five lines north-east and back, 3 m apart, then a tie line across.
+        let d = Vector2::new(1.0, 1.0).normalize();
+        let across = Vector2::new(-d.y, d.x);
+        let (mut p, mut n) = (Vec::new(), Vec::new());
+        for l in 0..5 {
+            for i in 0..=100 {
+                let t = if l % 2 == 0 { i as f64 * 0.4 } else { 40.0 - i as f64 * 0.4 };
+                p.push(d * t + across * (3.0 * l as f64));
+                n.push(l as u32 + 1);
             }
         }
-        (p, truth)
+        for i in 0..=60 {
+            p.push(d * 20.0 + across * (i as f64 * 0.2));
+            n.push(6);
+        }
+        let lines = of(&p, &n).unwrap();
+        assert!((lines.direction - d).norm() < 1e-3, "{:?}", lines.direction);
+        assert!((lines.spacing_m - 3.0).abs() < 1e-9, "{}", lines.spacing_m);
+        assert!(lines.line[505..].iter().all(|&l| l == 0), "the tie line is out");
+        assert_eq!(lines.line[..505], n[..505]);
+        assert!(of(&p, &vec![0; p.len()]).is_none());
     }
 
     #[test]
-    fn a_lawnmower_track_splits_into_its_lines_with_its_spacing() {
-        for spacing in [2.0, 4.0, 25.0] {
-            let (p, truth) = lawnmower(7, 56.0, spacing);
-            let lines = split(&p, spacing.min(5.0)).unwrap();
-            assert!((lines.spacing_m - spacing).abs() < 1e-6, "{} against {spacing}", lines.spacing_m);
-            assert!((lines.direction - Vector2::new(1.0, 0.0)).norm() < 1e-4, "{:?}", lines.direction);
-            assert_eq!(lines.line.iter().max(), Some(&7));
-            // On each line's straight part (a baseline away from its ends) the
-            // line is the true one; in the turns' middles it is 0.
-            let wrong = p
-                .iter()
-                .zip(&truth)
-                .zip(&lines.line)
-                .filter(|&((q, &t), &l)| {
-                    let inside = q.x > spacing.min(5.0) && q.x < 56.0 - spacing.min(5.0);
-                    (t > 0 && inside && l != t) || (t == 0 && (q.x - 28.0).abs() > 28.0 + spacing / 4.0 && l != 0)
-                })
-                .count();
-            assert_eq!(wrong, 0, "spacing {spacing}");
-        }
+    fn a_stream_without_line_numbers_is_numbered_and_one_with_them_is_kept() {
+        // Two lines 40 m north and back, 4 m apart, joined by a half circle.
+        let mut frames = Vec::new();
+        let mut push = |n: f64, e: f64| {
+            let k = frames.len();
+            frames.push(GeoFrame {
+                seq: k as u64,
+                t_s: k as f64 * 0.02,
+                position_ned_m: [n, e, 0.0],
+                ..Default::default()
+            });
+        };
+        (0..=1000).for_each(|i| push(i as f64 * 0.04, 0.0));
+        (1..157).for_each(|i| {
+            let a = std::f64::consts::PI * i as f64 / 157.0;
+            push(40.0 + 2.0 * a.sin(), 2.0 - 2.0 * a.cos());
+        });
+        (0..=1000).for_each(|i| push(40.0 - i as f64 * 0.04, 4.0));
+        assert!(number(&mut frames));
+        assert_eq!((frames[500].line, frames[1157 + 500].line, frames[1078].line), (1, 2, 0));
+        frames[500].line = 7;
+        assert!(!number(&mut frames), "numbers there are kept");
+        assert_eq!(frames[500].line, 7);
     }
 }

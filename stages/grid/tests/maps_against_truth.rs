@@ -38,7 +38,9 @@ fn repo(path: &str) -> std::path::PathBuf {
 /// apart over the same width), corrected with the true calibration and
 /// georeferenced in process.
 fn survey(spacing_m: f64) -> (Twin, Vec<Sample>, LocalFrame) {
-    let (twin, geo, frame) = geo_stream(spacing_m);
+    let (twin, mut geo, frame) = geo_stream(spacing_m);
+    // Numbered as the georeference stage numbers them.
+    assert!(magpipe_grid::lines::number(&mut geo));
     let samples = geo.iter().filter_map(Sample::from_geo).collect();
     (twin, samples, frame)
 }
@@ -282,17 +284,17 @@ with rasterio.open(os.path.join(d, 'anomaly_total_nt.tif')) as f:
 #[test]
 fn the_line_data_reads_back_in_aseg_gdf2_and_pandas_record_for_record() {
     use magpipe_grid::export::{Format, export};
-    let (_twin, geo, _frame) = geo_stream(2.0);
+    let (_twin, mut geo, _frame) = geo_stream(2.0);
+    magpipe_grid::lines::number(&mut geo);
     let dir = tempfile::tempdir().unwrap();
     for f in [Format::Gdf2, Format::Xyz, Format::Csv] {
         export(&geo, f, dir.path(), "geo").unwrap();
     }
-    let lines = magpipe_grid::export::lines_of(&geo);
     let mut truth = String::from("seq,line,anomaly,gnn,lat\n");
-    for (g, l) in geo.iter().zip(&lines) {
+    for g in &geo {
         truth += &format!(
-            "{},{l},{:.6},{:.6},{:.10}\n",
-            g.seq, g.anomaly_total_nt, g.gradient_ned_nt_per_m[0], g.geodetic[0]
+            "{},{},{:.6},{:.6},{:.10}\n",
+            g.seq, g.line, g.anomaly_total_nt, g.gradient_ned_nt_per_m[0], g.geodetic[0]
         );
     }
     std::fs::write(dir.path().join("truth.csv"), truth).unwrap();
