@@ -174,6 +174,8 @@ struct RunSlot {
     dir: PathBuf,
     loaded: Option<Option<Arc<RunNavigation>>>,
     summary: Option<NavigationSummary>,
+    /// How its lines are numbered, kept past the navigation.
+    lines: LineConfig,
     parts: usize,
     remaining: usize,
 }
@@ -183,6 +185,7 @@ impl RunSlot {
         if self.loaded.is_none() {
             let nav = RunNavigation::load(&self.dir, inst)?;
             self.summary = nav.as_ref().map(|n| n.summary.clone());
+            self.lines = nav.as_ref().map_or_else(LineConfig::default, |n| n.lines);
             self.loaded = Some(nav.map(Arc::new));
         }
         Ok(self.loaded.clone().flatten())
@@ -234,7 +237,14 @@ pub fn reprocess(
     let mut runs: BTreeMap<PathBuf, Mutex<RunSlot>> = BTreeMap::new();
     for p in parts {
         let slot = runs.entry(p.run.clone()).or_insert_with(|| {
-            Mutex::new(RunSlot { dir: archive.join(&p.run), loaded: None, summary: None, parts: 0, remaining: 0 })
+            Mutex::new(RunSlot {
+                dir: archive.join(&p.run),
+                loaded: None,
+                summary: None,
+                lines: LineConfig::default(),
+                parts: 0,
+                remaining: 0,
+            })
         });
         let slot = slot.get_mut().unwrap_or_else(|e| e.into_inner());
         slot.parts += 1;
@@ -286,14 +296,14 @@ pub fn reprocess(
     // A survey line runs across parts: each run's are numbered in order
     // once all of them are on the map.
     let t = Instant::now();
-    for run in runs.keys() {
+    for (run, slot) in &runs {
         let geo: Vec<PathBuf> = discovered
             .iter()
             .zip(&parts)
             .filter(|(p, _)| &p.run == run)
             .filter_map(|(_, d)| d.geo_output.clone())
             .collect();
-        number_lines(&geo)?;
+        number_lines(&geo, lock(slot).lines)?;
     }
     let mut busy = busy.into_inner().unwrap_or_else(|e| e.into_inner());
     busy.georeference += t.elapsed().as_secs_f64();
@@ -425,8 +435,8 @@ fn one_part(
 /// Numbers the survey lines of one run's geo parts (in order) as the live
 /// georeference stage numbers its stream (docs/method.md §9, *Lines*); a
 /// part whose lines are already these is left as it is.
-fn number_lines(geo_parts: &[PathBuf]) -> Result<(), ReprocessError> {
-    let mut tracker = LineTracker::new(LineConfig::default());
+fn number_lines(geo_parts: &[PathBuf], cfg: LineConfig) -> Result<(), ReprocessError> {
+    let mut tracker = LineTracker::new(cfg);
     let mut waiting = Waiting::new();
     let mut labelled = Vec::new();
     for path in geo_parts {

@@ -10,7 +10,7 @@
 use std::path::{Path, PathBuf};
 
 use magpipe_georeference::stage::GeoreferenceParams;
-use magpipe_georeference::{Georeferencer, MainField, Mounting, NavTrack};
+use magpipe_georeference::{Georeferencer, LineConfig, MainField, Mounting, NavTrack};
 use magpipe_pipeline::config::PipelineFile;
 use magpipe_pipeline::manifest::RunInfo;
 use magpipe_pipeline::recorder::existing_parts;
@@ -26,6 +26,8 @@ use crate::ReprocessError;
 pub struct RunNavigation {
     pub track: NavTrack,
     pub geo: Georeferencer,
+    /// How its stage split the track into survey lines.
+    pub lines: LineConfig,
     pub summary: NavigationSummary,
 }
 
@@ -62,6 +64,7 @@ impl RunNavigation {
             hashes.push(sha256_file(p)?);
         }
         let origin = params.as_ref().and_then(GeoreferenceParams::origin);
+        let lines = params.as_ref().map_or_else(LineConfig::default, GeoreferenceParams::lines);
         let (origin_deg, date) = params.map(|p| (p.origin_deg, p.date)).unwrap_or_default();
         let nav_err = |message: String| ReprocessError::Archive { path: run_dir.join("nav"), message };
         let track = NavTrack::new(&rows, origin).map_err(|e| nav_err(e.to_string()))?;
@@ -81,7 +84,7 @@ impl RunNavigation {
             params_from,
             sha256: sha256_hex(hashes.join("\n").as_bytes()),
         };
-        Ok(Some(Self { track, geo, summary }))
+        Ok(Some(Self { track, geo, lines, summary }))
     }
 }
 

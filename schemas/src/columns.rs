@@ -751,7 +751,7 @@ mod tests {
                 ColumnKind::Name => 32,
             };
             let reserved = match R::SCHEMA_NAME {
-                "truth_frame" => 7,
+                "truth_frame" | "geo_frame" => 7,
                 "target_frame" | "precal_solution" | "bench_stop" | "base_solution" | "pose_solution" | "nav_frame"
                 | "geo_target" => 0,
                 _ => 3,

@@ -201,7 +201,7 @@ const CASES: &[Case] = &[
         entry: "",
         runs_alone: true,
         good: "instrument = \"INSTRUMENT\", date = \"2026-06-01\"",
-        keys: "instrument, origin_deg, date",
+        keys: "instrument, origin_deg, date, line_baseline_m, min_line_m",
         wrong_type: Some(("instrument = \"INSTRUMENT\", origin_deg = 52", "invalid type")),
         missing: Some(("date = \"2026-06-01\"", "instrument")),
         no_file: Some(("instrument = \"nope.toml\"", "instrument")),

@@ -77,6 +77,14 @@ pub struct GeoreferenceParams {
     /// The survey's date, `YYYY-MM-DD`, for the World Magnetic Model's main
     /// field and the total-field anomaly.
     pub date: Option<String>,
+    /// The survey lines: the stretch of track behind and ahead of a frame
+    /// that gives its course, m (default 2; about the line spacing and
+    /// under the turns' radius).
+    pub line_baseline_m: Option<f64>,
+    /// The survey lines: a straight stretch shorter than this is part of a
+    /// turn, m (default 10; longer than a third of the turns' radius,
+    /// shorter than the lines).
+    pub min_line_m: Option<f64>,
 }
 
 impl Params for GeoreferenceParams {
@@ -92,7 +100,8 @@ impl Params for GeoreferenceParams {
             let frame = LocalFrame::new(self.origin().unwrap_or(Geodetic::from_deg(0.0, 0.0, 0.0)));
             MainField::new(&frame, date).map_err(|e| ParamProblem::new("date", e))?;
         }
-        Ok(())
+        ctx.within_opt("line_baseline_m", self.line_baseline_m, 0.01, 1e4, "m")?;
+        ctx.within_opt("min_line_m", self.min_line_m, 0.0, 1e5, "m")
     }
 }
 
@@ -100,6 +109,16 @@ impl GeoreferenceParams {
     /// The local frame's origin, when given.
     pub fn origin(&self) -> Option<Geodetic> {
         self.origin_deg.map(|[lat, lon, h]| Geodetic::from_deg(lat, lon, h))
+    }
+
+    /// How the track is split into survey lines.
+    pub fn lines(&self) -> LineConfig {
+        let d = LineConfig::default();
+        LineConfig {
+            baseline_m: self.line_baseline_m.unwrap_or(d.baseline_m),
+            min_line_m: self.min_line_m.unwrap_or(d.min_line_m),
+            ..d
+        }
     }
 }
 
@@ -122,7 +141,7 @@ fn run_georeference(ctx: &StageContext<'_>, p: GeoreferenceParams) -> Result<Sta
     if let (Some(date), None) = (&p.date, origin) {
         join = join.with_main_field_on(date);
     }
-    let lines = LineTracker::new(LineConfig::default());
+    let lines = LineTracker::new(p.lines());
     let state = RefCell::new(JoinState { join, lines, out, sent: 0 });
     let failed = |e: &dyn std::fmt::Display| ctx.failed(e.to_string());
     let mut stats = {
