@@ -139,23 +139,8 @@ fn a_navigation_file_at_a_tenth_of_the_rate_places_every_frame_and_another_clock
 #[test]
 fn kill9_of_georeference_and_targets_late_in_a_long_survey_loses_nothing_and_changes_nothing() {
     let dir = tempfile::tempdir().unwrap();
-    let scenario = dir.path().join("long-grid-scenario.toml");
-    std::fs::write(
-        &scenario,
-        format!(
-            "base = \"{}\"\ninstrument = \"{}\"\n\n[survey]\nline_length_m = 1200.0\n",
-            repo("examples/scenarios/survey-grid.toml").display(),
-            repo("examples/scenarios/survey-grid-instrument.toml").display()
-        ),
-    )
-    .unwrap();
-    let mut l = Scenario::load(&scenario).unwrap();
-    l.scenario.precal = None;
-    l.scenario.bench = None;
-    let twin = Twin::new(l).unwrap();
+    let (scenario, twin, cal) = support::long_grid_survey(dir.path(), "long-grid-scenario", 1200.0);
     let n = twin.frame_count();
-    let cal = dir.path().join("truth.toml");
-    twin.truth_calibration().save(&cal).unwrap();
     let instrument = repo("examples/scenarios/survey-grid-instrument.toml");
     let text = format!(
         r#"[pipeline]

@@ -7,29 +7,13 @@
 
 use std::time::Duration;
 
-use crate::support::{self, Run, correct_and_georeference, kill9, pipeline, repo};
-use magpipe_twin::{Scenario, Twin};
+use crate::support::{self, Run, correct_and_georeference, kill9, pipeline};
 
 #[test]
 fn kill9_of_grid_late_in_a_survey_gives_the_maps_of_the_recording() {
     let dir = tempfile::tempdir().unwrap();
-    let scenario = dir.path().join("grid-scenario.toml");
-    std::fs::write(
-        &scenario,
-        format!(
-            "base = \"{}\"\ninstrument = \"{}\"\n\n[survey]\nline_length_m = 150.0\n",
-            repo("examples/scenarios/survey-grid.toml").display(),
-            repo("examples/scenarios/survey-grid-instrument.toml").display()
-        ),
-    )
-    .unwrap();
-    let mut l = Scenario::load(&scenario).unwrap();
-    l.scenario.precal = None;
-    l.scenario.bench = None;
-    let twin = Twin::new(l).unwrap();
+    let (scenario, twin, cal) = support::long_grid_survey(dir.path(), "grid-scenario", 150.0);
     let n = twin.frame_count();
-    let cal = dir.path().join("truth.toml");
-    twin.truth_calibration().save(&cal).unwrap();
     let text = format!(
         r#"[pipeline]
 name = "grid"

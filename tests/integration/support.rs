@@ -331,3 +331,26 @@ params = {{ instrument = "{instrument}", origin_deg = [55.75, 37.62, 150.0]{extr
         instrument = repo("examples/scenarios/survey-grid-instrument.toml").display(),
     )
 }
+
+/// The twin's grid survey (`examples/scenarios/survey-grid.toml`) with its
+/// lines `line_length_m` long, the survey alone, written as
+/// `DIR/NAME.toml`; with the twin and its true calibration (`DIR/truth.toml`).
+pub fn long_grid_survey(dir: &Path, name: &str, line_length_m: f64) -> (PathBuf, magpipe_twin::Twin, PathBuf) {
+    let scenario = dir.join(format!("{name}.toml"));
+    std::fs::write(
+        &scenario,
+        format!(
+            "base = \"{}\"\ninstrument = \"{}\"\n\n[survey]\nline_length_m = {line_length_m:?}\n",
+            repo("examples/scenarios/survey-grid.toml").display(),
+            repo("examples/scenarios/survey-grid-instrument.toml").display()
+        ),
+    )
+    .unwrap();
+    let mut l = magpipe_twin::Scenario::load(&scenario).unwrap();
+    l.scenario.precal = None;
+    l.scenario.bench = None;
+    let twin = magpipe_twin::Twin::new(l).unwrap();
+    let cal = dir.join("truth.toml");
+    twin.truth_calibration().save(&cal).unwrap();
+    (scenario, twin, cal)
+}
