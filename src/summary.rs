@@ -1,5 +1,5 @@
 //! What `magpipe run` prints when a run ends: the calibration's verdict,
-//! the targets found.
+//! the targets and the lines found.
 
 use std::path::{Path, PathBuf};
 
@@ -24,10 +24,11 @@ pub fn print_calibration(path: &Path) {
     println!("calibration {}: closing check {verdict}: {}; in {}", cal.id, figures.join(", "), path.display());
 }
 
-/// The targets of a recorded `target_frame` or `geo_target` stream, one
-/// line each (what a surveyor looks for first); nothing for other streams.
+/// The targets of a recorded `target_frame` or `geo_target` stream, or the
+/// segments of a `geo_line` stream, one line each (what a surveyor looks
+/// for first); nothing for other streams.
 pub fn print_targets(parts: &[PathBuf]) {
-    use magpipe_schemas::{GeoTargetFrame, Record, TargetFrame, target_quality};
+    use magpipe_schemas::{GeoLineFrame, GeoTargetFrame, Record, TargetFrame, target_quality};
     fn read<R: Record>(parts: &[PathBuf]) -> Vec<R> {
         let mut out = Vec::new();
         for part in parts {
@@ -67,8 +68,31 @@ pub fn print_targets(parts: &[PathBuf]) {
         if !others.is_empty() {
             let seqs: Vec<String> = others.iter().map(|t| t.seq.to_string()).collect();
             println!(
-                "    targets {} are not dipoles (a line source such as a pipe or cable, or several sources): in the stream with quality bit 0",
+                "    targets {} are not dipoles (several sources, or a line no line fit took in): in the stream with quality bit 0",
                 seqs.join(", ")
+            );
+        }
+    } else if schema.as_deref() == Some(GeoLineFrame::SCHEMA_NAME) {
+        for l in read::<GeoLineFrame>(parts) {
+            let strength = if l.current_a.is_finite() {
+                format!("{:.3} ± {:.3} A", l.current_a, l.current_sigma_a)
+            } else {
+                format!("magnetised {:.2} A·m²/m", l.moment_across_am.hypot(l.moment_normal_am))
+            };
+            let depth = (l.a_ned_m[2] + l.b_ned_m[2]) / 2.0;
+            println!(
+                "    line {} (source {}, {} passes): {:.7}° {:.7}° to {:.7}° {:.7}°, azimuth {:.2} ± {:.2}°, down {depth:+.2} ± {:.2} m, across ± {:.2} m, {strength}",
+                l.seq,
+                l.source,
+                l.passes,
+                l.a_geodetic[0],
+                l.a_geodetic[1],
+                l.b_geodetic[0],
+                l.b_geodetic[1],
+                l.azimuth_deg,
+                l.azimuth_sigma_deg,
+                l.down_sigma_m,
+                l.across_sigma_m
             );
         }
     }

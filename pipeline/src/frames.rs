@@ -5,8 +5,8 @@ use std::fmt::Debug;
 
 use iceoryx2::prelude::ZeroCopySend;
 use magpipe_schemas::{
-    BaseRow, CorrectedFrame, FrameType, GeoFrame, GeoTargetFrame, NavFrame, PoseRow, PrecalRow, PrecalibratedFrame,
-    RawFrame, Record, StopRow, TargetFrame, TruthFrame,
+    BaseRow, CorrectedFrame, FrameType, GeoFrame, GeoLineFrame, GeoTargetFrame, NavFrame, PoseRow, PrecalRow,
+    PrecalibratedFrame, RawFrame, Record, StopRow, TargetFrame, TruthFrame,
 };
 
 use crate::transport::HasSeq;
@@ -39,6 +39,7 @@ pub fn with_frame_type<V: FrameVisitor>(t: FrameType, v: V) -> V::Output {
         FrameType::Nav => v.visit::<NavFrame>(),
         FrameType::Geo => v.visit::<GeoFrame>(),
         FrameType::GeoTarget => v.visit::<GeoTargetFrame>(),
+        FrameType::GeoLine => v.visit::<GeoLineFrame>(),
     }
 }
 

@@ -82,6 +82,12 @@ pub trait Filter {
     fn finish(&mut self, _out: &mut Vec<Self::Out>) -> Result<(), StageError> {
         Ok(())
     }
+    /// Called instead of [`Filter::finish`] when the input stopped without
+    /// its end, before the outputs end: a filter that serves outputs of its
+    /// own ends them here.
+    fn interrupted(&mut self) -> Result<(), StageError> {
+        Ok(())
+    }
 }
 
 /// Consumes frames.
@@ -514,7 +520,9 @@ where
         stats.frames_out += out.len() as u64;
         send_all(outputs, &out)
     })?;
-    if !stats.interrupted {
+    if stats.interrupted {
+        filter.interrupted()?;
+    } else {
         out.clear();
         filter.finish(&mut out)?;
         send_all(outputs, &out)?;

@@ -27,8 +27,10 @@ pub struct Overlay {
     pub track: Vec<Vec<(f64, f64)>>,
     /// Point targets and their labels.
     pub dipoles: Vec<(f64, f64, String)>,
-    /// Sources that are not dipoles (lines, extended bodies).
+    /// Sources that are not dipoles (several sources, a line no fit took in).
     pub others: Vec<(f64, f64)>,
+    /// Line sources, each segment from end to end.
+    pub lines: Vec<[(f64, f64); 2]>,
 }
 
 /// Labels of a map figure.
@@ -177,6 +179,14 @@ pub fn map(axes: &MapAxes, raster: &Raster, overlay: &Overlay) -> Result<String,
         for stretch in &overlay.track {
             chart
                 .draw_series(std::iter::once(PathElement::new(stretch.clone(), BLACK.mix(0.45))))
+                .map_err(plot_error)?;
+        }
+        for segment in &overlay.lines {
+            chart
+                .draw_series([
+                    PathElement::new(segment.to_vec(), WHITE.stroke_width(5)),
+                    PathElement::new(segment.to_vec(), BLACK.stroke_width(3)),
+                ])
                 .map_err(plot_error)?;
         }
         chart

@@ -124,11 +124,12 @@ pub fn xy(axes: &Axes, series: &[Series], x_range: Range, y_range: Range) -> Res
                     .label(s.name.as_str())
                     .legend(move |(x, y)| Circle::new((x + 10, y), 3, c.filled()));
             } else {
-                chart
-                    .draw_series(LineSeries::new(s.points.iter().copied(), c))
-                    .map_err(plot_error)?
-                    .label(s.name.as_str())
-                    .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], c));
+                let drawn = chart.draw_series(LineSeries::new(s.points.iter().copied(), c)).map_err(plot_error)?;
+                // A series without a name (the second piece of one that
+                // is drawn in pieces) has no legend entry of its own.
+                if !s.name.is_empty() {
+                    drawn.label(s.name.as_str()).legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], c));
+                }
             }
         }
         if series.len() > 1 {

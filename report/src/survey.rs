@@ -6,7 +6,7 @@ use std::path::Path;
 
 use magpipe_schemas::frame::flags;
 use magpipe_schemas::io::parquet::schema_name;
-use magpipe_schemas::{CorrectedFrame, GeoFrame, GeoTargetFrame, Record, TargetFrame, target_quality};
+use magpipe_schemas::{CorrectedFrame, GeoFrame, GeoLineFrame, GeoTargetFrame, Record, TargetFrame, target_quality};
 
 use crate::html::{Page, text};
 use crate::map::{self, MapAxes, Overlay, Raster};
@@ -36,9 +36,16 @@ pub fn section(page: &mut Page, run: &Path) -> Result<(), ReportError> {
     let applied = calibrations(run)?;
     let invalid = corrected.iter().filter(|f| f.flags & flags::TENSOR_INVALID != 0).count();
     let problems = problems(run)?;
+    let lines: Vec<GeoLineFrame> =
+        if run.join("lines").is_dir() { read_stream(&run.join("lines"))? } else { Vec::new() };
     let points = world_targets.iter().filter(|t| t.quality & target_quality::NOT_A_DIPOLE == 0).count();
+    let sources = lines.iter().map(|l| l.source).collect::<std::collections::BTreeSet<_>>().len();
     let located = if world {
-        format!("{points} point targets, {} other sources", world_targets.len() - points)
+        format!(
+            "{points} point targets, {sources} line sources in {} segments, {} other sources",
+            lines.len(),
+            world_targets.len() - points
+        )
     } else {
         format!("{} targets located", targets.len())
     };
@@ -55,7 +62,7 @@ pub fn section(page: &mut Page, run: &Path) -> Result<(), ReportError> {
     }
     if run.join("geo").is_dir() {
         let geo: Vec<GeoFrame> = read_stream(&run.join("geo"))?;
-        return world_section(page, run, &geo, &world_targets);
+        return world_section(page, run, &geo, &world_targets, &lines);
     }
     if !corrected.is_empty() {
         let frames = plot::thin(&corrected, MAX_POINTS);
@@ -145,7 +152,13 @@ fn tensor_figure(
 
 /// The survey on the map: the track, the field and tensor along it in
 /// north-east-down, the targets where they are.
-fn world_section(page: &mut Page, run: &Path, geo: &[GeoFrame], targets: &[GeoTargetFrame]) -> Result<(), ReportError> {
+fn world_section(
+    page: &mut Page,
+    run: &Path,
+    geo: &[GeoFrame],
+    targets: &[GeoTargetFrame],
+    lines: &[GeoLineFrame],
+) -> Result<(), ReportError> {
     let placed: Vec<GeoFrame> = geo.iter().filter(|g| g.flags & flags::NAV_MISSING == 0).copied().collect::<Vec<_>>();
     let frames = plot::thin(&placed, MAX_POINTS);
     let series = |f: &dyn Fn(&GeoFrame) -> f64| frames.iter().map(|g| (g.t_s, f(g))).collect::<Vec<_>>();
@@ -155,7 +168,7 @@ fn world_section(page: &mut Page, run: &Path, geo: &[GeoFrame], targets: &[GeoTa
         if missing > 0 { format!(" {missing} frames had no navigation and are not drawn.") } else { String::new() }
     ));
     let is_point = |t: &&GeoTargetFrame| t.quality & target_quality::NOT_A_DIPOLE == 0;
-    maps(page, run, &frames, targets)?;
+    maps(page, run, &frames, targets, lines)?;
     let mut map = vec![Series::line(
         "track",
         PALETTE[2],
@@ -167,10 +180,14 @@ fn world_section(page: &mut Page, run: &Path, geo: &[GeoFrame], targets: &[GeoTa
         targets.iter().filter(is_point).map(|t| (t.position_ned_m[1], t.position_ned_m[0])).collect(),
     ));
     map.push(Series::dots(
-        "not dipoles (lines, other sources)",
+        "not dipoles",
         PALETTE[3],
         targets.iter().filter(|t| !is_point(t)).map(|t| (t.position_ned_m[1], t.position_ned_m[0])).collect(),
     ));
+    for (i, l) in lines.iter().enumerate() {
+        let ends = vec![(l.a_ned_m[1], l.a_ned_m[0]), (l.b_ned_m[1], l.b_ned_m[0])];
+        map.push(Series::line(if i == 0 { "lines (pipes, cables)" } else { "" }, PALETTE[4], ends));
+    }
     page.figures(vec![
         plot::xy(&Axes { title: "Track and targets", x: "east, m", y: "north, m" }, &map, Range::Data, Range::Data)?,
         nss_figure(series(&|g| g.nss_nt_per_m))?,
@@ -184,8 +201,9 @@ fn world_section(page: &mut Page, run: &Path, geo: &[GeoFrame], targets: &[GeoTa
             series(&|g| g.gradient_ned_nt_per_m[i])
         })?,
     ]);
+    line_table(page, lines);
     if targets.is_empty() {
-        page.paragraph("No target was located.");
+        page.paragraph("No point target was located.");
         return Ok(());
     }
     page.heading(3, "Targets");
@@ -234,9 +252,70 @@ fn world_section(page: &mut Page, run: &Path, geo: &[GeoFrame], targets: &[GeoTa
     Ok(())
 }
 
+/// The line sources, one row per segment: where, how deep, which way, and
+/// the current or the magnetisation, with σ.
+fn line_table(page: &mut Page, lines: &[GeoLineFrame]) {
+    if lines.is_empty() {
+        return;
+    }
+    page.heading(3, "Lines (pipes, cables)");
+    page.note(
+        "Each straight segment fitted to the passes over it (docs/method.md §9 eqs. 25–28): a current (field ∝ 1/ρ) or a magnetised pipe (∝ 1/ρ²), chosen by fit; \
+         segments of one source meet at a bend. Depth and σ at the middle of the segment's crossings.",
+    );
+    let na = |v: f64, s: f64, unit: &str| if v.is_finite() { format!("{v:.3} ± {s:.3} {unit}") } else { "—".into() };
+    let rows: Vec<_> = lines
+        .iter()
+        .map(|l| {
+            let moment = l.moment_across_am.hypot(l.moment_normal_am);
+            let moment_sigma = if moment > 0.0 {
+                (l.moment_across_am * l.moment_sigma_across_am).hypot(l.moment_normal_am * l.moment_sigma_normal_am)
+                    / moment
+            } else {
+                f64::NAN
+            };
+            vec![
+                text(l.seq.to_string()),
+                text(l.source.to_string()),
+                text(format!("{:.7}, {:.7}", l.a_geodetic[0], l.a_geodetic[1])),
+                text(format!("{:.7}, {:.7}", l.b_geodetic[0], l.b_geodetic[1])),
+                text(format!("{:.2} ± {:.2}", l.azimuth_deg, l.azimuth_sigma_deg)),
+                text(format!("{:+.2} ± {:.2}", (l.a_ned_m[2] + l.b_ned_m[2]) / 2.0, l.down_sigma_m)),
+                text(format!("{:.3}", l.across_sigma_m)),
+                text(na(l.current_a, l.current_sigma_a, "A")),
+                text(na(moment, moment_sigma, "A·m²/m")),
+                text(l.passes.to_string()),
+                text(format!("{:.2}", l.chi2_per_dof)),
+            ]
+        })
+        .collect();
+    page.table(
+        &[
+            "segment",
+            "source",
+            "from lat, lon, deg",
+            "to lat, lon, deg",
+            "azimuth, deg",
+            "down, m",
+            "σ across, m",
+            "current",
+            "magnetisation",
+            "passes",
+            "χ²/dof",
+        ],
+        &rows,
+    );
+}
+
 /// The maps of `RUN/maps/` (the `grid` kind's or `magpipe grid`'s), the
-/// anomaly and the NSS, with the track and the targets on them.
-fn maps(page: &mut Page, run: &Path, track: &[GeoFrame], targets: &[GeoTargetFrame]) -> Result<(), ReportError> {
+/// anomaly and the NSS, with the track, the targets and the lines on them.
+fn maps(
+    page: &mut Page,
+    run: &Path,
+    track: &[GeoFrame],
+    targets: &[GeoTargetFrame],
+    lines: &[GeoLineFrame],
+) -> Result<(), ReportError> {
     let wanted =
         [("anomaly_total_nt", "Total-field anomaly", "nT"), ("nss_nt_per_m", "Normalised source strength", "nT/m")];
     let mut figures = Vec::new();
@@ -271,6 +350,11 @@ fn maps(page: &mut Page, run: &Path, track: &[GeoFrame], targets: &[GeoTargetFra
                 .filter(|t| t.quality & target_quality::NOT_A_DIPOLE != 0)
                 .map(|t| on_map(t.geodetic[0], t.geodetic[1]))
                 .collect(),
+            lines: lines
+                .iter()
+                .filter(|l| l.a_geodetic.iter().chain(&l.b_geodetic).all(|v| v.is_finite()))
+                .map(|l| [on_map(l.a_geodetic[0], l.a_geodetic[1]), on_map(l.b_geodetic[0], l.b_geodetic[1])])
+                .collect(),
         };
         let p = r.placement;
         let centre = track.get(track.len() / 2).map_or([f64::NAN; 3], |g| g.geodetic);
@@ -294,7 +378,7 @@ fn maps(page: &mut Page, run: &Path, track: &[GeoFrame], targets: &[GeoTargetFra
     page.heading(3, "Maps");
     page.note(
         "Gridded from the anomaly and the measured tensor (docs/method.md §10); colours equalised over the map's values, lit from the north-west. \
-         Track in grey, point targets as numbered circles, other sources as triangles; the arrow points to true north. \
+         Track in grey, point targets as numbered circles, lines (pipes, cables) in black, other sources as triangles; the arrow points to true north. \
          The GeoTIFFs are in maps/.",
     );
     page.figures(figures);

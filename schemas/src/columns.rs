@@ -11,8 +11,8 @@ use std::collections::BTreeMap;
 
 pub use crate::frame::Name;
 use crate::frame::{
-    CorrectedFrame, GeoFrame, GeoTargetFrame, N_SENSORS, NavFrame, Phase, PrecalibratedFrame, RawFrame, TargetFrame,
-    TruthFrame, flags, target_quality,
+    CorrectedFrame, GeoFrame, GeoLineFrame, GeoTargetFrame, N_SENSORS, NavFrame, Phase, PrecalibratedFrame, RawFrame,
+    TargetFrame, TruthFrame, flags, target_quality,
 };
 
 /// Version of the column contract written to every file.
@@ -580,6 +580,75 @@ record! {
 }
 
 record! {
+    GeoLineFrame = "geo_line", contiguous_seq = true {
+        seq: U64 => ("seq", "1", "none", "segment number, from 0 in the order found"),
+        t_s: F64 => ("t_s", "s", "none", "time of the peak of the segment's first pass"),
+        a_ned_m[a: 3]: F64 => (
+            format!("a_{}_m", NED[a]),
+            "m",
+            "local-NED",
+            format!("first end of the segment from the survey origin, {} component", NED[a]),
+        ),
+        b_ned_m[a: 3]: F64 => (
+            format!("b_{}_m", NED[a]),
+            "m",
+            "local-NED",
+            format!("second end of the segment from the survey origin, {} component", NED[a]),
+        ),
+        a_geodetic[a: 3]: F64 => (
+            format!("a_{}", GEODETIC[a]),
+            GEODETIC_UNIT[a],
+            "WGS84",
+            format!("first end's {}; NaN without a geodetic origin", ["latitude", "longitude", "ellipsoidal height"][a]),
+        ),
+        b_geodetic[a: 3]: F64 => (
+            format!("b_{}", GEODETIC[a]),
+            GEODETIC_UNIT[a],
+            "WGS84",
+            format!("second end's {}; NaN without a geodetic origin", ["latitude", "longitude", "ellipsoidal height"][a]),
+        ),
+        azimuth_deg: F64 => ("azimuth_deg", "deg", "local-NED", "direction from north towards east, 0-180"),
+        azimuth_sigma_deg: F64 => ("azimuth_sigma_deg", "deg", "none", "1-sigma of the azimuth"),
+        dip_deg: F64 => ("dip_deg", "deg", "local-NED", "below the horizontal towards the second end; 0 when held level"),
+        dip_sigma_deg: F64 => ("dip_sigma_deg", "deg", "none", "1-sigma of the dip; 0 when held level"),
+        across_sigma_m: F64 => (
+            "across_sigma_m",
+            "m",
+            "none",
+            "1-sigma of the position across the line, horizontal, at the middle of its crossings",
+        ),
+        down_sigma_m: F64 => ("down_sigma_m", "m", "none", "1-sigma of the depth at the middle of its crossings"),
+        current_a: F64 => ("current_a", "A", "none", "current along the azimuth; NaN for a line without one"),
+        current_sigma_a: F64 => ("current_sigma_a", "A", "none", "1-sigma of the current"),
+        moment_across_am: F64 => (
+            "moment_across_am",
+            "A·m²/m",
+            "line",
+            "magnetic moment per length across the line, horizontal, to the right of the azimuth; NaN for a line without one",
+        ),
+        moment_normal_am: F64 => (
+            "moment_normal_am",
+            "A·m²/m",
+            "line",
+            "magnetic moment per length normal to the line and the across direction, down for a level line; NaN for a line without one",
+        ),
+        moment_sigma_across_am: F64 => ("moment_sigma_across_am", "A·m²/m", "line", "1-sigma of moment_across_am"),
+        moment_sigma_normal_am: F64 => ("moment_sigma_normal_am", "A·m²/m", "line", "1-sigma of moment_normal_am"),
+        nss_peak_nt_per_m: F64 => ("nss_peak_nt_per_m", "nT/m", "none", "strongest normalised source strength over its passes"),
+        chi2_per_dof: F64 => ("chi2_per_dof", "1", "none", "chi-square per degree of freedom of the joint fit to its passes' frames"),
+        misfit_rel: F64 => (
+            "misfit_rel",
+            "1",
+            "none",
+            "what the line fit leaves of the sensors' differences beyond their noise over what it explains, RMS",
+        ),
+        passes: U32 => ("passes", "1", "none", "passes fitted together"),
+        source: U32 => ("source", "1", "none", "line source number, shared by the segments of one pipe joined at bends"),
+        joined: U32 => ("joined", "1", "none", "bit 0: the first end is joined to another segment at a bend; bit 1: the second"),
+    }
+}
+
+record! {
     TargetFrame = "target_frame", contiguous_seq = false {
         seq: U64 => ("seq", "1", "none", "seq of the pass's strongest frame"),
         t_s: F64 => ("t_s", "s", "none", "time of that frame"),
@@ -752,6 +821,7 @@ mod tests {
             };
             let reserved = match R::SCHEMA_NAME {
                 "truth_frame" | "geo_frame" => 7,
+                "geo_line" => 4,
                 "target_frame" | "precal_solution" | "bench_stop" | "base_solution" | "pose_solution" | "nav_frame"
                 | "geo_target" => 0,
                 _ => 3,
@@ -777,5 +847,6 @@ mod tests {
         assert_eq!(check::<crate::frame::NavFrame>(), 18);
         assert_eq!(check::<GeoFrame>(), 40);
         assert_eq!(check::<GeoTargetFrame>(), 23);
+        assert_eq!(check::<crate::GeoLineFrame>(), 32);
     }
 }

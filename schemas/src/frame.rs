@@ -422,6 +422,94 @@ impl Default for GeoTargetFrame {
     }
 }
 
+/// One straight segment of a line source — a pipe or a cable — in the world
+/// frame: the passes over it fitted together (docs/method.md §9 eqs. 27–28).
+#[derive(Debug, Clone, Copy, PartialEq)]
+#[cfg_attr(feature = "shm", derive(ZeroCopySend))]
+#[repr(C)]
+pub struct GeoLineFrame {
+    /// Segment number, 0, 1, … in the order the survey found them.
+    pub seq: u64,
+    /// Time of the peak of its first pass.
+    pub t_s: f64,
+    /// Its ends, from the survey's origin, north-east-down, m: its first
+    /// and last crossings, or the bend where it joins another segment.
+    pub a_ned_m: [f64; 3],
+    pub b_ned_m: [f64; 3],
+    /// The ends on WGS84: latitude, longitude (deg), ellipsoidal height (m);
+    /// NaN without a geodetic origin.
+    pub a_geodetic: [f64; 3],
+    pub b_geodetic: [f64; 3],
+    /// From north towards east, in [0°, 180°), and 1σ, deg.
+    pub azimuth_deg: f64,
+    pub azimuth_sigma_deg: f64,
+    /// Below the horizontal towards `b`, and 1σ (0 and 0: held level when
+    /// fewer than three passes saw it), deg.
+    pub dip_deg: f64,
+    pub dip_sigma_deg: f64,
+    /// 1σ of its position across it (horizontal) and in depth, at the
+    /// middle of its crossings, m.
+    pub across_sigma_m: f64,
+    pub down_sigma_m: f64,
+    /// Current along the azimuth and 1σ, A; NaN for a line without one (a
+    /// magnetised pipe).
+    pub current_a: f64,
+    pub current_sigma_a: f64,
+    /// Magnetic moment per length across the line (horizontal, to the right
+    /// of the azimuth) and normal to it (down for a level line), and 1σ,
+    /// A·m²/m; NaN for a line without one (a current).
+    pub moment_across_am: f64,
+    pub moment_normal_am: f64,
+    pub moment_sigma_across_am: f64,
+    pub moment_sigma_normal_am: f64,
+    /// Strongest normalised source strength over its passes, nT/m.
+    pub nss_peak_nt_per_m: f64,
+    /// Of the joint fit to its passes' frames; and what it leaves of the
+    /// sensors' differences beyond their noise over what it explains.
+    pub chi2_per_dof: f64,
+    pub misfit_rel: f64,
+    /// Passes fitted together.
+    pub passes: u32,
+    /// Line source number: the segments of one pipe, joined at its bends,
+    /// share it.
+    pub source: u32,
+    /// Bit 0: end `a` is joined to another segment; bit 1: end `b`.
+    pub joined: u32,
+    pub _reserved: [u8; 4],
+}
+
+impl Default for GeoLineFrame {
+    fn default() -> Self {
+        Self {
+            seq: 0,
+            t_s: 0.0,
+            a_ned_m: [f64::NAN; 3],
+            b_ned_m: [f64::NAN; 3],
+            a_geodetic: [f64::NAN; 3],
+            b_geodetic: [f64::NAN; 3],
+            azimuth_deg: f64::NAN,
+            azimuth_sigma_deg: f64::NAN,
+            dip_deg: f64::NAN,
+            dip_sigma_deg: f64::NAN,
+            across_sigma_m: f64::NAN,
+            down_sigma_m: f64::NAN,
+            current_a: f64::NAN,
+            current_sigma_a: f64::NAN,
+            moment_across_am: f64::NAN,
+            moment_normal_am: f64::NAN,
+            moment_sigma_across_am: f64::NAN,
+            moment_sigma_normal_am: f64::NAN,
+            nss_peak_nt_per_m: f64::NAN,
+            chi2_per_dof: f64::NAN,
+            misfit_rel: f64::NAN,
+            passes: 0,
+            source: 0,
+            joined: 0,
+            _reserved: [0; 4],
+        }
+    }
+}
+
 /// Bits of [`GeoTargetFrame::quality`].
 pub mod target_quality {
     /// The field is not a dipole's (`misfit_rel` above the locator's
@@ -585,10 +673,11 @@ pub enum FrameType {
     Nav,
     Geo,
     GeoTarget,
+    GeoLine,
 }
 
 impl FrameType {
-    pub const ALL: [FrameType; 12] = [
+    pub const ALL: [FrameType; 13] = [
         FrameType::Raw,
         FrameType::Corrected,
         FrameType::Target,
@@ -601,6 +690,7 @@ impl FrameType {
         FrameType::Nav,
         FrameType::Geo,
         FrameType::GeoTarget,
+        FrameType::GeoLine,
     ];
 
     pub fn schema_name(self) -> &'static str {
@@ -619,6 +709,7 @@ impl FrameType {
             FrameType::Nav => NavFrame::SCHEMA_NAME,
             FrameType::Geo => GeoFrame::SCHEMA_NAME,
             FrameType::GeoTarget => GeoTargetFrame::SCHEMA_NAME,
+            FrameType::GeoLine => GeoLineFrame::SCHEMA_NAME,
         }
     }
 
@@ -639,6 +730,7 @@ impl FrameType {
             FrameType::Nav => NavFrame::CONTIGUOUS_SEQ,
             FrameType::Geo => GeoFrame::CONTIGUOUS_SEQ,
             FrameType::GeoTarget => GeoTargetFrame::CONTIGUOUS_SEQ,
+            FrameType::GeoLine => GeoLineFrame::CONTIGUOUS_SEQ,
         }
     }
 

@@ -24,7 +24,7 @@ pub mod units;
 pub use columns::{FileMeta, Record};
 pub use error::SchemaError;
 pub use frame::{
-    CorrectedFrame, FrameType, GeoFrame, GeoTargetFrame, N_SENSORS, Name, NavFrame, Phase, PrecalibratedFrame,
-    RawFrame, SensorFrame, TargetFrame, TruthFrame, target_quality,
+    CorrectedFrame, FrameType, GeoFrame, GeoLineFrame, GeoTargetFrame, N_SENSORS, Name, NavFrame, Phase,
+    PrecalibratedFrame, RawFrame, SensorFrame, TargetFrame, TruthFrame, target_quality,
 };
 pub use solution::{BaseRow, PoseRow, PrecalRow, StopRow};

@@ -140,7 +140,7 @@ fn the_queries_and_snippets_of_the_outputs_guide_run_on_fresh_runs() {
     assert_eq!(run.wait(LONG), Some(0), "{}", run.log());
     let survey = run.out.clone();
     let run_of = |block: &str| {
-        let of_survey = ["RUN/corrected", "RUN/nav", "RUN/geo", "RUN/targets", "RUN/manifest.json"]
+        let of_survey = ["RUN/corrected", "RUN/nav", "RUN/geo", "RUN/targets", "RUN/lines", "RUN/manifest.json"]
             .iter()
             .any(|s| block.contains(s));
         if of_survey { survey.clone() } else { chain.clone() }
@@ -150,7 +150,7 @@ fn the_queries_and_snippets_of_the_outputs_guide_run_on_fresh_runs() {
         guide.split(&format!("```{lang}\n")).skip(1).filter_map(|b| b.split("```").next()).map(String::from).collect()
     };
     let (queries, snippets) = (blocks("sql"), blocks("python"));
-    for s in CHAIN_STREAMS.iter().chain(&["corrected", "nav", "geo", "targets"]) {
+    for s in CHAIN_STREAMS.iter().chain(&["corrected", "nav", "geo", "targets", "lines"]) {
         let on = |b: &String| b.contains(&format!("'RUN/{s}/")) || b.contains(&format!("\"RUN/{s}"));
         assert!(queries.iter().any(on), "docs/outputs.md has a query on {s}");
         assert!(snippets.iter().any(on), "docs/outputs.md has a pandas snippet on {s}");

@@ -359,10 +359,48 @@ fn survey_pipeline_corrects_with_the_bench_calibration() {
             points.iter().map(|t| (nalgebra::Vector3::from(t.position_ned_m) - d).norm()).fold(f64::INFINITY, f64::min);
         assert!(e < 0.2, "dipole at {d}: nearest target {e:.2} m away");
     }
-    assert!(targets.len() > points.len(), "the pipe is reported, as not a dipole");
-    let geojson: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(survey.join("targets.geojson")).unwrap()).unwrap();
-    assert_eq!(geojson["features"].as_array().unwrap().len(), targets.len());
+    // The pipe: one line, not targets, where it is within the acceptance's
+    // 0.1 m across and in depth, 2° and 10 % in current, each within 3σ
+    // (measured with the bench's own calibration: 15 mm in depth at 2σ,
+    // 0.002°, 0.9 % in current).
+    assert_eq!(targets.len(), points.len(), "the pipe's passes are the line's: {targets:?}");
+    let mut lines: Vec<magpipe_schemas::GeoLineFrame> = Vec::new();
+    for part in magpipe_pipeline::recorder::existing_parts(&survey.join("lines")) {
+        lines.extend(parquet::read_parquet::<magpipe_schemas::GeoLineFrame>(&part).unwrap().0);
+    }
+    assert_eq!(lines.len(), 1, "{lines:?}");
+    let (l, pipe) = (&lines[0], &scenario.scenario.survey.as_ref().unwrap().pipes[0]);
+    let (a, b) = (nalgebra::Vector3::from(pipe.points_ned_m[0]), nalgebra::Vector3::from(pipe.points_ned_m[1]));
+    let u = (b - a).normalize();
+    let mid = (nalgebra::Vector3::from(l.a_ned_m) + nalgebra::Vector3::from(l.b_ned_m)) / 2.0;
+    let off = mid - a - u * u.dot(&(mid - a));
+    let across = off.dot(&nalgebra::Vector3::new(-u.y, u.x, 0.0).normalize());
+    let azimuth = (l.azimuth_deg - u.y.atan2(u.x).to_degrees() + 90.0).rem_euclid(180.0) - 90.0;
+    // The pipe runs at 100°, its current from the first point to the last.
+    let current_error = l.current_a - pipe.current_a;
+    let errors = [
+        (across, l.across_sigma_m, 0.1),
+        (off.z, l.down_sigma_m, 0.1),
+        (azimuth, l.azimuth_sigma_deg, 2.0),
+        (current_error, l.current_sigma_a, 0.1 * pipe.current_a),
+    ];
+    for (e, sigma, bound) in errors {
+        assert!(e.abs() < bound && e.abs() < 3.0 * sigma, "{e} (σ {sigma}, bound {bound}): {l:?}");
+    }
+    assert_eq!(l.passes, 13, "{l:?}");
+    // targets.geojson: RFC 7946, as the `geojson` package reads it: the
+    // point targets as Points, the line as a LineString.
+    let check = "import sys, geojson\nc = geojson.load(open(sys.argv[1]))\nassert c.is_valid, c.errors()\n\
+        kinds = sorted(f.geometry.type for f in c.features)\nprint(' '.join(kinds))\n\
+        for f in c.features:\n    for p in (f.geometry.coordinates if f.geometry.type == 'LineString' else [f.geometry.coordinates]):\n        \
+        assert -180 <= p[0] <= 180 and -90 <= p[1] <= 90, p\n";
+    let out = std::process::Command::new("python3")
+        .args(["-c", check])
+        .arg(survey.join("targets.geojson"))
+        .output()
+        .expect("python3 with the geojson package (pip install geojson, as .ci/run does)");
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    assert_eq!(String::from_utf8_lossy(&out.stdout).trim(), "LineString Point Point Point Point");
     // `inspect` describes any stream's part, a stream folder and a run.
     let corrected = magpipe_pipeline::recorder::existing_parts(&survey.join("corrected"));
     let text = run_ok(magpipe().arg("inspect").arg(&corrected[0]));
@@ -370,18 +408,24 @@ fn survey_pipeline_corrects_with_the_bench_calibration() {
     assert!(text.contains("nss_nt_per_m") && text.contains("nT/m"), "{text}");
     let text = run_ok(magpipe().arg("inspect").arg(&survey));
     assert!(text.contains("of pipeline `survey`, complete"), "{text}");
-    for stream in
-        ["raw: raw_frame", "nav: nav_frame", "corrected: corrected_frame", "geo: geo_frame", "targets: geo_target"]
-    {
+    for stream in [
+        "raw: raw_frame",
+        "nav: nav_frame",
+        "corrected: corrected_frame",
+        "geo: geo_frame",
+        "targets: geo_target",
+        "lines: geo_line",
+    ] {
         assert!(text.contains(stream), "{stream}: {text}");
     }
     let missing = magpipe().arg("inspect").arg(dir.path().join("nothere")).output().unwrap();
     let err = String::from_utf8_lossy(&missing.stderr);
     assert!(!missing.status.success() && err.contains("nothere: no such file or directory"), "{err}");
-    // The run's own summary lists each point target on the map, the others
-    // in one line.
+    // The run's own summary lists each point target on the map, and the
+    // line.
     assert_eq!(printed.matches("(dipole, ").count(), points.len(), "{printed}");
-    assert_eq!(printed.matches("are not dipoles").count(), 1, "{printed}");
+    assert_eq!(printed.matches("are not dipoles").count(), 0, "{printed}");
+    assert!(printed.contains("line 0 (source 0, 13 passes)"), "{printed}");
     let t = points[0];
     let line = format!("{:.7}° {:.7}°, north {:+.2} ± ", t.geodetic[0], t.geodetic[1], t.position_ned_m[0]);
     assert!(printed.contains(&line), "{line} in {printed}");

@@ -32,7 +32,7 @@ const FIGURES: &[Figure] = &[
     },
     Figure {
         doc: "README.md",
-        template: "0.01–{} m from the truth (seeds 1–3)",
+        template: "at most {} m from the truth (seeds 1–3)",
         test_file: "stages/georeference/tests/georeference/grid_survey.rs",
         constant: "WORST_POSITION_ERROR_M",
     },

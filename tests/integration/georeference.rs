@@ -133,9 +133,9 @@ fn a_navigation_file_at_a_tenth_of_the_rate_places_every_frame_and_another_clock
 }
 
 /// A long grid survey (13 lines of 1.2 km: 0.8·10⁶ frames) through
-/// simulate → correct → georeference → targets, every stream but raw
-/// recorded; `georeference` and `targets` are killed with SIGKILL at once,
-/// two thirds in.
+/// simulate → correct → georeference → targets (points and lines), every
+/// stream but raw recorded; `georeference` and `targets` are killed with
+/// SIGKILL at once, two thirds in.
 #[test]
 fn kill9_of_georeference_and_targets_late_in_a_long_survey_loses_nothing_and_changes_nothing() {
     let dir = tempfile::tempdir().unwrap();
@@ -145,7 +145,7 @@ fn kill9_of_georeference_and_targets_late_in_a_long_survey_loses_nothing_and_cha
     let text = format!(
         r#"[pipeline]
 name = "long-grid"
-record = ["nav", "corrected", "geo", "targets"]
+record = ["nav", "corrected", "geo", "targets", "lines"]
 
 [[stage]]
 name = "survey"
@@ -157,12 +157,13 @@ params = {{ scenario = "{scenario}", phases = ["survey"] }}
 name = "targets"
 kind = "targets"
 inputs = ["geo"]
-outputs = ["targets"]
-params = {{ instrument = "{instrument}" }}
+outputs = ["targets", "lines"]
+params = {{ instrument = "{instrument}", calibration = "{cal}" }}
 "#,
         scenario = scenario.display(),
         stages = correct_and_georeference(&cal, ", date = \"2026-06-01\""),
         instrument = instrument.display(),
+        cal = cal.display(),
     );
     let p = pipeline(dir.path(), "long-grid", &text);
     let mut run = Run::start(&p, &dir.path().join("run"), &[]);
@@ -218,15 +219,29 @@ params = {{ instrument = "{instrument}" }}
     }
     let points = targets.iter().filter(|t| t.quality & magpipe_schemas::target_quality::NOT_A_DIPOLE == 0);
     assert_eq!(points.count(), twin.targets.len(), "{targets:?}");
+    // The pipe: one line, from every survey line.
+    let mut lines: Vec<magpipe_schemas::GeoLineFrame> = Vec::new();
+    for part in magpipe_pipeline::recorder::existing_parts(&run.out.join("lines")) {
+        lines.extend(read_parquet::<magpipe_schemas::GeoLineFrame>(&part).unwrap().0);
+    }
+    assert_eq!(lines.len(), 1, "{lines:?}");
+    assert_eq!(lines[0].passes, 13, "{lines:?}");
     // Bit for bit those of the uninterrupted frames.
     use magpipe_georeference::targets::{MergeConfig, WorldFitConfig, WorldLocator, target_frames};
-    let mut locator = WorldLocator::new(magpipe_locate::LocateConfig::default(), WorldFitConfig::for_instrument(inst));
+    let fit = WorldFitConfig::for_calibration(inst, &twin.truth_calibration());
+    let mut locator = WorldLocator::new(magpipe_locate::LocateConfig::default(), fit);
     expected.iter().for_each(|f| locator.push(f));
     locator.finish();
     let cfg = MergeConfig::default();
-    let want = target_frames(&locator.targets(&cfg).0, &cfg);
+    let found = locator.targets(&cfg);
+    let want = target_frames(&found.targets, &cfg);
     assert_eq!(targets.len(), want.len());
     assert!(targets.iter().zip(&want).all(|(a, b)| support::same_bits(a, b)), "{targets:?}\n{want:?}");
+    let want = magpipe_georeference::line_sources::line_frames(&found.lines);
+    assert!(
+        lines.len() == want.len() && lines.iter().zip(&want).all(|(a, b)| support::same_bits(a, b)),
+        "{lines:?}\n{want:?}"
+    );
 }
 
 /// A live GNSS/INS over TCP (`acquire-nav`): every row it sends recorded

@@ -214,7 +214,7 @@ const CASES: &[Case] = &[
         entry: "",
         runs_alone: true,
         good: "instrument = \"INSTRUMENT\", misfit_limit = 0.3",
-        keys: "instrument, threshold_nt_per_m, misfit_limit, geojson",
+        keys: "instrument, calibration, threshold_nt_per_m, misfit_limit, geojson",
         wrong_type: Some(("instrument = \"INSTRUMENT\", geojson = true", "invalid type")),
         missing: Some(("misfit_limit = 0.3", "instrument")),
         no_file: Some(("instrument = \"nope.toml\"", "instrument")),

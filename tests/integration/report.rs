@@ -109,7 +109,9 @@ fn the_main_command_ends_with_a_short_summary_and_two_reports_that_a_browser_dra
     // calibration's verdict and the two report paths.
     for (out, err) in [(&bench_out, &bench_err), (&survey_out, &survey_err)] {
         assert!(!err.contains("WARN") && !err.contains("\u{1b}["), "a warning or colour codes: {err}");
-        assert!(out.lines().count() + err.lines().count() <= 16, "{out}{err}");
+        // The survey's: the run, six streams, four targets and a line, four
+        // stages' INFO lines, the report.
+        assert!(out.lines().count() + err.lines().count() <= 18, "{out}{err}");
     }
     let cal = Calibration::load(&bench.join("calibration.toml")).unwrap();
     assert!(bench_out.contains(&format!("calibration {}: closing check PASSED", cal.id)), "{bench_out}");

@@ -20,7 +20,7 @@ use nalgebra::{DMatrix, DVector, Matrix3, SMatrix, Vector3};
 /// the pass (3), background gradient (5: `nn, ne, nd, ee, ed`).
 const UNKNOWNS: usize = 17;
 /// Rows per frame: the centre's three, each sensor's difference's three.
-const ROWS: usize = 3 + 3 * N_SENSORS;
+pub(crate) const ROWS: usize = 3 + 3 * N_SENSORS;
 
 /// The fit's result.
 #[derive(Debug, Clone, PartialEq)]
@@ -48,6 +48,122 @@ fn gradient(p: &DVector<f64>) -> Matrix3<f64> {
     crate::tensor(&[p[12], p[13], p[14], p[15], p[16]])
 }
 
+/// A pass's frames as the fits see them (eq. 24): each frame's centre (the
+/// sensors' mean, less the main field), each sensor's difference from it,
+/// the sensors' offsets in NED, the array's position and its distance
+/// along the pass; and the noises the frames show, as weights.
+pub(crate) struct Prepared {
+    pub n: usize,
+    pub b: Vec<Vector3<f64>>,
+    pub diff: Vec<[Vector3<f64>; N_SENSORS]>,
+    /// The sensors from their mean, the array centre, NED, m.
+    pub offsets: Vec<[Vector3<f64>; N_SENSORS]>,
+    pub x: Vec<Vector3<f64>>,
+    pub s: Vec<f64>,
+    /// The centre's rows' weights: along the field by its own noise (no
+    /// attitude turns it), across by the INS's noise too.
+    pub weight: Vec<Matrix3<f64>>,
+    /// Each difference's noise per component (one rotation turns all
+    /// sensors alike, and cancels).
+    pub sigma_diff: [[f64; 3]; N_SENSORS],
+}
+
+impl Prepared {
+    /// `frames` (time order) with every sensor finite; `None` under ten.
+    pub fn new(frames: &[GeoFrame], offsets_m: &[Vector3<f64>; N_SENSORS]) -> Option<Self> {
+        let frames: Vec<&GeoFrame> =
+            frames.iter().filter(|f| f.b_ned_nt.iter().flatten().chain(&f.quaternion).all(|v| v.is_finite())).collect();
+        let n = frames.len();
+        if n < 10 {
+            return None;
+        }
+        let main = |f: &GeoFrame| {
+            let m = Vector3::from(f.main_field_ned_nt);
+            if m.iter().all(|v| v.is_finite()) { m } else { Vector3::zeros() }
+        };
+        let sensors: Vec<[Vector3<f64>; N_SENSORS]> =
+            frames.iter().map(|f| std::array::from_fn(|k| Vector3::from(f.b_ned_nt[k]))).collect();
+        let centre: Vec<Vector3<f64>> =
+            sensors.iter().map(|s| s.iter().sum::<Vector3<f64>>() / N_SENSORS as f64).collect();
+        let b = frames.iter().zip(&centre).map(|(f, c)| c - main(f)).collect();
+        let diff = sensors.iter().zip(&centre).map(|(s, c)| std::array::from_fn(|k| s[k] - c)).collect();
+        let mean = offsets_m.iter().sum::<Vector3<f64>>() / N_SENSORS as f64;
+        let offsets = frames
+            .iter()
+            .map(|f| {
+                let r = crate::array_axes(f);
+                std::array::from_fn(|k| r * (offsets_m[k] - mean))
+            })
+            .collect();
+        let x: Vec<Vector3<f64>> = frames.iter().map(|f| Vector3::from(f.position_ned_m)).collect();
+        let along = (x[n - 1] - x[0]).try_normalize(1e-9).unwrap_or_else(Vector3::x);
+        let mid = x[n / 2];
+        let s = x.iter().map(|p| (p - mid).dot(&along)).collect();
+        let u: Vec<Vector3<f64>> = centre.iter().map(|c| c / c.norm()).collect();
+        let sigma_along = noise_var(|j| centre[j].norm(), n).sqrt();
+        // Across: two directions normal to the pass's mean field.
+        let mean_u = u.iter().sum::<Vector3<f64>>().normalize();
+        let e1 =
+            mean_u.cross(&Vector3::x()).try_normalize(1e-6).unwrap_or_else(|| mean_u.cross(&Vector3::y()).normalize());
+        let e2 = mean_u.cross(&e1);
+        let sigma_across = ((noise_var(|j| centre[j].dot(&e1), n) + noise_var(|j| centre[j].dot(&e2), n)) / 2.0).sqrt();
+        let diff_ref: &Vec<[Vector3<f64>; N_SENSORS]> = &diff;
+        let sigma_diff = std::array::from_fn(|k| std::array::from_fn(|c| noise_var(|j| diff_ref[j][k][c], n).sqrt()));
+        let weight = u
+            .iter()
+            .map(|u| {
+                let uu = u * u.transpose();
+                uu / sigma_along + (Matrix3::identity() - uu) / sigma_across.max(sigma_along)
+            })
+            .collect();
+        Some(Self { n, b, diff, offsets, x, s, weight, sigma_diff })
+    }
+
+    /// Frame `j`'s weighted residual rows ([`ROWS`]) into `out`, for the
+    /// predicted centre `bh` and differences `dh`.
+    pub fn residual_rows(&self, j: usize, bh: &Vector3<f64>, dh: &[Vector3<f64>; N_SENSORS], out: &mut [f64]) {
+        let rb = self.weight[j] * (self.b[j] - bh);
+        for c in 0..3 {
+            out[c] = rb[c];
+            for k in 0..N_SENSORS {
+                out[3 + 3 * k + c] = (self.diff[j][k][c] - dh[k][c]) / self.sigma_diff[k][c];
+            }
+        }
+    }
+
+    /// What a model of differences `predict(j)` explains of them, what it
+    /// leaves and their noise, as sums of squares: eq. 24's misfit is
+    /// `√((misfit − noise)/signal)`.
+    pub fn misfit_parts(&self, predict: impl Fn(usize) -> [Vector3<f64>; N_SENSORS]) -> (f64, f64, f64) {
+        let (mut signal, mut misfit, mut noise) = (0.0, 0.0, 0.0);
+        for (j, measured) in self.diff.iter().enumerate() {
+            let dh = predict(j);
+            for k in 0..N_SENSORS {
+                signal += dh[k].norm_squared();
+                misfit += (measured[k] - dh[k]).norm_squared();
+                noise += self.sigma_diff[k].iter().map(|s| s * s).sum::<f64>();
+            }
+        }
+        (signal, misfit, noise)
+    }
+}
+
+/// Eq. 24's misfit from [`Prepared::misfit_parts`].
+pub(crate) fn misfit_rel((signal, misfit, noise): (f64, f64, f64)) -> f64 {
+    ((misfit - noise).max(0.0) / signal.max(f64::MIN_POSITIVE)).sqrt()
+}
+
+/// The inflation of a fit's covariance (residuals of `rows` per frame):
+/// residuals correlated from frame to frame (an AR(1) series of lag-one
+/// correlation ρ) hold n(1 − ρ)/(1 + ρ) independent frames, so the σ grow
+/// by that, and by the misfit beyond the noise (`χ²/dof` above 1).
+pub(crate) fn inflation(r: &DVector<f64>, rows: usize, chi2_per_dof: f64) -> f64 {
+    let cost = r.norm_squared();
+    let lag: f64 = (0..r.len().saturating_sub(rows)).map(|k| r[k] * r[k + rows]).sum();
+    let rho = (lag / cost.max(f64::MIN_POSITIVE)).clamp(0.0, 0.999);
+    chi2_per_dof.max(1.0) * (1.0 + rho) / (1.0 - rho)
+}
+
 /// Fits the pass `frames` (time order; frames without all sensors are
 /// left out), the array's sensors at `offsets_m` from its centre in its own
 /// axes, from the first guess `source`, `moment`, background `b0`. `None`
@@ -59,55 +175,8 @@ pub fn fit(
     moment: Vector3<f64>,
     b0: Vector3<f64>,
 ) -> Option<DipoleFit> {
-    let frames: Vec<&GeoFrame> =
-        frames.iter().filter(|f| f.b_ned_nt.iter().flatten().chain(&f.quaternion).all(|v| v.is_finite())).collect();
-    let n = frames.len();
-    if n < 10 {
-        return None;
-    }
-    let main = |f: &GeoFrame| {
-        let m = Vector3::from(f.main_field_ned_nt);
-        if m.iter().all(|v| v.is_finite()) { m } else { Vector3::zeros() }
-    };
-    // Per frame: the centre (sensors' mean, less the main field), each
-    // sensor's difference from it, the sensors' offsets in NED.
-    let sensors: Vec<[Vector3<f64>; N_SENSORS]> =
-        frames.iter().map(|f| std::array::from_fn(|k| Vector3::from(f.b_ned_nt[k]))).collect();
-    let centre: Vec<Vector3<f64>> = sensors.iter().map(|s| s.iter().sum::<Vector3<f64>>() / N_SENSORS as f64).collect();
-    let b: Vec<Vector3<f64>> = frames.iter().zip(&centre).map(|(f, c)| c - main(f)).collect();
-    let diff: Vec<[Vector3<f64>; N_SENSORS]> =
-        sensors.iter().zip(&centre).map(|(s, c)| std::array::from_fn(|k| s[k] - c)).collect();
-    let offsets: Vec<[Vector3<f64>; N_SENSORS]> = frames
-        .iter()
-        .map(|f| {
-            let r = crate::array_axes(f);
-            let mean = offsets_m.iter().sum::<Vector3<f64>>() / N_SENSORS as f64;
-            std::array::from_fn(|k| r * (offsets_m[k] - mean))
-        })
-        .collect();
-    let x: Vec<Vector3<f64>> = frames.iter().map(|f| Vector3::from(f.position_ned_m)).collect();
-    let along = (x[n - 1] - x[0]).try_normalize(1e-9).unwrap_or_else(Vector3::x);
-    let mid = x[n / 2];
-    let s: Vec<f64> = x.iter().map(|p| (p - mid).dot(&along)).collect();
-    // The noises the frames show: the centre's along the field (no attitude
-    // turns it) and across (the INS's noise too); each difference's per
-    // component (one rotation turns all sensors alike, and cancels).
-    let u: Vec<Vector3<f64>> = centre.iter().map(|c| c / c.norm()).collect();
-    let sigma_along = noise_var(|j| centre[j].norm(), n).sqrt();
-    // Across: two directions normal to the pass's mean field.
-    let mean_u = u.iter().sum::<Vector3<f64>>().normalize();
-    let e1 = mean_u.cross(&Vector3::x()).try_normalize(1e-6).unwrap_or_else(|| mean_u.cross(&Vector3::y()).normalize());
-    let e2 = mean_u.cross(&e1);
-    let sigma_across = ((noise_var(|j| centre[j].dot(&e1), n) + noise_var(|j| centre[j].dot(&e2), n)) / 2.0).sqrt();
-    let sigma_diff: [[f64; 3]; N_SENSORS] =
-        std::array::from_fn(|k| std::array::from_fn(|c| noise_var(|j| diff[j][k][c], n).sqrt()));
-    let weight: Vec<Matrix3<f64>> = u
-        .iter()
-        .map(|u| {
-            let uu = u * u.transpose();
-            uu / sigma_along + (Matrix3::identity() - uu) / sigma_across.max(sigma_along)
-        })
-        .collect();
+    let data = Prepared::new(frames, offsets_m)?;
+    let Prepared { n, ref offsets, ref x, ref s, ref weight, ref sigma_diff, .. } = data;
     // Prediction of frame j: centre (3) and differences (3 per sensor).
     let predict = |p: &DVector<f64>, j: usize| -> (Vector3<f64>, [Vector3<f64>; N_SENSORS]) {
         let (xs, m) = (Vector3::new(p[0], p[1], p[2]), Vector3::new(p[3], p[4], p[5]));
@@ -121,13 +190,7 @@ pub fn fit(
         let mut out = DVector::zeros(ROWS * n);
         for j in 0..n {
             let (bh, dh) = predict(p, j);
-            let rb = weight[j] * (b[j] - bh);
-            for c in 0..3 {
-                out[ROWS * j + c] = rb[c];
-                for k in 0..N_SENSORS {
-                    out[ROWS * j + 3 + 3 * k + c] = (diff[j][k][c] - dh[k][c]) / sigma_diff[k][c];
-                }
-            }
+            data.residual_rows(j, &bh, &dh, &mut out.as_mut_slice()[ROWS * j..ROWS * (j + 1)]);
         }
         out
     };
@@ -218,76 +281,80 @@ pub fn fit(
     let cov_all = a.tr_mul(&a).try_inverse()?;
     let dof = (ROWS * n - UNKNOWNS) as f64;
     let chi2_per_dof = cost / dof;
-    // Residuals correlated from frame to frame (an AR(1) series of lag-one
-    // correlation ρ) hold n(1 − ρ)/(1 + ρ) independent frames: the σ grow
-    // by that, and by the misfit beyond the noise.
-    let lag: f64 = (0..ROWS * (n - 1)).map(|k| r[k] * r[k + ROWS]).sum();
-    let rho = (lag / cost.max(f64::MIN_POSITIVE)).clamp(0.0, 0.999);
-    let inflation = chi2_per_dof.max(1.0) * (1.0 + rho) / (1.0 - rho);
-    // The differences: what the dipole explains, and what it leaves beyond
-    // the noise.
-    let (mut signal, mut misfit, mut noise) = (0.0, 0.0, 0.0);
-    for (j, measured) in diff.iter().enumerate() {
-        let (_, dh) = predict(&p, j);
-        for k in 0..N_SENSORS {
-            signal += dh[k].norm_squared();
-            misfit += (measured[k] - dh[k]).norm_squared();
-            noise += sigma_diff[k].iter().map(|s| s * s).sum::<f64>();
-        }
-    }
+    let inflation = inflation(&r, ROWS, chi2_per_dof);
     Some(DipoleFit {
         source_ned_m: Vector3::new(p[0], p[1], p[2]),
         moment_ned_am2: Vector3::new(p[3], p[4], p[5]),
         cov: SMatrix::<f64, 6, 6>::from_fn(|i, j| cov_all[(i, j)] * inflation),
-        misfit_rel: ((misfit - noise).max(0.0) / signal.max(f64::MIN_POSITIVE)).sqrt(),
+        misfit_rel: misfit_rel(data.misfit_parts(|j| predict(&p, j).1)),
         chi2_per_dof,
     })
+}
+
+/// The main field of the synthetic passes, NED, nT.
+#[cfg(test)]
+pub(crate) const MAIN_NT: Vector3<f64> = Vector3::new(17_000.0, 2_300.0, 48_000.0);
+
+/// A synthetic pass for the fits' tests: the array flown along `track(t)`
+/// (NED, m) at `heading` (rad), swaying 0.03 rad in roll and 0.02 in
+/// pitch, 100 frames a second, over [`MAIN_NT`] plus `field`; every sensor
+/// with `sigma_nt` of white noise, every vector turned by the INS's 0.8
+/// mrad of attitude noise.
+#[cfg(test)]
+pub(crate) fn swaying_pass(
+    frames: u64,
+    track: impl Fn(f64) -> Vector3<f64>,
+    heading: f64,
+    sigma_nt: f64,
+    offsets: &[Vector3<f64>; N_SENSORS],
+    field: &dyn Fn(&Vector3<f64>) -> Vector3<f64>,
+    rng: &mut rand_chacha::ChaCha8Rng,
+) -> Vec<GeoFrame> {
+    use magpipe_physics::rotation;
+    use rand_distr::{Distribution, Normal};
+    let noise = Normal::new(0.0, 1.0).expect("a unit normal");
+    (0..frames)
+        .map(|i| {
+            let t = i as f64 * 0.01;
+            let x = track(t);
+            let r = rotation::from_heading_pitch_roll(heading, 0.02 * (1.1 * t).cos(), 0.03 * (1.6 * t).sin());
+            let turn = rotation::exact(&Vector3::from_fn(|_, _| 8e-4 * noise.sample(rng)));
+            let q = nalgebra::UnitQuaternion::from_rotation_matrix(&r);
+            GeoFrame {
+                seq: i,
+                t_s: t,
+                position_ned_m: x.into(),
+                quaternion: [q.w, q.i, q.j, q.k],
+                b_ned_nt: std::array::from_fn(|k| {
+                    let at = x + r * offsets[k];
+                    let n = Vector3::from_fn(|_, _| sigma_nt * noise.sample(rng));
+                    (turn * (MAIN_NT + field(&at)) + n).into()
+                }),
+                ..GeoFrame::default()
+            }
+        })
+        .collect()
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
-    use magpipe_physics::rotation;
     use rand::SeedableRng;
-    use rand_distr::{Distribution, Normal};
 
     /// A swaying pass over a dipole, each of four sensors 0.25 m from the
     /// centre with 1 nT of noise, the INS's attitude noise in the vectors.
     #[test]
     fn a_noisy_pass_gives_the_dipole_back_within_its_sigma() {
         let (m, source) = (Vector3::new(2.0, 1.0, 4.0), Vector3::new(0.5, 0.8, 2.5));
-        let main = Vector3::new(17_000.0, 2_300.0, 48_000.0);
         let offsets = [[0.25, 0.0, 0.0], [0.0, 0.25, 0.0], [-0.25, 0.0, 0.0], [0.0, -0.25, 0.0]].map(Vector3::from);
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(3);
-        let noise = Normal::new(0.0, 1.0).unwrap();
         let (mut worst, mut chi2) = (0.0f64, Vec::new());
         for trial in 0..8 {
-            let frames: Vec<GeoFrame> = (0..800u64)
-                .map(|i| {
-                    let t = i as f64 * 0.01;
-                    let x = Vector3::new(-8.0 + 2.0 * t, 0.3 * (0.5 * t).sin(), 0.0);
-                    let (roll, pitch, heading) = (0.03 * (1.6 * t).sin(), 0.02 * (1.1 * t).cos(), 0.1);
-                    let r = rotation::from_heading_pitch_roll(heading, pitch, roll);
-                    let turn = rotation::exact(&Vector3::from_fn(|_, _| 8e-4 * noise.sample(&mut rng)));
-                    GeoFrame {
-                        seq: i,
-                        t_s: t,
-                        position_ned_m: x.into(),
-                        quaternion: {
-                            let q = nalgebra::UnitQuaternion::from_rotation_matrix(&r);
-                            [q.w, q.i, q.j, q.k]
-                        },
-                        b_ned_nt: std::array::from_fn(|k| {
-                            let at = x + r * offsets[k];
-                            let n = Vector3::from_fn(|_, _| noise.sample(&mut rng));
-                            (turn * (main + dipole::field_nt(&(at - source), &m)) + n).into()
-                        }),
-                        ..GeoFrame::default()
-                    }
-                })
-                .collect();
+            let track = |t: f64| Vector3::new(-8.0 + 2.0 * t, 0.3 * (0.5 * t).sin(), 0.0);
+            let field = |at: &Vector3<f64>| dipole::field_nt(&(at - source), &m);
+            let frames = swaying_pass(800, track, 0.1, 1.0, &offsets, &field, &mut rng);
             let guess = source + Vector3::new(0.3, -0.2, -0.5) * (1.0 + trial as f64 / 8.0);
-            let f = fit(&frames, &offsets, guess, m * 0.7, main).unwrap();
+            let f = fit(&frames, &offsets, guess, m * 0.7, MAIN_NT).unwrap();
             let e = f.source_ned_m - source;
             let sd = f.cov.diagonal().map(f64::sqrt);
             worst = (0..3).map(|i| (e[i] / sd[i]).abs()).fold(worst, f64::max);

@@ -7,6 +7,8 @@
 pub use magpipe_physics::geodesy;
 pub mod dipole_fit;
 pub mod join;
+pub mod line_fit;
+pub mod line_sources;
 pub mod lines;
 pub mod main_field;
 pub mod nav;

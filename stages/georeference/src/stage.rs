@@ -11,12 +11,14 @@ use magpipe_physics::geodesy::{Geodetic, LocalFrame};
 use magpipe_pipeline::kind::{Kind, ParamContext, ParamProblem, Params, Port, Ports, StageContext};
 use magpipe_pipeline::stage::{AnyInlet, Filter, Inlet, Source, StageError, StageStats, run_inputs};
 use magpipe_pipeline::transport::FrameSender;
-use magpipe_pipeline::transport::shm::Resume;
+use magpipe_pipeline::transport::shm::{Resume, ShmSender};
+use magpipe_schemas::calibration::Calibration;
 use magpipe_schemas::instrument::Instrument;
 use magpipe_schemas::io::{Absent, read_frames_with};
-use magpipe_schemas::{CorrectedFrame, FrameType, GeoFrame, GeoTargetFrame, NavFrame, target_quality};
+use magpipe_schemas::{CorrectedFrame, FrameType, GeoFrame, GeoLineFrame, GeoTargetFrame, NavFrame, target_quality};
 use serde::Deserialize;
 
+use crate::line_sources::line_frames;
 use crate::targets::{MergeConfig, WorldFitConfig, WorldLocator, geojson, target_frames};
 use crate::{Georeferencer, Join, LineConfig, LineTracker, MainField, Mounting, NavTrack};
 
@@ -220,8 +222,8 @@ impl JoinState {
 
 pub static TARGETS: Kind<TargetsParams> = Kind::new(
     "targets",
-    "geo frames → one `geo_target` per source at the end of the stream (docs/method.md §9): each pass located where the navigation put the array, the passes of one source merged, each target's misfit to a dipole said; and `RUN/targets.geojson` for a GIS",
-    Ports::filter(&[Port::new("geo", FrameType::Geo)], &[FrameType::GeoTarget]),
+    "geo frames → one `geo_target` per point source and, on a second output, one `geo_line` per straight segment of a pipe or cable, at the end of the stream (docs/method.md §9): each pass located where the navigation put the array, the passes of one dipole merged, the passes of one line fitted together (a current or a magnetised pipe, joined at bends), each target's misfit said; and `RUN/targets.geojson` for a GIS",
+    Ports::filter(&[Port::new("geo", FrameType::Geo)], &[FrameType::GeoTarget, FrameType::GeoLine]),
     run_targets,
 );
 
@@ -231,6 +233,11 @@ pub struct TargetsParams {
     /// The instrument file (the array's layout: its sensors' positions),
     /// relative to the pipeline file.
     pub instrument: PathBuf,
+    /// The calibration the frames were corrected with, relative to the
+    /// pipeline file: the fits then put the sensors where its relative pose
+    /// does (docs/method.md §9, *Line sources*); without, at the
+    /// instrument's nominal positions.
+    pub calibration: Option<PathBuf>,
     /// Normalised source strength that starts a pass, nT/m (default 5).
     pub threshold_nt_per_m: Option<f64>,
     /// Above this relative misfit to a dipole (`misfit_rel`) a target is not
@@ -244,7 +251,17 @@ pub struct TargetsParams {
 impl Params for TargetsParams {
     fn check(&self, ctx: &ParamContext<'_>) -> Result<(), ParamProblem> {
         let path = ctx.existing("instrument", &self.instrument)?;
-        Instrument::load(&path).map_err(|e| ParamProblem::new("instrument", e.to_string()))?;
+        let inst = Instrument::load(&path).map_err(|e| ParamProblem::new("instrument", e.to_string()))?;
+        if let Some(c) = &self.calibration {
+            let cal = Calibration::load(&ctx.existing("calibration", c)?)
+                .map_err(|e| ParamProblem::new("calibration", e.to_string()))?;
+            if cal.instrument_id != inst.id {
+                return Err(ParamProblem::new(
+                    "calibration",
+                    format!("is for instrument `{}`, the instrument file is `{}`", cal.instrument_id, inst.id),
+                ));
+            }
+        }
         ctx.within_opt("threshold_nt_per_m", self.threshold_nt_per_m, 1e-6, 1e6, "nT/m")?;
         ctx.within_opt("misfit_limit", self.misfit_limit, 1e-6, 10.0, "(a ratio)")
     }
@@ -261,14 +278,30 @@ fn run_targets(ctx: &StageContext<'_>, p: TargetsParams) -> Result<StageStats, S
         merge.misfit_limit = m;
     }
     let geojson = ctx.run_dir.join(p.geojson.unwrap_or_else(|| "targets.geojson".into()));
+    let mut lines = ctx.output_at::<GeoLineFrame>(1)?;
+    if let Some(l) = lines.as_mut() {
+        l.connect(ctx.opts.consumers.get(1).copied().unwrap_or(1), ctx.opts.connect_timeout)?;
+    }
+    let fit = match &p.calibration {
+        Some(c) => WorldFitConfig::for_calibration(&inst, &Calibration::load(&ctx.path(c)).map_err(|e| ctx.failed(e))?),
+        None => WorldFitConfig::for_instrument(&inst),
+    };
     let mut filter = TargetsFilter {
-        locator: WorldLocator::new(locate, WorldFitConfig::for_instrument(&inst)),
+        locator: WorldLocator::new(locate, fit),
         merge,
         geojson,
         stage: ctx.name().into(),
+        lines,
+        lines_sent: 0,
     };
     // A pass depends on every frame before it: a restart starts over.
-    ctx.run_filter(&mut filter, Resume::FromStreamStart)
+    let mut stats = ctx.run_filter_outputs(&mut filter, Resume::FromStreamStart, 0..1)?;
+    if let Some(l) = filter.lines.as_mut() {
+        l.await_consumers()?;
+        stats.sent[1] = filter.lines_sent;
+        stats.frames_out += filter.lines_sent;
+    }
+    Ok(stats)
 }
 
 struct TargetsFilter {
@@ -276,6 +309,9 @@ struct TargetsFilter {
     merge: MergeConfig,
     geojson: PathBuf,
     stage: String,
+    /// The `geo_line` output, when the pipeline names one.
+    lines: Option<ShmSender<GeoLineFrame>>,
+    lines_sent: u64,
 }
 
 impl Filter for TargetsFilter {
@@ -287,9 +323,10 @@ impl Filter for TargetsFilter {
     }
     fn finish(&mut self, out: &mut Vec<GeoTargetFrame>) -> Result<(), StageError> {
         self.locator.finish();
-        let (targets, weak) = self.locator.targets(&self.merge);
-        let rows = target_frames(&targets, &self.merge);
-        let text = serde_json::to_string_pretty(&geojson(&rows)).unwrap_or_default();
+        let found = self.locator.targets(&self.merge);
+        let rows = target_frames(&found.targets, &self.merge);
+        let lines = line_frames(&found.lines);
+        let text = serde_json::to_string_pretty(&geojson(&rows, &lines)).unwrap_or_default();
         std::fs::write(&self.geojson, text).map_err(|e| {
             StageError::failed(
                 self.stage.clone(),
@@ -303,10 +340,24 @@ impl Filter for TargetsFilter {
             not_located = c.passes_not_located,
             targets = rows.len(),
             not_dipoles,
-            weak_not_reported = weak,
+            line_segments = lines.len(),
+            weak_not_reported = found.weak,
             "targets"
         );
+        if let Some(l) = self.lines.as_mut() {
+            l.send(&lines)?;
+            l.end()?;
+            self.lines_sent = lines.len() as u64;
+        }
         out.extend(rows);
+        Ok(())
+    }
+
+    fn interrupted(&mut self) -> Result<(), StageError> {
+        // Ended without rows: a part of the survey locates nothing.
+        if let Some(l) = self.lines.as_mut() {
+            l.end()?;
+        }
         Ok(())
     }
 }

@@ -8,11 +8,14 @@
 
 use magpipe_locate::{LocateConfig, Passes, centred_means};
 use magpipe_physics::dipole;
-use magpipe_schemas::{GeoFrame, GeoTargetFrame, N_SENSORS, TargetFrame, target_quality};
+use magpipe_schemas::{GeoFrame, GeoLineFrame, GeoTargetFrame, N_SENSORS, TargetFrame, target_quality};
 use nalgebra::{DMatrix, DVector, Matrix3, SMatrix, Vector3};
 
+use crate::line_sources::{self, GroupConfig, LinePass, LineSegment};
 use crate::{Mounting, NavSample, tensor};
 use magpipe_physics::geodesy::Geodetic;
+use magpipe_physics::line_source::Segment;
+use magpipe_physics::tensor_invariants::nss_of_components;
 
 /// One pass's solution in NED.
 #[derive(Debug, Clone, PartialEq)]
@@ -78,18 +81,38 @@ pub struct WorldFitConfig {
     pub attitude_sigma_deg: f64,
     /// The noise of the array-centre field, 1σ per component, nT.
     pub field_sigma_nt: f64,
-    /// The sensors' positions in the array's axes, m (the instrument's).
+    /// The sensors' positions in the array's axes, m: their mean is the
+    /// array centre, where the navigation's lever arm places it.
     pub sensor_offsets_m: [Vector3<f64>; N_SENSORS],
 }
 
 impl WorldFitConfig {
-    /// For the array of `inst`, with the default noises.
+    /// For the array of `inst` at its nominal positions, with the default
+    /// noises.
     pub fn for_instrument(inst: &magpipe_schemas::instrument::Instrument) -> Self {
         Self {
             attitude_sigma_deg: 0.05,
             field_sigma_nt: 0.5,
             sensor_offsets_m: std::array::from_fn(|k| Vector3::from(inst.sensors[k].position_m)),
         }
+    }
+
+    /// The sensors where the calibration `cal` put them (its relative
+    /// pose, docs/method.md §6), those it has no pose for where `inst`
+    /// puts them: the positions the correction computed the tensor with.
+    /// A sensor a couple of centimetres from its nominal place biases what
+    /// the fits see of a source a few metres away by as much in parts.
+    pub fn for_calibration(
+        inst: &magpipe_schemas::instrument::Instrument,
+        cal: &magpipe_schemas::calibration::Calibration,
+    ) -> Self {
+        let mut fit = Self::for_instrument(inst);
+        for (k, spec) in inst.sensors.iter().enumerate().take(N_SENSORS) {
+            if let Some(pose) = cal.sensor(&spec.id).and_then(|s| s.pose.as_ref()) {
+                fit.sensor_offsets_m[k] = Vector3::from(pose.position_m);
+            }
+        }
+        fit
     }
 }
 
@@ -100,11 +123,14 @@ pub struct WorldLocator {
     passes: Passes<GeoFrame>,
     fit: WorldFitConfig,
     located: Vec<(Vec<(GeoFrame, f64)>, WorldSolution)>,
+    /// Strong passes no dipole located (a line's, often), for the line
+    /// fits: their frames and their peak's time, strength and anchor.
+    unlocated: Vec<(Vec<(GeoFrame, f64)>, WorldSolution)>,
 }
 
 impl WorldLocator {
     pub fn new(cfg: LocateConfig, fit: WorldFitConfig) -> Self {
-        Self { passes: Passes::new(cfg), fit, located: Vec::new() }
+        Self { passes: Passes::new(cfg), fit, located: Vec::new(), unlocated: Vec::new() }
     }
 
     pub fn counts(&self) -> magpipe_locate::LocateCounts {
@@ -132,86 +158,383 @@ impl WorldLocator {
 
     fn locate(&mut self, pass: Vec<(GeoFrame, f64)>) {
         let cfg = self.passes.config();
+        // Kept for the second round: the frames either fit uses (above
+        // FIT_FRACTION of the peak, and the half window of the means
+        // beyond them), not the pass's quiet tails.
+        let Some(top) = (0..pass.len()).max_by(|&a, &b| pass[a].1.total_cmp(&pass[b].1)) else { return };
+        let peak = pass[top].1;
+        let used = |(_, v): &&(GeoFrame, f64)| *v >= FIT_FRACTION * peak;
+        let first = pass.iter().position(|p| used(&p)).unwrap_or(0);
+        let last = pass.iter().rposition(|p| used(&p)).unwrap_or(pass.len() - 1);
+        let h = cfg.smooth_frames / 2;
+        let kept = || pass[first.saturating_sub(h)..(last + h + 1).min(pass.len())].to_vec();
         match locate_world(&pass, cfg, &self.fit) {
-            Some(s) => {
-                // Kept for the second round: the frames either fit uses
-                // (above FIT_FRACTION of the peak, and the half window of
-                // the means beyond them), not the pass's quiet tails.
-                let peak = pass.iter().map(|(_, v)| *v).fold(0.0, f64::max);
-                let used = |(_, v): &&(GeoFrame, f64)| *v >= FIT_FRACTION * peak;
-                let first = pass.iter().position(|p| used(&p)).unwrap_or(0);
-                let last = pass.iter().rposition(|p| used(&p)).unwrap_or(pass.len() - 1);
-                let h = cfg.smooth_frames / 2;
-                let kept = pass[first.saturating_sub(h)..(last + h + 1).min(pass.len())].to_vec();
-                self.located.push((kept, s));
+            Some(s) => self.located.push((kept(), s)),
+            None => {
+                if peak >= WEAK * cfg.threshold_nt_per_m {
+                    let f = &pass[top].0;
+                    let [lat, lon, height_m] = f.geodetic;
+                    let at = Vector3::from(f.position_ned_m);
+                    let unknown = WorldSolution {
+                        seq: f.seq,
+                        t_s: f.t_s,
+                        position_ned_m: Vector3::repeat(f64::NAN),
+                        position_cov_m2: Matrix3::repeat(f64::NAN),
+                        moment_ned_am2: Vector3::repeat(f64::NAN),
+                        moment_cov_am4: Matrix3::repeat(f64::NAN),
+                        nss_peak_nt_per_m: peak,
+                        misfit_rel: f64::NAN,
+                        anchor: lat.is_finite().then(|| (at, Geodetic::from_deg(lat, lon, height_m))),
+                        range_m: f64::NAN,
+                        middle_eigenvalue_ratio: f64::NAN,
+                    };
+                    self.unlocated.push((kept(), unknown));
+                }
+                self.passes.not_located(&pass)
             }
-            None => self.passes.not_located(&pass),
         }
     }
 
-    /// The targets (eq. 22): the passes merged; then each pass located
-    /// again with the fields of the point targets it does not belong to
-    /// taken out of its frames — a source's field beside a pass is what
-    /// biases it most where targets lie a few metres apart — kept where it
-    /// fits better, and merged again (eq. 22a). A target whose passes are
-    /// all weak (peaks under twice the threshold) is not reported: a
-    /// detection in the noise, only counted (the second of the pair).
-    pub fn targets(&self, cfg: &MergeConfig) -> (Vec<MergedTarget>, usize) {
+    /// The targets (eq. 22) and the line sources (eqs. 27–28): the passes
+    /// merged; the lines found among the passes that are not a dipole's,
+    /// without the point targets' fields ([`Self::line_sources`]); each
+    /// pass located again with the fields of the point targets it does not
+    /// belong to and of every line taken out of its frames — a source's
+    /// field beside a pass is what biases it most where targets lie a few
+    /// metres apart — kept where it fits better, and merged again
+    /// (eq. 22a); where there are lines, the lines found again without
+    /// those targets and the passes located once more. A pass that is not
+    /// strong once the lines are out was theirs, and goes; a pass of a line
+    /// is a point target only where a dipole is left. A target whose
+    /// passes are all weak (peaks under twice the threshold) is not
+    /// reported: a detection in the noise, only counted.
+    pub fn targets(&self, cfg: &MergeConfig) -> Found {
         let strong = WEAK * self.passes.config().threshold_nt_per_m;
         let reported = |t: &MergedTarget| t.nss_peak_nt_per_m >= strong;
         let first = merge(&self.solutions(), cfg);
         let points: Vec<&MergedTarget> = first.iter().filter(|t| t.is_point(cfg) && reported(t)).collect();
-        let lcfg = self.passes.config();
-        let again: Vec<WorldSolution> = self
-            .located
-            .iter()
-            .map(|(pass, s)| {
-                let others: Vec<&&MergedTarget> = points.iter().filter(|t| !t.passes.contains(&s.seq)).collect();
-                if others.is_empty() {
-                    return s.clone();
+        // The lines first from the passes as they are: a first-round point
+        // target may be a bend's or a crossing's field, not a dipole.
+        let mut lines = self.line_sources(&[], cfg);
+        let mut merged = merge(&self.relocated(&points, &lines, cfg), cfg);
+        if !lines.is_empty() {
+            let points: Vec<&MergedTarget> = merged.iter().filter(|t| t.is_point(cfg) && reported(t)).collect();
+            // Now also without the dipoles found in the lines' passes once
+            // the lines were out.
+            lines = self.line_sources(&points, cfg);
+            merged = merge(&self.relocated(&points, &lines, cfg), cfg);
+        }
+        let (kept, weak): (Vec<MergedTarget>, Vec<MergedTarget>) = merged.into_iter().partition(reported);
+        Found { targets: kept, weak: weak.len(), lines }
+    }
+
+    /// The frames of `pass` without the fields of `lines` but the
+    /// `except`th.
+    fn without(&self, pass: &[(GeoFrame, f64)], lines: &[Segment], except: Option<usize>) -> Vec<GeoFrame> {
+        pass.iter()
+            .map(|(f, _)| {
+                let mut f = *f;
+                for (k, l) in lines.iter().enumerate() {
+                    if Some(k) != except {
+                        self.fit.remove_line(&mut f, l);
+                    }
                 }
-                let cleaned: Vec<(GeoFrame, f64)> = pass
+                f
+            })
+            .collect()
+    }
+
+    /// Each located pass again, without the fields of the targets `points`
+    /// it does not belong to and of `lines` (eq. 22a).
+    fn relocated(&self, points: &[&MergedTarget], lines: &[LineSegment], cfg: &MergeConfig) -> Vec<WorldSolution> {
+        let lcfg = self.passes.config();
+        let strong = WEAK * lcfg.threshold_nt_per_m;
+        let line_fields: Vec<Segment> = lines.iter().map(|l| l.as_segment(BEYOND_M)).collect();
+        let on_line: Vec<u64> = lines.iter().flat_map(|l| l.passes.iter().copied()).collect();
+        self.located
+            .iter()
+            .filter_map(|(pass, s)| {
+                let others: Vec<&&MergedTarget> = points.iter().filter(|t| !t.passes.contains(&s.seq)).collect();
+                if others.is_empty() && line_fields.is_empty() {
+                    return Some(s.clone());
+                }
+                let mut cleaned: Vec<(GeoFrame, f64)> = pass
                     .iter()
                     .map(|(f, v)| {
                         let mut f = *f;
                         for t in &others {
-                            self.fit.remove(&mut f, &t.position_ned_m, &t.moment_ned_am2);
+                            self.fit.remove_dipole(&mut f, &t.position_ned_m, &t.moment_ned_am2);
+                        }
+                        for l in &line_fields {
+                            self.fit.remove_line(&mut f, l);
                         }
                         (f, *v)
                     })
                     .collect();
-                match locate_world(&cleaned, lcfg, &self.fit) {
+                // What is left once the lines are out: the pass's own source,
+                // a dipole beside a line, or only the noise where the pass
+                // was a line's (also one that no line fit took in).
+                if !line_fields.is_empty() && !restrengthen(&mut cleaned, lcfg.smooth_frames, strong) {
+                    return None;
+                }
+                // The pass keeps its name (its targets list it by it), though
+                // its strongest frame may be another now.
+                let again =
+                    locate_world(&cleaned, lcfg, &self.fit).map(|b| WorldSolution { seq: s.seq, t_s: s.t_s, ..b });
+                if on_line.contains(&s.seq) {
+                    return again.filter(|b| b.misfit_rel <= cfg.misfit_limit);
+                }
+                // A pass beside a line, mostly its flank (the lines make
+                // half its strength and more where it peaked), that no
+                // dipole explains once they are out: the line's too.
+                let point = |b: &WorldSolution| {
+                    !(b.misfit_rel > cfg.misfit_limit || b.middle_eigenvalue_ratio < cfg.line_limit)
+                };
+                let top = pass.iter().max_by(|a, b| a.1.total_cmp(&b.1)).map(|p| p.0);
+                let share = top.map_or(0.0, |f| {
+                    let g: Matrix3<f64> =
+                        line_fields.iter().map(|l| line_gradient(l, &Vector3::from(f.position_ned_m))).sum();
+                    nss_of_components(&[g[(0, 0)], g[(0, 1)], g[(0, 2)], g[(1, 1)], g[(1, 2)]])
+                });
+                if share >= 0.5 * s.nss_peak_nt_per_m && !again.as_ref().is_some_and(point) {
+                    return None;
+                }
+                Some(match again {
                     Some(better)
                         if better.misfit_rel.partial_cmp(&s.misfit_rel) != Some(std::cmp::Ordering::Greater) =>
                     {
                         better
                     }
                     _ => s.clone(),
-                }
+                })
+            })
+            .collect()
+    }
+
+    /// The line sources (eqs. 27–28), strongest first: every strong pass
+    /// that belongs to none of the point targets `points` (a pass with a
+    /// dipole in it serves the dipole: what the dipole's fit leaves there
+    /// would bias the line), without their fields, each fitted with a line; the passes that a line explains (misfit within the limit)
+    /// grouped, and the group of most passes fitted together into a
+    /// segment; its field taken out of every pass and the rest fitted
+    /// again, until no three passes agree on a line — so a pass at a
+    /// crossing serves both lines. Then segments joined at bends, and each
+    /// fitted again without the others' fields. A line seen by fewer than
+    /// three passes stays passes (targets that are not dipoles).
+    pub fn line_sources(&self, points: &[&MergedTarget], cfg: &MergeConfig) -> Vec<LineSegment> {
+        let lcfg = self.passes.config();
+        let strong = WEAK * lcfg.threshold_nt_per_m;
+        let offsets = &self.fit.sensor_offsets_m;
+        let candidates: Vec<(&WorldSolution, Vec<(GeoFrame, f64)>)> = self
+            .located
+            .iter()
+            .chain(&self.unlocated)
+            .filter(|(_, s)| s.nss_peak_nt_per_m >= strong && !points.iter().any(|t| t.passes.contains(&s.seq)))
+            .map(|(pass, s)| {
+                let cleaned = pass
+                    .iter()
+                    .map(|(f, v)| {
+                        let mut f = *f;
+                        for t in points {
+                            self.fit.remove_dipole(&mut f, &t.position_ned_m, &t.moment_ned_am2);
+                        }
+                        (f, *v)
+                    })
+                    .collect();
+                (s, cleaned)
             })
             .collect();
-        let (kept, weak): (Vec<MergedTarget>, Vec<MergedTarget>) = merge(&again, cfg).into_iter().partition(reported);
-        (kept, weak.len())
+        // Candidate `c` without the fields of `lines` but the `except`th:
+        // its line fit, and its frames; `None` where too little is left or
+        // no line explains it.
+        let fitted_pass = |c: usize, lines: &[Segment], except: Option<usize>| {
+            let (s, pass) = &candidates[c];
+            let mut pass = pass.clone();
+            if lines.iter().enumerate().any(|(k, _)| Some(k) != except) {
+                for (f, _) in pass.iter_mut() {
+                    for (k, l) in lines.iter().enumerate() {
+                        if Some(k) != except {
+                            self.fit.remove_line(f, l);
+                        }
+                    }
+                }
+                if !restrengthen(&mut pass, lcfg.smooth_frames, strong) {
+                    return None;
+                }
+            }
+            let frames: Vec<GeoFrame> = pass.iter().map(|(f, _)| *f).collect();
+            let fit = line_sources::fit_pass(&pass, &frames, offsets, lcfg.smooth_frames)?;
+            if fit.misfit_rel > cfg.misfit_limit {
+                return None;
+            }
+            let top = pass.iter().max_by(|a, b| a.1.total_cmp(&b.1))?;
+            let (g, x) = (&fit.geometry, Vector3::from(top.0.position_ned_m));
+            let crossing_ned_m = g.point_ned_m + g.direction() * g.direction().dot(&(x - g.point_ned_m));
+            let lp = LinePass {
+                seq: s.seq,
+                t_s: s.t_s,
+                fit,
+                crossing_ned_m,
+                nss_peak_nt_per_m: s.nss_peak_nt_per_m,
+                anchor: s.anchor,
+            };
+            Some((lp, frames))
+        };
+        let gcfg = GroupConfig::default();
+        // Each segment with its passes and their candidates.
+        let mut found: Vec<(LineSegment, Vec<LinePass>, Vec<usize>)> = Vec::new();
+        while found.len() < MAX_LINE_SEGMENTS {
+            let fields: Vec<Segment> = found.iter().map(|f| f.0.as_segment(f.0.spacing_m)).collect();
+            let fits: Vec<(usize, LinePass, Vec<GeoFrame>)> = (0..candidates.len())
+                .filter_map(|c| fitted_pass(c, &fields, None).map(|(lp, frames)| (c, lp, frames)))
+                .collect();
+            let passes: Vec<LinePass> = fits.iter().map(|f| f.1.clone()).collect();
+            let best = line_sources::group(&passes, &gcfg)
+                .into_iter()
+                .filter(|g| g.len() >= MIN_LINE_PASSES)
+                .max_by_key(|g| g.len());
+            let Some(best) = best else { break };
+            let members: Vec<&LinePass> = best.iter().map(|&i| &passes[i]).collect();
+            let frames: Vec<&[GeoFrame]> = best.iter().map(|&i| fits[i].2.as_slice()).collect();
+            let Some(seg) = line_sources::segment(&members, &frames, offsets, &members[0].fit.geometry) else { break };
+            found.push((seg, members.into_iter().cloned().collect(), best.iter().map(|&i| fits[i].0).collect()));
+        }
+        // Each segment grown by the passes that agree with it once the
+        // others' fields are out of them (a pass beside another line or at
+        // a crossing, that no line explained before), and fitted again —
+        // a few times over, as each one's fit frees the others' passes
+        // (at a bend, both legs reach into the same passes).
+        let mut segments: Vec<LineSegment> = found.iter().map(|f| f.0.clone()).collect();
+        let bends = line_sources::find_bends(&segments, &gcfg);
+        line_sources::join_bends(&mut segments, &bends);
+        for _ in 0..GROW_ROUNDS {
+            let fields: Vec<Segment> = segments.iter().map(|l| l.as_segment(BEYOND_M)).collect();
+            for (k, (seg, members, cands)) in found.iter_mut().enumerate() {
+                let (mut grown, mut grown_cands, mut frames) = (Vec::new(), Vec::new(), Vec::new());
+                for (c, (_, pass)) in candidates.iter().enumerate() {
+                    let member = cands.iter().position(|m| *m == c);
+                    let fitted = fitted_pass(c, &fields, Some(k));
+                    let (lp, f) = match (member, fitted) {
+                        (_, Some((lp, f)))
+                            if member.is_some() || line_sources::agrees(&seg.fit, &lp, &gcfg).is_some() =>
+                        {
+                            (lp, f)
+                        }
+                        // A member stays one: near a bend its own line ends,
+                        // which a pass's fit to an infinite line cannot say.
+                        (Some(i), _) => (members[i].clone(), self.without(pass, &fields, Some(k))),
+                        _ => continue,
+                    };
+                    grown.push(lp);
+                    grown_cands.push(c);
+                    frames.push(f);
+                }
+                let refs: Vec<&[GeoFrame]> = frames.iter().map(|f| f.as_slice()).collect();
+                let lps: Vec<&LinePass> = grown.iter().collect();
+                if lps.len() < MIN_LINE_PASSES {
+                    continue;
+                }
+                let model =
+                    if segments[k].joined.contains(&true) { segments[k].model(BEYOND_M) } else { seg.fit.geometry };
+                let r = line_sources::segment(&lps, &refs, offsets, &model);
+                if let Some(s) = r {
+                    *seg = s;
+                    *members = grown;
+                    *cands = grown_cands;
+                }
+            }
+            segments = found.iter().map(|f| f.0.clone()).collect();
+            line_sources::join_bends(&mut segments, &bends);
+        }
+        segments
     }
 }
 
+/// A line seen to a free end goes on this far, m, where its field is taken
+/// out of the frames beside it (the survey ended there, or the line did:
+/// either way no pass beyond saw another source there).
+const BEYOND_M: f64 = 1000.0;
+
+/// A line is seen by this many passes at least: two passes over a
+/// shallow dipole agree on a line through it within the noise.
+const MIN_LINE_PASSES: usize = 3;
+
+/// How many times the segments are grown and fitted again.
+const GROW_ROUNDS: usize = 3;
+
+/// At most this many segments are sought in one survey.
+const MAX_LINE_SEGMENTS: usize = 64;
+
+/// What the survey found (eqs. 22–28).
+#[derive(Debug, Clone)]
+pub struct Found {
+    /// The point targets, and the line sources' passes that leave a dipole.
+    pub targets: Vec<MergedTarget>,
+    /// Targets seen by weak passes only, not reported.
+    pub weak: usize,
+    pub lines: Vec<LineSegment>,
+}
+
+/// The gradient of `line`'s field at `x`, nT/m, by central differences over
+/// a millimetre (the field changes over the line's distance, a metre and
+/// more).
+fn line_gradient(line: &Segment, x: &Vector3<f64>) -> Matrix3<f64> {
+    let h = 1e-3;
+    Matrix3::from_columns(&std::array::from_fn::<_, 3, _>(|c| {
+        let e = Vector3::ith(c, h);
+        (line.field_nt(&(x + e)) - line.field_nt(&(x - e))) / (2.0 * h)
+    }))
+}
+
+/// Sets the normalised source strength of each of `pass`'s frames anew, as
+/// the pass finder smooths it (the tensor averaged over the last `smooth`
+/// frames), once fields were taken out of its frames; whether something of
+/// its own is left: a peak still `strong`, or at least half what it was
+/// (a weak source beside a line keeps most of its strength; a line's pass
+/// without the line keeps its noise).
+fn restrengthen(pass: &mut [(GeoFrame, f64)], smooth: usize, strong: f64) -> bool {
+    let before = pass.iter().map(|p| p.1).fold(0.0, f64::max);
+    let g: Vec<[f64; 5]> = pass.iter().map(|(f, _)| f.gradient_ned_nt_per_m).collect();
+    for (j, p) in pass.iter_mut().enumerate() {
+        let window = &g[(j + 1).saturating_sub(smooth.max(1))..=j];
+        let mean: [f64; 5] = std::array::from_fn(|i| window.iter().map(|w| w[i]).sum::<f64>() / window.len() as f64);
+        p.1 = nss_of_components(&mean);
+    }
+    let after = pass.iter().map(|p| p.1).fold(0.0, f64::max);
+    after >= strong || after >= 0.5 * before
+}
+
 impl WorldFitConfig {
-    /// `f` without the field of a dipole at `source_ned_m` of moment
-    /// `moment_ned_am2`: at each sensor, at the centre, in the tensor.
-    fn remove(&self, f: &mut GeoFrame, source_ned_m: &Vector3<f64>, moment_ned_am2: &Vector3<f64>) {
+    /// `f` without the field `field` (NED, nT, at a point NED from the
+    /// origin) and its gradient `gradient` at the array centre: at each
+    /// sensor, at the centre, in the tensor.
+    fn remove_field(&self, f: &mut GeoFrame, field: impl Fn(&Vector3<f64>) -> Vector3<f64>, gradient: Matrix3<f64>) {
         let r = crate::array_axes(f);
         let centre = Vector3::from(f.position_ned_m);
         let mean = self.sensor_offsets_m.iter().sum::<Vector3<f64>>() / N_SENSORS as f64;
         let mut sum = Vector3::zeros();
         for (k, o) in self.sensor_offsets_m.iter().enumerate() {
-            let b = dipole::field_nt(&(centre + r * (o - mean) - source_ned_m), moment_ned_am2);
+            let b = field(&(centre + r * (o - mean)));
             f.b_ned_nt[k] = (Vector3::from(f.b_ned_nt[k]) - b).into();
             sum += b;
         }
         f.centre_ned_nt = (Vector3::from(f.centre_ned_nt) - sum / N_SENSORS as f64).into();
-        let g = dipole::jacobian_position(&(centre - source_ned_m), moment_ned_am2);
+        let g = gradient;
         let g5 = [g[(0, 0)], g[(0, 1)], g[(0, 2)], g[(1, 1)], g[(1, 2)]];
         f.gradient_ned_nt_per_m = std::array::from_fn(|i| f.gradient_ned_nt_per_m[i] - g5[i]);
+    }
+
+    /// `f` without the field of a dipole at `source_ned_m` of moment
+    /// `moment_ned_am2`.
+    fn remove_dipole(&self, f: &mut GeoFrame, source_ned_m: &Vector3<f64>, moment_ned_am2: &Vector3<f64>) {
+        let g = dipole::jacobian_position(&(Vector3::from(f.position_ned_m) - source_ned_m), moment_ned_am2);
+        self.remove_field(f, |x| dipole::field_nt(&(x - source_ned_m), moment_ned_am2), g);
+    }
+
+    /// `f` without the field of the line segment `line`.
+    fn remove_line(&self, f: &mut GeoFrame, line: &Segment) {
+        let g = line_gradient(line, &Vector3::from(f.position_ned_m));
+        self.remove_field(f, |x| line.field_nt(x), g);
     }
 }
 
@@ -572,13 +895,16 @@ pub fn target_frames(targets: &[MergedTarget], cfg: &MergeConfig) -> Vec<GeoTarg
         .collect()
 }
 
-/// The targets as a GeoJSON `FeatureCollection` (RFC 7946: WGS84
-/// longitude, latitude, height; a target without a geodetic position has a
-/// null geometry), for a GIS: each with its NED position and σ from the
-/// local origin, moment, passes, `χ²/dof`, misfit and quality as properties.
-pub fn geojson(targets: &[GeoTargetFrame]) -> serde_json::Value {
+/// The targets and the line sources as a GeoJSON `FeatureCollection`
+/// (RFC 7946: WGS84 longitude, latitude, height; one without a geodetic
+/// position has a null geometry), for a GIS: each point target a `Point`
+/// with its NED position and σ from the local origin, moment, passes,
+/// `χ²/dof`, misfit and quality as properties; each segment of a line a
+/// `LineString` from end to end with its azimuth, dip, current or moment
+/// per length and their σ.
+pub fn geojson(targets: &[GeoTargetFrame], lines: &[GeoLineFrame]) -> serde_json::Value {
     let num = |v: f64| if v.is_finite() { serde_json::json!(v) } else { serde_json::Value::Null };
-    let features: Vec<serde_json::Value> = targets
+    let mut features: Vec<serde_json::Value> = targets
         .iter()
         .map(|t| {
             let [lat, lon, h] = t.geodetic;
@@ -611,6 +937,38 @@ pub fn geojson(targets: &[GeoTargetFrame]) -> serde_json::Value {
             })
         })
         .collect();
+    features.extend(lines.iter().map(|l| {
+        let position = |g: [f64; 3]| g[0].is_finite() && g[1].is_finite();
+        let geometry = if position(l.a_geodetic) && position(l.b_geodetic) {
+            let at = |[lat, lon, h]: [f64; 3]| serde_json::json!([lon, lat, h]);
+            serde_json::json!({ "type": "LineString", "coordinates": [at(l.a_geodetic), at(l.b_geodetic)] })
+        } else {
+            serde_json::Value::Null
+        };
+        serde_json::json!({
+            "type": "Feature",
+            "geometry": geometry,
+            "properties": {
+                "line_segment": l.seq,
+                "source": l.source,
+                "a_ned_m": l.a_ned_m,
+                "b_ned_m": l.b_ned_m,
+                "azimuth_deg": l.azimuth_deg,
+                "sigma_azimuth_deg": num(l.azimuth_sigma_deg),
+                "dip_deg": l.dip_deg,
+                "sigma_across_m": num(l.across_sigma_m),
+                "sigma_down_m": num(l.down_sigma_m),
+                "current_a": num(l.current_a),
+                "sigma_current_a": num(l.current_sigma_a),
+                "moment_per_length_am": num(l.moment_across_am.hypot(l.moment_normal_am)),
+                "moment_across_am": num(l.moment_across_am),
+                "moment_normal_am": num(l.moment_normal_am),
+                "passes": l.passes,
+                "chi2_per_dof": num(l.chi2_per_dof),
+                "joined": l.joined,
+            },
+        })
+    }));
     serde_json::json!({ "type": "FeatureCollection", "features": features })
 }
 
@@ -715,7 +1073,7 @@ mod tests {
         east.position_ned_m = Vector3::new(0.0, 3.0, 0.0);
         east.t_s = 100.0;
         let rows = target_frames(&[near, east], &MergeConfig::default());
-        let g = geojson(&rows);
+        let g = geojson(&rows, &[]);
         let c = &g["features"][1]["geometry"]["coordinates"];
         let e2 = 0.006_694_379_990_14_f64;
         let n_m = 6_378_137.0 / (1.0 - e2 * 55.75f64.to_radians().sin().powi(2)).sqrt();
@@ -724,6 +1082,6 @@ mod tests {
         assert!((c[1].as_f64().unwrap() - 55.75).abs() < 1e-6 && (c[2].as_f64().unwrap() - 150.0).abs() < 1e-3);
         assert_eq!(g["features"][0]["properties"]["passes"], 3);
         assert_eq!(g["features"][0]["properties"]["dipole"], true);
-        assert!(geojson(&target_frames(&m, &MergeConfig::default()))["features"][0]["geometry"].is_null());
+        assert!(geojson(&target_frames(&m, &MergeConfig::default()), &[])["features"][0]["geometry"].is_null());
     }
 }

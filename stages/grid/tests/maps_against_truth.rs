@@ -85,12 +85,15 @@ fn sources_field(twin: &Twin, r: &Vector3<f64>) -> Vector3<f64> {
         let u = x / rho;
         b += 100.0 * (3.0 * m.dot(&u) * u - m) / rho.powi(3);
     }
-    for c in &survey.line_currents {
-        let a = c.azimuth_deg.to_radians();
-        let l = Vector3::new(a.cos(), a.sin(), 0.0);
-        let x = r - Vector3::from(c.point_ned_m);
+    // The scenario's pipe: one straight piece half a kilometre each way,
+    // a current and no magnetisation — an infinite line here to 1e-6.
+    for p in &survey.pipes {
+        assert!(p.points_ned_m.len() == 2 && p.moment_per_length_am == [0.0; 3], "a straight current");
+        let (a, e) = (Vector3::from(p.points_ned_m[0]), Vector3::from(p.points_ned_m[1]));
+        let l = (e - a).normalize();
+        let x = r - a;
         let perp = x - l * l.dot(&x);
-        b += 200.0 * c.current_a * l.cross(&perp) / perp.norm_squared();
+        b += 200.0 * p.current_a * l.cross(&perp) / perp.norm_squared();
     }
     b
 }

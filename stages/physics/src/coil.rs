@@ -7,28 +7,10 @@
 //! * [`circular_loop_field_nt`]: a circular loop's field as its multipole
 //!   series (docs/method.md eq. 2a), the model the base locator fits when the
 //!   instrument file gives the coil's radius.
-//! * [`line_current_field_nt`]: an infinite straight current (a buried pipe
-//!   or cable carrying cathodic-protection or power current), the twin's
-//!   source that a dipole model does not describe.
 
 use nalgebra::{Point3, Vector3};
 
 use crate::dipole::MU0_OVER_4PI_NT_M3_PER_AM2;
-
-/// The field at `x` of a current `current_a` along the infinite line through
-/// `point` in the unit direction `direction` (Biot–Savart):
-/// `B = (μ0 I / 2π) (û × r⊥) / |r⊥|²`, with `r⊥` from the line to `x`.
-pub fn line_current_field_nt(
-    x: &Vector3<f64>,
-    point: &Vector3<f64>,
-    direction: &Vector3<f64>,
-    current_a: f64,
-) -> Vector3<f64> {
-    let r = x - point;
-    let r_perp = r - direction * direction.dot(&r);
-    // μ0/2π = 2 × μ0/4π.
-    direction.cross(&r_perp) * (2.0 * MU0_OVER_4PI_NT_M3_PER_AM2 * current_a / r_perp.norm_squared())
-}
 
 /// A polygonal current loop whose magnetic moment equals `moment_am2`
 /// (current × enclosed area, directed by the right-hand rule).
@@ -133,28 +115,6 @@ pub fn circular_loop_field_nt(r_m: &Vector3<f64>, m_am2: &Vector3<f64>, radius_m
 mod tests {
     use super::*;
     use crate::dipole;
-
-    /// Independent truth: Biot–Savart of a 4000-gon (a circle to 3e-7).
-    #[test]
-    fn a_line_current_gives_the_textbook_field_and_matches_a_long_polygon_side() {
-        // 1 A at 1 m: μ0 I / 2π r = 200 nT, circling the line by the right-hand rule.
-        let b = line_current_field_nt(&Vector3::new(0.0, 1.0, 5.0), &Vector3::zeros(), &Vector3::z(), 1.0);
-        assert!((b - Vector3::new(-200.0, 0.0, 0.0)).norm() < 1e-9, "{b}");
-        // Ampère: around any loop enclosing the line, ∮ B·dl = μ0 I
-        // (400π nT·m per A), here a circle off-centre on a tilted line.
-        let (point, dir, current) = (Vector3::new(0.2, -0.1, 0.0), Vector3::new(0.3, 0.1, 1.0).normalize(), 2.5);
-        let (n, radius, centre) = (4000, 1.0, Vector3::new(0.5, 0.3, 0.0));
-        let circulation: f64 = (0..n)
-            .map(|k| {
-                let th = 2.0 * std::f64::consts::PI * (k as f64 + 0.5) / n as f64;
-                let x = centre + Vector3::new(th.cos(), th.sin(), 0.0) * radius;
-                let dl = Vector3::new(-th.sin(), th.cos(), 0.0) * (2.0 * std::f64::consts::PI * radius / n as f64);
-                line_current_field_nt(&x, &point, &dir, current).dot(&dl)
-            })
-            .sum();
-        let want = 400.0 * std::f64::consts::PI * current;
-        assert!((circulation - want).abs() < 1e-6 * want, "{circulation} vs {want}");
-    }
 
     #[test]
     fn the_circular_loop_series_is_biot_savart_of_a_circle() {

@@ -29,6 +29,7 @@ pub mod dipole;
 pub mod geodesy;
 pub mod geomagnetic;
 pub mod least_squares;
+pub mod line_source;
 pub mod pose;
 pub mod potter;
 pub mod rotation;

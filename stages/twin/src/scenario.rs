@@ -228,10 +228,9 @@ pub struct SurveySpec {
     pub sway_period_s: [f64; 2],
     #[serde(default, rename = "target")]
     pub targets: Vec<TargetSpec>,
-    /// Buried straight currents (a pipe's cathodic protection, a cable):
-    /// sources a dipole does not describe.
-    #[serde(default, rename = "line_current")]
-    pub line_currents: Vec<LineCurrentSpec>,
+    /// Buried pipes and cables: line sources a dipole does not describe.
+    #[serde(default, rename = "pipe")]
+    pub pipes: Vec<PipeSpec>,
     /// The navigation the platform records (GNSS/INS), for the `nav` output.
     #[serde(default)]
     pub navigation: Option<NavigationSim>,
@@ -241,15 +240,20 @@ fn default_sway_period() -> [f64; 2] {
     [4.0, 6.0]
 }
 
-/// A horizontal straight current.
+/// A buried pipe or cable: a polyline (a bend at each inner point; ends
+/// far beyond the survey for one that runs through it) carrying a current
+/// from its first point towards its last, and magnetised along its length
+/// (a steel pipe: the induced and remanent moment per metre together).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
-pub struct LineCurrentSpec {
-    /// A point of the line, lab frame, m.
-    pub point_ned_m: [f64; 3],
-    /// Its direction, from north towards east, deg.
-    pub azimuth_deg: f64,
+pub struct PipeSpec {
+    /// Its points, lab frame, m: two or more.
+    pub points_ned_m: Vec<[f64; 3]>,
+    #[serde(default)]
     pub current_a: f64,
+    /// Magnetic moment per metre, lab frame (NED), A·m²/m.
+    #[serde(default)]
+    pub moment_per_length_am: [f64; 3],
 }
 
 /// A simulated GNSS/INS: the platform's true pose at its own rate, with
@@ -420,6 +424,15 @@ impl Scenario {
             }
             if s.sway_period_s.iter().any(|p| p.is_nan() || *p <= 0.0) {
                 return bad("survey.sway_period_s", "periods must be positive".into());
+            }
+            for (i, p) in s.pipes.iter().enumerate() {
+                let apart = p.points_ned_m.windows(2).all(|w| w[0] != w[1]);
+                if p.points_ned_m.len() < 2 || !apart || p.points_ned_m.iter().flatten().any(|v| !v.is_finite()) {
+                    return bad(
+                        &format!("survey.pipe[{i}].points_ned_m"),
+                        "needs two or more distinct, finite points".into(),
+                    );
+                }
             }
             if let Some(n) = &s.navigation {
                 if !(n.rate_hz > 0.0 && n.rate_hz <= self.rate_hz) {

@@ -1,7 +1,8 @@
 //! Frame generation: the schedule of a session and the signal chain of each
 //! frame (see the crate documentation).
 
-use magpipe_physics::coil::{CurrentLoop, line_current_field_nt};
+use magpipe_physics::coil::CurrentLoop;
+use magpipe_physics::line_source::Segment;
 use magpipe_physics::{
     dipole, rotation,
     sensor_model::{Conversion, TriangularCorrection},
@@ -88,12 +89,17 @@ pub struct Line {
     pub heading_rad: f64,
 }
 
-/// A buried straight current: a point of it, its unit direction (lab), A.
+/// A buried pipe or cable as its straight pieces (lab frame), each with
+/// the pipe's current and moment per metre.
 #[derive(Debug, Clone, PartialEq)]
-pub struct LineCurrent {
-    pub point_ned_m: Vector3<f64>,
-    pub direction: Vector3<f64>,
-    pub current_a: f64,
+pub struct Pipe {
+    pub segments: Vec<Segment>,
+}
+
+impl Pipe {
+    pub fn field_nt(&self, x: &Vector3<f64>) -> Vector3<f64> {
+        self.segments.iter().map(|s| s.field_nt(x)).sum()
+    }
 }
 
 /// A simulated session, ready to generate frames.
@@ -108,7 +114,7 @@ pub struct Twin {
     pub lines: Vec<Line>,
     /// Survey targets: position (lab, m) and moment (lab, A·m²).
     pub targets: Vec<(Vector3<f64>, Vector3<f64>)>,
-    pub line_currents: Vec<LineCurrent>,
+    pub pipes: Vec<Pipe>,
     blocks: Vec<Block>,
 }
 
@@ -193,7 +199,7 @@ impl Twin {
             bench: None,
             lines: Vec::new(),
             targets: Vec::new(),
-            line_currents: Vec::new(),
+            pipes: Vec::new(),
             blocks: Vec::new(),
             loaded: loaded.clone(),
         };
@@ -223,16 +229,20 @@ impl Twin {
                     )
                 })
                 .collect();
-            twin.line_currents = s
-                .line_currents
+            twin.pipes = s
+                .pipes
                 .iter()
-                .map(|c| {
-                    let a = c.azimuth_deg.to_radians();
-                    LineCurrent {
-                        point_ned_m: Vector3::from(c.point_ned_m),
-                        direction: Vector3::new(a.cos(), a.sin(), 0.0),
-                        current_a: c.current_a,
-                    }
+                .map(|p| Pipe {
+                    segments: p
+                        .points_ned_m
+                        .windows(2)
+                        .map(|w| Segment {
+                            a: Vector3::from(w[0]),
+                            b: Vector3::from(w[1]),
+                            current_a: p.current_a,
+                            moment_am: Vector3::from(p.moment_per_length_am),
+                        })
+                        .collect(),
                 })
                 .collect();
         }
@@ -442,12 +452,8 @@ impl Twin {
                             let x = pos + r * points[i];
                             let dipoles: Vector3<f64> =
                                 self.targets.iter().map(|(p, m)| dipole::field_nt(&(x - p), m)).sum();
-                            let currents: Vector3<f64> = self
-                                .line_currents
-                                .iter()
-                                .map(|c| line_current_field_nt(&x, &c.point_ned_m, &c.direction, c.current_a))
-                                .sum();
-                            dipoles + currents
+                            let pipes: Vector3<f64> = self.pipes.iter().map(|p| p.field_nt(&x)).sum();
+                            dipoles + pipes
                         });
                         (Phase::Survey, r, pos, src)
                     }

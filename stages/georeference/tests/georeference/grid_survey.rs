@@ -1,76 +1,47 @@
 //! The twin's grid survey (examples/scenarios/survey-grid.toml) in the world
 //! frame, against the scenario's truth: four dipoles under 13 lines flown
-//! both ways with turns, sway and a noisy GNSS/INS, and a buried line
-//! current that is not a dipole.
+//! both ways with turns, sway and a noisy GNSS/INS, and a buried pipe
+//! carrying a current, which is a line.
 
 use std::path::Path;
 
-use magpipe_correction::{Correction, Level};
-use magpipe_georeference::targets::{MergeConfig, WorldFitConfig, WorldLocator, target_frames};
-use magpipe_georeference::{Georeferencer, Join, MainField, Mounting, NavTrack};
-use magpipe_locate::LocateConfig;
-use magpipe_physics::geodesy::LocalFrame;
-use magpipe_schemas::{GeoTargetFrame, target_quality};
-use magpipe_twin::navigation::NavigationSimulator;
+use magpipe_schemas::{GeoLineFrame, GeoTargetFrame, target_quality};
 use magpipe_twin::{Scenario, Twin};
 use nalgebra::Vector3;
 
-/// The survey of `seed` corrected with the twin's true calibration, joined
-/// with its navigation as it streams, located and merged.
-fn survey(seed: u64) -> (Twin, Vec<GeoTargetFrame>) {
+use crate::support::{line_errors, locate};
+
+/// The grid survey of `seed`, located.
+fn survey(seed: u64) -> (Twin, Vec<GeoTargetFrame>, Vec<GeoLineFrame>) {
     let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../examples/scenarios/survey-grid.toml");
     let mut l = Scenario::load(&path).unwrap();
-    l.scenario.precal = None;
-    l.scenario.bench = None;
     l.scenario.seed = seed;
-    let twin = Twin::new(l).unwrap();
-    let inst = &twin.loaded.instrument;
-    let correction = Correction::new(&twin.truth_calibration(), inst, Level::Full).unwrap();
-    let mut nav = NavigationSimulator::new(&twin).expect("the grid has navigation");
-    let origin = nav.origin();
-    let main_field = MainField::new(&LocalFrame::new(origin), "2026-06-01").unwrap();
-    let geo = Georeferencer { mounting: Mounting::from_spec(&inst.navigation), main_field: Some(main_field) };
-    let mut join = Join::new(geo, NavTrack::empty(Some(origin)));
-    let mut frames = Vec::new();
-    let done: Result<(), std::convert::Infallible> = twin.generate(4096, |raw, truth| {
-        let rows = nav.rows(truth);
-        join.push_frames(&raw.iter().map(|f| correction.apply(f)).collect::<Vec<_>>(), &mut frames);
-        join.push_nav(&rows, &mut frames).unwrap();
-        Ok(())
-    });
-    let Ok(()) = done;
-    let counts = join.finish(&mut frames).unwrap();
-    assert_eq!(frames.len() as u64, twin.frame_count());
-    // The navigation starts with the survey and ends within its last sample.
-    assert!(counts.before == 0 && counts.after < 2 && counts.joined + counts.after == twin.frame_count());
-    let mut locator = WorldLocator::new(LocateConfig::default(), WorldFitConfig::for_instrument(inst));
-    frames.iter().for_each(|f| locator.push(f));
-    locator.finish();
-    let cfg = MergeConfig::default();
-    (twin, target_frames(&locator.targets(&cfg).0, &cfg))
+    locate(l)
 }
 
 /// Published in the README (tests/integration/docs.rs checks the text):
 /// measured on seeds 1–3, the worst dipole's position error and the RMS
 /// error over the mean reported σ.
-const WORST_POSITION_ERROR_M: f64 = 0.16;
-const RMS_ERROR_OVER_SIGMA: f64 = 1.27;
+const WORST_POSITION_ERROR_M: f64 = 0.078;
+const RMS_ERROR_OVER_SIGMA: f64 = 1.01;
 
 #[test]
-fn every_dipole_is_one_target_where_it_is_and_the_line_current_is_said_not_to_be_a_dipole() {
+fn every_dipole_is_one_target_where_it_is_and_the_pipe_one_line_within_its_sigma() {
     let (mut err2, mut sigma, mut n, mut worst) = (0.0, 0.0, 0.0, 0.0f64);
+    let mut line_worst = 0.0f64;
     // Other seeds: SEEDS=4,5,6 cargo test … (measured over seeds 1–11: every
     // dipole once, every pipe target not a dipole, RMS error / mean σ
     // 0.88–1.29 per group of seeds).
     let seeds: Vec<u64> =
         std::env::var("SEEDS").map_or(vec![1, 2, 3], |v| v.split(',').map(|x| x.parse().expect("a seed")).collect());
     for seed in seeds {
-        let (twin, targets) = survey(seed);
+        let (twin, targets, lines) = survey(seed);
         let dipoles: Vec<Vector3<f64>> = twin.targets.iter().map(|t| t.0).collect();
-        let pipe = &twin.line_currents[0];
+        let pipe = &twin.pipes[0].segments[0];
+        let dir = (pipe.b - pipe.a).normalize();
         let to_pipe = |p: &Vector3<f64>| {
-            let r = p - pipe.point_ned_m;
-            (r - pipe.direction * pipe.direction.dot(&r)).norm()
+            let r = p - pipe.a;
+            (r - dir * dir.dot(&r)).norm()
         };
         for t in &targets {
             let p = Vector3::from(t.position_ned_m);
@@ -109,8 +80,8 @@ fn every_dipole_is_one_target_where_it_is_and_the_line_current_is_said_not_to_be
             sigma += t.position_sigma_m.iter().sum::<f64>();
             n += 3.0;
         }
-        // Every other target is either on the pipe or no more certain than
-        // its distance from every true source says.
+        // Every other target is no more certain than its distance from
+        // every true source says.
         for t in targets.iter().filter(|t| !dipoles.iter().any(|d| (Vector3::from(t.position_ned_m) - d).norm() < 0.5))
         {
             let p = Vector3::from(t.position_ned_m);
@@ -122,15 +93,37 @@ fn every_dipole_is_one_target_where_it_is_and_the_line_current_is_said_not_to_be
                 t.seq
             );
         }
-        // The pipe: seen by every line, never a point target.
-        let on_pipe: Vec<_> = targets.iter().filter(|t| to_pipe(&Vector3::from(t.position_ned_m)) < 3.0).collect();
-        assert!(on_pipe.len() >= 2, "seed {seed}: the line current is reported");
-        assert!(on_pipe.iter().all(|t| t.quality & target_quality::NOT_A_DIPOLE != 0), "seed {seed}");
+        // The pipe: one segment, seen by every survey line, within 0.1 m
+        // across and in depth, 2° in azimuth, 10 % in current, each within
+        // 3σ; and no point target on it.
+        assert_eq!(lines.len(), 1, "seed {seed}: {lines:?}");
+        let (l, e) = (&lines[0], line_errors(&lines[0], pipe));
+        eprintln!(
+            "seed {seed} pipe: {} passes, across {:+.3} m, down {:+.3} m, azimuth {:+.3}°, current {:.4} A ({:+.2} %), errors/σ {:.2?}, χ²/dof {:.2}",
+            l.passes,
+            e.across_m,
+            e.down_m,
+            e.azimuth_deg,
+            l.current_a,
+            100.0 * e.strength_rel,
+            e.over_sigma,
+            l.chi2_per_dof
+        );
+        assert_eq!(l.passes, 13, "seed {seed}");
+        assert!(l.moment_across_am.is_nan(), "seed {seed}: a current, no magnetisation: {l:?}");
+        assert!(e.across_m.abs() < 0.1 && e.down_m.abs() < 0.1, "seed {seed}: {e:?}");
+        assert!(e.azimuth_deg.abs() < 2.0 && e.strength_rel.abs() < 0.1, "seed {seed}: {e:?}");
+        line_worst = e.over_sigma.iter().fold(line_worst, |w, v| w.max(v.abs()));
+        assert!(e.over_sigma.iter().all(|v| v.abs() < 3.0), "seed {seed}: {e:?}");
         assert!(
-            on_pipe.iter().all(|t| t.middle_eigenvalue_ratio < 0.1),
-            "seed {seed}: a line's tensor is flat along it"
+            targets.iter().all(|t| to_pipe(&Vector3::from(t.position_ned_m)) > 3.0),
+            "seed {seed}: the pipe's passes are the line's, not targets"
         );
     }
+    // The σ are not so wide that any error is within them: the largest of
+    // the twelve is a σ and more (measured 1.9–2.9).
+    eprintln!("pipe: largest |error|/σ {line_worst:.2}");
+    assert!(line_worst > 1.0, "the line's σ are too wide: largest |error|/σ {line_worst}");
     let ratio = (err2 / n).sqrt() / (sigma / n);
     eprintln!("worst dipole position error {worst:.3} m; RMS position error over mean σ: {ratio:.2}");
     if std::env::var("SEEDS").is_err() {
