@@ -115,6 +115,12 @@ fn every_dipole_is_one_target_where_it_is_and_the_pipe_one_line_within_its_sigma
         assert!(e.azimuth_deg.abs() < 2.0 && e.strength_rel.abs() < 0.1, "seed {seed}: {e:?}");
         line_worst = e.over_sigma.iter().fold(line_worst, |w, v| w.max(v.abs()));
         assert!(e.over_sigma.iter().all(|v| v.abs() < 3.0), "seed {seed}: {e:?}");
+        // Measured on seeds 1–3 (docs/method.md §9 quotes them): at most
+        // 3 mm across, 14 mm in depth, 0.008°, 0.89 % in current.
+        if std::env::var("SEEDS").is_err() {
+            assert!(e.across_m.abs() < 0.004 && e.down_m.abs() < 0.017, "seed {seed}: {e:?}");
+            assert!(e.azimuth_deg.abs() < 0.01 && e.strength_rel.abs() < 0.011, "seed {seed}: {e:?}");
+        }
         assert!(
             targets.iter().all(|t| to_pipe(&Vector3::from(t.position_ned_m)) > 3.0),
             "seed {seed}: the pipe's passes are the line's, not targets"
